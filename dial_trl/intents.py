@@ -1,0 +1,153 @@
+"""The driving-intent vocabulary and its rule-based labeler (DIAL §3.1).
+
+DIAL conditions the flow head on one of eight intents "inferred from trajectory geometry using displacement,
+heading change, lateral shift, and speed change", plus a NULL placeholder for classifier-free guidance. The
+labeler below uses only a trajectory's positions and the initial speed, so the same rule labels logged futures,
+rater trajectories and model samples.
+
+Features of a trajectory p_1 … p_20 (ego frame, 4 Hz, origin p_0 = (0, 0) prepended, heading 0 at t = 0):
+
+- path length L = Σ ‖p_k − p_{k−1}‖;
+- heading change Δψ: the sum of wrapped differences between consecutive segment headings, starting from the ego's
+  heading 0, ignoring segments shorter than :data:`MIN_SEGMENT_M` (their direction is noise);
+- lateral shift: the signed offset of p_20 from the constant-curvature arc of length L that turns by Δψ, measured
+  along the normal of the final heading — a lane change shifts off that arc, following a curved lane does not;
+- speed change Δv = v_end − v_0, with v_end = ‖p_20 − p_18‖ / 0.5 s.
+
+Priority (first match wins): U-turn > turn > lane change > accelerate/decelerate > cruise. Geometry-based
+intents need L >= :data:`MIN_MANEUVER_PATH_M`, so a stopped or creeping vehicle is never "turning" from noise.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum
+
+import torch
+
+
+class Intent(IntEnum):
+    """DIAL's eight intents; NULL is the CFG placeholder and never a label."""
+
+    CRUISE = 0
+    LANE_CHANGE_LEFT = 1
+    LANE_CHANGE_RIGHT = 2
+    TURN_LEFT = 3
+    TURN_RIGHT = 4
+    U_TURN = 5
+    ACCELERATE = 6
+    DECELERATE = 7
+    NULL = 8
+
+
+class Route(IntEnum):
+    """WOD-E2E routing command (``E2EDFrame.intent``), the benchmark's ``observation.route``."""
+
+    UNKNOWN = 0
+    GO_STRAIGHT = 1
+    GO_LEFT = 2
+    GO_RIGHT = 3
+
+
+NUM_INTENTS = 8  #: labels 0 … 7
+NULL_INTENT = int(Intent.NULL)  #: the unconditional (CFG) id
+INTENT_NAMES: tuple[str, ...] = tuple(i.name.lower() for i in Intent if i != Intent.NULL)
+
+WAYPOINT_DT_S = 0.25  # 4 Hz
+#: A segment shorter than this (0.4 m/s over 0.25 s) has no reliable direction.
+MIN_SEGMENT_M = 0.1
+#: Turns, U-turns and lane changes need real motion: 3 m in 5 s (0.6 m/s) rules out noise while stopped.
+MIN_MANEUVER_PATH_M = 3.0
+#: Well past a lane change's few degrees and well short of a right angle, so 60–90° intersection turns qualify.
+TURN_MIN_HEADING_RAD = math.radians(45.0)
+#: Halfway between a right-angle turn and a full reversal.
+U_TURN_MIN_HEADING_RAD = math.radians(135.0)
+#: More than half of a 3.5–4 m lane: the vehicle has crossed the lane boundary.
+LANE_CHANGE_MIN_SHIFT_M = 2.0
+#: A speed change counts when |Δv| exceeds 2 m/s (0.4 m/s² sustained over 5 s) …
+SPEED_CHANGE_MIN_ABS = 2.0
+#: … and 10% of the initial speed, so highway speed-keeping fluctuations stay "cruise".
+SPEED_CHANGE_MIN_REL = 0.1
+
+
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
+
+
+def trajectory_features(positions: torch.Tensor, init_speed: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Geometry features used by :func:`label_intents`: each [N]. See the module docstring for definitions."""
+    if positions.dim() != 3 or positions.shape[-1] != 2 or positions.shape[1] < 3:
+        raise ValueError(f"positions must be [N, T>=3, 2], got {tuple(positions.shape)}")
+    init_speed = init_speed.reshape(-1).to(positions.dtype)
+    if init_speed.shape[0] != positions.shape[0]:
+        raise ValueError(f"init_speed has {init_speed.shape[0]} entries for {positions.shape[0]} trajectories")
+    if not torch.isfinite(positions).all() or not torch.isfinite(init_speed).all():
+        raise ValueError("positions and init_speed must be finite")
+    origin = positions.new_zeros(positions.shape[0], 1, 2)
+    pts = torch.cat([origin, positions], dim=1)
+    seg = pts[:, 1:] - pts[:, :-1]  # [N, T, 2]
+    seg_len = seg.norm(dim=-1)
+    path_length = seg_len.sum(-1)
+    valid = seg_len >= MIN_SEGMENT_M
+    raw_heading = torch.atan2(seg[..., 1], seg[..., 0])
+    # Forward-fill headings of short segments with the last valid one (heading 0 before any valid segment).
+    idx = torch.arange(seg.shape[1], device=positions.device).expand_as(seg_len)
+    last_valid = torch.where(valid, idx, torch.full_like(idx, -1)).cummax(dim=1).values
+    filled = torch.where(last_valid >= 0, raw_heading.gather(1, last_valid.clamp(min=0)),
+                         torch.zeros_like(raw_heading))
+    prev = torch.cat([filled.new_zeros(filled.shape[0], 1), filled[:, :-1]], dim=1)
+    heading_change = _wrap(filled - prev).sum(-1)
+    # Endpoint of the constant-curvature arc of length L turning by Δψ (straight line when Δψ → 0).
+    small = heading_change.abs() < 1e-4
+    safe = torch.where(small, torch.ones_like(heading_change), heading_change)
+    arc_x = torch.where(small, path_length, path_length * torch.sin(safe) / safe)
+    arc_y = torch.where(small, path_length * heading_change / 2.0, path_length * (1 - torch.cos(safe)) / safe)
+    end = positions[:, -1]
+    normal = torch.stack([-torch.sin(heading_change), torch.cos(heading_change)], dim=-1)
+    lateral_shift = ((end[:, 0] - arc_x) * normal[:, 0] + (end[:, 1] - arc_y) * normal[:, 1])
+    end_speed = (positions[:, -1] - positions[:, -3]).norm(dim=-1) / (2 * WAYPOINT_DT_S)
+    return {
+        "path_length": path_length,
+        "heading_change": heading_change,
+        "lateral_shift": lateral_shift,
+        "speed_change": end_speed - init_speed,
+        "end_speed": end_speed,
+    }
+
+
+def label_intents(positions: torch.Tensor, init_speed: torch.Tensor) -> torch.Tensor:
+    """Rule-derived intent of each trajectory (DIAL §3.1).
+
+    Args:
+        positions: [N, 20, 2] future positions in the ego frame (metres, +x forward, +y left), origin excluded.
+        init_speed: [N] (or [N, 1]) speed at t = 0 in m/s.
+
+    Returns:
+        LongTensor [N] of :class:`Intent` values in 0 … 7.
+    """
+    f = trajectory_features(positions, init_speed)
+    moving = f["path_length"] >= MIN_MANEUVER_PATH_M
+    dpsi, shift, dv = f["heading_change"], f["lateral_shift"], f["speed_change"]
+    v0 = init_speed.reshape(-1).to(positions.dtype)
+    speed_threshold = torch.clamp(SPEED_CHANGE_MIN_REL * v0, min=SPEED_CHANGE_MIN_ABS)
+
+    labels = torch.full(dpsi.shape, int(Intent.CRUISE), dtype=torch.long, device=positions.device)
+    # Assign from the lowest priority up so that higher-priority rules overwrite.
+    labels[dv <= -speed_threshold] = int(Intent.DECELERATE)
+    labels[dv >= speed_threshold] = int(Intent.ACCELERATE)
+    lane_change = moving & (shift.abs() >= LANE_CHANGE_MIN_SHIFT_M)
+    labels[lane_change & (shift > 0)] = int(Intent.LANE_CHANGE_LEFT)
+    labels[lane_change & (shift < 0)] = int(Intent.LANE_CHANGE_RIGHT)
+    turn = moving & (dpsi.abs() >= TURN_MIN_HEADING_RAD)
+    labels[turn & (dpsi > 0)] = int(Intent.TURN_LEFT)
+    labels[turn & (dpsi < 0)] = int(Intent.TURN_RIGHT)
+    labels[moving & (dpsi.abs() >= U_TURN_MIN_HEADING_RAD)] = int(Intent.U_TURN)
+    return labels
+
+
+def intent_histogram(labels: torch.Tensor) -> dict[str, float]:
+    """Fraction of each intent name among ``labels`` (NULL excluded)."""
+    labels = labels.reshape(-1)
+    counts = torch.bincount(labels.clamp(0, NUM_INTENTS - 1), minlength=NUM_INTENTS).double()
+    total = max(int(labels.numel()), 1)
+    return {name: float(counts[i] / total) for i, name in enumerate(INTENT_NAMES)}

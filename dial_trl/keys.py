@@ -1,0 +1,90 @@
+"""TensorDict key names and shapes: the one source of truth for every module, loss, collector and dataset.
+
+The frame keys are the public schema of the embedded benchmark and of converted WOD-E2E data (they are also the
+LeRobot feature names). ``*`` is any batch shape ([B], [B, K], [G, K], ...). Units: metres, seconds, m/s, in the
+ego frame at t = 0 (+x forward, +y left).
+
+=====================================  ===================  ======================================================
+key                                    shape / dtype        meaning
+=====================================  ===================  ======================================================
+``observation.state``                  [*, 16, 6] float32   past ego states at 4 Hz, -3.75 ... 0 s: x, y, vx, vy,
+                                                            ax, ay (WOD-E2E ``past_states``)
+``observation.init_speed``             [*, 1] float32       ego speed at t = 0 (m/s)
+``observation.route``                  [*, 1] int64         routing command, :class:`dial_trl.intents.Route`
+``observation.images.bev``             [*, 3, H, W] float32 bird's-eye-view raster in [0, 1] (the benchmark's
+                                                            "camera"; see :mod:`dial_trl.benchmark.bev`)
+``action``                             [*, 20, 2] float32   future positions at 0.25 ... 5.0 s (4 Hz); the logged
+                                                            future in datasets, the sampled trajectory in rollouts
+``intent``                             [*, 1] int64         driving intent, :class:`dial_trl.intents.Intent`
+                                                            (NULL = 8 only as a conditioning input)
+``rater.trajectories``                 [*, 3, 20, 2] f32    rater trajectories, padded as WOD-E2E (RFS pool only)
+``rater.scores``                       [*, 3] float32       rater labels 0-10 (RFS pool only)
+``sequence_index``                     [*, 1] int64         index of the frame's sequence id in the dataset meta
+=====================================  ===================  ======================================================
+
+Keys written by the flow actor (:mod:`dial_trl.policy.actor`), N = number of denoising steps:
+
+=====================================  ===================  ======================================================
+``flow.chain``                         [*, N+1, 20, 2] f32  x_0 (noise, t = 1) ... x_N (data, t = 0), normalised
+                                                            action space
+``flow.times``                         [*, N+1] float32     the time grid t_0 = 1 > ... > t_N = 0
+``flow.step_log_prob``                 [*, N] float32       per-step Gaussian log-prob; 0 at deterministic steps
+``action_log_prob``                    [*] float32          path log-prob: sum over stochastic steps (TorchRL
+                                                            convention ``<out_key>_log_prob``)
+``flow.noise_level``                   [*] float32          sampler noise level (a for SDE, eta for CPS; 0 = ODE)
+``flow.cfg_weight``                    [*] float32          CFG weight w used while sampling (1 = no guidance)
+``intent_logits``                      [*, 8] float32       intent classifier logits (deployment policy)
+=====================================  ===================  ======================================================
+
+Keys written by the scene env and the grouped collector:
+
+=====================================  ===================  ======================================================
+``reward``                             [*, 1] float32       training reward (shaped RFS by default)
+``rfs``                                [*, 1] float32       standard WOD-E2E RFS of the action
+``rfs_inside``                         [*, 1] bool          inside a rater trust region at both anchors
+``group_id``                           [*] int64            one id per scene group (GRPO normalises within it)
+``sample_index``                       [*] int64            index of the rollout within its intent (0 ... S-1)
+``advantage``                          [*] float32          group-relative advantage (DIAL eq. (3))
+=====================================  ===================  ======================================================
+"""
+
+from __future__ import annotations
+
+# Frame schema (datasets and envs).
+STATE = "observation.state"
+INIT_SPEED = "observation.init_speed"
+ROUTE = "observation.route"
+BEV = "observation.images.bev"
+ACTION = "action"
+INTENT = "intent"
+RATER_TRAJECTORIES = "rater.trajectories"
+RATER_SCORES = "rater.scores"
+SEQUENCE_INDEX = "sequence_index"
+
+# Flow actor outputs.
+CHAIN = "flow.chain"
+TIMES = "flow.times"
+STEP_LOG_PROB = "flow.step_log_prob"
+ACTION_LOG_PROB = "action_log_prob"
+NOISE_LEVEL = "flow.noise_level"
+CFG_WEIGHT = "flow.cfg_weight"
+INTENT_LOGITS = "intent_logits"
+
+# Env / collector / loss.
+REWARD = "reward"
+RFS = "rfs"
+RFS_INSIDE = "rfs_inside"
+GROUP_ID = "group_id"
+SAMPLE_INDEX = "sample_index"
+ADVANTAGE = "advantage"
+
+# Shapes of the WOD-E2E frame (DIAL §3: 20 waypoints at 4 Hz over 5 s).
+PAST_STEPS = 16
+STATE_DIM = 6
+FUTURE_STEPS = 20
+WAYPOINT_DIM = 2
+NUM_RATERS = 3
+WAYPOINT_HZ = 4.0
+
+#: The observation keys the default model reads, besides image features.
+OBSERVATION_KEYS: tuple[str, ...] = (STATE, INIT_SPEED, ROUTE)

@@ -1,0 +1,45 @@
+"""Deterministic RL-train / held-out split of the rater-labelled pool by a hash of ``sequence_id`` (DIAL §4.1).
+
+DIAL splits the 438 RFS-labelled validation sequences into 338 for RL training and 100 held out, "by a
+deterministic hash of sequence_id ... with split_seed=43". The paper does not publish the hash, so ours is:
+rank every sequence by ``sha256(f"{split_seed}:{sequence_id}")`` and hold out the ``num_held_out`` lowest. The
+sizes are exact for any pool (not a Bernoulli draw), the assignment depends only on the ids and the seed (not on
+their order or on the machine), and it applies unchanged to real WOD-E2E ``context.name`` sequence ids.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+
+SPLIT_SEED = 43  # DIAL §4.1
+NUM_HELD_OUT = 100  # DIAL §4.1: 338 RL-train / 100 held-out of 438
+
+
+def sequence_hash(sequence_id: str, split_seed: int = SPLIT_SEED) -> str:
+    """Hex sha256 of ``"{split_seed}:{sequence_id}"``; the sort key of the split."""
+    return hashlib.sha256(f"{split_seed}:{sequence_id}".encode()).hexdigest()
+
+
+def split_sequences(sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT,
+                    split_seed: int = SPLIT_SEED) -> tuple[list[str], list[str]]:
+    """Return ``(rl_train, held_out)`` sequence ids, each sorted as in the input.
+
+    Raises ``ValueError`` on duplicate ids or when ``num_held_out`` exceeds the pool.
+    """
+    ids = list(sequence_ids)
+    if len(set(ids)) != len(ids):
+        raise ValueError("sequence ids must be unique")
+    if not 0 <= num_held_out <= len(ids):
+        raise ValueError(f"num_held_out={num_held_out} does not fit a pool of {len(ids)} sequences")
+    ranked = sorted(ids, key=lambda s: sequence_hash(s, split_seed))
+    held = set(ranked[:num_held_out])
+    return [s for s in ids if s not in held], [s for s in ids if s in held]
+
+
+def held_out_mask(sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT,
+                  split_seed: int = SPLIT_SEED) -> list[bool]:
+    """True where a sequence is in the held-out split (same rule as :func:`split_sequences`)."""
+    _, held = split_sequences(sequence_ids, num_held_out, split_seed)
+    held_set = set(held)
+    return [s in held_set for s in sequence_ids]
