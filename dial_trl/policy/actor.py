@@ -1,0 +1,205 @@
+"""TensorDict modules around :class:`~dial_trl.policy.model.FlowPolicy` (DIAL §3.1–3.4).
+
+- :class:`IntentFlowActor` samples a trajectory conditioned on the ``intent`` key: under RANDOM exploration with the
+  configured stochastic sampler (CPS, η = 0.5, as DIAL §4.1), under DETERMINISTIC/MODE/MEAN with the ODE. It writes
+  the action in metres, the chain, the grid and the path log-prob (``action_log_prob``). ``get_dist(td)`` replays a
+  stored chain under the current parameters in one batched call, so TorchRL losses that call
+  ``actor.get_dist(td).log_prob(action)`` (``ClipPPOLoss``, our GRPO loss) use it unchanged.
+- :class:`DeploymentPolicy`: intent classifier → argmax intent → ODE with CFG, as one module (DIAL §3.1 inference).
+
+Prefix sharing: with ``share_prefix=True`` and a batch of at least two dims [..., K], the observation at index 0 of
+the last batch dim is encoded once and used by all K rollouts (the [scenes, K] layout of the grouped collector).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase
+from tensordict.nn.probabilistic import interaction_type
+
+from dial_trl import flow_time, keys
+from dial_trl.intents import NULL_INTENT
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.samplers import SAMPLERS, replay_step_log_prob, sample_chain
+
+FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.ACTION_LOG_PROB, keys.NOISE_LEVEL,
+                 keys.CFG_WEIGHT)
+
+
+class FlowPathDistribution:
+    """The path distribution of stored chains under the current parameters.
+
+    ``log_prob(action)`` returns the path log-prob [*] (sum over stochastic steps); ``step_log_prob`` [*, N].
+    The action argument is checked against the chain's endpoint (it must be the stored sample).
+    """
+
+    def __init__(self, step_log_prob: torch.Tensor, endpoint: torch.Tensor):
+        self.step_log_prob = step_log_prob
+        self._endpoint = endpoint
+
+    def log_prob(self, value: torch.Tensor | None = None) -> torch.Tensor:
+        if value is not None and value.shape != self._endpoint.shape:
+            raise ValueError(f"action shape {tuple(value.shape)} does not match the stored chain "
+                             f"{tuple(self._endpoint.shape)}")
+        return self.step_log_prob.sum(-1)
+
+
+def _flat_obs(td: TensorDictBase, obs_keys: Sequence[str], share_prefix: bool) -> tuple[dict, torch.Tensor, int]:
+    """Observation dict over the rows to encode, and the prefix row of every sample."""
+    batch = td.batch_size
+    m = batch.numel()
+    if share_prefix and len(batch) >= 2:
+        k = batch[-1]
+        src = td[..., 0]
+        g = m // k
+        obs = {key: src.get(key).reshape(g, *src.get(key).shape[len(batch) - 1:]) for key in obs_keys}
+        group = torch.arange(g, device=td.device).repeat_interleave(k)
+    else:
+        obs = {key: td.get(key).reshape(m, *td.get(key).shape[len(batch):]) for key in obs_keys}
+        group = torch.arange(m, device=td.device)
+    return obs, group, m
+
+
+class IntentFlowActor(TensorDictModuleBase):
+    """Intent-conditioned flow actor with stored chains and path log-probs (see module doc).
+
+    Args:
+        policy: the network (encoder, flow head, classifier, normalisation).
+        sampler: ``"cps"`` (DIAL §4.1) or ``"sde"`` for RANDOM exploration; ``"ode"`` makes it deterministic.
+        noise_level: η for CPS (DIAL: 0.5) or a for the Flow-GRPO SDE.
+        num_steps: denoising steps N (default 10).
+        cfg_weight: CFG weight w while sampling (1 = no guidance; RL samples pure intent-conditional proposals).
+        share_prefix: encode the scene once per group along the last batch dim.
+        default_interaction: what to do when no exploration type is set (RANDOM: this is the RL actor).
+
+    Example (``td`` holds the observation keys and ``intent``)::
+
+        actor = IntentFlowActor(policy)
+        td = actor(td)                                     # action, chain, action_log_prob
+        ratio = (actor.get_dist(td).log_prob(td["action"]) - td["action_log_prob"]).exp()   # 1 before updates
+    """
+
+    def __init__(self, policy: FlowPolicy, sampler: str = "cps", noise_level: float = 0.5, num_steps: int = 10,
+                 cfg_weight: float = 1.0, intent_key: str = keys.INTENT, action_key: str = keys.ACTION,
+                 share_prefix: bool = False, default_interaction: InteractionType = InteractionType.RANDOM):
+        super().__init__()
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+        if sampler != "ode" and noise_level <= 0:
+            raise ValueError("a stochastic sampler needs noise_level > 0 (use sampler='ode' for none)")
+        self.policy = policy
+        self.sampler, self.noise_level, self.num_steps, self.cfg_weight = sampler, noise_level, num_steps, cfg_weight
+        self.intent_key, self.action_key = intent_key, action_key
+        self.share_prefix = share_prefix
+        self.default_interaction = default_interaction
+        self.in_keys = [*policy.observation_keys, intent_key]
+        self.out_keys = [action_key, *FLOW_OUT_KEYS]
+
+    def _stochastic(self) -> bool:
+        mode = interaction_type() or self.default_interaction
+        return mode == InteractionType.RANDOM and self.sampler != "ode"
+
+    def _velocity_fn(self, prefix: torch.Tensor):
+        return lambda x, t, intent, group: self.policy.velocity(prefix[group], x, t, intent)
+
+    def forward(self, td: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
+        obs, group, m = _flat_obs(td, self.policy.observation_keys, self.share_prefix)
+        intent = td.get(self.intent_key).reshape(m).long()
+        stochastic = self._stochastic()
+        sampler = self.sampler if stochastic else "ode"
+        noise_level = self.noise_level if stochastic else 0.0
+        times = flow_time.time_grid(self.num_steps, device=td.device)
+        was_training = self.policy.training
+        self.policy.eval()
+        try:
+            prefix = self.policy.encode(obs)
+            noise = torch.randn(m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, generator=generator, device=td.device)
+            chain, step_lp = sample_chain(self._velocity_fn(prefix), noise, intent, group, times, sampler,
+                                          noise_level, self.cfg_weight, NULL_INTENT, generator)
+        finally:
+            self.policy.train(was_training)
+        batch = td.batch_size
+        chain = chain.detach()
+        td.set(self.action_key, self.policy.normalizer.denormalize_action(chain[:, -1]).reshape(*batch, -1, 2))
+        td.set(keys.CHAIN, chain.reshape(*batch, *chain.shape[1:]))
+        td.set(keys.TIMES, times.expand(*batch, -1).clone())
+        td.set(keys.STEP_LOG_PROB, step_lp.detach().reshape(*batch, -1))
+        td.set(keys.ACTION_LOG_PROB, step_lp.detach().sum(-1).reshape(batch))
+        td.set(keys.NOISE_LEVEL, torch.full(batch, noise_level, device=td.device))
+        td.set(keys.CFG_WEIGHT, torch.full(batch, self.cfg_weight, device=td.device))
+        return td
+
+    def replay_step_log_prob(self, td: TensorDictBase) -> torch.Tensor:
+        """Per-step log-probs [*, N] of the stored chains under the current parameters (differentiable)."""
+        obs, group, m = _flat_obs(td, self.policy.observation_keys, self.share_prefix)
+        chain = td.get(keys.CHAIN)
+        batch = td.batch_size
+        chain = chain.reshape(m, *chain.shape[len(batch):])
+        times = td.get(keys.TIMES).reshape(m, -1)[0]
+        noise = td.get(keys.NOISE_LEVEL).reshape(m)
+        cfg = td.get(keys.CFG_WEIGHT).reshape(m)
+        if not (torch.all(noise == noise[0]) and torch.all(cfg == cfg[0])):
+            raise ValueError("replay needs one noise level and CFG weight per batch")
+        if float(noise[0]) <= 0:
+            raise ValueError("these chains were sampled deterministically (ODE): they have no path log-prob")
+        intent = td.get(self.intent_key).reshape(m).long()
+        was_training = self.policy.training
+        self.policy.eval()  # same mode as sampling: no dropout
+        try:
+            prefix = self.policy.encode(obs)
+            lp = replay_step_log_prob(self._velocity_fn(prefix), chain, intent, group, times, self.sampler,
+                                      float(noise[0]), float(cfg[0]), NULL_INTENT)
+        finally:
+            self.policy.train(was_training)
+        return lp.reshape(*batch, -1)
+
+    def get_dist(self, td: TensorDictBase) -> FlowPathDistribution:
+        """TorchRL convention: a distribution whose ``log_prob`` is the replayed path log-prob."""
+        return FlowPathDistribution(self.replay_step_log_prob(td), td.get(self.action_key))
+
+
+class DeploymentPolicy(TensorDictModuleBase):
+    """Classifier intent → ODE with CFG weight w → trajectory (DIAL §3.1 inference), as one module.
+
+    Writes ``intent_logits`` [*, 8], ``intent`` [*, 1] (the classifier's argmax, unless ``use_given_intent``)
+    and the action in metres [*, 20, 2].
+    """
+
+    def __init__(self, policy: FlowPolicy, num_steps: int = 10, cfg_weight: float = 1.5,
+                 use_given_intent: bool = False, unconditional: bool = False, action_key: str = keys.ACTION):
+        super().__init__()
+        self.policy, self.num_steps, self.cfg_weight = policy, num_steps, cfg_weight
+        self.use_given_intent, self.unconditional = use_given_intent, unconditional
+        self.action_key = action_key
+        self.in_keys = list(policy.observation_keys) + ([keys.INTENT] if use_given_intent else [])
+        self.out_keys = [keys.INTENT_LOGITS, keys.INTENT, action_key]
+
+    @torch.no_grad()
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        obs, group, m = _flat_obs(td, self.policy.observation_keys, False)
+        was_training = self.policy.training
+        self.policy.eval()
+        try:
+            prefix = self.policy.encode(obs)
+            logits = self.policy.intent_logits(prefix)
+            if self.unconditional:  # the ordinary-SFT baseline: NULL intent, no guidance
+                intent, w = torch.full((m,), NULL_INTENT, dtype=torch.long, device=td.device), 1.0
+            elif self.use_given_intent:
+                intent, w = td.get(keys.INTENT).reshape(m).long(), self.cfg_weight
+            else:
+                intent, w = logits.argmax(-1), self.cfg_weight
+            times = flow_time.time_grid(self.num_steps, device=td.device)
+            noise = torch.zeros(m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, device=td.device)
+            chain, _ = sample_chain(lambda x, t, c, g: self.policy.velocity(prefix[g], x, t, c), noise, intent,
+                                    group, times, "ode", 0.0, w, NULL_INTENT)
+        finally:
+            self.policy.train(was_training)
+        batch = td.batch_size
+        td.set(keys.INTENT_LOGITS, logits.reshape(*batch, -1))
+        if not self.use_given_intent:
+            td.set(keys.INTENT, intent.reshape(*batch, 1))
+        td.set(self.action_key, self.policy.normalizer.denormalize_action(chain[:, -1]).reshape(*batch, -1, 2))
+        return td

@@ -1,0 +1,157 @@
+"""The intent-conditioned flow-matching trajectory policy: pi0-style prefix/suffix (DIAL §3.1).
+
+- **Prefix** (:class:`SceneEncoder`): tokens from the scene — a small CNN over each image feature (the BEV by
+  default, cameras too on WOD-E2E), one token for the ego past states and speed, one for the routing command —
+  refined by a transformer encoder. The prefix never sees the suffix, so it is computed once per scene and reused
+  for every denoising step and every rollout of that scene.
+- **Suffix** (:class:`FlowHead`): one token per future waypoint carrying the noisy action x_t, a sinusoidal
+  embedding of the flow time t and the intent embedding (8 intents + NULL). DIAL: "an intent embedding is added to
+  the noisy-action/time suffix before the model predicts the flow velocity". Suffix tokens attend to each other and
+  to the prefix (transformer decoder: self-attention, cross-attention, MLP).
+- **Intent classifier** (:class:`IntentClassifier`): "a lightweight prefix classifier predicts the intent from the
+  visual-state context" — an MLP on the mean-pooled prefix, logits [8].
+
+Any module that maps an observation dict to prefix tokens [B, P, D] can replace :class:`SceneEncoder` (a pretrained
+VLA backbone, say): samplers, losses and collectors only call :meth:`FlowPolicy.encode`,
+:meth:`FlowPolicy.velocity` and :meth:`FlowPolicy.intent_logits`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import nn
+
+from dial_trl import keys
+from dial_trl.intents import NUM_INTENTS
+from dial_trl.policy.normalizer import Normalizer
+
+Observation = Mapping[str, torch.Tensor]
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -> torch.Tensor:
+    """[*] times in [0, 1] → [*, dim] sin/cos features (periods from 1/max_period … 1 of the unit interval)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    angles = 2 * math.pi * max_period * t.float().unsqueeze(-1) * freqs / 2
+    return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+class ImageTokenizer(nn.Module):
+    """Strided CNN → a 4 × 4 grid of tokens, for any input size (adaptive pooling)."""
+
+    def __init__(self, dim: int, channels: Sequence[int] = (32, 64, 128), grid: int = 4):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c in channels:
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(8, c), nn.SiLU()]
+            c_in = c
+        layers += [nn.Conv2d(c_in, dim, 3, stride=1, padding=1), nn.AdaptiveAvgPool2d(grid)]
+        self.net = nn.Sequential(*layers)
+        self.pos = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        if image.dtype == torch.uint8:
+            image = image.float() / 255.0
+        return self.net(image).flatten(2).transpose(1, 2) + self.pos
+
+
+class SceneEncoder(nn.Module):
+    """Observation → prefix tokens [B, P, D] (P = 16 per image key + 2)."""
+
+    def __init__(self, normalizer: Normalizer, image_keys: Sequence[str] = (keys.BEV,), dim: int = 128,
+                 depth: int = 2, heads: int = 4, dropout: float = 0.0):
+        super().__init__()
+        self.normalizer = normalizer
+        self.image_keys = tuple(image_keys)
+        self.images = nn.ModuleDict({k.replace(".", "_"): ImageTokenizer(dim) for k in self.image_keys})
+        self.camera_embedding = nn.Parameter(torch.randn(max(len(self.image_keys), 1), dim) * 0.02)
+        self.ego = nn.Sequential(nn.Linear(keys.PAST_STEPS * keys.STATE_DIM + 1, dim), nn.SiLU(),
+                                 nn.Linear(dim, dim))
+        self.route = nn.Embedding(4, dim)
+        layer = nn.TransformerEncoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, obs: Observation) -> torch.Tensor:
+        state = self.normalizer.normalize_state(obs[keys.STATE].float())
+        speed = self.normalizer.normalize_speed(obs[keys.INIT_SPEED].float().reshape(state.shape[0], 1))
+        tokens = [self.ego(torch.cat([state.flatten(1), speed], dim=-1)).unsqueeze(1),
+                  self.route(obs[keys.ROUTE].reshape(-1).long().clamp(0, 3)).unsqueeze(1)]
+        for i, k in enumerate(self.image_keys):
+            tokens.append(self.images[k.replace(".", "_")](obs[k]) + self.camera_embedding[i])
+        return self.norm(self.encoder(torch.cat(tokens, dim=1)))
+
+
+class FlowHead(nn.Module):
+    """Suffix: (x_t [B, T, 2], t [B], intent [B], prefix [B, P, D]) → velocity [B, T, 2]."""
+
+    def __init__(self, dim: int = 128, depth: int = 3, heads: int = 4, horizon: int = keys.FUTURE_STEPS,
+                 dropout: float = 0.0):
+        super().__init__()
+        self.dim = dim
+        self.action_in = nn.Linear(keys.WAYPOINT_DIM, dim)
+        self.pos = nn.Parameter(torch.randn(horizon, dim) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.intent = nn.Embedding(NUM_INTENTS + 1, dim)  # 0 … 7 and NULL = 8
+        layer = nn.TransformerDecoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(layer, depth)
+        self.out = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, keys.WAYPOINT_DIM))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor, prefix: torch.Tensor
+                ) -> torch.Tensor:
+        cond = self.time_mlp(sinusoidal_embedding(t, self.dim)) + self.intent(intent.reshape(-1).long())
+        h = self.action_in(x) + self.pos + cond.unsqueeze(1)
+        return self.out(self.decoder(h, prefix))
+
+
+class IntentClassifier(nn.Module):
+    """Mean-pooled prefix → intent logits [B, 8]."""
+
+    def __init__(self, dim: int = 128):
+        super().__init__()
+        self.net = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, NUM_INTENTS))
+
+    def forward(self, prefix: torch.Tensor) -> torch.Tensor:
+        return self.net(prefix.mean(dim=1))
+
+
+class FlowPolicy(nn.Module):
+    """Encoder + flow head + intent classifier + normalisation statistics (saved in the state dict).
+
+    Example:
+        >>> from dial_trl.policy.normalizer import Normalizer
+        >>> policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1)
+        >>> sum(p.numel() for p in policy.parameters()) > 0
+        True
+    """
+
+    def __init__(self, normalizer: Normalizer, image_keys: Sequence[str] = (keys.BEV,), dim: int = 128,
+                 encoder_depth: int = 2, head_depth: int = 3, heads: int = 4, dropout: float = 0.0,
+                 encoder: nn.Module | None = None):
+        super().__init__()
+        self.normalizer = normalizer
+        self.image_keys = tuple(image_keys)
+        self.encoder = encoder if encoder is not None else SceneEncoder(normalizer, image_keys, dim,
+                                                                        encoder_depth, heads, dropout)
+        self.head = FlowHead(dim, head_depth, heads, dropout=dropout)
+        self.classifier = IntentClassifier(dim)
+
+    @property
+    def observation_keys(self) -> tuple[str, ...]:
+        return (*keys.OBSERVATION_KEYS, *self.image_keys)
+
+    def encode(self, obs: Observation) -> torch.Tensor:
+        """Prefix tokens [B, P, D] for a flat batch of observations."""
+        return self.encoder(obs)
+
+    def velocity(self, prefix: torch.Tensor, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor
+                 ) -> torch.Tensor:
+        """Flow velocity in normalised action space; all inputs share the flat batch dimension."""
+        return self.head(x, t, intent, prefix)
+
+    def intent_logits(self, prefix: torch.Tensor) -> torch.Tensor:
+        return self.classifier(prefix)

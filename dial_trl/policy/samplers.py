@@ -1,0 +1,142 @@
+"""Flow samplers over a decreasing time grid, their per-step Gaussians, and path log-probabilities.
+
+Time convention (:mod:`dial_trl.flow_time`): t = 1 noise, t = 0 data. At step k, t = t_k, t' = t_{k+1},
+Δ = t − t' > 0, v̂ the (guided) velocity, x̂0 = x − t·v̂, x̂1 = x + (1 − t)·v̂.
+
+- ``"ode"`` (Euler): x' = x − Δ·v̂. Deterministic (deployment and evaluation).
+- ``"sde"`` (Flow-GRPO, noise level a): σ = a·√(t/(1 − t)) (1 − t_1 in the denominator at t = 1);
+  μ = x·(1 − σ²Δ/(2t)) − Δ·v̂·(1 + σ²(1 − t)/(2t)); s = σ·√Δ.
+- ``"cps"`` (coefficients-preserving sampling, Wang & Yu 2025; noise level η, DIAL §4.1 uses 0.5):
+  μ = (1 − t')·x̂0 + t'·cos(ηπ/2)·x̂1; s = t'·sin(ηπ/2). η = 0 is Euler; the last step (t' = 0) is deterministic.
+
+A stochastic step draws x' = μ + s·ξ. Its log-density, in float32,
+ℓ_k = −‖x' − μ‖²/(2s²) − D·log s − (D/2)·log 2π with D = T·d, is summed over the steps with s > 0 into the path
+log-prob (DIAL §3.4: "its cumulative path log-probability is stored for policy-ratio replay"). Deterministic steps
+are excluded (their density is a delta), and so is the θ-independent initial-noise term log N(x_0; 0, I).
+
+Classifier-free guidance: v̂ = v_∅ + w·(v_c − v_∅), the conditional and NULL branches in one batched forward.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Literal
+
+import torch
+
+from dial_trl import flow_time
+
+SamplerName = Literal["ode", "sde", "cps"]
+SAMPLERS: tuple[str, ...] = ("ode", "sde", "cps")
+#: velocity_fn(x [M, T, d], t [M], intent [M], group [M]) → v [M, T, d]; ``group`` indexes the prefix row.
+VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def step_mean_std(sampler: str, x: torch.Tensor, t: torch.Tensor, t_next: torch.Tensor, velocity: torch.Tensor,
+                  noise_level: float, t_first: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean [M, T, d] and std [M, 1, 1] of one step for times ``t``/``t_next`` [M].
+
+    ``t_first`` is t_1, used by the SDE at t = 1 (defaults to ``t_next``).
+    """
+    tt = flow_time._expand_time(t, x)
+    tn = flow_time._expand_time(t_next, x)
+    delta = tt - tn
+    if sampler == "ode":
+        return x - delta * velocity, torch.zeros_like(tt)
+    if sampler == "sde":
+        tf = flow_time._expand_time(t_next if t_first is None else t_first, x)
+        denom = torch.where(tt >= 1.0, 1.0 - tf, 1.0 - tt)
+        sigma = noise_level * torch.sqrt(tt / denom)
+        mean = x * (1 - sigma**2 * delta / (2 * tt)) - delta * velocity * (1 + sigma**2 * (1 - tt) / (2 * tt))
+        return mean, sigma * torch.sqrt(delta)
+    if sampler == "cps":
+        x0 = x - tt * velocity
+        x1 = x + (1 - tt) * velocity
+        angle = noise_level * math.pi / 2
+        return (1 - tn) * x0 + tn * math.cos(angle) * x1, tn * math.sin(angle)
+    raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+
+
+def gaussian_log_prob(x_next: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Exact isotropic Gaussian log-density summed over the trailing [T, d]; 0 where std = 0 (excluded step)."""
+    d = x_next.shape[-1] * x_next.shape[-2]
+    s = std.reshape(std.shape[:-2]).expand(x_next.shape[:-2])
+    stochastic = s > 0
+    safe = torch.where(stochastic, s, torch.ones_like(s))
+    sq = ((x_next - mean) ** 2).sum(dim=(-1, -2))
+    lp = -sq / (2 * safe**2) - d * torch.log(safe) - 0.5 * d * math.log(2 * math.pi)
+    return torch.where(stochastic, lp, torch.zeros_like(lp))
+
+
+def guided_velocity(velocity_fn: VelocityFn, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor,
+                    group: torch.Tensor, cfg_weight: float, null_intent: int) -> torch.Tensor:
+    """v̂ = v_∅ + w·(v_c − v_∅), both branches in one forward; w = 1 skips the NULL branch."""
+    if cfg_weight == 1.0:
+        return velocity_fn(x, t, intent, group)
+    both = velocity_fn(torch.cat([x, x]), torch.cat([t, t]), torch.cat([intent, torch.full_like(intent, null_intent)]),
+                       torch.cat([group, group]))
+    v_c, v_null = both.chunk(2)
+    return v_null + cfg_weight * (v_c - v_null)
+
+
+def sample_chain(velocity_fn: VelocityFn, noise: torch.Tensor, intent: torch.Tensor, group: torch.Tensor,
+                 times: torch.Tensor, sampler: str, noise_level: float, cfg_weight: float = 1.0,
+                 null_intent: int = 8, generator: torch.Generator | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run the sampler from ``noise`` [M, T, d] over ``times`` [N+1].
+
+    Returns the chain [M, N+1, T, d] (x_0 = noise … x_N = sample) and per-step log-probs [M, N] (0 at
+    deterministic steps). All maths in float32.
+    """
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    x = noise.float()
+    chain, logps = [x], []
+    m = x.shape[0]
+    for k in range(times.shape[0] - 1):
+        t = times[k].expand(m)
+        t_next = times[k + 1].expand(m)
+        v = guided_velocity(velocity_fn, x, t, intent, group, cfg_weight, null_intent)
+        mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level, times[1].expand(m))
+        if bool((std == 0).all()):  # ODE steps and the last CPS step: no noise is drawn
+            x_next = mean
+        else:
+            xi = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+            x_next = mean + std * xi
+        logps.append(gaussian_log_prob(x_next, mean, std))
+        chain.append(x_next)
+        x = x_next
+    return torch.stack(chain, dim=1), torch.stack(logps, dim=1)
+
+
+def replay_step_log_prob(velocity_fn: VelocityFn, chain: torch.Tensor, intent: torch.Tensor, group: torch.Tensor,
+                         times: torch.Tensor, sampler: str, noise_level: float, cfg_weight: float = 1.0,
+                         null_intent: int = 8) -> torch.Tensor:
+    """Per-step log-probs [M, N] of a STORED chain [M, N+1, T, d] under the current velocity, in one batched
+    network call over all steps; the Gaussians are evaluated at the stored x_{k+1} (never resampled)."""
+    m, n1 = chain.shape[:2]
+    n = n1 - 1
+    x = chain[:, :-1].reshape(m * n, *chain.shape[2:])
+    t = times[:-1].repeat(m)
+    t_next = times[1:].repeat(m)
+    rep = lambda z: z.repeat_interleave(n, dim=0)  # noqa: E731
+    v = guided_velocity(velocity_fn, x, t, rep(intent), rep(group), cfg_weight, null_intent)
+    mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level, times[1].expand(m * n))
+    lp = gaussian_log_prob(chain[:, 1:].reshape(m * n, *chain.shape[2:]), mean, std)
+    return lp.reshape(m, n)
+
+
+def stable_log_ratio(x_next: torch.Tensor, mean_new: torch.Tensor, mean_old: torch.Tensor, std: torch.Tensor
+                     ) -> torch.Tensor:
+    """ℓ_θ − ℓ_old at the stored x_{k+1} as Σ_i (ξ_i·δ_i − δ_i²/2), ξ = (x' − μ_old)/s, δ = (μ_θ − μ_old)/s.
+
+    Equal to the difference of two :func:`gaussian_log_prob` calls, without the cancellation of two large terms.
+    """
+    s = std.reshape(std.shape[:-2])
+    stochastic = s > 0
+    safe = torch.where(stochastic, s, torch.ones_like(s))[..., None, None]
+    xi = (x_next - mean_old) / safe
+    delta = (mean_new - mean_old) / safe
+    out = (xi * delta - 0.5 * delta**2).sum(dim=(-1, -2))
+    return torch.where(stochastic, out, torch.zeros_like(out))

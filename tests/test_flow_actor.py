@@ -1,0 +1,269 @@
+"""Flow samplers, path log-probs, replay and the TensorDict actor modules (issue #5)."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, set_interaction_type
+
+from dial_trl import flow_time, keys
+from dial_trl.intents import NULL_INTENT
+from dial_trl.policy.actor import DeploymentPolicy, IntentFlowActor
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.normalizer import Normalizer
+from dial_trl.policy.samplers import (
+    gaussian_log_prob,
+    guided_velocity,
+    replay_step_log_prob,
+    sample_chain,
+    stable_log_ratio,
+    step_mean_std,
+)
+
+
+def tiny_policy(seed=0):
+    torch.manual_seed(seed)
+    norm = Normalizer(torch.randn(20, 2), torch.rand(20, 2) + 0.5, torch.zeros(16, 6), torch.ones(16, 6),
+                      torch.tensor([10.0]), torch.tensor([5.0]))
+    return FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2)
+
+
+def obs_td(batch, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({
+        keys.STATE: torch.randn(*batch, 16, 6, generator=g),
+        keys.INIT_SPEED: torch.rand(*batch, 1, generator=g) * 20,
+        keys.ROUTE: torch.randint(0, 4, (*batch, 1), generator=g),
+        keys.BEV: torch.randint(0, 256, (*batch, 3, 64, 64), generator=g, dtype=torch.uint8),
+        keys.INTENT: torch.randint(0, 8, (*batch, 1), generator=g),
+    }, batch_size=batch)
+
+
+# ---------------------------------------------------------------- time convention and sampler maths
+def test_time_convention_endpoints():
+    a, eps = torch.randn(4, 20, 2), torch.randn(4, 20, 2)
+    assert torch.equal(flow_time.interpolate(a, eps, torch.zeros(4)), a)  # t = 0 is data
+    assert torch.equal(flow_time.interpolate(a, eps, torch.ones(4)), eps)  # t = 1 is noise
+    grid = flow_time.time_grid(10)
+    assert grid[0] == 1.0 and grid[-1] == 0.0 and (grid[1:] < grid[:-1]).all()
+    t = torch.full((4,), 0.3)
+    x = flow_time.interpolate(a, eps, t)
+    v = flow_time.target_velocity(a, eps)
+    assert torch.allclose(flow_time.predicted_data(x, t, v), a, atol=1e-6)
+    assert torch.allclose(flow_time.predicted_noise(x, t, v), eps, atol=1e-6)
+
+
+def test_training_time_distribution_is_reproducible_and_in_range():
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    t1 = flow_time.sample_training_time((1000,), generator=g1)
+    assert torch.equal(t1, flow_time.sample_training_time((1000,), generator=g2))
+    assert t1.min() >= 0.001 and t1.max() <= 1.0
+    assert abs(float(t1.mean()) - (0.001 + 0.999 * 1.5 / 2.5)) < 0.03  # Beta(1.5, 1) mean 0.6
+
+
+def test_sde_mean_and_std_match_hand_computation():
+    x, v = torch.full((1, 20, 2), 0.5), torch.full((1, 20, 2), -0.2)
+    t, tn, a = torch.tensor([0.6]), torch.tensor([0.5]), 0.7
+    mean, std = step_mean_std("sde", x, t, tn, v, a)
+    sigma = a * math.sqrt(0.6 / 0.4)
+    delta = 0.1
+    want_mean = 0.5 * (1 - sigma**2 * delta / (2 * 0.6)) - delta * (-0.2) * (1 + sigma**2 * 0.4 / (2 * 0.6))
+    assert torch.allclose(mean, torch.full_like(mean, want_mean), atol=1e-6)
+    assert float(std) == pytest.approx(sigma * math.sqrt(delta), rel=1e-6)
+    # at t = 1 the denominator uses t_1
+    _, std1 = step_mean_std("sde", x, torch.tensor([1.0]), torch.tensor([0.9]), v, a, torch.tensor([0.9]))
+    assert float(std1) == pytest.approx(a * math.sqrt(1.0 / 0.1) * math.sqrt(0.1), rel=1e-6)
+
+
+def test_cps_mean_std_and_eta_zero_is_euler():
+    x, v = torch.randn(3, 20, 2), torch.randn(3, 20, 2)
+    t, tn = torch.full((3,), 0.7), torch.full((3,), 0.6)
+    mean, std = step_mean_std("cps", x, t, tn, v, 0.5)
+    x0, x1 = x - 0.7 * v, x + 0.3 * v
+    assert torch.allclose(mean, 0.4 * x0 + 0.6 * math.cos(math.pi / 4) * x1, atol=1e-6)
+    assert torch.allclose(std.reshape(-1), torch.full((3,), 0.6 * math.sin(math.pi / 4)))
+    euler, _ = step_mean_std("ode", x, t, tn, v, 0.0)
+    cps0, std0 = step_mean_std("cps", x, t, tn, v, 0.0)
+    assert torch.allclose(cps0, euler, atol=1e-6) and (std0 == 0).all()
+
+
+def test_per_step_log_prob_equals_torch_normal():
+    x_next, mean = torch.randn(5, 20, 2), torch.randn(5, 20, 2)
+    std = torch.rand(5, 1, 1) + 0.1
+    want = torch.distributions.Normal(mean, std.expand_as(mean)).log_prob(x_next).sum(dim=(-1, -2))
+    assert torch.allclose(gaussian_log_prob(x_next, mean, std), want, atol=1e-4)
+    assert (gaussian_log_prob(x_next, mean, torch.zeros(5, 1, 1)) == 0).all()
+
+
+def test_stable_log_ratio_equals_difference_of_log_probs():
+    x_next, m_old, m_new = torch.randn(4, 20, 2), torch.randn(4, 20, 2), torch.randn(4, 20, 2)
+    std = torch.rand(4, 1, 1) + 0.5
+    want = gaussian_log_prob(x_next, m_new, std) - gaussian_log_prob(x_next, m_old, std)
+    assert torch.allclose(stable_log_ratio(x_next, m_new, m_old, std), want, atol=1e-4)
+
+
+def linear_velocity(x, t, intent, group):
+    return 0.3 * x + 0.1 * intent.float()[:, None, None] + t[:, None, None]
+
+
+def test_cps_with_eta_zero_reproduces_euler_chain():
+    noise, intent, group = torch.randn(4, 20, 2), torch.arange(4), torch.arange(4)
+    times = flow_time.time_grid(10)
+    euler, lp_e = sample_chain(linear_velocity, noise, intent, group, times, "ode", 0.0)
+    cps, lp_c = sample_chain(linear_velocity, noise, intent, group, times, "cps", 0.0)
+    assert torch.allclose(euler, cps, atol=1e-5) and (lp_e == 0).all() and (lp_c == 0).all()
+
+
+def test_last_cps_step_is_deterministic_and_excluded():
+    noise, intent = torch.randn(6, 20, 2), torch.zeros(6, dtype=torch.long)
+    times = flow_time.time_grid(10)
+    chain, lp = sample_chain(linear_velocity, noise, intent, torch.arange(6), times, "cps", 0.5)
+    assert (lp[:, -1] == 0).all() and (lp[:, :-1] != 0).all() and torch.isfinite(lp).all()
+    mean, std = step_mean_std("cps", chain[:, -2], times[-2].expand(6), times[-1].expand(6),
+                              linear_velocity(chain[:, -2], times[-2].expand(6), intent, None), 0.5)
+    assert (std == 0).all() and torch.allclose(chain[:, -1], mean)
+
+
+def test_cfg_weight_one_equals_conditional_and_combines_branches_otherwise():
+    x, t = torch.randn(3, 20, 2), torch.full((3,), 0.5)
+    c, g = torch.tensor([1, 2, 3]), torch.arange(3)
+    assert torch.equal(guided_velocity(linear_velocity, x, t, c, g, 1.0, NULL_INTENT), linear_velocity(x, t, c, g))
+    v_c = linear_velocity(x, t, c, g)
+    v_n = linear_velocity(x, t, torch.full_like(c, NULL_INTENT), g)
+    got = guided_velocity(linear_velocity, x, t, c, g, 2.5, NULL_INTENT)
+    assert torch.allclose(got, v_n + 2.5 * (v_c - v_n), atol=1e-6)
+
+
+# ---------------------------------------------------------------- the model and its TensorDict modules
+@pytest.mark.parametrize("sampler,noise_level", [("cps", 0.5), ("sde", 0.7)])
+@pytest.mark.parametrize("cfg_weight", [1.0, 2.0])
+def test_replayed_log_probs_equal_stored_right_after_sampling(sampler, noise_level, cfg_weight):
+    actor = IntentFlowActor(tiny_policy(), sampler=sampler, noise_level=noise_level, cfg_weight=cfg_weight)
+    td = actor(obs_td((6,)), generator=torch.Generator().manual_seed(0))
+    replayed = actor.get_dist(td).log_prob(td[keys.ACTION])
+    ratio = torch.exp(replayed - td[keys.ACTION_LOG_PROB])
+    assert torch.allclose(ratio, torch.ones_like(ratio), atol=1e-5)
+    assert torch.allclose(actor.replay_step_log_prob(td), td[keys.STEP_LOG_PROB], atol=1e-3)
+
+
+def test_actor_writes_documented_keys_and_shapes_for_b_and_bk_layouts():
+    actor = IntentFlowActor(tiny_policy(), num_steps=10)
+    for batch in [(5,), (3, 4)]:
+        td = actor(obs_td(batch))
+        assert td[keys.ACTION].shape == (*batch, 20, 2)
+        assert td[keys.CHAIN].shape == (*batch, 11, 20, 2)
+        assert td[keys.TIMES].shape == (*batch, 11)
+        assert td[keys.STEP_LOG_PROB].shape == (*batch, 10)
+        assert td[keys.ACTION_LOG_PROB].shape == batch
+        # the action is the chain's endpoint, in metres
+        norm = actor.policy.normalizer
+        assert torch.allclose(td[keys.ACTION], norm.denormalize_action(td[keys.CHAIN][..., -1, :, :]), atol=1e-5)
+
+
+def test_shared_prefix_equals_recomputing_per_rollout():
+    policy = tiny_policy()
+    scenes = obs_td((3,))
+    grouped = scenes.unsqueeze(1).expand(3, 4).clone()
+    grouped[keys.INTENT] = torch.randint(0, 8, (3, 4, 1))
+    shared = IntentFlowActor(policy, share_prefix=True)
+    separate = IntentFlowActor(policy, share_prefix=False)
+    a = shared(grouped.clone(), generator=torch.Generator().manual_seed(1))
+    b = separate(grouped.clone(), generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(a[keys.CHAIN], b[keys.CHAIN], atol=1e-5)
+    assert torch.allclose(shared.replay_step_log_prob(a), separate.replay_step_log_prob(a), atol=1e-3)
+
+
+def test_deterministic_exploration_runs_the_ode():
+    actor = IntentFlowActor(tiny_policy())
+    td = obs_td((4,))
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        out1 = actor(td.clone(), generator=torch.Generator().manual_seed(0))
+        out2 = actor(td.clone(), generator=torch.Generator().manual_seed(0))
+    assert (out1[keys.ACTION_LOG_PROB] == 0).all() and (out1[keys.NOISE_LEVEL] == 0).all()
+    assert torch.equal(out1[keys.ACTION], out2[keys.ACTION])
+    with pytest.raises(ValueError, match="deterministically"):
+        actor.get_dist(out1)
+
+
+def test_seeds_reproduce_samples_and_differ_across_seeds():
+    actor = IntentFlowActor(tiny_policy())
+    td = obs_td((4,))
+    a = actor(td.clone(), generator=torch.Generator().manual_seed(5))[keys.ACTION]
+    b = actor(td.clone(), generator=torch.Generator().manual_seed(5))[keys.ACTION]
+    c = actor(td.clone(), generator=torch.Generator().manual_seed(6))[keys.ACTION]
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+
+
+def test_null_intent_is_used_where_asked():
+    policy = tiny_policy()
+    calls = []
+    real = policy.head.forward
+
+    def spy(x, t, intent, prefix):
+        calls.append(intent.clone())
+        return real(x, t, intent, prefix)
+
+    policy.head.forward = spy
+    td = obs_td((2,))
+    IntentFlowActor(policy, cfg_weight=2.0, num_steps=2)(td)
+    assert all((c[2:] == NULL_INTENT).all() and (c[:2] != NULL_INTENT).all() for c in calls)
+    calls.clear()
+    DeploymentPolicy(policy, num_steps=2, unconditional=True)(obs_td((2,)))
+    assert all((c == NULL_INTENT).all() for c in calls)
+
+
+def test_path_log_prob_gradients_reach_every_trainable_parameter():
+    policy = tiny_policy()
+    actor = IntentFlowActor(policy, cfg_weight=1.5)
+    td = actor(obs_td((4,)))
+    lp = actor.get_dist(td).log_prob(td[keys.ACTION]).sum()
+    lp.backward()
+    no_grad = [n for n, p in policy.named_parameters()
+               if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0) and not n.startswith("classifier")]
+    assert no_grad == []
+
+
+def test_replay_uses_one_batched_network_call():
+    policy = tiny_policy()
+    actor = IntentFlowActor(policy, num_steps=10)
+    td = actor(obs_td((3,)))
+    n = {"calls": 0}
+    real = policy.head.forward
+
+    def count(*a):
+        n["calls"] += 1
+        return real(*a)
+
+    policy.head.forward = count
+    actor.replay_step_log_prob(td)
+    assert n["calls"] == 1
+
+
+def test_deployment_policy_uses_classifier_argmax_and_is_deterministic():
+    policy = tiny_policy()
+    dep = DeploymentPolicy(policy, num_steps=4, cfg_weight=1.5)
+    td = dep(obs_td((5,)))
+    assert torch.equal(td[keys.INTENT].reshape(-1), td[keys.INTENT_LOGITS].argmax(-1))
+    again = dep(obs_td((5,)))
+    assert torch.equal(td[keys.ACTION], again[keys.ACTION])
+
+
+def test_replay_under_direct_function_matches_actor():
+    policy = tiny_policy()
+    actor = IntentFlowActor(policy)
+    td = actor(obs_td((3,)))
+    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
+    lp = replay_step_log_prob(lambda x, t, c, g: policy.velocity(prefix[g], x, t, c), td[keys.CHAIN],
+                              td[keys.INTENT].reshape(-1), torch.arange(3), td[keys.TIMES][0], "cps", 0.5)
+    assert torch.allclose(lp, td[keys.STEP_LOG_PROB], atol=1e-3)
+
+
+def test_normalizer_guards_constant_dimensions_and_round_trips():
+    actions = torch.randn(100, 20, 2) * 3 + 1
+    states = torch.randn(100, 16, 6)
+    states[:, -1, :2] = 0.0  # the t = 0 position is always the origin
+    norm = Normalizer.fit(actions, states, torch.rand(100) * 10)
+    assert (norm.state_std[-1, :2] == 1.0).all() and torch.isfinite(norm.normalize_state(states)).all()
+    assert torch.allclose(norm.denormalize_action(norm.normalize_action(actions)), actions, atol=1e-5)
+    assert "normalizer.action_mean" in dict(FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1).state_dict())
