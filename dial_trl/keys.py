@@ -11,15 +11,17 @@ key                                    shape / dtype        meaning
                                                             ax, ay (WOD-E2E ``past_states``)
 ``observation.init_speed``             [*, 1] float32       ego speed at t = 0 (m/s)
 ``observation.route``                  [*, 1] int64         routing command, :class:`dial_trl.intents.Route`
-``observation.images.bev``             [*, 3, H, W] float32 bird's-eye-view raster in [0, 1] (the benchmark's
-                                                            "camera"; see :mod:`dial_trl.benchmark.bev`)
+``observation.images.bev``             [*, 3, H, W] uint8   bird's-eye-view raster (the benchmark's "camera";
+                                                            :mod:`dial_trl.benchmark.bev`); uint8 0-255 in memory,
+                                                            float32 in [0, 1] also accepted by the model
 ``action``                             [*, 20, 2] float32   future positions at 0.25 ... 5.0 s (4 Hz); the logged
                                                             future in datasets, the sampled trajectory in rollouts
 ``intent``                             [*, 1] int64         driving intent, :class:`dial_trl.intents.Intent`
                                                             (NULL = 8 only as a conditioning input)
 ``rater.trajectories``                 [*, 3, 20, 2] f32    rater trajectories, padded as WOD-E2E (RFS pool only)
 ``rater.scores``                       [*, 3] float32       rater labels 0-10 (RFS pool only)
-``sequence_index``                     [*, 1] int64         index of the frame's sequence id in the dataset meta
+``episode_index``                      [*] int64            LeRobot episode = sequence; its id is in
+                                                            ``meta/dial_sequences.json`` (``dial_trl.data``)
 =====================================  ===================  ======================================================
 
 Keys written by the flow actor (:mod:`dial_trl.policy.actor`), N = number of denoising steps:
@@ -59,7 +61,7 @@ ACTION = "action"
 INTENT = "intent"
 RATER_TRAJECTORIES = "rater.trajectories"
 RATER_SCORES = "rater.scores"
-SEQUENCE_INDEX = "sequence_index"
+EPISODE_INDEX = "episode_index"
 
 # Flow actor outputs.
 CHAIN = "flow.chain"

@@ -1,0 +1,58 @@
+"""Model-independent properties of a built benchmark (issue #3's targets), measured from the written datasets.
+
+They are read back through :func:`dial_trl.data.load_frames`, so measuring them also round-trips the data.
+
+- ``logged_rfs``: standard RFS of the logged future over the pool (WOD-E2E reports 8.13 for its logs);
+- ``logged_trust_region_rate``: % of pool frames whose logged future is inside a rater's trust region;
+- ``rater_intent_span_2plus``: fraction of pool frames whose three rater trajectories span >= 2 intents;
+- ``top_rater_intent_differs``: fraction whose top-rated trajectory's intent differs from the logged one's;
+- ``train_intent_histogram``: fraction of training frames per intent (NULL excluded).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import torch
+
+from dial_trl import keys
+from dial_trl.data import load_frames
+from dial_trl.intents import intent_histogram, label_intents
+from dial_trl.rewards.rfs import rater_feedback_score, summarize_rfs
+from dial_trl.splits import split_sequences
+
+
+def measure_properties(root: str | Path) -> dict:
+    root = Path(root)
+    train = load_frames(root / "train", image_keys=())
+    pool = load_frames(root / "rfs_pool", image_keys=())
+    p = pool.frames
+    v0 = p[keys.INIT_SPEED].reshape(-1)
+    res = rater_feedback_score(p[keys.ACTION].double(), p[keys.RATER_TRAJECTORIES].double(),
+                               p[keys.RATER_SCORES].double(), v0.double())
+    summary = summarize_rfs(res.score, res.inside)
+    n = p.batch_size[0]
+    rater_intents = label_intents(p[keys.RATER_TRAJECTORIES].reshape(-1, keys.FUTURE_STEPS, 2),
+                                  v0.repeat_interleave(keys.NUM_RATERS)).reshape(n, keys.NUM_RATERS)
+    span = torch.tensor([len(set(r.tolist())) >= 2 for r in rater_intents], dtype=torch.float64)
+    top = p[keys.RATER_SCORES].argmax(-1)
+    top_intent = rater_intents.gather(1, top[:, None]).squeeze(1)
+    differs = (top_intent != p[keys.INTENT].reshape(-1)).double()
+    rl, held = split_sequences(pool.sequence_ids, num_held_out=min(100, round(100 * n / 438)))
+    scores = p[keys.RATER_SCORES].sort(dim=-1, descending=True).values
+    return {
+        "num_train_sequences": len(train.sequence_ids),
+        "num_train_frames": int(train.frames.batch_size[0]),
+        "num_pool_frames": int(n),
+        "pool_split": {"rl_train": len(rl), "held_out": len(held)},
+        "logged_rfs": round(summary["rfs"], 4),
+        "logged_trust_region_rate": round(summary["trust_region_rate"], 2),
+        "rater_intent_span_2plus": round(float(span.mean()), 4),
+        "top_rater_intent_differs": round(float(differs.mean()), 4),
+        "rater_score_mean_by_rank": [round(float(x), 3) for x in scores.mean(0)],
+        "train_intent_histogram": {k: round(v, 4) for k, v in intent_histogram(train.frames[keys.INTENT]).items()},
+        "pool_intent_histogram": {k: round(v, 4) for k, v in intent_histogram(p[keys.INTENT]).items()},
+        "train_scenarios": dict(Counter(train.scenarios)),
+        "pool_scenarios": dict(Counter(pool.scenarios)),
+    }

@@ -1,0 +1,128 @@
+"""The embedded benchmark: schema round-trip through LeRobot, labels, raters, determinism, build safety."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dial_trl import keys
+from dial_trl.benchmark.build import PRESETS, BuildConfig, build_benchmark, make_tasks
+from dial_trl.benchmark.episodes import SequenceTask, make_sequence
+from dial_trl.data import DatasetError, load_benchmark, load_frames
+from dial_trl.intents import label_intents
+
+
+def test_lerobot_items_have_the_public_schema(smoke_benchmark):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id="local/rfs_pool", root=smoke_benchmark / "rfs_pool", video_backend="pyav")
+    item = ds[0]
+    assert item[keys.STATE].shape == (16, 6) and item[keys.STATE].dtype == torch.float32
+    assert item[keys.ACTION].shape == (20, 2)
+    assert item[keys.BEV].shape == (3, 64, 64) and 0.0 <= float(item[keys.BEV].min()) <= 1.0
+    assert item[keys.RATER_TRAJECTORIES].shape == (3, 20, 2) and item[keys.RATER_SCORES].shape == (3,)
+    assert item[keys.ROUTE].dtype == torch.int64 and item["task"] == "drive"
+    assert ds.num_episodes == PRESETS["smoke"].num_pool_sequences
+
+
+def test_loaded_tables_match_keys_shapes_and_sequence_ids(smoke_benchmark):
+    bench = load_benchmark(smoke_benchmark)
+    tr, pool = bench.train.frames, bench.pool.frames
+    n = tr.batch_size[0]
+    assert tr[keys.INIT_SPEED].shape == (n, 1) and tr[keys.INTENT].shape == (n, 1)
+    assert tr[keys.BEV].dtype == torch.uint8 and tr[keys.BEV].shape == (n, 3, 64, 64)
+    ids = bench.train.frame_sequence_ids()
+    assert len(ids) == n and len(set(ids)) == PRESETS["smoke"].num_train_sequences
+    assert all(i.split("-")[0] in {"hw", "mg", "tw", "ix", "rb", "ut"} for i in ids)
+    assert pool.batch_size[0] == PRESETS["smoke"].num_pool_sequences
+    assert ((pool[keys.RATER_SCORES] >= 0) & (pool[keys.RATER_SCORES] <= 10)).all()
+
+
+def test_stored_intents_are_the_labeler_of_the_logged_future(smoke_benchmark):
+    tr = load_frames(smoke_benchmark / "train", image_keys=()).frames
+    again = label_intents(tr[keys.ACTION], tr[keys.INIT_SPEED].reshape(-1))
+    assert torch.equal(again, tr[keys.INTENT].reshape(-1))
+
+
+def test_state_is_in_the_ego_frame_at_t0(smoke_benchmark):
+    tr = load_frames(smoke_benchmark / "train", image_keys=()).frames
+    last = tr[keys.STATE][:, -1]
+    assert torch.allclose(last[:, :2], torch.zeros_like(last[:, :2]), atol=1e-4)  # origin at t = 0
+    assert (last[:, 2] >= -1e-3).all()  # moving forward (+x) or stopped at t = 0
+    assert torch.allclose(last[:, 2:4].norm(dim=-1), tr[keys.INIT_SPEED].reshape(-1), atol=1e-4)
+    # the future starts where the speed says: first waypoint ~ 0.25 s * v ahead
+    first = tr[keys.ACTION][:, 0, 0]
+    assert torch.allclose(first, 0.25 * last[:, 2], atol=1.0)
+
+
+def test_rater_trajectories_start_near_the_ego(smoke_benchmark):
+    pool = load_frames(smoke_benchmark / "rfs_pool", image_keys=()).frames
+    v = pool[keys.INIT_SPEED].reshape(-1, 1)
+    first = pool[keys.RATER_TRAJECTORIES][:, :, 0].norm(dim=-1)
+    assert (first <= 0.25 * v * 1.5 + 1.0).all()
+
+
+def test_sequences_are_deterministic_for_their_seed():
+    task = SequenceTask("ix-t00000", "intersection", 123, labelled=True)
+    a, b = make_sequence(task), make_sequence(task)
+    for k in a.frames[0]:
+        np.testing.assert_array_equal(a.frames[0][k], b.frames[0][k])
+    assert a.raters == b.raters
+
+
+def test_task_assignment_is_deterministic_and_disjoint():
+    cfg = BuildConfig(num_train_sequences=20, num_pool_sequences=20)
+    t1, p1 = make_tasks(cfg)
+    t2, p2 = make_tasks(cfg)
+    assert [t.sequence_id for t in t1] == [t.sequence_id for t in t2]
+    assert {t.seed for t in t1}.isdisjoint({t.seed for t in p1})
+    assert len({t.sequence_id for t in t1 + p1}) == 40
+
+
+def test_existing_build_is_reused_and_never_silently_overwritten(smoke_benchmark):
+    stamp = (smoke_benchmark / "benchmark.json").stat().st_mtime
+    assert build_benchmark(smoke_benchmark, PRESETS["smoke"]) == smoke_benchmark
+    assert (smoke_benchmark / "benchmark.json").stat().st_mtime == stamp
+    other = BuildConfig(num_train_sequences=1, num_pool_sequences=1, seed=99)
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        build_benchmark(smoke_benchmark, other)
+
+
+def test_missing_and_corrupt_datasets_are_clear_errors(tmp_path, smoke_benchmark):
+    with pytest.raises(DatasetError, match="build_dataset.py"):
+        load_benchmark(tmp_path / "nothing")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "benchmark.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="corrupt"):
+        load_benchmark(broken)
+    meta = json.loads((smoke_benchmark / "benchmark.json").read_text())
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / "benchmark.json").write_text(json.dumps({**meta, "benchmark_version": -1}))
+    with pytest.raises(DatasetError, match="version"):
+        load_benchmark(stale)
+
+
+def test_interrupted_build_leaves_nothing_loadable(tmp_path, monkeypatch):
+    import dial_trl.benchmark.build as build
+
+    calls = {"n": 0}
+    real = build.make_sequence
+
+    def flaky(task):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(build, "make_sequence", flaky)
+    out = tmp_path / "bench"
+    with pytest.raises(KeyboardInterrupt):
+        build_benchmark(out, BuildConfig(num_train_sequences=4, num_pool_sequences=2, frame_every_s=2.0),
+                        workers=1)
+    assert not out.exists()
+    assert not list(tmp_path.glob(".bench.building-*"))
+    with pytest.raises(DatasetError):
+        load_benchmark(out)

@@ -1,0 +1,49 @@
+"""Render rater-labelled pool frames as PNG: the BEV, the logged future, the raters with their scores.
+
+    python tools/show_frame.py --bench datasets/highway_e2e --frames 0 5 17 --out docs/pool_frames.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def main() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dial_trl import keys
+    from dial_trl.data import load_frames
+    from dial_trl.intents import Intent, label_intents
+    from dial_trl.rewards.rfs import rater_feedback_score
+    from dial_trl.viz import plot_frame
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bench", default="datasets/highway_e2e")
+    p.add_argument("--frames", type=int, nargs="+", default=[0, 1, 2, 3])
+    p.add_argument("--out", default="pool_frames.png")
+    args = p.parse_args()
+    pool = load_frames(os.path.join(args.bench, "rfs_pool"))
+    f = pool.frames
+    fig, axes = plt.subplots(1, len(args.frames), figsize=(4.4 * len(args.frames), 4.6), squeeze=False)
+    for ax, i in zip(axes[0], args.frames, strict=True):
+        rt, rs, v = f[keys.RATER_TRAJECTORIES][i], f[keys.RATER_SCORES][i], f[keys.INIT_SPEED][i]
+        rfs = rater_feedback_score(f[keys.ACTION][i:i + 1], rt[None], rs[None], v).score
+        ri = label_intents(rt, v.expand(3))
+        seq = pool.sequence_ids[int(f[keys.EPISODE_INDEX][i])]
+        title = (f"{seq}  v0={float(v):.1f} m/s  logged RFS {float(rfs):.2f}\n"
+                 f"logged: {Intent(int(f[keys.INTENT][i])).name.lower()}; raters: "
+                 + ", ".join(Intent(int(k)).name.lower() for k in ri).replace("lane_change", "lc"))
+        plot_frame(ax, f[keys.BEV][i].numpy(), f[keys.ACTION][i].numpy(), rt.numpy(), rs.tolist(), title=title)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=150)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
