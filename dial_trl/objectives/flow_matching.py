@@ -1,0 +1,98 @@
+"""Intent-conditioned CFG flow-matching imitation loss (DIAL §3.1, stage 1).
+
+With the logged future a (normalised), noise ε ~ N(0, I) and a flow time t from pi0's distribution
+(t = Beta(1.5, 1)·0.999 + 0.001; :func:`dial_trl.flow_time.sample_training_time`):
+
+    x_t = t·ε + (1 − t)·a,      u = ε − a,      loss_flow = E ‖v_θ(x_t, t, c̃, scene) − u‖² / (T·d)
+
+where the conditioning intent c̃ is the rule-derived label c, replaced by NULL with probability ``p_drop``
+(classifier-free-guidance dropout: "the same generator learns both conditional and unconditional action
+distributions"). The intent classifier on the pooled prefix is trained jointly with cross-entropy,
+``loss_intent = coef · CE(logits, c)``. With ``unconditional=True`` every sample uses NULL: the "ordinary SFT"
+mode-collapse baseline of DIAL §4.2, same network and data.
+
+Example:
+    >>> from dial_trl.policy.model import FlowPolicy
+    >>> from dial_trl.policy.normalizer import Normalizer
+    >>> loss_fn = FlowMatchingLoss(FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1))
+    >>> sorted(loss_fn.out_keys)[:2]
+    ['cfg_drop_fraction', 'intent_accuracy']
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.objectives import LossModule
+
+from dial_trl import flow_time, keys
+from dial_trl.intents import NULL_INTENT
+from dial_trl.policy.model import FlowPolicy
+
+#: CFG dropout rate. DIAL does not state p_drop; 0.1 is the common choice for classifier-free guidance (Ho &
+#: Salimans 2022 found 0.1–0.2 best; conditional diffusion/flow policies such as pi0.5's discrete-condition
+#: training use ~0.1).
+DEFAULT_P_DROP = 0.1
+
+
+class FlowMatchingLoss(LossModule):
+    """TorchRL loss for stage-1 imitation: ``loss_flow`` and ``loss_intent`` (see module doc).
+
+    Args:
+        policy: the :class:`FlowPolicy` (its normaliser maps logged actions to the flow space).
+        p_drop: CFG dropout probability of the intent to NULL.
+        intent_coef: weight of the classifier cross-entropy.
+        unconditional: train without intents (the ordinary-SFT baseline).
+        time_alpha, time_beta, time_min: the Beta time distribution (pi0 defaults).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        action: str = keys.ACTION
+        intent: str = keys.INTENT
+
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_flow", "loss_intent", "intent_accuracy", "cfg_drop_fraction"]
+
+    def __init__(self, policy: FlowPolicy, p_drop: float = DEFAULT_P_DROP, intent_coef: float = 0.5,
+                 unconditional: bool = False, time_alpha: float = 1.5, time_beta: float = 1.0,
+                 time_min: float = 0.001):
+        super().__init__()
+        if not 0.0 <= p_drop <= 1.0:
+            raise ValueError(f"p_drop must be in [0, 1], got {p_drop}")
+        self.policy: nn.Module = policy
+        self.p_drop, self.intent_coef, self.unconditional = p_drop, intent_coef, unconditional
+        self.time_alpha, self.time_beta, self.time_min = time_alpha, time_beta, time_min
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator: advantages are group-relative (or given)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = tensordict.reshape(-1)
+        n = td.batch_size[0]
+        obs = {k: td.get(k) for k in self.policy.observation_keys}
+        actions = self.policy.normalizer.normalize_action(td.get(self.tensor_keys.action).float())
+        labels = td.get(self.tensor_keys.intent).reshape(n).long()
+        prefix = self.policy.encode(obs)
+        t = flow_time.sample_training_time((n,), self.time_alpha, self.time_beta, self.time_min,
+                                           device=actions.device)
+        noise = torch.randn_like(actions)
+        x_t = flow_time.interpolate(actions, noise, t)
+        if self.unconditional:
+            drop = torch.ones(n, dtype=torch.bool, device=actions.device)
+        else:
+            drop = torch.rand(n, device=actions.device) < self.p_drop
+        cond = torch.where(drop, torch.full_like(labels, NULL_INTENT), labels)
+        v = self.policy.velocity(prefix, x_t, t, cond)
+        loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()
+        logits = self.policy.intent_logits(prefix)
+        loss_intent = self.intent_coef * nn.functional.cross_entropy(logits, labels)
+        return TensorDict({
+            "loss_flow": loss_flow,
+            "loss_intent": loss_intent,
+            "intent_accuracy": (logits.argmax(-1) == labels).float().mean().detach(),
+            "cfg_drop_fraction": drop.float().mean(),
+        }, batch_size=[])

@@ -1,0 +1,158 @@
+"""Multi-intent GRPO: group-relative advantages, the clipped path-ratio objective and the k3 reference penalty.
+
+DIAL §3.2 eq. (3), advantages normalised within the K proposals of a scene:
+
+    A_i = (R_i − mean_j R_j) / (std_j R_j + ε)
+
+(population std; a group whose rewards are all equal gets A = 0, and the fraction of such groups is reported).
+
+DIAL §3.4 eqs. (5)–(6), with the stored SDE path log-prob log p_old(τ_i | x, c_i) and its replay under θ:
+
+    ρ_i = exp(log p_θ(τ_i) − log p_old(τ_i))
+    L_GRPO = −(1/K) Σ_i min(ρ_i A_i, clip(ρ_i, 1 − ε_low, 1 + ε_high) A_i)         ε_low = ε_high = 0.2
+    R_ref = exp(Δ_i) − Δ_i − 1,   Δ_i = log p_θ0(τ_i) − log p_θ(τ_i)                 (k3, on the path log-prob)
+    loss = L_GRPO + β · mean R_ref                                                    β = 0.002
+
+θ0 is the frozen SFT policy: a copy of the actor's parameters held as buffers (no optimizer state) and swapped in
+under ``torch.no_grad()`` to replay the reference log-prob.
+
+Works with any actor exposing ``get_dist(td)`` whose ``log_prob(action)`` is the sample's log-prob (a trailing
+event dimension is summed), e.g. :class:`~dial_trl.policy.actor.IntentFlowActor` or a TorchRL Gaussian actor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictParams
+from torchrl.objectives import LossModule
+
+from dial_trl import keys
+
+CLIP_EPSILON = 0.2  # DIAL §3.4 / §4.1
+KL_COEF = 0.002  # DIAL §3.4 / §4.1 (β)
+ADVANTAGE_EPS = 1e-6
+
+
+def group_advantages(reward: torch.Tensor, eps: float = ADVANTAGE_EPS) -> tuple[torch.Tensor, torch.Tensor]:
+    """DIAL eq. (3) along the last dim of ``reward`` [..., K]: returns (advantages [..., K], zero_spread [...]).
+
+    A group whose rewards are equal (to float rounding) has zero spread and gets exactly zero advantage.
+    """
+    mean = reward.mean(dim=-1, keepdim=True)
+    std = reward.std(dim=-1, keepdim=True, unbiased=False)
+    zero = std <= 1e-6 * torch.clamp(mean.abs(), min=1.0)
+    adv = torch.where(zero, torch.zeros_like(reward), (reward - mean) / (std + eps))
+    return adv, zero.squeeze(-1)
+
+
+def grouped_by_id(x: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
+    """Regroup a flat [M] tensor into [G, K] by ``group_id`` (equal-size groups), for flat replay batches."""
+    order = torch.argsort(group_id, stable=True)
+    ids, counts = torch.unique_consecutive(group_id[order], return_counts=True)
+    if not torch.all(counts == counts[0]):
+        raise ValueError("groups must all have the same size")
+    return x[order].reshape(ids.numel(), int(counts[0]))
+
+
+class MultiIntentGRPOLoss(LossModule):
+    """Clipped GRPO on path log-probs with a k3 reference penalty (see module doc).
+
+    Args:
+        actor_network: the trained actor; must expose ``get_dist(td)``.
+        clip_epsilon: ε for both sides, or ``(ε_low, ε_high)``.
+        kl_coef: β of the reference penalty (0 disables the reference replay).
+        advantage_eps: ε in the advantage denominator.
+        kl_delta_clamp: |Δ| is clamped to this before exp(Δ) so a drifting path log-prob cannot overflow.
+
+    Input: a TensorDict [G, K] (groups along the last dim) with the stored ``action_log_prob``, the action, and
+    either an ``advantage`` entry or the reward under ``("next", "reward")`` (advantages are then computed with
+    :func:`group_advantages`). Keys are remappable with :meth:`set_keys`.
+
+    Output keys: ``loss_objective``, ``loss_kl_ref`` and detached diagnostics ``clip_fraction``,
+    ``ratio_mean``, ``ratio_std``, ``ess`` (effective sample size of ρ as a fraction of the batch), ``kl_ref``
+    (mean k3), ``approx_kl_old`` (mean log p_old − log p_θ), ``zero_spread_fraction``, ``advantage_abs_mean``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        action: str = keys.ACTION
+        sample_log_prob: str = keys.ACTION_LOG_PROB
+        reward: tuple = ("next", keys.REWARD)
+        advantage: str = keys.ADVANTAGE
+
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_objective", "loss_kl_ref", "clip_fraction", "ratio_mean", "ratio_std", "ess", "kl_ref",
+                "approx_kl_old", "zero_spread_fraction", "advantage_abs_mean"]
+
+    def __init__(self, actor_network: TensorDictModuleBase, clip_epsilon: float | tuple[float, float] = CLIP_EPSILON,
+                 kl_coef: float = KL_COEF, advantage_eps: float = ADVANTAGE_EPS, kl_delta_clamp: float = 20.0):
+        super().__init__()
+        if not hasattr(actor_network, "get_dist"):
+            raise TypeError("the actor must expose get_dist(td) (TorchRL convention)")
+        self.actor_network = actor_network
+        eps = (clip_epsilon, clip_epsilon) if isinstance(clip_epsilon, float | int) else tuple(clip_epsilon)
+        self.clip_low, self.clip_high = float(eps[0]), float(eps[1])
+        self.kl_coef, self.advantage_eps, self.kl_delta_clamp = kl_coef, advantage_eps, kl_delta_clamp
+        # The frozen reference: a detached copy, stored as buffers so no optimizer ever sees it.
+        params = TensorDict.from_module(actor_network)
+        self.reference_params = TensorDictParams(params.data.clone(), no_convert=True)
+
+    def _log_prob(self, td: TensorDictBase) -> torch.Tensor:
+        lp = self.actor_network.get_dist(td).log_prob(td.get(self.tensor_keys.action))
+        while lp.dim() > td.batch_dims:  # e.g. an Independent-less Normal over the action dims
+            lp = lp.sum(-1)
+        return lp
+
+    def reference_log_prob(self, td: TensorDictBase) -> torch.Tensor:
+        with torch.no_grad(), self.reference_params.to_module(self.actor_network, preserve_module_state=False):
+            return self._log_prob(td)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator: advantages are group-relative (or given)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = tensordict
+        if td.batch_dims < 1:
+            raise ValueError("GRPO needs a batch [G, K] (or [K]) of grouped samples")
+        old = td.get(self.tensor_keys.sample_log_prob)
+        if old.requires_grad:
+            raise RuntimeError("the stored log-prob must not require grad")
+        if self.tensor_keys.advantage in td.keys():
+            adv = td.get(self.tensor_keys.advantage)
+            zero = torch.zeros(adv.shape[:-1], dtype=torch.bool, device=adv.device)
+        else:
+            reward = td.get(self.tensor_keys.reward)
+            reward = reward.reshape(td.batch_size) if reward.numel() == td.batch_size.numel() else reward
+            adv, zero = group_advantages(reward, self.advantage_eps)
+        adv = adv.reshape(td.batch_size).detach()
+        logp = self._log_prob(td)
+        log_ratio = logp - old
+        ratio = torch.exp(log_ratio)
+        clipped = torch.clamp(ratio, 1 - self.clip_low, 1 + self.clip_high)
+        surrogate = torch.minimum(ratio * adv, clipped * adv)
+        loss_objective = -surrogate.mean()
+        out = {"loss_objective": loss_objective}
+        if self.kl_coef > 0:
+            ref = self.reference_log_prob(td)
+            delta = torch.clamp(ref - logp, -self.kl_delta_clamp, self.kl_delta_clamp)
+            k3 = torch.exp(delta) - delta - 1
+            out["loss_kl_ref"] = self.kl_coef * k3.mean()
+            out["kl_ref"] = k3.mean().detach()
+        else:
+            out["loss_kl_ref"] = torch.zeros((), device=logp.device)
+            out["kl_ref"] = torch.zeros((), device=logp.device)
+        r = ratio.detach()
+        n = r.numel()
+        out.update({
+            "clip_fraction": ((r < 1 - self.clip_low) | (r > 1 + self.clip_high)).float().mean(),
+            "ratio_mean": r.mean(),
+            "ratio_std": r.std(unbiased=False) if n > 1 else torch.zeros(()),
+            "ess": (r.sum() ** 2 / (r.pow(2).sum() * n)).clamp(max=1.0),
+            "approx_kl_old": (-log_ratio.detach()).mean(),
+            "zero_spread_fraction": zero.float().mean(),
+            "advantage_abs_mean": adv.abs().mean(),
+        })
+        return TensorDict(out, batch_size=[])

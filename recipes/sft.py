@@ -1,0 +1,178 @@
+"""Stage 1 of DIAL: intent-conditioned CFG imitation on the LeRobot benchmark (DIAL §3.1, §4.1).
+
+    python recipes/sft.py                          # default: ~15 min on 2 CPU cores
+    python recipes/sft.py --preset baseline        # ordinary SFT (no intents): the mode-collapse baseline
+    python recipes/sft.py --preset smoke           # < 60 s end to end (tests)
+    python recipes/sft.py --steps 2000 --lr 1e-3   # any field can be overridden; --help lists them
+    python recipes/sft.py --resume                 # continue runs/sft/<exp_name> from its last checkpoint
+
+Outputs in runs/sft/<exp_name>/: config.json, metrics.jsonl, checkpoints/last.pt, wandb/ (offline).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from dial_trl import keys
+from dial_trl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from dial_trl.config import config_dict, option, parse_config, save_config
+from dial_trl.evaluation.rfs_eval import evaluate_on_pool
+from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
+from dial_trl.training import (
+    CHECKPOINT_DIR,
+    LAST,
+    MetricLogger,
+    ensure_benchmark,
+    fit_normalizer,
+    make_policy,
+    pool_held_out,
+    prepare_run_dir,
+    truncate_metrics,
+    warmup_cosine,
+)
+
+
+@dataclasses.dataclass
+class SFTConfig:
+    exp_name: str = option("default", "run name; outputs go to runs/sft/<exp_name> unless --run-dir is given")
+    run_dir: str = option("", "explicit run directory")
+    dataset: str = option("datasets/highway_e2e", "benchmark directory (built on first use when missing)")
+    dataset_preset: str = option("default", "benchmark preset to build when the dataset is missing")
+    image_keys: tuple[str, ...] = option((keys.BEV,), "image features the scene encoder reads")
+    unconditional: bool = option(False, "ordinary SFT baseline: never condition on intents (DIAL §4.2)")
+    # model (sized for 2 CPU cores; DIAL's backbone is a multi-billion-parameter VLA)
+    dim: int = option(128, "token width")
+    encoder_depth: int = option(2, "prefix transformer layers")
+    head_depth: int = option(3, "suffix (flow head) transformer layers")
+    heads: int = option(4, "attention heads")
+    # loss (DIAL §3.1)
+    p_drop: float = option(DEFAULT_P_DROP, "CFG dropout of the intent to NULL; DIAL gives none, 0.1 is common "
+                                           "practice (Ho & Salimans 2022)")
+    intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy")
+    time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)")
+    time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)")
+    # optimisation
+    steps: int = option(4000, "optimizer steps")
+    batch_size: int = option(64, "frames per step")
+    lr: float = option(5e-4, "AdamW peak learning rate")
+    weight_decay: float = option(1e-4, "AdamW weight decay")
+    warmup_steps: int = option(200, "linear warm-up steps before cosine decay")
+    grad_clip: float = option(1.0, "gradient-norm clip")
+    # evaluation (standard RFS on the pool, DIAL §4.1)
+    eval_every: int = option(1000, "evaluate every N steps (and at the end)")
+    cfg_weight: float = option(1.5, "CFG weight w of the deployment decode; DIAL does not state one")
+    num_steps: int = option(10, "ODE denoising steps (DIAL / flow-sampling spec: 10)")
+    log_every: int = option(50, "log training losses every N steps")
+    checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)")
+    seed: int = option(0, "seed of weights, batches, noise and CFG dropout")
+    threads: int = option(2, "torch CPU threads")
+    wandb: bool = option(True, "log to W&B (offline unless WANDB_MODE says otherwise)")
+    resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
+
+
+PRESETS = {
+    "default": {},
+    "baseline": {"unconditional": True, "exp_name": "default-uncond"},
+    "smoke": {"exp_name": "smoke", "dataset": "datasets/highway_e2e_smoke", "dataset_preset": "smoke",
+              "dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2, "steps": 40, "batch_size": 16,
+              "warmup_steps": 5, "eval_every": 20, "log_every": 10, "checkpoint_every": 20, "num_steps": 4},
+    "smoke-baseline": {"exp_name": "smoke-uncond", "unconditional": True, "dataset": "datasets/highway_e2e_smoke",
+                       "dataset_preset": "smoke", "dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2,
+                       "steps": 40, "batch_size": 16, "warmup_steps": 5, "eval_every": 20, "log_every": 10,
+                       "checkpoint_every": 20, "num_steps": 4},
+}
+
+
+def main(argv: list[str] | None = None) -> Path:
+    cfg: SFTConfig = parse_config(SFTConfig, PRESETS, argv, __doc__)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    run_dir = prepare_run_dir(cfg.run_dir or f"runs/sft/{cfg.exp_name}", cfg.resume)
+    save_config(cfg, run_dir / "config.json")
+
+    bench = ensure_benchmark(cfg.dataset, cfg.dataset_preset, cfg.image_keys)
+    train, pool, held = bench.train.frames, bench.pool.frames, pool_held_out(bench)
+    model_config = {"dim": cfg.dim, "encoder_depth": cfg.encoder_depth, "head_depth": cfg.head_depth,
+                    "heads": cfg.heads, "image_keys": list(cfg.image_keys)}
+    policy = make_policy(model_config, fit_normalizer(train))
+    loss_fn = FlowMatchingLoss(policy, cfg.p_drop, cfg.intent_coef, cfg.unconditional, cfg.time_alpha,
+                               cfg.time_beta)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: warmup_cosine(s, cfg.warmup_steps, cfg.steps))
+    batches = torch.Generator().manual_seed(cfg.seed)
+    last_path = run_dir / CHECKPOINT_DIR / LAST
+    step, last_eval = 0, {}
+    if cfg.resume:
+        payload = load_checkpoint(last_path)
+        policy.load_state_dict(payload["model"])
+        optimizer.load_state_dict(payload["optimizer"])
+        scheduler.load_state_dict(payload["scheduler"])
+        set_rng_state(payload["rng"], {"batches": batches})
+        step, last_eval = payload["step"], payload.get("metrics", {})
+        truncate_metrics(run_dir, step)
+        print(f"[sft] resumed {last_path} at step {step}")
+    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), cfg.wandb)
+    print(f"[sft] {sum(p.numel() for p in policy.parameters()) / 1e6:.2f} M parameters, "
+          f"{train.batch_size[0]} training frames, {pool.batch_size[0]} pool frames ({int(held.sum())} held out)")
+
+    def checkpoint(at_step: int) -> Path:
+        return save_checkpoint(last_path, {
+            "kind": "sft", "step": at_step, "model": policy.state_dict(), "model_config": model_config,
+            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "rng": rng_state({"batches": batches}), "config": config_dict(cfg), "metrics": last_eval,
+            "unconditional": cfg.unconditional})
+
+    stop = {"requested": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.update(requested=True))  # finish the step, then save
+    bar = tqdm(total=cfg.steps, initial=step, desc=f"sft {cfg.exp_name}", unit="step", dynamic_ncols=True,
+               mininterval=2.0)
+    while step < cfg.steps:
+        idx = torch.randint(0, train.batch_size[0], (cfg.batch_size,), generator=batches)
+        out = loss_fn(train[idx])
+        loss = out["loss_flow"] + out["loss_intent"]
+        if not torch.isfinite(loss):
+            bar.close()
+            sys.exit(f"[sft] non-finite loss at step {step + 1} (flow {float(out['loss_flow'])}, intent "
+                     f"{float(out['loss_intent'])}); stopped. The last good checkpoint is {last_path}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        bar.update(1)
+        if step % cfg.log_every == 0:
+            logger.log(step, {"losses/flow": out["loss_flow"], "losses/intent": out["loss_intent"],
+                              "train/intent_accuracy": out["intent_accuracy"], "train/grad_norm": grad_norm,
+                              "train/cfg_drop_fraction": out["cfg_drop_fraction"],
+                              "charts/lr": scheduler.get_last_lr()[0]})
+            bar.set_postfix(flow=f"{float(out['loss_flow']):.3f}", intent=f"{float(out['loss_intent']):.3f}")
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            last_eval = evaluate_on_pool(policy, pool, held, cfg.cfg_weight, cfg.num_steps, cfg.unconditional)
+            logger.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
+            bar.write(f"[sft] step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in last_eval.items()))
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps or stop["requested"]:
+            checkpoint(step)
+        if stop["requested"]:
+            bar.close()
+            logger.close()
+            print(f"[sft] interrupted at step {step}; resumable checkpoint {last_path} "
+                  f"(rerun with the same options and --resume)")
+            sys.exit(130)
+    bar.close()
+    logger.close()
+    print(f"[sft] final metrics: {last_eval}")
+    print(f"[sft] run directory {run_dir.resolve()}; W&B offline files under {run_dir.resolve() / 'wandb'}")
+    print(f"[sft] final checkpoint: {last_path.resolve()}")
+    return last_path
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,212 @@
+"""Stage 1: the flow-matching loss with CFG dropout, and the SFT recipe end to end (issue #6)."""
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dial_trl import flow_time, keys
+from dial_trl.checkpoint import CheckpointError, load_checkpoint
+from dial_trl.intents import NULL_INTENT
+from dial_trl.objectives.flow_matching import FlowMatchingLoss
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.normalizer import Normalizer
+from dial_trl.training import policy_from_checkpoint, read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--dim", "32", "--encoder-depth", "1", "--head-depth", "1", "--heads", "2", "--batch-size", "8",
+        "--num-steps", "2", "--warmup-steps", "2", "--no-wandb"]
+
+
+def load_recipe(name):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def frames(n=12, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({
+        keys.STATE: torch.randn(n, 16, 6, generator=g), keys.INIT_SPEED: torch.rand(n, 1, generator=g) * 10,
+        keys.ROUTE: torch.randint(0, 4, (n, 1), generator=g),
+        keys.BEV: torch.randint(0, 256, (n, 3, 64, 64), generator=g, dtype=torch.uint8),
+        keys.ACTION: torch.randn(n, 20, 2, generator=g) * 5, keys.INTENT: torch.randint(0, 8, (n, 1), generator=g),
+    }, batch_size=[n])
+
+
+def tiny_policy():
+    torch.manual_seed(0)
+    return FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2)
+
+
+# ---------------------------------------------------------------- the loss
+def test_output_keys_and_backward_reaches_every_parameter():
+    policy = tiny_policy()
+    out = FlowMatchingLoss(policy)(frames())
+    assert set(out.keys()) == {"loss_flow", "loss_intent", "intent_accuracy", "cfg_drop_fraction"}
+    (out["loss_flow"] + out["loss_intent"]).backward()
+    missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert missing == []
+
+
+def test_flow_loss_equals_hand_computation():
+    policy = tiny_policy()
+    td = frames(6)
+    loss_fn = FlowMatchingLoss(policy, p_drop=0.0)
+    torch.manual_seed(11)
+    got = loss_fn(td)["loss_flow"]
+    torch.manual_seed(11)
+    t = flow_time.sample_training_time((6,))
+    eps = torch.randn(6, 20, 2)
+    torch.rand(6)  # the dropout draw
+    a = td[keys.ACTION]
+    x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
+    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
+    v = policy.velocity(prefix, x_t, t, td[keys.INTENT].reshape(-1))
+    assert torch.allclose(got, ((v - (eps - a)) ** 2).mean(), atol=1e-6)
+
+
+def test_cfg_dropout_rate_is_respected_and_uses_null():
+    policy = tiny_policy()
+    seen = []
+    real = policy.head.forward
+    policy.head.forward = lambda x, t, intent, prefix: (seen.append(intent.clone()), real(x, t, intent, prefix))[1]
+    loss_fn = FlowMatchingLoss(policy, p_drop=0.3)
+    torch.manual_seed(0)
+    big = frames(2000)
+    big[keys.BEV] = torch.zeros(2000, 3, 8, 8, dtype=torch.uint8)  # cheap images
+    out = loss_fn(big)
+    dropped = (seen[-1] == NULL_INTENT).float().mean()
+    assert abs(float(dropped) - 0.3) < 0.04 and float(out["cfg_drop_fraction"]) == pytest.approx(float(dropped))
+    kept = seen[-1] != NULL_INTENT
+    assert torch.equal(seen[-1][kept], big[keys.INTENT].reshape(-1)[kept])
+    FlowMatchingLoss(policy, unconditional=True)(frames())
+    assert (seen[-1] == NULL_INTENT).all()
+
+
+def test_bad_p_drop_is_rejected():
+    with pytest.raises(ValueError):
+        FlowMatchingLoss(tiny_policy(), p_drop=1.5)
+
+
+# ---------------------------------------------------------------- the recipe
+def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark):
+    run = tmp_path / "run"
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    done = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--dataset", str(smoke_benchmark),
+                           "--run-dir", str(run)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"final checkpoint: {(run / 'checkpoints' / 'last.pt').resolve()}" in done.stdout
+    rows = read_metrics(run)
+    flows = [r["losses/flow"] for r in rows if "losses/flow" in r]
+    assert len(flows) == 4 and flows[-1] < flows[0]  # the loss decreases
+    evals = [r for r in rows if "eval/rfs/full" in r]
+    assert len(evals) == 2 and 0.0 <= evals[-1]["eval/rfs/full"] <= 10.0
+    assert list((run / "wandb").glob("offline-run-*"))
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["steps"] == 40 and cfg["p_drop"] == 0.1
+    policy, payload = policy_from_checkpoint(run / "checkpoints" / "last.pt")
+    assert payload["step"] == 40 and policy.normalizer.action_std.shape == (20, 2)
+    # a second run into the same directory is refused, not overwritten
+    again = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--dataset",
+                            str(smoke_benchmark), "--run-dir", str(run)], cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode != 0 and "--resume" in again.stderr
+
+
+def test_resume_is_exact(tmp_path, smoke_benchmark):
+    """6 steps in one go == 3 steps, Ctrl-C, --resume, 3 more steps: same losses, same weights."""
+    sft = load_recipe("sft")
+    common = ["--dataset", str(smoke_benchmark), *TINY, "--eval-every", "1000", "--log-every", "1", "--steps", "6"]
+    full = sft.main([*common, "--run-dir", str(tmp_path / "full"), "--checkpoint-every", "6"])
+    split = tmp_path / "split"
+    argv = [*common, "--run-dir", str(split), "--checkpoint-every", "100"]
+    _interrupt_after(sft, argv, stop_at=3)
+    assert load_checkpoint(split / "checkpoints" / "last.pt")["step"] == 3
+    sft.main([*argv, "--resume"])
+    a = load_checkpoint(full)["model"]
+    b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    la = [r["losses/flow"] for r in read_metrics(tmp_path / "full") if "losses/flow" in r]
+    lb = [r["losses/flow"] for r in read_metrics(split) if "losses/flow" in r]
+    assert la == lb and len(la) == 6
+
+
+def _interrupt_after(sft, argv, stop_at):
+    """Run the recipe in-process and deliver SIGINT after ``stop_at`` optimizer steps."""
+    real_step = torch.optim.AdamW.step
+    count = {"n": 0}
+
+    def step(self, *a, **k):
+        out = real_step(self, *a, **k)
+        count["n"] += 1
+        if count["n"] == stop_at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    torch.optim.AdamW.step = step
+    old = signal.getsignal(signal.SIGINT)
+    try:
+        with pytest.raises(SystemExit) as exc:
+            sft.main(argv)
+        assert exc.value.code == 130
+    finally:
+        torch.optim.AdamW.step = real_step
+        signal.signal(signal.SIGINT, old)
+
+
+def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tmp_path, smoke_benchmark,
+                                                                               monkeypatch):
+    sft = load_recipe("sft")
+    real = FlowMatchingLoss.forward
+    calls = {"n": 0}
+
+    def poisoned(self, td):
+        out = real(self, td)
+        calls["n"] += 1
+        if calls["n"] == 5:
+            out["loss_flow"] = out["loss_flow"] * float("nan")
+        return out
+
+    monkeypatch.setattr(FlowMatchingLoss, "forward", poisoned)
+    run = tmp_path / "nan"
+    old = signal.getsignal(signal.SIGINT)
+    with pytest.raises(SystemExit) as exc:
+        sft.main(["--dataset", str(smoke_benchmark), *TINY, "--run-dir", str(run), "--steps", "10",
+                  "--checkpoint-every", "2", "--eval-every", "1000"])
+    signal.signal(signal.SIGINT, old)
+    assert "non-finite loss at step 5" in str(exc.value.code)
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 4
+
+
+def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path):
+    sft = load_recipe("sft")
+    from dial_trl.data import DatasetError
+
+    bad = tmp_path / "not_a_dataset"
+    bad.mkdir()
+    with pytest.raises(DatasetError, match="build_dataset.py"):
+        sft.main(["--dataset", str(bad), *TINY, "--run-dir", str(tmp_path / "r")])
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(junk)
+
+
+def test_checkpoints_load_with_weights_only(tmp_path, smoke_benchmark):
+    sft = load_recipe("sft")
+    old = signal.getsignal(signal.SIGINT)
+    path = sft.main(["--dataset", str(smoke_benchmark), *TINY, "--run-dir", str(tmp_path / "w"), "--steps", "2",
+                     "--eval-every", "1000"])
+    signal.signal(signal.SIGINT, old)
+    payload = torch.load(path, weights_only=True)
+    assert {"model", "optimizer", "scheduler", "rng", "config", "step", "model_config"} <= set(payload)
