@@ -156,6 +156,12 @@ class IntentFlowActor(TensorDictModuleBase):
             self.policy.train(was_training)
         return lp.reshape(*batch, -1)
 
+    @torch.no_grad()
+    def predict_intent(self, td: TensorDictBase) -> torch.Tensor:
+        """The intent classifier's argmax [*] on the scene prefix (the 'predicted' strategy, deployment)."""
+        obs, _, m = _flat_obs(td, self.policy.observation_keys, False)
+        return self.policy.intent_logits(self.policy.encode(obs)).argmax(-1).reshape(td.batch_size)
+
     def get_dist(self, td: TensorDictBase) -> FlowPathDistribution:
         """TorchRL convention: a distribution whose ``log_prob`` is the replayed path log-prob."""
         return FlowPathDistribution(self.replay_step_log_prob(td), td.get(self.action_key))
@@ -203,3 +209,18 @@ class DeploymentPolicy(TensorDictModuleBase):
             td.set(keys.INTENT, intent.reshape(*batch, 1))
         td.set(self.action_key, self.policy.normalizer.denormalize_action(chain[:, -1]).reshape(*batch, -1, 2))
         return td
+
+
+def check_replay(actor: IntentFlowActor, td: TensorDictBase, tolerance: float = 1e-2) -> float:
+    """Right after sampling, replayed path log-probs must equal the stored ones (flow spec; DIAL §3.4).
+
+    Returns the max |log ratio|; raises ``RuntimeError`` above ``tolerance`` (sampler and replay disagree:
+    a train/eval mismatch, CFG applied in one and not the other, or a changed grid).
+    """
+    with torch.no_grad():
+        replayed = actor.get_dist(td).log_prob(td.get(actor.action_key))
+    err = float((replayed - td.get(keys.ACTION_LOG_PROB)).abs().max())
+    if err > tolerance:
+        raise RuntimeError(f"replayed log-probs differ from the stored ones by {err:.3g} (max |log ratio|); "
+                           "refusing to train")
+    return err

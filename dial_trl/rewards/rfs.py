@@ -23,7 +23,7 @@ lateral threshold linearly in time through (3 s, 1.0 m) and (5 s, 1.8 m), i.e. �
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -315,3 +315,27 @@ def summarize_rfs(score: torch.Tensor, inside: torch.Tensor, clusters: Sequence[
         means = [float(score[torch.tensor([c == n for c in clusters])].mean()) for n in names]
         out["rfs_cluster_mean"] = float(np.mean(means))
     return out
+
+
+#: DIAL Table 4 (§4.5) training-reward variants: name → (aggregation, temperature, anchors).
+REWARD_VARIANTS: dict[str, tuple[str, float, tuple[float, ...]]] = {
+    "main": ("softmax", 0.3, DENSE_ANCHORS_S),  # softmax + dense, τ = 0.3 (DIAL main)
+    "A": ("max", 0.0, STANDARD_ANCHORS_S),  # vanilla: the evaluator as reward
+    "B": ("max", 0.0, DENSE_ANCHORS_S),  # dense anchors only
+    "C": ("softmax", 1.0, STANDARD_ANCHORS_S),  # softmax only
+    "D": ("softmax", 1.0, DENSE_ANCHORS_S),  # softmax + dense (deployment-friendly)
+    "tau0.5": ("softmax", 0.5, DENSE_ANCHORS_S),
+    "mean": ("mean", 0.0, DENSE_ANCHORS_S),  # τ → 0 + dense
+}
+
+
+def make_reward_fn(variant: str = "main", floor: bool = True) -> Callable[..., torch.Tensor]:
+    """A reward function ``(pred, raters, labels, init_speed) → [B, I]`` for a DIAL Table 4 variant."""
+    if variant not in REWARD_VARIANTS:
+        raise ValueError(f"reward variant must be one of {sorted(REWARD_VARIANTS)}, got {variant!r}")
+    aggregation, tau, anchors = REWARD_VARIANTS[variant]
+
+    def reward(pred: torch.Tensor, raters: torch.Tensor, labels: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        return shaped_rfs(pred, raters, labels, v, aggregation, tau, anchors, floor).score  # type: ignore[arg-type]
+
+    return reward

@@ -1,0 +1,1 @@
+"""TorchRL collectors: the grouped multi-intent collector of DIAL §3.2."""

@@ -1,0 +1,160 @@
+"""The grouped collector of multi-intent GRPO (DIAL §3.2).
+
+Per scene it draws K = C·S rollouts whose conditioning intents follow a strategy:
+
+- ``"multi"`` (DIAL main): all C = 8 intents × S samples each (S = 2: K = 16), "an intent-balanced proposal group
+  that spans the entire intent set, not ... multiple noise seeds drawn from a single intent";
+- the single-intent baselines (DIAL §4.4), C = 1 and S = K noise seeds of one intent: ``"gt"`` (the logged
+  future's geometric intent), ``"predicted"`` (the deployment classifier's argmax), ``"top_rater"`` (the
+  highest-rated rater trajectory's intent; a label-leakage upper bound) and ``"random"`` (a uniform draw per scene
+  at every batch).
+
+Each batch is a TensorDict [G, K] — one row per scene group — carrying the policy's outputs (action, chain,
+``action_log_prob``), ``intent`` [G, K, 1], ``sample_index`` [G, K], ``group_id`` [G, K], the scene index, and the
+env's step output under ``"next"`` (``reward``, ``rfs``, ``rfs_inside``). The policy encodes each scene's prefix
+once when it shares prefixes along the last dim (:class:`~dial_trl.policy.actor.IntentFlowActor` with
+``share_prefix=True``).
+
+Any env with batch size [G, K] whose observations are constant along K, and any policy that reads ``intent``,
+can be used; ``gt``/``top_rater`` need the env to expose those intents, ``predicted`` needs ``intent_predictor``.
+"""
+
+from __future__ import annotations
+
+import inspect
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.collectors import BaseCollector
+from torchrl.envs import EnvBase
+
+from dial_trl import keys
+from dial_trl.envs.scene_bandit import GT_INTENT, TOP_RATER_INTENT
+from dial_trl.intents import NUM_INTENTS
+
+STRATEGIES = ("multi", "gt", "predicted", "top_rater", "random")
+
+
+def intent_layout(strategy: str, num_intents: int, samples_per_intent: int) -> tuple[int, int]:
+    """(C, S) of a strategy: multi uses C intents × S samples; single-intent strategies C = 1."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    return (num_intents, samples_per_intent) if strategy == "multi" else (1, samples_per_intent)
+
+
+def assign_intents(strategy: str, num_groups: int, num_intents: int, samples_per_intent: int,
+                   scene_intent: torch.Tensor | None = None, generator: torch.Generator | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Intents [G, K] and sample indices [G, K] for one batch.
+
+    ``multi``: intents 0,0,1,1,…,C−1,C−1 (S each); single-intent strategies: one intent per group, from
+    ``scene_intent`` [G] (gt/predicted/top_rater) or a uniform draw (random).
+    """
+    c, s = intent_layout(strategy, num_intents, samples_per_intent)
+    k = c * s
+    if strategy == "multi":
+        intents = torch.arange(c).repeat_interleave(s).expand(num_groups, k)
+        sample = torch.arange(s).repeat(c).expand(num_groups, k)
+        return intents.clone(), sample.clone()
+    if strategy == "random":
+        per_group = torch.randint(0, NUM_INTENTS, (num_groups,), generator=generator)
+    else:
+        if scene_intent is None:
+            raise ValueError(f"strategy {strategy!r} needs the scene intents")
+        per_group = scene_intent.reshape(num_groups).long()
+    return per_group[:, None].expand(num_groups, k).clone(), torch.arange(k).expand(num_groups, k).clone()
+
+
+class MultiIntentCollector(BaseCollector):
+    """Collect GRPO groups from a [G, K] env (see module doc).
+
+    Args:
+        env: a batch-locked env with batch size [G, K], e.g. :class:`~dial_trl.envs.SceneBanditEnv`.
+        policy: reads the observation and ``intent``; writes ``action`` and ``action_log_prob``.
+        strategy: one of :data:`STRATEGIES`.
+        num_intents: C of the multi strategy (DIAL: 8).
+        samples_per_intent: S (DIAL main: 2 for multi; 16 for the single-intent baselines).
+        intent_predictor: td [G] → intents [G], for ``"predicted"``.
+        total_batches: stop after this many batches (−1: never).
+        seed: seed of the policy's sampling noise and of the random strategy.
+    """
+
+    def __init__(self, env: EnvBase, policy: Callable[..., TensorDictBase], strategy: str = "multi",
+                 num_intents: int = NUM_INTENTS, samples_per_intent: int = 2,
+                 intent_predictor: Callable[[TensorDictBase], torch.Tensor] | None = None,
+                 total_batches: int = -1, seed: int = 0):
+        super().__init__()
+        c, s = intent_layout(strategy, num_intents, samples_per_intent)
+        if env.batch_dims != 2 or env.batch_size[-1] != c * s:
+            raise ValueError(f"env batch size must be [G, K={c * s}] for strategy {strategy!r} with C={c}, S={s}; "
+                             f"got {tuple(env.batch_size)}")
+        if strategy == "predicted" and intent_predictor is None:
+            raise ValueError("strategy 'predicted' needs an intent_predictor")
+        self.env, self.policy, self.strategy = env, policy, strategy
+        self.num_intents, self.samples_per_intent = num_intents, samples_per_intent
+        self.intent_predictor = intent_predictor
+        self.total_batches = total_batches
+        self.trajs_per_batch = None
+        self.requested_frames_per_batch = env.batch_size.numel()
+        self.total_frames = -1 if total_batches < 0 else total_batches * self.requested_frames_per_batch
+        self._batches = 0
+        self.generator = torch.Generator().manual_seed(seed)
+        forward = getattr(policy, "forward", policy)
+        self._policy_takes_generator = "generator" in inspect.signature(forward).parameters
+        self.timings: dict[str, float] = {}
+
+    def _scene_intent(self, td: TensorDictBase) -> torch.Tensor | None:
+        if self.strategy == "gt":
+            return td.get(GT_INTENT)[:, 0]
+        if self.strategy == "top_rater":
+            return td.get(TOP_RATER_INTENT)[:, 0]
+        if self.strategy == "predicted":
+            return self.intent_predictor(td[:, 0])
+        return None
+
+    @torch.no_grad()
+    def rollout(self) -> TensorDictBase:
+        """One batch of groups: reset → assign intents → sample → score."""
+        td = self.env.reset()
+        g = td.batch_size[0]
+        intents, sample = assign_intents(self.strategy, g, self.num_intents, self.samples_per_intent,
+                                         self._scene_intent(td), self.generator)
+        td.set(keys.INTENT, intents.unsqueeze(-1).to(td.device))
+        td.set(keys.SAMPLE_INDEX, sample.to(td.device))
+        t0 = time.perf_counter()
+        with set_interaction_type(InteractionType.RANDOM):
+            if self._policy_takes_generator:
+                td = self.policy(td, generator=self.generator)
+            else:
+                td = self.policy(td)
+        t1 = time.perf_counter()
+        td = self.env.step(td)
+        self.timings = {"policy": t1 - t0, "env_step": time.perf_counter() - t1}
+        self._batches += 1
+        return td
+
+    def iterator(self) -> Iterator[TensorDictBase]:
+        while self.total_batches < 0 or self._batches < self.total_batches:
+            yield self.rollout()
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        self.generator.manual_seed(seed)
+        return self.env.set_seed(seed, static_seed=static_seed)
+
+    def state_dict(self) -> OrderedDict:
+        env_state = self.env.sampler_state() if hasattr(self.env, "sampler_state") else {}
+        return OrderedDict(batches=self._batches, generator=self.generator.get_state(), env=env_state)
+
+    def load_state_dict(self, state_dict: OrderedDict) -> None:
+        self._batches = state_dict["batches"]
+        self.generator.set_state(state_dict["generator"])
+        if state_dict.get("env") and hasattr(self.env, "load_sampler_state"):
+            self.env.load_sampler_state(state_dict["env"])
+
+    def shutdown(self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True) -> None:
+        if close_env and not self.env.is_closed:
+            self.env.close()

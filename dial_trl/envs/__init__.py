@@ -1,0 +1,1 @@
+"""TorchRL environments: the one-step scene bandit that GRPO samples groups from."""

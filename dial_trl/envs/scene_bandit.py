@@ -1,0 +1,153 @@
+"""A one-step TorchRL environment over rater-labelled scenes (DIAL §3.2: one GRPO "prompt" = one scene).
+
+Batch layout [G, K]: ``reset`` draws G scenes from the dataset (without replacement within an epoch of the
+scene order, reshuffled every epoch) and repeats each K times along the last dimension, so the K proposals of
+a scene form one group. ``step`` takes trajectories ``action`` [G, K, 20, 2] (metres, ego frame) and returns the
+training reward from a pluggable ``reward_fn`` (default: DIAL's shaped RFS, softmax τ = 0.3, dense anchors), plus
+the standard RFS and its trust-region flag. Every step ends the episode (``done`` = ``terminated`` = True).
+
+Observations: the frame keys the policy reads, the raters (privileged; only rewards use them), the logged
+future's intent (``scene.gt_intent``), the top-rated rater trajectory's intent (``scene.top_rater_intent``),
+the dataset index of the scene (``scene.index``) and a unique ``group_id`` per drawn scene.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from dial_trl import keys
+from dial_trl.intents import label_intents
+from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
+
+GT_INTENT = "scene.gt_intent"
+TOP_RATER_INTENT = "scene.top_rater_intent"
+SCENE_INDEX = "scene.index"
+
+RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def default_reward(pred: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor,
+                   init_speed: torch.Tensor) -> torch.Tensor:
+    """DIAL's main training reward (§3.3): label-softmax over raters, τ = 0.3, anchors 1…5 s, floor on."""
+    return shaped_rfs(pred, rater_trajectories, rater_scores, init_speed, "softmax", 0.3).score
+
+
+class SceneBanditEnv(EnvBase):
+    """One-step env over scenes; see the module doc. ``scenes`` is a TensorDict [N] with the frame schema and
+    rater keys (e.g. :attr:`dial_trl.data.FrameTable.frames` of the RFS pool, or its RL-train subset)."""
+
+    batch_locked = True
+
+    def __init__(self, scenes: TensorDictBase, num_scenes: int, group_size: int,
+                 reward_fn: RewardFn = default_reward, image_keys: Sequence[str] = (keys.BEV,),
+                 seed: int = 0, device: str | torch.device = "cpu"):
+        super().__init__(device=device, batch_size=torch.Size([num_scenes, group_size]))
+        if scenes.batch_dims != 1 or scenes.batch_size[0] < num_scenes:
+            raise ValueError(f"need a [N >= {num_scenes}] TensorDict of scenes, got {scenes.batch_size}")
+        for k in (keys.RATER_TRAJECTORIES, keys.RATER_SCORES, keys.ACTION, *keys.OBSERVATION_KEYS, *image_keys):
+            if k not in scenes.keys():
+                raise KeyError(f"scenes lack {k!r}")
+        self.image_keys = tuple(image_keys)
+        self.reward_fn = reward_fn
+        self.scenes = scenes.select(keys.RATER_TRAJECTORIES, keys.RATER_SCORES, keys.ACTION,
+                                    *keys.OBSERVATION_KEYS, *self.image_keys).to(self.device)
+        v = self.scenes[keys.INIT_SPEED].reshape(-1)
+        gt = label_intents(self.scenes[keys.ACTION], v)
+        raters = self.scenes[keys.RATER_TRAJECTORIES]
+        top = self.scenes[keys.RATER_SCORES].argmax(-1)
+        top_traj = raters[torch.arange(raters.shape[0]), top]
+        self.scenes[GT_INTENT] = gt.reshape(-1, 1)
+        self.scenes[TOP_RATER_INTENT] = label_intents(top_traj, v).reshape(-1, 1)
+        self.num_scenes, self.group_size = num_scenes, group_size
+        self._order = torch.empty(0, dtype=torch.long)
+        self._cursor = 0
+        self._groups_drawn = 0
+        self._rng = torch.Generator().manual_seed(seed)
+        self._make_specs()
+
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        obs = {}
+        for k in (keys.STATE, keys.INIT_SPEED, keys.RATER_TRAJECTORIES, keys.RATER_SCORES):
+            obs[k] = Unbounded(shape=(*b, *self.scenes[k].shape[1:]), dtype=torch.float32, device=self.device)
+        for k in self.image_keys:
+            x = self.scenes[k]
+            if x.dtype == torch.uint8:
+                obs[k] = Bounded(0, 255, shape=(*b, *x.shape[1:]), dtype=torch.uint8, device=self.device)
+            else:
+                obs[k] = Unbounded(shape=(*b, *x.shape[1:]), dtype=x.dtype, device=self.device)
+        obs[keys.ROUTE] = Categorical(4, shape=(*b, 1), dtype=torch.int64, device=self.device)
+        for k in (GT_INTENT, TOP_RATER_INTENT):
+            obs[k] = Categorical(8, shape=(*b, 1), dtype=torch.int64, device=self.device)
+        obs[SCENE_INDEX] = Unbounded(shape=(*b, 1), dtype=torch.int64, device=self.device)
+        obs[keys.GROUP_ID] = Unbounded(shape=b, dtype=torch.int64, device=self.device)
+        self.observation_spec = Composite(obs, shape=b)
+        self.action_spec = Unbounded(shape=(*b, keys.FUTURE_STEPS, keys.WAYPOINT_DIM), device=self.device)
+        self.reward_spec = Unbounded(shape=(*b, 1), device=self.device)
+        self.full_done_spec = Composite(
+            done=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            truncated=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device), shape=b)
+        # Standard RFS and trust-region flag ride along in the step output, next to the reward.
+        self.full_reward_spec = Composite(
+            reward=Unbounded(shape=(*b, 1), device=self.device),
+            rfs=Unbounded(shape=(*b, 1), device=self.device),
+            rfs_inside=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device), shape=b)
+
+    def _draw(self) -> torch.Tensor:
+        idx = []
+        while len(idx) < self.num_scenes:
+            if self._cursor >= self._order.numel():
+                self._order = torch.randperm(self.scenes.batch_size[0], generator=self._rng)
+                self._cursor = 0
+            take = min(self.num_scenes - len(idx), self._order.numel() - self._cursor)
+            idx += self._order[self._cursor:self._cursor + take].tolist()
+            self._cursor += take
+        return torch.tensor(idx, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        idx = self._draw()
+        g, k = self.num_scenes, self.group_size
+        drawn = self.scenes[idx]
+        out = drawn.select(*self.observation_spec.keys(True, True), strict=False).unsqueeze(1).expand(g, k).clone()
+        out[SCENE_INDEX] = idx.reshape(g, 1, 1).expand(g, k, 1).clone()
+        out[keys.GROUP_ID] = (self._groups_drawn + torch.arange(g, device=self.device)).reshape(g, 1).expand(g, k)
+        out[keys.GROUP_ID] = out[keys.GROUP_ID].clone()
+        self._groups_drawn += g
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        # Raters and speed are shared along the group dimension: score [G, K] against [G, 3] without copies.
+        raters = tensordict.get(keys.RATER_TRAJECTORIES)[:, 0]
+        labels = tensordict.get(keys.RATER_SCORES)[:, 0]
+        v = tensordict.get(keys.INIT_SPEED)[:, 0].reshape(-1)
+        reward = self.reward_fn(action, raters, labels, v)
+        std = rater_feedback_score(action, raters, labels, v)
+        b = self.batch_size
+        done = torch.ones(*b, 1, dtype=torch.bool, device=self.device)
+        return TensorDict({
+            "reward": reward.reshape(*b, 1).float(), "rfs": std.score.reshape(*b, 1).float(),
+            "rfs_inside": std.inside.reshape(*b, 1), "done": done, "terminated": done.clone(),
+            "truncated": torch.zeros_like(done),
+            **{k: tensordict.get(k) for k in self.observation_spec.keys(True, True)},
+        }, batch_size=b)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng.manual_seed(int(seed or 0))
+        self._order = torch.empty(0, dtype=torch.long)
+        self._cursor = 0
+
+    def sampler_state(self) -> dict:
+        """The scene-order state, so a resumed run draws the same scenes."""
+        return {"rng": self._rng.get_state(), "order": self._order, "cursor": self._cursor,
+                "groups_drawn": self._groups_drawn}
+
+    def load_sampler_state(self, state: dict) -> None:
+        self._rng.set_state(state["rng"])
+        self._order, self._cursor, self._groups_drawn = state["order"], state["cursor"], state["groups_drawn"]
