@@ -40,17 +40,17 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -
 
 
 class ImageTokenizer(nn.Module):
-    """Strided CNN → a 4 × 4 grid of tokens, for any input size (adaptive pooling)."""
+    """Patchify (4 × 4, stride 4) then two strided convs → a 4 × 4 grid of tokens; any input size works (adaptive
+    pooling). Cheap on purpose: ~3 M multiply-adds per 64 × 64 image, so 2 CPU cores can train it."""
 
-    def __init__(self, dim: int, channels: Sequence[int] = (32, 64, 128), grid: int = 4):
+    def __init__(self, dim: int, channels: Sequence[int] = (32, 64), grid: int = 4):
         super().__init__()
-        layers: list[nn.Module] = []
-        c_in = 3
-        for c in channels:
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(8, c), nn.SiLU()]
-            c_in = c
-        layers += [nn.Conv2d(c_in, dim, 3, stride=1, padding=1), nn.AdaptiveAvgPool2d(grid)]
-        self.net = nn.Sequential(*layers)
+        c1, c2 = channels
+        self.net = nn.Sequential(
+            nn.Conv2d(3, c1, 4, stride=4), nn.GroupNorm(8, c1), nn.SiLU(),
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1), nn.GroupNorm(8, c2), nn.SiLU(),
+            nn.Conv2d(c2, dim, 3, stride=2, padding=1), nn.AdaptiveAvgPool2d(grid),
+        )
         self.pos = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
