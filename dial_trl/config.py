@@ -60,7 +60,7 @@ def parse_config(cls: type, presets: Mapping[str, Mapping[str, Any]], argv: Sequ
         if v is not None:
             values[f.name] = tuple(v) if isinstance(v, list) else v
     cfg = cls(**values)
-    cfg.preset = args.preset if hasattr(cfg, "preset") else None  # type: ignore[attr-defined]
+    cfg.preset = args.preset  # type: ignore[attr-defined]  # not a field: kept out of the saved config
     return cfg
 
 

@@ -55,7 +55,7 @@ class GRPOConfig:
     samples_per_intent: int = option(-1, "S; -1: 2 for multi (DIAL main, K = 16) and 16 for single-intent "
                                          "strategies (DIAL §4.4, same K)")
     scenes_per_batch: int = option(4, "scene groups per iteration (DIAL §4.1: batch size 4)")
-    iterations: int = option(300, "GRPO iterations (collect + update)")
+    iterations: int = option(200, "GRPO iterations (collect + update); ~5 min on 2 cores")
     lr: float = option(1e-5, "constant Adam learning rate; DIAL's 5e-7 is for a billion-parameter VLA, ours is "
                              "sized for this 1.4 M-parameter head (clip fraction stays moderate)")
     update_epochs: int = option(1, "passes over each collected batch")
@@ -68,9 +68,9 @@ class GRPOConfig:
     kl_coef: float = option(KL_COEF, "beta of the k3 path-KL to the SFT reference (DIAL §4.1: 0.002)")
     reward_variant: str = option("main", f"training reward (DIAL Table 4): {', '.join(REWARD_VARIANTS)}")
     reward_floor: bool = option(True, "apply the floor of 4 outside every trust region to the shaped reward")
-    eval_every: int = option(25, "evaluate every N iterations (and at 0 and the end)")
+    eval_every: int = option(20, "evaluate every N iterations (and at 0 and the end)")
     cfg_weight: float = option(1.5, "CFG weight of the deployment decode at evaluation")
-    checkpoint_every: int = option(25, "checkpoint every N iterations (and at the end, and on Ctrl-C)")
+    checkpoint_every: int = option(20, "checkpoint every N iterations (and at the end, and on Ctrl-C)")
     seed: int = option(0, "seed of scene order, sampling noise and the random strategy")
     threads: int = option(2, "torch CPU threads")
     wandb: bool = option(True, "log to W&B (offline unless WANDB_MODE says otherwise)")

@@ -1,0 +1,98 @@
+"""Figures and markdown tables of the evaluation report (DIAL Figures 3–5, Tables 1–4)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from dial_trl import keys
+from dial_trl.evaluation.rfs_eval import decode
+from dial_trl.intents import INTENT_NAMES, NUM_INTENTS
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.rewards.rfs import rater_feedback_score
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], logged_rfs: float, path: Path,
+                   title: str = "Expected best-of-K standard RFS (held-out)") -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for name, ys in curves.items():
+        style = "--" if name.startswith("sft-uncond") else "-"
+        ax.plot(list(ks)[:len(ys)], ys, style, marker="o", ms=3, label=name)
+    ax.axhline(logged_rfs, color="red", ls="--", lw=1.2, label=f"logged ({logged_rfs:.2f})")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("K (proposals per scene)")
+    ax.set_ylabel("E[best-of-K RFS]")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=140)
+    plt.close(fig)
+
+
+def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: Path, ylabel: str,
+                title: str) -> None:
+    """One line per name: (x, y)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name, (x, y) in series.items():
+        ax.plot(x, y, marker="o", ms=3, label=name)
+    ax.set_xlabel("GRPO iteration")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=140)
+    plt.close(fig)
+
+
+def plot_gallery(policy: FlowPolicy, pool: TensorDict, frames: Sequence[int], path: Path, cfg_weight: float = 1.5,
+                 num_steps: int = 10) -> None:
+    """The eight intent-conditioned trajectories per frame on the BEV, with raters and each one's RFS."""
+    from dial_trl.viz import plot_frame
+
+    plt = _plt()
+    sub = pool[torch.tensor(list(frames))]
+    props = decode(policy, sub, torch.arange(NUM_INTENTS).expand(len(frames), -1).contiguous(), cfg_weight,
+                   num_steps)
+    scores = rater_feedback_score(props, sub[keys.RATER_TRAJECTORIES], sub[keys.RATER_SCORES],
+                                  sub[keys.INIT_SPEED].reshape(-1)).score
+    fig, axes = plt.subplots(1, len(frames), figsize=(4.6 * len(frames), 4.9), squeeze=False)
+    for j, ax in enumerate(axes[0]):
+        labels = [f"{INTENT_NAMES[c].replace('lane_change', 'lc')} {float(scores[j, c]):.1f}"
+                  for c in range(NUM_INTENTS)]
+        plot_frame(ax, sub[keys.BEV][j].numpy(), sub[keys.ACTION][j].numpy(), sub[keys.RATER_TRAJECTORIES][j].numpy(),
+                   sub[keys.RATER_SCORES][j].tolist(), [p.numpy() for p in props[j]], labels,
+                   title=f"frame {frames[j]}: 8 intents (RFS)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def mean_spread(values: Sequence[float]) -> str:
+    """'m ± s' over seeds (population std), or 'm' for one value."""
+    v = np.asarray([x for x in values if x == x], dtype=float)
+    if v.size == 0:
+        return "n/a"
+    return f"{v.mean():.3f}" if v.size == 1 else f"{v.mean():.3f} ± {v.std():.3f}"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)

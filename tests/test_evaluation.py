@@ -1,0 +1,84 @@
+"""Evaluation metrics: unbiased best-of-K estimators against brute force, proposals and diversity (issue #8)."""
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from dial_trl.evaluation.best_of_k import best_of_k_curve, expected_best_of_k, expected_best_pooled
+
+
+def brute_best_of_k(row, k):
+    subsets = list(itertools.combinations(row, k))
+    return sum(max(s) for s in subsets) / len(subsets)
+
+
+def test_best_of_k_equals_the_mean_over_all_subsets():
+    g = torch.Generator().manual_seed(0)
+    scores = torch.randint(0, 11, (5, 7), generator=g).double()  # ties included
+    for k in range(1, 8):
+        got = expected_best_of_k(scores, k)
+        want = torch.tensor([brute_best_of_k(r.tolist(), k) for r in scores], dtype=torch.float64)
+        assert torch.allclose(got, want, atol=1e-9), k
+
+
+def test_best_of_k_endpoints_and_monotonicity():
+    scores = torch.rand(10, 32, dtype=torch.float64) * 10
+    assert torch.allclose(expected_best_of_k(scores, 1), scores.mean(-1))
+    assert torch.allclose(expected_best_of_k(scores, 32), scores.max(-1).values)
+    curve = best_of_k_curve(scores, [1, 2, 4, 8, 16, 32])
+    assert all(a <= b + 1e-12 for a, b in zip(curve, curve[1:], strict=False))
+    with pytest.raises(ValueError):
+        expected_best_of_k(scores, 33)
+
+
+def test_pooled_best_equals_brute_force_over_per_group_subsets():
+    g = torch.Generator().manual_seed(1)
+    scores = torch.randint(0, 6, (3, 3, 4), generator=g).double()  # F=3, C=3 groups of 4
+    for n in (1, 2, 4):
+        got = expected_best_pooled(scores, n)
+        for f in range(3):
+            per_group = [list(itertools.combinations(scores[f, c].tolist(), n)) for c in range(3)]
+            total = count = 0
+            for combo in itertools.product(*per_group):
+                total += max(max(s) for s in combo)
+                count += 1
+            assert got[f].item() == pytest.approx(total / count, abs=1e-9), (n, f)
+
+
+def test_pooled_with_one_group_reduces_to_best_of_k():
+    scores = torch.rand(4, 1, 9, dtype=torch.float64)
+    assert torch.allclose(expected_best_pooled(scores, 3), expected_best_of_k(scores[:, 0], 3))
+    assert math.isfinite(float(expected_best_pooled(scores, 9).sum()))
+
+
+def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    runs = tmp_path / "runs"
+    done = subprocess.run([sys.executable, "recipes/report.py", "--preset", "smoke", "--runs-root", str(runs),
+                           "--name", f"test-{os.getpid()}"], cwd=root, capture_output=True, text=True, timeout=900,
+                          env={**os.environ, "WANDB_MODE": "disabled"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = root / "reports" / f"test-{os.getpid()}"
+    try:
+        text = (out / "report.md").read_text()
+        for section in ("Multi- vs single-intent", "best-of-K", "Diversity", "Commands"):
+            assert section in text
+        for png in ("best_of_k.png", "training_curves.png", "train_vs_held.png", "gallery_sft.png"):
+            assert (out / png).stat().st_size > 1000
+        import json
+
+        bok = json.loads((out / "best_of_k.json").read_text())
+        for curve in bok["curves"].values():
+            vals = [v for v in curve.values() if v == v]
+            assert all(a <= b + 1e-9 for a, b in zip(vals, vals[1:], strict=False))  # best-of-K never decreases
+    finally:
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)

@@ -1,0 +1,86 @@
+"""Benchmark the flow actor: CPS sampling with path log-probs, and replay (forward + backward).
+
+    python tools/bench_actor.py [--scenes 64] [--group 16] [--steps 10] [--repeats 3]
+
+Prints trajectories/s for sampling K x B rollouts (prefix encoded once per scene), replay throughput, and the
+FLOP/s each achieves (counted with torch.utils.flop_counter) against a plain torch matmul of the flow head's
+shapes measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from tensordict import TensorDict
+from torch.utils.flop_counter import FlopCounterMode
+
+from dial_trl import keys
+from dial_trl.policy.actor import IntentFlowActor
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.normalizer import Normalizer
+
+
+def timed(fn, repeats: int) -> float:
+    fn()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t0) / repeats
+
+
+def flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenes", type=int, default=64)
+    p.add_argument("--group", type=int, default=16)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--dim", type=int, default=128)
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args()
+    torch.manual_seed(0)
+    b, k = args.scenes, args.group
+    policy = FlowPolicy(Normalizer.identity(), dim=args.dim)
+    actor = IntentFlowActor(policy, "cps", 0.5, args.steps, share_prefix=True)
+    scenes = TensorDict({
+        keys.STATE: torch.randn(b, 16, 6), keys.INIT_SPEED: torch.rand(b, 1) * 20,
+        keys.ROUTE: torch.randint(0, 4, (b, 1)), keys.BEV: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
+    }, batch_size=[b])
+    td = scenes.unsqueeze(1).expand(b, k).clone()
+    td[keys.INTENT] = torch.arange(8).repeat_interleave(k // 8 if k >= 8 else 1)[:k].expand(b, k).unsqueeze(-1)
+    n = b * k
+
+    def sample():
+        with torch.no_grad():
+            return actor(td.clone())
+
+    sampled = sample()
+
+    def replay():
+        lp = actor.get_dist(sampled).log_prob(sampled[keys.ACTION])
+        lp.sum().backward()
+        policy.zero_grad(set_to_none=True)
+
+    t_sample, t_replay = timed(sample, args.repeats), timed(replay, args.repeats)
+    f_sample, f_replay = flops(sample), flops(replay)
+    # A plain matmul with the flow head's dominant shape: (tokens x dim) @ (dim x 4 dim).
+    a, w = torch.randn(n * keys.FUTURE_STEPS, args.dim), torch.randn(args.dim, 4 * args.dim)
+    t_mm = timed(lambda: a @ w, max(args.repeats, 10))
+    mm_flops = 2 * a.shape[0] * a.shape[1] * w.shape[1] / t_mm
+    print(f"flow actor benchmark: B={b} scenes x K={k} rollouts, {args.steps} CPS steps, dim {args.dim}, "
+          f"{sum(q.numel() for q in policy.parameters()) / 1e6:.2f} M params, {torch.get_num_threads()} threads")
+    print(f"  sampling (with path log-prob): {t_sample * 1e3:8.1f} ms  {n / t_sample:9.0f} traj/s  "
+          f"{f_sample / t_sample / 1e9:6.1f} GFLOP/s  ({f_sample / t_sample / mm_flops:.2f}x matmul)")
+    print(f"  replay forward + backward    : {t_replay * 1e3:8.1f} ms  {n / t_replay:9.0f} traj/s  "
+          f"{f_replay / t_replay / 1e9:6.1f} GFLOP/s  ({f_replay / t_replay / mm_flops:.2f}x matmul)")
+    print(f"  plain matmul {tuple(a.shape)} @ {tuple(w.shape)}: {mm_flops / 1e9:6.1f} GFLOP/s (reference)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,152 @@
+"""Benchmark one GRPO iteration at the paper's defaults (4 scenes x K = 16, CPS 10 steps, 2 minibatches), split
+by phase, for the TorchRL pipeline (SceneBanditEnv + MultiIntentCollector + MultiIntentGRPOLoss) and for the
+same computation written as a minimal plain-PyTorch loop, in the same run. Prints the pipeline's overhead ratio.
+
+    python tools/bench_grpo.py [--iterations 10] [--scenes 4] [--dim 128]
+
+Synthetic scenes (random observations and raters of the real shapes) are used, so no dataset is needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+
+import torch
+from tensordict import TensorDict
+
+from dial_trl import flow_time, keys
+from dial_trl.collectors.multi_intent import MultiIntentCollector
+from dial_trl.envs.scene_bandit import SceneBanditEnv
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.policy.actor import IntentFlowActor
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.normalizer import Normalizer
+from dial_trl.policy.samplers import replay_step_log_prob, sample_chain
+from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
+
+
+def synthetic_scenes(n: int) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(1, 21) * 0.25
+    v = torch.rand(n, generator=g) * 15 + 2
+    raters = torch.stack([v[:, None, None] * t * (0.8 + 0.4 * torch.rand(n, 3, 1, generator=g)),
+                          torch.randn(n, 3, 1, generator=g) * t], dim=-1)
+    return TensorDict({
+        keys.STATE: torch.randn(n, 16, 6, generator=g), keys.INIT_SPEED: v[:, None],
+        keys.ROUTE: torch.randint(0, 4, (n, 1), generator=g),
+        keys.BEV: torch.randint(0, 256, (n, 3, 64, 64), generator=g, dtype=torch.uint8),
+        keys.ACTION: raters[:, 0], keys.RATER_TRAJECTORIES: raters,
+        keys.RATER_SCORES: torch.randint(0, 11, (n, 3), generator=g).float(),
+    }, batch_size=[n])
+
+
+def torchrl_iteration(collector, loss_fn, optimizer, minibatches: int) -> dict[str, float]:
+    t0 = time.perf_counter()
+    batch = collector.next()
+    t1 = time.perf_counter()
+    for mb in torch.randperm(batch.batch_size[0]).chunk(minibatches):
+        out = loss_fn(batch[mb])
+        optimizer.zero_grad()
+        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        optimizer.step()
+    t2 = time.perf_counter()
+    return {"collect": t1 - t0, "policy": collector.timings["policy"], "reward": collector.timings["env_step"],
+            "update": t2 - t1, "total": t2 - t0}
+
+
+def plain_iteration(policy, ref_policy, optimizer, scenes, order, g: int, k: int, steps: int, minibatches: int,
+                    gen: torch.Generator) -> dict[str, float]:
+    t0 = time.perf_counter()
+    idx = order[:g]
+    obs = {key: scenes[key][idx] for key in policy.observation_keys}
+    intents = torch.arange(8).repeat_interleave(k // 8).expand(g, k).reshape(-1)
+    group = torch.arange(g).repeat_interleave(k)
+    times = flow_time.time_grid(steps)
+    with torch.no_grad():
+        prefix = policy.encode(obs)
+        chain, step_lp = sample_chain(lambda x, t, c, q: policy.velocity(prefix[q], x, t, c),
+                                      torch.randn(g * k, 20, 2, generator=gen), intents, group, times, "cps", 0.5,
+                                      generator=gen)
+    old = step_lp.sum(-1).reshape(g, k)
+    t1 = time.perf_counter()
+    pred = policy.normalizer.denormalize_action(chain[:, -1]).reshape(g, k, 20, 2)
+    r, y, v = scenes[keys.RATER_TRAJECTORIES][idx], scenes[keys.RATER_SCORES][idx], scenes[keys.INIT_SPEED][idx, 0]
+    reward = shaped_rfs(pred, r, y, v).score
+    rater_feedback_score(pred, r, y, v)
+    t2 = time.perf_counter()
+    adv = (reward - reward.mean(-1, keepdim=True)) / (reward.std(-1, keepdim=True, unbiased=False) + 1e-6)
+    chain_g, intents_g = chain.reshape(g, k, *chain.shape[1:]), intents.reshape(g, k)
+    for mb in torch.randperm(g).chunk(minibatches):
+        m = mb.numel()
+        mobs = {key: val[mb] for key, val in obs.items()}
+        grp = torch.arange(m).repeat_interleave(k)
+
+        def logp(p, mobs=mobs, mb=mb, grp=grp, m=m):
+            pre = p.encode(mobs)
+            return replay_step_log_prob(lambda x, t, c, q: p.velocity(pre[q], x, t, c),
+                                        chain_g[mb].reshape(m * k, *chain.shape[1:]), intents_g[mb].reshape(-1),
+                                        grp, times, "cps", 0.5).sum(-1).reshape(m, k)
+
+        cur = logp(policy)
+        with torch.no_grad():
+            ref = logp(ref_policy)
+        ratio = torch.exp(cur - old[mb])
+        a = adv[mb]
+        obj = -torch.minimum(ratio * a, ratio.clamp(0.8, 1.2) * a).mean()
+        delta = ref - cur
+        loss = obj + 0.002 * (torch.exp(delta) - delta - 1).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    t3 = time.perf_counter()
+    return {"collect": t2 - t0, "policy": t1 - t0, "reward": t2 - t1, "update": t3 - t2, "total": t3 - t0}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--scenes", type=int, default=4)
+    p.add_argument("--group", type=int, default=16)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--dim", type=int, default=128)
+    args = p.parse_args()
+    torch.manual_seed(0)
+    scenes = synthetic_scenes(64)
+    base = FlowPolicy(Normalizer.identity(), dim=args.dim)
+    # TorchRL pipeline
+    policy_a = copy.deepcopy(base)
+    actor = IntentFlowActor(policy_a, "cps", 0.5, args.steps, share_prefix=True)
+    env = SceneBanditEnv(scenes, args.scenes, args.group)
+    collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=args.group // 8)
+    loss_fn = MultiIntentGRPOLoss(actor)
+    opt_a = torch.optim.Adam(policy_a.parameters(), lr=1e-5)
+    # plain loop
+    policy_b = copy.deepcopy(base)
+    ref_policy = copy.deepcopy(base).requires_grad_(False)
+    opt_b = torch.optim.Adam(policy_b.parameters(), lr=1e-5)
+    gen = torch.Generator().manual_seed(0)
+    rows_a, rows_b = [], []
+    for i in range(args.iterations + 1):  # the first iteration of each is a warm-up
+        ra = torchrl_iteration(collector, loss_fn, opt_a, 2)
+        rb = plain_iteration(policy_b, ref_policy, opt_b, scenes, torch.randperm(64, generator=gen), args.scenes,
+                             args.group, args.steps, 2, gen)
+        if i:
+            rows_a.append(ra)
+            rows_b.append(rb)
+
+    def mean(rows, key):
+        return sum(r[key] for r in rows) / len(rows)
+
+    print(f"GRPO iteration benchmark: {args.scenes} scenes x K={args.group}, CPS {args.steps} steps, dim {args.dim}, "
+          f"2 minibatches, {args.iterations} timed iterations, {torch.get_num_threads()} threads")
+    print(f"  {'phase':10s} {'TorchRL (s)':>12s} {'plain (s)':>10s} {'ratio':>7s}")
+    for key in ("policy", "reward", "update", "total"):
+        a, b = mean(rows_a, key), mean(rows_b, key)
+        print(f"  {key:10s} {a:12.3f} {b:10.3f} {a / b:7.2f}")
+    print(f"  TorchRL pipeline overhead: {mean(rows_a, 'total') / mean(rows_b, 'total'):.3f}x the plain loop")
+
+
+if __name__ == "__main__":
+    main()
