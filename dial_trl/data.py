@@ -100,7 +100,8 @@ class Benchmark:
 
 
 def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) -> Benchmark:
-    """Load a directory written by :func:`dial_trl.benchmark.build.build_benchmark`."""
+    """Load a directory written by :func:`dial_trl.benchmark.build.build_benchmark` (or a converted WOD-E2E root
+    with ``train_dir``/``pool_dir`` named in its meta, :func:`dial_trl.wod.convert.write_benchmark_meta`)."""
     from dial_trl.benchmark.build import BENCHMARK_VERSION, META_FILE, POOL_DIR, TRAIN_DIR
 
     root = Path(root)
@@ -114,7 +115,8 @@ def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) 
     if meta.get("benchmark_version") != BENCHMARK_VERSION:
         raise DatasetError(f"{root} was built by benchmark version {meta.get('benchmark_version')}, this code "
                            f"reads version {BENCHMARK_VERSION}; rebuild it into a new directory")
-    pool = load_frames(root / POOL_DIR, image_keys)
+    pool_dir, train_dir = root / meta.get("pool_dir", POOL_DIR), root / meta.get("train_dir", TRAIN_DIR)
+    pool = load_frames(pool_dir, image_keys)
     if keys.RATER_TRAJECTORIES not in pool.frames.keys():
-        raise DatasetError(f"{root / POOL_DIR} has no rater annotations")
-    return Benchmark(root, meta, load_frames(root / TRAIN_DIR, image_keys), pool)
+        raise DatasetError(f"{pool_dir} has no rater annotations")
+    return Benchmark(root, meta, load_frames(train_dir, image_keys), pool)

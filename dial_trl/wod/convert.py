@@ -1,0 +1,324 @@
+"""WOD-E2E TFRecords → LeRobot datasets in the embedded benchmark's schema (:mod:`dial_trl.keys`).
+
+Two passes with bounded memory:
+
+1. **Index** every record of every shard (sequence id and frame index from ``context.name``, timestamp, file,
+   byte offset). Shards shuffle frames across sequences; the index restores time order per sequence. It is saved
+   as ``<out>.parts/index.json`` so an interrupted conversion does not re-read the shards.
+2. **Write** the sequences in sorted id order, one record in memory at a time, as LeRobot *parts* of
+   ``sequences_per_part`` sequences each (every part is written to a temporary directory and renamed when
+   finalized, so a restart skips finished parts). The parts are then merged into ``<out>`` by streaming their
+   frames into one new LeRobot dataset (lerobot 0.6.1's ``aggregate_datasets`` fails on multi-dimensional array
+   features, so the merge is ours).
+
+Per frame: ``observation.state`` from ``past_states`` (x, y, vx, vy, ax, ay), ``observation.init_speed`` =
+hypot(vx, vy) of the last past state, ``observation.route`` from the record's routing ``intent``, ``action`` =
+``future_states`` positions (zeros on the test split, which has none), ``intent`` = the rule-based label of the
+future (:func:`dial_trl.intents.label_intents`), and one LeRobot image feature per selected camera
+(``observation.images.front`` …), decoded from JPEG and resized. On ``split="val"`` only rater-labelled frames are
+kept, with ``rater.trajectories``/``rater.scores`` padded as the official metric pads; frames whose raters are all
+unrated (score −1 or missing) or absent are filtered and counted in the dataset card.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import shutil
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dial_trl import keys
+from dial_trl.data import SEQUENCES_FILE
+from dial_trl.intents import label_intents
+from dial_trl.rewards.rfs import pad_rater_trajectories
+from dial_trl.wod.proto import CAMERA_NAMES, E2EDFrame
+from dial_trl.wod.tfrecord import iter_records, read_record_at
+
+CAMERAS_FILE = "dial_cameras.json"
+FPS = 10  # WOD-E2E cameras run at 10 Hz
+
+
+@dataclass
+class ConvertOptions:
+    split: str = "train"  # train | val | test
+    cameras: tuple[str, ...] = ("FRONT_LEFT", "FRONT", "FRONT_RIGHT")
+    image_size: tuple[int, int] = (64, 96)  # H, W
+    sequences_per_part: int = 50
+    verify_crc: bool = True
+
+
+@dataclass
+class ConvertStats:
+    records: int = 0
+    sequences: int = 0
+    frames_written: int = 0
+    frames_without_raters: int = 0
+    unrated_rater_trajectories: int = 0
+    missing_camera_images: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def camera_key(name: str) -> str:
+    return f"observation.images.{name.lower()}"
+
+
+def split_name(context_name: str) -> tuple[str, int]:
+    """``"<sequence_id>-<frame_index>"`` → (sequence_id, frame_index)."""
+    seq, _, idx = context_name.rpartition("-")
+    if not seq or not idx.isdigit():
+        raise ValueError(f"context.name {context_name!r} is not '<sequence_id>-<frame_index>'")
+    return seq, int(idx)
+
+
+def build_index(paths: list[Path], verify: bool = True) -> list[dict]:
+    from tqdm import tqdm
+
+    index = []
+    for shard, path in enumerate(paths):
+        for offset, data in tqdm(iter_records(path, verify), desc=f"index {path.name}", unit="rec", leave=False):
+            rec = E2EDFrame.FromString(data)
+            seq, idx = split_name(rec.frame.context.name)
+            index.append({"sequence": seq, "frame": idx, "t": int(rec.frame.timestamp_micros), "shard": shard,
+                          "offset": offset})
+    return index
+
+
+def features(options: ConvertOptions) -> dict[str, dict]:
+    h, w = options.image_size
+    f = {
+        keys.STATE: {"dtype": "float32", "shape": (keys.PAST_STEPS, keys.STATE_DIM), "names": None},
+        keys.INIT_SPEED: {"dtype": "float32", "shape": (1,), "names": None},
+        keys.ROUTE: {"dtype": "int64", "shape": (1,), "names": None},
+        keys.ACTION: {"dtype": "float32", "shape": (keys.FUTURE_STEPS, keys.WAYPOINT_DIM), "names": None},
+        keys.INTENT: {"dtype": "int64", "shape": (1,), "names": None},
+    }
+    for cam in options.cameras:
+        f[camera_key(cam)] = {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+    if options.split == "val":
+        f[keys.RATER_TRAJECTORIES] = {"dtype": "float32", "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
+                                      "names": None}
+        f[keys.RATER_SCORES] = {"dtype": "float32", "shape": (keys.NUM_RATERS,), "names": None}
+    return f
+
+
+def _states(traj, n: int, what: str, name: str) -> np.ndarray:  # noqa: ANN001
+    cols = [traj.pos_x, traj.pos_y, traj.vel_x, traj.vel_y, traj.accel_x, traj.accel_y]
+    if len(traj.pos_x) != n:
+        raise ValueError(f"{name}: {what} has {len(traj.pos_x)} points, expected {n}")
+    return np.stack([np.asarray(c, dtype=np.float32) if len(c) == n else np.zeros(n, np.float32) for c in cols], 1)
+
+
+def _image(rec, cam: str, size: tuple[int, int], stats: ConvertStats) -> np.ndarray:  # noqa: ANN001
+    from PIL import Image
+
+    want = CAMERA_NAMES[cam]
+    for img in rec.frame.images:
+        if img.name == want and img.image:
+            pic = Image.open(io.BytesIO(img.image)).convert("RGB").resize((size[1], size[0]), Image.BILINEAR)
+            return np.asarray(pic, dtype=np.uint8)
+    stats.missing_camera_images += 1
+    return np.zeros((*size, 3), dtype=np.uint8)
+
+
+def record_to_frame(rec, options: ConvertOptions, stats: ConvertStats) -> dict[str, np.ndarray] | None:  # noqa: ANN001
+    """One record → frame arrays (None when a val frame has no usable raters)."""
+    name = rec.frame.context.name
+    past = _states(rec.past_states, keys.PAST_STEPS, "past_states", name)
+    init_speed = float(np.hypot(past[-1, 2], past[-1, 3]))
+    if len(rec.future_states.pos_x) == keys.FUTURE_STEPS:
+        action = np.stack([rec.future_states.pos_x, rec.future_states.pos_y], 1).astype(np.float32)
+        intent = int(label_intents(torch.as_tensor(action[None]), torch.tensor([init_speed]))[0])
+    elif options.split == "test":
+        action, intent = np.zeros((keys.FUTURE_STEPS, 2), np.float32), 0
+    else:
+        raise ValueError(f"{name}: future_states has {len(rec.future_states.pos_x)} points, expected 20")
+    frame = {keys.STATE: past, keys.INIT_SPEED: np.array([init_speed], np.float32),
+             keys.ROUTE: np.array([int(rec.intent)], np.int64), keys.ACTION: action,
+             keys.INTENT: np.array([intent], np.int64)}
+    for cam in options.cameras:
+        frame[camera_key(cam)] = _image(rec, cam, options.image_size, stats)
+    if options.split == "val":
+        trajs = [np.stack([p.pos_x, p.pos_y], 1) if len(p.pos_x) else np.zeros((0, 2))
+                 for p in rec.preference_trajectories]
+        scores = [p.preference_score if p.HasField("preference_score") else None for p in rec.preference_trajectories]
+        padded = pad_rater_trajectories([trajs], [scores])
+        stats.unrated_rater_trajectories += padded.num_unrated_raters
+        if not padded.kept:
+            stats.frames_without_raters += 1
+            return None
+        frame[keys.RATER_TRAJECTORIES] = padded.trajectories[0].numpy()
+        frame[keys.RATER_SCORES] = padded.scores[0].numpy()
+    return frame
+
+
+def _calibrations(rec) -> dict:  # noqa: ANN001
+    inv = {v: k for k, v in CAMERA_NAMES.items()}
+    return {inv.get(c.name, str(c.name)): {"intrinsic": list(c.intrinsic), "extrinsic": list(c.extrinsic.transform),
+                                           "width": c.width, "height": c.height}
+            for c in rec.frame.context.camera_calibrations}
+
+
+def _write_part(root: Path, sequences: list[tuple[str, list[dict]]], paths: list[Path], options: ConvertOptions,
+                stats: ConvertStats, cameras: dict) -> list[dict]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    tmp = root.with_name(root.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=tmp, fps=FPS, features=features(options),
+                               use_videos=False, video_backend="pyav")
+    table = []
+    try:
+        for seq, entries in sequences:
+            names = []
+            for e in entries:
+                rec = E2EDFrame.FromString(read_record_at(paths[e["shard"]], e["offset"], options.verify_crc))
+                if not cameras:
+                    cameras.update(_calibrations(rec))
+                frame = record_to_frame(rec, options, stats)
+                if frame is None:
+                    continue
+                ds.add_frame({**frame, "task": "drive"})
+                names.append(rec.frame.context.name)
+            if names:
+                ds.save_episode()
+                table.append({"sequence_id": seq, "frame_names": names})
+                stats.frames_written += len(names)
+        ds.finalize()
+    except BaseException:
+        with contextlib.suppress(Exception):
+            ds.finalize()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    (tmp / "meta" / "part_sequences.json").write_text(json.dumps(table))
+    tmp.rename(root)
+    return table
+
+
+def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertOptions) -> ConvertStats:
+    """Convert shards into a LeRobot dataset at ``out`` (see module doc). Returns the counts."""
+    from tqdm import tqdm
+
+    paths = sorted(Path(p) for p in inputs)
+    if not paths:
+        raise FileNotFoundError("no input TFRecord files")
+    for cam in options.cameras:
+        if cam not in CAMERA_NAMES:
+            raise ValueError(f"unknown camera {cam!r}; choose from {sorted(CAMERA_NAMES)}")
+    out = Path(out)
+    if (out / "meta" / "info.json").exists():
+        raise FileExistsError(f"{out} already holds a dataset; remove it or choose another --out")
+    parts = out.with_name(out.name + ".parts")
+    parts.mkdir(parents=True, exist_ok=True)
+    index_file = parts / "index.json"
+    stats = ConvertStats()
+    if index_file.exists():
+        index = json.loads(index_file.read_text())
+    else:
+        index = build_index(paths, options.verify_crc)
+        index_file.write_text(json.dumps(index))
+    stats.records = len(index)
+    by_seq: dict[str, list[dict]] = defaultdict(list)
+    for e in index:
+        by_seq[e["sequence"]].append(e)
+    ordered = [(s, sorted(v, key=lambda e: (e["t"], e["frame"]))) for s, v in sorted(by_seq.items())]
+    stats.sequences = len(ordered)
+    chunks = [ordered[i:i + options.sequences_per_part] for i in range(0, len(ordered), options.sequences_per_part)]
+    cameras: dict = {}
+    tables = []
+    for i, chunk in enumerate(tqdm(chunks, desc=f"convert {options.split}", unit="part")):
+        part = parts / f"part-{i:05d}"
+        if (part / "meta" / "part_sequences.json").exists():  # finished before an interruption
+            tables.append(json.loads((part / "meta" / "part_sequences.json").read_text()))
+            continue
+        tables.append(_write_part(part, chunk, paths, options, stats, cameras))
+    done = [(parts / f"part-{i:05d}", t) for i, t in enumerate(tables) if t]
+    if not done:
+        raise ValueError("no frame survived conversion (all raters unrated?)")
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    _merge_parts([p for p, _ in done], tmp, options)
+    seqs = [r for _, t in done for r in t]
+    (tmp / "meta" / SEQUENCES_FILE).write_text(json.dumps(
+        [{"episode_index": i, "sequence_id": r["sequence_id"], "scenario": "wod_e2e", "frame_names": r["frame_names"]}
+         for i, r in enumerate(seqs)]))
+    if not cameras:
+        first = E2EDFrame.FromString(read_record_at(paths[index[0]["shard"]], index[0]["offset"], False))
+        cameras = _calibrations(first)
+    (tmp / "meta" / CAMERAS_FILE).write_text(json.dumps(cameras, indent=1))
+    stats.frames_written = sum(len(r["frame_names"]) for r in seqs)
+    write_card(tmp, options, stats)
+    tmp.rename(out)
+    shutil.rmtree(parts)
+    return stats
+
+
+def _merge_parts(parts: list[Path], root: Path, options: ConvertOptions) -> None:
+    """Stream the frames of finished parts, episode by episode, into one LeRobot dataset at ``root``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    feats = features(options)
+    out = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=FPS, features=feats, use_videos=False,
+                                video_backend="pyav")
+    try:
+        for part in parts:
+            src = LeRobotDataset(repo_id=f"local/{part.name}", root=part, video_backend="pyav")
+            episodes = src.hf_dataset["episode_index"]
+            for i in range(len(src)):
+                item = src[i]
+                frame = {"task": "drive"}
+                for k, spec in feats.items():
+                    v = item[k]
+                    if spec["dtype"] == "image":
+                        frame[k] = (v.permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()
+                    else:
+                        frame[k] = v.numpy().astype(spec["dtype"]).reshape(spec["shape"])
+                out.add_frame(frame)
+                if i + 1 == len(src) or int(episodes[i + 1]) != int(episodes[i]):
+                    out.save_episode()
+        out.finalize()
+    except BaseException:
+        with contextlib.suppress(Exception):
+            out.finalize()
+        shutil.rmtree(root, ignore_errors=True)
+        raise
+
+
+def write_card(root: Path, options: ConvertOptions, stats: ConvertStats) -> None:
+    (root / "README.md").write_text(f"""# WOD-E2E {options.split} (converted by dial_trl)
+
+Converted with `python tools/convert_wod_e2e.py` from WOD-E2E TFRecords into the embedded benchmark's schema
+(`dial_trl/keys.py`); see `dial_trl/wod/convert.py` for the field mapping. Options: `{json.dumps(asdict(options))}`.
+
+| count | value |
+|---|---|
+| records read | {stats.records} |
+| sequences (episodes) | {stats.sequences} |
+| frames written | {stats.frames_written} |
+| frames dropped: no rated rater trajectory (val) | {stats.frames_without_raters} |
+| rater trajectories dropped: unrated (score -1 or missing) | {stats.unrated_rater_trajectories} |
+| camera images missing (written as black) | {stats.missing_camera_images} |
+
+Camera calibrations: `meta/{CAMERAS_FILE}`. Sequence ids and original frame names per episode:
+`meta/{SEQUENCES_FILE}`.
+""")
+
+
+def write_benchmark_meta(root: str | Path, train_dir: str = "train", pool_dir: str = "val") -> Path:
+    """Make ``root`` (holding converted ``train_dir`` and ``pool_dir``) loadable by :func:`load_benchmark`."""
+    from dial_trl.benchmark.build import BENCHMARK_VERSION, META_FILE
+
+    root = Path(root)
+    meta = {"benchmark_version": BENCHMARK_VERSION, "kind": "wod_e2e", "train_dir": train_dir, "pool_dir": pool_dir,
+            "content_hash": "wod_e2e", "config": {}}
+    path = root / META_FILE
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, path)
+    return path

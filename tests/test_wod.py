@@ -1,0 +1,204 @@
+"""WOD-E2E path: TFRecord framing, our proto subset, conversion to LeRobot, recipes on converted data,
+submissions (issue #9). All records are synthetic, made here with our proto."""
+
+import importlib.util
+import io
+import json
+import random
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dial_trl import keys
+from dial_trl.data import load_benchmark, load_frames
+from dial_trl.intents import label_intents
+from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e, write_benchmark_meta
+from dial_trl.wod.proto import MESSAGES, PROTO_FILE, E2EDFrame, parse_proto
+from dial_trl.wod.submission import build_submission, validate_submission, write_submission
+from dial_trl.wod.tfrecord import TFRecordError, crc32c, crc32c_python, iter_records, write_records
+
+ROOT = Path(__file__).resolve().parents[1]
+T = np.arange(1, 21) * 0.25
+
+
+def jpeg(color, h=24, w=32):
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (w, h), color).save(buf, format="JPEG")
+    return buf.getvalue()
+
+
+def make_record(seq, idx, raters=None, speed=8.0, with_future=True):
+    rec = E2EDFrame()
+    rec.frame.context.name = f"{seq}-{idx:03d}"
+    rec.frame.timestamp_micros = 1_000_000 + 100_000 * idx
+    for cam, color in ((1, (200, 10, 10)), (2, (10, 200, 10))):
+        cal = rec.frame.context.camera_calibrations.add(name=cam, width=32, height=24)
+        cal.intrinsic.extend([100.0, 100.0, 16.0, 12.0, 0, 0, 0, 0, 0])
+        cal.extrinsic.transform.extend(np.eye(4).reshape(-1).tolist())
+        rec.frame.images.add(name=cam, image=jpeg(color))
+    tp = np.arange(-15, 1) * 0.25
+    rec.past_states.pos_x.extend((speed * tp).tolist())
+    rec.past_states.pos_y.extend([0.0] * 16)
+    rec.past_states.vel_x.extend([speed] * 16)
+    rec.past_states.vel_y.extend([0.0] * 16)
+    rec.past_states.accel_x.extend([0.0] * 16)
+    rec.past_states.accel_y.extend([0.0] * 16)
+    if with_future:
+        rec.future_states.pos_x.extend((speed * T).tolist())
+        rec.future_states.pos_y.extend((0.1 * T).tolist())
+    rec.intent = 1
+    for traj, score in raters or []:
+        p = rec.preference_trajectories.add()
+        p.pos_x.extend(traj[:, 0].tolist())
+        p.pos_y.extend(traj[:, 1].tolist())
+        if score is not None:
+            p.preference_score = score
+    return rec.SerializeToString()
+
+
+def straight(v, n=20, y=0.0):
+    t = np.arange(1, n + 1) * 0.25
+    return np.stack([v * t, np.full(n, y)], 1)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    """Three sequences x 4 frames, shuffled across two shards; val raters with the real data's quirks."""
+    d = tmp_path_factory.mktemp("wod")
+    recs = []
+    for s, seq in enumerate(["seqB", "seqA", "seqC"]):
+        for i in range(4):
+            if i == 0:
+                raters = [(straight(8), 9.0), (straight(8, n=12), 6.0), (straight(8, y=4), -1.0)]  # short + unrated
+            elif i == 1:
+                raters = []  # no raters
+            elif i == 2:
+                raters = [(straight(8), -1.0)]  # only unrated
+            else:
+                raters = [(straight(6 + s), 8.0), (straight(8, y=3.5), 4.0)]
+            recs.append(make_record(seq, i, raters, speed=6.0 + s))
+    random.Random(0).shuffle(recs)
+    write_records(d / "val.tfrecord-00000", recs[:7])
+    write_records(d / "val.tfrecord-00001", recs[7:])
+    return sorted(d.glob("val.tfrecord-*"))
+
+
+def test_crc32c_matches_the_reference_vector_and_python():
+    assert crc32c(b"123456789") == 0xE3069283 == crc32c_python(b"123456789")
+    data = bytes(range(256)) * 3
+    assert crc32c(data) == crc32c_python(data)
+
+
+def test_proto_file_and_runtime_messages_agree():
+    parsed = dict(parse_proto(PROTO_FILE.read_text()))
+    assert set(parsed) == set(MESSAGES)
+    for msg, fields in parsed.items():
+        desc = MESSAGES[msg].DESCRIPTOR
+        assert sorted((f.name, f.number) for f in desc.fields) == sorted((f[2], f[3]) for f in fields)
+    assert MESSAGES["E2EDFrame"].DESCRIPTOR.fields_by_name["preference_trajectories"].number == 8
+    assert MESSAGES["E2EDChallengeSubmission"].DESCRIPTOR.fields_by_name["num_model_parameters"].number == 12
+
+
+def test_records_round_trip_and_corruption_is_located(shards, tmp_path):
+    records = [r for s in shards for _, r in iter_records(s)]
+    assert len(records) == 12
+    raw = bytearray(shards[0].read_bytes())
+    offsets = [o for o, _ in iter_records(shards[0])]
+    bad = tmp_path / "bad.tfrecord"
+    raw[offsets[2] + 20] ^= 0xFF  # a byte inside record 2's data
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(TFRecordError, match=f"bad.tfrecord: data CRC mismatch at byte offset {offsets[2]}"):
+        list(iter_records(bad))
+    cut = tmp_path / "cut.tfrecord"
+    cut.write_bytes(shards[0].read_bytes()[: offsets[3] + 30])
+    with pytest.raises(TFRecordError, match=f"cut.tfrecord: truncated record at byte offset {offsets[3]}"):
+        list(iter_records(cut))
+
+
+@pytest.fixture(scope="module")
+def converted(shards, tmp_path_factory):
+    root = tmp_path_factory.mktemp("wod_out")
+    cams = ("FRONT", "FRONT_LEFT")
+    train = convert_wod_e2e(shards, root / "train", ConvertOptions("train", cams, (24, 32), sequences_per_part=2))
+    val = convert_wod_e2e(shards, root / "val", ConvertOptions("val", cams, (24, 32), sequences_per_part=2))
+    write_benchmark_meta(root)
+    return root, train, val
+
+
+def test_conversion_groups_shuffled_frames_into_time_ordered_episodes(converted):
+    root, train, _ = converted
+    assert train.records == 12 and train.sequences == 3 and train.frames_written == 12
+    seqs = json.loads((root / "train" / "meta" / "dial_sequences.json").read_text())
+    assert [s["sequence_id"] for s in seqs] == ["seqA", "seqB", "seqC"]
+    assert seqs[1]["frame_names"] == [f"seqB-{i:03d}" for i in range(4)]
+    table = load_frames(root / "train")
+    f = table.frames
+    assert f[keys.STATE].shape == (12, 16, 6) and f[keys.ACTION].shape == (12, 20, 2)
+    assert f["observation.images.front"].shape == (12, 3, 24, 32)
+    # seqB was written with speed 6 m/s: init speed, ego-frame future and the labeler agree
+    b = torch.tensor([s == "seqB" for s in table.frame_sequence_ids()])
+    assert torch.allclose(f[keys.INIT_SPEED][b], torch.full((4, 1), 6.0))
+    assert torch.allclose(f[keys.ACTION][b][0, :, 0], torch.tensor(6.0 * T, dtype=torch.float32))
+    assert torch.equal(f[keys.INTENT].reshape(-1), label_intents(f[keys.ACTION], f[keys.INIT_SPEED].reshape(-1)))
+    red = f["observation.images.front"][0].float().mean(dim=(1, 2))
+    assert red[0] > 150 and red[1] < 60  # FRONT was red, FRONT_LEFT green
+    cams = json.loads((root / "train" / "meta" / "dial_cameras.json").read_text())
+    assert set(cams) == {"FRONT", "FRONT_LEFT"} and len(cams["FRONT"]["extrinsic"]) == 16
+
+
+def test_val_raters_are_padded_and_invalid_frames_counted(converted):
+    root, _, val = converted
+    assert val.frames_without_raters == 6  # per sequence: one frame without raters, one with only unrated
+    assert val.unrated_rater_trajectories == 6  # one in frame 0 and one in frame 2 of each sequence
+    pool = load_frames(root / "val").frames
+    assert pool.batch_size[0] == 6
+    assert ((pool[keys.RATER_SCORES] >= 0) & (pool[keys.RATER_SCORES] <= 10)).all()
+    first = pool[0]  # seqA frame 0: raters (9, 6 short) padded by repeating the last
+    assert first[keys.RATER_SCORES].tolist() == [9.0, 6.0, 6.0]
+    short = first[keys.RATER_TRAJECTORIES][1]
+    assert torch.allclose(short[12:], short[11].expand(8, 2))
+    card = (root / "val" / "README.md").read_text()
+    assert "| frames dropped: no rated rater trajectory (val) | 6 |" in card
+
+
+def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path):
+    root, _, _ = converted
+    bench = load_benchmark(root, ("observation.images.front", "observation.images.front_left"))
+    assert bench.pool.frames.batch_size[0] == 6
+
+    def load(name):
+        spec = importlib.util.spec_from_file_location(f"wod_recipe_{name}", ROOT / "recipes" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+        return mod
+
+    old = signal.getsignal(signal.SIGINT)
+    ckpt = load("sft").main(["--preset", "smoke", "--dataset", str(root), "--image-keys", "observation.images.front",
+                             "observation.images.front_left", "--run-dir", str(tmp_path / "sft"), "--no-wandb",
+                             "--steps", "4", "--eval-every", "2", "--batch-size", "4"])
+    best = load("grpo_multi_intent").main(["--preset", "smoke", "--sft-checkpoint", str(ckpt), "--run-dir",
+                                           str(tmp_path / "grpo"), "--no-wandb", "--iterations", "2",
+                                           "--scenes-per-batch", "1"])
+    signal.signal(signal.SIGINT, old)
+    assert best.exists()
+
+
+def test_submission_round_trip(tmp_path):
+    names = ["seqA-000", "seqA-001"]
+    traj = torch.randn(2, 20, 2)
+    path = write_submission(tmp_path / "sub.binproto", names, traj, account_name="me@x", method_name="dial_trl",
+                            authors=["A", "B"])
+    sub = validate_submission(path.read_bytes(), names)
+    assert sub.unique_method_name == "dial_trl" and list(sub.authors) == ["A", "B"]
+    assert np.allclose(sub.predictions[1].trajectory.pos_y, traj[1, :, 1].numpy(), atol=1e-6)
+    with pytest.raises(ValueError):
+        build_submission(names, torch.randn(2, 19, 2), account_name="a", method_name="b")
+    with pytest.raises(ValueError):
+        build_submission(["x", "x"], traj, account_name="a", method_name="b")

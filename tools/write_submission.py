@@ -1,0 +1,57 @@
+"""Write a WOD-E2E challenge submission from a policy checkpoint and a converted test split.
+
+    python tools/write_submission.py --checkpoint runs/grpo/multi-s0/checkpoints/best.pt \
+        --dataset datasets/wod_e2e/test --out submission.binproto --account-name me@example.com \
+        --method-name dial_trl --authors "A. Author"
+
+Predictions come from the deployment policy (classifier intent → ODE with CFG); frame names are the records'
+``context.name`` kept by the converter. The file is parsed back and validated before the path is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def main() -> None:
+    import torch
+
+    from dial_trl.data import SEQUENCES_FILE, load_frames
+    from dial_trl.evaluation.rfs_eval import deployment_trajectories
+    from dial_trl.training import policy_from_checkpoint
+    from dial_trl.wod.submission import write_submission
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--dataset", required=True, help="converted split (e.g. datasets/wod_e2e/test)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--account-name", required=True)
+    p.add_argument("--method-name", required=True)
+    p.add_argument("--authors", nargs="*", default=[])
+    p.add_argument("--affiliation", default="")
+    p.add_argument("--description", default="DIAL: intent-conditioned CFG flow policy + multi-intent GRPO")
+    p.add_argument("--cfg-weight", type=float, default=1.5)
+    p.add_argument("--num-steps", type=int, default=10)
+    args = p.parse_args()
+    policy, _ = policy_from_checkpoint(args.checkpoint)
+    table = load_frames(args.dataset, tuple(policy.image_keys))
+    seqs = json.loads((Path(args.dataset) / "meta" / SEQUENCES_FILE).read_text())
+    names = [n for s in sorted(seqs, key=lambda r: r["episode_index"]) for n in s["frame_names"]]
+    if len(names) != table.frames.batch_size[0]:
+        raise SystemExit(f"{len(names)} frame names for {table.frames.batch_size[0]} frames: re-convert the split")
+    with torch.no_grad():
+        traj, _ = deployment_trajectories(policy, table.frames, args.cfg_weight, args.num_steps)
+    n_params = sum(q.numel() for q in policy.parameters())
+    path = write_submission(args.out, names, traj, account_name=args.account_name, method_name=args.method_name,
+                            authors=args.authors, affiliation=args.affiliation, description=args.description,
+                            num_model_parameters=str(n_params))
+    print(f"wrote and validated {path} ({len(names)} frames)")
+
+
+if __name__ == "__main__":
+    main()
