@@ -1,10 +1,16 @@
-"""The README's main job on the embedded default, stage by stage.
+"""The README's main job on the embedded default, stage by stage (about an hour on 2 CPU cores).
 
     python recipes/main_job.py            # (via: bash tools/run.sh main)
 
-Stages grow with the project: build the default benchmark → SFT → multi-intent GRPO → evaluation report. Each
-stage is a separate process running a recipe or tool that can also be run on its own; the job stops at the
-first failing stage and prints where every output went.
+1. build the default benchmark (datasets/highway_e2e) and render pool frames;
+2. ``recipes/report.py --preset quick``: SFT with intents and the ordinary-SFT baseline, multi-intent GRPO and the
+   four single-intent baselines (same budget), then best-of-K ceilings, diversity, training curves and a gallery,
+   written to reports/quick/report.md;
+3. the speed benchmarks (RFS, flow actor, GRPO iteration).
+
+Each stage is a separate process running a recipe or tool that can also be run on its own; finished trainings are
+reused, so rerunning the job after an interruption continues where it stopped. The job stops at the first failing
+stage and prints where every output went.
 """
 
 from __future__ import annotations
@@ -15,23 +21,31 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-
-STAGES: list[tuple[str, list[str]]] = [
-    ("RFS metric benchmark", [sys.executable, "tools/bench_rfs.py"]),
+BENCH = "datasets/highway_e2e"
+STAGES: list[tuple[str, list[str], str]] = [
+    ("build the embedded default benchmark",
+     [sys.executable, "tools/build_dataset.py", "--preset", "default", "--out", BENCH], f"{BENCH}/README.md"),
+    ("render pool frames", [sys.executable, "tools/show_frame.py", "--bench", BENCH, "--frames", "3", "10", "21", "40",
+                            "--out", "docs/pool_frames.png"], "docs/pool_frames.png"),
+    ("SFT, GRPO (multi + 4 single-intent) and the evaluation report",
+     [sys.executable, "recipes/report.py", "--preset", "quick"], "reports/quick/report.md, runs/sft/, runs/grpo/"),
+    ("RFS metric benchmark", [sys.executable, "tools/bench_rfs.py"], "(printed)"),
+    ("flow actor benchmark", [sys.executable, "tools/bench_actor.py"], "(printed)"),
+    ("GRPO iteration benchmark", [sys.executable, "tools/bench_grpo.py"], "(printed)"),
 ]
 
 
 def main() -> None:
-    outputs: list[str] = []
-    for name, cmd in STAGES:
+    done: list[str] = []
+    for name, cmd, outputs in STAGES:
         print(f"\n=== {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
-        done = subprocess.run(cmd, cwd=ROOT)
-        if done.returncode != 0:
-            raise SystemExit(f"stage '{name}' failed with exit code {done.returncode}")
-        outputs.append(f"{name}: done in {time.perf_counter() - t0:.0f} s")
-    print("\n=== main job finished")
-    for line in outputs:
+        result = subprocess.run(cmd, cwd=ROOT)
+        if result.returncode != 0:
+            raise SystemExit(f"stage '{name}' failed with exit code {result.returncode}")
+        done.append(f"{name}: {time.perf_counter() - t0:.0f} s -> {outputs}")
+    print("\n=== main job finished; outputs:")
+    for line in done:
         print("  " + line)
 
 

@@ -16,3 +16,22 @@ def smoke_benchmark(tmp_path_factory):
     from dial_trl.benchmark.build import PRESETS, build_benchmark
 
     return build_benchmark(tmp_path_factory.mktemp("bench") / "smoke", PRESETS["smoke"], workers=2)
+
+
+@pytest.fixture(scope="session")
+def load_recipe():
+    """Import ``recipes/<name>.py`` as a module (recipes are scripts, not a package)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def load(name):
+        spec = importlib.util.spec_from_file_location(f"recipe_{name}", root / "recipes" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load

@@ -1,6 +1,5 @@
 """Stage 2: scene env, grouped collector, GRPO loss, and the recipe end to end (issue #7)."""
 
-import importlib.util
 import math
 import os
 import signal
@@ -270,16 +269,10 @@ def test_collector_with_another_env_and_policy():
 
 
 # ---------------------------------------------------------------- the recipe
-def load_recipe(name):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
-def sft_checkpoint(smoke_benchmark, tmp_path_factory):
+def sft_checkpoint(smoke_benchmark, tmp_path_factory, load_recipe):
     run = tmp_path_factory.mktemp("sft") / "run"
     sft = load_recipe("sft")
     old = signal.getsignal(signal.SIGINT)
@@ -310,7 +303,7 @@ def test_missing_sft_checkpoint_is_a_clear_error(tmp_path):
     assert done.returncode != 0 and "recipes/sft.py" in done.stderr
 
 
-def test_resume_is_exact(tmp_path, sft_checkpoint):
+def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
     grpo = load_recipe("grpo_multi_intent")
     common = ["--preset", "smoke", "--sft-checkpoint", str(sft_checkpoint), "--no-wandb", "--iterations", "4",
               "--eval-every", "100"]

@@ -1,6 +1,5 @@
 """Stage 1: the flow-matching loss with CFG dropout, and the SFT recipe end to end (issue #6)."""
 
-import importlib.util
 import json
 import os
 import signal
@@ -25,12 +24,6 @@ TINY = ["--dim", "32", "--encoder-depth", "1", "--head-depth", "1", "--heads", "
         "--num-steps", "2", "--warmup-steps", "2", "--no-wandb"]
 
 
-def load_recipe(name):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def frames(n=12, seed=0):
@@ -123,7 +116,7 @@ def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark)
     assert again.returncode != 0 and "--resume" in again.stderr
 
 
-def test_resume_is_exact(tmp_path, smoke_benchmark):
+def test_resume_is_exact(tmp_path, smoke_benchmark, load_recipe):
     """6 steps in one go == 3 steps, Ctrl-C, --resume, 3 more steps: same losses, same weights."""
     sft = load_recipe("sft")
     common = ["--dataset", str(smoke_benchmark), *TINY, "--eval-every", "1000", "--log-every", "1", "--steps", "6"]
@@ -165,7 +158,7 @@ def _interrupt_after(sft, argv, stop_at):
 
 
 def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tmp_path, smoke_benchmark,
-                                                                               monkeypatch):
+                                                                               monkeypatch, load_recipe):
     sft = load_recipe("sft")
     real = FlowMatchingLoss.forward
     calls = {"n": 0}
@@ -188,7 +181,7 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tm
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 4
 
 
-def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path):
+def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path, load_recipe):
     sft = load_recipe("sft")
     from dial_trl.data import DatasetError
 
@@ -202,7 +195,7 @@ def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path):
         load_checkpoint(junk)
 
 
-def test_checkpoints_load_with_weights_only(tmp_path, smoke_benchmark):
+def test_checkpoints_load_with_weights_only(tmp_path, smoke_benchmark, load_recipe):
     sft = load_recipe("sft")
     old = signal.getsignal(signal.SIGINT)
     path = sft.main(["--dataset", str(smoke_benchmark), *TINY, "--run-dir", str(tmp_path / "w"), "--steps", "2",

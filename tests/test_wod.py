@@ -1,12 +1,10 @@
 """WOD-E2E path: TFRecord framing, our proto subset, conversion to LeRobot, recipes on converted data,
 submissions (issue #9). All records are synthetic, made here with our proto."""
 
-import importlib.util
 import io
 import json
 import random
 import signal
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -167,23 +165,18 @@ def test_val_raters_are_padded_and_invalid_frames_counted(converted):
     assert "| frames dropped: no rated rater trajectory (val) | 6 |" in card
 
 
-def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path):
+def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_recipe):
     root, _, _ = converted
     bench = load_benchmark(root, ("observation.images.front", "observation.images.front_left"))
     assert bench.pool.frames.batch_size[0] == 6
 
-    def load(name):
-        spec = importlib.util.spec_from_file_location(f"wod_recipe_{name}", ROOT / "recipes" / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = mod
-        spec.loader.exec_module(mod)
-        return mod
 
     old = signal.getsignal(signal.SIGINT)
-    ckpt = load("sft").main(["--preset", "smoke", "--dataset", str(root), "--image-keys", "observation.images.front",
-                             "observation.images.front_left", "--run-dir", str(tmp_path / "sft"), "--no-wandb",
-                             "--steps", "4", "--eval-every", "2", "--batch-size", "4"])
-    best = load("grpo_multi_intent").main(["--preset", "smoke", "--sft-checkpoint", str(ckpt), "--run-dir",
+    cams = ["observation.images.front", "observation.images.front_left"]
+    ckpt = load_recipe("sft").main(["--preset", "smoke", "--dataset", str(root), "--image-keys", *cams, "--run-dir",
+                                    str(tmp_path / "sft"), "--no-wandb", "--steps", "4", "--eval-every", "2",
+                                    "--batch-size", "4"])
+    best = load_recipe("grpo_multi_intent").main(["--preset", "smoke", "--sft-checkpoint", str(ckpt), "--run-dir",
                                            str(tmp_path / "grpo"), "--no-wandb", "--iterations", "2",
                                            "--scenes-per-batch", "1"])
     signal.signal(signal.SIGINT, old)
