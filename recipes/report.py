@@ -153,6 +153,10 @@ def main(argv: list[str] | None = None) -> Path:
               for d in dirs]
         diversity[name] = {k: [x[k] for x in ds] for k in ds[0]}
 
+    sft_rows = {k: read_metrics(d) for k, d in sft_dirs.items()}
+    plot_curves({f"SFT {k}": ([r["step"] for r in rows if "losses/flow" in r],
+                              [r["losses/flow"] for r in rows if "losses/flow" in r]) for k, rows in sft_rows.items()},
+                out / "sft_loss.png", "flow-matching loss", "Stage-1 training loss", xlabel="SFT step", logy=True)
     runs = {name: [read_metrics(d) for d in dirs] for name, dirs in variants.items()}
     curves_held, curves_split = {}, {}
     for name, rows_list in runs.items():
@@ -171,7 +175,7 @@ def main(argv: list[str] | None = None) -> Path:
         best_multi = variants["multi"][0] / CHECKPOINT_DIR / "best.pt"
         plot_gallery(policy_from_checkpoint(best_multi)[0], pool, frames, out / "gallery_multi_peak.png",
                      num_steps=cfg.num_steps)
-    write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings)
+    write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, sft_rows)
     print(f"[report] wrote {(out / 'report.md').resolve()}")
     return out / "report.md"
 
@@ -197,12 +201,21 @@ def parse_grpo_iterations(args: list[str]) -> int:
     return _recipe_config("grpo_multi_intent.py", args).iterations
 
 
-def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings) -> None:  # noqa: ANN001
+def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, sft_rows) -> None:  # noqa: ANN001
     lines = [f"# DIAL on the embedded benchmark — report `{cfg.name}`", ""]
     lines += [f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `python recipes/report.py "
               f"--preset {cfg.preset}`. Held-out = the 100-sequence hash split (split_seed 43) of the RFS pool. "
               f"Seeds: {list(cfg.seeds)}. GRPO iterations and model sizes are reduced for 2 CPU cores: these "
               "numbers test the mechanisms, not the paper's absolute values.", ""]
+    srows = []
+    for kind, rows in sft_rows.items():
+        ev = [r for r in rows if "eval/rfs/held_out" in r][-1]
+        srows.append([f"SFT {kind}", f"{ev['eval/rfs/held_out']:.3f}", f"{ev['eval/rfs/full']:.3f}",
+                      f"{ev['eval/tr/held_out']:.1f}%", f"{ev['eval/intent/accuracy']:.3f}",
+                      f"{ev['eval/rfs/best_of_8_held_out']:.3f}"])
+    lines += ["## Stage 1 (deployment decode: classifier intent → ODE with CFG; the baseline decodes with NULL)", "",
+              markdown_table(["model", "held RFS", "full RFS", "TR (held)", "intent acc.", "best-of-8 (held)"],
+                             srows), "", "![sft loss](sft_loss.png)", ""]
     main_rows = []
     for name in ("multi",):
         if name in runs:

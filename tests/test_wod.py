@@ -195,3 +195,33 @@ def test_submission_round_trip(tmp_path):
         build_submission(names, torch.randn(2, 19, 2), account_name="a", method_name="b")
     with pytest.raises(ValueError):
         build_submission(["x", "x"], traj, account_name="a", method_name="b")
+
+
+def test_interrupted_conversion_resumes_from_the_index_and_finished_parts(shards, tmp_path, monkeypatch):
+    import dial_trl.wod.convert as conv
+
+    opts = ConvertOptions("train", ("FRONT",), (24, 32), sequences_per_part=1)
+    real = conv._write_part
+    calls = {"n": 0}
+
+    def flaky(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(conv, "_write_part", flaky)
+    out = tmp_path / "train"
+    with pytest.raises(KeyboardInterrupt):
+        convert_wod_e2e(shards, out, opts)
+    parts = tmp_path / "train.parts"
+    assert (parts / "index.json").exists() and (parts / "part-00000" / "meta" / "part_sequences.json").exists()
+    assert not (parts / "part-00001").exists() and not out.exists()
+    monkeypatch.setattr(conv, "build_index", lambda *a, **k: pytest.fail("the index must be reused"))
+    monkeypatch.setattr(conv, "_write_part", real)
+    stats = convert_wod_e2e(shards, out, opts)
+    assert stats.frames_written == 12 and not parts.exists()
+    ids = [s["sequence_id"] for s in json.loads((out / "meta" / "dial_sequences.json").read_text())]
+    assert ids == ["seqA", "seqB", "seqC"]
+    with pytest.raises(FileExistsError):
+        convert_wod_e2e(shards, out, opts)

@@ -45,13 +45,15 @@ def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], log
 
 
 def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: Path, ylabel: str,
-                title: str) -> None:
+                title: str, xlabel: str = "GRPO iteration", logy: bool = False) -> None:
     """One line per name: (x, y)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for name, (x, y) in series.items():
-        ax.plot(x, y, marker="o", ms=3, label=name)
-    ax.set_xlabel("GRPO iteration")
+        ax.plot(x, y, marker="o" if len(x) < 60 else None, ms=3, label=name)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)

@@ -196,7 +196,8 @@ def _write_part(root: Path, sequences: list[tuple[str, list[dict]]], paths: list
             ds.finalize()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    (tmp / "meta" / "part_sequences.json").write_text(json.dumps(table))
+    (tmp / "meta" / "part_stats.json").write_text(json.dumps(asdict(stats)))
+    (tmp / "meta" / "part_sequences.json").write_text(json.dumps(table))  # written last: marks the part done
     tmp.rename(root)
     return table
 
@@ -234,10 +235,12 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     tables = []
     for i, chunk in enumerate(tqdm(chunks, desc=f"convert {options.split}", unit="part")):
         part = parts / f"part-{i:05d}"
-        if (part / "meta" / "part_sequences.json").exists():  # finished before an interruption
-            tables.append(json.loads((part / "meta" / "part_sequences.json").read_text()))
-            continue
-        tables.append(_write_part(part, chunk, paths, options, stats, cameras))
+        if not (part / "meta" / "part_sequences.json").exists():  # not finished before an interruption
+            _write_part(part, chunk, paths, options, ConvertStats(), cameras)
+        tables.append(json.loads((part / "meta" / "part_sequences.json").read_text()))
+        done_stats = json.loads((part / "meta" / "part_stats.json").read_text())
+        for k in ("frames_without_raters", "unrated_rater_trajectories", "missing_camera_images"):
+            setattr(stats, k, getattr(stats, k) + done_stats[k])
     done = [(parts / f"part-{i:05d}", t) for i, t in enumerate(tables) if t]
     if not done:
         raise ValueError("no frame survived conversion (all raters unrated?)")
