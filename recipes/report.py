@@ -128,25 +128,9 @@ def main(argv: list[str] | None = None) -> Path:
     ks = [k for k in (1, 2, 4, 8, 16, 32, 64, 128) if k <= n]
     curves, bok = {}, {}
     t0 = time.perf_counter()
-    for label, model, strategy in [("sft-uncond (ordinary SFT)", uncond, "unconditional"),
-                                   *[(f"intent/{s}", policy, s) for s in SINGLE]]:
-        scores = score_proposals(hpool, strategy_proposals(model, hpool, strategy, n, num_steps=cfg.num_steps))
-        curves[label] = best_of_k_curve(scores, ks)
-    pooled_scores = score_proposals(hpool, strategy_proposals(policy, hpool, "pooled", n, num_steps=cfg.num_steps))
-    pooled_scores = pooled_scores.reshape(-1, NUM_INTENTS, n // NUM_INTENTS)
-    pk = [k for k in ks if k >= NUM_INTENTS and k % NUM_INTENTS == 0]
-    curves["intent/pooled (8 x n)"] = [float("nan")] * (len(ks) - len(pk)) + [
-        float(expected_best_pooled(pooled_scores, k // NUM_INTENTS).mean()) for k in pk]
-    for label, ys in curves.items():
-        bok[label] = dict(zip(ks, ys, strict=True))
+    if n:
+        curves, bok = best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out)
     timings["eval-best-of-k"] = time.perf_counter() - t0
-    plot_best_of_k(curves, ks, logged, out / "best_of_k.png")
-    (out / "best_of_k.json").write_text(json.dumps({"K": ks, "logged_rfs": logged, "curves": bok}, indent=1))
-    with (out / "best_of_k.csv").open("w") as f:
-        f.write("curve," + ",".join(f"K={k}" for k in ks) + "\n")
-        for label, ys in curves.items():
-            f.write(f"{label}," + ",".join(f"{y:.4f}" for y in ys) + "\n")
-
     diversity = {"SFT init (no RL)": diversity_metrics(policy, hpool, cfg.num_steps)}
     for name, dirs in variants.items():
         ds = [diversity_metrics(policy_from_checkpoint(d / CHECKPOINT_DIR / LAST)[0], hpool, cfg.num_steps)
@@ -178,6 +162,30 @@ def main(argv: list[str] | None = None) -> Path:
     write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, sft_rows)
     print(f"[report] wrote {(out / 'report.md').resolve()}")
     return out / "report.md"
+
+
+def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out):  # noqa: ANN001, ANN201
+    """Figure 3: curves for ordinary SFT, the four per-sample strategies and 8-intent pooling (+ CSV/JSON/PNG)."""
+    n = cfg.best_of_k_samples
+    curves, bok = {}, {}
+    for label, model, strategy in [("sft-uncond (ordinary SFT)", uncond, "unconditional"),
+                                   *[(f"intent/{s}", policy, s) for s in SINGLE]]:
+        scores = score_proposals(hpool, strategy_proposals(model, hpool, strategy, n, num_steps=cfg.num_steps))
+        curves[label] = best_of_k_curve(scores, ks)
+    pooled_scores = score_proposals(hpool, strategy_proposals(policy, hpool, "pooled", n, num_steps=cfg.num_steps))
+    pooled_scores = pooled_scores.reshape(-1, NUM_INTENTS, n // NUM_INTENTS)
+    pk = [k for k in ks if k >= NUM_INTENTS and k % NUM_INTENTS == 0]
+    curves["intent/pooled (8 x n)"] = [float("nan")] * (len(ks) - len(pk)) + [
+        float(expected_best_pooled(pooled_scores, k // NUM_INTENTS).mean()) for k in pk]
+    for label, ys in curves.items():
+        bok[label] = dict(zip(ks, ys, strict=True))
+    plot_best_of_k(curves, ks, logged, out / "best_of_k.png")
+    (out / "best_of_k.json").write_text(json.dumps({"K": ks, "logged_rfs": logged, "curves": bok}, indent=1))
+    with (out / "best_of_k.csv").open("w") as f:
+        f.write("curve," + ",".join(f"K={k}" for k in ks) + "\n")
+        for label, ys in curves.items():
+            f.write(f"{label}," + ",".join(f"{y:.4f}" for y in ys) + "\n")
+    return curves, bok
 
 
 def _recipe_config(script: str, args: list[str]):  # noqa: ANN202
@@ -253,13 +261,14 @@ def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, 
         lines += ["## Reward ablation (DIAL Table 4) and samples per intent (DIAL Figure 4)", "",
                   "`multi` is the main configuration (softmax τ = 0.3, dense anchors, S = 2).", "",
                   markdown_table(["variant", "held peak", "TR", "full peak"], rrows), ""]
-    lines += ["## Proposal ceiling: expected best-of-K standard RFS (DIAL Figure 3)", "",
+    if bok:
+        lines += ["## Proposal ceiling: expected best-of-K standard RFS (DIAL Figure 3)", "",
               f"Unbiased order-statistic estimates from N = {cfg.best_of_k_samples} ODE samples per held-out scene "
               f"(fresh noise each); the pooled curve draws K/8 per intent. Logged trajectory: {logged:.3f}.", "",
               "![best-of-K](best_of_k.png)", "",
               markdown_table(["curve", *[f"K={k}" for k in ks]],
                              [[lbl, *[f"{v:.3f}" if v == v else "" for v in vals.values()]]
-                              for lbl, vals in bok.items()]), ""]
+                                  for lbl, vals in bok.items()]), ""]
     drows = []
     for name, d in diversity.items():
         drows.append([name, *[mean_spread(d[k] if isinstance(d[k], list) else [d[k]])
