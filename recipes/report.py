@@ -229,12 +229,12 @@ def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, 
         if name in runs:
             pk = [peak(r) for r in runs[name]]
             main_rows.append(["SFT init", mean_spread([p["init"]["eval/rfs/held_out"] for p in pk]), "--",
-                              mean_spread([p["init"]["eval/tr/held_out"] for p in pk]) + "%",
+                              mean_spread([p["init"]["eval/tr/held_out"] for p in pk], 1) + "%",
                               mean_spread([p["init"]["eval/rfs/full"] for p in pk])])
             main_rows.append(["DIAL multi-intent, RL peak", mean_spread([p["peak"]["eval/rfs/held_out"] for p in pk]),
                               mean_spread([p["peak"]["eval/rfs/held_out"] - p["init"]["eval/rfs/held_out"]
                                            for p in pk]),
-                              mean_spread([p["peak"]["eval/tr/held_out"] for p in pk]) + "%",
+                              mean_spread([p["peak"]["eval/tr/held_out"] for p in pk], 1) + "%",
                               mean_spread([p["peak"]["eval/rfs/full"] for p in pk])])
     lines += ["## Main result (DIAL Table 1 protocol)", "",
               markdown_table(["stage", "held RFS", "Δ RL", "TR (held)", "full RFS"], main_rows), ""]
@@ -246,7 +246,7 @@ def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, 
         c, s = (8, 2) if name == "multi" else (1, 16)
         rows.append([name, c, s, c * s, mean_spread([p["peak"]["eval/rfs/held_out"] for p in pk]),
                      "/".join(str(p["peak"]["step"]) for p in pk), mean_spread([p["peak"]["eval/tr/held_out"]
-                                                                                for p in pk]) + "%",
+                                                                                for p in pk], 1) + "%",
                      mean_spread([p["peak"]["eval/rfs/full"] for p in pk]),
                      mean_spread([[r for r in rr if "eval/rfs/held_out" in r][-1]["eval/rfs/held_out"]
                                   for rr in runs[name]])])
@@ -256,7 +256,7 @@ def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, 
     extra = [n for n in runs if n.startswith("reward-") or n.startswith("S")]
     if extra:
         rrows = [[n, mean_spread([peak(r)["peak"]["eval/rfs/held_out"] for r in runs[n]]),
-                  mean_spread([peak(r)["peak"]["eval/tr/held_out"] for r in runs[n]]) + "%",
+                  mean_spread([peak(r)["peak"]["eval/tr/held_out"] for r in runs[n]], 1) + "%",
                   mean_spread([peak(r)["peak"]["eval/rfs/full"] for r in runs[n]])] for n in extra]
         lines += ["## Reward ablation (DIAL Table 4) and samples per intent (DIAL Figure 4)", "",
                   "`multi` is the main configuration (softmax τ = 0.3, dense anchors, S = 2).", "",

@@ -86,12 +86,12 @@ def plot_gallery(policy: FlowPolicy, pool: TensorDict, frames: Sequence[int], pa
     plt.close(fig)
 
 
-def mean_spread(values: Sequence[float]) -> str:
+def mean_spread(values: Sequence[float], digits: int = 3) -> str:
     """'m ± s' over seeds (population std), or 'm' for one value."""
     v = np.asarray([x for x in values if x == x], dtype=float)
     if v.size == 0:
         return "n/a"
-    return f"{v.mean():.3f}" if v.size == 1 else f"{v.mean():.3f} ± {v.std():.3f}"
+    return f"{v.mean():.{digits}f}" if v.size == 1 else f"{v.mean():.{digits}f} ± {v.std():.{digits}f}"
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
