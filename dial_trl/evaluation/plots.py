@@ -25,6 +25,17 @@ def _plt():
     return plt
 
 
+def _finish(plt, fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> None:  # noqa: ANN001
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=140)
+    plt.close(fig)
+
+
 def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], logged_rfs: float, path: Path,
                    title: str = "Expected best-of-K standard RFS (held-out)") -> None:
     plt = _plt()
@@ -34,14 +45,7 @@ def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], log
         ax.plot(list(ks)[:len(ys)], ys, style, marker="o", ms=3, label=name)
     ax.axhline(logged_rfs, color="red", ls="--", lw=1.2, label=f"logged ({logged_rfs:.2f})")
     ax.set_xscale("log", base=2)
-    ax.set_xlabel("K (proposals per scene)")
-    ax.set_ylabel("E[best-of-K RFS]")
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=140)
-    plt.close(fig)
+    _finish(plt, fig, ax, path, "K (proposals per scene)", "E[best-of-K RFS]", title)
 
 
 def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: Path, ylabel: str,
@@ -53,14 +57,7 @@ def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], p
         ax.plot(x, y, marker="o" if len(x) < 60 else None, ms=3, label=name)
     if logy:
         ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=140)
-    plt.close(fig)
+    _finish(plt, fig, ax, path, xlabel, ylabel, title)
 
 
 def plot_gallery(policy: FlowPolicy, pool: TensorDict, frames: Sequence[int], path: Path, cfg_weight: float = 1.5,
