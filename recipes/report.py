@@ -41,6 +41,8 @@ class ReportConfig:
     grpo_args: tuple[str, ...] = option((), "extra arguments for every GRPO run")
     sft_preset: str = option("default", "recipes/sft.py preset of the intent model ('baseline' variant is derived)")
     runs_root: str = option("runs", "where trainings write their run directories")
+    run_prefix: str = option("auto", "run-directory prefix; 'auto': none for 'quick' (the README's runs), else "
+                                     "'<name>-'")
     seeds: tuple[int, ...] = option((0,), "GRPO seeds for the multi- vs single-intent comparison")
     strategies: tuple[str, ...] = option(("multi", *SINGLE), "GRPO strategies to compare")
     reward_variants: tuple[str, ...] = option((), "DIAL Table 4 rows to train (multi, seed 0); main is 'multi'")
@@ -88,7 +90,7 @@ def main(argv: list[str] | None = None) -> Path:
     commands, timings = [], {}
 
     # 1. SFT: intent-conditioned and ordinary (no intents).
-    prefix = "" if cfg.name == "quick" else f"{cfg.name}-"  # the quick report reuses the README's default runs
+    prefix = cfg.run_prefix if cfg.run_prefix != "auto" else ("" if cfg.name == "quick" else f"{cfg.name}-")
     sft_dirs = {"intent": root / "sft" / f"{prefix}default", "uncond": root / "sft" / f"{prefix}default-uncond"}
     for kind, d in sft_dirs.items():
         args = ["--preset", cfg.sft_preset, *(["--unconditional"] if kind == "uncond" else []), *cfg.sft_args]
