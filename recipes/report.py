@@ -53,6 +53,7 @@ class ReportConfig:
 
 
 PRESETS = {
+    "default": {},  # = quick
     "quick": {},
     "full": {"name": "full", "seeds": (0, 1, 2), "reward_variants": ("A", "B", "C", "D", "tau0.5", "mean"),
              "samples_per_intent": (1, 3, 4), "best_of_k_samples": 128},
