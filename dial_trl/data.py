@@ -8,7 +8,10 @@ Datasets here are small (thousands of frames), so the whole table is read once w
 
 from __future__ import annotations
 
+import contextlib
 import json
+import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +22,27 @@ from dial_trl import keys
 
 SEQUENCES_FILE = "dial_sequences.json"
 BUILD_HINT = "build it with: python tools/build_dataset.py --preset default --out {path}"
+
+
+@contextlib.contextmanager
+def lerobot_writer(root: Path, features: dict, fps: int) -> Iterator:
+    """Create a LeRobot dataset at ``root`` (which must not exist), yield it, finalize it on success.
+
+    On any error (Ctrl-C included) the dataset is flushed and ``root`` removed: LeRobot flushes buffered metadata
+    when the object is garbage-collected, which would otherwise recreate a directory already cleaned up.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=fps, features=features,
+                               use_videos=False, video_backend="pyav")
+    try:
+        yield ds
+        ds.finalize()
+    except BaseException:
+        with contextlib.suppress(Exception):
+            ds.finalize()
+        shutil.rmtree(root, ignore_errors=True)
+        raise
 
 
 class DatasetError(ValueError):

@@ -15,7 +15,6 @@ build leaves nothing that :func:`dial_trl.data.load_benchmark` would accept. The
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import multiprocessing as mp
@@ -31,7 +30,7 @@ import numpy as np
 from dial_trl import keys
 from dial_trl.benchmark.episodes import SequenceData, SequenceTask, make_sequence
 from dial_trl.benchmark.scenarios import SCENARIOS
-from dial_trl.data import SEQUENCES_FILE
+from dial_trl.data import SEQUENCES_FILE, lerobot_writer
 
 BENCHMARK_VERSION = 2  # bump when simulation, frames or rater rules change
 FPS = 2  # one frame every 0.5 s
@@ -112,11 +111,7 @@ def _run_tasks(tasks: list[SequenceTask], workers: int, desc: str):
 
 
 def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list[dict]) -> None:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=FPS, features=features(labelled),
-                               use_videos=False, video_backend="pyav")
-    try:
+    with lerobot_writer(root, features(labelled), FPS) as ds:
         for ep, seq in enumerate(seqs):
             for fr in seq.frames:
                 ds.add_frame({**fr, "task": TASK})
@@ -124,13 +119,6 @@ def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list
             table.append({"episode_index": ep, "sequence_id": seq.task.sequence_id, "scenario": seq.task.scenario,
                           "seed": seq.task.seed, "num_frames": len(seq.frames), "frame_times_s": seq.frame_times_s,
                           "style": seq.style, **({"raters": seq.raters} if labelled else {})})
-        ds.finalize()
-    except BaseException:
-        # LeRobot flushes buffered metadata when it is garbage-collected, which would recreate a directory the
-        # caller has already removed. Flushing now makes that a no-op.
-        with contextlib.suppress(Exception):
-            ds.finalize()
-        raise
     (root / "meta" / SEQUENCES_FILE).write_text(json.dumps(
         [{"episode_index": r["episode_index"], "sequence_id": r["sequence_id"], "scenario": r["scenario"]}
          for r in table], indent=0))

@@ -22,7 +22,6 @@ unrated (score −1 or missing) or absent are filtered and counted in the datase
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import os
@@ -35,7 +34,7 @@ import numpy as np
 import torch
 
 from dial_trl import keys
-from dial_trl.data import SEQUENCES_FILE
+from dial_trl.data import SEQUENCES_FILE, lerobot_writer
 from dial_trl.intents import label_intents
 from dial_trl.rewards.rfs import pad_rater_trajectories
 from dial_trl.wod.proto import CAMERA_NAMES, E2EDFrame
@@ -167,14 +166,10 @@ def _calibrations(rec) -> dict:  # noqa: ANN001
 
 def _write_part(root: Path, sequences: list[tuple[str, list[dict]]], paths: list[Path], options: ConvertOptions,
                 stats: ConvertStats, cameras: dict) -> list[dict]:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     tmp = root.with_name(root.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=tmp, fps=FPS, features=features(options),
-                               use_videos=False, video_backend="pyav")
     table = []
-    try:
+    with lerobot_writer(tmp, features(options), FPS) as ds:
         for seq, entries in sequences:
             names = []
             for e in entries:
@@ -190,12 +185,6 @@ def _write_part(root: Path, sequences: list[tuple[str, list[dict]]], paths: list
                 ds.save_episode()
                 table.append({"sequence_id": seq, "frame_names": names})
                 stats.frames_written += len(names)
-        ds.finalize()
-    except BaseException:
-        with contextlib.suppress(Exception):
-            ds.finalize()
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     (tmp / "meta" / "part_stats.json").write_text(json.dumps(asdict(stats)))
     (tmp / "meta" / "part_sequences.json").write_text(json.dumps(table))  # written last: marks the part done
     tmp.rename(root)
@@ -267,9 +256,7 @@ def _merge_parts(parts: list[Path], root: Path, options: ConvertOptions) -> None
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     feats = features(options)
-    out = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=FPS, features=feats, use_videos=False,
-                                video_backend="pyav")
-    try:
+    with lerobot_writer(root, feats, FPS) as out:
         for part in parts:
             src = LeRobotDataset(repo_id=f"local/{part.name}", root=part, video_backend="pyav")
             episodes = src.hf_dataset["episode_index"]
@@ -285,13 +272,6 @@ def _merge_parts(parts: list[Path], root: Path, options: ConvertOptions) -> None
                 out.add_frame(frame)
                 if i + 1 == len(src) or int(episodes[i + 1]) != int(episodes[i]):
                     out.save_episode()
-        out.finalize()
-    except BaseException:
-        with contextlib.suppress(Exception):
-            out.finalize()
-        shutil.rmtree(root, ignore_errors=True)
-        raise
-
 
 def write_card(root: Path, options: ConvertOptions, stats: ConvertStats) -> None:
     (root / "README.md").write_text(f"""# WOD-E2E {options.split} (converted by dial_trl)
