@@ -12,6 +12,7 @@ ceilings, diversity, training curves, gallery) runs in this process and the repo
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import subprocess
 import sys
@@ -28,7 +29,7 @@ from dial_trl.evaluation.best_of_k import best_of_k_curve, expected_best_pooled
 from dial_trl.evaluation.diversity import diversity_metrics, score_proposals, strategy_proposals
 from dial_trl.evaluation.plots import markdown_table, mean_spread, plot_best_of_k, plot_curves, plot_gallery
 from dial_trl.intents import NUM_INTENTS
-from dial_trl.rewards.rfs import rater_feedback_score
+from dial_trl.rewards.rfs import REWARD_VARIANTS, rater_feedback_score
 from dial_trl.training import CHECKPOINT_DIR, LAST, policy_from_checkpoint, pool_held_out, read_metrics
 
 SINGLE = ("gt", "predicted", "top_rater", "random")
@@ -36,7 +37,8 @@ SINGLE = ("gt", "predicted", "top_rater", "random")
 
 @dataclasses.dataclass
 class ReportConfig:
-    name: str = option("quick", "report name: reports/<name>/report.md")
+    name: str = option("quick", "report name: <reports-root>/<name>/report.md")
+    reports_root: str = option("reports", "where reports are written")
     sft_args: tuple[str, ...] = option((), "extra arguments for both SFT runs")
     grpo_args: tuple[str, ...] = option((), "extra arguments for every GRPO run")
     sft_preset: str = option("default", "recipes/sft.py preset of the intent model ('baseline' variant is derived)")
@@ -59,7 +61,8 @@ PRESETS = {
              "samples_per_intent": (1, 3, 4), "best_of_k_samples": 128},
     "smoke": {"name": "smoke", "sft_preset": "smoke", "runs_root": "runs/report-smoke", "best_of_k_samples": 16,
               "grpo_args": ("--iterations", "2", "--eval-every", "1", "--scenes-per-batch", "2", "--num-steps",
-                            "2"), "gallery_frames": 2, "num_steps": 2, "strategies": ("multi", "random")},
+                            "2"), "gallery_frames": 2, "num_steps": 2, "strategies": ("multi", "random"),
+              "reward_variants": ("A",), "samples_per_intent": (1,)},
 }
 
 
@@ -77,6 +80,37 @@ def run_recipe(script: str, run_dir: Path, args: list[str], done: callable) -> f
     return time.perf_counter() - t0
 
 
+class EvalCache:
+    """Evaluation results on disk, keyed by the checkpoint's bytes and the evaluation's settings.
+
+    Rewriting a report (a new table, a fixed caption) then costs seconds instead of re-decoding every model; a new
+    or retrained checkpoint has a different hash and is evaluated afresh.
+    """
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._digests: dict[Path, str] = {}
+        self.computed = 0  # evaluations run (not read back) by this process
+
+    def digest(self, ckpt: Path) -> str:
+        if ckpt not in self._digests:
+            self._digests[ckpt] = hashlib.sha256(ckpt.read_bytes()).hexdigest()[:16]
+        return self._digests[ckpt]
+
+    def get(self, what: str, ckpts: list[Path], settings: dict, compute: callable):  # noqa: ANN201
+        key = json.dumps({"what": what, "ckpts": [self.digest(c) for c in ckpts], **settings}, sort_keys=True)
+        path = self.root / f"{what}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pt"
+        if path.exists():
+            return torch.load(path, weights_only=True)
+        value = compute()
+        self.computed += 1
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(value, tmp)
+        tmp.replace(path)
+        return value
+
+
 def peak(rows: list[dict]) -> dict:
     evals = [r for r in rows if "eval/rfs/held_out" in r]
     best = max(evals, key=lambda r: r["eval/rfs/held_out"])
@@ -85,7 +119,7 @@ def peak(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> Path:
     cfg: ReportConfig = parse_config(ReportConfig, PRESETS, argv, __doc__)
-    out = Path("reports") / cfg.name
+    out = Path(cfg.reports_root) / cfg.name
     out.mkdir(parents=True, exist_ok=True)
     root = Path(cfg.runs_root)
     commands, timings = [], {}
@@ -131,14 +165,23 @@ def main(argv: list[str] | None = None) -> Path:
     ks = [k for k in (1, 2, 4, 8, 16, 32, 64, 128) if k <= n]
     curves, bok = {}, {}
     t0 = time.perf_counter()
+    cache = EvalCache(root / "eval-cache")
+    uncond_ckpt = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST
     if n:
-        curves, bok = best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out)
-    timings["eval-best-of-k"] = time.perf_counter() - t0
-    diversity = {"SFT init (no RL)": diversity_metrics(policy, hpool, cfg.num_steps)}
+        curves, bok = best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, sft_ckpt, uncond_ckpt)
+    timings["eval-best-of-k"] = (time.perf_counter() - t0) if cache.computed else "cached"
+    t0, before = time.perf_counter(), cache.computed
+    settings = {"num_steps": cfg.num_steps, "held_out": int(held.sum())}
+
+    def diversity_of(ckpt: Path) -> dict[str, float]:
+        return cache.get("diversity", [ckpt], settings,
+                         lambda: diversity_metrics(policy_from_checkpoint(ckpt)[0], hpool, cfg.num_steps))
+
+    diversity = {"SFT init (no RL)": diversity_of(sft_ckpt)}
     for name, dirs in variants.items():
-        ds = [diversity_metrics(policy_from_checkpoint(d / CHECKPOINT_DIR / LAST)[0], hpool, cfg.num_steps)
-              for d in dirs]
+        ds = [diversity_of(d / CHECKPOINT_DIR / LAST) for d in dirs]
         diversity[name] = {k: [x[k] for x in ds] for k in ds[0]}
+    timings["eval-diversity"] = (time.perf_counter() - t0) if cache.computed > before else "cached"
 
     sft_rows = {k: read_metrics(d) for k, d in sft_dirs.items()}
     plot_curves({f"SFT {k}": ([r["step"] for r in rows if "losses/flow" in r],
@@ -147,15 +190,15 @@ def main(argv: list[str] | None = None) -> Path:
     runs = {name: [read_metrics(d) for d in dirs] for name, dirs in variants.items()}
     curves_held, curves_split = {}, {}
     for name, rows_list in runs.items():
-        rows = rows_list[0]
-        ev = [r for r in rows if "eval/rfs/held_out" in r]
-        curves_held[name] = ([r["step"] for r in ev], [r["eval/rfs/held_out"] for r in ev])
         if name in cfg.strategies:
-            curves_split[f"{name} held-out"] = curves_held[name]
-            curves_split[f"{name} RL-train"] = ([r["step"] for r in ev], [r["eval/rfs/rl_train"] for r in ev])
-    plot_curves({k: v for k, v in curves_held.items() if k in cfg.strategies}, out / "training_curves.png",
-                "held-out RFS", "Held-out RFS during GRPO (seed 0)")
-    plot_curves(curves_split, out / "train_vs_held.png", "RFS", "RL-train split vs held-out (reward hacking)")
+            label = name if len(rows_list) == 1 else f"{name} (mean of {len(rows_list)} seeds)"
+            curves_held[label] = seed_mean_curve(rows_list, "eval/rfs/held_out")
+            curves_split[f"{name} held-out"] = curves_held[label]
+            curves_split[f"{name} RL-train"] = seed_mean_curve(rows_list, "eval/rfs/rl_train")
+    seeds_txt = f"mean over seeds {list(cfg.seeds)}" if len(cfg.seeds) > 1 else f"seed {cfg.seeds[0]}"
+    plot_curves(curves_held, out / "training_curves.png", "held-out RFS", f"Held-out RFS during GRPO ({seeds_txt})")
+    plot_curves(curves_split, out / "train_vs_held.png", "RFS",
+                f"RL-train split vs held-out, {seeds_txt} (reward hacking)")
     frames = torch.nonzero(held).reshape(-1)[:cfg.gallery_frames].tolist()
     plot_gallery(policy, pool, frames, out / "gallery_sft.png", num_steps=cfg.num_steps)
     if "multi" in variants:
@@ -167,15 +210,20 @@ def main(argv: list[str] | None = None) -> Path:
     return out / "report.md"
 
 
-def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out):  # noqa: ANN001, ANN201
+def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, ckpt, uncond_ckpt):  # noqa: ANN001, ANN201
     """Figure 3: curves for ordinary SFT, the four per-sample strategies and 8-intent pooling (+ CSV/JSON/PNG)."""
     n = cfg.best_of_k_samples
     curves, bok = {}, {}
-    for label, model, strategy in [("sft-uncond (ordinary SFT)", uncond, "unconditional"),
-                                   *[(f"intent/{s}", policy, s) for s in SINGLE]]:
-        scores = score_proposals(hpool, strategy_proposals(model, hpool, strategy, n, num_steps=cfg.num_steps))
-        curves[label] = best_of_k_curve(scores, ks)
-    pooled_scores = score_proposals(hpool, strategy_proposals(policy, hpool, "pooled", n, num_steps=cfg.num_steps))
+    settings = {"n": n, "num_steps": cfg.num_steps, "scenes": hpool.batch_size[0]}
+
+    def scores_of(model, model_ckpt, strategy):  # noqa: ANN001, ANN202
+        return cache.get(f"proposals-{strategy}", [model_ckpt], settings, lambda: score_proposals(
+            hpool, strategy_proposals(model, hpool, strategy, n, num_steps=cfg.num_steps)))
+
+    for label, model, model_ckpt, strategy in [("sft-uncond (ordinary SFT)", uncond, uncond_ckpt, "unconditional"),
+                                               *[(f"intent/{s}", policy, ckpt, s) for s in SINGLE]]:
+        curves[label] = best_of_k_curve(scores_of(model, model_ckpt, strategy), ks)
+    pooled_scores = scores_of(policy, ckpt, "pooled")
     pooled_scores = pooled_scores.reshape(-1, NUM_INTENTS, n // NUM_INTENTS)
     pk = [k for k in ks if k >= NUM_INTENTS and k % NUM_INTENTS == 0]
     curves["intent/pooled (8 x n)"] = [float("nan")] * (len(ks) - len(pk)) + [
@@ -210,6 +258,120 @@ def parse_sft_steps(args: list[str]) -> int:
 
 def parse_grpo_iterations(args: list[str]) -> int:
     return _recipe_config("grpo_multi_intent.py", args).iterations
+
+
+def seed_mean_curve(rows_list: list[list[dict]], metric: str) -> tuple[list[int], list[float]]:
+    """``metric`` against iteration, averaged over seeds at the iterations every seed evaluated."""
+    per_seed = [{r["step"]: r[metric] for r in _held(rows)} for rows in rows_list]
+    steps = sorted(set.intersection(*[set(p) for p in per_seed]))
+    return steps, [sum(p[t] for p in per_seed) / len(per_seed) for t in steps]
+
+
+def training_seconds(rows: list[dict]) -> float:
+    """Logged wall time of a run; ``time_s`` restarts at 0 in each resumed process, so segments are summed."""
+    total, last = 0.0, 0.0
+    for r in rows:
+        t = r.get("time_s", last)
+        if t < last:
+            total += last
+        last = t
+    return total + last
+
+
+def _held(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if "eval/rfs/held_out" in r]
+
+
+def reward_ablation_section(runs: dict, out: Path) -> list[str]:
+    """DIAL Table 4 (reward variants) and Figure 4 (samples per intent), each against the seed-0 main run."""
+    lines = []
+    main = runs.get("multi", [None])[0]
+    rewards = [n for n in runs if n.startswith("reward-")]
+    if rewards and main is not None:
+        base = peak(main)["peak"]["eval/rfs/held_out"]
+        rows = []
+        for name, rr in [("main (multi, seed 0)", main), *[(n, runs[n][0]) for n in rewards]]:
+            agg, tau, anchors = REWARD_VARIANTS["main" if name.startswith("main") else name[len("reward-"):]]
+            pk = peak(rr)["peak"]
+            rows.append([name, agg, f"{tau:g}" if agg == "softmax" else "--", "dense" if len(anchors) > 2 else
+                         "standard (3, 5) s", f"{pk['eval/rfs/held_out']:.3f}",
+                         f"{pk['eval/rfs/held_out'] - base:+.3f}", f"{pk['eval/tr/held_out']:.1f}%",
+                         f"{pk['eval/rfs/full']:.3f}", f"{_held(rr)[-1]['eval/rfs/held_out']:.3f}"])
+        lines += ["## Reward ablation (DIAL Table 4)", "",
+                  "Multi-intent GRPO, seed 0, only the training reward changed; every evaluation uses the standard "
+                  "RFS. Δ is against the main run with the same seed. One seed per row: read differences smaller "
+                  "than the seed spread of Table 2 as noise.", "",
+                  markdown_table(["reward", "rater aggregation", "τ", "trust-region anchors", "held peak", "Δ main",
+                                  "TR", "full RFS", "held at end"], rows), ""]
+    sweep = sorted((int(n[1:]), n) for n in runs if n.startswith("S") and n[1:].isdigit())
+    if sweep and main is not None:
+        pts = sorted([(2, "multi", main), *[(s, n, runs[n][0]) for s, n in sweep]])
+        rows = [[s, 8, 8 * s, f"{peak(rr)['peak']['eval/rfs/held_out']:.3f}",
+                 f"{_held(rr)[-1]['eval/rfs/held_out']:.3f}", f"{peak(rr)['peak']['eval/tr/held_out']:.1f}%",
+                 f"{training_seconds(rr):.0f}"]
+                for s, n, rr in pts]
+        plot_curves({"held-out peak": ([p[0] for p in pts], [peak(p[2])["peak"]["eval/rfs/held_out"] for p in pts]),
+                     "held-out at end": ([p[0] for p in pts], [_held(p[2])[-1]["eval/rfs/held_out"] for p in pts])},
+                    out / "samples_per_intent.png", "held-out RFS", "Samples per intent (C = 8, K = 8·S)",
+                    xlabel="S (samples per intent)")
+        lines += ["## Samples per intent (DIAL Figure 4)", "",
+                  "Multi-intent GRPO with C = 8 intents and S samples each (K = 8·S trajectories per scene), seed 0; "
+                  "S = 2 is the main run. The group grows with S, so so does the cost of an iteration.", "",
+                  "![samples per intent](samples_per_intent.png)", "",
+                  markdown_table(["S", "C", "K", "held peak", "held at end", "TR at peak", "training s"], rows), ""]
+    return lines
+
+
+def findings_section(runs: dict, cfg, bok: dict, ks: list[int], logged: float) -> list[str]:  # noqa: ANN001
+    """The paper's four claims, each checked against this run's numbers (a finding, not a target)."""
+    out = []
+    if bok:
+        sft = bok.get("sft-uncond (ordinary SFT)", {})
+        kmax = ks[-1]
+        if sft:
+            out.append(f"- *SFT best-of-K saturates below the logged trajectory*: ordinary SFT reaches "
+                       f"{sft[kmax]:.3f} at K = {kmax} against the logged {logged:.3f} — "
+                       + ("**holds**." if sft[kmax] < logged else "**does not hold here** (it crosses at K = "
+                          f"{min(k for k in ks if sft[k] >= logged)})."))
+        cross = {lbl: next((k for k in ks if v[k] >= logged), None) for lbl, v in bok.items()}
+        intent_cross = {lbl: k for lbl, k in cross.items() if lbl.startswith("intent/") and k is not None}
+        if intent_cross:
+            sft_k = cross.get("sft-uncond (ordinary SFT)")
+            earlier = [lbl.split("/", 1)[-1] for lbl, k in intent_cross.items() if sft_k is None or k < sft_k]
+            verdict = (f"**holds** for {', '.join(earlier)} (earlier than ordinary SFT)" if earlier else
+                       "**does not hold here**: no intent strategy crosses earlier than ordinary SFT")
+            out.append(f"- *Intent-CFG sampling crosses the logged line at small K*: {verdict}. First K at or above "
+                       "the logged line: " + ", ".join(f"{a.split('/', 1)[-1]} {b or 'never'}"
+                                                       for a, b in cross.items()) + ".")
+        else:
+            out.append("- *Intent-CFG sampling crosses the logged line at small K*: **does not hold here** — no "
+                       f"intent curve reaches {logged:.3f} by K = {kmax}.")
+        pooled = bok.get("intent/pooled (8 x n)", {}).get(kmax)
+        if pooled is not None and sft:
+            best_single = max((v[kmax], lbl) for lbl, v in bok.items() if lbl.startswith("intent/")
+                              and "pooled" not in lbl)
+            verdict = "**holds**" if pooled > sft[kmax] else "**does not hold here**"
+            out.append(f"- *Pooling over the eight intents lifts the ceiling*: pooled {pooled:.3f} vs ordinary SFT "
+                       f"{sft[kmax]:.3f} at K = {kmax} — {verdict} against SFT; the best single strategy "
+                       f"({best_single[1].split('/', 1)[-1]}) reaches {best_single[0]:.3f}.")
+    if "multi" in runs:
+        m = [peak(r)["peak"]["eval/rfs/held_out"] for r in runs["multi"]]
+        mm = sum(m) / len(m)
+        worse = []
+        for name in cfg.strategies:
+            if name != "multi" and name in runs:
+                v = [peak(r)["peak"]["eval/rfs/held_out"] for r in runs[name]]
+                if sum(v) / len(v) >= mm:
+                    worse.append(f"{name} {mean_spread(v)}")
+        n_seeds = len(m)
+        end = {name: mean_spread([_held(r)[-1]["eval/rfs/held_out"] for r in runs[name]])
+               for name in cfg.strategies if name in runs}
+        out.append(f"- *Multi-intent GRPO beats every single-intent recipe* (held-out peak, {n_seeds} seed"
+                   f"{'s' if n_seeds > 1 else ''}): multi {mean_spread(m)} — "
+                   + ("**holds**." if not worse else "**does not hold here**: " + "; ".join(worse)
+                      + " match or beat it.")
+                   + " At the last iteration: " + ", ".join(f"{k} {v}" for k, v in end.items()) + ".")
+    return ["## The paper's claims, as measured here", "", *out, ""] if out else []
 
 
 def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, sft_rows) -> None:  # noqa: ANN001
@@ -254,16 +416,12 @@ def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, 
                      mean_spread([[r for r in rr if "eval/rfs/held_out" in r][-1]["eval/rfs/held_out"]
                                   for rr in runs[name]])])
     lines += ["## Multi- vs single-intent (DIAL Table 2)", "",
+              "Mean ± std over seeds. *held peak* is the best of the run's held-out evaluations (the checkpoint "
+              "selection rule), so it is optimistic by selection; *held at end* is the last iteration's.", "",
               markdown_table(["group composition", "C", "S", "K", "held peak", "peak iter", "TR", "full RFS",
                               "held at end"], rows), ""]
-    extra = [n for n in runs if n.startswith("reward-") or n.startswith("S")]
-    if extra:
-        rrows = [[n, mean_spread([peak(r)["peak"]["eval/rfs/held_out"] for r in runs[n]]),
-                  mean_spread([peak(r)["peak"]["eval/tr/held_out"] for r in runs[n]], 1) + "%",
-                  mean_spread([peak(r)["peak"]["eval/rfs/full"] for r in runs[n]])] for n in extra]
-        lines += ["## Reward ablation (DIAL Table 4) and samples per intent (DIAL Figure 4)", "",
-                  "`multi` is the main configuration (softmax τ = 0.3, dense anchors, S = 2).", "",
-                  markdown_table(["variant", "held peak", "TR", "full peak"], rrows), ""]
+    lines += reward_ablation_section(runs, out)
+    lines += findings_section(runs, cfg, bok, ks, logged)
     if bok:
         lines += ["## Proposal ceiling: expected best-of-K standard RFS (DIAL Figure 3)", "",
               f"Unbiased order-statistic estimates from N = {cfg.best_of_k_samples} ODE samples per held-out scene "
@@ -284,9 +442,19 @@ def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, 
               "Eight intent-conditioned trajectories (coloured, each with its standard RFS), raters and the logged "
               "future on held-out frames: SFT init, then the multi-intent RL peak.", "",
               "![gallery sft](gallery_sft.png)", "", "![gallery multi](gallery_multi_peak.png)", ""]
+    recorded = {f"sft-{k}": training_seconds(rows) for k, rows in sft_rows.items()}
+    for name, rows_list in runs.items():
+        seeds = cfg.seeds if name in cfg.strategies else (0,)
+        recorded.update({f"grpo-{name}-s{seed}": training_seconds(rows)
+                         for seed, rows in zip(seeds, rows_list, strict=True)})
     lines += ["## Commands", "", "```", *commands, "```", "", "## Wall time (s, this machine)", "",
-              markdown_table(["job", "seconds"], [[k, f"{v:.0f}" if v else "reused"] for k, v in timings.items()]),
-              ""]
+              "`this invocation`: what the driver spent on the job now (`reused`: it had finished before; "
+              "`cached`: every evaluation was read from the cache); `training`: the run's own logged time, "
+              "summed over resumed segments.", "",
+              markdown_table(["job", "this invocation", "training"],
+                             [[k, v if isinstance(v, str) else f"{v:.0f}" if v else "reused",
+                               f"{recorded[k]:.0f}" if k in recorded else "--"]
+                              for k, v in timings.items()]), ""]
     (out / "report.md").write_text("\n".join(lines))
 
 

@@ -53,32 +53,75 @@ def test_pooled_with_one_group_reduces_to_best_of_k():
     assert math.isfinite(float(expected_best_pooled(scores, 9).sum()))
 
 
+def test_report_claims_are_checked_against_the_numbers(load_recipe):
+    report = load_recipe("report")
+
+    def run(peak_value):  # a GRPO metrics log: init eval, then one peak
+        return [{"step": 0, "eval/rfs/held_out": 7.0, "eval/rfs/rl_train": 7.0},
+                {"step": 10, "eval/rfs/held_out": peak_value, "eval/rfs/rl_train": peak_value}]
+
+    cfg = report.ReportConfig(strategies=("multi", "gt", "random"), seeds=(0, 1))
+    ks = [1, 8, 16]
+    bok = {"sft-uncond (ordinary SFT)": {1: 7.0, 8: 8.0, 16: 8.2},
+           "intent/gt": {1: 7.1, 8: 8.6, 16: 8.9}, "intent/random": {1: 6.0, 8: 8.0, 16: 8.4},
+           "intent/pooled (8 x n)": {1: float("nan"), 8: 8.3, 16: 9.1}}
+    runs = {"multi": [run(8.3), run(8.1)], "gt": [run(8.0), run(8.0)], "random": [run(8.3), run(8.2)]}
+    text = "\n".join(report.findings_section(runs, cfg, bok, ks, logged=8.5))
+    assert "ordinary SFT reaches 8.200 at K = 16 against the logged 8.500 — **holds**" in text
+    # gt crosses 8.5 at K = 8, pooling at 16; random (8.4) and ordinary SFT (8.2) never do.
+    assert "**holds** for gt, pooled (8 x n) (earlier than ordinary SFT)" in text
+    assert "gt 8, random never, pooled (8 x n) 16." in text
+    assert "pooled 9.100 vs ordinary SFT 8.200 at K = 16 — **holds**" in text
+    # multi mean 8.2 (± 0.1) vs random 8.25: the claim fails and says which recipe beat it; gt (8.0) does not.
+    assert "multi 8.200 ± 0.100 — **does not hold here**: random 8.250 ± 0.050 match or beat it." in text
+    runs["random"] = [run(8.1), run(8.1)]
+    assert "— **holds**. At the last iteration: multi 8.200 ± 0.100, gt 8.000 ± 0.000, random 8.100 ± 0.000." in \
+        report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
+
+
+def test_report_sums_the_logged_time_of_resumed_segments(load_recipe):
+    report = load_recipe("report")
+    rows = [{"step": 0, "time_s": 1.0}, {"step": 5}, {"step": 10, "time_s": 5.0},  # first process, stopped at 5 s
+            {"step": 10, "time_s": 0.5}, {"step": 20, "time_s": 3.0}]  # resumed: its clock restarts
+    assert report.training_seconds(rows) == 8.0
+    assert report.seed_mean_curve([[{"step": 0, "eval/rfs/held_out": 1.0}, {"step": 20, "eval/rfs/held_out": 3.0}],
+                                   [{"step": 0, "eval/rfs/held_out": 2.0}]], "eval/rfs/held_out") == ([0], [1.5])
+
+
 def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
+    import json
     import os
     import subprocess
     import sys
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    runs = tmp_path / "runs"
-    done = subprocess.run([sys.executable, "recipes/report.py", "--preset", "smoke", "--runs-root", str(runs),
-                           "--name", f"test-{os.getpid()}"], cwd=root, capture_output=True, text=True, timeout=900,
-                          env={**os.environ, "WANDB_MODE": "disabled"})
-    assert done.returncode == 0, done.stderr[-3000:]
-    out = root / "reports" / f"test-{os.getpid()}"
-    try:
-        text = (out / "report.md").read_text()
-        for section in ("Multi- vs single-intent", "best-of-K", "Diversity", "Commands"):
-            assert section in text
-        for png in ("best_of_k.png", "training_curves.png", "train_vs_held.png", "gallery_sft.png"):
-            assert (out / png).stat().st_size > 1000
-        import json
+    runs, out = tmp_path / "runs", tmp_path / "reports" / "smoke"
 
-        bok = json.loads((out / "best_of_k.json").read_text())
-        for curve in bok["curves"].values():
-            vals = [v for v in curve.values() if v == v]
-            assert all(a <= b + 1e-9 for a, b in zip(vals, vals[1:], strict=False))  # best-of-K never decreases
-    finally:
-        import shutil
+    def report():
+        done = subprocess.run([sys.executable, "recipes/report.py", "--preset", "smoke", "--runs-root", str(runs),
+                               "--reports-root", str(out.parent)], cwd=root, capture_output=True, text=True,
+                              timeout=900, env={**os.environ, "WANDB_MODE": "disabled"})
+        assert done.returncode == 0, done.stderr[-3000:]
+        return done.stdout
 
-        shutil.rmtree(out, ignore_errors=True)
+    report()
+    text = (out / "report.md").read_text()
+    for section in ("Multi- vs single-intent", "best-of-K", "Diversity", "Commands", "Reward ablation",
+                    "Samples per intent", "claims, as measured"):
+        assert section in text
+    assert "| reward-A | max | -- | standard (3, 5) s |" in text
+    for png in ("best_of_k.png", "training_curves.png", "train_vs_held.png", "gallery_sft.png",
+                "samples_per_intent.png"):
+        assert (out / png).stat().st_size > 1000
+    bok_text = (out / "best_of_k.json").read_text()
+    for curve in json.loads(bok_text)["curves"].values():
+        vals = [v for v in curve.values() if v == v]
+        assert all(a <= b + 1e-9 for a, b in zip(vals, vals[1:], strict=False))  # best-of-K never decreases
+    cached = sorted(p.name for p in (runs / "eval-cache").iterdir())
+    assert any(n.startswith("proposals-pooled-") for n in cached)
+    assert any(n.startswith("diversity-") for n in cached)
+    # A second run reuses every training and every evaluation: the same numbers, nothing new in the cache.
+    assert report().count("reusing finished run") == 6  # 2 SFT + multi, random, reward-A, S1
+    assert (out / "best_of_k.json").read_text() == bok_text
+    assert sorted(p.name for p in (runs / "eval-cache").iterdir()) == cached
