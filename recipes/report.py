@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import shlex
 import subprocess
 import sys
 import time
@@ -119,6 +120,7 @@ def peak(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> Path:
     cfg: ReportConfig = parse_config(ReportConfig, PRESETS, argv, __doc__)
+    invocation = shlex.join(["python", "recipes/report.py", *(sys.argv[1:] if argv is None else argv)])
     out = Path(cfg.reports_root) / cfg.name
     out.mkdir(parents=True, exist_ok=True)
     root = Path(cfg.runs_root)
@@ -205,7 +207,7 @@ def main(argv: list[str] | None = None) -> Path:
         best_multi = variants["multi"][0] / CHECKPOINT_DIR / "best.pt"
         plot_gallery(policy_from_checkpoint(best_multi)[0], pool, frames, out / "gallery_multi_peak.png",
                      num_steps=cfg.num_steps)
-    write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, sft_rows)
+    write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings, sft_rows)
     print(f"[report] wrote {(out / 'report.md').resolve()}")
     return out / "report.md"
 
@@ -374,10 +376,22 @@ def findings_section(runs: dict, cfg, bok: dict, ks: list[int], logged: float) -
     return ["## The paper's claims, as measured here", "", *out, ""] if out else []
 
 
-def write_report(out, cfg, runs, diversity, bok, ks, logged, commands, timings, sft_rows) -> None:  # noqa: ANN001
+def code_version() -> str:
+    """The git commit of the code that wrote the report (``+dirty`` with uncommitted changes), or 'unknown'."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty else "")
+
+
+def write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings,  # noqa: ANN001
+                 sft_rows) -> None:  # noqa: ANN001
     lines = [f"# DIAL on the embedded benchmark — report `{cfg.name}`", ""]
-    lines += [f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `python recipes/report.py "
-              f"--preset {cfg.preset}`. Held-out = the 100-sequence hash split (split_seed 43) of the RFS pool. "
+    lines += [f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `{invocation}` at commit "
+              f"`{code_version()}`. Held-out = the 100-sequence hash split (split_seed 43) of the RFS pool. "
               f"Seeds: {list(cfg.seeds)}. GRPO iterations and model sizes are reduced for 2 CPU cores: these "
               "numbers test the mechanisms, not the paper's absolute values.", ""]
     srows = []
