@@ -199,8 +199,11 @@ def main(argv: list[str] | None = None) -> Path:
             curves_split[f"{name} RL-train"] = seed_mean_curve(rows_list, "eval/rfs/rl_train")
     seeds_txt = f"mean over seeds {list(cfg.seeds)}" if len(cfg.seeds) > 1 else f"seed {cfg.seeds[0]}"
     plot_curves(curves_held, out / "training_curves.png", "held-out RFS", f"Held-out RFS during GRPO ({seeds_txt})")
+    colours = {name: f"C{i}" for i, name in enumerate(cfg.strategies)}
     plot_curves(curves_split, out / "train_vs_held.png", "RFS",
-                f"RL-train split vs held-out, {seeds_txt} (reward hacking)")
+                f"RL-train split (dashed) vs held-out (solid), {seeds_txt}",
+                styles={k: {"color": colours[k.rsplit(" ", 1)[0]], "ls": "--" if k.endswith("RL-train") else "-"}
+                        for k in curves_split})
     frames = torch.nonzero(held).reshape(-1)[:cfg.gallery_frames].tolist()
     plot_gallery(policy, pool, frames, out / "gallery_sft.png", num_steps=cfg.num_steps)
     if "multi" in variants:

@@ -49,12 +49,13 @@ def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], log
 
 
 def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: Path, ylabel: str,
-                title: str, xlabel: str = "GRPO iteration", logy: bool = False) -> None:
-    """One line per name: (x, y)."""
+                title: str, xlabel: str = "GRPO iteration", logy: bool = False,
+                styles: Mapping[str, Mapping[str, object]] | None = None) -> None:
+    """One line per name: (x, y); ``styles[name]`` adds matplotlib line options (colour, line style)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for name, (x, y) in series.items():
-        ax.plot(x, y, marker="o" if len(x) < 60 else None, ms=3, label=name)
+        ax.plot(x, y, marker="o" if len(x) < 60 else None, ms=3, label=name, **dict((styles or {}).get(name, {})))
     if logy:
         ax.set_yscale("log")
     _finish(plt, fig, ax, path, xlabel, ylabel, title)
