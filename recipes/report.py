@@ -380,11 +380,11 @@ def findings_section(runs: dict, cfg, bok: dict, ks: list[int], logged: float) -
 
 
 def code_version() -> str:
-    """The git commit of the code that wrote the report (``+dirty`` with uncommitted changes), or 'unknown'."""
+    """The git commit of the code that wrote the report (``+dirty`` with uncommitted changes outside reports/)."""
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!reports"],
+                               capture_output=True, text=True, check=True).stdout.strip()  # reports are outputs
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head.stdout.strip() + ("+dirty" if dirty else "")
