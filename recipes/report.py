@@ -82,7 +82,7 @@ def run_recipe(script: str, run_dir: Path, args: list[str], done: callable) -> f
 
 
 class EvalCache:
-    """Evaluation results on disk, keyed by the checkpoint's bytes and the evaluation's settings.
+    """Evaluation results on disk, keyed by the checkpoints' bytes and the settings (benchmark build, scenes, steps).
 
     Rewriting a report (a new table, a fixed caption) then costs seconds instead of re-decoding every model; a new
     or retrained checkpoint has a different hash and is evaluated afresh.
@@ -113,7 +113,7 @@ class EvalCache:
 
 
 def peak(rows: list[dict]) -> dict:
-    evals = [r for r in rows if "eval/rfs/held_out" in r]
+    evals = _held(rows)
     best = max(evals, key=lambda r: r["eval/rfs/held_out"])
     return {"init": evals[0], "peak": best}
 
@@ -156,8 +156,9 @@ def main(argv: list[str] | None = None) -> Path:
         variants.setdefault(name, []).append(d)
 
     # 3. Evaluation on the held-out split.
+    uncond_ckpt = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST
     policy, sft_payload = policy_from_checkpoint(sft_ckpt)
-    uncond, _ = policy_from_checkpoint(sft_dirs["uncond"] / CHECKPOINT_DIR / LAST)
+    uncond, _ = policy_from_checkpoint(uncond_ckpt)
     bench = load_benchmark(sft_payload["config"]["dataset"], tuple(policy.image_keys))
     pool, held = bench.pool.frames, pool_held_out(bench)
     hpool = pool[held]
@@ -165,15 +166,16 @@ def main(argv: list[str] | None = None) -> Path:
                                   hpool[keys.INIT_SPEED].reshape(-1)).score.double().mean().item()
     n = cfg.best_of_k_samples
     ks = [k for k in (1, 2, 4, 8, 16, 32, 64, 128) if k <= n]
-    curves, bok = {}, {}
+    bok = {}
     t0 = time.perf_counter()
     cache = EvalCache(root / "eval-cache")
-    uncond_ckpt = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST
+    # What an evaluation depends on besides the checkpoints: the scenes it decodes and the decode itself.
+    settings = {"benchmark": [bench.meta.get("benchmark_version"), bench.meta.get("content_hash")],
+                "scenes": int(held.sum()), "num_steps": cfg.num_steps}
     if n:
-        curves, bok = best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, sft_ckpt, uncond_ckpt)
+        bok = best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, settings, sft_ckpt, uncond_ckpt)
     timings["eval-best-of-k"] = (time.perf_counter() - t0) if cache.computed else "cached"
     t0, before = time.perf_counter(), cache.computed
-    settings = {"num_steps": cfg.num_steps, "held_out": int(held.sum())}
 
     def diversity_of(ckpt: Path) -> dict[str, float]:
         return cache.get("diversity", [ckpt], settings,
@@ -215,11 +217,12 @@ def main(argv: list[str] | None = None) -> Path:
     return out / "report.md"
 
 
-def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, ckpt, uncond_ckpt):  # noqa: ANN001, ANN201
+def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, settings, ckpt,  # noqa: ANN001, ANN201
+                      uncond_ckpt):  # noqa: ANN001
     """Figure 3: curves for ordinary SFT, the four per-sample strategies and 8-intent pooling (+ CSV/JSON/PNG)."""
     n = cfg.best_of_k_samples
     curves, bok = {}, {}
-    settings = {"n": n, "num_steps": cfg.num_steps, "scenes": hpool.batch_size[0]}
+    settings = {**settings, "n": n}
 
     def scores_of(model, model_ckpt, strategy):  # noqa: ANN001, ANN202
         return cache.get(f"proposals-{strategy}", [model_ckpt], settings, lambda: score_proposals(
@@ -241,7 +244,7 @@ def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, ckpt, 
         f.write("curve," + ",".join(f"K={k}" for k in ks) + "\n")
         for label, ys in curves.items():
             f.write(f"{label}," + ",".join(f"{y:.4f}" for y in ys) + "\n")
-    return curves, bok
+    return bok
 
 
 def _recipe_config(script: str, args: list[str]):  # noqa: ANN202

@@ -88,6 +88,26 @@ def test_report_sums_the_logged_time_of_resumed_segments(load_recipe):
                                    [{"step": 0, "eval/rfs/held_out": 2.0}]], "eval/rfs/held_out") == ([0], [1.5])
 
 
+def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(load_recipe, tmp_path):
+    report = load_recipe("report")
+    ckpt = tmp_path / "a.pt"
+    ckpt.write_bytes(b"weights-1")
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return torch.tensor([float(len(calls))])
+
+    cache = report.EvalCache(tmp_path / "cache")
+    first = cache.get("d", [ckpt], {"benchmark": "x", "n": 4}, compute)
+    assert torch.equal(cache.get("d", [ckpt], {"n": 4, "benchmark": "x"}, compute), first)  # key order is irrelevant
+    assert len(calls) == 1 and cache.computed == 1
+    cache.get("d", [ckpt], {"benchmark": "y", "n": 4}, compute)  # another benchmark build
+    ckpt.write_bytes(b"weights-2")
+    assert float(report.EvalCache(tmp_path / "cache").get("d", [ckpt], {"benchmark": "x", "n": 4}, compute)) == 3.0
+    assert len(calls) == 3
+
+
 def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
     import json
     import os
