@@ -364,22 +364,56 @@ def findings_section(runs: dict, cfg, bok: dict, ks: list[int], logged: float) -
                        f"({best_single[1].split('/', 1)[-1]}) reaches {best_single[0]:.3f}.")
     if "multi" in runs:
         m = [peak(r)["peak"]["eval/rfs/held_out"] for r in runs["multi"]]
-        mm = sum(m) / len(m)
-        worse = []
-        for name in cfg.strategies:
-            if name != "multi" and name in runs:
-                v = [peak(r)["peak"]["eval/rfs/held_out"] for r in runs[name]]
-                if sum(v) / len(v) >= mm:
-                    worse.append(f"{name} {mean_spread(v)}")
-        n_seeds = len(m)
+        others = {name: [peak(r)["peak"]["eval/rfs/held_out"] for r in runs[name]]
+                  for name in cfg.strategies if name != "multi" and name in runs}
         end = {name: mean_spread([_held(r)[-1]["eval/rfs/held_out"] for r in runs[name]])
                for name in cfg.strategies if name in runs}
-        out.append(f"- *Multi-intent GRPO beats every single-intent recipe* (held-out peak, {n_seeds} seed"
-                   f"{'s' if n_seeds > 1 else ''}): multi {mean_spread(m)} — "
-                   + ("**holds**." if not worse else "**does not hold here**: " + "; ".join(worse)
-                      + " match or beat it.")
-                   + " At the last iteration: " + ", ".join(f"{k} {v}" for k, v in end.items()) + ".")
+        if others:
+            out.append(multi_intent_claim(m, others) + " At the last iteration: "
+                       + ", ".join(f"{k} {v}" for k, v in end.items()) + ".")
     return ["## The paper's claims, as measured here", "", *out, ""] if out else []
+
+
+def seed_margin(a: list[float], b: list[float]) -> tuple[float, float]:
+    """Difference of seed means ``mean(a) - mean(b)`` and its standard error ``sqrt(s_a²/n_a + s_b²/n_b)``
+    (sample variances; NaN with fewer than two seeds on either side)."""
+    def mean_var(v: list[float]) -> tuple[float, float]:
+        mu = sum(v) / len(v)
+        return mu, (sum((x - mu) ** 2 for x in v) / (len(v) - 1) if len(v) > 1 else float("nan"))
+
+    (ma, va), (mb, vb) = mean_var(a), mean_var(b)
+    return ma - mb, (va / len(a) + vb / len(b)) ** 0.5
+
+
+def multi_intent_claim(multi: list[float], others: dict[str, list[float]]) -> str:
+    """DIAL's Table 2 claim checked with the seed noise: a margin counts only beyond two standard errors.
+
+    With one seed there is no spread to compare against, so the verdict is nominal and says so.
+    """
+    n = min(len(multi), *(len(v) for v in others.values()))
+    head = (f"- *Multi-intent GRPO beats every single-intent recipe* (held-out peak, {len(multi)} seed"
+            f"{'s' if len(multi) > 1 else ''}): multi {mean_spread(multi)} — ")
+    margins = {name: seed_margin(multi, v) for name, v in others.items()}
+    if n < 2:
+        closest = min(margins, key=lambda k: margins[k][0])
+        d = margins[closest][0]
+        return head + (f"**{'nominally holds' if d > 0 else 'nominally does not hold'}** (closest: {closest}, "
+                       f"margin {d:+.3f}); one seed has no spread to judge a margin by, so this is not a finding "
+                       "(the `full` preset runs three).")
+    beaten = [f"{k} {mean_spread(others[k])} ({d:+.3f} ± {se:.3f})" for k, (d, se) in margins.items() if d < -2 * se]
+    tied = [f"{k} {mean_spread(others[k])} ({d:+.3f} ± {se:.3f})" for k, (d, se) in margins.items()
+            if abs(d) <= 2 * se]
+    wins = [f"{k} ({d:+.3f} ± {se:.3f})" for k, (d, se) in margins.items() if d > 2 * se]
+    parts = []
+    if beaten:
+        parts.append("; ".join(beaten) + " beat it")
+    if tied:
+        parts.append("; ".join(tied) + " within the noise")
+    if wins:
+        parts.append("it beats " + ", ".join(wins))
+    verdict = "does not hold here" if beaten else ("not shown here" if tied else "holds")
+    return (head + f"**{verdict}**: " + "; ".join(parts)
+            + " (margin ± its standard error over seeds; a margin counts beyond two standard errors).")
 
 
 def code_version() -> str:

@@ -65,18 +65,28 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
     bok = {"sft-uncond (ordinary SFT)": {1: 7.0, 8: 8.0, 16: 8.2},
            "intent/gt": {1: 7.1, 8: 8.6, 16: 8.9}, "intent/random": {1: 6.0, 8: 8.0, 16: 8.4},
            "intent/pooled (8 x n)": {1: float("nan"), 8: 8.3, 16: 9.1}}
-    runs = {"multi": [run(8.3), run(8.1)], "gt": [run(8.0), run(8.0)], "random": [run(8.3), run(8.2)]}
+    runs = {"multi": [run(8.30), run(8.28)], "gt": [run(8.00), run(8.02)], "random": [run(8.31), run(8.25)]}
     text = "\n".join(report.findings_section(runs, cfg, bok, ks, logged=8.5))
     assert "ordinary SFT reaches 8.200 at K = 16 against the logged 8.500 — **holds**" in text
     # gt crosses 8.5 at K = 8, pooling at 16; random (8.4) and ordinary SFT (8.2) never do.
     assert "**holds** for gt, pooled (8 x n) (earlier than ordinary SFT)" in text
     assert "gt 8, random never, pooled (8 x n) 16." in text
     assert "pooled 9.100 vs ordinary SFT 8.200 at K = 16 — **holds**" in text
-    # multi mean 8.2 (± 0.1) vs random 8.25: the claim fails and says which recipe beat it; gt (8.0) does not.
-    assert "multi 8.200 ± 0.100 — **does not hold here**: random 8.250 ± 0.050 match or beat it." in text
-    runs["random"] = [run(8.1), run(8.1)]
-    assert "— **holds**. At the last iteration: multi 8.200 ± 0.100, gt 8.000 ± 0.000, random 8.100 ± 0.000." in \
+    # By hand: multi 8.29 (sample var 2e-4), gt 8.01 (2e-4), random 8.28 (1.8e-3).
+    # gt: d = 0.28, SE = sqrt(1e-4 + 1e-4) = 0.0141 -> a win;
+    # random: d = 0.01, SE = sqrt(1e-4 + 9e-4) = 0.0316 -> noise.
+    assert ("multi 8.290 ± 0.010 — **not shown here**: random 8.280 ± 0.030 (+0.010 ± 0.032) within the noise; "
+            "it beats gt (+0.280 ± 0.014)") in text
+    runs["random"] = [run(8.10), run(8.12)]  # d = 0.18, SE = 0.0141: a win too
+    assert "multi 8.290 ± 0.010 — **holds**: it beats gt (+0.280 ± 0.014), random (+0.180 ± 0.014) (margin" in \
         report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
+    runs["random"] = [run(8.50), run(8.52)]  # d = -0.22, SE = 0.0141: random wins
+    line = report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
+    assert "— **does not hold here**: random 8.510 ± 0.010 (-0.220 ± 0.014) beat it; it beats gt" in line
+    assert "At the last iteration: multi 8.290 ± 0.010, gt 8.010 ± 0.010, random 8.510 ± 0.010." in line
+    one = {"multi": [run(8.222)], "gt": [run(8.0)], "random": [run(8.214)]}  # one seed: no spread, no finding
+    assert "multi 8.222 — **nominally holds** (closest: random, margin +0.008); one seed has no spread" in \
+        report.findings_section(one, cfg, {}, ks, 8.5)[-2]
 
 
 def test_report_sums_the_logged_time_of_resumed_segments(load_recipe):
