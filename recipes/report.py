@@ -85,13 +85,15 @@ class EvalCache:
     """Evaluation results on disk, keyed by the checkpoints' bytes and the settings (benchmark build, scenes, steps).
 
     Rewriting a report (a new table, a fixed caption) then costs seconds instead of re-decoding every model; a new
-    or retrained checkpoint has a different hash and is evaluated afresh.
+    or retrained checkpoint has a different hash and is evaluated afresh. Next to each entry a small JSON records
+    how long the evaluation took when it ran, so a report written from the cache still shows what it cost.
     """
 
     def __init__(self, root: Path) -> None:
         self.root = root
         self._digests: dict[Path, str] = {}
         self.computed = 0  # evaluations run (not read back) by this process
+        self.seconds = 0.0  # what the evaluations used so far cost when they ran (computed now or recorded)
 
     def digest(self, ckpt: Path) -> str:
         if ckpt not in self._digests:
@@ -101,14 +103,21 @@ class EvalCache:
     def get(self, what: str, ckpts: list[Path], settings: dict, compute: callable):  # noqa: ANN201
         key = json.dumps({"what": what, "ckpts": [self.digest(c) for c in ckpts], **settings}, sort_keys=True)
         path = self.root / f"{what}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pt"
+        stamp = path.with_suffix(".json")
         if path.exists():
+            if stamp.exists():
+                self.seconds += json.loads(stamp.read_text())["seconds"]
             return torch.load(path, weights_only=True)
+        t0 = time.perf_counter()
         value = compute()
+        seconds = time.perf_counter() - t0
         self.computed += 1
+        self.seconds += seconds
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         torch.save(value, tmp)
         tmp.replace(path)
+        stamp.write_text(json.dumps({"seconds": round(seconds, 2), "key": json.loads(key)}))
         return value
 
 
@@ -175,6 +184,7 @@ def main(argv: list[str] | None = None) -> Path:
     if n:
         bok = best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, settings, sft_ckpt, uncond_ckpt)
     timings["eval-best-of-k"] = (time.perf_counter() - t0) if cache.computed else "cached"
+    eval_seconds = {"eval-best-of-k": cache.seconds}
     t0, before = time.perf_counter(), cache.computed
 
     def diversity_of(ckpt: Path) -> dict[str, float]:
@@ -186,6 +196,7 @@ def main(argv: list[str] | None = None) -> Path:
         ds = [diversity_of(d / CHECKPOINT_DIR / LAST) for d in dirs]
         diversity[name] = {k: [x[k] for x in ds] for k in ds[0]}
     timings["eval-diversity"] = (time.perf_counter() - t0) if cache.computed > before else "cached"
+    eval_seconds["eval-diversity"] = cache.seconds - eval_seconds["eval-best-of-k"]
 
     sft_rows = {k: read_metrics(d) for k, d in sft_dirs.items()}
     plot_curves({f"SFT {k}": ([r["step"] for r in rows if "losses/flow" in r],
@@ -212,7 +223,8 @@ def main(argv: list[str] | None = None) -> Path:
         best_multi = variants["multi"][0] / CHECKPOINT_DIR / "best.pt"
         plot_gallery(policy_from_checkpoint(best_multi)[0], pool, frames, out / "gallery_multi_peak.png",
                      num_steps=cfg.num_steps)
-    write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings, sft_rows)
+    write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings, sft_rows,
+                 eval_seconds)
     print(f"[report] wrote {(out / 'report.md').resolve()}")
     return out / "report.md"
 
@@ -428,7 +440,7 @@ def code_version() -> str:
 
 
 def write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings,  # noqa: ANN001
-                 sft_rows) -> None:  # noqa: ANN001
+                 sft_rows, eval_seconds) -> None:  # noqa: ANN001
     lines = [f"# DIAL on the embedded benchmark — report `{cfg.name}`", ""]
     lines += [f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `{invocation}` at commit "
               f"`{code_version()}`. Held-out = the 100-sequence hash split (split_seed 43) of the RFS pool. "
@@ -501,11 +513,12 @@ def write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, command
         seeds = cfg.seeds if name in cfg.strategies else (0,)
         recorded.update({f"grpo-{name}-s{seed}": training_seconds(rows)
                          for seed, rows in zip(seeds, rows_list, strict=True)})
+    recorded.update({k: v for k, v in eval_seconds.items() if v > 0})  # 0: cached before times were recorded
     lines += ["## Commands", "", "```", *commands, "```", "", "## Wall time (s, this machine)", "",
               "`this invocation`: what the driver spent on the job now (`reused`: it had finished before; "
-              "`cached`: every evaluation was read from the cache); `training`: the run's own logged time, "
-              "summed over resumed segments.", "",
-              markdown_table(["job", "this invocation", "training"],
+              "`cached`: every evaluation was read from the cache); `own time`: a training run's logged time, "
+              "summed over resumed segments, or what an evaluation took when it ran (kept with the cache).", "",
+              markdown_table(["job", "this invocation", "own time"],
                              [[k, v if isinstance(v, str) else f"{v:.0f}" if v else "reused",
                                f"{recorded[k]:.0f}" if k in recorded else "--"]
                               for k, v in timings.items()]), ""]

@@ -2,6 +2,8 @@
 
 import itertools
 import math
+import re
+import time
 
 import pytest
 import torch
@@ -106,10 +108,16 @@ def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(load_reci
 
     def compute():
         calls.append(1)
+        time.sleep(0.05)
         return torch.tensor([float(len(calls))])
 
     cache = report.EvalCache(tmp_path / "cache")
     first = cache.get("d", [ckpt], {"benchmark": "x", "n": 4}, compute)
+    spent = cache.seconds
+    assert spent >= 0.05
+    reader = report.EvalCache(tmp_path / "cache")  # a later report: reads the value and what it cost back
+    assert torch.equal(reader.get("d", [ckpt], {"benchmark": "x", "n": 4}, compute), first)
+    assert reader.computed == 0 and reader.seconds == pytest.approx(spent, abs=0.01)
     assert torch.equal(cache.get("d", [ckpt], {"n": 4, "benchmark": "x"}, compute), first)  # key order is irrelevant
     assert len(calls) == 1 and cache.computed == 1
     cache.get("d", [ckpt], {"benchmark": "y", "n": 4}, compute)  # another benchmark build
@@ -155,3 +163,5 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
     assert report().count("reusing finished run") == 6  # 2 SFT + multi, random, reward-A, S1
     assert (out / "best_of_k.json").read_text() == bok_text
     assert sorted(p.name for p in (runs / "eval-cache").iterdir()) == cached
+    timing = re.search(r"\| eval-best-of-k \| cached \| (\d+) \|", (out / "report.md").read_text())
+    assert timing is not None  # written from the cache, the table still shows what the evaluation cost
