@@ -21,14 +21,43 @@ from dial_trl.splits import NUM_HELD_OUT, held_out_mask
 
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
+MACHINES = "machines.jsonl"
 
 
 class RunDirError(RuntimeError):
     """A run directory would be silently reused or overwritten."""
 
 
+def machine_info() -> dict[str, Any]:
+    """What a result depends on besides code, data and seeds.
+
+    Runs are bit-exact on one machine but not across CPUs: the instruction set torch dispatches its kernels to
+    (``torch.backends.cpu.get_cpu_capability()``) changes float rounding, and training amplifies it (README,
+    "Reproducibility"). So every run directory records the machine of each of its segments.
+    """
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
+            "torch": torch.__version__, "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+
+
+def describe_machine(info: dict[str, Any]) -> str:
+    gpu = f", {info['cuda']}" if info.get("cuda") else ""
+    return f"{info['cpu']} ({info['cpu_capability']}, {info['threads']} threads{gpu}), torch {info['torch']}"
+
+
 def prepare_run_dir(run_dir: str | Path, resume: bool) -> Path:
-    """Create ``run_dir``; refuse to reuse one that holds checkpoints unless resuming, and vice versa."""
+    """Create ``run_dir``; refuse to reuse one that holds checkpoints unless resuming, and vice versa.
+
+    Appends this segment's :func:`machine_info` to ``machines.jsonl`` in the run directory (one line per start or
+    resume), so a report can say where its numbers were computed.
+    """
     run_dir = Path(run_dir)
     last = run_dir / CHECKPOINT_DIR / LAST
     if resume and not last.exists():
@@ -37,6 +66,9 @@ def prepare_run_dir(run_dir: str | Path, resume: bool) -> Path:
         raise RunDirError(f"{run_dir} already holds a run ({last}); pass --resume to continue it, or choose "
                           "another --exp-name / --run-dir")
     (run_dir / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+    with open(run_dir / MACHINES, "a") as f:
+        f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resume": resume,
+                            **machine_info()}) + "\n")
     return run_dir
 
 

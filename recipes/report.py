@@ -31,7 +31,16 @@ from dial_trl.evaluation.diversity import diversity_metrics, score_proposals, st
 from dial_trl.evaluation.plots import markdown_table, mean_spread, plot_best_of_k, plot_curves, plot_gallery
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.rewards.rfs import REWARD_VARIANTS, rater_feedback_score
-from dial_trl.training import CHECKPOINT_DIR, LAST, policy_from_checkpoint, pool_held_out, read_metrics
+from dial_trl.training import (
+    CHECKPOINT_DIR,
+    LAST,
+    MACHINES,
+    describe_machine,
+    machine_info,
+    policy_from_checkpoint,
+    pool_held_out,
+    read_metrics,
+)
 
 SINGLE = ("gt", "predicted", "top_rater", "random")
 
@@ -223,8 +232,9 @@ def main(argv: list[str] | None = None) -> Path:
         best_multi = variants["multi"][0] / CHECKPOINT_DIR / "best.pt"
         plot_gallery(policy_from_checkpoint(best_multi)[0], pool, frames, out / "gallery_multi_peak.png",
                      num_steps=cfg.num_steps)
+    machines = training_machines([*sft_dirs.values(), *(d for dirs in variants.values() for d in dirs)])
     write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings, sft_rows,
-                 eval_seconds)
+                 eval_seconds, machines)
     print(f"[report] wrote {(out / 'report.md').resolve()}")
     return out / "report.md"
 
@@ -386,6 +396,16 @@ def findings_section(runs: dict, cfg, bok: dict, ks: list[int], logged: float) -
     return ["## The paper's claims, as measured here", "", *out, ""] if out else []
 
 
+def training_machines(run_dirs: list[Path]) -> dict[str, int]:
+    """How many run segments (starts and resumes) ran on each machine, from the runs' ``machines.jsonl``."""
+    counts: dict[str, int] = {}
+    for d in run_dirs:
+        lines = (d / MACHINES).read_text().splitlines() if (d / MACHINES).exists() else []
+        for m in [describe_machine(json.loads(line)) for line in lines] or ["a machine it did not record"]:
+            counts[m] = counts.get(m, 0) + 1
+    return counts
+
+
 def seed_margin(a: list[float], b: list[float]) -> tuple[float, float]:
     """Difference of seed means ``mean(a) - mean(b)`` and its standard error ``sqrt(s_a²/n_a + s_b²/n_b)``
     (sample variances; NaN with fewer than two seeds on either side)."""
@@ -440,12 +460,15 @@ def code_version() -> str:
 
 
 def write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings,  # noqa: ANN001
-                 sft_rows, eval_seconds) -> None:  # noqa: ANN001
+                 sft_rows, eval_seconds, machines) -> None:  # noqa: ANN001
     lines = [f"# DIAL on the embedded benchmark — report `{cfg.name}`", ""]
     lines += [f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `{invocation}` at commit "
               f"`{code_version()}`. Held-out = the 100-sequence hash split (split_seed 43) of the RFS pool. "
               f"Seeds: {list(cfg.seeds)}. GRPO iterations and model sizes are reduced for 2 CPU cores: these "
-              "numbers test the mechanisms, not the paper's absolute values.", ""]
+              "numbers test the mechanisms, not the paper's absolute values.", "",
+              f"Written on {describe_machine(machine_info())}; the trainings ran on "
+              + "; ".join(f"{m} ({n} run segment{'s' if n > 1 else ''})" for m, n in machines.items())
+              + ". Runs are bit-exact on one machine, not across CPU instruction sets.", ""]
     srows = []
     for kind, rows in sft_rows.items():
         ev = [r for r in rows if "eval/rfs/held_out" in r][-1]

@@ -149,6 +149,11 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
                     "Samples per intent", "claims, as measured"):
         assert section in text
     assert "| reward-A | max | -- | standard (3, 5) s |" in text
+    # 2 SFT + multi, random, reward-A, S1: six runs, one segment each, all on this machine.
+    from dial_trl.training import describe_machine, machine_info
+
+    here = describe_machine({**machine_info(), "threads": 2})  # the recipes' default --threads
+    assert f"the trainings ran on {here} (6 run segments)." in text
     for png in ("best_of_k.png", "training_curves.png", "train_vs_held.png", "gallery_sft.png",
                 "samples_per_intent.png"):
         assert (out / png).stat().st_size > 1000

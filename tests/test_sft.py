@@ -132,6 +132,11 @@ def test_resume_is_exact(tmp_path, smoke_benchmark, load_recipe):
     la = [r["losses/flow"] for r in read_metrics(tmp_path / "full") if "losses/flow" in r]
     lb = [r["losses/flow"] for r in read_metrics(split) if "losses/flow" in r]
     assert la == lb and len(la) == 6
+    # Each segment records the machine it ran on (results are bit-exact per machine, not across CPU ISAs).
+    segments = [json.loads(line) for line in (split / "machines.jsonl").read_text().splitlines()]
+    assert [s["resume"] for s in segments] == [False, True]
+    assert all(s["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and s["threads"] == 2
+               and s["torch"] == torch.__version__ for s in segments)
 
 
 def _interrupt_after(sft, argv, stop_at):
