@@ -26,7 +26,7 @@ from dial_trl import keys
 from dial_trl.checkpoint import load_checkpoint
 from dial_trl.config import option, parse_config
 from dial_trl.data import load_benchmark
-from dial_trl.evaluation.best_of_k import best_of_k_curve, expected_best_pooled
+from dial_trl.evaluation.best_of_k import expected_best_of_k, expected_best_pooled, paired_margin
 from dial_trl.evaluation.diversity import diversity_metrics, score_proposals, strategy_proposals
 from dial_trl.evaluation.plots import markdown_table, mean_spread, plot_best_of_k, plot_curves, plot_gallery
 from dial_trl.intents import NUM_INTENTS
@@ -180,18 +180,22 @@ def main(argv: list[str] | None = None) -> Path:
     bench = load_benchmark(sft_payload["config"]["dataset"], tuple(policy.image_keys))
     pool, held = bench.pool.frames, pool_held_out(bench)
     hpool = pool[held]
-    logged = rater_feedback_score(hpool[keys.ACTION], hpool[keys.RATER_TRAJECTORIES], hpool[keys.RATER_SCORES],
-                                  hpool[keys.INIT_SPEED].reshape(-1)).score.double().mean().item()
+    logged_scenes = rater_feedback_score(hpool[keys.ACTION], hpool[keys.RATER_TRAJECTORIES],
+                                         hpool[keys.RATER_SCORES], hpool[keys.INIT_SPEED].reshape(-1)).score.double()
+    logged = logged_scenes.mean().item()
     n = cfg.best_of_k_samples
     ks = [k for k in (1, 2, 4, 8, 16, 32, 64, 128) if k <= n]
-    bok = {}
+    bok, per_scene = {}, {}
     t0 = time.perf_counter()
     cache = EvalCache(root / "eval-cache")
     # What an evaluation depends on besides the checkpoints: the scenes it decodes and the decode itself.
     settings = {"benchmark": [bench.meta.get("benchmark_version"), bench.meta.get("content_hash")],
                 "scenes": int(held.sum()), "num_steps": cfg.num_steps}
     if n:
-        bok = best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, settings, sft_ckpt, uncond_ckpt)
+        per_scene = best_of_k_section(cfg, policy, uncond, hpool, ks, logged_scenes, out, cache, settings,
+                                      sft_ckpt, uncond_ckpt)
+        bok = {lbl: {k: float(v.mean()) if v is not None else float("nan") for k, v in c.items()}
+               for lbl, c in per_scene.items()}
     timings["eval-best-of-k"] = (time.perf_counter() - t0) if cache.computed else "cached"
     eval_seconds = {"eval-best-of-k": cache.seconds}
     t0, before = time.perf_counter(), cache.computed
@@ -234,16 +238,20 @@ def main(argv: list[str] | None = None) -> Path:
                      num_steps=cfg.num_steps)
     machines = training_machines([*sft_dirs.values(), *(d for dirs in variants.values() for d in dirs)])
     write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings, sft_rows,
-                 eval_seconds, machines)
+                 eval_seconds, machines, {**per_scene, "logged": logged_scenes} if per_scene else {})
     print(f"[report] wrote {(out / 'report.md').resolve()}")
     return out / "report.md"
 
 
-def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, settings, ckpt,  # noqa: ANN001, ANN201
-                      uncond_ckpt):  # noqa: ANN001
-    """Figure 3: curves for ordinary SFT, the four per-sample strategies and 8-intent pooling (+ CSV/JSON/PNG)."""
+def best_of_k_section(cfg, policy, uncond, hpool, ks, logged_scenes, out, cache, settings, ckpt,  # noqa: ANN001
+                      uncond_ckpt) -> dict[str, dict[int, torch.Tensor | None]]:  # noqa: ANN001
+    """Figure 3: curves for ordinary SFT, the four per-sample strategies and 8-intent pooling (+ CSV/JSON/PNG).
+
+    Returns each curve's per-scene expected best-of-K [F] for every K (``None`` where the pooled curve has no
+    equal-budget point), so claims can be judged against the scene-sampling noise.
+    """
     n = cfg.best_of_k_samples
-    curves, bok = {}, {}
+    per_scene: dict[str, dict[int, torch.Tensor | None]] = {}
     settings = {**settings, "n": n}
 
     def scores_of(model, model_ckpt, strategy):  # noqa: ANN001, ANN202
@@ -252,21 +260,31 @@ def best_of_k_section(cfg, policy, uncond, hpool, ks, logged, out, cache, settin
 
     for label, model, model_ckpt, strategy in [("sft-uncond (ordinary SFT)", uncond, uncond_ckpt, "unconditional"),
                                                *[(f"intent/{s}", policy, ckpt, s) for s in SINGLE]]:
-        curves[label] = best_of_k_curve(scores_of(model, model_ckpt, strategy), ks)
+        scores = scores_of(model, model_ckpt, strategy)
+        per_scene[label] = {k: expected_best_of_k(scores, k) for k in ks}
     pooled_scores = scores_of(policy, ckpt, "pooled")
     pooled_scores = pooled_scores.reshape(-1, NUM_INTENTS, n // NUM_INTENTS)
-    pk = [k for k in ks if k >= NUM_INTENTS and k % NUM_INTENTS == 0]
-    curves["intent/pooled (8 x n)"] = [float("nan")] * (len(ks) - len(pk)) + [
-        float(expected_best_pooled(pooled_scores, k // NUM_INTENTS).mean()) for k in pk]
-    for label, ys in curves.items():
-        bok[label] = dict(zip(ks, ys, strict=True))
-    plot_best_of_k(curves, ks, logged, out / "best_of_k.png")
-    (out / "best_of_k.json").write_text(json.dumps({"K": ks, "logged_rfs": logged, "curves": bok}, indent=1))
+    per_scene["intent/pooled (8 x n)"] = {
+        k: expected_best_pooled(pooled_scores, k // NUM_INTENTS) if k >= NUM_INTENTS and k % NUM_INTENTS == 0
+        else None for k in ks}
+    curves = {lbl: [float(v.mean()) if v is not None else float("nan") for v in c.values()]
+              for lbl, c in per_scene.items()}
+    stderr = {lbl: [paired_margin(v, 0.0)[1] if v is not None else float("nan") for v in c.values()]
+              for lbl, c in per_scene.items()}
+    margins = {lbl: {k: paired_margin(v, logged_scenes) for k, v in c.items() if v is not None}
+               for lbl, c in per_scene.items()}
+    logged = float(logged_scenes.mean())
+    plot_best_of_k(curves, ks, logged, out / "best_of_k.png", stderr=stderr)
+    (out / "best_of_k.json").write_text(json.dumps({
+        "K": ks, "logged_rfs": logged, "curves": {lbl: dict(zip(ks, ys, strict=True)) for lbl, ys in curves.items()},
+        "stderr": {lbl: dict(zip(ks, ys, strict=True)) for lbl, ys in stderr.items()},
+        "margin_vs_logged": {lbl: {k: {"mean": m, "stderr": e} for k, (m, e) in mk.items()}
+                             for lbl, mk in margins.items()}}, indent=1))
     with (out / "best_of_k.csv").open("w") as f:
         f.write("curve," + ",".join(f"K={k}" for k in ks) + "\n")
         for label, ys in curves.items():
             f.write(f"{label}," + ",".join(f"{y:.4f}" for y in ys) + "\n")
-    return bok
+    return per_scene
 
 
 def _recipe_config(script: str, args: list[str]):  # noqa: ANN202
@@ -352,37 +370,58 @@ def reward_ablation_section(runs: dict, out: Path) -> list[str]:
     return lines
 
 
-def findings_section(runs: dict, cfg, bok: dict, ks: list[int], logged: float) -> list[str]:  # noqa: ANN001
-    """The paper's four claims, each checked against this run's numbers (a finding, not a target)."""
+def findings_section(runs: dict, cfg, bok: dict, ks: list[int], logged: float,  # noqa: ANN001
+                     per_scene: dict | None = None) -> list[str]:
+    """The paper's four claims, each checked against this run's numbers (a finding, not a target).
+
+    Best-of-K claims compare per-scene expected best-of-K values on the same held-out scenes (``per_scene``:
+    label → K → [F], plus ``"logged"`` → [F]); a margin counts beyond two standard errors over scenes, so a
+    crossing within the scene-sampling noise is reported as not resolved rather than as a crossing.
+    """
     out = []
-    if bok:
-        sft = bok.get("sft-uncond (ordinary SFT)", {})
+    if bok and per_scene:
+        ref = per_scene["logged"]
+        sft_label = "sft-uncond (ordinary SFT)"
         kmax = ks[-1]
-        if sft:
+
+        def vs_logged(label: str, k: int) -> tuple[float, float] | None:
+            v = per_scene.get(label, {}).get(k)
+            return None if v is None else paired_margin(v, ref)
+
+        def clear_cross(label: str) -> int | None:  # first K clearly above the logged line
+            return next((k for k in ks if (m := vs_logged(label, k)) and m[0] > 2 * m[1]), None)
+
+        if sft_label in bok:
+            m, se = vs_logged(sft_label, kmax)
+            verdict = ("**holds**" if m < -2 * se else
+                       f"**does not hold here** (clearly above from K = {clear_cross(sft_label)})" if m > 2 * se
+                       else "**not resolved** (within two standard errors)")
             out.append(f"- *SFT best-of-K saturates below the logged trajectory*: ordinary SFT reaches "
-                       f"{sft[kmax]:.3f} at K = {kmax} against the logged {logged:.3f} — "
-                       + ("**holds**." if sft[kmax] < logged else "**does not hold here** (it crosses at K = "
-                          f"{min(k for k in ks if sft[k] >= logged)})."))
-        cross = {lbl: next((k for k in ks if v[k] >= logged), None) for lbl, v in bok.items()}
-        intent_cross = {lbl: k for lbl, k in cross.items() if lbl.startswith("intent/") and k is not None}
-        if intent_cross:
-            sft_k = cross.get("sft-uncond (ordinary SFT)")
-            earlier = [lbl.split("/", 1)[-1] for lbl, k in intent_cross.items() if sft_k is None or k < sft_k]
-            verdict = (f"**holds** for {', '.join(earlier)} (earlier than ordinary SFT)" if earlier else
-                       "**does not hold here**: no intent strategy crosses earlier than ordinary SFT")
-            out.append(f"- *Intent-CFG sampling crosses the logged line at small K*: {verdict}. First K at or above "
-                       "the logged line: " + ", ".join(f"{a.split('/', 1)[-1]} {b or 'never'}"
-                                                       for a, b in cross.items()) + ".")
-        else:
-            out.append("- *Intent-CFG sampling crosses the logged line at small K*: **does not hold here** — no "
-                       f"intent curve reaches {logged:.3f} by K = {kmax}.")
-        pooled = bok.get("intent/pooled (8 x n)", {}).get(kmax)
-        if pooled is not None and sft:
+                       f"{bok[sft_label][kmax]:.3f} at K = {kmax} against the logged {logged:.3f} (margin {m:+.3f} "
+                       f"± {se:.3f} over scenes) — {verdict}.")
+        nominal = {lbl: next((k for k in ks if v[k] >= logged), None) for lbl, v in bok.items()}
+        clear = {lbl: clear_cross(lbl) for lbl in bok}
+        sft_k = clear.get(sft_label)
+        earlier = [lbl.split("/", 1)[-1] for lbl, k in clear.items() if lbl.startswith("intent/") and k is not None
+                   and (sft_k is None or k < sft_k)]
+        verdict = (f"**holds** for {', '.join(earlier)} (clearly above the logged line at a smaller K than "
+                   "ordinary SFT)" if earlier else
+                   "**does not hold here**: no intent strategy is clearly above the logged line earlier than "
+                   "ordinary SFT")
+        out.append(f"- *Intent-CFG sampling crosses the logged line at small K*: {verdict}. First K clearly above "
+                   "(margin beyond two standard errors) / at or above: " + ", ".join(
+                       f"{lbl.split('/', 1)[-1]} {clear[lbl] or 'never'} / {nominal[lbl] or 'never'}"
+                       for lbl in bok) + ".")
+        pooled = per_scene.get("intent/pooled (8 x n)", {}).get(kmax)
+        if pooled is not None and sft_label in per_scene:
+            m, se = paired_margin(pooled, per_scene[sft_label][kmax])
             best_single = max((v[kmax], lbl) for lbl, v in bok.items() if lbl.startswith("intent/")
                               and "pooled" not in lbl)
-            verdict = "**holds**" if pooled > sft[kmax] else "**does not hold here**"
-            out.append(f"- *Pooling over the eight intents lifts the ceiling*: pooled {pooled:.3f} vs ordinary SFT "
-                       f"{sft[kmax]:.3f} at K = {kmax} — {verdict} against SFT; the best single strategy "
+            verdict = ("**holds**" if m > 2 * se else "**does not hold here**" if m < -2 * se
+                       else "**not resolved**")
+            out.append(f"- *Pooling over the eight intents lifts the ceiling*: pooled {float(pooled.mean()):.3f} vs "
+                       f"ordinary SFT {bok[sft_label][kmax]:.3f} at K = {kmax} (margin {m:+.3f} ± {se:.3f} over "
+                       f"scenes) — {verdict} against SFT; the best single strategy "
                        f"({best_single[1].split('/', 1)[-1]}) reaches {best_single[0]:.3f}.")
     if "multi" in runs:
         m = [peak(r)["peak"]["eval/rfs/held_out"] for r in runs["multi"]]
@@ -460,7 +499,7 @@ def code_version() -> str:
 
 
 def write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, commands, timings,  # noqa: ANN001
-                 sft_rows, eval_seconds, machines) -> None:  # noqa: ANN001
+                 sft_rows, eval_seconds, machines, per_scene) -> None:  # noqa: ANN001
     lines = [f"# DIAL on the embedded benchmark — report `{cfg.name}`", ""]
     lines += [f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `{invocation}` at commit "
               f"`{code_version()}`. Held-out = the 100-sequence hash split (split_seed 43) of the RFS pool. "
@@ -510,11 +549,13 @@ def write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, command
               markdown_table(["group composition", "C", "S", "K", "held peak", "peak iter", "TR", "full RFS",
                               "held at end"], rows), ""]
     lines += reward_ablation_section(runs, out)
-    lines += findings_section(runs, cfg, bok, ks, logged)
+    lines += findings_section(runs, cfg, bok, ks, logged, per_scene)
     if bok:
         lines += ["## Proposal ceiling: expected best-of-K standard RFS (DIAL Figure 3)", "",
               f"Unbiased order-statistic estimates from N = {cfg.best_of_k_samples} ODE samples per held-out scene "
-              f"(fresh noise each); the pooled curve draws K/8 per intent. Logged trajectory: {logged:.3f}.", "",
+              f"(fresh noise each); the pooled curve draws K/8 per intent. Logged trajectory: {logged:.3f}. Bands: "
+              "±2 standard errors over the scenes (`best_of_k.json` has them, and each curve's margin over the "
+              "logged trajectory scene by scene).", "",
               "![best-of-K](best_of_k.png)", "",
               markdown_table(["curve", *[f"K={k}" for k in ks]],
                              [[lbl, *[f"{v:.3f}" if v == v else "" for v in vals.values()]]

@@ -8,7 +8,7 @@ import time
 import pytest
 import torch
 
-from dial_trl.evaluation.best_of_k import best_of_k_curve, expected_best_of_k, expected_best_pooled
+from dial_trl.evaluation.best_of_k import best_of_k_curve, expected_best_of_k, expected_best_pooled, paired_margin
 
 
 def brute_best_of_k(row, k):
@@ -55,6 +55,15 @@ def test_pooled_with_one_group_reduces_to_best_of_k():
     assert math.isfinite(float(expected_best_pooled(scores, 9).sum()))
 
 
+def test_paired_margin_is_the_mean_difference_and_its_standard_error():
+    a = torch.tensor([8.0, 9.0, 10.0, 11.0])
+    b = torch.tensor([8.0, 8.0, 8.0, 8.0])
+    # differences 0, 1, 2, 3: mean 1.5, sample std sqrt(5/3) = 1.2910, SE = 1.2910 / 2
+    assert paired_margin(a, b) == pytest.approx((1.5, (5 / 3) ** 0.5 / 2))
+    assert paired_margin(a, 8.0) == pytest.approx(paired_margin(a, b))
+    assert math.isnan(paired_margin(torch.tensor([1.0]), 0.0)[1])
+
+
 def test_report_claims_are_checked_against_the_numbers(load_recipe):
     report = load_recipe("report")
 
@@ -64,16 +73,34 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
 
     cfg = report.ReportConfig(strategies=("multi", "gt", "random"), seeds=(0, 1))
     ks = [1, 8, 16]
-    bok = {"sft-uncond (ordinary SFT)": {1: 7.0, 8: 8.0, 16: 8.2},
-           "intent/gt": {1: 7.1, 8: 8.6, 16: 8.9}, "intent/random": {1: 6.0, 8: 8.0, 16: 8.4},
-           "intent/pooled (8 x n)": {1: float("nan"), 8: 8.3, 16: 9.1}}
+    # Four scenes; the logged trajectory scores 8.5 on each. A curve "c + a" has per-scene values c + a_f, so its
+    # margin over the logged line is c - 8.5 with standard error std(a) / 2 (sample std over the 4 scenes).
+    a = torch.tensor([0.1, -0.1, 0.1, -0.1], dtype=torch.float64)  # std = 0.1155 -> SE = 0.0577
+    b = torch.tensor([0.1, 0.1, -0.1, -0.1], dtype=torch.float64)
+
+    def c(v, noise=a):
+        return v + noise
+
+    per_scene = {"sft-uncond (ordinary SFT)": {1: c(7.0), 8: c(8.0), 16: c(8.2)},
+                 "intent/gt": {1: c(7.1), 8: c(8.6), 16: c(8.9)},  # +0.1 at K = 8 is inside 2 SE (0.115)
+                 "intent/random": {1: c(6.0), 8: c(8.0), 16: c(8.4)},
+                 "intent/pooled (8 x n)": {1: None, 8: c(8.3), 16: c(9.1, b)},
+                 "logged": torch.full((4,), 8.5, dtype=torch.float64)}
+    bok = {lbl: {k: float(v.mean()) if v is not None else float("nan") for k, v in cv.items()}
+           for lbl, cv in per_scene.items() if lbl != "logged"}
     runs = {"multi": [run(8.30), run(8.28)], "gt": [run(8.00), run(8.02)], "random": [run(8.31), run(8.25)]}
-    text = "\n".join(report.findings_section(runs, cfg, bok, ks, logged=8.5))
-    assert "ordinary SFT reaches 8.200 at K = 16 against the logged 8.500 — **holds**" in text
-    # gt crosses 8.5 at K = 8, pooling at 16; random (8.4) and ordinary SFT (8.2) never do.
-    assert "**holds** for gt, pooled (8 x n) (earlier than ordinary SFT)" in text
-    assert "gt 8, random never, pooled (8 x n) 16." in text
-    assert "pooled 9.100 vs ordinary SFT 8.200 at K = 16 — **holds**" in text
+    text = "\n".join(report.findings_section(runs, cfg, bok, ks, 8.5, per_scene))
+    assert ("ordinary SFT reaches 8.200 at K = 16 against the logged 8.500 (margin -0.300 ± 0.058 over scenes) — "
+            "**holds**") in text
+    # gt is at or above 8.5 from K = 8 but clearly above only at 16; pooling clearly at 16; random, SFT never.
+    assert "**holds** for gt, pooled (8 x n) (clearly above the logged line at a smaller K" in text
+    assert "sft-uncond (ordinary SFT) never / never, gt 16 / 8, random never / never, pooled (8 x n) 16 / 16." in text
+    # pooled - SFT at K = 16: 0.9 + (b - a) = 0.9 + [0, .2, -.2, 0]: std 0.1633, SE 0.0816.
+    assert "pooled 9.100 vs ordinary SFT 8.200 at K = 16 (margin +0.900 ± 0.082 over scenes) — **holds**" in text
+    near = {**per_scene, "sft-uncond (ordinary SFT)": {1: c(7.0), 8: c(8.0), 16: c(8.55)}}  # +0.05 < 2 SE
+    bok_near = {**bok, "sft-uncond (ordinary SFT)": {1: 7.0, 8: 8.0, 16: 8.55}}
+    assert "— **not resolved** (within two standard errors)." in \
+        report.findings_section({}, cfg, bok_near, ks, 8.5, near)[2]
     # By hand: multi 8.29 (sample var 2e-4), gt 8.01 (2e-4), random 8.28 (1.8e-3).
     # gt: d = 0.28, SE = sqrt(1e-4 + 1e-4) = 0.0141 -> a win;
     # random: d = 0.01, SE = sqrt(1e-4 + 9e-4) = 0.0316 -> noise.

@@ -43,6 +43,14 @@ def best_of_k_curve(scores: torch.Tensor, ks: Sequence[int]) -> list[float]:
     return [float(expected_best_of_k(scores, k).mean()) for k in ks]
 
 
+def paired_margin(a: torch.Tensor, b: torch.Tensor | float) -> tuple[float, float]:
+    """Mean over scenes of ``a − b`` and its standard error ``std(a − b) / sqrt(F)`` (sample std; the same scenes
+    on both sides, so scene difficulty cancels). ``b`` may be a per-scene tensor [F] or a number."""
+    d = (a.double() - (b.double() if isinstance(b, torch.Tensor) else float(b))).reshape(-1)
+    se = float(d.std() / d.numel() ** 0.5) if d.numel() > 1 else float("nan")
+    return float(d.mean()), se
+
+
 def expected_best_pooled(scores: torch.Tensor, n_per_group: int) -> torch.Tensor:
     """E[max] when n samples are drawn from each of C groups: scores [F, C, N_c] → [F] (float64)."""
     f, c, n = scores.shape

@@ -37,12 +37,17 @@ def _finish(plt, fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> N
 
 
 def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], logged_rfs: float, path: Path,
-                   title: str = "Expected best-of-K standard RFS (held-out)") -> None:
+                   title: str = "Expected best-of-K standard RFS (held-out)",
+                   stderr: Mapping[str, Sequence[float]] | None = None) -> None:
+    """One line per curve; with ``stderr`` (per K, over scenes) a ±2 SE band around each."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     for name, ys in curves.items():
         style = "--" if name.startswith("sft-uncond") else "-"
-        ax.plot(list(ks)[:len(ys)], ys, style, marker="o", ms=3, label=name)
+        (line,) = ax.plot(list(ks)[:len(ys)], ys, style, marker="o", ms=3, label=name)
+        if stderr and name in stderr:
+            y, e = np.asarray(ys, dtype=float), 2 * np.asarray(stderr[name], dtype=float)
+            ax.fill_between(list(ks)[:len(ys)], y - e, y + e, color=line.get_color(), alpha=0.12, lw=0)
     ax.axhline(logged_rfs, color="red", ls="--", lw=1.2, label=f"logged ({logged_rfs:.2f})")
     ax.set_xscale("log", base=2)
     _finish(plt, fig, ax, path, "K (proposals per scene)", "E[best-of-K RFS]", title)
