@@ -274,7 +274,11 @@ def best_of_k_section(cfg, policy, uncond, hpool, ks, logged_scenes, out, cache,
     margins = {lbl: {k: paired_margin(v, logged_scenes) for k, v in c.items() if v is not None}
                for lbl, c in per_scene.items()}
     logged = float(logged_scenes.mean())
-    plot_best_of_k(curves, ks, logged, out / "best_of_k.png", stderr=stderr)
+    plot_best_of_k(curves, ks, logged, out / "best_of_k.png")
+    plot_best_of_k({lbl: [mk[k][0] if k in mk else float("nan") for k in ks] for lbl, mk in margins.items()}, ks,
+                   0.0, out / "best_of_k_margin.png", "Best-of-K minus the logged trajectory, scene by scene",
+                   stderr={lbl: [mk[k][1] if k in mk else float("nan") for k in ks] for lbl, mk in margins.items()},
+                   ylabel="mean over scenes of E[best-of-K] − logged RFS", reference="logged trajectory")
     (out / "best_of_k.json").write_text(json.dumps({
         "K": ks, "logged_rfs": logged, "curves": {lbl: dict(zip(ks, ys, strict=True)) for lbl, ys in curves.items()},
         "stderr": {lbl: dict(zip(ks, ys, strict=True)) for lbl, ys in stderr.items()},
@@ -553,10 +557,10 @@ def write_report(out, cfg, invocation, runs, diversity, bok, ks, logged, command
     if bok:
         lines += ["## Proposal ceiling: expected best-of-K standard RFS (DIAL Figure 3)", "",
               f"Unbiased order-statistic estimates from N = {cfg.best_of_k_samples} ODE samples per held-out scene "
-              f"(fresh noise each); the pooled curve draws K/8 per intent. Logged trajectory: {logged:.3f}. Bands: "
-              "±2 standard errors over the scenes (`best_of_k.json` has them, and each curve's margin over the "
-              "logged trajectory scene by scene).", "",
-              "![best-of-K](best_of_k.png)", "",
+              f"(fresh noise each); the pooled curve draws K/8 per intent. Logged trajectory: {logged:.3f}. The second "
+              "plot is each curve's margin over the logged trajectory on the same scenes, with ±2 standard errors "
+              "over scenes (also in `best_of_k.json`): where a band still covers 0 the crossing is not resolved.", "",
+              "![best-of-K](best_of_k.png)", "", "![best-of-K margin](best_of_k_margin.png)", "",
               markdown_table(["curve", *[f"K={k}" for k in ks]],
                              [[lbl, *[f"{v:.3f}" if v == v else "" for v in vals.values()]]
                                   for lbl, vals in bok.items()]), ""]

@@ -181,7 +181,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
 
     here = describe_machine({**machine_info(), "threads": 2})  # the recipes' default --threads
     assert f"the trainings ran on {here} (6 run segments)." in text
-    for png in ("best_of_k.png", "training_curves.png", "train_vs_held.png", "gallery_sft.png",
+    for png in ("best_of_k.png", "best_of_k_margin.png", "training_curves.png", "train_vs_held.png", "gallery_sft.png",
                 "samples_per_intent.png"):
         assert (out / png).stat().st_size > 1000
     bok_text = (out / "best_of_k.json").read_text()

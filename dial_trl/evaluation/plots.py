@@ -38,8 +38,10 @@ def _finish(plt, fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> N
 
 def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], logged_rfs: float, path: Path,
                    title: str = "Expected best-of-K standard RFS (held-out)",
-                   stderr: Mapping[str, Sequence[float]] | None = None) -> None:
-    """One line per curve; with ``stderr`` (per K, over scenes) a ±2 SE band around each."""
+                   stderr: Mapping[str, Sequence[float]] | None = None, ylabel: str = "E[best-of-K RFS]",
+                   reference: str | None = None) -> None:
+    """One line per curve against K, with the logged trajectory's line at ``logged_rfs`` (labelled ``reference``);
+    with ``stderr`` (per K) a ±2 SE band around each curve."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     for name, ys in curves.items():
@@ -48,9 +50,9 @@ def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], log
         if stderr and name in stderr:
             y, e = np.asarray(ys, dtype=float), 2 * np.asarray(stderr[name], dtype=float)
             ax.fill_between(list(ks)[:len(ys)], y - e, y + e, color=line.get_color(), alpha=0.12, lw=0)
-    ax.axhline(logged_rfs, color="red", ls="--", lw=1.2, label=f"logged ({logged_rfs:.2f})")
+    ax.axhline(logged_rfs, color="red", ls="--", lw=1.2, label=reference or f"logged ({logged_rfs:.2f})")
     ax.set_xscale("log", base=2)
-    _finish(plt, fig, ax, path, "K (proposals per scene)", "E[best-of-K RFS]", title)
+    _finish(plt, fig, ax, path, "K (proposals per scene)", ylabel, title)
 
 
 def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: Path, ylabel: str,
