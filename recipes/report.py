@@ -194,8 +194,7 @@ def main(argv: list[str] | None = None) -> Path:
     if n:
         per_scene = best_of_k_section(cfg, policy, uncond, hpool, ks, logged_scenes, out, cache, settings,
                                       sft_ckpt, uncond_ckpt)
-        bok = {lbl: {k: float(v.mean()) if v is not None else float("nan") for k, v in c.items()}
-               for lbl, c in per_scene.items()}
+        bok = curve_means(per_scene)
     timings["eval-best-of-k"] = (time.perf_counter() - t0) if cache.computed else "cached"
     eval_seconds = {"eval-best-of-k": cache.seconds}
     t0, before = time.perf_counter(), cache.computed
@@ -267,9 +266,8 @@ def best_of_k_section(cfg, policy, uncond, hpool, ks, logged_scenes, out, cache,
     per_scene["intent/pooled (8 x n)"] = {
         k: expected_best_pooled(pooled_scores, k // NUM_INTENTS) if k >= NUM_INTENTS and k % NUM_INTENTS == 0
         else None for k in ks}
-    curves = {lbl: [float(v.mean()) if v is not None else float("nan") for v in c.values()]
-              for lbl, c in per_scene.items()}
-    stderr = {lbl: [paired_margin(v, 0.0)[1] if v is not None else float("nan") for v in c.values()]
+    curves = {lbl: list(c.values()) for lbl, c in curve_means(per_scene).items()}
+    stderr = {lbl: [paired_margin(v, 0.0)[1] if v is not None else float("nan") for v in c.values()]  # level's SE
               for lbl, c in per_scene.items()}
     margins = {lbl: {k: paired_margin(v, logged_scenes) for k, v in c.items() if v is not None}
                for lbl, c in per_scene.items()}
@@ -289,6 +287,12 @@ def best_of_k_section(cfg, policy, uncond, hpool, ks, logged_scenes, out, cache,
         for label, ys in curves.items():
             f.write(f"{label}," + ",".join(f"{y:.4f}" for y in ys) + "\n")
     return per_scene
+
+
+def curve_means(per_scene: dict[str, dict[int, torch.Tensor | None]]) -> dict[str, dict[int, float]]:
+    """Mean over scenes of each curve's per-scene values (NaN where a curve has no point at that K)."""
+    return {lbl: {k: float(v.mean()) if v is not None else float("nan") for k, v in c.items()}
+            for lbl, c in per_scene.items()}
 
 
 def _recipe_config(script: str, args: list[str]):  # noqa: ANN202
