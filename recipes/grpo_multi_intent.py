@@ -12,6 +12,10 @@ checkpoints/last.pt and checkpoints/best.pt (the highest held-out RFS: the selec
 
 from __future__ import annotations
 
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+
 import dataclasses
 import signal
 import sys
@@ -31,6 +35,7 @@ from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
+from dial_trl.threads import DEFAULT_THREADS, configure_threads
 from dial_trl.training import (
     CHECKPOINT_DIR,
     LAST,
@@ -72,7 +77,8 @@ class GRPOConfig:
     cfg_weight: float = option(1.5, "CFG weight of the deployment decode at evaluation")
     checkpoint_every: int = option(20, "checkpoint every N iterations (and at the end, and on Ctrl-C)")
     seed: int = option(0, "seed of scene order, sampling noise and the random strategy")
-    threads: int = option(2, "torch CPU threads")
+    threads: int = option(DEFAULT_THREADS, "torch intra-op CPU threads; idle OpenMP threads sleep "
+                                                    "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py")
     wandb: bool = option(True, "log to W&B (offline unless WANDB_MODE says otherwise)")
     resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
 
@@ -86,7 +92,7 @@ PRESETS = {
 
 def main(argv: list[str] | None = None) -> Path:
     cfg: GRPOConfig = parse_config(GRPOConfig, PRESETS, argv, __doc__)
-    torch.set_num_threads(cfg.threads)
+    configure_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     if not Path(cfg.sft_checkpoint).exists():
         sys.exit(f"[grpo] no SFT checkpoint at {cfg.sft_checkpoint}: run `python recipes/sft.py` first "

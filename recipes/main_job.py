@@ -20,6 +20,10 @@ import sys
 import time
 from pathlib import Path
 
+from dial_trl.threads import set_wait_policy
+
+set_wait_policy()  # every stage inherits it: idle OpenMP threads sleep (dial_trl/threads.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = "datasets/highway_e2e"
 STAGES: list[tuple[str, list[str], str]] = [

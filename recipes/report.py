@@ -11,6 +11,10 @@ ceilings, diversity, training curves, gallery) runs in this process and the repo
 
 from __future__ import annotations
 
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+
 import dataclasses
 import hashlib
 import json

@@ -11,6 +11,10 @@ Outputs in runs/sft/<exp_name>/: config.json, metrics.jsonl, checkpoints/last.pt
 
 from __future__ import annotations
 
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+
 import dataclasses
 import signal
 import sys
@@ -24,6 +28,7 @@ from dial_trl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set
 from dial_trl.config import config_dict, option, parse_config, save_config
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
+from dial_trl.threads import DEFAULT_THREADS, configure_threads
 from dial_trl.training import (
     CHECKPOINT_DIR,
     LAST,
@@ -71,7 +76,8 @@ class SFTConfig:
     log_every: int = option(50, "log training losses every N steps")
     checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)")
     seed: int = option(0, "seed of weights, batches, noise and CFG dropout")
-    threads: int = option(2, "torch CPU threads")
+    threads: int = option(DEFAULT_THREADS, "torch intra-op CPU threads; idle OpenMP threads sleep "
+                                                    "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py")
     wandb: bool = option(True, "log to W&B (offline unless WANDB_MODE says otherwise)")
     resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
 
@@ -91,7 +97,7 @@ PRESETS = {
 
 def main(argv: list[str] | None = None) -> Path:
     cfg: SFTConfig = parse_config(SFTConfig, PRESETS, argv, __doc__)
-    torch.set_num_threads(cfg.threads)
+    configure_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     run_dir = prepare_run_dir(cfg.run_dir or f"runs/sft/{cfg.exp_name}", cfg.resume)
     save_config(cfg, run_dir / "config.json")

@@ -9,6 +9,10 @@ Synthetic scenes (random observations and raters of the real shapes) are used, s
 
 from __future__ import annotations
 
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+
 import argparse
 import copy
 import time

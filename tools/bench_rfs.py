@@ -8,6 +8,10 @@ The loop's scores are checked against the vectorised ones on that subset before 
 
 from __future__ import annotations
 
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+
 import argparse
 import time
 

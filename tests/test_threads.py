@@ -1,0 +1,72 @@
+"""The CPU thread policy (dial_trl/threads.py): 2 intra-op threads, passive OpenMP waiting set before torch loads.
+
+The speed behind the choice is measured by tools/bench_threads.py (reports/perf.md); these tests check the policy
+itself, not timings.
+"""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dial_trl import threads
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_defaults_are_the_documented_policy():
+    assert threads.DEFAULT_THREADS == 2
+    assert threads.DEFAULT_WAIT_POLICY == "PASSIVE"
+
+
+@pytest.mark.parametrize("recipe,cls", [("sft", "SFTConfig"), ("grpo_multi_intent", "GRPOConfig")])
+def test_recipes_default_to_the_policy_and_set_it_before_torch(recipe, cls):
+    # A clean interpreter without OMP_WAIT_POLICY: loading the recipe must set PASSIVE before torch is imported
+    # (set_wait_policy warns otherwise; the warning is turned into an error here).
+    code = f"""
+import importlib.util, os, sys, warnings, dataclasses
+warnings.filterwarnings("error", message=".*set_wait_policy.*")
+spec = importlib.util.spec_from_file_location("r", {str(ROOT / "recipes" / (recipe + ".py"))!r})
+mod = importlib.util.module_from_spec(spec); sys.modules["r"] = mod; spec.loader.exec_module(mod)
+threads = {{f.name: f.default for f in dataclasses.fields(mod.{cls})}}["threads"]
+print(os.environ["OMP_WAIT_POLICY"], threads)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["PASSIVE", "2"]
+
+
+def test_a_user_setting_wins(monkeypatch):
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    assert threads.set_wait_policy() == "ACTIVE"
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+
+
+def test_late_call_warns(monkeypatch):
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    import torch  # noqa: F401  (already loaded in this process: the policy can no longer take effect here)
+
+    with pytest.warns(UserWarning, match="after torch was imported"):
+        assert threads.set_wait_policy() == "PASSIVE"
+
+
+def test_bad_values_are_refused():
+    with pytest.raises(ValueError, match="PASSIVE or ACTIVE"):
+        threads.set_wait_policy("lazy")
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="integer >= 1"):
+            threads.configure_threads(bad)
+
+
+def test_configure_threads_sets_torch():
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        assert threads.configure_threads(1) == 1
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
