@@ -29,6 +29,13 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     try:
         torch.save(payload, tmp)
         os.replace(tmp, path)
+    except Exception as err:
+        from dial_trl.run_dir import is_disk_full
+
+        if is_disk_full(err):
+            raise CheckpointError(f"disk full while writing {path}; the previous checkpoint there is intact. Free "
+                                  f"space on {path.parent} and rerun with --resume") from err
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()

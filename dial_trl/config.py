@@ -10,17 +10,60 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 
-def option(default: Any, help: str) -> Any:  # noqa: A002 - mirrors argparse
-    """A config field with a default and a one-line help (cite the paper where the default comes from)."""
+def option(default: Any, help: str, *, ge: float | None = None, gt: float | None = None,  # noqa: A002
+           le: float | None = None, choices: Sequence[Any] | None = None) -> Any:
+    """A config field with a default, a one-line help (cite the paper where the default comes from) and its
+    valid range: ``ge`` / ``gt`` / ``le`` bounds for numbers, ``choices`` for an enumeration. Float fields must
+    also be finite. :func:`validate_config` checks them (``parse_config`` does, before a recipe starts)."""
+    meta = {"help": help, "ge": ge, "gt": gt, "le": le, "choices": tuple(choices) if choices is not None else None}
     if isinstance(default, list | dict | set):
-        return dataclasses.field(default_factory=lambda: type(default)(default), metadata={"help": help})
-    return dataclasses.field(default=default, metadata={"help": help})
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+class ConfigError(ValueError):
+    """A config field has a value outside its documented range or choices."""
+
+
+def field_problem(name: str, value: Any, meta: Mapping[str, Any]) -> str | None:
+    """Why ``value`` is not valid for the field (None when it is)."""
+    flag = "--" + name.replace("_", "-")
+    values = value if isinstance(value, tuple | list) else (value,)
+    for v in values:
+        if isinstance(v, float) and not math.isfinite(v):
+            return f"{flag} {v}: must be a finite number"
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            if meta.get("ge") is not None and v < meta["ge"]:
+                return f"{flag} {v}: must be >= {meta['ge']}"
+            if meta.get("gt") is not None and v <= meta["gt"]:
+                return f"{flag} {v}: must be > {meta['gt']}"
+            if meta.get("le") is not None and v > meta["le"]:
+                return f"{flag} {v}: must be <= {meta['le']}"
+        if meta.get("choices") is not None and v not in meta["choices"]:
+            return f"{flag} {v!r}: must be one of {', '.join(map(str, meta['choices']))}"
+    return None
+
+
+def validate_config(cfg: Any) -> Any:
+    """Check every field against its :func:`option` range/choices, then the dataclass's own cross-field
+    ``check()`` if it has one (returning a list of problems). Raises :class:`ConfigError` listing all of them."""
+    problems = []
+    for f in dataclasses.fields(cfg):
+        p = field_problem(f.name, getattr(cfg, f.name), f.metadata)
+        if p:
+            problems.append(p)
+    if not problems and hasattr(cfg, "check"):
+        problems += list(cfg.check())
+    if problems:
+        raise ConfigError("invalid config: " + "; ".join(problems))
+    return cfg
 
 
 def _parser_type(tp: Any):
@@ -60,6 +103,10 @@ def parse_config(cls: type, presets: Mapping[str, Mapping[str, Any]], argv: Sequ
         if v is not None:
             values[f.name] = tuple(v) if isinstance(v, list) else v
     cfg = cls(**values)
+    try:
+        validate_config(cfg)
+    except ConfigError as err:
+        p.error(str(err))  # one line and exit status 2, before anything is written
     cfg.preset = args.preset  # type: ignore[attr-defined]  # not a field: kept out of the saved config
     return cfg
 
@@ -69,4 +116,7 @@ def config_dict(cfg: Any) -> dict[str, Any]:
 
 
 def save_config(cfg: Any, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(config_dict(cfg), indent=1))
+    """Write the resolved config atomically (a kill mid-write leaves the previous file intact)."""
+    from dial_trl.run_dir import atomic_write_text
+
+    atomic_write_text(path, json.dumps(config_dict(cfg), indent=1))

@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 
@@ -24,25 +25,63 @@ SEQUENCES_FILE = "dial_sequences.json"
 BUILD_HINT = "build it with: python tools/build_dataset.py --preset default --out {path}"
 
 
+def episode_stats_any_length(episode_data: dict, features: dict, quantile_list: list[float] | None = None
+                              ) -> dict:
+    """LeRobot's ``compute_episode_stats``, with 1-frame episodes of multi-dimensional features reduced like
+    longer ones.
+
+    LeRobot 0.6.1 reduces a feature of per-frame shape (16, 6) to per-column statistics of shape (6,) when an
+    episode has two or more frames, but keeps the full (16, 6) for a 1-frame episode, so a dataset mixing both
+    (real WOD-E2E validation runs: mostly one rated frame, some two) fails to aggregate its statistics ("all input
+    arrays must have the same shape"). For such a feature of a 1-frame episode we compute the statistics of the
+    frame stacked twice: the same rows, so min, max, mean, std and quantiles are the frame's own, in the shape of
+    the longer episodes; ``count`` stays 1.
+    """
+    from lerobot.datasets import compute_stats
+
+    out = compute_stats.compute_episode_stats(episode_data, features, quantile_list)
+    for key, data in episode_data.items():
+        if features[key]["dtype"] in ("image", "video", "string", "language"):
+            continue
+        if isinstance(data, np.ndarray) and data.ndim >= 3 and data.shape[0] == 1:
+            stats = compute_stats.get_feature_stats(np.concatenate([data, data]), axis=0, keepdims=False,
+                                                    quantile_list=quantile_list)
+            stats["count"] = np.array([1])
+            out[key] = stats
+    return out
+
+
 @contextlib.contextmanager
 def lerobot_writer(root: Path, features: dict, fps: int) -> Iterator:
     """Create a LeRobot dataset at ``root`` (which must not exist), yield it, finalize it on success.
 
-    On any error (Ctrl-C included) the dataset is flushed and ``root`` removed: LeRobot flushes buffered metadata
-    when the object is garbage-collected, which would otherwise recreate a directory already cleaned up.
+    Episode statistics use :func:`episode_stats_any_length` while the writer is open. On any error (Ctrl-C and a
+    full disk included) the dataset is flushed and ``root`` removed, and removed again after a garbage collection:
+    LeRobot flushes buffered metadata when the object is collected, which would otherwise recreate files in a
+    directory already cleaned up.
     """
+    import gc
+
+    from lerobot.datasets import dataset_writer
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=fps, features=features,
-                               use_videos=False, video_backend="pyav")
+    original = dataset_writer.compute_episode_stats
+    dataset_writer.compute_episode_stats = episode_stats_any_length
     try:
-        yield ds
-        ds.finalize()
-    except BaseException:
-        with contextlib.suppress(Exception):
+        ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=fps, features=features,
+                                   use_videos=False, video_backend="pyav")
+        try:
+            yield ds
             ds.finalize()
-        shutil.rmtree(root, ignore_errors=True)
-        raise
+        except BaseException:
+            with contextlib.suppress(BaseException):
+                ds.finalize()
+            del ds
+            gc.collect()
+            shutil.rmtree(root, ignore_errors=True)
+            raise
+    finally:
+        dataset_writer.compute_episode_stats = original
 
 
 class DatasetError(ValueError):
@@ -68,16 +107,123 @@ def _shape_for(key: str, value: torch.Tensor, n: int) -> torch.Tensor:
     return value
 
 
+#: Expected per-frame shapes and dtypes of the schema features (images: any H x W, 3 channels).
+SCHEMA: dict[str, tuple[tuple[int, ...], str]] = {
+    keys.STATE: ((keys.PAST_STEPS, keys.STATE_DIM), "float32"),
+    keys.INIT_SPEED: ((1,), "float32"),
+    keys.ROUTE: ((1,), "int64"),
+    keys.ACTION: ((keys.FUTURE_STEPS, keys.WAYPOINT_DIM), "float32"),
+    keys.INTENT: ((1,), "int64"),
+}
+RATER_SCHEMA: dict[str, tuple[tuple[int, ...], str]] = {
+    keys.RATER_TRAJECTORIES: ((keys.NUM_RATERS, keys.FUTURE_STEPS, 2), "float32"),
+    keys.RATER_SCORES: ((keys.NUM_RATERS,), "float32"),
+    keys.RATER_MASK: ((keys.NUM_RATERS,), "int64"),
+}
+
+
+def _read_info(root: Path) -> dict:
+    """``meta/info.json``, checked to be a LeRobot dataset of the version the pinned LeRobot reads, *before*
+    LeRobot opens it (for another version LeRobot would look the dataset up on the hub)."""
+    info_file = root / "meta" / "info.json"
+    try:
+        info = json.loads(info_file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{info_file} is unreadable or corrupt ({err}); rebuild or re-convert {root}") from err
+    from lerobot.datasets.dataset_metadata import CODEBASE_VERSION
+
+    if info.get("codebase_version") != CODEBASE_VERSION:
+        raise DatasetError(f"{info_file}: LeRobot format {info.get('codebase_version')!r}, this LeRobot reads "
+                           f"{CODEBASE_VERSION!r}; rebuild or re-convert {root} with this version")
+    feats = info.get("features", {})
+    missing = [k for k in SCHEMA if k not in feats]
+    if missing:
+        raise DatasetError(f"{info_file}: the dataset lacks the schema features {missing} (dial_trl/keys.py); it "
+                           "is not a dial_trl frame dataset")
+    for k, (shape, dtype) in {**SCHEMA, **RATER_SCHEMA}.items():
+        if k in feats and (tuple(feats[k].get("shape", ())) != shape or feats[k].get("dtype") != dtype):
+            raise DatasetError(f"{info_file}: feature {k!r} is {feats[k].get('dtype')} {feats[k].get('shape')}, "
+                               f"the schema says {dtype} {list(shape)}")
+    return info
+
+
+def _locate_frame(root: Path, frame: int) -> str:
+    """The data file holding global frame ``frame`` (only used to word an error)."""
+    try:
+        import pyarrow.parquet as pq
+
+        for f in sorted((root / "data").rglob("*.parquet")):
+            idx = pq.read_table(f, columns=["index"]).column("index").to_pylist()
+            if frame in idx:
+                return str(f)
+    except Exception:  # the error being reported matters more than where it is
+        pass
+    return str(root / "data")
+
+
+def _corrupt_files(root: Path) -> list[str]:
+    import pyarrow.parquet as pq
+
+    bad = []
+    for f in sorted(root.rglob("*.parquet")):
+        try:
+            pq.read_metadata(f)
+        except Exception:
+            bad.append(str(f))
+    return bad
+
+
+def validate_frames(root: Path, frames: dict[str, torch.Tensor], sequence_of: list[str]) -> None:
+    """Check values a loader would otherwise pass on silently: finite numbers, intents and routes in range, rater
+    scores in {-1} U [0, 10], a real rater in every frame. Raises :class:`DatasetError` naming the file, feature,
+    frame and sequence of the first bad value."""
+    from dial_trl.intents import NUM_INTENTS
+
+    def fail(key: str, rows: torch.Tensor, what: str) -> None:
+        i = int(rows.nonzero()[0, 0])
+        raise DatasetError(f"{_locate_frame(root, i)}: feature {key!r} {what} at frame {i} (sequence "
+                           f"{sequence_of[i]}); {int(rows.sum())} frame(s) affected. Fix or drop those frames and "
+                           "rebuild / re-convert")
+
+    for k, v in frames.items():
+        if v.is_floating_point():
+            bad = ~torch.isfinite(v).reshape(v.shape[0], -1).all(-1)
+            if bad.any():
+                fail(k, bad, "has NaN or inf")
+    intent = frames[keys.INTENT].reshape(-1)
+    if ((intent < 0) | (intent >= NUM_INTENTS)).any():
+        fail(keys.INTENT, (intent < 0) | (intent >= NUM_INTENTS), f"is outside 0..{NUM_INTENTS - 1}")
+    route = frames[keys.ROUTE].reshape(-1)
+    if ((route < 0) | (route > 3)).any():
+        fail(keys.ROUTE, (route < 0) | (route > 3), "is outside 0..3")
+    if keys.RATER_SCORES in frames:
+        y = frames[keys.RATER_SCORES]
+        ok = (y == -1) | ((y >= 0) & (y <= 10))
+        if not ok.all():
+            fail(keys.RATER_SCORES, ~ok.all(-1), "is outside {-1} U [0, 10]")
+        real = frames[keys.RATER_MASK] & (y >= 0)
+        if not real.any(-1).all():
+            fail(keys.RATER_SCORES, ~real.any(-1), "has no rated (score >= 0, unmasked) rater")
+
+
 def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> FrameTable:
     """Read a LeRobot dataset at ``root`` (offline, no hub call) into a :class:`FrameTable`.
 
-    ``image_keys`` restricts which image features are loaded (default: every ``observation.images.*``).
-    Raises :class:`DatasetError` naming the path and the fix when the directory is not a usable dataset.
+    ``image_keys`` restricts which image features are loaded (default: every ``observation.images.*``); a key the
+    dataset lacks is an error listing the ones it has. Values are validated (:func:`validate_frames`). Raises
+    :class:`DatasetError` naming the path, the problem and the fix when the directory is not a usable dataset.
     """
     root = Path(root)
     if not (root / "meta" / "info.json").exists():
-        raise DatasetError(f"no LeRobot dataset at {root} (meta/info.json missing); " + BUILD_HINT.format(
-            path=root.parent if root.name in ("train", "rfs_pool") else root))
+        where = root.parent if root.name in ("train", "rfs_pool") else root
+        raise DatasetError(f"no LeRobot dataset at {root} (meta/info.json missing); "
+                           + (BUILD_HINT.format(path=where) if not where.exists() or not any(where.iterdir())
+                              else "point at a dataset built by tools/build_dataset.py or tools/convert_wod_e2e.py"))
+    info = _read_info(root)
+    available = sorted(k for k, f in info["features"].items() if f.get("dtype") in ("image", "video"))
+    unknown = [k for k in (image_keys or ()) if k not in available]
+    if unknown:
+        raise DatasetError(f"{root} has no image feature {unknown}; it has {available} (--image-keys)")
     seq_file = root / "meta" / SEQUENCES_FILE
     if not seq_file.exists():
         raise DatasetError(f"{seq_file} is missing: {root} was not written by dial_trl's builder or converter")
@@ -90,12 +236,13 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
         ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root, video_backend="pyav")
         table = ds.hf_dataset.with_format("torch")[:]
     except Exception as err:  # lerobot/arrow raise many types for a damaged directory
-        raise DatasetError(f"could not read the LeRobot dataset at {root}: {err!r}. Delete it and rebuild: "
-                           + BUILD_HINT.format(path=root.parent)) from err
-    missing = [k for k in (keys.STATE, keys.INIT_SPEED, keys.ROUTE, keys.ACTION, keys.INTENT) if k not in table]
-    if missing:
-        raise DatasetError(f"{root} lacks schema features {missing}; it is not a dial_trl frame dataset")
+        bad = _corrupt_files(root)
+        what = f"corrupt file(s) {bad}" if bad else repr(err)
+        raise DatasetError(f"could not read the LeRobot dataset at {root}: {what}. Delete it and rebuild / "
+                           "re-convert it") from err
     n = len(table[keys.ACTION])
+    if n == 0:
+        raise DatasetError(f"{root} holds no frames")
     out = {}
     for k, v in table.items():
         if not torch.is_tensor(v):
@@ -105,12 +252,16 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
                 continue
             v = (v * 255.0).round().to(torch.uint8) if v.is_floating_point() else v
         out[k] = _shape_for(k, v, n)
+    if keys.RATER_SCORES in out:
+        out[keys.RATER_MASK] = (out[keys.RATER_MASK].bool() if keys.RATER_MASK in out
+                                else torch.ones_like(out[keys.RATER_SCORES], dtype=torch.bool))
     seqs = json.loads(seq_file.read_text())
     seqs = sorted(seqs, key=lambda r: r["episode_index"])
     if [r["episode_index"] for r in seqs] != list(range(len(seqs))) or int(out[keys.EPISODE_INDEX].max()) >= len(seqs):
         raise DatasetError(f"{seq_file} does not match the dataset's episodes")
-    return FrameTable(root, TensorDict(out, batch_size=[n]), [r["sequence_id"] for r in seqs],
-                      [r.get("scenario", "") for r in seqs])
+    ids = [r["sequence_id"] for r in seqs]
+    validate_frames(root, out, [ids[int(e)] for e in out[keys.EPISODE_INDEX]])
+    return FrameTable(root, TensorDict(out, batch_size=[n]), ids, [r.get("scenario", "") for r in seqs])
 
 
 @dataclass
@@ -131,7 +282,10 @@ def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) 
     root = Path(root)
     meta_file = root / META_FILE
     if not meta_file.exists():
-        raise DatasetError(f"no benchmark at {root} ({META_FILE} missing); " + BUILD_HINT.format(path=root))
+        empty = not root.exists() or (root.is_dir() and not any(root.iterdir()))
+        raise DatasetError(f"no benchmark at {root} ({META_FILE} missing); " + (
+            BUILD_HINT.format(path=root) if empty else "it is not a benchmark directory: point --dataset at a "
+            "directory written by tools/build_dataset.py (or a converted WOD-E2E root)"))
     try:
         meta = json.loads(meta_file.read_text())
     except json.JSONDecodeError as err:

@@ -20,6 +20,8 @@ key                                    shape / dtype        meaning
                                                             (NULL = 8 only as a conditioning input)
 ``rater.trajectories``                 [*, 3, 20, 2] f32    rater trajectories, padded as WOD-E2E (RFS pool only)
 ``rater.scores``                       [*, 3] float32       rater labels 0-10 (RFS pool only)
+``rater.mask``                         [*, 3] bool          False on padding raters (fewer than 3 rated ones;
+                                                            stored as int64 0/1, all-True when a dataset has none)
 ``episode_index``                      [*] int64            LeRobot episode = sequence; its id is in
                                                             ``meta/dial_sequences.json`` (``dial_trl.data``)
 =====================================  ===================  ======================================================
@@ -61,6 +63,7 @@ ACTION = "action"
 INTENT = "intent"
 RATER_TRAJECTORIES = "rater.trajectories"
 RATER_SCORES = "rater.scores"
+RATER_MASK = "rater.mask"
 EPISODE_INDEX = "episode_index"
 
 # Flow actor outputs.

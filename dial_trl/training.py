@@ -14,18 +14,15 @@ import torch
 
 from dial_trl import keys
 from dial_trl.checkpoint import CheckpointError, load_checkpoint
-from dial_trl.data import Benchmark, load_benchmark
+from dial_trl.data import Benchmark, DatasetError, load_benchmark
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
+from dial_trl.run_dir import RunDirError, RunDirLock, atomic_write_text
 from dial_trl.splits import NUM_HELD_OUT, held_out_mask
 
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
 MACHINES = "machines.jsonl"
-
-
-class RunDirError(RuntimeError):
-    """A run directory would be silently reused or overwritten."""
 
 
 def machine_info() -> dict[str, Any]:
@@ -53,11 +50,12 @@ def describe_machine(info: dict[str, Any]) -> str:
     return f"{info['cpu']} ({info['cpu_capability']}, {info['threads']} threads{gpu}), torch {info['torch']}"
 
 
-def prepare_run_dir(run_dir: str | Path, resume: bool) -> Path:
-    """Create ``run_dir``; refuse to reuse one that holds checkpoints unless resuming, and vice versa.
+def prepare_run_dir(run_dir: str | Path, resume: bool) -> tuple[Path, RunDirLock]:
+    """Check ``run_dir`` against ``resume`` and take its lock; nothing else is written yet.
 
-    Appends this segment's :func:`machine_info` to ``machines.jsonl`` in the run directory (one line per start or
-    resume), so a report can say where its numbers were computed.
+    Refuses to start a new run where checkpoints exist, and to resume where none does. Returns the directory and
+    the held :class:`~dial_trl.run_dir.RunDirLock` (released at exit). Call :func:`record_machine` once the
+    resume has been validated.
     """
     run_dir = Path(run_dir)
     last = run_dir / CHECKPOINT_DIR / LAST
@@ -66,23 +64,49 @@ def prepare_run_dir(run_dir: str | Path, resume: bool) -> Path:
     if not resume and last.exists():
         raise RunDirError(f"{run_dir} already holds a run ({last}); pass --resume to continue it, or choose "
                           "another --exp-name / --run-dir")
+    lock = RunDirLock(run_dir).acquire()
+    if not resume and last.exists():  # another process finished a first checkpoint while we waited for nothing
+        lock.release()
+        raise RunDirError(f"{run_dir} already holds a run ({last})")
     (run_dir / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+    return run_dir, lock
+
+
+def record_machine(run_dir: Path, resume: bool) -> None:
+    """Append this segment's :func:`machine_info` to ``machines.jsonl`` (one line per start or resume), so a
+    report can say where its numbers were computed."""
     with open(run_dir / MACHINES, "a") as f:
         f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resume": resume,
                             **machine_info()}) + "\n")
-    return run_dir
 
 
-def ensure_benchmark(path: str | Path, preset: str = "default", image_keys: tuple[str, ...] | None = None
-                     ) -> Benchmark:
-    """Load the benchmark at ``path``, building it with ``preset`` first when the directory does not exist."""
+def ensure_benchmark(path: str | Path, preset: str = "default", image_keys: tuple[str, ...] | None = None, *,
+                     expect_hash: str | None = None, build_missing: bool = True) -> Benchmark:
+    """Load the benchmark at ``path``; build it with ``preset`` first when it does not exist and
+    ``build_missing`` (a new SFT run's first use of the default data).
+
+    With ``expect_hash`` (a resumed run, or GRPO reading its SFT run's data) the data must be the very data the
+    checkpoint was trained on: a different content hash is a :class:`~dial_trl.data.DatasetError`. Nothing is
+    ever built then, nor when ``build_missing`` is False: a missing directory is an error that says how to get
+    the same data back.
+    """
     path = Path(path)
+    if not path.exists() and (expect_hash is not None or not build_missing):
+        same = f" (a build with the same preset and options has the same content hash {expect_hash})" \
+            if expect_hash else ""
+        raise DatasetError(f"the dataset {path} this run depends on is gone. Rebuild the same data there{same}: "
+                           f"python tools/build_dataset.py --preset {preset} --out {path}; or pass --dataset")
     if not path.exists():
         from dial_trl.benchmark.build import PRESETS, build_benchmark
 
         print(f"[data] {path} not found: building the '{preset}' benchmark there (first use)")
         build_benchmark(path, PRESETS[preset])
-    return load_benchmark(path, image_keys)
+    bench = load_benchmark(path, image_keys)
+    found = bench.meta.get("content_hash")
+    if expect_hash is not None and found != expect_hash:
+        raise DatasetError(f"{path} holds other data than this run was trained on (content hash {found}, the "
+                           f"checkpoint's is {expect_hash}); point --dataset at the original data")
+    return bench
 
 
 def pool_held_out(bench: Benchmark) -> torch.Tensor:
@@ -106,35 +130,54 @@ def _scalar(v: Any) -> float:
 
 
 class MetricLogger:
-    """Scalars to ``metrics.jsonl`` (always), W&B (offline unless WANDB_MODE says otherwise) and the console."""
+    """Scalars to ``metrics.jsonl`` (always), W&B and the console.
+
+    W&B runs offline unless ``WANDB_MODE`` says otherwise (``online`` is honoured; ``disabled`` or
+    ``use_wandb=False`` turns it off). All metrics of one :meth:`log` call go to W&B in one committed row, so the
+    synced history has every step (torchrl's ``log_scalar`` does not commit, which left one row per run). The run
+    id is kept in ``<run_dir>/wandb_id``, so a resumed run continues the same W&B run; :meth:`close` writes a
+    final summary.
+    """
 
     def __init__(self, run_dir: Path, exp_name: str, config: dict[str, Any], use_wandb: bool = True,
-                 project: str = "dial_trl"):
+                 project: str = "dial_trl", entity: str = "", group: str = "", tags: tuple[str, ...] = ()):
         self.path = run_dir / "metrics.jsonl"
         self.wandb = None
-        if use_wandb and os.environ.get("WANDB_MODE", "offline") != "disabled":
+        self.mode = "disabled"
+        mode = os.environ.get("WANDB_MODE", "")
+        if use_wandb and mode != "disabled":
             from torchrl.record.loggers import WandbLogger
 
-            os.environ.setdefault("WANDB_MODE", "offline")
+            offline = mode in ("", "offline", "dryrun")
+            self.mode = "offline" if offline else mode
+            os.environ["WANDB_MODE"] = self.mode
             os.environ.setdefault("WANDB_SILENT", "true")
-            self.wandb = WandbLogger(exp_name=exp_name, offline=True, save_dir=str(run_dir), project=project,
-                                     config=config, log_env_packages=False)
+            id_file = run_dir / "wandb_id"
+            if not id_file.exists():
+                import uuid
+
+                atomic_write_text(id_file, uuid.uuid4().hex[:12])
+            extra = {k: v for k, v in (("entity", entity), ("group", group), ("tags", list(tags))) if v}
+            self.wandb = WandbLogger(exp_name=exp_name, offline=offline, save_dir=str(run_dir), project=project,
+                                     config=config, log_env_packages=False, id=id_file.read_text().strip(),
+                                     **extra)
         self.t0 = time.time()
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
-        row = {"step": step, "time_s": round(time.time() - self.t0, 2),
-               **{k: _scalar(v) for k, v in metrics.items()}}
+        values = {k: _scalar(v) for k, v in metrics.items()}
         with self.path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
+            f.write(json.dumps({"step": step, "time_s": round(time.time() - self.t0, 2), **values}) + "\n")
         if self.wandb is not None:
-            for k, v in metrics.items():
-                self.wandb.log_scalar(k, _scalar(v), step=step)
+            self.wandb.log_metrics(values, step=step)  # one row, committed
 
-    def close(self) -> None:
+    def close(self, summary: dict[str, Any] | None = None) -> None:
         if self.wandb is not None:
             import wandb
 
+            if summary:
+                self.wandb.experiment.summary.update({k: _scalar(v) for k, v in summary.items()})
             wandb.finish()
+            self.wandb = None
 
     @property
     def wandb_dir(self) -> str | None:
@@ -147,9 +190,9 @@ def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
 
 
 def truncate_metrics(run_dir: Path, after_step: int) -> None:
-    """On resume, drop rows logged after the checkpoint's step (they will be logged again)."""
+    """On resume, drop rows logged after the checkpoint's step (they will be logged again); atomic."""
     rows = [r for r in read_metrics(run_dir) if r["step"] <= after_step]
-    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    atomic_write_text(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
 
 
 def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPolicy:
@@ -164,8 +207,38 @@ def policy_from_checkpoint(path: str | Path) -> tuple[FlowPolicy, dict[str, Any]
     if "model" not in payload or "model_config" not in payload:
         raise CheckpointError(f"{path} is not a dial_trl policy checkpoint")
     policy = make_policy(payload["model_config"], Normalizer.identity())
-    policy.load_state_dict(payload["model"])
+    load_policy_state(policy, payload["model"], path)
     return policy, payload
+
+
+def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | Path) -> None:
+    """``load_state_dict`` with a one-line error when the checkpoint's model has another architecture."""
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as err:
+        first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
+        raise CheckpointError(f"{source} holds a model of another architecture than this config builds "
+                              f"(--dim/--encoder-depth/--head-depth/--heads/--image-keys must match it): "
+                              f"{first}") from err
+
+
+def nonfinite_tensors(state: dict[str, Any]) -> list[str]:
+    """Names of floating tensors with NaN or inf in a (nested) state dict."""
+    bad = []
+
+    def walk(prefix: str, v: Any) -> None:
+        if torch.is_tensor(v):
+            if v.is_floating_point() and not torch.isfinite(v).all():
+                bad.append(prefix)
+        elif isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), x)
+        elif isinstance(v, list | tuple):
+            for i, x in enumerate(v):
+                walk(f"{prefix}[{i}]", x)
+
+    walk("", state)
+    return bad
 
 
 def fit_normalizer(frames: Any) -> Normalizer:

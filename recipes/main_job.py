@@ -2,7 +2,8 @@
 
     python recipes/main_job.py            # (via: bash tools/run.sh main)
 
-1. build the default benchmark (datasets/highway_e2e) and render pool frames;
+1. build the default benchmark (datasets/highway_e2e; an intact build of the same version is reused, an older build
+   of ours there is replaced — never anything else) and render pool frames;
 2. ``recipes/report.py --preset quick``: SFT with intents and the ordinary-SFT baseline, multi-intent GRPO and the
    four single-intent baselines (same budget), then best-of-K ceilings, diversity, training curves and a gallery,
    written to reports/quick/report.md;
@@ -28,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH = "datasets/highway_e2e"
 STAGES: list[tuple[str, list[str], str]] = [
     ("build the embedded default benchmark",
-     [sys.executable, "tools/build_dataset.py", "--preset", "default", "--out", BENCH], f"{BENCH}/README.md"),
+     [sys.executable, "tools/build_dataset.py", "--preset", "default", "--out", BENCH, "--overwrite"],
+     f"{BENCH}/README.md"),
     ("render pool frames", [sys.executable, "tools/show_frame.py", "--bench", BENCH, "--frames", "3", "10", "21", "40",
                             "--out", "docs/pool_frames.png"], "docs/pool_frames.png"),
     ("SFT, GRPO (multi + 4 single-intent) and the evaluation report",

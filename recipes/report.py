@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from dial_trl import keys
-from dial_trl.checkpoint import load_checkpoint
+from dial_trl.checkpoint import load_checkpoint, save_checkpoint
 from dial_trl.config import option, parse_config
 from dial_trl.data import load_benchmark
 from dial_trl.evaluation.best_of_k import expected_best_of_k, expected_best_pooled, paired_margin
@@ -35,6 +35,7 @@ from dial_trl.evaluation.diversity import diversity_metrics, score_proposals, st
 from dial_trl.evaluation.plots import markdown_table, mean_spread, plot_best_of_k, plot_curves, plot_gallery
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.rewards.rfs import REWARD_VARIANTS, rater_feedback_score
+from dial_trl.run_dir import atomic_write_text
 from dial_trl.training import (
     CHECKPOINT_DIR,
     LAST,
@@ -80,12 +81,24 @@ PRESETS = {
 }
 
 
-def run_recipe(script: str, run_dir: Path, args: list[str], done: callable) -> float:
-    """Run a recipe into ``run_dir`` unless it already finished; resume it if it was interrupted."""
+def run_recipe(script: str, run_dir: Path, args: list[str], done: callable, data: Path) -> float:
+    """Run a recipe into ``run_dir`` unless it already finished; resume it if it was interrupted.
+
+    A run is reused or resumed only if it was trained on the data now at ``data`` (same content hash): runs made
+    from an older or different build are never mixed into a report; the error says how to proceed.
+    """
     last = run_dir / CHECKPOINT_DIR / LAST
-    if last.exists() and done(load_checkpoint(last)):
-        print(f"[report] reusing finished run {run_dir}")
-        return 0.0
+    if last.exists():
+        payload = load_checkpoint(last)
+        meta = Path(data) / "benchmark.json"
+        current = json.loads(meta.read_text()).get("content_hash") if meta.exists() else None
+        if payload.get("dataset_hash") != current:
+            raise SystemExit(f"[report] {run_dir} was trained on other data (content hash "
+                             f"{payload.get('dataset_hash')}) than {data} holds now ({current}): move {run_dir} "
+                             "away to retrain it, or use another --run-prefix")
+        if done(payload):
+            print(f"[report] reusing finished run {run_dir}")
+            return 0.0
     cmd = [sys.executable, f"recipes/{script}", *args, "--run-dir", str(run_dir)] + (["--resume"] if last.exists()
                                                                                      else [])
     print("[report] $ " + " ".join(cmd[1:]), flush=True)
@@ -118,19 +131,25 @@ class EvalCache:
         path = self.root / f"{what}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pt"
         stamp = path.with_suffix(".json")
         if path.exists():
-            if stamp.exists():
-                self.seconds += json.loads(stamp.read_text())["seconds"]
-            return torch.load(path, weights_only=True)
+            try:
+                value = torch.load(path, weights_only=True)
+                recorded = json.loads(stamp.read_text())["seconds"] if stamp.exists() else 0.0
+            except Exception as err:  # a damaged entry (killed writer, disk trouble): drop it and recompute
+                print(f"[report] dropping damaged evaluation-cache entry {path.name} ({type(err).__name__}); "
+                      "recomputing it")
+                path.unlink(missing_ok=True)
+                stamp.unlink(missing_ok=True)
+            else:
+                self.seconds += recorded
+                return value
         t0 = time.perf_counter()
         value = compute()
         seconds = time.perf_counter() - t0
         self.computed += 1
         self.seconds += seconds
         self.root.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        torch.save(value, tmp)
-        tmp.replace(path)
-        stamp.write_text(json.dumps({"seconds": round(seconds, 2), "key": json.loads(key)}))
+        save_checkpoint(path, value)  # atomic: a kill mid-write leaves no entry
+        atomic_write_text(stamp, json.dumps({"seconds": round(seconds, 2), "key": json.loads(key)}))
         return value
 
 
@@ -154,7 +173,8 @@ def main(argv: list[str] | None = None) -> Path:
     for kind, d in sft_dirs.items():
         args = ["--preset", cfg.sft_preset, *(["--unconditional"] if kind == "uncond" else []), *cfg.sft_args]
         want = parse_sft_steps(args)
-        timings[f"sft-{kind}"] = run_recipe("sft.py", d, args, lambda p, w=want: p["step"] >= w)
+        data = Path(_recipe_config("sft.py", args).dataset)
+        timings[f"sft-{kind}"] = run_recipe("sft.py", d, args, lambda p, w=want: p["step"] >= w, data)
         commands.append(f"python recipes/sft.py {' '.join(args)} --run-dir {d}")
     sft_ckpt = sft_dirs["intent"] / CHECKPOINT_DIR / LAST
 
@@ -173,7 +193,7 @@ def main(argv: list[str] | None = None) -> Path:
         args = ["--sft-checkpoint", str(sft_ckpt), *extra, *cfg.grpo_args, "--no-wandb"]
         iters = parse_grpo_iterations(args)
         timings[f"grpo-{name}-s{seed}"] = run_recipe("grpo_multi_intent.py", d, args,
-                                                     lambda p, w=iters: p["iteration"] >= w)
+                                                     lambda p, w=iters: p["iteration"] >= w, data)
         commands.append(f"python recipes/grpo_multi_intent.py {' '.join(args)} --run-dir {d}")
         variants.setdefault(name, []).append(d)
 

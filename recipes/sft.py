@@ -24,10 +24,12 @@ import torch
 from tqdm import tqdm
 
 from dial_trl import keys
-from dial_trl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from dial_trl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from dial_trl.config import config_dict, option, parse_config, save_config
+from dial_trl.data import DatasetError
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
+from dial_trl.run_dir import RunDirError, check_resume, record_changes
 from dial_trl.threads import DEFAULT_THREADS, configure_threads
 from dial_trl.training import (
     CHECKPOINT_DIR,
@@ -35,12 +37,20 @@ from dial_trl.training import (
     MetricLogger,
     ensure_benchmark,
     fit_normalizer,
+    load_policy_state,
     make_policy,
+    nonfinite_tensors,
     pool_held_out,
     prepare_run_dir,
+    record_machine,
     truncate_metrics,
     warmup_cosine,
 )
+
+#: Settings a resume may change (with --resume-override NAME): they do not alter what the steps compute, except
+#: ``steps``, which moves the end of the cosine schedule (the LR from the resume point on follows the new horizon).
+RESUME_OVERRIDABLE = ("steps", "eval_every", "log_every", "checkpoint_every", "threads", "wandb",
+                      "wandb_project", "wandb_entity", "wandb_group", "wandb_tags")
 
 
 @dataclasses.dataclass
@@ -52,34 +62,50 @@ class SFTConfig:
     image_keys: tuple[str, ...] = option((keys.BEV,), "image features the scene encoder reads")
     unconditional: bool = option(False, "ordinary SFT baseline: never condition on intents (DIAL §4.2)")
     # model (sized for 2 CPU cores; DIAL's backbone is a multi-billion-parameter VLA)
-    dim: int = option(128, "token width")
-    encoder_depth: int = option(2, "prefix transformer layers")
-    head_depth: int = option(3, "suffix (flow head) transformer layers")
-    heads: int = option(4, "attention heads")
+    dim: int = option(128, "token width", ge=1)
+    encoder_depth: int = option(2, "prefix transformer layers", ge=1)
+    head_depth: int = option(3, "suffix (flow head) transformer layers", ge=1)
+    heads: int = option(4, "attention heads", ge=1)
     # loss (DIAL §3.1)
     p_drop: float = option(DEFAULT_P_DROP, "CFG dropout of the intent to NULL; DIAL gives none, 0.1 is common "
-                                           "practice (Ho & Salimans 2022)")
-    intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy")
-    time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)")
-    time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)")
+                                           "practice (Ho & Salimans 2022)", ge=0.0, le=1.0)
+    intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy", ge=0.0)
+    time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
+    time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     # optimisation
-    steps: int = option(4000, "optimizer steps")
-    batch_size: int = option(64, "frames per step")
-    lr: float = option(5e-4, "AdamW peak learning rate")
-    weight_decay: float = option(1e-4, "AdamW weight decay")
-    warmup_steps: int = option(200, "linear warm-up steps before cosine decay")
-    grad_clip: float = option(1.0, "gradient-norm clip")
+    steps: int = option(4000, "optimizer steps", ge=1)
+    batch_size: int = option(64, "frames per step", ge=1)
+    lr: float = option(5e-4, "AdamW peak learning rate", gt=0.0)
+    weight_decay: float = option(1e-4, "AdamW weight decay", ge=0.0)
+    warmup_steps: int = option(200, "linear warm-up steps before cosine decay", ge=0)
+    grad_clip: float = option(1.0, "gradient-norm clip", gt=0.0)
     # evaluation (standard RFS on the pool, DIAL §4.1)
-    eval_every: int = option(1000, "evaluate every N steps (and at the end)")
-    cfg_weight: float = option(1.5, "CFG weight w of the deployment decode; DIAL does not state one")
-    num_steps: int = option(10, "ODE denoising steps (DIAL / flow-sampling spec: 10)")
-    log_every: int = option(50, "log training losses every N steps")
-    checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)")
+    eval_every: int = option(1000, "evaluate every N steps (and at the end)", ge=1)
+    cfg_weight: float = option(1.5, "CFG weight w of the deployment decode; DIAL does not state one", ge=0.0)
+    num_steps: int = option(10, "ODE denoising steps (DIAL / flow-sampling spec: 10)", ge=1)
+    log_every: int = option(50, "log training losses every N steps", ge=1)
+    checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)", ge=1)
     seed: int = option(0, "seed of weights, batches, noise and CFG dropout")
     threads: int = option(DEFAULT_THREADS, "torch intra-op CPU threads; idle OpenMP threads sleep "
-                                                    "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py")
-    wandb: bool = option(True, "log to W&B (offline unless WANDB_MODE says otherwise)")
+                                                    "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py", ge=1)
+    wandb: bool = option(True, "log to W&B: offline unless WANDB_MODE=online (WANDB_MODE=disabled turns it off)")
+    wandb_project: str = option("dial_trl", "W&B project")
+    wandb_entity: str = option("", "W&B entity (team or user; default: yours)")
+    wandb_group: str = option("", "W&B group (e.g. one per sweep)")
+    wandb_tags: tuple[str, ...] = option((), "W&B tags")
     resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
+    resume_override: tuple[str, ...] = option((), "on --resume, the settings allowed to differ from the "
+                                                  f"checkpoint's (logged): {', '.join(sorted(RESUME_OVERRIDABLE))}",
+                                              choices=sorted(RESUME_OVERRIDABLE))
+
+    def check(self) -> list[str]:
+        """Cross-field checks (the per-field ranges are in each option)."""
+        out = []
+        if self.dim % self.heads:
+            out.append(f"--dim {self.dim} must be divisible by --heads {self.heads}")
+        if not self.image_keys:
+            out.append("--image-keys needs at least one image feature")
+        return out
 
 
 PRESETS = {
@@ -99,10 +125,21 @@ def main(argv: list[str] | None = None) -> Path:
     cfg: SFTConfig = parse_config(SFTConfig, PRESETS, argv, __doc__)
     configure_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    run_dir = prepare_run_dir(cfg.run_dir or f"runs/sft/{cfg.exp_name}", cfg.resume)
-    save_config(cfg, run_dir / "config.json")
-
-    bench = ensure_benchmark(cfg.dataset, cfg.dataset_preset, cfg.image_keys)
+    try:
+        run_dir, lock = prepare_run_dir(cfg.run_dir or f"runs/sft/{cfg.exp_name}", cfg.resume)
+    except RunDirError as err:
+        sys.exit(f"[sft] error: {err}")
+    last_path = run_dir / CHECKPOINT_DIR / LAST
+    payload, changes = None, {}
+    try:  # validate everything before anything in the run directory is rewritten
+        if cfg.resume:
+            payload = load_checkpoint(last_path)
+            saved = {**config_dict(SFTConfig()), **payload["config"]}  # fields added since take their defaults
+            changes = check_resume(saved, config_dict(cfg), RESUME_OVERRIDABLE, cfg.resume_override)
+        bench = ensure_benchmark(cfg.dataset, cfg.dataset_preset, cfg.image_keys, build_missing=not cfg.resume,
+                                 expect_hash=payload.get("dataset_hash") if payload else None)
+    except (RunDirError, DatasetError, CheckpointError) as err:
+        sys.exit(f"[sft] error: {err}")
     train, pool, held = bench.train.frames, bench.pool.frames, pool_held_out(bench)
     model_config = {"dim": cfg.dim, "encoder_depth": cfg.encoder_depth, "head_depth": cfg.head_depth,
                     "heads": cfg.heads, "image_keys": list(cfg.image_keys)}
@@ -113,27 +150,51 @@ def main(argv: list[str] | None = None) -> Path:
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: warmup_cosine(s, cfg.warmup_steps, cfg.steps))
     batches = torch.Generator().manual_seed(cfg.seed)
-    last_path = run_dir / CHECKPOINT_DIR / LAST
-    step, last_eval = 0, {}
-    if cfg.resume:
-        payload = load_checkpoint(last_path)
-        policy.load_state_dict(payload["model"])
+    step, last_eval, saved_step = 0, {}, None
+    if payload is not None:
+        load_policy_state(policy, payload["model"], last_path)
         optimizer.load_state_dict(payload["optimizer"])
         scheduler.load_state_dict(payload["scheduler"])
         set_rng_state(payload["rng"], {"batches": batches})
         step, last_eval = payload["step"], payload.get("metrics", {})
-        truncate_metrics(run_dir, step)
+        saved_step = step
+    save_config(cfg, run_dir / "config.json")
+    record_changes(run_dir, step, changes)
+    record_machine(run_dir, cfg.resume)
+    truncate_metrics(run_dir, step if payload is not None else -1)  # a fresh start drops rows of a killed one
+    if payload is not None:
         print(f"[sft] resumed {last_path} at step {step}")
-    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), cfg.wandb)
+    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), cfg.wandb, project=cfg.wandb_project,
+                          entity=cfg.wandb_entity, group=cfg.wandb_group, tags=cfg.wandb_tags)
     print(f"[sft] {sum(p.numel() for p in policy.parameters()) / 1e6:.2f} M parameters, "
           f"{train.batch_size[0]} training frames, {pool.batch_size[0]} pool frames ({int(held.sum())} held out)")
 
+    def nan_stop(what: str, at: int, detail: str = "") -> None:
+        bar.close()
+        logger.close()
+        kept = (f"The last checkpoint, with finite weights, is {last_path} (step {saved_step})" if saved_step
+                is not None else "No checkpoint was written before it")
+        sys.exit(f"[sft] {what} at step {at}{detail}; stopped before it could reach a checkpoint. {kept}.")
+
     def checkpoint(at_step: int) -> Path:
-        return save_checkpoint(last_path, {
-            "kind": "sft", "step": at_step, "model": policy.state_dict(), "model_config": model_config,
-            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "rng": rng_state({"batches": batches}), "config": config_dict(cfg), "metrics": last_eval,
-            "unconditional": cfg.unconditional})
+        nonlocal saved_step
+        state = {"model": policy.state_dict(), "optimizer": optimizer.state_dict()}
+        bad = nonfinite_tensors(state)
+        if bad:  # never replace a good checkpoint with a broken one
+            nan_stop(f"non-finite values in {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}", at_step)
+        try:
+            path = save_checkpoint(last_path, {
+                "kind": "sft", "step": at_step, **state, "model_config": model_config,
+                "scheduler": scheduler.state_dict(), "rng": rng_state({"batches": batches}),
+                "config": config_dict(cfg),
+                "metrics": last_eval, "unconditional": cfg.unconditional, "dataset": str(cfg.dataset),
+                "dataset_hash": bench.meta.get("content_hash")})
+        except CheckpointError as err:  # e.g. a full disk: the previous checkpoint is intact
+            bar.close()
+            logger.close()
+            sys.exit(f"[sft] error: {err}")
+        saved_step = at_step
+        return path
 
     stop = {"requested": False}
     signal.signal(signal.SIGINT, lambda *_: stop.update(requested=True))  # finish the step, then save
@@ -144,12 +205,13 @@ def main(argv: list[str] | None = None) -> Path:
         out = loss_fn(train[idx])
         loss = out["loss_flow"] + out["loss_intent"]
         if not torch.isfinite(loss):
-            bar.close()
-            sys.exit(f"[sft] non-finite loss at step {step + 1} (flow {float(out['loss_flow'])}, intent "
-                     f"{float(out['loss_intent'])}); stopped. The last good checkpoint is {last_path}")
+            nan_stop("non-finite loss", step + 1,
+                     f" (flow {float(out['loss_flow'])}, intent {float(out['loss_intent'])})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        if not torch.isfinite(grad_norm):
+            nan_stop("non-finite gradient norm", step + 1, f" ({float(grad_norm)})")
         optimizer.step()
         scheduler.step()
         step += 1
@@ -173,7 +235,8 @@ def main(argv: list[str] | None = None) -> Path:
                   f"(rerun with the same options and --resume)")
             sys.exit(130)
     bar.close()
-    logger.close()
+    logger.close(summary={f"final/{k}": v for k, v in last_eval.items()})
+    lock.release()
     print(f"[sft] final metrics: {last_eval}")
     print(f"[sft] run directory {run_dir.resolve()}; W&B offline files under {run_dir.resolve() / 'wandb'}")
     print(f"[sft] final checkpoint: {last_path.resolve()}")

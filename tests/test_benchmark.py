@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dial_trl import keys
-from dial_trl.benchmark.build import PRESETS, BuildConfig, build_benchmark, make_tasks
+from dial_trl.benchmark.build import PRESETS, BuildConfig, BuildError, build_benchmark, make_tasks
 from dial_trl.benchmark.episodes import SequenceTask, make_sequence
 from dial_trl.data import DatasetError, load_benchmark, load_frames
 from dial_trl.intents import label_intents
@@ -85,7 +85,7 @@ def test_existing_build_is_reused_and_never_silently_overwritten(smoke_benchmark
     assert build_benchmark(smoke_benchmark, PRESETS["smoke"]) == smoke_benchmark
     assert (smoke_benchmark / "benchmark.json").stat().st_mtime == stamp
     other = BuildConfig(num_train_sequences=1, num_pool_sequences=1, seed=99)
-    with pytest.raises(FileExistsError, match="--overwrite"):
+    with pytest.raises(BuildError, match="--overwrite"):
         build_benchmark(smoke_benchmark, other)
 
 

@@ -311,7 +311,8 @@ def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
     grpo.main([*common, "--run-dir", str(tmp_path / "full"), "--checkpoint-every", "4"])
     split = tmp_path / "split"
     grpo.main([*common, "--iterations", "2", "--run-dir", str(split), "--checkpoint-every", "2"])
-    grpo.main([*common, "--run-dir", str(split), "--checkpoint-every", "4", "--resume"])
+    grpo.main([*common, "--run-dir", str(split), "--checkpoint-every", "4", "--resume", "--resume-override",
+               "iterations", "checkpoint_every"])
     signal.signal(signal.SIGINT, old)
     a = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]

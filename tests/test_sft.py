@@ -188,12 +188,15 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tm
 
 def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path, load_recipe):
     sft = load_recipe("sft")
-    from dial_trl.data import DatasetError
+    from dial_trl.data import DatasetError, load_benchmark
 
     bad = tmp_path / "not_a_dataset"
     bad.mkdir()
-    with pytest.raises(DatasetError, match="build_dataset.py"):
+    with pytest.raises(SystemExit) as exc:  # one line naming the problem and the fix, no traceback
         sft.main(["--dataset", str(bad), *TINY, "--run-dir", str(tmp_path / "r")])
+    assert "build_dataset.py" in str(exc.value.code) and str(bad) in str(exc.value.code)
+    with pytest.raises(DatasetError, match="build_dataset.py"):
+        load_benchmark(bad)
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError):

@@ -1,7 +1,6 @@
 """WOD-E2E path: TFRecord framing, our proto subset, conversion to LeRobot, recipes on converted data,
 submissions (issue #9). All records are synthetic, made here with our proto."""
 
-import io
 import json
 import random
 import signal
@@ -15,54 +14,12 @@ from dial_trl import keys
 from dial_trl.data import load_benchmark, load_frames
 from dial_trl.intents import label_intents
 from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e, write_benchmark_meta
-from dial_trl.wod.proto import MESSAGES, PROTO_FILE, E2EDFrame, parse_proto
+from dial_trl.wod.proto import MESSAGES, PROTO_FILE, parse_proto
 from dial_trl.wod.submission import build_submission, validate_submission, write_submission
+from dial_trl.wod.synthetic import FUTURE_T, make_record, straight
 from dial_trl.wod.tfrecord import TFRecordError, crc32c, crc32c_python, iter_records, write_records
 
 ROOT = Path(__file__).resolve().parents[1]
-T = np.arange(1, 21) * 0.25
-
-
-def jpeg(color, h=24, w=32):
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.new("RGB", (w, h), color).save(buf, format="JPEG")
-    return buf.getvalue()
-
-
-def make_record(seq, idx, raters=None, speed=8.0, with_future=True):
-    rec = E2EDFrame()
-    rec.frame.context.name = f"{seq}-{idx:03d}"
-    rec.frame.timestamp_micros = 1_000_000 + 100_000 * idx
-    for cam, color in ((1, (200, 10, 10)), (2, (10, 200, 10))):
-        cal = rec.frame.context.camera_calibrations.add(name=cam, width=32, height=24)
-        cal.intrinsic.extend([100.0, 100.0, 16.0, 12.0, 0, 0, 0, 0, 0])
-        cal.extrinsic.transform.extend(np.eye(4).reshape(-1).tolist())
-        rec.frame.images.add(name=cam, image=jpeg(color))
-    tp = np.arange(-15, 1) * 0.25
-    rec.past_states.pos_x.extend((speed * tp).tolist())
-    rec.past_states.pos_y.extend([0.0] * 16)
-    rec.past_states.vel_x.extend([speed] * 16)
-    rec.past_states.vel_y.extend([0.0] * 16)
-    rec.past_states.accel_x.extend([0.0] * 16)
-    rec.past_states.accel_y.extend([0.0] * 16)
-    if with_future:
-        rec.future_states.pos_x.extend((speed * T).tolist())
-        rec.future_states.pos_y.extend((0.1 * T).tolist())
-    rec.intent = 1
-    for traj, score in raters or []:
-        p = rec.preference_trajectories.add()
-        p.pos_x.extend(traj[:, 0].tolist())
-        p.pos_y.extend(traj[:, 1].tolist())
-        if score is not None:
-            p.preference_score = score
-    return rec.SerializeToString()
-
-
-def straight(v, n=20, y=0.0):
-    t = np.arange(1, n + 1) * 0.25
-    return np.stack([v * t, np.full(n, y)], 1)
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +99,7 @@ def test_conversion_groups_shuffled_frames_into_time_ordered_episodes(converted)
     # seqB was written with speed 6 m/s: init speed, ego-frame future and the labeler agree
     b = torch.tensor([s == "seqB" for s in table.frame_sequence_ids()])
     assert torch.allclose(f[keys.INIT_SPEED][b], torch.full((4, 1), 6.0))
-    assert torch.allclose(f[keys.ACTION][b][0, :, 0], torch.tensor(6.0 * T, dtype=torch.float32))
+    assert torch.allclose(f[keys.ACTION][b][0, :, 0], torch.tensor(6.0 * FUTURE_T, dtype=torch.float32))
     assert torch.equal(f[keys.INTENT].reshape(-1), label_intents(f[keys.ACTION], f[keys.INIT_SPEED].reshape(-1)))
     red = f["observation.images.front"][0].float().mean(dim=(1, 2))
     assert red[0] > 150 and red[1] < 60  # FRONT was red, FRONT_LEFT green

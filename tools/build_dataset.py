@@ -21,7 +21,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def main() -> None:
-    from dial_trl.benchmark.build import PRESETS, build_benchmark
+    from dial_trl.benchmark.build import PRESETS, BuildError, build_benchmark
     from dial_trl.benchmark.properties import measure_properties
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -31,7 +31,9 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     p.add_argument("--train-sequences", type=int, default=None)
     p.add_argument("--pool-sequences", type=int, default=None)
-    p.add_argument("--overwrite", action="store_true", help="replace an existing build with another config")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing build of another config (only ever a directory that is one of our "
+                        "builds: never a folder with other files, the working directory or the checkout)")
     p.add_argument("--properties", metavar="DIR", help="only measure and print the properties of a build")
     args = p.parse_args()
     if args.properties:
@@ -47,7 +49,7 @@ def main() -> None:
     t0 = time.perf_counter()
     try:
         out = build_benchmark(args.out, cfg, workers=args.workers, overwrite=args.overwrite)
-    except FileExistsError as err:
+    except BuildError as err:
         sys.exit(f"error: {err}")
     meta = json.loads((out / "benchmark.json").read_text())
     print(json.dumps(meta["properties"], indent=1))

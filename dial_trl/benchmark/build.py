@@ -9,8 +9,11 @@ Layout of a build directory ``DIR``::
 
 A build is deterministic for its config (the seed included), runs sequences in worker processes with a progress
 bar, writes into a temporary sibling directory and renames it into place only when complete, so an interrupted
-build leaves nothing that :func:`dial_trl.data.load_benchmark` would accept. The content hash covers the config and
-:data:`BENCHMARK_VERSION`; an existing directory with another hash is never reused or overwritten silently.
+build leaves nothing that :func:`dial_trl.data.load_benchmark` would accept (and the next build removes what a
+killed one left). The content hash covers the config, :data:`BENCHMARK_VERSION` and the simulator version, and the
+content is the same for any number of workers; ``benchmark.json`` records the sha256 of every data file, so a
+damaged build is rebuilt rather than reused. An existing directory with another hash is never reused or
+overwritten silently, and ``overwrite`` never replaces anything that is not one of our builds.
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ from dial_trl import keys
 from dial_trl.benchmark.episodes import SequenceData, SequenceTask, make_sequence
 from dial_trl.benchmark.scenarios import SCENARIOS
 from dial_trl.data import SEQUENCES_FILE, lerobot_writer
+from dial_trl.run_dir import is_disk_full
 
-BENCHMARK_VERSION = 2  # bump when simulation, frames or rater rules change
+BENCHMARK_VERSION = 3  # bump when simulation, frames or rater rules change (3: episodes independent of process history)
 FPS = 2  # one frame every 0.5 s
 TASK = "drive"
 META_FILE = "benchmark.json"
@@ -52,7 +56,12 @@ class BuildConfig:
         default_factory=lambda: {name: s.weight for name, s in SCENARIOS.items()})
 
     def content_hash(self) -> str:
-        blob = json.dumps({"version": BENCHMARK_VERSION, **asdict(self)}, sort_keys=True)
+        """Hash of everything the data depends on: this config, :data:`BENCHMARK_VERSION` (our simulation,
+        frame and rater code) and the simulator's version. Worker count and machine never change the data."""
+        from importlib.metadata import version
+
+        blob = json.dumps({"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **asdict(self)},
+                          sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -124,9 +133,84 @@ def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list
          for r in table], indent=0))
 
 
+BUILD_ENTRIES = frozenset({META_FILE, "README.md", TRAIN_DIR, POOL_DIR})
+
+
+class BuildError(RuntimeError):
+    """A build directory cannot be written safely (not ours, a protected place, or a full disk)."""
+
+
+def file_manifest(root: Path) -> dict[str, str]:
+    """sha256 of every file under the build's two datasets (relative path → digest)."""
+    out = {}
+    for sub in (TRAIN_DIR, POOL_DIR):
+        for f in sorted((root / sub).rglob("*")):
+            if f.is_file():
+                out[str(f.relative_to(root))] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return out
+
+
+def read_build_meta(out: Path) -> dict | None:
+    """The ``benchmark.json`` of a directory that is one of our builds and holds nothing else, else None."""
+    try:
+        meta = json.loads((out / META_FILE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if not isinstance(meta, dict) or "content_hash" not in meta or "benchmark_version" not in meta:
+        return None
+    if not {p.name for p in out.iterdir()} <= BUILD_ENTRIES:
+        return None
+    return meta
+
+
+def build_is_intact(out: Path, meta: dict) -> bool:
+    """Every file the build recorded is there with the same content (builds before the manifest: untested)."""
+    files = meta.get("files")
+    return files is None or file_manifest(out) == files
+
+
+def protected_path(out: Path) -> str | None:
+    """Why ``out`` must never be replaced (None when it may): the working directory or one of its parents, a
+    directory holding this package, the home directory, the filesystem root."""
+    here = Path.cwd().resolve()
+    package = Path(__file__).resolve().parents[2]
+    if out == here or out in here.parents:
+        return "it is the working directory or one of its parents"
+    if out == package or out in package.parents:
+        return "it holds the dial_trl source tree"
+    if out == Path.home().resolve() or out == Path(out.anchor):
+        return "it is the home directory or the filesystem root"
+    return None
+
+
+def remove_stale_build_dirs(out: Path) -> None:
+    """Remove ``.NAME.building-PID`` siblings left by builds whose process is gone (killed with SIGKILL)."""
+    for p in out.parent.glob(f".{out.name}.building-*"):
+        try:
+            pid = int(p.name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        try:
+            os.kill(pid, 0)
+            alive = pid != os.getpid()
+        except ProcessLookupError:
+            alive = False
+        except PermissionError:
+            alive = True
+        if not alive:
+            print(f"[build] removing {p}, left by a build (pid {pid}) that was killed")
+            shutil.rmtree(p, ignore_errors=True)
+
+
 def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = None,
                     overwrite: bool = False) -> Path:
-    """Build into ``out`` (see module doc) and return it. Reuses an existing build with the same hash."""
+    """Build into ``out`` (see module doc) and return it.
+
+    An intact existing build with the same content hash is reused; one that fails its file manifest is rebuilt.
+    ``overwrite`` replaces only a directory that is one of our builds (its ``benchmark.json`` says so and it holds
+    nothing else), never a protected place (:func:`protected_path`) or a folder with other files. The content
+    does not depend on ``workers``.
+    """
     import datasets as hf_datasets
     from dial_trl.benchmark.card import write_card
     from dial_trl.benchmark.properties import measure_properties
@@ -134,16 +218,24 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
     hf_datasets.disable_progress_bars()
     out = Path(out).resolve()
     digest = config.content_hash()
+    remove_stale_build_dirs(out)
     if out.exists():
-        meta = out / META_FILE
-        found = json.loads(meta.read_text()).get("content_hash") if meta.exists() else None
-        if found == digest and not overwrite:
+        meta = read_build_meta(out) if out.is_dir() else None
+        if meta is None:
+            raise BuildError(f"{out} exists and is not a benchmark build (no {META_FILE} of ours, or other files "
+                             "in it); it is never overwritten. Choose another --out.")
+        found = meta.get("content_hash")
+        if found == digest and build_is_intact(out, meta):
             print(f"[build] {out} already holds this build (hash {digest}); reusing it")
             return out
-        if not overwrite:
-            raise FileExistsError(
-                f"{out} exists and holds {'build ' + found if found else 'something that is not a benchmark build'}"
-                f", not {digest}. Choose another --out, or pass --overwrite to replace it.")
+        if found == digest:
+            print(f"[build] {out} holds this build but its files are damaged or incomplete; rebuilding it")
+        elif not overwrite:
+            raise BuildError(f"{out} holds another build ({found}), not {digest}. Choose another --out, or pass "
+                             "--overwrite to replace that build.")
+        why = protected_path(out)
+        if why:
+            raise BuildError(f"refusing to replace {out}: {why}")
     workers = workers or max(1, min(os.cpu_count() or 1, 8))
     tmp = out.parent / f".{out.name}.building-{os.getpid()}"
     if tmp.exists():
@@ -161,9 +253,14 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
         meta["properties"] = measure_properties(tmp)
         meta["build_seconds"] = round(time.perf_counter() - t0, 1)
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
-        write_card(tmp, meta)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)  # nothing half-built survives an error or Ctrl-C
+        write_card(tmp, meta)  # also writes a card into each dataset directory
+        meta["files"] = file_manifest(tmp)
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+    except BaseException as err:
+        shutil.rmtree(tmp, ignore_errors=True)  # nothing half-built survives an error, Ctrl-C or a full disk
+        if isinstance(err, Exception) and is_disk_full(err):
+            raise BuildError(f"disk full while building {out} (nothing was left behind); free space on "
+                             f"{out.parent} and rerun") from err
         raise
     if out.exists():
         shutil.rmtree(out)

@@ -9,6 +9,11 @@ highway-env draws its world with the y axis pointing down (screen coordinates), 
 traffic look left-handed in a standard x-right/y-up frame. The log flips y (and the headings) so that the recorded
 world is a right-handed frame in which +y is to the left of a vehicle heading along +x, as in WOD-E2E. Map
 geometry taken from ``road`` must go through :func:`to_world` the same way.
+
+An episode depends on its scenario and seed only, never on what the process simulated before: highway-env's
+intersection env writes IDM parameters onto the vehicle *classes* (``IDMVehicle.DISTANCE_WANTED = 7``, ...), which
+would leak into every later episode of the process (so a build's content depended on how sequences were spread
+over worker processes). :func:`restore_vehicle_class_defaults` puts the classes back before every episode.
 """
 
 from __future__ import annotations
@@ -22,6 +27,27 @@ import numpy as np
 from dial_trl.benchmark.scenarios import SPEED_REDRAW_MEAN_S, STYLE_RANGES, Scenario
 
 SIM_HZ = 20  # recording rate; 0.25 s waypoints are every 5 steps
+_CLASS_DEFAULTS: dict[type, dict[str, object]] = {}
+
+
+def restore_vehicle_class_defaults() -> None:
+    """Reset the upper-case class attributes of highway-env's vehicle classes to the values they had when this
+    was first called in the process (before any env could change them; see module doc)."""
+    import copy
+
+    from highway_env.vehicle import behavior, controller, kinematics
+
+    classes = [c for m in (kinematics, controller, behavior) for c in vars(m).values()
+               if isinstance(c, type) and c.__module__ == m.__name__]
+    if not _CLASS_DEFAULTS:
+        for c in classes:
+            _CLASS_DEFAULTS[c] = {k: copy.deepcopy(v) for k, v in vars(c).items()
+                                  if k.isupper() and not callable(v)}
+    for c, attrs in _CLASS_DEFAULTS.items():
+        for k in [k for k, v in vars(c).items() if k.isupper() and not callable(v) and k not in attrs]:
+            delattr(c, k)  # set on the class later, shadowing an inherited value
+        for k, v in attrs.items():
+            setattr(c, k, copy.deepcopy(v))
 
 
 @dataclass
@@ -69,6 +95,7 @@ def simulate_episode(scenario: Scenario, seed: int) -> EpisodeLog:
     from highway_env.vehicle.behavior import IDMVehicle
 
     rng = np.random.default_rng(seed)
+    restore_vehicle_class_defaults()
     env = _make_env(scenario, seed)
     road = env.road
     old = env.vehicle
@@ -90,6 +117,7 @@ def simulate_episode(scenario: Scenario, seed: int) -> EpisodeLog:
     n = int(round(scenario.duration_s * SIM_HZ)) + 1
     dt = 1.0 / SIM_HZ
     ids: dict[int, int] = {}
+    seen: list = []  # keeps every recorded vehicle alive, so that no new vehicle can reuse an id() of an old one
     sizes: list[tuple[float, float]] = []
     ego_log = np.zeros((n, 6))
     frames: list[list[tuple[int, float, float, float]]] = []
@@ -103,6 +131,7 @@ def simulate_episode(scenario: Scenario, seed: int) -> EpisodeLog:
                 continue
             j = ids.setdefault(id(v), len(ids))
             if j == len(sizes):
+                seen.append(v)
                 sizes.append((float(v.LENGTH), float(v.WIDTH)))
             row.append((j, float(v.position[0]), -float(v.position[1]), -float(v.heading)))
         frames.append(row)

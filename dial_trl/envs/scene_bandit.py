@@ -6,7 +6,8 @@ a scene form one group. ``step`` takes trajectories ``action`` [G, K, 20, 2] (me
 training reward from a pluggable ``reward_fn`` (default: DIAL's shaped RFS, softmax τ = 0.3, dense anchors), plus
 the standard RFS and its trust-region flag. Every step ends the episode (``done`` = ``terminated`` = True).
 
-Observations: the frame keys the policy reads, the raters (privileged; only rewards use them), the logged
+Observations: the frame keys the policy reads, the raters and their padding mask (privileged; only rewards use
+them; padding raters never count twice in the reward), the logged
 future's intent (``scene.gt_intent``), the top-rated rater trajectory's intent (``scene.top_rater_intent``),
 the dataset index of the scene (``scene.index``) and a unique ``group_id`` per drawn scene.
 """
@@ -28,13 +29,16 @@ GT_INTENT = "scene.gt_intent"
 TOP_RATER_INTENT = "scene.top_rater_intent"
 SCENE_INDEX = "scene.index"
 
-RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+#: ``reward_fn(pred [G, K, 20, 2], raters [G, R, 20, 2], labels [G, R], init_speed [G], rater_mask [G, R])``
+RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def default_reward(pred: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor,
-                   init_speed: torch.Tensor) -> torch.Tensor:
-    """DIAL's main training reward (§3.3): label-softmax over raters, τ = 0.3, anchors 1…5 s, floor on."""
-    return shaped_rfs(pred, rater_trajectories, rater_scores, init_speed, "softmax", 0.3).score
+                   init_speed: torch.Tensor, rater_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """DIAL's main training reward (§3.3): label-softmax over raters, τ = 0.3, anchors 1…5 s, floor on; padding
+    raters (``rater_mask`` False) are weighted zero."""
+    return shaped_rfs(pred, rater_trajectories, rater_scores, init_speed, "softmax", 0.3,
+                      rater_mask=rater_mask).score
 
 
 class SceneBanditEnv(EnvBase):
@@ -56,6 +60,10 @@ class SceneBanditEnv(EnvBase):
         self.reward_fn = reward_fn
         self.scenes = scenes.select(keys.RATER_TRAJECTORIES, keys.RATER_SCORES, keys.ACTION,
                                     *keys.OBSERVATION_KEYS, *self.image_keys).to(self.device)
+        # The padding mask rides with the raters (all real when the scenes carry none, as the benchmark's do).
+        mask = scenes.get(keys.RATER_MASK, None)
+        self.scenes[keys.RATER_MASK] = (torch.ones_like(self.scenes[keys.RATER_SCORES], dtype=torch.bool)
+                                        if mask is None else mask.to(self.device, torch.bool))
         v = self.scenes[keys.INIT_SPEED].reshape(-1)
         gt = label_intents(self.scenes[keys.ACTION], v)
         raters = self.scenes[keys.RATER_TRAJECTORIES]
@@ -82,6 +90,7 @@ class SceneBanditEnv(EnvBase):
             else:
                 obs[k] = Unbounded(shape=(*b, *x.shape[1:]), dtype=x.dtype, device=self.device)
         obs[keys.ROUTE] = Categorical(4, shape=(*b, 1), dtype=torch.int64, device=self.device)
+        obs[keys.RATER_MASK] = Categorical(2, shape=(*b, keys.NUM_RATERS), dtype=torch.bool, device=self.device)
         for k in (GT_INTENT, TOP_RATER_INTENT):
             obs[k] = Categorical(8, shape=(*b, 1), dtype=torch.int64, device=self.device)
         obs[SCENE_INDEX] = Unbounded(shape=(*b, 1), dtype=torch.int64, device=self.device)
@@ -126,8 +135,9 @@ class SceneBanditEnv(EnvBase):
         # Raters and speed are shared along the group dimension: score [G, K] against [G, 3] without copies.
         raters = tensordict.get(keys.RATER_TRAJECTORIES)[:, 0]
         labels = tensordict.get(keys.RATER_SCORES)[:, 0]
+        mask = tensordict.get(keys.RATER_MASK)[:, 0]
         v = tensordict.get(keys.INIT_SPEED)[:, 0].reshape(-1)
-        reward = self.reward_fn(action, raters, labels, v)
+        reward = self.reward_fn(action, raters, labels, v, mask)
         std = rater_feedback_score(action, raters, labels, v)
         b = self.batch_size
         done = torch.ones(*b, 1, dtype=torch.bool, device=self.device)

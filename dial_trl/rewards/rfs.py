@@ -330,12 +330,15 @@ REWARD_VARIANTS: dict[str, tuple[str, float, tuple[float, ...]]] = {
 
 
 def make_reward_fn(variant: str = "main", floor: bool = True) -> Callable[..., torch.Tensor]:
-    """A reward function ``(pred, raters, labels, init_speed) → [B, I]`` for a DIAL Table 4 variant."""
+    """A reward function ``(pred, raters, labels, init_speed, rater_mask=None) → [B, I]`` for a DIAL Table 4
+    variant. ``rater_mask`` [B, R] (False on padding raters) makes softmax/mean weight each real rater once."""
     if variant not in REWARD_VARIANTS:
         raise ValueError(f"reward variant must be one of {sorted(REWARD_VARIANTS)}, got {variant!r}")
     aggregation, tau, anchors = REWARD_VARIANTS[variant]
 
-    def reward(pred: torch.Tensor, raters: torch.Tensor, labels: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        return shaped_rfs(pred, raters, labels, v, aggregation, tau, anchors, floor).score  # type: ignore[arg-type]
+    def reward(pred: torch.Tensor, raters: torch.Tensor, labels: torch.Tensor, v: torch.Tensor,
+               rater_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return shaped_rfs(pred, raters, labels, v, aggregation, tau, anchors, floor,  # type: ignore[arg-type]
+                          rater_mask=rater_mask).score
 
     return reward

@@ -4,7 +4,8 @@ Two passes with bounded memory:
 
 1. **Index** every record of every shard (sequence id and frame index from ``context.name``, timestamp, file,
    byte offset). Shards shuffle frames across sequences; the index restores time order per sequence. It is saved
-   as ``<out>.parts/index.json`` so an interrupted conversion does not re-read the shards.
+   as ``<out>.parts/index.json``, keyed by every input's path, size and mtime and the options, so an interrupted
+   conversion does not re-read the shards, and a conversion of other inputs never reuses it (nor its parts).
 2. **Write** the sequences in sorted id order, one record in memory at a time, as LeRobot *parts* of
    ``sequences_per_part`` sequences each (every part is written to a temporary directory and renamed when
    finalized, so a restart skips finished parts). The parts are then merged into ``<out>`` by streaming their
@@ -16,7 +17,8 @@ hypot(vx, vy) of the last past state, ``observation.route`` from the record's ro
 ``future_states`` positions (zeros on the test split, which has none), ``intent`` = the rule-based label of the
 future (:func:`dial_trl.intents.label_intents`), and one LeRobot image feature per selected camera
 (``observation.images.front`` …), decoded from JPEG and resized. On ``split="val"`` only rater-labelled frames are
-kept, with ``rater.trajectories``/``rater.scores`` padded as the official metric pads; frames whose raters are all
+kept, with ``rater.trajectories``/``rater.scores`` padded as the official metric pads and ``rater.mask`` marking the
+padding (so training rewards weight each real rater once); frames whose raters are all
 unrated (score −1 or missing) or absent are filtered and counted in the dataset card.
 """
 
@@ -38,7 +40,7 @@ from dial_trl.data import SEQUENCES_FILE, lerobot_writer
 from dial_trl.intents import label_intents
 from dial_trl.rewards.rfs import pad_rater_trajectories
 from dial_trl.wod.proto import CAMERA_NAMES, E2EDFrame
-from dial_trl.wod.tfrecord import iter_records, read_record_at
+from dial_trl.wod.tfrecord import TFRecordError, iter_records, read_record_at
 
 CAMERAS_FILE = "dial_cameras.json"
 FPS = 10  # WOD-E2E cameras run at 10 Hz
@@ -76,13 +78,33 @@ def split_name(context_name: str) -> tuple[str, int]:
     return seq, int(idx)
 
 
+def decode_frame(data: bytes, path: Path, offset: int) -> E2EDFrame:
+    """Parse one record's payload; an undecodable one is a :class:`TFRecordError` naming file and offset."""
+    from google.protobuf.message import DecodeError
+
+    try:
+        return E2EDFrame.FromString(data)
+    except DecodeError as err:
+        raise TFRecordError(f"{path}: the record at byte offset {offset} is not an E2EDFrame ({err}); the file is "
+                            "damaged or not a WOD-E2E shard") from err
+
+
+def inputs_key(paths: list[Path], options: ConvertOptions) -> dict:
+    """What an index and its parts were made from: every input's path, size and mtime, and the options."""
+    files = []
+    for p in paths:
+        st = p.stat()
+        files.append({"path": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+    return {"files": files, "options": json.loads(json.dumps(asdict(options)))}
+
+
 def build_index(paths: list[Path], verify: bool = True) -> list[dict]:
     from tqdm import tqdm
 
     index = []
     for shard, path in enumerate(paths):
         for offset, data in tqdm(iter_records(path, verify), desc=f"index {path.name}", unit="rec", leave=False):
-            rec = E2EDFrame.FromString(data)
+            rec = decode_frame(data, path, offset)
             seq, idx = split_name(rec.frame.context.name)
             index.append({"sequence": seq, "frame": idx, "t": int(rec.frame.timestamp_micros), "shard": shard,
                           "offset": offset})
@@ -104,6 +126,7 @@ def features(options: ConvertOptions) -> dict[str, dict]:
         f[keys.RATER_TRAJECTORIES] = {"dtype": "float32", "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
                                       "names": None}
         f[keys.RATER_SCORES] = {"dtype": "float32", "shape": (keys.NUM_RATERS,), "names": None}
+        f[keys.RATER_MASK] = {"dtype": "int64", "shape": (keys.NUM_RATERS,), "names": None}
     return f
 
 
@@ -154,6 +177,7 @@ def record_to_frame(rec, options: ConvertOptions, stats: ConvertStats) -> dict[s
             return None
         frame[keys.RATER_TRAJECTORIES] = padded.trajectories[0].numpy()
         frame[keys.RATER_SCORES] = padded.scores[0].numpy()
+        frame[keys.RATER_MASK] = padded.mask[0].numpy().astype(np.int64)  # padding raters count once in rewards
     return frame
 
 
@@ -173,7 +197,8 @@ def _write_part(root: Path, sequences: list[tuple[str, list[dict]]], paths: list
         for seq, entries in sequences:
             names = []
             for e in entries:
-                rec = E2EDFrame.FromString(read_record_at(paths[e["shard"]], e["offset"], options.verify_crc))
+                path = paths[e["shard"]]
+                rec = decode_frame(read_record_at(path, e["offset"], options.verify_crc), path, e["offset"])
                 if not cameras:
                     cameras.update(_calibrations(rec))
                 frame = record_to_frame(rec, options, stats)
@@ -208,11 +233,26 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     parts.mkdir(parents=True, exist_ok=True)
     index_file = parts / "index.json"
     stats = ConvertStats()
+    key = inputs_key(paths, options)
+    index = None
     if index_file.exists():
-        index = json.loads(index_file.read_text())
-    else:
+        try:
+            saved = json.loads(index_file.read_text())
+        except json.JSONDecodeError:
+            saved = None
+        if isinstance(saved, dict) and saved.get("inputs") == key:
+            index = saved["records"]
+        else:  # made from other inputs or options (or an older layout): its parts are not ours either
+            print(f"[convert] {parts} was made from other inputs or options; starting over")
+            shutil.rmtree(parts)
+            parts.mkdir(parents=True)
+    if index is None:
         index = build_index(paths, options.verify_crc)
-        index_file.write_text(json.dumps(index))
+        tmp_index = index_file.with_name(f".index.json.tmp-{os.getpid()}")
+        tmp_index.write_text(json.dumps({"inputs": key, "records": index}))
+        os.replace(tmp_index, index_file)
+    if not index:
+        raise ValueError(f"the inputs hold no records: {', '.join(map(str, paths))}")
     stats.records = len(index)
     by_seq: dict[str, list[dict]] = defaultdict(list)
     for e in index:

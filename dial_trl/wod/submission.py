@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -10,12 +11,37 @@ import torch
 from dial_trl import keys
 from dial_trl.wod.proto import E2ED_SUBMISSION, E2EDChallengeSubmission
 
+_PARAMS = re.compile(r"^[1-9][0-9]*[KMB]?$|^0$")
+
+
+def format_num_parameters(n: int) -> str:
+    """A parameter count as the submission proto asks for it: an integer with a multiplier suffix ("78K",
+    "1370K", "7B"). The largest of B / M / K that leaves at least two significant digits is used, so the
+    rounding error stays under 5%; counts under 10,000 are written plainly."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"a parameter count must be a non-negative integer, got {n!r}")
+    for suffix, m in (("B", 10**9), ("M", 10**6), ("K", 10**3)):
+        if n / m >= 10:
+            return f"{round(n / m)}{suffix}"
+    return str(n)
+
 
 def build_submission(frame_names: Sequence[str], trajectories: torch.Tensor, account_name: str,
                      method_name: str, authors: Sequence[str] = (), affiliation: str = "", description: str = "",
                      method_link: str = "", uses_public_model_pretraining: bool = False,
-                     num_model_parameters: str = "", public_model_names: Sequence[str] = ()) -> bytes:
-    """Serialise one 20-point trajectory (metres, ego frame, 0.25 … 5 s) per frame name."""
+                     num_model_parameters: str | int = "", public_model_names: Sequence[str] = ()) -> bytes:
+    """Serialise one 20-point trajectory (metres, ego frame, 0.25 … 5 s) per frame name.
+
+    ``num_model_parameters`` is an int (formatted by :func:`format_num_parameters`) or a string already in the
+    proto's form (digits with an optional K / M / B suffix). ``account_name`` and ``method_name`` are required.
+    """
+    if not account_name or not method_name:
+        raise ValueError("account_name and method_name are required by the submission format")
+    if isinstance(num_model_parameters, int):
+        num_model_parameters = format_num_parameters(num_model_parameters)
+    if num_model_parameters and not _PARAMS.match(num_model_parameters):
+        raise ValueError(f"num_model_parameters {num_model_parameters!r} must be an integer with an optional "
+                         "multiplier suffix K, M or B (e.g. '200K')")
     traj = torch.as_tensor(trajectories, dtype=torch.float32)
     if traj.shape != (len(frame_names), keys.FUTURE_STEPS, 2):
         raise ValueError(f"trajectories must be [{len(frame_names)}, 20, 2], got {tuple(traj.shape)}")

@@ -7,6 +7,7 @@ endian), with ``masked(c) = ((c >> 15) | (c << 17)) + 0xa282ead8 (mod 2^32)``. A
 
 from __future__ import annotations
 
+import os
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -78,6 +79,10 @@ def _read_record(f, path: Path, offset: int, header: bytes, verify: bool) -> byt
     (length_crc,) = struct.unpack("<I", header[8:12])
     if verify and masked_crc(header[:8]) != length_crc:
         raise TFRecordError(f"{path}: length CRC mismatch at byte offset {offset}")
+    size = os.fstat(f.fileno()).st_size
+    if offset + 12 + length + 4 > size:  # checked before reading: a damaged length must not allocate 2^40 bytes
+        raise TFRecordError(f"{path}: truncated record at byte offset {offset} (length field {length}, but the "
+                            f"file has {size - offset - 12} bytes after the header)")
     data = f.read(length)
     footer = f.read(4)
     if len(data) < length or len(footer) < 4:

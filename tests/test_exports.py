@@ -1,0 +1,35 @@
+"""Every subpackage exports its public API and imports on its own: each is imported first into an interpreter
+with no dial_trl module loaded (third-party packages stay loaded, so this is quick), which fails on an import
+cycle inside dial_trl that a different import order would hide."""
+
+import subprocess
+import sys
+
+PACKAGES = {
+    "dial_trl.objectives": ["FlowMatchingLoss", "MultiIntentGRPOLoss", "group_advantages"],
+    "dial_trl.envs": ["SceneBanditEnv"],
+    "dial_trl.collectors": ["MultiIntentCollector", "intent_layout"],
+    "dial_trl.policy": ["IntentFlowActor", "DeploymentPolicy", "FlowPolicy", "Normalizer"],
+    "dial_trl.rewards": ["rater_feedback_score", "shaped_rfs"],
+    "dial_trl.evaluation": ["evaluate_on_pool", "expected_best_of_k"],
+    "dial_trl.wod": ["convert_wod_e2e", "build_submission"],
+}
+
+CODE = """
+import importlib, sys
+import torch, torchrl, tensordict  # noqa: F401
+packages = {packages!r}
+for name, exported in packages.items():
+    for m in [m for m in sys.modules if m == "dial_trl" or m.startswith("dial_trl.")]:
+        del sys.modules[m]
+    mod = importlib.import_module(name)
+    missing = [e for e in exported if e not in getattr(mod, "__all__", ()) or not hasattr(mod, e)]
+    assert not missing, (name, missing)
+print("ok", len(packages))
+"""
+
+
+def test_every_subpackage_exports_its_api_and_imports_alone():
+    out = subprocess.run([sys.executable, "-c", CODE.format(packages=PACKAGES)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["ok", str(len(PACKAGES))]
