@@ -18,6 +18,15 @@ under ``torch.no_grad()`` to replay the reference log-prob.
 
 Works with any actor exposing ``get_dist(td)`` whose ``log_prob(action)`` is the sample's log-prob (a trailing
 event dimension is summed), e.g. :class:`~dial_trl.policy.actor.IntentFlowActor` or a TorchRL Gaussian actor.
+
+Where the groups are (the traps of composing with plain TorchRL, each an error rather than a silent zero):
+
+* a batch ``[G, K]`` has its groups along ``group_dim`` (default −1); a trailing batch dim of size 1 (the time
+  dim a TorchRL ``Collector`` adds to a one-step env: ``[G, K, 1]``) is squeezed first, so it is never taken for
+  groups of one;
+* a flat batch ``[M]`` (a replay-buffer minibatch) must carry an ``advantage`` entry — computed before the data
+  entered the buffer, e.g. by :class:`GroupAdvantage` as the buffer's transform — or ``group_id`` s to regroup
+  by; otherwise advantages would be normalised across unrelated scenes, and the loss refuses it.
 """
 
 from __future__ import annotations
@@ -25,8 +34,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictParams
+from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from dial_trl import keys
@@ -57,6 +67,68 @@ def grouped_by_id(x: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
     return x[order].reshape(ids.numel(), int(counts[0]))
 
 
+def squeeze_time(td: TensorDictBase) -> TensorDictBase:
+    """Drop trailing batch dims of size 1 (a collector's time dim for one-step episodes): ``[G, K, 1] → [G, K]``."""
+    while td.batch_dims > 1 and td.batch_size[-1] == 1:
+        td = td.squeeze(-1)
+    return td
+
+
+def grouped_advantages(td: TensorDictBase, reward_key: NestedKey = ("next", keys.REWARD),
+                       group_dim: int = -1, group_key: NestedKey = keys.GROUP_ID,
+                       eps: float = ADVANTAGE_EPS) -> tuple[torch.Tensor, torch.Tensor]:
+    """DIAL eq. (3) for a batch: ``(advantages [td.batch_size], zero_spread [groups])``.
+
+    ``td`` is ``[G, K]`` (groups along ``group_dim``; trailing size-1 dims squeezed by the caller) or flat ``[M]``
+    with ``group_key`` ids. A flat batch without ids cannot be grouped: :class:`ValueError`.
+    """
+    reward = td.get(reward_key)
+    reward = reward.reshape(td.batch_size) if reward.numel() == td.batch_size.numel() else reward
+    if td.batch_dims == 1:
+        ids = td.get(group_key, None)
+        if ids is None:
+            raise ValueError(
+                f"a flat batch {tuple(td.batch_size)} without an advantage entry cannot be grouped: pass [G, K] "
+                f"groups, or carry {group_key!r} ids, or compute advantages before the replay buffer "
+                "(dial_trl.objectives.GroupAdvantage as its transform)")
+        ids = ids.reshape(-1)
+        order = torch.argsort(ids, stable=True)
+        adv, zero = group_advantages(grouped_by_id(reward, ids), eps)
+        out = torch.empty_like(reward)
+        out[order] = adv.reshape(-1)
+        return out, zero
+    adv, zero = group_advantages(reward.movedim(group_dim, -1), eps)
+    return adv.movedim(-1, group_dim), zero
+
+
+class GroupAdvantage(Transform):
+    """Computes group-relative advantages (DIAL eq. (3)) when data is *written* to a replay buffer, like
+    torchrl's ``MCAdvantage`` for LLM GRPO, so that flat minibatches sampled later carry them.
+
+    Use as ``ReplayBuffer(storage=..., transform=GroupAdvantage())`` and ``rb.extend(batch)`` with grouped batches
+    (``[G, K]``, ``[G, K, 1]`` from a ``Collector``, or flat with ``group_id``); they are stored flat, one entry
+    per sample, with their ``advantage``. Reading from the buffer passes data through unchanged.
+    """
+
+    def __init__(self, reward_key: NestedKey = ("next", keys.REWARD), advantage_key: NestedKey = keys.ADVANTAGE,
+                 group_dim: int = -1, group_key: NestedKey = keys.GROUP_ID, eps: float = ADVANTAGE_EPS):
+        super().__init__(in_keys=[reward_key], out_keys=[advantage_key])
+        self.reward_key, self.advantage_key = reward_key, advantage_key
+        self.group_dim, self.group_key, self.eps = group_dim, group_key, eps
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = squeeze_time(tensordict)
+        adv, _ = grouped_advantages(td, self.reward_key, self.group_dim, self.group_key, self.eps)
+        td.set(self.advantage_key, adv.detach())
+        return td.reshape(-1)  # stored as samples: minibatches then mix groups freely
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict  # sampling: advantages were computed at write time
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)
+
+
 class MultiIntentGRPOLoss(LossModule):
     """Clipped GRPO on path log-probs with a k3 reference penalty (see module doc).
 
@@ -66,10 +138,13 @@ class MultiIntentGRPOLoss(LossModule):
         kl_coef: β of the reference penalty (0 disables the reference replay).
         advantage_eps: ε in the advantage denominator.
         kl_delta_clamp: |Δ| is clamped to this before exp(Δ) so a drifting path log-prob cannot overflow.
+        group_dim: the batch dim that holds the K samples of a group (default −1).
 
-    Input: a TensorDict [G, K] (groups along the last dim) with the stored ``action_log_prob``, the action, and
-    either an ``advantage`` entry or the reward under ``("next", "reward")`` (advantages are then computed with
-    :func:`group_advantages`). Keys are remappable with :meth:`set_keys`.
+    Input: a TensorDict ``[G, K]`` (or ``[G, K, 1]``, or flat ``[M]`` with an ``advantage`` entry or
+    ``group_id`` s; see module doc) with the stored log-prob, the action, and either an ``advantage`` entry or the
+    reward under ``("next", "reward")``. Keys are remappable with :meth:`set_keys`; the stored log-prob key
+    defaults to the actor's ``log_prob_key`` when it has one. :attr:`in_keys` lists what is read.
+    :meth:`refresh_reference` makes the current weights the new frozen reference.
 
     Output keys: ``loss_objective``, ``loss_kl_ref`` and detached diagnostics ``clip_fraction``,
     ``ratio_mean``, ``ratio_std``, ``ess`` (effective sample size of ρ as a fraction of the batch), ``kl_ref``
@@ -82,17 +157,28 @@ class MultiIntentGRPOLoss(LossModule):
         sample_log_prob: str = keys.ACTION_LOG_PROB
         reward: tuple = ("next", keys.REWARD)
         advantage: str = keys.ADVANTAGE
+        group_id: str = keys.GROUP_ID
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_objective", "loss_kl_ref", "clip_fraction", "ratio_mean", "ratio_std", "ess", "kl_ref",
                 "approx_kl_old", "zero_spread_fraction", "advantage_abs_mean"]
 
     def __init__(self, actor_network: TensorDictModuleBase, clip_epsilon: float | tuple[float, float] = CLIP_EPSILON,
-                 kl_coef: float = KL_COEF, advantage_eps: float = ADVANTAGE_EPS, kl_delta_clamp: float = 20.0):
+                 kl_coef: float = KL_COEF, advantage_eps: float = ADVANTAGE_EPS, kl_delta_clamp: float = 20.0,
+                 *, group_dim: int = -1):
         super().__init__()
         if not hasattr(actor_network, "get_dist"):
             raise TypeError("the actor must expose get_dist(td) (TorchRL convention)")
+        if not (kl_coef >= 0 and kl_coef < float("inf")):
+            raise ValueError(f"kl_coef must be a finite number >= 0, got {kl_coef}")
         self.actor_network = actor_network
+        self.group_dim = group_dim
+        log_prob_key = getattr(actor_network, "log_prob_key", None)
+        if isinstance(log_prob_key, str | tuple) and log_prob_key:
+            self.set_keys(sample_log_prob=log_prob_key)
+        action_key = getattr(actor_network, "action_key", None)
+        if isinstance(action_key, str | tuple) and action_key:
+            self.set_keys(action=action_key)
         eps = (clip_epsilon, clip_epsilon) if isinstance(clip_epsilon, float | int) else tuple(clip_epsilon)
         self.clip_low, self.clip_high = float(eps[0]), float(eps[1])
         self.kl_coef, self.advantage_eps, self.kl_delta_clamp = kl_coef, advantage_eps, kl_delta_clamp
@@ -106,6 +192,18 @@ class MultiIntentGRPOLoss(LossModule):
             lp = lp.sum(-1)
         return lp
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """Every key the loss reads: its tensor keys and the actor's inputs."""
+        k = self.tensor_keys
+        return [k.action, k.sample_log_prob, k.reward, k.advantage, k.group_id,
+                *getattr(self.actor_network, "in_keys", [])]
+
+    @torch.no_grad()
+    def refresh_reference(self) -> None:
+        """Make the actor's current weights the frozen reference of the k3 penalty (e.g. per GRPO stage)."""
+        self.reference_params.data.update_(TensorDict.from_module(self.actor_network).data)
+
     def reference_log_prob(self, td: TensorDictBase) -> torch.Tensor:
         with torch.no_grad(), self.reference_params.to_module(self.actor_network, preserve_module_state=False):
             return self._log_prob(td)
@@ -114,19 +212,23 @@ class MultiIntentGRPOLoss(LossModule):
         pass  # no value estimator: advantages are group-relative (or given)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = tensordict
+        td = squeeze_time(tensordict)
         if td.batch_dims < 1:
-            raise ValueError("GRPO needs a batch [G, K] (or [K]) of grouped samples")
-        old = td.get(self.tensor_keys.sample_log_prob)
+            raise ValueError("GRPO needs a batch [G, K] of grouped samples (or a flat batch with advantages)")
+        old = td.get(self.tensor_keys.sample_log_prob, None)
+        if old is None:
+            raise KeyError(f"no stored log-prob {self.tensor_keys.sample_log_prob!r} in the batch; the rollout "
+                           "actor must write it (set_keys(sample_log_prob=...) to rename)")
         if old.requires_grad:
             raise RuntimeError("the stored log-prob must not require grad")
-        if self.tensor_keys.advantage in td.keys():
+        while old.dim() > td.batch_dims:  # per-dimension log-probs (a Normal without Independent): sum them
+            old = old.sum(-1)
+        if self.tensor_keys.advantage in td.keys(True):
             adv = td.get(self.tensor_keys.advantage)
-            zero = torch.zeros(adv.shape[:-1], dtype=torch.bool, device=adv.device)
+            zero = torch.zeros((), dtype=torch.bool, device=adv.device)
         else:
-            reward = td.get(self.tensor_keys.reward)
-            reward = reward.reshape(td.batch_size) if reward.numel() == td.batch_size.numel() else reward
-            adv, zero = group_advantages(reward, self.advantage_eps)
+            adv, zero = grouped_advantages(td, self.tensor_keys.reward, self.group_dim, self.tensor_keys.group_id,
+                                           self.advantage_eps)
         adv = adv.reshape(td.batch_size).detach()
         logp = self._log_prob(td)
         log_ratio = logp - old

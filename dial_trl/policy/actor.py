@@ -25,7 +25,7 @@ from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import SAMPLERS, replay_step_log_prob, sample_chain
 
-FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.ACTION_LOG_PROB, keys.NOISE_LEVEL,
+FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.NOISE_LEVEL,
                  keys.CFG_WEIGHT)
 
 
@@ -45,6 +45,13 @@ class FlowPathDistribution:
             raise ValueError(f"action shape {tuple(value.shape)} does not match the stored chain "
                              f"{tuple(self._endpoint.shape)}")
         return self.step_log_prob.sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        """Not defined: a flow path has no tractable entropy under the current parameters (each step's Gaussian
+        transition has a parameter-free σ, so its entropy would carry no gradient, and the marginal over the
+        endpoint has none in closed form). With torchrl's ``ClipPPOLoss`` pass ``entropy_bonus=False``."""
+        raise NotImplementedError("FlowPathDistribution has no entropy: use entropy_bonus=False (ClipPPOLoss) or "
+                                  "MultiIntentGRPOLoss, which needs none")
 
 
 def _flat_obs(td: TensorDictBase, obs_keys: Sequence[str], share_prefix: bool) -> tuple[dict, torch.Tensor, int]:
@@ -93,10 +100,22 @@ class IntentFlowActor(TensorDictModuleBase):
         self.policy = policy
         self.sampler, self.noise_level, self.num_steps, self.cfg_weight = sampler, noise_level, num_steps, cfg_weight
         self.intent_key, self.action_key = intent_key, action_key
+        #: TorchRL's convention ``<action_key>_log_prob``; losses built on this actor read it from here.
+        self.log_prob_key = f"{action_key}_log_prob" if isinstance(action_key, str) else keys.ACTION_LOG_PROB
         self.share_prefix = share_prefix
         self.default_interaction = default_interaction
         self.in_keys = [*policy.observation_keys, intent_key]
-        self.out_keys = [action_key, *FLOW_OUT_KEYS]
+        self.out_keys = [action_key, self.log_prob_key, *FLOW_OUT_KEYS]
+
+    def _intent(self, td: TensorDictBase, m: int) -> torch.Tensor:
+        intent = td.get(self.intent_key, None)
+        if intent is None:
+            raise KeyError(
+                f"IntentFlowActor needs the conditioning intent {self.intent_key!r} in its input, and the batch has "
+                "none (SceneBanditEnv emits no intent). Collect with MultiIntentCollector, which assigns one per "
+                "sample, or write one first (e.g. the scene's logged intent 'scene.gt_intent', or NULL = 8 for "
+                "unconditional sampling)")
+        return intent.reshape(m).long()
 
     def _stochastic(self) -> bool:
         mode = interaction_type() or self.default_interaction
@@ -107,7 +126,7 @@ class IntentFlowActor(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
         obs, group, m = _flat_obs(td, self.policy.observation_keys, self.share_prefix)
-        intent = td.get(self.intent_key).reshape(m).long()
+        intent = self._intent(td, m)
         stochastic = self._stochastic()
         sampler = self.sampler if stochastic else "ode"
         noise_level = self.noise_level if stochastic else 0.0
@@ -127,7 +146,7 @@ class IntentFlowActor(TensorDictModuleBase):
         td.set(keys.CHAIN, chain.reshape(*batch, *chain.shape[1:]))
         td.set(keys.TIMES, times.expand(*batch, -1).clone())
         td.set(keys.STEP_LOG_PROB, step_lp.detach().reshape(*batch, -1))
-        td.set(keys.ACTION_LOG_PROB, step_lp.detach().sum(-1).reshape(batch))
+        td.set(self.log_prob_key, step_lp.detach().sum(-1).reshape(batch))
         td.set(keys.NOISE_LEVEL, torch.full(batch, noise_level, device=td.device))
         td.set(keys.CFG_WEIGHT, torch.full(batch, self.cfg_weight, device=td.device))
         return td
@@ -145,7 +164,7 @@ class IntentFlowActor(TensorDictModuleBase):
             raise ValueError("replay needs one noise level and CFG weight per batch")
         if float(noise[0]) <= 0:
             raise ValueError("these chains were sampled deterministically (ODE): they have no path log-prob")
-        intent = td.get(self.intent_key).reshape(m).long()
+        intent = self._intent(td, m)
         was_training = self.policy.training
         self.policy.eval()  # same mode as sampling: no dropout
         try:
@@ -219,7 +238,7 @@ def check_replay(actor: IntentFlowActor, td: TensorDictBase, tolerance: float = 
     """
     with torch.no_grad():
         replayed = actor.get_dist(td).log_prob(td.get(actor.action_key))
-    err = float((replayed - td.get(keys.ACTION_LOG_PROB)).abs().max())
+    err = float((replayed - td.get(actor.log_prob_key)).abs().max())
     if err > tolerance:
         raise RuntimeError(f"replayed log-probs differ from the stored ones by {err:.3g} (max |log ratio|); "
                            "refusing to train")
