@@ -81,13 +81,20 @@ def parse_config(cls: type, presets: Mapping[str, Mapping[str, Any]], argv: Sequ
                  description: str = "") -> Any:
     """Build ``cls`` from ``--preset`` then per-field overrides. Unknown fields and bad values are errors."""
     hints = typing.get_type_hints(cls)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", choices=sorted(presets), default="default")
+    chosen = pre.parse_known_args(argv)[0].preset  # so that --help shows what the preset sets
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(presets), default="default", help="named set of overrides")
+    p.add_argument("--preset", choices=sorted(presets), default="default",
+                   help=f"named set of overrides: {', '.join(sorted(presets))} (defaults below: preset {chosen!r})")
     for f in dataclasses.fields(cls):
         tp = hints[f.name]
         name = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        helptext = f"{f.metadata.get('help', '')} (default: {default})"
+        if f.name in presets.get(chosen, {}):
+            helptext = f"{f.metadata.get('help', '')} (default: {presets[chosen][f.name]}, set by the preset)"
+        else:
+            helptext = f"{f.metadata.get('help', '')} (default: {default})"
         if tp is bool:
             p.add_argument(name, action=argparse.BooleanOptionalAction, default=None, help=helptext)
         else:

@@ -1,7 +1,8 @@
 """Load LeRobot datasets in the frame schema (:mod:`dial_trl.keys`) into in-memory TensorDicts.
 
 Works for the embedded benchmark and for converted WOD-E2E data alike: a dataset root is a LeRobot v3 dataset
-whose features are the schema keys, plus ``meta/dial_sequences.json`` mapping each episode to its sequence id.
+whose features are the schema keys, plus (optionally) ``meta/dial_sequences.json`` mapping each episode to its
+sequence id; any other LeRobot dataset with the schema features loads too, its episodes named ``episode_NNNNNN``.
 Datasets here are small (thousands of frames), so the whole table is read once with the Arrow-backed
 ``hf_dataset`` rather than item by item; images stay uint8 to keep memory at a quarter.
 """
@@ -225,8 +226,6 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
     if unknown:
         raise DatasetError(f"{root} has no image feature {unknown}; it has {available} (--image-keys)")
     seq_file = root / "meta" / SEQUENCES_FILE
-    if not seq_file.exists():
-        raise DatasetError(f"{seq_file} is missing: {root} was not written by dial_trl's builder or converter")
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -255,7 +254,11 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
     if keys.RATER_SCORES in out:
         out[keys.RATER_MASK] = (out[keys.RATER_MASK].bool() if keys.RATER_MASK in out
                                 else torch.ones_like(out[keys.RATER_SCORES], dtype=torch.bool))
-    seqs = json.loads(seq_file.read_text())
+    if seq_file.exists():
+        seqs = json.loads(seq_file.read_text())
+    else:  # a plain LeRobot dataset with our features: one sequence per episode, named after it
+        seqs = [{"episode_index": e, "sequence_id": f"episode_{e:06d}"}
+                for e in range(int(out[keys.EPISODE_INDEX].max()) + 1)]
     seqs = sorted(seqs, key=lambda r: r["episode_index"])
     if [r["episode_index"] for r in seqs] != list(range(len(seqs))) or int(out[keys.EPISODE_INDEX].max()) >= len(seqs):
         raise DatasetError(f"{seq_file} does not match the dataset's episodes")

@@ -112,8 +112,11 @@ class GRPOConfig:
 
 PRESETS = {
     "default": {},
+    # smoke: tiny, and it learns: the tiny SFT model's rollouts are mostly outside every trust region, where the
+    # floored reward is a flat 4.0 (zero spread, zero advantage); without the floor they are graded.
     "smoke": {"exp_name": "smoke", "sft_checkpoint": "runs/sft/smoke/checkpoints/last.pt", "iterations": 4,
-              "scenes_per_batch": 2, "eval_every": 2, "checkpoint_every": 2, "num_steps": 4},
+              "scenes_per_batch": 2, "eval_every": 2, "checkpoint_every": 2, "num_steps": 4, "reward_floor": False,
+              "lr": 1e-4},
 }
 
 

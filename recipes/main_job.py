@@ -41,7 +41,11 @@ STAGES: list[tuple[str, list[str], str]] = [
 ]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(
+        argv)  # --help (and nothing else) answers without starting any stage
     done: list[str] = []
     for name, cmd, outputs in STAGES:
         print(f"\n=== {name}: {' '.join(cmd[1:])}", flush=True)

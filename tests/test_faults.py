@@ -584,11 +584,11 @@ def weights(path: Path) -> dict:
 def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_path, smoke_benchmark, load_recipe):
     rng = random.Random(14)
     base = [sys.executable, "recipes/sft.py", "--preset", "smoke", "--dataset", str(smoke_benchmark),
-            "--no-wandb", "--checkpoint-every", "5", "--eval-every", "20", "--threads", "1"]
+            "--no-wandb", "--steps", "24", "--checkpoint-every", "4", "--eval-every", "12", "--threads", "1"]
     ref = tmp_path / "sft-ref"
     subprocess.run(base + ["--run-dir", str(ref)], cwd=ROOT, check=True, capture_output=True)
     killed = tmp_path / "sft-killed"
-    assert kill_loop(base + ["--run-dir", str(killed)], killed, 2, rng, 2.5) >= 1
+    assert kill_loop(base + ["--run-dir", str(killed)], killed, 2, rng, 1.5) >= 1
     a, b = weights(ref / "checkpoints" / "last.pt"), weights(killed / "checkpoints" / "last.pt")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not list(killed.rglob(".*.tmp-*")) and not (killed / LOCK_FILE).exists()
@@ -596,8 +596,8 @@ def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_p
     assert steps == [r["step"] for r in map(json.loads, (ref / "metrics.jsonl").read_text().splitlines())]
 
     grpo = [sys.executable, "recipes/grpo_multi_intent.py", "--preset", "smoke", "--sft-checkpoint",
-            str(ref / "checkpoints" / "last.pt"), "--no-wandb", "--iterations", "10", "--checkpoint-every", "1",
-            "--eval-every", "3", "--threads", "1"]
+            str(ref / "checkpoints" / "last.pt"), "--no-wandb", "--iterations", "8", "--checkpoint-every", "1",
+            "--eval-every", "4", "--threads", "1"]
     gref = tmp_path / "grpo-ref"
     subprocess.run(grpo + ["--run-dir", str(gref)], cwd=ROOT, check=True, capture_output=True)
     gkilled = tmp_path / "grpo-killed"

@@ -294,6 +294,11 @@ def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
     train = [r for r in rows if "losses/loss_objective" in r]
     assert len(train) == 4 and all(r["time/update_s"] > 0 for r in train)
     assert (run / "checkpoints" / "best.pt").exists() and list((run / "wandb").glob("offline-run-*"))
+    # the smoke run learns: graded rewards give non-zero advantages, and the weights move away from the SFT ones
+    assert all(r["train/zero_spread_fraction"] < 1.0 and r["train/advantage_abs_mean"] > 0.1 for r in train)
+    sft_w, grpo_w = load_checkpoint(sft_checkpoint)["model"], load_checkpoint(run / "checkpoints" / "last.pt")["model"]
+    moved = max(float((grpo_w[k].float() - sft_w[k].float()).abs().max()) for k in sft_w)
+    assert moved > 1e-5
 
 
 def test_missing_sft_checkpoint_is_a_clear_error(tmp_path):

@@ -37,7 +37,7 @@ from dial_trl.data import SEQUENCES_FILE, lerobot_writer
 from dial_trl.run_dir import is_disk_full
 
 BENCHMARK_VERSION = 3  # bump when simulation, frames or rater rules change (3: episodes independent of process history)
-FPS = 2  # one frame every 0.5 s
+FPS = 2  # the default build: one frame every 0.5 s (a build's own rate is BuildConfig.fps)
 TASK = "drive"
 META_FILE = "benchmark.json"
 TRAIN_DIR = "train"
@@ -54,6 +54,15 @@ class BuildConfig:
     seed: int = 0
     scenario_weights: dict[str, float] = field(
         default_factory=lambda: {name: s.weight for name, s in SCENARIOS.items()})
+
+    @property
+    def fps(self) -> int:
+        """LeRobot frame rate of the build: one frame every ``frame_every_s`` (so timestamps and
+        ``delta_timestamps`` mean seconds)."""
+        fps = 1.0 / self.frame_every_s
+        if abs(fps - round(fps)) > 1e-9 or round(fps) < 1:
+            raise ValueError(f"frame_every_s {self.frame_every_s} must be 1/n seconds for an integer frame rate")
+        return int(round(fps))
 
     def content_hash(self) -> str:
         """Hash of everything the data depends on: this config, :data:`BENCHMARK_VERSION` (our simulation,
@@ -119,8 +128,8 @@ def _run_tasks(tasks: list[SequenceTask], workers: int, desc: str):
         yield from tqdm(pool.imap(make_sequence, tasks, chunksize=1), total=len(tasks), desc=desc, unit="seq")
 
 
-def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list[dict]) -> None:
-    with lerobot_writer(root, features(labelled), FPS) as ds:
+def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list[dict], fps: int = FPS) -> None:
+    with lerobot_writer(root, features(labelled), fps) as ds:
         for ep, seq in enumerate(seqs):
             for fr in seq.frames:
                 ds.add_frame({**fr, "task": TASK})
@@ -217,6 +226,7 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
 
     hf_datasets.disable_progress_bars()
     out = Path(out).resolve()
+    config.fps  # noqa: B018 - validates frame_every_s before any work
     digest = config.content_hash()
     remove_stale_build_dirs(out)
     if out.exists():
@@ -245,10 +255,12 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
     try:
         train_tasks, pool_tasks = make_tasks(config)
         tables: dict[str, list[dict]] = {"train": [], "rfs_pool": []}
-        _write(tmp / TRAIN_DIR, _run_tasks(train_tasks, workers, "train sequences"), False, tables["train"])
-        _write(tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"])
+        _write(tmp / TRAIN_DIR, _run_tasks(train_tasks, workers, "train sequences"), False, tables["train"],
+               config.fps)
+        _write(tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"],
+               config.fps)
         meta = {"benchmark_version": BENCHMARK_VERSION, "content_hash": digest, "config": asdict(config),
-                "fps": FPS, "sequences": tables, "build_seconds": None, "properties": None}
+                "fps": config.fps, "sequences": tables, "build_seconds": None, "properties": None}
         (tmp / META_FILE).write_text(json.dumps(meta))
         meta["properties"] = measure_properties(tmp)
         meta["build_seconds"] = round(time.perf_counter() - t0, 1)
