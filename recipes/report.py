@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import torch
+from tqdm import tqdm
 
 from dial_trl import keys
 from dial_trl.checkpoint import load_checkpoint, save_checkpoint
@@ -228,7 +229,7 @@ def main(argv: list[str] | None = None) -> Path:
                          lambda: diversity_metrics(policy_from_checkpoint(ckpt)[0], hpool, cfg.num_steps))
 
     diversity = {"SFT init (no RL)": diversity_of(sft_ckpt)}
-    for name, dirs in variants.items():
+    for name, dirs in tqdm(list(variants.items()), desc="diversity", unit="recipe"):
         ds = [diversity_of(d / CHECKPOINT_DIR / LAST) for d in dirs]
         diversity[name] = {k: [x[k] for x in ds] for k in ds[0]}
     timings["eval-diversity"] = (time.perf_counter() - t0) if cache.computed > before else "cached"
@@ -281,8 +282,9 @@ def best_of_k_section(cfg, policy, uncond, hpool, ks, logged_scenes, out, cache,
         return cache.get(f"proposals-{strategy}", [model_ckpt], settings, lambda: score_proposals(
             hpool, strategy_proposals(model, hpool, strategy, n, num_steps=cfg.num_steps)))
 
-    for label, model, model_ckpt, strategy in [("sft-uncond (ordinary SFT)", uncond, uncond_ckpt, "unconditional"),
-                                               *[(f"intent/{s}", policy, ckpt, s) for s in SINGLE]]:
+    jobs = [("sft-uncond (ordinary SFT)", uncond, uncond_ckpt, "unconditional"),
+            *[(f"intent/{s}", policy, ckpt, s) for s in SINGLE]]
+    for label, model, model_ckpt, strategy in tqdm(jobs, desc="best-of-K proposals", unit="strategy"):
         scores = scores_of(model, model_ckpt, strategy)
         per_scene[label] = {k: expected_best_of_k(scores, k) for k in ks}
     pooled_scores = scores_of(policy, ckpt, "pooled")

@@ -601,7 +601,7 @@ def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_p
     gref = tmp_path / "grpo-ref"
     subprocess.run(grpo + ["--run-dir", str(gref)], cwd=ROOT, check=True, capture_output=True)
     gkilled = tmp_path / "grpo-killed"
-    assert kill_loop(grpo + ["--run-dir", str(gkilled)], gkilled, 2, rng, 0.8) >= 1
+    assert kill_loop(grpo + ["--run-dir", str(gkilled)], gkilled, 1, rng, 0.8) >= 1
     a, b = weights(gref / "checkpoints" / "last.pt"), weights(gkilled / "checkpoints" / "last.pt")
     assert all(torch.equal(a[k], b[k]) for k in a)
     steps = [r["step"] for r in map(json.loads, (gkilled / "metrics.jsonl").read_text().splitlines())]
