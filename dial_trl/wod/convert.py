@@ -335,11 +335,20 @@ Camera calibrations: `meta/{CAMERAS_FILE}`. Sequence ids and original frame name
 
 def write_benchmark_meta(root: str | Path, train_dir: str = "train", pool_dir: str = "val") -> Path:
     """Make ``root`` (holding converted ``train_dir`` and ``pool_dir``) loadable by :func:`load_benchmark`."""
+    import hashlib
+
     from dial_trl.benchmark.build import BENCHMARK_VERSION, META_FILE
 
     root = Path(root)
+    # The content hash identifies the converted data (checkpoints record it; GRPO and resumes verify it): the
+    # LeRobot metadata and the episode tables of both splits, which change with any other input or option.
+    h = hashlib.sha256()
+    for split in (train_dir, pool_dir):
+        for name in ("info.json", SEQUENCES_FILE, "stats.json"):
+            f = root / split / "meta" / name
+            h.update(name.encode() + (f.read_bytes() if f.exists() else b"-"))
     meta = {"benchmark_version": BENCHMARK_VERSION, "kind": "wod_e2e", "train_dir": train_dir, "pool_dir": pool_dir,
-            "content_hash": "wod_e2e", "config": {}}
+            "content_hash": "wod-" + h.hexdigest()[:16], "config": {}}
     path = root / META_FILE
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     tmp.write_text(json.dumps(meta, indent=1))
