@@ -16,6 +16,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from dial_trl.threads import DEFAULT_THREADS
+
 
 def option(default: Any, help: str, *, ge: float | None = None, gt: float | None = None,  # noqa: A002
            le: float | None = None, choices: Sequence[Any] | None = None) -> Any:
@@ -127,3 +129,26 @@ def save_config(cfg: Any, path: str | Path) -> None:
     from dial_trl.run_dir import atomic_write_text
 
     atomic_write_text(path, json.dumps(config_dict(cfg), indent=1))
+
+
+@dataclasses.dataclass
+class RunOptions:
+    """How a recipe runs and logs, shared by every recipe config (subclass it): none of these fields changes what
+    a run computes, so all of them may change on a resume (:data:`RUN_OPTION_FIELDS`)."""
+
+    threads: int = option(DEFAULT_THREADS, "torch intra-op CPU threads; idle OpenMP threads sleep "
+                                           "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py", ge=1)
+    wandb: bool = option(True, "log to W&B: offline unless WANDB_MODE=online (WANDB_MODE=disabled turns it off)")
+    wandb_project: str = option("dial_trl", "W&B project")
+    wandb_entity: str = option("", "W&B entity (team or user; default: yours)")
+    wandb_group: str = option("", "W&B group (e.g. one per sweep)")
+    wandb_tags: tuple[str, ...] = option((), "W&B tags")
+
+    def logger_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :class:`dial_trl.training.MetricLogger` from these options."""
+        return {"use_wandb": self.wandb, "project": self.wandb_project, "entity": self.wandb_entity,
+                "group": self.wandb_group, "tags": self.wandb_tags}
+
+
+#: The :class:`RunOptions` fields (all safe to change with ``--resume-override``).
+RUN_OPTION_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(RunOptions))

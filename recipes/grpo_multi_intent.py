@@ -29,7 +29,7 @@ from tqdm import tqdm
 from dial_trl import keys
 from dial_trl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from dial_trl.collectors.multi_intent import STRATEGIES, MultiIntentCollector, intent_layout
-from dial_trl.config import config_dict, option, parse_config, save_config
+from dial_trl.config import RUN_OPTION_FIELDS, RunOptions, config_dict, option, parse_config, save_config
 from dial_trl.data import DatasetError
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
@@ -37,7 +37,7 @@ from dial_trl.objectives.grpo import CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
 from dial_trl.run_dir import RunDirError, check_resume, record_changes
-from dial_trl.threads import DEFAULT_THREADS, configure_threads
+from dial_trl.threads import configure_threads
 from dial_trl.training import (
     CHECKPOINT_DIR,
     LAST,
@@ -54,12 +54,11 @@ from dial_trl.training import (
 
 #: Settings a resume may change (with --resume-override NAME): none alters what an iteration computes (the LR is
 #: constant, so the total number of iterations only moves the end).
-RESUME_OVERRIDABLE = ("iterations", "eval_every", "checkpoint_every", "threads", "wandb",
-                      "wandb_project", "wandb_entity", "wandb_group", "wandb_tags")
+RESUME_OVERRIDABLE = ("iterations", "eval_every", "checkpoint_every", *RUN_OPTION_FIELDS)
 
 
 @dataclasses.dataclass
-class GRPOConfig:
+class GRPOConfig(RunOptions):
     exp_name: str = option("default", "run name; outputs go to runs/grpo/<exp_name> unless --run-dir is given")
     run_dir: str = option("", "explicit run directory")
     sft_checkpoint: str = option("runs/sft/default/checkpoints/last.pt", "SFT checkpoint to start from (and the "
@@ -90,13 +89,6 @@ class GRPOConfig:
     cfg_weight: float = option(1.5, "CFG weight of the deployment decode at evaluation", ge=0.0)
     checkpoint_every: int = option(20, "checkpoint every N iterations (and at the end, and on Ctrl-C)", ge=1)
     seed: int = option(0, "seed of scene order, sampling noise and the random strategy")
-    threads: int = option(DEFAULT_THREADS, "torch intra-op CPU threads; idle OpenMP threads sleep "
-                                                    "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py", ge=1)
-    wandb: bool = option(True, "log to W&B: offline unless WANDB_MODE=online (WANDB_MODE=disabled turns it off)")
-    wandb_project: str = option("dial_trl", "W&B project")
-    wandb_entity: str = option("", "W&B entity (team or user; default: yours)")
-    wandb_group: str = option("", "W&B group (e.g. one per sweep)")
-    wandb_tags: tuple[str, ...] = option((), "W&B tags")
     resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
     resume_override: tuple[str, ...] = option((), "on --resume, the settings allowed to differ from the "
                                                   f"checkpoint's (logged): {', '.join(sorted(RESUME_OVERRIDABLE))}",
@@ -181,8 +173,7 @@ def main(argv: list[str] | None = None) -> Path:
     truncate_metrics(run_dir, it if payload is not None else -1)  # a fresh start drops rows of a killed one
     if payload is not None:
         print(f"[grpo] resumed {last_path} at iteration {it}")
-    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), cfg.wandb, project=cfg.wandb_project,
-                          entity=cfg.wandb_entity, group=cfg.wandb_group, tags=cfg.wandb_tags)
+    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), **cfg.logger_kwargs())
 
     def nan_stop(what: str, at: int, detail: str = "") -> None:
         bar.close()

@@ -25,12 +25,12 @@ from tqdm import tqdm
 
 from dial_trl import keys
 from dial_trl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from dial_trl.config import config_dict, option, parse_config, save_config
+from dial_trl.config import RUN_OPTION_FIELDS, RunOptions, config_dict, option, parse_config, save_config
 from dial_trl.data import DatasetError
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
 from dial_trl.run_dir import RunDirError, check_resume, record_changes
-from dial_trl.threads import DEFAULT_THREADS, configure_threads
+from dial_trl.threads import configure_threads
 from dial_trl.training import (
     CHECKPOINT_DIR,
     LAST,
@@ -49,12 +49,11 @@ from dial_trl.training import (
 
 #: Settings a resume may change (with --resume-override NAME): they do not alter what the steps compute, except
 #: ``steps``, which moves the end of the cosine schedule (the LR from the resume point on follows the new horizon).
-RESUME_OVERRIDABLE = ("steps", "eval_every", "log_every", "checkpoint_every", "threads", "wandb",
-                      "wandb_project", "wandb_entity", "wandb_group", "wandb_tags")
+RESUME_OVERRIDABLE = ("steps", "eval_every", "log_every", "checkpoint_every", *RUN_OPTION_FIELDS)
 
 
 @dataclasses.dataclass
-class SFTConfig:
+class SFTConfig(RunOptions):
     exp_name: str = option("default", "run name; outputs go to runs/sft/<exp_name> unless --run-dir is given")
     run_dir: str = option("", "explicit run directory")
     dataset: str = option("datasets/highway_e2e", "benchmark directory (built on first use when missing)")
@@ -86,13 +85,6 @@ class SFTConfig:
     log_every: int = option(50, "log training losses every N steps", ge=1)
     checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)", ge=1)
     seed: int = option(0, "seed of weights, batches, noise and CFG dropout")
-    threads: int = option(DEFAULT_THREADS, "torch intra-op CPU threads; idle OpenMP threads sleep "
-                                                    "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py", ge=1)
-    wandb: bool = option(True, "log to W&B: offline unless WANDB_MODE=online (WANDB_MODE=disabled turns it off)")
-    wandb_project: str = option("dial_trl", "W&B project")
-    wandb_entity: str = option("", "W&B entity (team or user; default: yours)")
-    wandb_group: str = option("", "W&B group (e.g. one per sweep)")
-    wandb_tags: tuple[str, ...] = option((), "W&B tags")
     resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
     resume_override: tuple[str, ...] = option((), "on --resume, the settings allowed to differ from the "
                                                   f"checkpoint's (logged): {', '.join(sorted(RESUME_OVERRIDABLE))}",
@@ -164,8 +156,7 @@ def main(argv: list[str] | None = None) -> Path:
     truncate_metrics(run_dir, step if payload is not None else -1)  # a fresh start drops rows of a killed one
     if payload is not None:
         print(f"[sft] resumed {last_path} at step {step}")
-    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), cfg.wandb, project=cfg.wandb_project,
-                          entity=cfg.wandb_entity, group=cfg.wandb_group, tags=cfg.wandb_tags)
+    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), **cfg.logger_kwargs())
     print(f"[sft] {sum(p.numel() for p in policy.parameters()) / 1e6:.2f} M parameters, "
           f"{train.batch_size[0]} training frames, {pool.batch_size[0]} pool frames ({int(held.sum())} held out)")
 

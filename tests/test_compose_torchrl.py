@@ -16,6 +16,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal
 
 from dial_trl import keys
 from dial_trl.envs import GT_INTENT, SceneBanditEnv
+from dial_trl.envs.synthetic import synthetic_scenes
 from dial_trl.objectives import GroupAdvantage, MultiIntentGRPOLoss
 from dial_trl.policy import FlowPolicy, IntentFlowActor, Normalizer
 from dial_trl.rewards.rfs import make_reward_fn
@@ -24,18 +25,7 @@ G, K = 3, 4
 
 
 def scenes(n: int = 6) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    t = torch.arange(1, 21) * 0.25
-    v = torch.rand(n, generator=g) * 10 + 4
-    raters = torch.stack([v[:, None, None] * t * (0.8 + 0.4 * torch.rand(n, 3, 1, generator=g)),
-                          torch.randn(n, 3, 1, generator=g) * t], dim=-1)
-    return TensorDict({
-        keys.STATE: torch.randn(n, 16, 6, generator=g), keys.INIT_SPEED: v[:, None],
-        keys.ROUTE: torch.randint(0, 4, (n, 1), generator=g),
-        keys.BEV: torch.randint(0, 256, (n, 3, 64, 64), generator=g, dtype=torch.uint8),
-        keys.ACTION: raters[:, 0], keys.RATER_TRAJECTORIES: raters,
-        keys.RATER_SCORES: torch.tensor([[9.0, 6.0, 3.0]]).expand(n, 3).clone(),
-    }, batch_size=[n])
+    return synthetic_scenes(n, speed_range=(4.0, 14.0), rater_scores=torch.tensor([9.0, 6.0, 3.0]))
 
 
 class GaussianTrajectory(nn.Module):

@@ -1,4 +1,5 @@
-"""RFS: every probe and consequence of shared/specs/rfs.md, and parity with a plain reference."""
+"""RFS: every probe and consequence of the metric as specified in dial_trl/rewards/rfs.py (WOD-E2E RFS and DIAL's
+training variant), and parity with a plain reference."""
 
 import math
 

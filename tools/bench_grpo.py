@@ -18,32 +18,17 @@ import copy
 import time
 
 import torch
-from tensordict import TensorDict
 
 from dial_trl import flow_time, keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
+from dial_trl.envs.synthetic import synthetic_scenes
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.samplers import replay_step_log_prob, sample_chain
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
-
-
-def synthetic_scenes(n: int) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    t = torch.arange(1, 21) * 0.25
-    v = torch.rand(n, generator=g) * 15 + 2
-    raters = torch.stack([v[:, None, None] * t * (0.8 + 0.4 * torch.rand(n, 3, 1, generator=g)),
-                          torch.randn(n, 3, 1, generator=g) * t], dim=-1)
-    return TensorDict({
-        keys.STATE: torch.randn(n, 16, 6, generator=g), keys.INIT_SPEED: v[:, None],
-        keys.ROUTE: torch.randint(0, 4, (n, 1), generator=g),
-        keys.BEV: torch.randint(0, 256, (n, 3, 64, 64), generator=g, dtype=torch.uint8),
-        keys.ACTION: raters[:, 0], keys.RATER_TRAJECTORIES: raters,
-        keys.RATER_SCORES: torch.randint(0, 11, (n, 3), generator=g).float(),
-    }, batch_size=[n])
 
 
 def torchrl_iteration(collector, loss_fn, optimizer, minibatches: int) -> dict[str, float]:
