@@ -34,7 +34,7 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
 
         if is_disk_full(err):
             raise CheckpointError(f"disk full while writing {path}; the previous checkpoint there is intact. Free "
-                                  f"space on {path.parent} and rerun with --resume") from err
+                                  f"space on {path.parent} and rerun with --run.resume true") from err
         raise
     finally:
         if tmp.exists():

@@ -1,8 +1,17 @@
-"""Typed recipe configs: dataclasses whose fields carry a one-line help, presets, and command-line overrides.
+"""Typed recipe configs on draccus (LeRobot's convention): nested dataclasses, YAML/JSON config files, presets.
 
-Recipes define a dataclass with :func:`option` fields, a dict of presets (field overrides), and call
-:func:`parse_config`. Every field becomes ``--name VALUE`` on the command line (``--flag/--no-flag`` for bools);
-``--preset NAME`` applies a preset first. The resolved config is saved with :func:`save_config`.
+A recipe config is a dataclass of *groups* (``run``, ``data``, ``model``, ``loss``, ``optim``, ``eval``, ...), each
+a dataclass of :func:`option` fields that carry a one-line help (citing the paper where a default comes from) and
+their valid range. On the command line every leaf is ``--group.field VALUE`` (values are YAML: ``--run.wandb
+false``, ``--run.wandb_tags '[a, b]'``), and:
+
+- ``--preset NAME`` starts from ``<presets_dir>/NAME.yaml`` (a partial config: only what the preset changes);
+  ``--help`` with a preset shows the preset's values as the defaults;
+- ``--config_path FILE`` starts from a YAML/JSON file instead, e.g. a run's saved ``config.json``, which holds the
+  fully resolved config (with the preset it came from), so ``--config_path runs/x/config.json`` reproduces it.
+
+Values given on the command line override the file. :func:`parse_config` then checks every range
+(:func:`validate_config`) and exits with one line (status 2) before a recipe writes anything.
 """
 
 from __future__ import annotations
@@ -11,32 +20,67 @@ import argparse
 import dataclasses
 import json
 import math
+import sys
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from dial_trl.threads import DEFAULT_THREADS
 
+#: The top-level field that records which preset a config came from (a label: never compared on resume).
+PRESET_FIELD = "preset"
 
-def option(default: Any, help: str, *, ge: float | None = None, gt: float | None = None,  # noqa: A002
-           le: float | None = None, choices: Sequence[Any] | None = None) -> Any:
-    """A config field with a default, a one-line help (cite the paper where the default comes from) and its
-    valid range: ``ge`` / ``gt`` / ``le`` bounds for numbers, ``choices`` for an enumeration. Float fields must
-    also be finite. :func:`validate_config` checks them (``parse_config`` does, before a recipe starts)."""
-    meta = {"help": help, "ge": ge, "gt": gt, "le": le, "choices": tuple(choices) if choices is not None else None}
+
+def option(
+    default: Any,
+    help: str,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,  # noqa: A002
+    le: float | None = None,
+    choices: Sequence[Any] | None = None,
+) -> Any:
+    """A config field with a default, a one-line help and its valid range: ``ge`` / ``gt`` / ``le`` bounds for
+    numbers, ``choices`` for an enumeration. Float fields must also be finite. :func:`validate_config` checks
+    them; the help reaches ``--help`` through draccus's ``custom_args``."""
+    shown = f"{help} (choices: {', '.join(map(str, choices))})" if choices is not None else help
+    meta = {
+        "help": help,
+        "ge": ge,
+        "gt": gt,
+        "le": le,
+        "choices": tuple(choices) if choices is not None else None,
+        "custom_args": {"help": shown},
+    }
     if isinstance(default, list | dict | set):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
 
+def group(cls: type, help: str = "") -> Any:  # noqa: A002
+    """A nested config group (a dataclass field built from ``cls``'s defaults)."""
+    return dataclasses.field(default_factory=cls, metadata={"help": help})
+
+
 class ConfigError(ValueError):
-    """A config field has a value outside its documented range or choices."""
+    """A config has a value outside its documented range or choices, or cannot be read."""
+
+
+def leaves(cfg: Any, prefix: str = "") -> Iterator[tuple[str, Any, Mapping[str, Any]]]:
+    """``(dotted name, value, field metadata)`` of every leaf field of a (nested) config dataclass."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            yield from leaves(value, name + ".")
+        else:
+            yield name, value, f.metadata
 
 
 def field_problem(name: str, value: Any, meta: Mapping[str, Any]) -> str | None:
-    """Why ``value`` is not valid for the field (None when it is)."""
-    flag = "--" + name.replace("_", "-")
+    """Why ``value`` is not valid for the field ``name`` (dotted; None when it is valid)."""
+    flag = "--" + name
     values = value if isinstance(value, tuple | list) else (value,)
     for v in values:
         if isinstance(v, float) and not math.isfinite(v):
@@ -54,90 +98,241 @@ def field_problem(name: str, value: Any, meta: Mapping[str, Any]) -> str | None:
 
 
 def validate_config(cfg: Any) -> Any:
-    """Check every field against its :func:`option` range/choices, then the dataclass's own cross-field
-    ``check()`` if it has one (returning a list of problems). Raises :class:`ConfigError` listing all of them."""
-    problems = []
-    for f in dataclasses.fields(cfg):
-        p = field_problem(f.name, getattr(cfg, f.name), f.metadata)
-        if p:
-            problems.append(p)
-    if not problems and hasattr(cfg, "check"):
-        problems += list(cfg.check())
+    """Check every leaf against its :func:`option` range/choices, then each dataclass's own cross-field
+    ``check()`` (returning a list of problems) if it has one. Raises :class:`ConfigError` listing all of them."""
+    problems = [p for name, v, meta in leaves(cfg) if (p := field_problem(name, v, meta))]
+    if not problems:
+        problems += _checks(cfg)
     if problems:
         raise ConfigError("invalid config: " + "; ".join(problems))
     return cfg
 
 
-def _parser_type(tp: Any):
-    origin = typing.get_origin(tp)
-    if origin in (tuple, list, Sequence):
-        inner = typing.get_args(tp)[0] if typing.get_args(tp) else str
-        return inner, "+"
-    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _parser_type(args[0])
-    return tp, None
-
-
-def parse_config(cls: type, presets: Mapping[str, Mapping[str, Any]], argv: Sequence[str] | None = None,
-                 description: str = "") -> Any:
-    """Build ``cls`` from ``--preset`` then per-field overrides. Unknown fields and bad values are errors."""
-    hints = typing.get_type_hints(cls)
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", choices=sorted(presets), default="default")
-    chosen = pre.parse_known_args(argv)[0].preset  # so that --help shows what the preset sets
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(presets), default="default",
-                   help=f"named set of overrides: {', '.join(sorted(presets))} (defaults below: preset {chosen!r})")
-    for f in dataclasses.fields(cls):
-        tp = hints[f.name]
-        name = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        if f.name in presets.get(chosen, {}):
-            helptext = f"{f.metadata.get('help', '')} (default: {presets[chosen][f.name]}, set by the preset)"
-        else:
-            helptext = f"{f.metadata.get('help', '')} (default: {default})"
-        if tp is bool:
-            p.add_argument(name, action=argparse.BooleanOptionalAction, default=None, help=helptext)
-        else:
-            typ, nargs = _parser_type(tp)
-            p.add_argument(name, type=typ, nargs=nargs, default=None, help=helptext)
-    args = p.parse_args(argv)
-    values: dict[str, Any] = dict(presets[args.preset])
-    unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
-    if unknown:
-        raise ValueError(f"preset {args.preset!r} sets unknown fields {sorted(unknown)}")
-    for f in dataclasses.fields(cls):
-        v = getattr(args, f.name)
-        if v is not None:
-            values[f.name] = tuple(v) if isinstance(v, list) else v
-    cfg = cls(**values)
-    try:
-        validate_config(cfg)
-    except ConfigError as err:
-        p.error(str(err))  # one line and exit status 2, before anything is written
-    cfg.preset = args.preset  # type: ignore[attr-defined]  # not a field: kept out of the saved config
-    return cfg
+def _checks(cfg: Any) -> list[str]:
+    out = [
+        p for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(v := getattr(cfg, f.name)) for p in _checks(v)
+    ]
+    return out + (list(cfg.check()) if hasattr(cfg, "check") else [])
 
 
 def config_dict(cfg: Any) -> dict[str, Any]:
-    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    """The config as nested plain JSON types (tuples become lists), as saved in ``config.json``."""
+    import draccus
+
+    return json.loads(json.dumps(draccus.encode(cfg), default=str))
+
+
+def flat_config(cfg_or_dict: Any) -> dict[str, Any]:
+    """``{dotted name: value}`` of a config or of its :func:`config_dict` (what a resume compares)."""
+    d = config_dict(cfg_or_dict) if dataclasses.is_dataclass(cfg_or_dict) else cfg_or_dict
+    out: dict[str, Any] = {}
+
+    def walk(node: Mapping[str, Any], prefix: str) -> None:
+        for k, v in node.items():
+            if isinstance(v, Mapping):
+                walk(v, f"{prefix}{k}.")
+            else:
+                out[f"{prefix}{k}"] = v
+
+    walk(d, "")
+    return out
 
 
 def save_config(cfg: Any, path: str | Path) -> None:
-    """Write the resolved config atomically (a kill mid-write leaves the previous file intact)."""
+    """Write the resolved config as JSON, atomically (a kill mid-write leaves the previous file intact).
+    JSON is YAML, so the file is a valid ``--config_path``."""
     from dial_trl.run_dir import atomic_write_text
 
     atomic_write_text(path, json.dumps(config_dict(cfg), indent=1))
 
 
-@dataclasses.dataclass
-class RunOptions:
-    """How a recipe runs and logs, shared by every recipe config (subclass it): none of these fields changes what
-    a run computes, so all of them may change on a resume (:data:`RUN_OPTION_FIELDS`)."""
+def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    """Decode a nested dict (a saved config, or a checkpoint's ``config``) into ``cls``; fields missing from
+    ``data`` take their defaults (fields added since it was written). Raises :class:`ConfigError` for a flat
+    config of an older dial_trl or a field ``cls`` does not have."""
+    import draccus
 
-    threads: int = option(DEFAULT_THREADS, "torch intra-op CPU threads; idle OpenMP threads sleep "
-                                           "(OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py", ge=1)
+    groups = [
+        f.name
+        for f in dataclasses.fields(cls)
+        if dataclasses.is_dataclass(f.default_factory)
+        if f.default_factory is not dataclasses.MISSING
+    ]
+    if groups and not any(isinstance(data.get(g), Mapping) for g in groups):
+        raise ConfigError(
+            "this config is flat (written by dial_trl before configs had groups such as "
+            f"{', '.join(groups[:3])}): it cannot be resumed or reloaded by this version"
+        )
+    try:
+        return draccus.decode(cls, dict(data))
+    except Exception as err:  # draccus raises its DecodingError (or a TypeError) with the field's path
+        raise ConfigError(f"cannot read config: {err}") from err
+
+
+def load_config(cls: type, path: str | Path) -> Any:
+    """Read a YAML/JSON config file into ``cls`` (see :func:`config_from_dict`)."""
+    import yaml
+
+    return config_from_dict(cls, yaml.safe_load(Path(path).read_text()) or {})
+
+
+def preset_files(presets_dir: str | Path) -> dict[str, Path]:
+    """``{preset name: file}`` of the ``*.yaml`` presets in ``presets_dir``."""
+    return {p.stem: p for p in sorted(Path(presets_dir).glob("*.yaml"))}
+
+
+def parse_config(
+    cls: type,
+    argv: Sequence[str] | None = None,
+    *,
+    presets_dir: str | Path | None = None,
+    description: str = "",
+    epilog: str = "",
+) -> Any:
+    """Build ``cls`` from ``--preset NAME`` (default: the ``default`` preset when there is one) or ``--config_path
+    FILE``, then the command line's overrides.
+
+    Unknown fields, values of the wrong type and values outside a field's range exit with one line (status 2);
+    ``--help`` prints every field with its help and the default the chosen preset (or file) gives it, then exits.
+    """
+    from draccus.argparsing import ArgumentParser
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    presets = preset_files(presets_dir) if presets_dir is not None else {}
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument(f"--{PRESET_FIELD}", default=None)
+    pre.add_argument("--config_path", default=None)
+    known = pre.parse_known_args(argv)[0]
+    prog = Path(sys.argv[0]).name
+
+    def fail(msg: str) -> None:
+        argparse.ArgumentParser(prog=prog).error(msg)  # usage line, one-line message, exit status 2
+
+    if known.preset is not None and known.config_path is not None:
+        fail("give either --preset or --config_path, not both (a saved config already records its preset)")
+    if known.preset is not None and known.preset not in presets:
+        fail(f"--preset {known.preset}: unknown; the presets are {', '.join(presets) or '(none)'}")
+    has_preset_field = PRESET_FIELD in {f.name for f in dataclasses.fields(cls)}
+    start = None  # the file the command line's values are laid over (draccus reads --config_path itself)
+    if known.config_path is None:
+        name = known.preset if known.preset is not None else "default"
+        start = presets.get(name)
+        if known.preset is None and has_preset_field and start is not None:
+            argv = [*argv, f"--{PRESET_FIELD}", name]
+    shown_from = start if start is not None else known.config_path
+    if "-h" in argv or "--help" in argv:
+        try:
+            shown = load_config(cls, shown_from) if shown_from is not None else cls()
+            if known.config_path is None and has_preset_field:
+                setattr(shown, PRESET_FIELD, known.preset or "default")
+        except (OSError, ConfigError) as err:
+            fail(f"{shown_from}: {err}")
+        parser = ArgumentParser(
+            config_class=cls, description=description, prog=prog, epilog=epilog + _presets_epilog(presets)
+        ).parser
+        values = {name: value for name, value, _ in leaves(shown)}
+        groups = {f.name for f in dataclasses.fields(cls) if f.name not in values}
+        actions = [*parser._actions, *(a for g in parser._action_groups for a in g._group_actions)]
+        for action in actions:  # draccus shows the class defaults: show the preset's instead
+            if action.dest in values:
+                action.default = values[action.dest]
+            elif action.dest in groups:
+                action.help = argparse.SUPPRESS  # draccus's per-group "--run FILE" entries: not used here
+        parser.print_help()
+        raise SystemExit(0)
+    argv = _sequence_values(cls, argv)
+    if known.config_path is not None and not Path(known.config_path).is_file():
+        fail(f"--config_path {known.config_path}: no such file")
+    try:
+        cfg = ArgumentParser(config_class=cls, config_path=start, exit_on_error=False, prog=prog).parse_args(argv)
+    except SystemExit:
+        raise
+    except Exception as err:  # draccus's DecodingError / DraccusException, argparse.ArgumentError, YAML errors
+        fail(" ".join(str(err).split()) or type(err).__name__)
+    try:
+        validate_config(cfg)
+    except ConfigError as err:
+        fail(str(err))
+    return cfg
+
+
+def _sequence_fields(cls: type, prefix: str = "") -> set[str]:
+    """Dotted names of the tuple/list-typed leaves of a config class."""
+    out: set[str] = set()
+    for f in dataclasses.fields(cls):
+        tp = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp):
+            out |= _sequence_fields(tp, f"{prefix}{f.name}.")
+        elif typing.get_origin(tp) in (tuple, list):
+            out.add(prefix + f.name)
+    return out
+
+
+def _sequence_values(cls: type, argv: Sequence[str]) -> list[str]:
+    """Let a sequence field take several words (``--data.image_keys a b``) besides a YAML list (``'[a, b]'``):
+    the words become one YAML list. Without this a single word would be read as a sequence of characters."""
+    import yaml
+
+    seq = _sequence_fields(cls)
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        name, eq, inline = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
+        if name not in seq:
+            out.append(arg)
+            i += 1
+            continue
+        words = [inline] if eq else []
+        i += 1
+        while not eq and i < len(argv) and not argv[i].startswith("--"):
+            words.append(argv[i])
+            i += 1
+        if len(words) == 1 and words[0].lstrip().startswith("["):
+            out += [f"--{name}", words[0]]
+        else:
+            out += [f"--{name}", json.dumps([yaml.safe_load(w) for w in words])]
+    return out
+
+
+def _presets_epilog(presets: Mapping[str, Path]) -> str:
+    if not presets:
+        return ""
+    return (
+        "\n\npresets (--preset NAME; each file lists what it changes): "
+        + ", ".join(presets)
+        + f" (files in {_shown_path(next(iter(presets.values())).parent)})"
+    )
+
+
+def _shown_path(p: Path) -> str:
+    try:
+        return p.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return p.as_posix()
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """Where a run writes, how it logs and resumes: nothing here changes what a run computes, except that
+    ``--run.resume`` continues one (:data:`RUN_OPTION_FIELDS` may all change on a resume)."""
+
+    exp_name: str = option("default", "run name; outputs go to runs/<recipe>/<exp_name> unless --run.dir is given")
+    dir: str = option("", "explicit run directory")
+    resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
+    resume_override: tuple[str, ...] = option(
+        (),
+        "on --run.resume, the settings allowed to differ from the "
+        "checkpoint's (dotted names; logged in config_changes.jsonl; "
+        "the recipe's --help lists them)",
+    )
+    threads: int = option(
+        DEFAULT_THREADS,
+        "torch intra-op CPU threads; idle OpenMP threads sleep (OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py",
+        ge=1,
+    )
+    log_every: int = option(50, "log training metrics every N steps", ge=1)
+    checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)", ge=1)
     wandb: bool = option(True, "log to W&B: offline unless WANDB_MODE=online (WANDB_MODE=disabled turns it off)")
     wandb_project: str = option("dial_trl", "W&B project")
     wandb_entity: str = option("", "W&B entity (team or user; default: yours)")
@@ -146,9 +341,18 @@ class RunOptions:
 
     def logger_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dial_trl.training.MetricLogger` from these options."""
-        return {"use_wandb": self.wandb, "project": self.wandb_project, "entity": self.wandb_entity,
-                "group": self.wandb_group, "tags": self.wandb_tags}
+        return {
+            "use_wandb": self.wandb,
+            "project": self.wandb_project,
+            "entity": self.wandb_entity,
+            "group": self.wandb_group,
+            "tags": self.wandb_tags,
+        }
 
 
-#: The :class:`RunOptions` fields (all safe to change with ``--resume-override``).
-RUN_OPTION_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(RunOptions))
+#: The :class:`RunConfig` fields that may differ on a resume when named in ``--run.resume_override`` (dotted).
+RUN_OPTION_FIELDS: tuple[str, ...] = tuple(
+    f"run.{f.name}"
+    for f in dataclasses.fields(RunConfig)
+    if f.name not in ("exp_name", "dir", "resume", "resume_override")
+)

@@ -224,7 +224,7 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
     available = sorted(k for k, f in info["features"].items() if f.get("dtype") in ("image", "video"))
     unknown = [k for k in (image_keys or ()) if k not in available]
     if unknown:
-        raise DatasetError(f"{root} has no image feature {unknown}; it has {available} (--image-keys)")
+        raise DatasetError(f"{root} has no image feature {unknown}; it has {available} (--data.image_keys)")
     seq_file = root / "meta" / SEQUENCES_FILE
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -287,7 +287,7 @@ def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) 
     if not meta_file.exists():
         empty = not root.exists() or (root.is_dir() and not any(root.iterdir()))
         raise DatasetError(f"no benchmark at {root} ({META_FILE} missing); " + (
-            BUILD_HINT.format(path=root) if empty else "it is not a benchmark directory: point --dataset at a "
+            BUILD_HINT.format(path=root) if empty else "it is not a benchmark directory: point --data.dataset at a "
             "directory written by tools/build_dataset.py (or a converted WOD-E2E root)"))
     try:
         meta = json.loads(meta_file.read_text())

@@ -2,14 +2,14 @@
 
 A run directory holds ``config.json`` (the resolved config of the latest segment), ``metrics.jsonl``,
 ``machines.jsonl`` (one line per start or resume), ``config_changes.jsonl`` (fields changed on resume with
-``--resume-override``), ``checkpoints/`` and ``run.lock``. The guarantees, each tested in
+``--run.resume_override``), ``checkpoints/`` and ``run.lock``. The guarantees, each tested in
 ``tests/test_faults.py``:
 
 * **One writer.** :class:`RunDirLock` creates ``run.lock`` exclusively (pid, host, process start time). A second
   process is refused with a message naming the holder. A lock whose process is gone (same host, pid dead or
   reused) is stale and taken over; a lock from another host is never broken automatically.
 * **Validate before writing.** :func:`check_resume` compares the checkpoint's config with the new one and refuses
-  any difference except the fields a recipe declares safe *and* the user names with ``--resume-override``;
+  any difference except the fields a recipe declares safe *and* the user names with ``--run.resume_override``;
   ``config.json`` is written (atomically) only after that.
 * **Nothing half-written.** :func:`atomic_write_text` (temporary file + ``os.replace``) for config and metrics;
   temporary files left by a killed writer (``.NAME.tmp-PID``) are removed when the next writer takes the lock.
@@ -30,8 +30,9 @@ from typing import Any
 LOCK_FILE = "run.lock"
 CONFIG_FILE = "config.json"
 CONFIG_CHANGES_FILE = "config_changes.jsonl"
-#: Fields that never affect what a run computes: where it runs and how it resumes.
-NEVER_COMPARED = frozenset({"resume", "resume_override"})
+#: Fields that never affect what a run computes: how it resumes, and the preset label (its values are compared).
+#: A dotted name (``run.resume``) matches by its last part.
+NEVER_COMPARED = frozenset({"resume", "resume_override", "preset"})
 
 
 class RunDirError(RuntimeError):
@@ -117,7 +118,7 @@ class RunDirLock:
                         raise RunDirError(
                             f"{self.run_dir} is in use by pid {holder.get('pid')} on {holder.get('host')} "
                             f"(since {holder.get('time')}): one writer per run directory. Wait for it to finish, "
-                            f"or use another --exp-name / --run-dir. If that process is gone (another machine "
+                            f"or use another --run.exp_name / --run.dir. If that process is gone (another machine "
                             f"that crashed), delete {self.path}.") from None
                     if holder is None or holder.get("pid") != os.getpid():
                         print(f"[run] removing stale lock {self.path} (pid {holder.get('pid') if holder else '?'} "
@@ -173,7 +174,7 @@ def config_differences(saved: Mapping[str, Any], new: Mapping[str, Any],
     skip = set(ignore)
     out = {}
     for k in sorted(set(saved) | set(new)):
-        if k in skip:
+        if k in skip or k.rsplit(".", 1)[-1] in skip:
             continue
         a, b = saved.get(k, "<absent>"), new.get(k, "<absent>")
         if not _same(a, b):
@@ -191,7 +192,7 @@ def check_resume(saved: Mapping[str, Any], new: Mapping[str, Any], overridable: 
     overridable, overrides = set(overridable), set(overrides)
     bad = overrides - overridable
     if bad:
-        raise RunDirError(f"--resume-override {' '.join(sorted(bad))}: not overridable on resume; the fields that "
+        raise RunDirError(f"--run.resume_override {' '.join(sorted(bad))}: not overridable on resume; the fields that "
                           f"are: {', '.join(sorted(overridable))}")
     diff = config_differences(saved, new)
     refused = {k: v for k, v in diff.items() if k not in overrides}
@@ -199,10 +200,10 @@ def check_resume(saved: Mapping[str, Any], new: Mapping[str, Any], overridable: 
         lines = "\n".join(f"  {k}: {a!r} (checkpoint) -> {b!r} (now)" for k, (a, b) in refused.items())
         hint = sorted(set(refused) & overridable)
         raise RunDirError(
-            "--resume refused: these settings differ from the checkpoint's, and a resumed run must continue the "
+            "--run.resume refused: these settings differ from the checkpoint's, and a resumed run must continue the "
             f"same training:\n{lines}\nRerun with the checkpoint's settings (they are in its config.json), or "
-            "start a new run with another --exp-name."
-            + (f" To change {', '.join(hint)} on purpose, add --resume-override {' '.join(hint)}." if hint else ""))
+            "start a new run with another --run.exp_name."
+            + (f" To change {', '.join(hint)} on purpose, add --run.resume_override {' '.join(hint)}." if hint else ""))
     return diff
 
 

@@ -60,10 +60,10 @@ def prepare_run_dir(run_dir: str | Path, resume: bool) -> tuple[Path, RunDirLock
     run_dir = Path(run_dir)
     last = run_dir / CHECKPOINT_DIR / LAST
     if resume and not last.exists():
-        raise RunDirError(f"--resume: no checkpoint at {last}")
+        raise RunDirError(f"--run.resume: no checkpoint at {last}")
     if not resume and last.exists():
-        raise RunDirError(f"{run_dir} already holds a run ({last}); pass --resume to continue it, or choose "
-                          "another --exp-name / --run-dir")
+        raise RunDirError(f"{run_dir} already holds a run ({last}); pass --run.resume true to continue it, or choose "
+                          "another --run.exp_name / --run.dir")
     lock = RunDirLock(run_dir).acquire()
     if not resume and last.exists():  # another process finished a first checkpoint while we waited for nothing
         lock.release()
@@ -105,7 +105,7 @@ def ensure_benchmark(path: str | Path, preset: str = "default", image_keys: tupl
     found = bench.meta.get("content_hash")
     if expect_hash is not None and found != expect_hash:
         raise DatasetError(f"{path} holds other data than this run was trained on (content hash {found}, the "
-                           f"checkpoint's is {expect_hash}); point --dataset at the original data")
+                           f"checkpoint's is {expect_hash}); point --data.dataset (SFT) or --init.dataset (GRPO) at the original data")
     return bench
 
 
@@ -170,6 +170,19 @@ class MetricLogger:
         if self.wandb is not None:
             self.wandb.log_metrics(values, step=step)  # one row, committed
 
+    def log_images(self, step: int, images: dict[str, str | Path], captions: dict[str, str] | None = None) -> None:
+        """Log image files (figures, galleries) to W&B in one committed row; ``metrics.jsonl`` gets a row naming
+        them. Nothing happens on W&B when it is off."""
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, "time_s": round(time.time() - self.t0, 2),
+                                "images": {k: str(v) for k, v in images.items()}}) + "\n")
+        if self.wandb is not None and images:
+            import wandb
+
+            captions = captions or {}
+            self.wandb.experiment.log({k: wandb.Image(str(v), caption=captions.get(k)) for k, v in images.items()},
+                                      step=step, commit=True)
+
     def close(self, summary: dict[str, Any] | None = None) -> None:
         if self.wandb is not None:
             import wandb
@@ -211,6 +224,14 @@ def policy_from_checkpoint(path: str | Path) -> tuple[FlowPolicy, dict[str, Any]
     return policy, payload
 
 
+def sft_dataset(payload: dict[str, Any]) -> tuple[str, str]:
+    """(dataset directory, benchmark preset) an SFT checkpoint was trained on."""
+    cfg = payload.get("config", {})
+    data = cfg.get("data", cfg)  # grouped configs; a flat (older) one holds the fields at its top level
+    return (str(payload.get("dataset", data.get("dataset"))),
+            str(payload.get("dataset_preset", data.get("dataset_preset", "default"))))
+
+
 def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | Path) -> None:
     """``load_state_dict`` with a one-line error when the checkpoint's model has another architecture."""
     try:
@@ -218,7 +239,7 @@ def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | P
     except RuntimeError as err:
         first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
         raise CheckpointError(f"{source} holds a model of another architecture than this config builds "
-                              f"(--dim/--encoder-depth/--head-depth/--heads/--image-keys must match it): "
+                              f"(--model.dim/encoder_depth/head_depth/heads and --data.image_keys must match it): "
                               f"{first}") from err
 
 

@@ -3,10 +3,13 @@
     python recipes/sft.py                          # default: ~15 min on 2 CPU cores
     python recipes/sft.py --preset baseline        # ordinary SFT (no intents): the mode-collapse baseline
     python recipes/sft.py --preset smoke           # < 60 s end to end (tests)
-    python recipes/sft.py --steps 2000 --lr 1e-3   # any field can be overridden; --help lists them
-    python recipes/sft.py --resume                 # continue runs/sft/<exp_name> from its last checkpoint
+    python recipes/sft.py --optim.steps 2000 --optim.lr 1e-3   # any field can be overridden; --help lists them
+    python recipes/sft.py --run.resume true        # continue runs/sft/<exp_name> from its last checkpoint
+    python recipes/sft.py --config_path runs/sft/default/config.json   # a saved config, reproduced
 
-Outputs in runs/sft/<exp_name>/: config.json, metrics.jsonl, checkpoints/last.pt, wandb/ (offline).
+Presets are the YAML files in recipes/configs/sft/ (each holds only what it changes). Outputs in
+runs/sft/<exp_name>/: config.json (the resolved config, a valid --config_path), metrics.jsonl,
+checkpoints/last.pt, wandb/ (offline).
 """
 
 from __future__ import annotations
@@ -25,7 +28,18 @@ from tqdm import tqdm
 
 from dial_trl import keys
 from dial_trl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from dial_trl.config import RUN_OPTION_FIELDS, RunOptions, config_dict, option, parse_config, save_config
+from dial_trl.config import (
+    RUN_OPTION_FIELDS,
+    ConfigError,
+    RunConfig,
+    config_dict,
+    config_from_dict,
+    flat_config,
+    group,
+    option,
+    parse_config,
+    save_config,
+)
 from dial_trl.data import DatasetError
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
@@ -47,100 +61,139 @@ from dial_trl.training import (
     warmup_cosine,
 )
 
-#: Settings a resume may change (with --resume-override NAME): they do not alter what the steps compute, except
-#: ``steps``, which moves the end of the cosine schedule (the LR from the resume point on follows the new horizon).
-RESUME_OVERRIDABLE = ("steps", "eval_every", "log_every", "checkpoint_every", *RUN_OPTION_FIELDS)
+#: Settings a resume may change (with --run.resume_override NAME): they do not alter what the steps compute, except
+#: ``optim.steps``, which moves the end of the cosine schedule (the LR from the resume point on follows the new
+#: horizon).
+RESUME_OVERRIDABLE = ("optim.steps", "eval.every", *RUN_OPTION_FIELDS)
+PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "sft"
 
 
 @dataclasses.dataclass
-class SFTConfig(RunOptions):
-    exp_name: str = option("default", "run name; outputs go to runs/sft/<exp_name> unless --run-dir is given")
-    run_dir: str = option("", "explicit run directory")
+class DataConfig:
     dataset: str = option("datasets/highway_e2e", "benchmark directory (built on first use when missing)")
     dataset_preset: str = option("default", "benchmark preset to build when the dataset is missing")
     image_keys: tuple[str, ...] = option((keys.BEV,), "image features the scene encoder reads")
-    unconditional: bool = option(False, "ordinary SFT baseline: never condition on intents (DIAL §4.2)")
-    # model (sized for 2 CPU cores; DIAL's backbone is a multi-billion-parameter VLA)
+
+    def check(self) -> list[str]:
+        return [] if self.image_keys else ["--data.image_keys needs at least one image feature"]
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """Sized for 2 CPU cores; DIAL's backbone is a multi-billion-parameter VLA (DIAL §4.1)."""
+
     dim: int = option(128, "token width", ge=1)
     encoder_depth: int = option(2, "prefix transformer layers", ge=1)
     head_depth: int = option(3, "suffix (flow head) transformer layers", ge=1)
     heads: int = option(4, "attention heads", ge=1)
-    # loss (DIAL §3.1)
-    p_drop: float = option(DEFAULT_P_DROP, "CFG dropout of the intent to NULL; DIAL gives none, 0.1 is common "
-                                           "practice (Ho & Salimans 2022)", ge=0.0, le=1.0)
+
+    def check(self) -> list[str]:
+        return (
+            [f"--model.dim {self.dim} must be divisible by --model.heads {self.heads}"] if self.dim % self.heads else []
+        )
+
+
+@dataclasses.dataclass
+class LossConfig:
+    """Intent-conditioned flow matching with CFG dropout plus the intent classifier (DIAL §3.1)."""
+
+    unconditional: bool = option(False, "ordinary SFT baseline: never condition on intents (DIAL §4.2)")
+    p_drop: float = option(
+        DEFAULT_P_DROP,
+        "CFG dropout of the intent to NULL; DIAL gives none, 0.1 is common practice (Ho & Salimans 2022)",
+        ge=0.0,
+        le=1.0,
+    )
     intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy", ge=0.0)
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
-    # optimisation
+    time_min: float = option(0.001, "smallest sampled flow time (pi0: 0.001; keeps the target finite)", ge=0.0,
+                             le=1.0)
+
+
+@dataclasses.dataclass
+class OptimConfig:
     steps: int = option(4000, "optimizer steps", ge=1)
     batch_size: int = option(64, "frames per step", ge=1)
     lr: float = option(5e-4, "AdamW peak learning rate", gt=0.0)
+    betas: tuple[float, float] = option((0.9, 0.999), "AdamW betas (torch defaults)", ge=0.0, le=1.0)
+    eps: float = option(1e-8, "AdamW epsilon (torch default)", gt=0.0)
     weight_decay: float = option(1e-4, "AdamW weight decay", ge=0.0)
     warmup_steps: int = option(200, "linear warm-up steps before cosine decay", ge=0)
     grad_clip: float = option(1.0, "gradient-norm clip", gt=0.0)
-    # evaluation (standard RFS on the pool, DIAL §4.1)
-    eval_every: int = option(1000, "evaluate every N steps (and at the end)", ge=1)
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """Standard RFS of the deployment decode on the pool (DIAL §4.1)."""
+
+    every: int = option(1000, "evaluate every N steps (and at the end)", ge=1)
     cfg_weight: float = option(1.5, "CFG weight w of the deployment decode; DIAL does not state one", ge=0.0)
     num_steps: int = option(10, "ODE denoising steps (DIAL / flow-sampling spec: 10)", ge=1)
-    log_every: int = option(50, "log training losses every N steps", ge=1)
-    checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)", ge=1)
+
+
+@dataclasses.dataclass
+class SFTConfig:
+    preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
     seed: int = option(0, "seed of weights, batches, noise and CFG dropout")
-    resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
-    resume_override: tuple[str, ...] = option((), "on --resume, the settings allowed to differ from the "
-                                                  f"checkpoint's (logged): {', '.join(sorted(RESUME_OVERRIDABLE))}",
-                                              choices=sorted(RESUME_OVERRIDABLE))
-
-    def check(self) -> list[str]:
-        """Cross-field checks (the per-field ranges are in each option)."""
-        out = []
-        if self.dim % self.heads:
-            out.append(f"--dim {self.dim} must be divisible by --heads {self.heads}")
-        if not self.image_keys:
-            out.append("--image-keys needs at least one image feature")
-        return out
-
-
-PRESETS = {
-    "default": {},
-    "baseline": {"unconditional": True, "exp_name": "default-uncond"},
-    "smoke": {"exp_name": "smoke", "dataset": "datasets/highway_e2e_smoke", "dataset_preset": "smoke",
-              "dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2, "steps": 40, "batch_size": 16,
-              "warmup_steps": 5, "eval_every": 20, "log_every": 10, "checkpoint_every": 20, "num_steps": 4},
-    "smoke-baseline": {"exp_name": "smoke-uncond", "unconditional": True, "dataset": "datasets/highway_e2e_smoke",
-                       "dataset_preset": "smoke", "dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2,
-                       "steps": 40, "batch_size": 16, "warmup_steps": 5, "eval_every": 20, "log_every": 10,
-                       "checkpoint_every": 20, "num_steps": 4},
-}
+    run: RunConfig = group(RunConfig)
+    data: DataConfig = group(DataConfig)
+    model: ModelConfig = group(ModelConfig)
+    loss: LossConfig = group(LossConfig)
+    optim: OptimConfig = group(OptimConfig)
+    eval: EvalConfig = group(EvalConfig)
 
 
 def main(argv: list[str] | None = None) -> Path:
-    cfg: SFTConfig = parse_config(SFTConfig, PRESETS, argv, __doc__)
-    configure_threads(cfg.threads)
+    cfg: SFTConfig = parse_config(
+        SFTConfig,
+        argv,
+        presets_dir=PRESETS_DIR,
+        description=__doc__,
+        epilog=f"resume-overridable: {', '.join(RESUME_OVERRIDABLE)}",
+    )
+    configure_threads(cfg.run.threads)
     torch.manual_seed(cfg.seed)
     try:
-        run_dir, lock = prepare_run_dir(cfg.run_dir or f"runs/sft/{cfg.exp_name}", cfg.resume)
+        run_dir, lock = prepare_run_dir(cfg.run.dir or f"runs/sft/{cfg.run.exp_name}", cfg.run.resume)
     except RunDirError as err:
         sys.exit(f"[sft] error: {err}")
     last_path = run_dir / CHECKPOINT_DIR / LAST
     payload, changes = None, {}
     try:  # validate everything before anything in the run directory is rewritten
-        if cfg.resume:
+        if cfg.run.resume:
             payload = load_checkpoint(last_path)
-            saved = {**config_dict(SFTConfig()), **payload["config"]}  # fields added since take their defaults
-            changes = check_resume(saved, config_dict(cfg), RESUME_OVERRIDABLE, cfg.resume_override)
-        bench = ensure_benchmark(cfg.dataset, cfg.dataset_preset, cfg.image_keys, build_missing=not cfg.resume,
-                                 expect_hash=payload.get("dataset_hash") if payload else None)
-    except (RunDirError, DatasetError, CheckpointError) as err:
+            saved = config_from_dict(SFTConfig, payload["config"])  # fields added since take their defaults
+            changes = check_resume(flat_config(saved), flat_config(cfg), RESUME_OVERRIDABLE, cfg.run.resume_override)
+        bench = ensure_benchmark(
+            cfg.data.dataset,
+            cfg.data.dataset_preset,
+            cfg.data.image_keys,
+            build_missing=not cfg.run.resume,
+            expect_hash=payload.get("dataset_hash") if payload else None,
+        )
+    except (RunDirError, DatasetError, CheckpointError, ConfigError) as err:
         sys.exit(f"[sft] error: {err}")
     train, pool, held = bench.train.frames, bench.pool.frames, pool_held_out(bench)
-    model_config = {"dim": cfg.dim, "encoder_depth": cfg.encoder_depth, "head_depth": cfg.head_depth,
-                    "heads": cfg.heads, "image_keys": list(cfg.image_keys)}
+    model_config = {
+        "dim": cfg.model.dim,
+        "encoder_depth": cfg.model.encoder_depth,
+        "head_depth": cfg.model.head_depth,
+        "heads": cfg.model.heads,
+        "image_keys": list(cfg.data.image_keys),
+    }
     policy = make_policy(model_config, fit_normalizer(train))
-    loss_fn = FlowMatchingLoss(policy, cfg.p_drop, cfg.intent_coef, cfg.unconditional, cfg.time_alpha,
-                               cfg.time_beta)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))
+    optimizer = torch.optim.AdamW(
+        policy.parameters(),
+        lr=cfg.optim.lr,
+        betas=cfg.optim.betas,
+        eps=cfg.optim.eps,
+        weight_decay=cfg.optim.weight_decay,
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: warmup_cosine(s, cfg.warmup_steps, cfg.steps))
+        optimizer, lambda s: warmup_cosine(s, cfg.optim.warmup_steps, cfg.optim.steps)
+    )
     batches = torch.Generator().manual_seed(cfg.seed)
     step, last_eval, saved_step = 0, {}, None
     if payload is not None:
@@ -152,19 +205,24 @@ def main(argv: list[str] | None = None) -> Path:
         saved_step = step
     save_config(cfg, run_dir / "config.json")
     record_changes(run_dir, step, changes)
-    record_machine(run_dir, cfg.resume)
+    record_machine(run_dir, cfg.run.resume)
     truncate_metrics(run_dir, step if payload is not None else -1)  # a fresh start drops rows of a killed one
     if payload is not None:
         print(f"[sft] resumed {last_path} at step {step}")
-    logger = MetricLogger(run_dir, cfg.exp_name, config_dict(cfg), **cfg.logger_kwargs())
-    print(f"[sft] {sum(p.numel() for p in policy.parameters()) / 1e6:.2f} M parameters, "
-          f"{train.batch_size[0]} training frames, {pool.batch_size[0]} pool frames ({int(held.sum())} held out)")
+    logger = MetricLogger(run_dir, cfg.run.exp_name, config_dict(cfg), **cfg.run.logger_kwargs())
+    print(
+        f"[sft] {sum(p.numel() for p in policy.parameters()) / 1e6:.2f} M parameters, "
+        f"{train.batch_size[0]} training frames, {pool.batch_size[0]} pool frames ({int(held.sum())} held out)"
+    )
 
     def nan_stop(what: str, at: int, detail: str = "") -> None:
         bar.close()
         logger.close()
-        kept = (f"The last checkpoint, with finite weights, is {last_path} (step {saved_step})" if saved_step
-                is not None else "No checkpoint was written before it")
+        kept = (
+            f"The last checkpoint, with finite weights, is {last_path} (step {saved_step})"
+            if saved_step is not None
+            else "No checkpoint was written before it"
+        )
         sys.exit(f"[sft] {what} at step {at}{detail}; stopped before it could reach a checkpoint. {kept}.")
 
     def checkpoint(at_step: int) -> Path:
@@ -174,12 +232,23 @@ def main(argv: list[str] | None = None) -> Path:
         if bad:  # never replace a good checkpoint with a broken one
             nan_stop(f"non-finite values in {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}", at_step)
         try:
-            path = save_checkpoint(last_path, {
-                "kind": "sft", "step": at_step, **state, "model_config": model_config,
-                "scheduler": scheduler.state_dict(), "rng": rng_state({"batches": batches}),
-                "config": config_dict(cfg),
-                "metrics": last_eval, "unconditional": cfg.unconditional, "dataset": str(cfg.dataset),
-                "dataset_hash": bench.meta.get("content_hash")})
+            path = save_checkpoint(
+                last_path,
+                {
+                    "kind": "sft",
+                    "step": at_step,
+                    **state,
+                    "model_config": model_config,
+                    "scheduler": scheduler.state_dict(),
+                    "rng": rng_state({"batches": batches}),
+                    "config": config_dict(cfg),
+                    "metrics": last_eval,
+                    "unconditional": cfg.loss.unconditional,
+                    "dataset": str(cfg.data.dataset),
+                    "dataset_preset": cfg.data.dataset_preset,
+                    "dataset_hash": bench.meta.get("content_hash"),
+                },
+            )
         except CheckpointError as err:  # e.g. a full disk: the previous checkpoint is intact
             bar.close()
             logger.close()
@@ -189,41 +258,59 @@ def main(argv: list[str] | None = None) -> Path:
 
     stop = {"requested": False}
     signal.signal(signal.SIGINT, lambda *_: stop.update(requested=True))  # finish the step, then save
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"sft {cfg.exp_name}", unit="step", dynamic_ncols=True,
-               mininterval=2.0)
-    while step < cfg.steps:
-        idx = torch.randint(0, train.batch_size[0], (cfg.batch_size,), generator=batches)
+    bar = tqdm(
+        total=cfg.optim.steps,
+        initial=step,
+        desc=f"sft {cfg.run.exp_name}",
+        unit="step",
+        dynamic_ncols=True,
+        mininterval=2.0,
+    )
+    while step < cfg.optim.steps:
+        idx = torch.randint(0, train.batch_size[0], (cfg.optim.batch_size,), generator=batches)
         out = loss_fn(train[idx])
         loss = out["loss_flow"] + out["loss_intent"]
         if not torch.isfinite(loss):
-            nan_stop("non-finite loss", step + 1,
-                     f" (flow {float(out['loss_flow'])}, intent {float(out['loss_intent'])})")
+            nan_stop(
+                "non-finite loss", step + 1, f" (flow {out['loss_flow'].item()}, intent {out['loss_intent'].item()})"
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
         if not torch.isfinite(grad_norm):
             nan_stop("non-finite gradient norm", step + 1, f" ({float(grad_norm)})")
         optimizer.step()
         scheduler.step()
         step += 1
         bar.update(1)
-        if step % cfg.log_every == 0:
-            logger.log(step, {"losses/flow": out["loss_flow"], "losses/intent": out["loss_intent"],
-                              "train/intent_accuracy": out["intent_accuracy"], "train/grad_norm": grad_norm,
-                              "train/cfg_drop_fraction": out["cfg_drop_fraction"],
-                              "charts/lr": scheduler.get_last_lr()[0]})
-            bar.set_postfix(flow=f"{float(out['loss_flow']):.3f}", intent=f"{float(out['loss_intent']):.3f}")
-        if step % cfg.eval_every == 0 or step == cfg.steps:
-            last_eval = evaluate_on_pool(policy, pool, held, cfg.cfg_weight, cfg.num_steps, cfg.unconditional)
+        if step % cfg.run.log_every == 0:
+            logger.log(
+                step,
+                {
+                    "losses/flow": out["loss_flow"],
+                    "losses/intent": out["loss_intent"],
+                    "train/intent_accuracy": out["intent_accuracy"],
+                    "train/grad_norm": grad_norm,
+                    "train/cfg_drop_fraction": out["cfg_drop_fraction"],
+                    "charts/lr": scheduler.get_last_lr()[0],
+                },
+            )
+            bar.set_postfix(flow=f"{out['loss_flow'].item():.3f}", intent=f"{out['loss_intent'].item():.3f}")
+        if step % cfg.eval.every == 0 or step == cfg.optim.steps:
+            last_eval = evaluate_on_pool(
+                policy, pool, held, cfg.eval.cfg_weight, cfg.eval.num_steps, cfg.loss.unconditional
+            )
             logger.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
             bar.write(f"[sft] step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in last_eval.items()))
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps or stop["requested"]:
+        if step % cfg.run.checkpoint_every == 0 or step == cfg.optim.steps or stop["requested"]:
             checkpoint(step)
         if stop["requested"]:
             bar.close()
             logger.close()
-            print(f"[sft] interrupted at step {step}; resumable checkpoint {last_path} "
-                  f"(rerun with the same options and --resume)")
+            print(
+                f"[sft] interrupted at step {step}; resumable checkpoint {last_path} "
+                f"(rerun with the same options and --run.resume true)"
+            )
             sys.exit(130)
     bar.close()
     logger.close(summary={f"final/{k}": v for k, v in last_eval.items()})

@@ -9,6 +9,10 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 # Idle OpenMP threads sleep (dial_trl/threads.py): set before torch loads, inherited by subprocess recipes.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import json  # noqa: E402
+import struct  # noqa: E402
+from pathlib import Path  # noqa: E402
+
 import pytest  # noqa: E402
 
 
@@ -22,18 +26,60 @@ def smoke_benchmark(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def load_recipe():
-    """Import ``recipes/<name>.py`` as a module (recipes are scripts, not a package)."""
-    import importlib.util
-    import sys
-    from pathlib import Path
+    """``recipes.<name>`` (the recipes are an importable package; their configs are plain dataclasses)."""
+    import importlib
 
-    root = Path(__file__).resolve().parents[1]
+    return lambda name: importlib.import_module(f"recipes.{name}")
 
-    def load(name):
-        spec = importlib.util.spec_from_file_location(f"recipe_{name}", root / "recipes" / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
-        spec.loader.exec_module(mod)
-        return mod
 
-    return load
+# --- W&B offline files, read back (what a run really sent, without a network) ----------------------------------
+
+
+def read_wandb_records(path: Path) -> list:
+    """Every ``Record`` of a ``run-*.wandb`` file: a 7-byte header (":W&B", 0xBEE1, a version byte), then 32 KiB
+    blocks of chunks, each ``crc32 | length (uint16) | type`` (1 full, 2 first, 3 middle, 4 last)."""
+    from wandb.proto import wandb_internal_pb2 as pb
+
+    data = path.read_bytes()
+    ident, magic, version = struct.unpack("<4sHB", data[:7])
+    assert (ident, magic) == (b":W&B", 0xBEE1) and version in (0, 1)
+    block, pos, raw, buf = 32768, 7, [], b""
+    while pos + 7 <= len(data):
+        left = block - pos % block
+        if left < 7:
+            pos += left
+            continue
+        _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        if kind == 0:  # zero padding to the end of the block
+            pos += left
+            continue
+        chunk, pos = data[pos + 7:pos + 7 + length], pos + 7 + length
+        if kind == 1:
+            raw.append(chunk)
+        elif kind == 2:
+            buf = chunk
+        elif kind == 3:
+            buf += chunk
+        elif kind == 4:
+            raw.append(buf + chunk)
+    out = []
+    for r in raw:
+        rec = pb.Record()
+        rec.ParseFromString(r)
+        out.append(rec)
+    return out
+
+
+def history_rows(run_dir: Path) -> list[dict]:
+    rows = []
+    for f in sorted(run_dir.glob("wandb/offline-run-*/run-*.wandb")):
+        for rec in read_wandb_records(f):
+            if rec.WhichOneof("record_type") == "history":
+                rows.append({(i.key or "/".join(i.nested_key)): json.loads(i.value_json) for i in rec.history.item})
+    return rows
+
+
+@pytest.fixture(scope="session")
+def wandb_history():
+    """``history_rows(run_dir)``: the history rows of every offline W&B run under ``run_dir/wandb``."""
+    return history_rows

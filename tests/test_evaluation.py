@@ -153,7 +153,7 @@ def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(load_reci
     assert len(calls) == 3
 
 
-def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
+def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     import json
     import os
     import subprocess
@@ -163,14 +163,17 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path):
     root = Path(__file__).resolve().parents[1]
     runs, out = tmp_path / "runs", tmp_path / "reports" / "smoke"
 
-    def report():
-        done = subprocess.run([sys.executable, "recipes/report.py", "--preset", "smoke", "--runs-root", str(runs),
-                               "--reports-root", str(out.parent)], cwd=root, capture_output=True, text=True,
-                              timeout=900, env={**os.environ, "WANDB_MODE": "disabled"})
+    def report(wandb_mode="disabled"):
+        done = subprocess.run([sys.executable, "recipes/report.py", "--preset", "smoke", "--runs_root", str(runs),
+                               "--reports_root", str(out.parent)], cwd=root, capture_output=True, text=True,
+                              timeout=900, env={**os.environ, "WANDB_MODE": wandb_mode})
         assert done.returncode == 0, done.stderr[-3000:]
         return done.stdout
 
-    report()
+    report("offline")  # the trainings never log to W&B here (the report passes --run.wandb false); its figures do
+    images = {k.removesuffix("/_type") for r in wandb_history(runs / "report-wandb" / "smoke") for k, v in r.items()
+              if k.endswith("/_type") and v == "image-file"}  # an image is a nested value: <key>/_type, /path, ...
+    assert {"report/best_of_k", "report/gallery_sft", "report/training_curves"} <= images
     text = (out / "report.md").read_text()
     for section in ("Multi- vs single-intent", "best-of-K", "Diversity", "Commands", "Reward ablation",
                     "Samples per intent", "claims, as measured"):

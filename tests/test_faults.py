@@ -109,7 +109,7 @@ def test_check_resume_lists_every_difference_and_allows_only_named_safe_fields()
         check_resume(saved, new, overridable=("steps",), overrides=())
     msg = str(err.value)
     assert "lr: 0.0005 (checkpoint) -> 0.05 (now)" in msg and "batch_size: 64" in msg and "steps" in msg
-    assert "--resume-override steps" in msg and "resume:" not in msg and "cfg_weight" not in msg
+    assert "--run.resume_override steps" in msg and "resume:" not in msg and "cfg_weight" not in msg
     same_but_steps = {**saved, "steps": 200}
     assert check_resume(saved, same_but_steps, ("steps",), ("steps",)) == {"steps": (100, 200)}
     with pytest.raises(RunDirError, match="not overridable"):
@@ -147,25 +147,25 @@ def sft_run(tmp_path_factory, smoke_benchmark, load_recipe):
     """One in-process smoke SFT run (40 steps) to resume, lock and break."""
     sft = load_recipe("sft")
     run = tmp_path_factory.mktemp("faults") / "sft"
-    sft.main(["--preset", "smoke", "--dataset", str(smoke_benchmark), "--run-dir", str(run), "--no-wandb",
-              "--checkpoint-every", "10"])
+    sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false",
+              "--run.checkpoint_every", "10"])
     return sft, run, smoke_benchmark
 
 
 def test_resume_with_changed_settings_is_refused_before_anything_is_written(sft_run, capsys):
     sft, run, bench = sft_run
     before = {f: (run / f).read_bytes() for f in ("config.json", "metrics.jsonl", "machines.jsonl")}
-    args = ["--preset", "smoke", "--dataset", str(bench), "--run-dir", str(run), "--no-wandb", "--resume"]
+    args = ["--preset", "smoke", "--data.dataset", str(bench), "--run.dir", str(run), "--run.wandb", "false", "--run.resume", "true"]
     with pytest.raises(SystemExit) as err:
-        sft.main([*args, "--checkpoint-every", "10", "--lr", "0.05", "--batch-size", "8"])
-    assert "lr: 0.0005 (checkpoint) -> 0.05 (now)" in str(err.value.code)
-    assert "batch_size: 16 (checkpoint) -> 8 (now)" in str(err.value.code)
+        sft.main([*args, "--run.checkpoint_every", "10", "--optim.lr", "0.05", "--optim.batch_size", "8"])
+    assert "optim.lr: 0.0005 (checkpoint) -> 0.05 (now)" in str(err.value.code)
+    assert "optim.batch_size: 16 (checkpoint) -> 8 (now)" in str(err.value.code)
     assert {f: (run / f).read_bytes() for f in before} == before  # config.json was not rewritten
     # a safe field, named explicitly, is accepted and logged
-    sft.main([*args, "--checkpoint-every", "10", "--steps", "42", "--resume-override", "steps"])
+    sft.main([*args, "--run.checkpoint_every", "10", "--optim.steps", "42", "--run.resume_override", "optim.steps"])
     change = json.loads((run / "config_changes.jsonl").read_text().splitlines()[-1])
-    assert change["step"] == 40 and change["changes"] == {"steps": {"from": 40, "to": 42}}
-    assert json.loads((run / "config.json").read_text())["steps"] == 42
+    assert change["step"] == 40 and change["changes"] == {"optim.steps": {"from": 40, "to": 42}}
+    assert json.loads((run / "config.json").read_text())["optim"]["steps"] == 42
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 42
 
 
@@ -179,8 +179,8 @@ def test_a_second_writer_is_refused_naming_the_holder(sft_run):
                                                  "start": _process_start(holder.pid), "time": "t"}))
         rows = (run / "metrics.jsonl").read_text()
         with pytest.raises(SystemExit) as err:
-            sft.main(["--preset", "smoke", "--dataset", str(bench), "--run-dir", str(run), "--no-wandb",
-                      "--resume", "--checkpoint-every", "10", "--steps", "42"])
+            sft.main(["--preset", "smoke", "--data.dataset", str(bench), "--run.dir", str(run), "--run.wandb", "false",
+                      "--run.resume", "true", "--run.checkpoint_every", "10", "--optim.steps", "42"])
         assert f"in use by pid {holder.pid}" in str(err.value.code)
         assert (run / "metrics.jsonl").read_text() == rows  # nothing logged twice
     finally:
@@ -206,8 +206,8 @@ def test_nan_stop_keeps_the_last_finite_checkpoint_and_names_it(tmp_path, smoke_
     monkeypatch.setattr(torch.optim.AdamW, "step", poisoned_step)
     run = tmp_path / "nan"
     with pytest.raises(SystemExit) as err:
-        sft.main(["--preset", "smoke", "--dataset", str(smoke_benchmark), "--run-dir", str(run), "--no-wandb",
-                  "--checkpoint-every", "10", "--eval-every", "40"])
+        sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false",
+                  "--run.checkpoint_every", "10", "--eval.every", "40"])
     msg = str(err.value.code)
     assert "step 10)" in msg and str(run / "checkpoints" / "last.pt") in msg, msg
     payload = load_checkpoint(run / "checkpoints" / "last.pt")
@@ -219,7 +219,7 @@ def test_nan_before_any_checkpoint_says_none_was_written(tmp_path, smoke_benchma
     monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda *a, **k: torch.tensor(float("inf")))
     run = tmp_path / "nan0"
     with pytest.raises(SystemExit) as err:
-        sft.main(["--preset", "smoke", "--dataset", str(smoke_benchmark), "--run-dir", str(run), "--no-wandb"])
+        sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false"])
     assert "non-finite gradient norm" in str(err.value.code) and "No checkpoint was written" in str(err.value.code)
     assert not (run / "checkpoints" / "last.pt").exists()
 
@@ -395,22 +395,28 @@ def test_empty_corrupt_foreign_version_and_unknown_image_keys_are_one_line_error
 
 
 @pytest.mark.parametrize("recipe,cls,argv,what", [
-    ("sft", "SFTConfig", ["--batch-size", "0"], "--batch-size 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--log-every", "0"], "--log-every 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--threads", "0"], "--threads 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--cfg-weight", "nan"], "--cfg-weight nan: must be a finite number"),
-    ("sft", "SFTConfig", ["--num-steps", "0"], "--num-steps 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--steps", "0"], "--steps 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--dim", "30"], "must be divisible by --heads"),
-    ("grpo_multi_intent", "GRPOConfig", ["--num-intents", "9"], "--num-intents 9: must be <= 8"),
-    ("grpo_multi_intent", "GRPOConfig", ["--kl-coef", "nan"], "--kl-coef nan: must be a finite number"),
-    ("grpo_multi_intent", "GRPOConfig", ["--iterations", "0"], "--iterations 0: must be >= 1"),
-    ("grpo_multi_intent", "GRPOConfig", ["--strategy", "best"], "--strategy 'best': must be one of"),
+    ("sft", "SFTConfig", ["--optim.batch_size", "0"], "--optim.batch_size 0: must be >= 1"),
+    ("sft", "SFTConfig", ["--run.log_every", "0"], "--run.log_every 0: must be >= 1"),
+    ("sft", "SFTConfig", ["--run.threads", "0"], "--run.threads 0: must be >= 1"),
+    ("sft", "SFTConfig", ["--eval.cfg_weight", "nan"], "--eval.cfg_weight nan: must be a finite number"),
+    ("sft", "SFTConfig", ["--eval.num_steps", "0"], "--eval.num_steps 0: must be >= 1"),
+    ("sft", "SFTConfig", ["--optim.steps", "0"], "--optim.steps 0: must be >= 1"),
+    ("sft", "SFTConfig", ["--optim.betas", "0.9", "1.5"], "--optim.betas 1.5: must be <= 1.0"),
+    ("sft", "SFTConfig", ["--model.dim", "30"], "must be divisible by --model.heads"),
+    ("sft", "SFTConfig", ["--optim.stepz", "3"], "unrecognized arguments: --optim.stepz"),
+    ("sft", "SFTConfig", ["--optim.steps", "many"], "optim.steps"),
+    ("sft", "SFTConfig", ["--preset", "nope"], "--preset nope: unknown; the presets are"),
+    ("sft", "SFTConfig", ["--preset", "smoke", "--config_path", "x.yaml"], "either --preset or --config_path"),
+    ("grpo_multi_intent", "GRPOConfig", ["--groups.num_intents", "9"], "--groups.num_intents 9: must be <= 8"),
+    ("grpo_multi_intent", "GRPOConfig", ["--groups.group_size", "12"], "must be a multiple of --groups.num_intents"),
+    ("grpo_multi_intent", "GRPOConfig", ["--loss.kl_coef", "nan"], "--loss.kl_coef nan: must be a finite number"),
+    ("grpo_multi_intent", "GRPOConfig", ["--optim.iterations", "0"], "--optim.iterations 0: must be >= 1"),
+    ("grpo_multi_intent", "GRPOConfig", ["--groups.strategy", "best"], "--groups.strategy 'best': must be one of"),
 ])
 def test_config_fields_are_validated_at_parse_time(load_recipe, capsys, recipe, cls, argv, what):
     mod = load_recipe(recipe)
     with pytest.raises(SystemExit) as err:
-        parse_config(getattr(mod, cls), mod.PRESETS, argv)
+        parse_config(getattr(mod, cls), argv, presets_dir=mod.PRESETS_DIR)
     assert err.value.code == 2
     assert what in capsys.readouterr().err
 
@@ -556,7 +562,7 @@ def kill_loop(cmd: list[str], run: Path, kills: int, rng: random.Random, max_del
     landed = 0
     machines = run / "machines.jsonl"
     for attempt in range(kills + 1):
-        resume = ["--resume"] if (run / "checkpoints" / "last.pt").exists() else []
+        resume = ["--run.resume", "true"] if (run / "checkpoints" / "last.pt").exists() else []
         started = len(machines.read_text().splitlines()) if machines.exists() else 0
         proc = subprocess.Popen(cmd + resume, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 start_new_session=True)
@@ -583,25 +589,25 @@ def weights(path: Path) -> dict:
 @pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_path, smoke_benchmark, load_recipe):
     rng = random.Random(14)
-    base = [sys.executable, "recipes/sft.py", "--preset", "smoke", "--dataset", str(smoke_benchmark),
-            "--no-wandb", "--steps", "24", "--checkpoint-every", "4", "--eval-every", "12", "--threads", "1"]
+    base = [sys.executable, "recipes/sft.py", "--preset", "smoke", "--data.dataset", str(smoke_benchmark),
+            "--run.wandb", "false", "--optim.steps", "24", "--run.checkpoint_every", "4", "--eval.every", "12", "--run.threads", "1"]
     ref = tmp_path / "sft-ref"
-    subprocess.run(base + ["--run-dir", str(ref)], cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(base + ["--run.dir", str(ref)], cwd=ROOT, check=True, capture_output=True)
     killed = tmp_path / "sft-killed"
-    assert kill_loop(base + ["--run-dir", str(killed)], killed, 2, rng, 1.5) >= 1
+    assert kill_loop(base + ["--run.dir", str(killed)], killed, 2, rng, 1.5) >= 1
     a, b = weights(ref / "checkpoints" / "last.pt"), weights(killed / "checkpoints" / "last.pt")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not list(killed.rglob(".*.tmp-*")) and not (killed / LOCK_FILE).exists()
     steps = [r["step"] for r in map(json.loads, (killed / "metrics.jsonl").read_text().splitlines())]
     assert steps == [r["step"] for r in map(json.loads, (ref / "metrics.jsonl").read_text().splitlines())]
 
-    grpo = [sys.executable, "recipes/grpo_multi_intent.py", "--preset", "smoke", "--sft-checkpoint",
-            str(ref / "checkpoints" / "last.pt"), "--no-wandb", "--iterations", "8", "--checkpoint-every", "1",
-            "--eval-every", "4", "--threads", "1"]
+    grpo = [sys.executable, "recipes/grpo_multi_intent.py", "--preset", "smoke", "--init.sft_checkpoint",
+            str(ref / "checkpoints" / "last.pt"), "--run.wandb", "false", "--optim.iterations", "8", "--run.checkpoint_every", "1",
+            "--eval.every", "4", "--run.threads", "1"]
     gref = tmp_path / "grpo-ref"
-    subprocess.run(grpo + ["--run-dir", str(gref)], cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(grpo + ["--run.dir", str(gref)], cwd=ROOT, check=True, capture_output=True)
     gkilled = tmp_path / "grpo-killed"
-    assert kill_loop(grpo + ["--run-dir", str(gkilled)], gkilled, 1, rng, 0.8) >= 1
+    assert kill_loop(grpo + ["--run.dir", str(gkilled)], gkilled, 1, rng, 0.8) >= 1
     a, b = weights(gref / "checkpoints" / "last.pt"), weights(gkilled / "checkpoints" / "last.pt")
     assert all(torch.equal(a[k], b[k]) for k in a)
     steps = [r["step"] for r in map(json.loads, (gkilled / "metrics.jsonl").read_text().splitlines())]
@@ -610,6 +616,6 @@ def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_p
     # a GRPO checkpoint given as the SFT one is refused in one line (it used to suggest building over '.')
     grpo_recipe = load_recipe("grpo_multi_intent")
     with pytest.raises(SystemExit) as err:
-        grpo_recipe.main(["--preset", "smoke", "--sft-checkpoint", str(gref / "checkpoints" / "last.pt"),
-                          "--run-dir", str(tmp_path / "wrong"), "--no-wandb"])
+        grpo_recipe.main(["--preset", "smoke", "--init.sft_checkpoint", str(gref / "checkpoints" / "last.pt"),
+                          "--run.dir", str(tmp_path / "wrong"), "--run.wandb", "false"])
     assert "not an SFT one" in str(err.value.code) and "--out ." not in str(err.value.code)

@@ -276,16 +276,16 @@ def sft_checkpoint(smoke_benchmark, tmp_path_factory, load_recipe):
     run = tmp_path_factory.mktemp("sft") / "run"
     sft = load_recipe("sft")
     old = signal.getsignal(signal.SIGINT)
-    path = sft.main(["--preset", "smoke", "--dataset", str(smoke_benchmark), "--run-dir", str(run), "--no-wandb",
-                     "--steps", "10", "--eval-every", "100"])
+    path = sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false",
+                     "--optim.steps", "10", "--eval.every", "100"])
     signal.signal(signal.SIGINT, old)
     return path
 
 
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
     run = tmp_path / "grpo"
-    done = subprocess.run([sys.executable, "recipes/grpo_multi_intent.py", "--preset", "smoke", "--sft-checkpoint",
-                           str(sft_checkpoint), "--run-dir", str(run)], cwd=ROOT, capture_output=True, text=True,
+    done = subprocess.run([sys.executable, "recipes/grpo_multi_intent.py", "--preset", "smoke", "--init.sft_checkpoint",
+                           str(sft_checkpoint), "--run.dir", str(run)], cwd=ROOT, capture_output=True, text=True,
                           env={**os.environ, "WANDB_MODE": "offline"}, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "replay check passed" in done.stdout + done.stderr
@@ -302,22 +302,22 @@ def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
 
 
 def test_missing_sft_checkpoint_is_a_clear_error(tmp_path):
-    done = subprocess.run([sys.executable, "recipes/grpo_multi_intent.py", "--sft-checkpoint",
-                           str(tmp_path / "none.pt"), "--run-dir", str(tmp_path / "r")], cwd=ROOT,
+    done = subprocess.run([sys.executable, "recipes/grpo_multi_intent.py", "--init.sft_checkpoint",
+                           str(tmp_path / "none.pt"), "--run.dir", str(tmp_path / "r")], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode != 0 and "recipes/sft.py" in done.stderr
 
 
 def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
     grpo = load_recipe("grpo_multi_intent")
-    common = ["--preset", "smoke", "--sft-checkpoint", str(sft_checkpoint), "--no-wandb", "--iterations", "4",
-              "--eval-every", "100"]
+    common = ["--preset", "smoke", "--init.sft_checkpoint", str(sft_checkpoint), "--run.wandb", "false", "--optim.iterations", "4",
+              "--eval.every", "100"]
     old = signal.getsignal(signal.SIGINT)
-    grpo.main([*common, "--run-dir", str(tmp_path / "full"), "--checkpoint-every", "4"])
+    grpo.main([*common, "--run.dir", str(tmp_path / "full"), "--run.checkpoint_every", "4"])
     split = tmp_path / "split"
-    grpo.main([*common, "--iterations", "2", "--run-dir", str(split), "--checkpoint-every", "2"])
-    grpo.main([*common, "--run-dir", str(split), "--checkpoint-every", "4", "--resume", "--resume-override",
-               "iterations", "checkpoint_every"])
+    grpo.main([*common, "--optim.iterations", "2", "--run.dir", str(split), "--run.checkpoint_every", "2"])
+    grpo.main([*common, "--run.dir", str(split), "--run.checkpoint_every", "4", "--run.resume", "true", "--run.resume_override",
+               "optim.iterations", "run.checkpoint_every"])
     signal.signal(signal.SIGINT, old)
     a = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]

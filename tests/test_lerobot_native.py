@@ -3,12 +3,15 @@ intended frames; any LeRobot dataset with our feature schema loads."""
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
 
 from dial_trl import keys
 from dial_trl.data import SEQUENCES_FILE, DatasetError, load_frames
+
+ROOT_DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
 def test_timestamps_follow_the_frame_rate_and_delta_timestamps_land_on_the_next_frame(smoke_benchmark):
@@ -43,3 +46,15 @@ def test_a_plain_lerobot_dataset_with_our_features_loads(smoke_benchmark, tmp_pa
     (plain / "meta" / "info.json").write_text(json.dumps(info))
     with pytest.raises(DatasetError, match=r"lacks the schema features \['observation.route'\]"):
         load_frames(plain)
+
+
+def test_lerobot_delete_episodes_limitation_is_as_documented(smoke_benchmark, tmp_path):
+    """docs/lerobot.md says LeRobot 0.6.1's episode tools fail on our multi-dimensional features. If this test
+    fails, LeRobot fixed it: update the table in docs/lerobot.md (and drop this test)."""
+    from lerobot.datasets.dataset_tools import delete_episodes
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id="local/train", root=smoke_benchmark / "train", video_backend="pyav")
+    with pytest.raises(AttributeError, match="PandasArrayExtensionDtype"):
+        delete_episodes(ds, [0], output_dir=tmp_path / "edited", repo_id="local/edited")
+    assert "PandasArrayExtensionDtype" in (ROOT_DOCS / "lerobot.md").read_text()

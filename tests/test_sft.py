@@ -20,8 +20,8 @@ from dial_trl.policy.normalizer import Normalizer
 from dial_trl.training import policy_from_checkpoint, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--dim", "32", "--encoder-depth", "1", "--head-depth", "1", "--heads", "2", "--batch-size", "8",
-        "--num-steps", "2", "--warmup-steps", "2", "--no-wandb"]
+TINY = ["--model.dim", "32", "--model.encoder_depth", "1", "--model.head_depth", "1", "--model.heads", "2", "--optim.batch_size", "8",
+        "--eval.num_steps", "2", "--optim.warmup_steps", "2", "--run.wandb", "false"]
 
 
 
@@ -95,8 +95,8 @@ def test_bad_p_drop_is_rejected():
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark):
     run = tmp_path / "run"
     env = {**os.environ, "WANDB_MODE": "offline"}
-    done = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--dataset", str(smoke_benchmark),
-                           "--run-dir", str(run)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--data.dataset", str(smoke_benchmark),
+                           "--run.dir", str(run)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"final checkpoint: {(run / 'checkpoints' / 'last.pt').resolve()}" in done.stdout
     rows = read_metrics(run)
@@ -106,26 +106,26 @@ def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark)
     assert len(evals) == 2 and 0.0 <= evals[-1]["eval/rfs/full"] <= 10.0
     assert list((run / "wandb").glob("offline-run-*"))
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["steps"] == 40 and cfg["p_drop"] == 0.1
+    assert cfg["optim"]["steps"] == 40 and cfg["loss"]["p_drop"] == 0.1 and cfg["preset"] == "smoke"
     policy, payload = policy_from_checkpoint(run / "checkpoints" / "last.pt")
     assert payload["step"] == 40 and policy.normalizer.action_std.shape == (20, 2)
     # a second run into the same directory is refused, not overwritten
-    again = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--dataset",
-                            str(smoke_benchmark), "--run-dir", str(run)], cwd=ROOT, env=env, capture_output=True,
+    again = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--data.dataset",
+                            str(smoke_benchmark), "--run.dir", str(run)], cwd=ROOT, env=env, capture_output=True,
                            text=True, timeout=300)
-    assert again.returncode != 0 and "--resume" in again.stderr
+    assert again.returncode != 0 and "--run.resume true" in again.stderr
 
 
 def test_resume_is_exact(tmp_path, smoke_benchmark, load_recipe):
     """6 steps in one go == 3 steps, Ctrl-C, --resume, 3 more steps: same losses, same weights."""
     sft = load_recipe("sft")
-    common = ["--dataset", str(smoke_benchmark), *TINY, "--eval-every", "1000", "--log-every", "1", "--steps", "6"]
-    full = sft.main([*common, "--run-dir", str(tmp_path / "full"), "--checkpoint-every", "6"])
+    common = ["--data.dataset", str(smoke_benchmark), *TINY, "--eval.every", "1000", "--run.log_every", "1", "--optim.steps", "6"]
+    full = sft.main([*common, "--run.dir", str(tmp_path / "full"), "--run.checkpoint_every", "6"])
     split = tmp_path / "split"
-    argv = [*common, "--run-dir", str(split), "--checkpoint-every", "100"]
+    argv = [*common, "--run.dir", str(split), "--run.checkpoint_every", "100"]
     _interrupt_after(sft, argv, stop_at=3)
     assert load_checkpoint(split / "checkpoints" / "last.pt")["step"] == 3
-    sft.main([*argv, "--resume"])
+    sft.main([*argv, "--run.resume", "true"])
     a = load_checkpoint(full)["model"]
     b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -179,8 +179,8 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tm
     run = tmp_path / "nan"
     old = signal.getsignal(signal.SIGINT)
     with pytest.raises(SystemExit) as exc:
-        sft.main(["--dataset", str(smoke_benchmark), *TINY, "--run-dir", str(run), "--steps", "10",
-                  "--checkpoint-every", "2", "--eval-every", "1000"])
+        sft.main(["--data.dataset", str(smoke_benchmark), *TINY, "--run.dir", str(run), "--optim.steps", "10",
+                  "--run.checkpoint_every", "2", "--eval.every", "1000"])
     signal.signal(signal.SIGINT, old)
     assert "non-finite loss at step 5" in str(exc.value.code)
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 4
@@ -193,7 +193,7 @@ def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path, load_
     bad = tmp_path / "not_a_dataset"
     bad.mkdir()
     with pytest.raises(SystemExit) as exc:  # one line naming the problem and the fix, no traceback
-        sft.main(["--dataset", str(bad), *TINY, "--run-dir", str(tmp_path / "r")])
+        sft.main(["--data.dataset", str(bad), *TINY, "--run.dir", str(tmp_path / "r")])
     assert "build_dataset.py" in str(exc.value.code) and str(bad) in str(exc.value.code)
     with pytest.raises(DatasetError, match="build_dataset.py"):
         load_benchmark(bad)
@@ -206,8 +206,8 @@ def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path, load_
 def test_checkpoints_load_with_weights_only(tmp_path, smoke_benchmark, load_recipe):
     sft = load_recipe("sft")
     old = signal.getsignal(signal.SIGINT)
-    path = sft.main(["--dataset", str(smoke_benchmark), *TINY, "--run-dir", str(tmp_path / "w"), "--steps", "2",
-                     "--eval-every", "1000"])
+    path = sft.main(["--data.dataset", str(smoke_benchmark), *TINY, "--run.dir", str(tmp_path / "w"), "--optim.steps", "2",
+                     "--eval.every", "1000"])
     signal.signal(signal.SIGINT, old)
     payload = torch.load(path, weights_only=True)
     assert {"model", "optimizer", "scheduler", "rng", "config", "step", "model_config"} <= set(payload)

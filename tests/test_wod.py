@@ -130,12 +130,12 @@ def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_
 
     old = signal.getsignal(signal.SIGINT)
     cams = ["observation.images.front", "observation.images.front_left"]
-    ckpt = load_recipe("sft").main(["--preset", "smoke", "--dataset", str(root), "--image-keys", *cams, "--run-dir",
-                                    str(tmp_path / "sft"), "--no-wandb", "--steps", "4", "--eval-every", "2",
-                                    "--batch-size", "4"])
-    best = load_recipe("grpo_multi_intent").main(["--preset", "smoke", "--sft-checkpoint", str(ckpt), "--run-dir",
-                                           str(tmp_path / "grpo"), "--no-wandb", "--iterations", "2",
-                                           "--scenes-per-batch", "1"])
+    ckpt = load_recipe("sft").main(["--preset", "smoke", "--data.dataset", str(root), "--data.image_keys", *cams, "--run.dir",
+                                    str(tmp_path / "sft"), "--run.wandb", "false", "--optim.steps", "4", "--eval.every", "2",
+                                    "--optim.batch_size", "4"])
+    best = load_recipe("grpo_multi_intent").main(["--preset", "smoke", "--init.sft_checkpoint", str(ckpt), "--run.dir",
+                                           str(tmp_path / "grpo"), "--run.wandb", "false", "--optim.iterations", "2",
+                                           "--groups.scenes_per_batch", "1"])
     signal.signal(signal.SIGINT, old)
     assert best.exists()
 

@@ -5,7 +5,8 @@
     python tools/convert_wod_e2e.py --input 'DIR/test.tfrecord*' --out datasets/wod_e2e/test --split test
 
 When both train and val exist under one root, that root becomes loadable by the recipes
-(`python recipes/sft.py --dataset datasets/wod_e2e --image-keys observation.images.front ...`). Rerunning after
+(`python recipes/sft.py --data.dataset datasets/wod_e2e --data.image_keys observation.images.front ...`).
+Rerunning after
 an interruption continues from the saved index and the finished parts.
 """
 

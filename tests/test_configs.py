@@ -1,0 +1,125 @@
+"""Recipe configs on draccus: presets as files, saved configs that load back identically, every knob exposed."""
+
+import dataclasses
+import inspect
+import json
+
+import pytest
+import torch
+
+from dial_trl.config import (
+    ConfigError,
+    config_dict,
+    config_from_dict,
+    flat_config,
+    leaves,
+    parse_config,
+    preset_files,
+    save_config,
+)
+from dial_trl.objectives.flow_matching import FlowMatchingLoss
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from recipes import grpo_multi_intent, report, sft
+
+RECIPES = [(sft, sft.SFTConfig), (grpo_multi_intent, grpo_multi_intent.GRPOConfig), (report, report.ReportConfig)]
+CASES = [(mod, cls, name) for mod, cls in RECIPES for name in preset_files(mod.PRESETS_DIR)]
+
+
+def test_every_recipe_has_its_presets_as_files():
+    assert set(preset_files(sft.PRESETS_DIR)) == {"default", "baseline", "smoke", "smoke-baseline"}
+    assert set(preset_files(grpo_multi_intent.PRESETS_DIR)) == {"default", "smoke"}
+    assert set(preset_files(report.PRESETS_DIR)) == {"default", "quick", "full", "smoke"}
+
+
+@pytest.mark.parametrize("mod,cls,name", CASES, ids=[f"{m.__name__}:{n}" for m, _, n in CASES])
+def test_saved_config_round_trips_through_config_path(tmp_path, mod, cls, name):
+    cfg = parse_config(cls, ["--preset", name], presets_dir=mod.PRESETS_DIR)
+    assert cfg.preset == name
+    path = tmp_path / "config.json"
+    save_config(cfg, path)
+    again = parse_config(cls, ["--config_path", str(path)], presets_dir=mod.PRESETS_DIR)
+    assert again == cfg and config_dict(again) == config_dict(cfg)  # identical resolved config, preset included
+    path.with_suffix(".copy.json").write_text(path.read_text())
+    assert config_dict(parse_config(cls, ["--config_path", str(path.with_suffix(".copy.json"))])) == \
+        json.loads(path.read_text())
+
+
+def test_a_preset_file_sets_only_what_it_names_and_the_command_line_wins():
+    smoke = parse_config(sft.SFTConfig, ["--preset", "smoke", "--optim.lr", "0.002"], presets_dir=sft.PRESETS_DIR)
+    default = sft.SFTConfig()
+    assert smoke.model.dim == 32 and smoke.optim.steps == 40 and smoke.optim.lr == 0.002
+    assert smoke.loss == default.loss and smoke.optim.betas == default.optim.betas  # untouched by the preset
+    none = parse_config(sft.SFTConfig, [], presets_dir=sft.PRESETS_DIR)
+    assert none == dataclasses.replace(default, preset="default")
+
+
+def test_config_path_then_overrides(tmp_path):
+    cfg = parse_config(grpo_multi_intent.GRPOConfig, ["--preset", "smoke"], presets_dir=grpo_multi_intent.PRESETS_DIR)
+    save_config(cfg, tmp_path / "c.json")
+    out = parse_config(grpo_multi_intent.GRPOConfig, ["--config_path", str(tmp_path / "c.json"), "--optim.iterations",
+                                                      "7", "--groups.strategy", "random"])
+    assert out.optim.iterations == 7 and out.groups.strategy == "random" and out.preset == "smoke"
+    assert out.reward.floor is False  # from the file
+    (tmp_path / "partial.yaml").write_text("optim:\n  lr: 3.0e-6\n")
+    part = parse_config(grpo_multi_intent.GRPOConfig, ["--config_path", str(tmp_path / "partial.yaml")])
+    assert part.optim.lr == 3e-6 and part.optim.iterations == grpo_multi_intent.GRPOOptimConfig().iterations
+
+
+def test_sequence_fields_take_words_or_a_yaml_list():
+    one = parse_config(sft.SFTConfig, ["--data.image_keys", "observation.images.front"])
+    assert one.data.image_keys == ("observation.images.front",)  # not a tuple of characters
+    two = parse_config(sft.SFTConfig, ["--data.image_keys", "a", "b", "--seed", "3"])
+    assert two.data.image_keys == ("a", "b") and two.seed == 3
+    listed = parse_config(sft.SFTConfig, ["--optim.betas=[0.8, 0.95]"])
+    assert listed.optim.betas == (0.8, 0.95)
+
+
+def test_help_shows_the_presets_values(capsys):
+    with pytest.raises(SystemExit) as err:
+        parse_config(sft.SFTConfig, ["--preset", "smoke", "--help"], presets_dir=sft.PRESETS_DIR)
+    assert err.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--model.dim int token width (default: 32)" in out  # the preset's value, not the class default 128
+    assert "(default: smoke)" in out and "baseline, default, smoke-baseline, smoke" in out
+
+
+def test_resume_overridable_names_are_real_fields():
+    for mod, cls in RECIPES[:2]:
+        names = {n for n, _, _ in leaves(cls())}
+        assert set(mod.RESUME_OVERRIDABLE) <= names, set(mod.RESUME_OVERRIDABLE) - names
+
+
+def test_a_flat_config_of_an_older_version_is_refused_clearly():
+    with pytest.raises(ConfigError, match="flat"):
+        config_from_dict(sft.SFTConfig, {"steps": 40, "lr": 5e-4, "dim": 32})
+    with pytest.raises(ConfigError, match="optim"):
+        config_from_dict(sft.SFTConfig, {"optim": {"stepz": 3}})
+
+
+def test_flat_config_names_every_leaf_once():
+    flat = flat_config(sft.SFTConfig())
+    assert flat["optim.lr"] == 5e-4 and flat["loss.p_drop"] == 0.1 and flat["run.threads"] >= 1
+    assert len(flat) == len(list(leaves(sft.SFTConfig())))
+
+
+def _hyperparameters(fn, skip):
+    return {n for n, p in inspect.signature(fn).parameters.items() if n not in skip and p.kind != p.VAR_KEYWORD}
+
+
+def test_every_loss_and_optimizer_hyperparameter_is_a_config_field():
+    sft_loss = {f.name for f in dataclasses.fields(sft.LossConfig)}
+    assert _hyperparameters(FlowMatchingLoss.__init__, {"self", "policy"}) <= sft_loss
+    grpo_loss = {f.name for f in dataclasses.fields(grpo_multi_intent.GRPOLossConfig)}
+    # group_dim is a layout argument (where a collector puts the group), not a hyperparameter
+    assert _hyperparameters(MultiIntentGRPOLoss.__init__, {"self", "actor_network", "group_dim"}) <= grpo_loss
+    adam = {"lr", "betas", "eps", "weight_decay"}
+    assert adam <= {f.name for f in dataclasses.fields(sft.OptimConfig)}
+    assert adam <= {f.name for f in dataclasses.fields(grpo_multi_intent.GRPOOptimConfig)}
+    assert adam <= set(inspect.signature(torch.optim.AdamW).parameters)
+
+
+def test_group_size_sets_samples_per_intent_without_sentinels():
+    g = grpo_multi_intent.GroupsConfig
+    assert g().layout() == (8, 2)  # DIAL main: C = 8, S = 2, K = 16
+    assert g(strategy="random").layout() == (1, 16)  # single-intent: same K
+    assert g(group_size=24).layout() == (8, 3)
