@@ -33,8 +33,10 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
         from dial_trl.run_dir import is_disk_full
 
         if is_disk_full(err):
-            raise CheckpointError(f"disk full while writing {path}; the previous checkpoint there is intact. Free "
-                                  f"space on {path.parent} and rerun with --run.resume true") from err
+            raise CheckpointError(
+                f"disk full while writing {path}; the previous checkpoint there is intact. Free "
+                f"space on {path.parent} and rerun with --run.resume true"
+            ) from err
         raise
     finally:
         if tmp.exists():

@@ -26,8 +26,7 @@ SEQUENCES_FILE = "dial_sequences.json"
 BUILD_HINT = "build it with: python tools/build_dataset.py --preset default --out {path}"
 
 
-def episode_stats_any_length(episode_data: dict, features: dict, quantile_list: list[float] | None = None
-                              ) -> dict:
+def episode_stats_any_length(episode_data: dict, features: dict, quantile_list: list[float] | None = None) -> dict:
     """LeRobot's ``compute_episode_stats``, with 1-frame episodes of multi-dimensional features reduced like
     longer ones.
 
@@ -45,8 +44,9 @@ def episode_stats_any_length(episode_data: dict, features: dict, quantile_list: 
         if features[key]["dtype"] in ("image", "video", "string", "language"):
             continue
         if isinstance(data, np.ndarray) and data.ndim >= 3 and data.shape[0] == 1:
-            stats = compute_stats.get_feature_stats(np.concatenate([data, data]), axis=0, keepdims=False,
-                                                    quantile_list=quantile_list)
+            stats = compute_stats.get_feature_stats(
+                np.concatenate([data, data]), axis=0, keepdims=False, quantile_list=quantile_list
+            )
             stats["count"] = np.array([1])
             out[key] = stats
     return out
@@ -69,8 +69,9 @@ def lerobot_writer(root: Path, features: dict, fps: int) -> Iterator:
     original = dataset_writer.compute_episode_stats
     dataset_writer.compute_episode_stats = episode_stats_any_length
     try:
-        ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=fps, features=features,
-                                   use_videos=False, video_backend="pyav")
+        ds = LeRobotDataset.create(
+            repo_id=f"local/{root.name}", root=root, fps=fps, features=features, use_videos=False, video_backend="pyav"
+        )
         try:
             yield ds
             ds.finalize()
@@ -134,17 +135,23 @@ def _read_info(root: Path) -> dict:
     from lerobot.datasets.dataset_metadata import CODEBASE_VERSION
 
     if info.get("codebase_version") != CODEBASE_VERSION:
-        raise DatasetError(f"{info_file}: LeRobot format {info.get('codebase_version')!r}, this LeRobot reads "
-                           f"{CODEBASE_VERSION!r}; rebuild or re-convert {root} with this version")
+        raise DatasetError(
+            f"{info_file}: LeRobot format {info.get('codebase_version')!r}, this LeRobot reads "
+            f"{CODEBASE_VERSION!r}; rebuild or re-convert {root} with this version"
+        )
     feats = info.get("features", {})
     missing = [k for k in SCHEMA if k not in feats]
     if missing:
-        raise DatasetError(f"{info_file}: the dataset lacks the schema features {missing} (dial_trl/keys.py); it "
-                           "is not a dial_trl frame dataset")
+        raise DatasetError(
+            f"{info_file}: the dataset lacks the schema features {missing} (dial_trl/keys.py); it "
+            "is not a dial_trl frame dataset"
+        )
     for k, (shape, dtype) in {**SCHEMA, **RATER_SCHEMA}.items():
         if k in feats and (tuple(feats[k].get("shape", ())) != shape or feats[k].get("dtype") != dtype):
-            raise DatasetError(f"{info_file}: feature {k!r} is {feats[k].get('dtype')} {feats[k].get('shape')}, "
-                               f"the schema says {dtype} {list(shape)}")
+            raise DatasetError(
+                f"{info_file}: feature {k!r} is {feats[k].get('dtype')} {feats[k].get('shape')}, "
+                f"the schema says {dtype} {list(shape)}"
+            )
     return info
 
 
@@ -182,9 +189,11 @@ def validate_frames(root: Path, frames: dict[str, torch.Tensor], sequence_of: li
 
     def fail(key: str, rows: torch.Tensor, what: str) -> None:
         i = int(rows.nonzero()[0, 0])
-        raise DatasetError(f"{_locate_frame(root, i)}: feature {key!r} {what} at frame {i} (sequence "
-                           f"{sequence_of[i]}); {int(rows.sum())} frame(s) affected. Fix or drop those frames and "
-                           "rebuild / re-convert")
+        raise DatasetError(
+            f"{_locate_frame(root, i)}: feature {key!r} {what} at frame {i} (sequence "
+            f"{sequence_of[i]}); {int(rows.sum())} frame(s) affected. Fix or drop those frames and "
+            "rebuild / re-convert"
+        )
 
     for k, v in frames.items():
         if v.is_floating_point():
@@ -217,9 +226,14 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
     root = Path(root)
     if not (root / "meta" / "info.json").exists():
         where = root.parent if root.name in ("train", "rfs_pool") else root
-        raise DatasetError(f"no LeRobot dataset at {root} (meta/info.json missing); "
-                           + (BUILD_HINT.format(path=where) if not where.exists() or not any(where.iterdir())
-                              else "point at a dataset built by tools/build_dataset.py or tools/convert_wod_e2e.py"))
+        raise DatasetError(
+            f"no LeRobot dataset at {root} (meta/info.json missing); "
+            + (
+                BUILD_HINT.format(path=where)
+                if not where.exists() or not any(where.iterdir())
+                else "point at a dataset built by tools/build_dataset.py or tools/convert_wod_e2e.py"
+            )
+        )
     info = _read_info(root)
     available = sorted(k for k, f in info["features"].items() if f.get("dtype") in ("image", "video"))
     unknown = [k for k in (image_keys or ()) if k not in available]
@@ -237,8 +251,9 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
     except Exception as err:  # lerobot/arrow raise many types for a damaged directory
         bad = _corrupt_files(root)
         what = f"corrupt file(s) {bad}" if bad else repr(err)
-        raise DatasetError(f"could not read the LeRobot dataset at {root}: {what}. Delete it and rebuild / "
-                           "re-convert it") from err
+        raise DatasetError(
+            f"could not read the LeRobot dataset at {root}: {what}. Delete it and rebuild / re-convert it"
+        ) from err
     n = len(table[keys.ACTION])
     if n == 0:
         raise DatasetError(f"{root} holds no frames")
@@ -252,13 +267,18 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
             v = (v * 255.0).round().to(torch.uint8) if v.is_floating_point() else v
         out[k] = _shape_for(k, v, n)
     if keys.RATER_SCORES in out:
-        out[keys.RATER_MASK] = (out[keys.RATER_MASK].bool() if keys.RATER_MASK in out
-                                else torch.ones_like(out[keys.RATER_SCORES], dtype=torch.bool))
+        out[keys.RATER_MASK] = (
+            out[keys.RATER_MASK].bool()
+            if keys.RATER_MASK in out
+            else torch.ones_like(out[keys.RATER_SCORES], dtype=torch.bool)
+        )
     if seq_file.exists():
         seqs = json.loads(seq_file.read_text())
     else:  # a plain LeRobot dataset with our features: one sequence per episode, named after it
-        seqs = [{"episode_index": e, "sequence_id": f"episode_{e:06d}"}
-                for e in range(int(out[keys.EPISODE_INDEX].max()) + 1)]
+        seqs = [
+            {"episode_index": e, "sequence_id": f"episode_{e:06d}"}
+            for e in range(int(out[keys.EPISODE_INDEX].max()) + 1)
+        ]
     seqs = sorted(seqs, key=lambda r: r["episode_index"])
     if [r["episode_index"] for r in seqs] != list(range(len(seqs))) or int(out[keys.EPISODE_INDEX].max()) >= len(seqs):
         raise DatasetError(f"{seq_file} does not match the dataset's episodes")
@@ -286,16 +306,24 @@ def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) 
     meta_file = root / META_FILE
     if not meta_file.exists():
         empty = not root.exists() or (root.is_dir() and not any(root.iterdir()))
-        raise DatasetError(f"no benchmark at {root} ({META_FILE} missing); " + (
-            BUILD_HINT.format(path=root) if empty else "it is not a benchmark directory: point --data.dataset at a "
-            "directory written by tools/build_dataset.py (or a converted WOD-E2E root)"))
+        raise DatasetError(
+            f"no benchmark at {root} ({META_FILE} missing); "
+            + (
+                BUILD_HINT.format(path=root)
+                if empty
+                else "it is not a benchmark directory: point --data.dataset at a "
+                "directory written by tools/build_dataset.py (or a converted WOD-E2E root)"
+            )
+        )
     try:
         meta = json.loads(meta_file.read_text())
     except json.JSONDecodeError as err:
         raise DatasetError(f"{meta_file} is corrupt ({err}); delete {root} and rebuild") from err
     if meta.get("benchmark_version") != BENCHMARK_VERSION:
-        raise DatasetError(f"{root} was built by benchmark version {meta.get('benchmark_version')}, this code "
-                           f"reads version {BENCHMARK_VERSION}; rebuild it into a new directory")
+        raise DatasetError(
+            f"{root} was built by benchmark version {meta.get('benchmark_version')}, this code "
+            f"reads version {BENCHMARK_VERSION}; rebuild it into a new directory"
+        )
     pool_dir, train_dir = root / meta.get("pool_dir", POOL_DIR), root / meta.get("train_dir", TRAIN_DIR)
     pool = load_frames(pool_dir, image_keys)
     if keys.RATER_TRAJECTORIES not in pool.frames.keys():

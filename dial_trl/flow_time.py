@@ -37,17 +37,21 @@ def predicted_noise(x: torch.Tensor, t: torch.Tensor, velocity: torch.Tensor) ->
     return x + (1.0 - _expand_time(t, x)) * velocity
 
 
-def time_grid(num_steps: int, dtype: torch.dtype = torch.float32, device: torch.device | None = None
-              ) -> torch.Tensor:
+def time_grid(num_steps: int, dtype: torch.dtype = torch.float32, device: torch.device | None = None) -> torch.Tensor:
     """Linear grid t_0 = 1 > … > t_N = 0 with ``num_steps + 1`` points."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     return torch.linspace(NOISE_TIME, DATA_TIME, num_steps + 1, dtype=dtype, device=device)
 
 
-def sample_training_time(batch_shape: torch.Size | tuple[int, ...], alpha: float = 1.5, beta: float = 1.0,
-                         t_min: float = 0.001, generator: torch.Generator | None = None,
-                         device: torch.device | None = None) -> torch.Tensor:
+def sample_training_time(
+    batch_shape: torch.Size | tuple[int, ...],
+    alpha: float = 1.5,
+    beta: float = 1.0,
+    t_min: float = 0.001,
+    generator: torch.Generator | None = None,
+    device: torch.device | None = None,
+) -> torch.Tensor:
     """pi0's time distribution t = Beta(α, β)·(1 − t_min) + t_min (α = 1.5, β = 1 favours the noisy end).
 
     Beta samples are drawn through two Gamma variates so that a ``generator`` makes them reproducible.

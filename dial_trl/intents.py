@@ -93,8 +93,7 @@ def trajectory_features(positions: torch.Tensor, init_speed: torch.Tensor) -> di
     # Forward-fill headings of short segments with the last valid one (heading 0 before any valid segment).
     idx = torch.arange(seg.shape[1], device=positions.device).expand_as(seg_len)
     last_valid = torch.where(valid, idx, torch.full_like(idx, -1)).cummax(dim=1).values
-    filled = torch.where(last_valid >= 0, raw_heading.gather(1, last_valid.clamp(min=0)),
-                         torch.zeros_like(raw_heading))
+    filled = torch.where(last_valid >= 0, raw_heading.gather(1, last_valid.clamp(min=0)), torch.zeros_like(raw_heading))
     prev = torch.cat([filled.new_zeros(filled.shape[0], 1), filled[:, :-1]], dim=1)
     heading_change = _wrap(filled - prev).sum(-1)
     # Endpoint of the constant-curvature arc of length L turning by Δψ (straight line when Δψ → 0).
@@ -104,7 +103,7 @@ def trajectory_features(positions: torch.Tensor, init_speed: torch.Tensor) -> di
     arc_y = torch.where(small, path_length * heading_change / 2.0, path_length * (1 - torch.cos(safe)) / safe)
     end = positions[:, -1]
     normal = torch.stack([-torch.sin(heading_change), torch.cos(heading_change)], dim=-1)
-    lateral_shift = ((end[:, 0] - arc_x) * normal[:, 0] + (end[:, 1] - arc_y) * normal[:, 1])
+    lateral_shift = (end[:, 0] - arc_x) * normal[:, 0] + (end[:, 1] - arc_y) * normal[:, 1]
     end_speed = (positions[:, -1] - positions[:, -3]).norm(dim=-1) / (2 * WAYPOINT_DT_S)
     return {
         "path_length": path_length,

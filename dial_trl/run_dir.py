@@ -104,8 +104,12 @@ class RunDirLock:
 
     def acquire(self) -> RunDirLock:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "start": _process_start(os.getpid()),
-              "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        me = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "start": _process_start(os.getpid()),
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
         tmp = self.run_dir / f".{LOCK_FILE}.tmp-{os.getpid()}"
         tmp.write_text(json.dumps(me))
         try:
@@ -119,10 +123,13 @@ class RunDirLock:
                             f"{self.run_dir} is in use by pid {holder.get('pid')} on {holder.get('host')} "
                             f"(since {holder.get('time')}): one writer per run directory. Wait for it to finish, "
                             f"or use another --run.exp_name / --run.dir. If that process is gone (another machine "
-                            f"that crashed), delete {self.path}.") from None
+                            f"that crashed), delete {self.path}."
+                        ) from None
                     if holder is None or holder.get("pid") != os.getpid():
-                        print(f"[run] removing stale lock {self.path} (pid {holder.get('pid') if holder else '?'} "
-                              "is gone)")
+                        print(
+                            f"[run] removing stale lock {self.path} (pid {holder.get('pid') if holder else '?'} "
+                            "is gone)"
+                        )
                     self.path.unlink(missing_ok=True)
                     continue
                 self.held = True
@@ -155,8 +162,10 @@ def remove_stale_temp_files(run_dir: str | Path) -> list[Path]:
             p.unlink(missing_ok=True)
             removed.append(p)
     if removed:
-        print(f"[run] removed {len(removed)} temporary file(s) left by a killed writer: "
-              + ", ".join(str(p.relative_to(run_dir)) for p in removed))
+        print(
+            f"[run] removed {len(removed)} temporary file(s) left by a killed writer: "
+            + ", ".join(str(p.relative_to(run_dir)) for p in removed)
+        )
     return removed
 
 
@@ -168,8 +177,9 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
-def config_differences(saved: Mapping[str, Any], new: Mapping[str, Any],
-                       ignore: Iterable[str] = NEVER_COMPARED) -> dict[str, tuple[Any, Any]]:
+def config_differences(
+    saved: Mapping[str, Any], new: Mapping[str, Any], ignore: Iterable[str] = NEVER_COMPARED
+) -> dict[str, tuple[Any, Any]]:
     """``{field: (saved value, new value)}`` for every field that differs (missing on one side included)."""
     skip = set(ignore)
     out = {}
@@ -182,8 +192,9 @@ def config_differences(saved: Mapping[str, Any], new: Mapping[str, Any],
     return out
 
 
-def check_resume(saved: Mapping[str, Any], new: Mapping[str, Any], overridable: Iterable[str],
-                 overrides: Iterable[str]) -> dict[str, tuple[Any, Any]]:
+def check_resume(
+    saved: Mapping[str, Any], new: Mapping[str, Any], overridable: Iterable[str], overrides: Iterable[str]
+) -> dict[str, tuple[Any, Any]]:
     """Refuse a resume whose settings differ from the checkpoint's; return the allowed (overridden) changes.
 
     A difference is allowed only when its field is in ``overridable`` (fields that cannot change what the run
@@ -192,8 +203,10 @@ def check_resume(saved: Mapping[str, Any], new: Mapping[str, Any], overridable: 
     overridable, overrides = set(overridable), set(overrides)
     bad = overrides - overridable
     if bad:
-        raise RunDirError(f"--run.resume_override {' '.join(sorted(bad))}: not overridable on resume; the fields that "
-                          f"are: {', '.join(sorted(overridable))}")
+        raise RunDirError(
+            f"--run.resume_override {' '.join(sorted(bad))}: not overridable on resume; the fields that "
+            f"are: {', '.join(sorted(overridable))}"
+        )
     diff = config_differences(saved, new)
     refused = {k: v for k, v in diff.items() if k not in overrides}
     if refused:
@@ -203,7 +216,8 @@ def check_resume(saved: Mapping[str, Any], new: Mapping[str, Any], overridable: 
             "--run.resume refused: these settings differ from the checkpoint's, and a resumed run must continue the "
             f"same training:\n{lines}\nRerun with the checkpoint's settings (they are in its config.json), or "
             "start a new run with another --run.exp_name."
-            + (f" To change {', '.join(hint)} on purpose, add --run.resume_override {' '.join(hint)}." if hint else ""))
+            + (f" To change {', '.join(hint)} on purpose, add --run.resume_override {' '.join(hint)}." if hint else "")
+        )
     return diff
 
 
@@ -211,12 +225,16 @@ def record_changes(run_dir: str | Path, at_step: int, changes: Mapping[str, tupl
     """Append the overridden fields of a resume to ``config_changes.jsonl`` (and say so on the console)."""
     if not changes:
         return
-    row = {"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "step": at_step,
-           "changes": {k: {"from": a, "to": b} for k, (a, b) in changes.items()}}
+    row = {
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "step": at_step,
+        "changes": {k: {"from": a, "to": b} for k, (a, b) in changes.items()},
+    }
     with open(Path(run_dir) / CONFIG_CHANGES_FILE, "a") as f:
         f.write(json.dumps(row, default=str) + "\n")
-    print("[run] resumed with overridden settings: "
-          + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()))
+    print(
+        "[run] resumed with overridden settings: " + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items())
+    )
 
 
 def is_disk_full(err: BaseException) -> bool:

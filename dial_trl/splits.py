@@ -21,8 +21,9 @@ def sequence_hash(sequence_id: str, split_seed: int = SPLIT_SEED) -> str:
     return hashlib.sha256(f"{split_seed}:{sequence_id}".encode()).hexdigest()
 
 
-def split_sequences(sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT,
-                    split_seed: int = SPLIT_SEED) -> tuple[list[str], list[str]]:
+def split_sequences(
+    sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT, split_seed: int = SPLIT_SEED
+) -> tuple[list[str], list[str]]:
     """Return ``(rl_train, held_out)`` sequence ids, each sorted as in the input.
 
     Raises ``ValueError`` on duplicate ids or when ``num_held_out`` exceeds the pool.
@@ -37,8 +38,9 @@ def split_sequences(sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OU
     return [s for s in ids if s not in held], [s for s in ids if s in held]
 
 
-def held_out_mask(sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT,
-                  split_seed: int = SPLIT_SEED) -> list[bool]:
+def held_out_mask(
+    sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT, split_seed: int = SPLIT_SEED
+) -> list[bool]:
     """True where a sequence is in the held-out split (same rule as :func:`split_sequences`)."""
     _, held = split_sequences(sequence_ids, num_held_out, split_seed)
     held_set = set(held)

@@ -38,8 +38,11 @@ def set_wait_policy(policy: str = DEFAULT_WAIT_POLICY) -> str:
     was_set = "OMP_WAIT_POLICY" in os.environ
     value = os.environ.setdefault("OMP_WAIT_POLICY", policy.upper())
     if "torch" in sys.modules and not was_set:
-        warnings.warn("dial_trl.threads.set_wait_policy() called after torch was imported: OpenMP keeps the wait "
-                      "policy it read at import", stacklevel=2)
+        warnings.warn(
+            "dial_trl.threads.set_wait_policy() called after torch was imported: OpenMP keeps the wait "
+            "policy it read at import",
+            stacklevel=2,
+        )
     return value
 
 

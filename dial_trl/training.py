@@ -40,9 +40,14 @@ def machine_info() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset"),
-            "torch": torch.__version__, "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+    return {
+        "cpu": cpu,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset"),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
 
 
 def describe_machine(info: dict[str, Any]) -> str:
@@ -62,8 +67,10 @@ def prepare_run_dir(run_dir: str | Path, resume: bool) -> tuple[Path, RunDirLock
     if resume and not last.exists():
         raise RunDirError(f"--run.resume: no checkpoint at {last}")
     if not resume and last.exists():
-        raise RunDirError(f"{run_dir} already holds a run ({last}); pass --run.resume true to continue it, or choose "
-                          "another --run.exp_name / --run.dir")
+        raise RunDirError(
+            f"{run_dir} already holds a run ({last}); pass --run.resume true to continue it, or choose "
+            "another --run.exp_name / --run.dir"
+        )
     lock = RunDirLock(run_dir).acquire()
     if not resume and last.exists():  # another process finished a first checkpoint while we waited for nothing
         lock.release()
@@ -76,12 +83,20 @@ def record_machine(run_dir: Path, resume: bool) -> None:
     """Append this segment's :func:`machine_info` to ``machines.jsonl`` (one line per start or resume), so a
     report can say where its numbers were computed."""
     with open(run_dir / MACHINES, "a") as f:
-        f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resume": resume,
-                            **machine_info()}) + "\n")
+        f.write(
+            json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resume": resume, **machine_info()})
+            + "\n"
+        )
 
 
-def ensure_benchmark(path: str | Path, preset: str = "default", image_keys: tuple[str, ...] | None = None, *,
-                     expect_hash: str | None = None, build_missing: bool = True) -> Benchmark:
+def ensure_benchmark(
+    path: str | Path,
+    preset: str = "default",
+    image_keys: tuple[str, ...] | None = None,
+    *,
+    expect_hash: str | None = None,
+    build_missing: bool = True,
+) -> Benchmark:
     """Load the benchmark at ``path``; build it with ``preset`` first when it does not exist and
     ``build_missing`` (a new SFT run's first use of the default data).
 
@@ -92,10 +107,15 @@ def ensure_benchmark(path: str | Path, preset: str = "default", image_keys: tupl
     """
     path = Path(path)
     if not path.exists() and (expect_hash is not None or not build_missing):
-        same = f" (a build with the same preset and options has the same content hash {expect_hash})" \
-            if expect_hash else ""
-        raise DatasetError(f"the dataset {path} this run depends on is gone. Rebuild the same data there{same}: "
-                           f"python tools/build_dataset.py --preset {preset} --out {path}; or pass --dataset")
+        same = (
+            f" (a build with the same preset and options has the same content hash {expect_hash})"
+            if expect_hash
+            else ""
+        )
+        raise DatasetError(
+            f"the dataset {path} this run depends on is gone. Rebuild the same data there{same}: "
+            f"python tools/build_dataset.py --preset {preset} --out {path}; or pass --dataset"
+        )
     if not path.exists():
         from dial_trl.benchmark.build import PRESETS, build_benchmark
 
@@ -104,8 +124,10 @@ def ensure_benchmark(path: str | Path, preset: str = "default", image_keys: tupl
     bench = load_benchmark(path, image_keys)
     found = bench.meta.get("content_hash")
     if expect_hash is not None and found != expect_hash:
-        raise DatasetError(f"{path} holds other data than this run was trained on (content hash {found}, the "
-                           f"checkpoint's is {expect_hash}); point --data.dataset (SFT) or --init.dataset (GRPO) at the original data")
+        raise DatasetError(
+            f"{path} holds other data than this run was trained on (content hash {found}, the "
+            f"checkpoint's is {expect_hash}); point --data.dataset (SFT) or --init.dataset (GRPO) at the original data"
+        )
     return bench
 
 
@@ -139,8 +161,17 @@ class MetricLogger:
     final summary.
     """
 
-    def __init__(self, run_dir: Path, exp_name: str, config: dict[str, Any], use_wandb: bool = True,
-                 project: str = "dial_trl", entity: str = "", group: str = "", tags: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        run_dir: Path,
+        exp_name: str,
+        config: dict[str, Any],
+        use_wandb: bool = True,
+        project: str = "dial_trl",
+        entity: str = "",
+        group: str = "",
+        tags: tuple[str, ...] = (),
+    ):
         self.path = run_dir / "metrics.jsonl"
         self.wandb = None
         self.mode = "disabled"
@@ -158,9 +189,16 @@ class MetricLogger:
 
                 atomic_write_text(id_file, uuid.uuid4().hex[:12])
             extra = {k: v for k, v in (("entity", entity), ("group", group), ("tags", list(tags))) if v}
-            self.wandb = WandbLogger(exp_name=exp_name, offline=offline, save_dir=str(run_dir), project=project,
-                                     config=config, log_env_packages=False, id=id_file.read_text().strip(),
-                                     **extra)
+            self.wandb = WandbLogger(
+                exp_name=exp_name,
+                offline=offline,
+                save_dir=str(run_dir),
+                project=project,
+                config=config,
+                log_env_packages=False,
+                id=id_file.read_text().strip(),
+                **extra,
+            )
         self.t0 = time.time()
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
@@ -174,14 +212,23 @@ class MetricLogger:
         """Log image files (figures, galleries) to W&B in one committed row; ``metrics.jsonl`` gets a row naming
         them. Nothing happens on W&B when it is off."""
         with self.path.open("a") as f:
-            f.write(json.dumps({"step": step, "time_s": round(time.time() - self.t0, 2),
-                                "images": {k: str(v) for k, v in images.items()}}) + "\n")
+            f.write(
+                json.dumps(
+                    {
+                        "step": step,
+                        "time_s": round(time.time() - self.t0, 2),
+                        "images": {k: str(v) for k, v in images.items()},
+                    }
+                )
+                + "\n"
+            )
         if self.wandb is not None and images:
             import wandb
 
             captions = captions or {}
-            self.wandb.experiment.log({k: wandb.Image(str(v), caption=captions.get(k)) for k, v in images.items()},
-                                      step=step, commit=True)
+            self.wandb.experiment.log(
+                {k: wandb.Image(str(v), caption=captions.get(k)) for k, v in images.items()}, step=step, commit=True
+            )
 
     def close(self, summary: dict[str, Any] | None = None) -> None:
         if self.wandb is not None:
@@ -209,9 +256,14 @@ def truncate_metrics(run_dir: Path, after_step: int) -> None:
 
 
 def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPolicy:
-    return FlowPolicy(normalizer, image_keys=tuple(model_config["image_keys"]), dim=model_config["dim"],
-                      encoder_depth=model_config["encoder_depth"], head_depth=model_config["head_depth"],
-                      heads=model_config["heads"])
+    return FlowPolicy(
+        normalizer,
+        image_keys=tuple(model_config["image_keys"]),
+        dim=model_config["dim"],
+        encoder_depth=model_config["encoder_depth"],
+        head_depth=model_config["head_depth"],
+        heads=model_config["heads"],
+    )
 
 
 def policy_from_checkpoint(path: str | Path) -> tuple[FlowPolicy, dict[str, Any]]:
@@ -228,8 +280,10 @@ def sft_dataset(payload: dict[str, Any]) -> tuple[str, str]:
     """(dataset directory, benchmark preset) an SFT checkpoint was trained on."""
     cfg = payload.get("config", {})
     data = cfg.get("data", cfg)  # grouped configs; a flat (older) one holds the fields at its top level
-    return (str(payload.get("dataset", data.get("dataset"))),
-            str(payload.get("dataset_preset", data.get("dataset_preset", "default"))))
+    return (
+        str(payload.get("dataset", data.get("dataset"))),
+        str(payload.get("dataset_preset", data.get("dataset_preset", "default"))),
+    )
 
 
 def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | Path) -> None:
@@ -238,9 +292,11 @@ def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | P
         policy.load_state_dict(state)
     except RuntimeError as err:
         first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
-        raise CheckpointError(f"{source} holds a model of another architecture than this config builds "
-                              f"(--model.dim/encoder_depth/head_depth/heads and --data.image_keys must match it): "
-                              f"{first}") from err
+        raise CheckpointError(
+            f"{source} holds a model of another architecture than this config builds "
+            f"(--model.dim/encoder_depth/head_depth/heads and --data.image_keys must match it): "
+            f"{first}"
+        ) from err
 
 
 def nonfinite_tensors(state: dict[str, Any]) -> list[str]:

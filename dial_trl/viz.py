@@ -38,10 +38,16 @@ def ego_to_image(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return EGO_COL - xy[..., 1] / BEV_RESOLUTION_M, EGO_ROW - xy[..., 0] / BEV_RESOLUTION_M
 
 
-def plot_frame(ax: matplotlib.axes.Axes, bev: np.ndarray, logged: np.ndarray | None = None,
-               raters: np.ndarray | None = None,
-               rater_scores: Sequence[float] | None = None, proposals: Sequence[np.ndarray] = (),
-               proposal_labels: Sequence[str] = (), title: str = "") -> None:
+def plot_frame(
+    ax: matplotlib.axes.Axes,
+    bev: np.ndarray,
+    logged: np.ndarray | None = None,
+    raters: np.ndarray | None = None,
+    rater_scores: Sequence[float] | None = None,
+    proposals: Sequence[np.ndarray] = (),
+    proposal_labels: Sequence[str] = (),
+    title: str = "",
+) -> None:
     """Draw one frame: BEV, logged future (black dashes), raters (coloured, with scores), proposals (thin)."""
     import matplotlib.pyplot as plt
 

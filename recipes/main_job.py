@@ -28,13 +28,33 @@ set_wait_policy()  # every stage inherits it: idle OpenMP threads sleep (dial_tr
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = "datasets/highway_e2e"
 STAGES: list[tuple[str, list[str], str]] = [
-    ("build the embedded default benchmark",
-     [sys.executable, "tools/build_dataset.py", "--preset", "default", "--out", BENCH, "--overwrite"],
-     f"{BENCH}/README.md"),
-    ("render pool frames", [sys.executable, "tools/show_frame.py", "--bench", BENCH, "--frames", "3", "10", "21", "40",
-                            "--out", "docs/pool_frames.png"], "docs/pool_frames.png"),
-    ("SFT, GRPO (multi + 4 single-intent) and the evaluation report",
-     [sys.executable, "recipes/report.py", "--preset", "quick"], "reports/quick/report.md, runs/sft/, runs/grpo/"),
+    (
+        "build the embedded default benchmark",
+        [sys.executable, "tools/build_dataset.py", "--preset", "default", "--out", BENCH, "--overwrite"],
+        f"{BENCH}/README.md",
+    ),
+    (
+        "render pool frames",
+        [
+            sys.executable,
+            "tools/show_frame.py",
+            "--bench",
+            BENCH,
+            "--frames",
+            "3",
+            "10",
+            "21",
+            "40",
+            "--out",
+            "docs/pool_frames.png",
+        ],
+        "docs/pool_frames.png",
+    ),
+    (
+        "SFT, GRPO (multi + 4 single-intent) and the evaluation report",
+        [sys.executable, "recipes/report.py", "--preset", "quick"],
+        "reports/quick/report.md, runs/sft/, runs/grpo/",
+    ),
     ("RFS metric benchmark", [sys.executable, "tools/bench_rfs.py"], "(printed)"),
     ("flow actor benchmark", [sys.executable, "tools/bench_actor.py"], "(printed)"),
     ("GRPO iteration benchmark", [sys.executable, "tools/bench_grpo.py"], "(printed)"),
@@ -45,7 +65,8 @@ def main(argv: list[str] | None = None) -> None:
     import argparse
 
     argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(
-        argv)  # --help (and nothing else) answers without starting any stage
+        argv
+    )  # --help (and nothing else) answers without starting any stage
     done: list[str] = []
     for name, cmd, outputs in STAGES:
         print(f"\n=== {name}: {' '.join(cmd[1:])}", flush=True)

@@ -76,8 +76,11 @@ class ReportConfig:
     best_of_k_samples: int = option(64, "N samples per held-out scene for the best-of-K curves (K <= N)")
     gallery_frames: int = option(4, "held-out frames in the gallery")
     num_steps: int = option(10, "ODE steps of every evaluation decode")
-    wandb: bool = option(True, "log the report's figures and galleries to W&B as images (offline unless WANDB_MODE "
-                               "is set; files under <runs_root>/report-wandb/<name>)")
+    wandb: bool = option(
+        True,
+        "log the report's figures and galleries to W&B as images (offline unless WANDB_MODE "
+        "is set; files under <runs_root>/report-wandb/<name>)",
+    )
 
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "report"

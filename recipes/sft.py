@@ -107,8 +107,7 @@ class LossConfig:
     intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy", ge=0.0)
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
-    time_min: float = option(0.001, "smallest sampled flow time (pi0: 0.001; keeps the target finite)", ge=0.0,
-                             le=1.0)
+    time_min: float = option(0.001, "smallest sampled flow time (pi0: 0.001; keeps the target finite)", ge=0.0, le=1.0)
 
 
 @dataclasses.dataclass

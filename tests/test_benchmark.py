@@ -120,8 +120,7 @@ def test_interrupted_build_leaves_nothing_loadable(tmp_path, monkeypatch):
     monkeypatch.setattr(build, "make_sequence", flaky)
     out = tmp_path / "bench"
     with pytest.raises(KeyboardInterrupt):
-        build_benchmark(out, BuildConfig(num_train_sequences=4, num_pool_sequences=2, frame_every_s=1.0),
-                        workers=1)
+        build_benchmark(out, BuildConfig(num_train_sequences=4, num_pool_sequences=2, frame_every_s=1.0), workers=1)
     assert not out.exists()
     assert not list(tmp_path.glob(".bench.building-*"))
     with pytest.raises(DatasetError):

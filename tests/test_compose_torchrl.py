@@ -46,12 +46,19 @@ class GaussianTrajectory(nn.Module):
 
 
 def gaussian_actor(dist: str) -> ProbabilisticActor:
-    module = TensorDictModule(GaussianTrajectory(150.0 if dist == "tanh" else 1.0),
-                              in_keys=[keys.STATE, keys.INIT_SPEED], out_keys=["loc", "scale"])
-    cls, kwargs = {"normal": (Normal, {}), "independent": (IndependentNormal, {}),
-                   "tanh": (TanhNormal, {"low": -150.0, "high": 150.0})}[dist]
-    return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=cls, distribution_kwargs=kwargs,
-                              return_log_prob=True)
+    module = TensorDictModule(
+        GaussianTrajectory(150.0 if dist == "tanh" else 1.0),
+        in_keys=[keys.STATE, keys.INIT_SPEED],
+        out_keys=["loc", "scale"],
+    )
+    cls, kwargs = {
+        "normal": (Normal, {}),
+        "independent": (IndependentNormal, {}),
+        "tanh": (TanhNormal, {"low": -150.0, "high": 150.0}),
+    }[dist]
+    return ProbabilisticActor(
+        module, in_keys=["loc", "scale"], distribution_class=cls, distribution_kwargs=kwargs, return_log_prob=True
+    )
 
 
 def grad_norm(module: nn.Module) -> float:
@@ -63,8 +70,9 @@ def test_plain_probabilistic_actor_with_torchrl_collector_and_replay_buffer(dist
     torch.manual_seed(0)
     env = SceneBanditEnv(scenes(), G, K, make_reward_fn("main", floor=False))  # graded even far from the raters
     actor = gaussian_actor(dist)
-    collector = Collector(env, actor, frames_per_batch=G * K, total_frames=G * K * 2,
-                          auto_register_policy_transforms=False)
+    collector = Collector(
+        env, actor, frames_per_batch=G * K, total_frames=G * K * 2, auto_register_policy_transforms=False
+    )
     loss_fn = MultiIntentGRPOLoss(actor)
     batch = next(iter(collector))
     assert batch.batch_size == torch.Size([G, K, 1])  # the collector's time dim: once the trap
@@ -73,8 +81,9 @@ def test_plain_probabilistic_actor_with_torchrl_collector_and_replay_buffer(dist
     (out["loss_objective"] + out["loss_kl_ref"]).backward()
     assert grad_norm(actor) > 0
     # flat minibatches from a replay buffer: advantages computed at write time by GroupAdvantage
-    rb = ReplayBuffer(storage=LazyTensorStorage(64), sampler=SamplerWithoutReplacement(), batch_size=6,
-                      transform=GroupAdvantage())
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(64), sampler=SamplerWithoutReplacement(), batch_size=6, transform=GroupAdvantage()
+    )
     rb.extend(batch)
     mb = rb.sample()
     assert mb.batch_size == torch.Size([6]) and keys.ADVANTAGE in mb.keys()
@@ -87,15 +96,17 @@ def test_plain_probabilistic_actor_with_torchrl_collector_and_replay_buffer(dist
 
 
 def test_group_advantage_matches_per_scene_normalisation():
-    td = TensorDict({("next", keys.REWARD): torch.tensor([[1.0, 2.0, 3.0], [5.0, 5.0, 8.0]]).unsqueeze(-1)},
-                    batch_size=[2, 3])
+    td = TensorDict(
+        {("next", keys.REWARD): torch.tensor([[1.0, 2.0, 3.0], [5.0, 5.0, 8.0]]).unsqueeze(-1)}, batch_size=[2, 3]
+    )
     out = GroupAdvantage().inv(td.clone())
     r = torch.tensor([[1.0, 2.0, 3.0], [5.0, 5.0, 8.0]])
     ref = (r - r.mean(1, keepdim=True)) / (r.std(1, unbiased=False, keepdim=True) + 1e-6)
     assert torch.allclose(out[keys.ADVANTAGE], ref.reshape(-1))
     # flat with group ids, shuffled: the same numbers
-    flat = TensorDict({("next", keys.REWARD): r.reshape(-1), keys.GROUP_ID: torch.tensor([0, 0, 0, 1, 1, 1])},
-                      batch_size=[6])[torch.tensor([4, 0, 5, 2, 1, 3])]
+    flat = TensorDict(
+        {("next", keys.REWARD): r.reshape(-1), keys.GROUP_ID: torch.tensor([0, 0, 0, 1, 1, 1])}, batch_size=[6]
+    )[torch.tensor([4, 0, 5, 2, 1, 3])]
     got = GroupAdvantage().inv(flat)[keys.ADVANTAGE]
     assert torch.allclose(got, ref.reshape(-1)[torch.tensor([4, 0, 5, 2, 1, 3])])
 

@@ -40,8 +40,9 @@ def test_saved_config_round_trips_through_config_path(tmp_path, mod, cls, name):
     again = parse_config(cls, ["--config_path", str(path)], presets_dir=mod.PRESETS_DIR)
     assert again == cfg and config_dict(again) == config_dict(cfg)  # identical resolved config, preset included
     path.with_suffix(".copy.json").write_text(path.read_text())
-    assert config_dict(parse_config(cls, ["--config_path", str(path.with_suffix(".copy.json"))])) == \
-        json.loads(path.read_text())
+    assert config_dict(parse_config(cls, ["--config_path", str(path.with_suffix(".copy.json"))])) == json.loads(
+        path.read_text()
+    )
 
 
 def test_a_preset_file_sets_only_what_it_names_and_the_command_line_wins():
@@ -56,8 +57,10 @@ def test_a_preset_file_sets_only_what_it_names_and_the_command_line_wins():
 def test_config_path_then_overrides(tmp_path):
     cfg = parse_config(grpo_multi_intent.GRPOConfig, ["--preset", "smoke"], presets_dir=grpo_multi_intent.PRESETS_DIR)
     save_config(cfg, tmp_path / "c.json")
-    out = parse_config(grpo_multi_intent.GRPOConfig, ["--config_path", str(tmp_path / "c.json"), "--optim.iterations",
-                                                      "7", "--groups.strategy", "random"])
+    out = parse_config(
+        grpo_multi_intent.GRPOConfig,
+        ["--config_path", str(tmp_path / "c.json"), "--optim.iterations", "7", "--groups.strategy", "random"],
+    )
     assert out.optim.iterations == 7 and out.groups.strategy == "random" and out.preset == "smoke"
     assert out.reward.floor is False  # from the file
     (tmp_path / "partial.yaml").write_text("optim:\n  lr: 3.0e-6\n")

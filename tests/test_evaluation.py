@@ -68,8 +68,10 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
     report = load_recipe("report")
 
     def run(peak_value):  # a GRPO metrics log: init eval, then one peak
-        return [{"step": 0, "eval/rfs/held_out": 7.0, "eval/rfs/rl_train": 7.0},
-                {"step": 10, "eval/rfs/held_out": peak_value, "eval/rfs/rl_train": peak_value}]
+        return [
+            {"step": 0, "eval/rfs/held_out": 7.0, "eval/rfs/rl_train": 7.0},
+            {"step": 10, "eval/rfs/held_out": peak_value, "eval/rfs/rl_train": peak_value},
+        ]
 
     cfg = report.ReportConfig(strategies=("multi", "gt", "random"), seeds=(0, 1))
     ks = [1, 8, 16]
@@ -81,17 +83,23 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
     def c(v, noise=a):
         return v + noise
 
-    per_scene = {"sft-uncond (ordinary SFT)": {1: c(7.0), 8: c(8.0), 16: c(8.2)},
-                 "intent/gt": {1: c(7.1), 8: c(8.6), 16: c(8.9)},  # +0.1 at K = 8 is inside 2 SE (0.115)
-                 "intent/random": {1: c(6.0), 8: c(8.0), 16: c(8.4)},
-                 "intent/pooled (8 x n)": {1: None, 8: c(8.3), 16: c(9.1, b)},
-                 "logged": torch.full((4,), 8.5, dtype=torch.float64)}
-    bok = {lbl: {k: float(v.mean()) if v is not None else float("nan") for k, v in cv.items()}
-           for lbl, cv in per_scene.items() if lbl != "logged"}
+    per_scene = {
+        "sft-uncond (ordinary SFT)": {1: c(7.0), 8: c(8.0), 16: c(8.2)},
+        "intent/gt": {1: c(7.1), 8: c(8.6), 16: c(8.9)},  # +0.1 at K = 8 is inside 2 SE (0.115)
+        "intent/random": {1: c(6.0), 8: c(8.0), 16: c(8.4)},
+        "intent/pooled (8 x n)": {1: None, 8: c(8.3), 16: c(9.1, b)},
+        "logged": torch.full((4,), 8.5, dtype=torch.float64),
+    }
+    bok = {
+        lbl: {k: float(v.mean()) if v is not None else float("nan") for k, v in cv.items()}
+        for lbl, cv in per_scene.items()
+        if lbl != "logged"
+    }
     runs = {"multi": [run(8.30), run(8.28)], "gt": [run(8.00), run(8.02)], "random": [run(8.31), run(8.25)]}
     text = "\n".join(report.findings_section(runs, cfg, bok, ks, 8.5, per_scene))
-    assert ("ordinary SFT reaches 8.200 at K = 16 against the logged 8.500 (margin -0.300 ± 0.058 over scenes) — "
-            "**holds**") in text
+    assert (
+        "ordinary SFT reaches 8.200 at K = 16 against the logged 8.500 (margin -0.300 ± 0.058 over scenes) — **holds**"
+    ) in text
     # gt is at or above 8.5 from K = 8 but clearly above only at 16; pooling clearly at 16; random, SFT never.
     assert "**holds** for gt, pooled (8 x n) (clearly above the logged line at a smaller K" in text
     assert "sft-uncond (ordinary SFT) never / never, gt 16 / 8, random never / never, pooled (8 x n) 16 / 16." in text
@@ -99,32 +107,50 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
     assert "pooled 9.100 vs ordinary SFT 8.200 at K = 16 (margin +0.900 ± 0.082 over scenes) — **holds**" in text
     near = {**per_scene, "sft-uncond (ordinary SFT)": {1: c(7.0), 8: c(8.0), 16: c(8.55)}}  # +0.05 < 2 SE
     bok_near = {**bok, "sft-uncond (ordinary SFT)": {1: 7.0, 8: 8.0, 16: 8.55}}
-    assert "— **not resolved** (within two standard errors)." in \
-        report.findings_section({}, cfg, bok_near, ks, 8.5, near)[2]
+    assert (
+        "— **not resolved** (within two standard errors)."
+        in report.findings_section({}, cfg, bok_near, ks, 8.5, near)[2]
+    )
     # By hand: multi 8.29 (sample var 2e-4), gt 8.01 (2e-4), random 8.28 (1.8e-3).
     # gt: d = 0.28, SE = sqrt(1e-4 + 1e-4) = 0.0141 -> a win;
     # random: d = 0.01, SE = sqrt(1e-4 + 9e-4) = 0.0316 -> noise.
-    assert ("multi 8.290 ± 0.010 — **not shown here**: random 8.280 ± 0.030 (+0.010 ± 0.032) within the noise; "
-            "it beats gt (+0.280 ± 0.014)") in text
+    assert (
+        "multi 8.290 ± 0.010 — **not shown here**: random 8.280 ± 0.030 (+0.010 ± 0.032) within the noise; "
+        "it beats gt (+0.280 ± 0.014)"
+    ) in text
     runs["random"] = [run(8.10), run(8.12)]  # d = 0.18, SE = 0.0141: a win too
-    assert "multi 8.290 ± 0.010 — **holds**: it beats gt (+0.280 ± 0.014), random (+0.180 ± 0.014) (margin" in \
-        report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
+    assert (
+        "multi 8.290 ± 0.010 — **holds**: it beats gt (+0.280 ± 0.014), random (+0.180 ± 0.014) (margin"
+        in report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
+    )
     runs["random"] = [run(8.50), run(8.52)]  # d = -0.22, SE = 0.0141: random wins
     line = report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
     assert "— **does not hold here**: random 8.510 ± 0.010 (-0.220 ± 0.014) beat it; it beats gt" in line
     assert "At the last iteration: multi 8.290 ± 0.010, gt 8.010 ± 0.010, random 8.510 ± 0.010." in line
     one = {"multi": [run(8.222)], "gt": [run(8.0)], "random": [run(8.214)]}  # one seed: no spread, no finding
-    assert "multi 8.222 — **nominally holds** (closest: random, margin +0.008); one seed has no spread" in \
-        report.findings_section(one, cfg, {}, ks, 8.5)[-2]
+    assert (
+        "multi 8.222 — **nominally holds** (closest: random, margin +0.008); one seed has no spread"
+        in report.findings_section(one, cfg, {}, ks, 8.5)[-2]
+    )
 
 
 def test_report_sums_the_logged_time_of_resumed_segments(load_recipe):
     report = load_recipe("report")
-    rows = [{"step": 0, "time_s": 1.0}, {"step": 5}, {"step": 10, "time_s": 5.0},  # first process, stopped at 5 s
-            {"step": 10, "time_s": 0.5}, {"step": 20, "time_s": 3.0}]  # resumed: its clock restarts
+    rows = [
+        {"step": 0, "time_s": 1.0},
+        {"step": 5},
+        {"step": 10, "time_s": 5.0},  # first process, stopped at 5 s
+        {"step": 10, "time_s": 0.5},
+        {"step": 20, "time_s": 3.0},
+    ]  # resumed: its clock restarts
     assert report.training_seconds(rows) == 8.0
-    assert report.seed_mean_curve([[{"step": 0, "eval/rfs/held_out": 1.0}, {"step": 20, "eval/rfs/held_out": 3.0}],
-                                   [{"step": 0, "eval/rfs/held_out": 2.0}]], "eval/rfs/held_out") == ([0], [1.5])
+    assert report.seed_mean_curve(
+        [
+            [{"step": 0, "eval/rfs/held_out": 1.0}, {"step": 20, "eval/rfs/held_out": 3.0}],
+            [{"step": 0, "eval/rfs/held_out": 2.0}],
+        ],
+        "eval/rfs/held_out",
+    ) == ([0], [1.5])
 
 
 def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(load_recipe, tmp_path):
@@ -164,19 +190,44 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     runs, out = tmp_path / "runs", tmp_path / "reports" / "smoke"
 
     def report(wandb_mode="disabled"):
-        done = subprocess.run([sys.executable, "recipes/report.py", "--preset", "smoke", "--runs_root", str(runs),
-                               "--reports_root", str(out.parent)], cwd=root, capture_output=True, text=True,
-                              timeout=900, env={**os.environ, "WANDB_MODE": wandb_mode})
+        done = subprocess.run(
+            [
+                sys.executable,
+                "recipes/report.py",
+                "--preset",
+                "smoke",
+                "--runs_root",
+                str(runs),
+                "--reports_root",
+                str(out.parent),
+            ],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=900,
+            env={**os.environ, "WANDB_MODE": wandb_mode},
+        )
         assert done.returncode == 0, done.stderr[-3000:]
         return done.stdout
 
     report("offline")  # the trainings never log to W&B here (the report passes --run.wandb false); its figures do
-    images = {k.removesuffix("/_type") for r in wandb_history(runs / "report-wandb" / "smoke") for k, v in r.items()
-              if k.endswith("/_type") and v == "image-file"}  # an image is a nested value: <key>/_type, /path, ...
+    images = {
+        k.removesuffix("/_type")
+        for r in wandb_history(runs / "report-wandb" / "smoke")
+        for k, v in r.items()
+        if k.endswith("/_type") and v == "image-file"
+    }  # an image is a nested value: <key>/_type, /path, ...
     assert {"report/best_of_k", "report/gallery_sft", "report/training_curves"} <= images
     text = (out / "report.md").read_text()
-    for section in ("Multi- vs single-intent", "best-of-K", "Diversity", "Commands", "Reward ablation",
-                    "Samples per intent", "claims, as measured"):
+    for section in (
+        "Multi- vs single-intent",
+        "best-of-K",
+        "Diversity",
+        "Commands",
+        "Reward ablation",
+        "Samples per intent",
+        "claims, as measured",
+    ):
         assert section in text
     assert "| reward-A | max | -- | standard (3, 5) s |" in text
     # 2 SFT + multi, random, reward-A, S1: six runs, one segment each, all on this machine.
@@ -184,8 +235,14 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
 
     here = describe_machine({**machine_info(), "threads": 2})  # the recipes' default --threads
     assert f"the trainings ran on {here} (6 run segments)." in text
-    for png in ("best_of_k.png", "best_of_k_margin.png", "training_curves.png", "train_vs_held.png", "gallery_sft.png",
-                "samples_per_intent.png"):
+    for png in (
+        "best_of_k.png",
+        "best_of_k_margin.png",
+        "training_curves.png",
+        "train_vs_held.png",
+        "gallery_sft.png",
+        "samples_per_intent.png",
+    ):
         assert (out / png).stat().st_size > 1000
     bok_text = (out / "best_of_k.json").read_text()
     for curve in json.loads(bok_text)["curves"].values():

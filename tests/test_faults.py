@@ -121,8 +121,11 @@ def test_lock_refuses_a_live_writer_and_takes_over_a_dead_one(tmp_path):
     try:
         from dial_trl.run_dir import _process_start
 
-        (tmp_path / LOCK_FILE).write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname(),
-                                                      "start": _process_start(holder.pid), "time": "t"}))
+        (tmp_path / LOCK_FILE).write_text(
+            json.dumps(
+                {"pid": holder.pid, "host": socket.gethostname(), "start": _process_start(holder.pid), "time": "t"}
+            )
+        )
         with pytest.raises(RunDirError, match=f"in use by pid {holder.pid}"):
             RunDirLock(tmp_path).acquire()
     finally:
@@ -147,15 +150,38 @@ def sft_run(tmp_path_factory, smoke_benchmark, load_recipe):
     """One in-process smoke SFT run (40 steps) to resume, lock and break."""
     sft = load_recipe("sft")
     run = tmp_path_factory.mktemp("faults") / "sft"
-    sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false",
-              "--run.checkpoint_every", "10"])
+    sft.main(
+        [
+            "--preset",
+            "smoke",
+            "--data.dataset",
+            str(smoke_benchmark),
+            "--run.dir",
+            str(run),
+            "--run.wandb",
+            "false",
+            "--run.checkpoint_every",
+            "10",
+        ]
+    )
     return sft, run, smoke_benchmark
 
 
 def test_resume_with_changed_settings_is_refused_before_anything_is_written(sft_run, capsys):
     sft, run, bench = sft_run
     before = {f: (run / f).read_bytes() for f in ("config.json", "metrics.jsonl", "machines.jsonl")}
-    args = ["--preset", "smoke", "--data.dataset", str(bench), "--run.dir", str(run), "--run.wandb", "false", "--run.resume", "true"]
+    args = [
+        "--preset",
+        "smoke",
+        "--data.dataset",
+        str(bench),
+        "--run.dir",
+        str(run),
+        "--run.wandb",
+        "false",
+        "--run.resume",
+        "true",
+    ]
     with pytest.raises(SystemExit) as err:
         sft.main([*args, "--run.checkpoint_every", "10", "--optim.lr", "0.05", "--optim.batch_size", "8"])
     assert "optim.lr: 0.0005 (checkpoint) -> 0.05 (now)" in str(err.value.code)
@@ -175,12 +201,31 @@ def test_a_second_writer_is_refused_naming_the_holder(sft_run):
     try:
         from dial_trl.run_dir import _process_start
 
-        (run / LOCK_FILE).write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname(),
-                                                 "start": _process_start(holder.pid), "time": "t"}))
+        (run / LOCK_FILE).write_text(
+            json.dumps(
+                {"pid": holder.pid, "host": socket.gethostname(), "start": _process_start(holder.pid), "time": "t"}
+            )
+        )
         rows = (run / "metrics.jsonl").read_text()
         with pytest.raises(SystemExit) as err:
-            sft.main(["--preset", "smoke", "--data.dataset", str(bench), "--run.dir", str(run), "--run.wandb", "false",
-                      "--run.resume", "true", "--run.checkpoint_every", "10", "--optim.steps", "42"])
+            sft.main(
+                [
+                    "--preset",
+                    "smoke",
+                    "--data.dataset",
+                    str(bench),
+                    "--run.dir",
+                    str(run),
+                    "--run.wandb",
+                    "false",
+                    "--run.resume",
+                    "true",
+                    "--run.checkpoint_every",
+                    "10",
+                    "--optim.steps",
+                    "42",
+                ]
+            )
         assert f"in use by pid {holder.pid}" in str(err.value.code)
         assert (run / "metrics.jsonl").read_text() == rows  # nothing logged twice
     finally:
@@ -189,8 +234,7 @@ def test_a_second_writer_is_refused_naming_the_holder(sft_run):
         (run / LOCK_FILE).unlink(missing_ok=True)
 
 
-def test_nan_stop_keeps_the_last_finite_checkpoint_and_names_it(tmp_path, smoke_benchmark, load_recipe,
-                                                                 monkeypatch):
+def test_nan_stop_keeps_the_last_finite_checkpoint_and_names_it(tmp_path, smoke_benchmark, load_recipe, monkeypatch):
     sft = load_recipe("sft")
     calls = {"n": 0}
     real_step = torch.optim.AdamW.step
@@ -206,8 +250,22 @@ def test_nan_stop_keeps_the_last_finite_checkpoint_and_names_it(tmp_path, smoke_
     monkeypatch.setattr(torch.optim.AdamW, "step", poisoned_step)
     run = tmp_path / "nan"
     with pytest.raises(SystemExit) as err:
-        sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false",
-                  "--run.checkpoint_every", "10", "--eval.every", "40"])
+        sft.main(
+            [
+                "--preset",
+                "smoke",
+                "--data.dataset",
+                str(smoke_benchmark),
+                "--run.dir",
+                str(run),
+                "--run.wandb",
+                "false",
+                "--run.checkpoint_every",
+                "10",
+                "--eval.every",
+                "40",
+            ]
+        )
     msg = str(err.value.code)
     assert "step 10)" in msg and str(run / "checkpoints" / "last.pt") in msg, msg
     payload = load_checkpoint(run / "checkpoints" / "last.pt")
@@ -219,7 +277,9 @@ def test_nan_before_any_checkpoint_says_none_was_written(tmp_path, smoke_benchma
     monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda *a, **k: torch.tensor(float("inf")))
     run = tmp_path / "nan0"
     with pytest.raises(SystemExit) as err:
-        sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false"])
+        sft.main(
+            ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false"]
+        )
     assert "non-finite gradient norm" in str(err.value.code) and "No checkpoint was written" in str(err.value.code)
     assert not (run / "checkpoints" / "last.pt").exists()
 
@@ -311,8 +371,10 @@ def test_lerobot_writer_cleans_up_completely_on_disk_full(tmp_path):
     import errno
 
     root = tmp_path / "ds"
-    frame = {k: np.zeros(spec["shape"], dtype=np.uint8 if spec["dtype"] == "image" else spec["dtype"])
-             for k, spec in features(False).items()}
+    frame = {
+        k: np.zeros(spec["shape"], dtype=np.uint8 if spec["dtype"] == "image" else spec["dtype"])
+        for k, spec in features(False).items()
+    }
     with pytest.raises(OSError, match="No space"), lerobot_writer(root, features(False), 2) as ds:
         ds.add_frame({**frame, "task": "drive"})
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -323,8 +385,11 @@ def test_lerobot_writer_cleans_up_completely_on_disk_full(tmp_path):
 def test_checkpoint_disk_full_says_so_and_keeps_the_previous_one(tmp_path, monkeypatch):
     path = tmp_path / "last.pt"
     save_checkpoint(path, {"step": 1})
-    monkeypatch.setattr(torch, "save", lambda *a, **k: (_ for _ in ()).throw(
-        RuntimeError("[enforce fail] basic_ios::clear: iostream error")))
+    monkeypatch.setattr(
+        torch,
+        "save",
+        lambda *a, **k: (_ for _ in ()).throw(RuntimeError("[enforce fail] basic_ios::clear: iostream error")),
+    )
     with pytest.raises(CheckpointError, match="disk full"):
         save_checkpoint(path, {"step": 2})
     monkeypatch.undo()
@@ -345,19 +410,29 @@ def write_frames(root: Path, frames: list[dict], labelled: bool = True, seq: str
 
 
 def good_frame(labelled: bool = True) -> dict:
-    f = {keys.STATE: np.zeros((16, 6), np.float32), keys.INIT_SPEED: np.array([5.0], np.float32),
-         keys.ROUTE: np.array([1]), keys.BEV: np.zeros((64, 64, 3), np.uint8),
-         keys.ACTION: straight(5.0).astype(np.float32), keys.INTENT: np.array([0])}
+    f = {
+        keys.STATE: np.zeros((16, 6), np.float32),
+        keys.INIT_SPEED: np.array([5.0], np.float32),
+        keys.ROUTE: np.array([1]),
+        keys.BEV: np.zeros((64, 64, 3), np.uint8),
+        keys.ACTION: straight(5.0).astype(np.float32),
+        keys.INTENT: np.array([0]),
+    }
     if labelled:
         f[keys.RATER_TRAJECTORIES] = np.stack([straight(5.0)] * 3).astype(np.float32)
         f[keys.RATER_SCORES] = np.array([9.0, 5.0, 5.0], np.float32)
     return f
 
 
-@pytest.mark.parametrize("key,value,what", [
-    (keys.STATE, float("nan"), "NaN or inf"), (keys.ACTION, float("inf"), "NaN or inf"),
-    (keys.RATER_SCORES, float("nan"), "NaN or inf"), (keys.RATER_SCORES, 11.0, r"outside \{-1\} U \[0, 10\]"),
-])
+@pytest.mark.parametrize(
+    "key,value,what",
+    [
+        (keys.STATE, float("nan"), "NaN or inf"),
+        (keys.ACTION, float("inf"), "NaN or inf"),
+        (keys.RATER_SCORES, float("nan"), "NaN or inf"),
+        (keys.RATER_SCORES, 11.0, r"outside \{-1\} U \[0, 10\]"),
+    ],
+)
 def test_bad_values_are_named_with_file_feature_frame_and_sequence(tmp_path, key, value, what):
     frames = [good_frame() for _ in range(3)]
     frames[2][key] = frames[2][key].copy()
@@ -388,31 +463,41 @@ def test_empty_corrupt_foreign_version_and_unknown_image_keys_are_one_line_error
     info["codebase_version"] = "v2.1"
     (other / "meta" / "info.json").write_text(json.dumps(info))
     env = {k: v for k, v in os.environ.items() if not k.startswith("HF_")}  # no offline flags: must not go online
-    code = (f"from dial_trl.data import load_frames\ntry:\n    load_frames({str(other)!r})\n"
-            "except Exception as e:\n    print(type(e).__name__, e)")
+    code = (
+        f"from dial_trl.data import load_frames\ntry:\n    load_frames({str(other)!r})\n"
+        "except Exception as e:\n    print(type(e).__name__, e)"
+    )
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.stdout.startswith("DatasetError") and "'v2.1'" in out.stdout, out.stdout + out.stderr
 
 
-@pytest.mark.parametrize("recipe,cls,argv,what", [
-    ("sft", "SFTConfig", ["--optim.batch_size", "0"], "--optim.batch_size 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--run.log_every", "0"], "--run.log_every 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--run.threads", "0"], "--run.threads 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--eval.cfg_weight", "nan"], "--eval.cfg_weight nan: must be a finite number"),
-    ("sft", "SFTConfig", ["--eval.num_steps", "0"], "--eval.num_steps 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--optim.steps", "0"], "--optim.steps 0: must be >= 1"),
-    ("sft", "SFTConfig", ["--optim.betas", "0.9", "1.5"], "--optim.betas 1.5: must be <= 1.0"),
-    ("sft", "SFTConfig", ["--model.dim", "30"], "must be divisible by --model.heads"),
-    ("sft", "SFTConfig", ["--optim.stepz", "3"], "unrecognized arguments: --optim.stepz"),
-    ("sft", "SFTConfig", ["--optim.steps", "many"], "optim.steps"),
-    ("sft", "SFTConfig", ["--preset", "nope"], "--preset nope: unknown; the presets are"),
-    ("sft", "SFTConfig", ["--preset", "smoke", "--config_path", "x.yaml"], "either --preset or --config_path"),
-    ("grpo_multi_intent", "GRPOConfig", ["--groups.num_intents", "9"], "--groups.num_intents 9: must be <= 8"),
-    ("grpo_multi_intent", "GRPOConfig", ["--groups.group_size", "12"], "must be a multiple of --groups.num_intents"),
-    ("grpo_multi_intent", "GRPOConfig", ["--loss.kl_coef", "nan"], "--loss.kl_coef nan: must be a finite number"),
-    ("grpo_multi_intent", "GRPOConfig", ["--optim.iterations", "0"], "--optim.iterations 0: must be >= 1"),
-    ("grpo_multi_intent", "GRPOConfig", ["--groups.strategy", "best"], "--groups.strategy 'best': must be one of"),
-])
+@pytest.mark.parametrize(
+    "recipe,cls,argv,what",
+    [
+        ("sft", "SFTConfig", ["--optim.batch_size", "0"], "--optim.batch_size 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--run.log_every", "0"], "--run.log_every 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--run.threads", "0"], "--run.threads 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--eval.cfg_weight", "nan"], "--eval.cfg_weight nan: must be a finite number"),
+        ("sft", "SFTConfig", ["--eval.num_steps", "0"], "--eval.num_steps 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--optim.steps", "0"], "--optim.steps 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--optim.betas", "0.9", "1.5"], "--optim.betas 1.5: must be <= 1.0"),
+        ("sft", "SFTConfig", ["--model.dim", "30"], "must be divisible by --model.heads"),
+        ("sft", "SFTConfig", ["--optim.stepz", "3"], "unrecognized arguments: --optim.stepz"),
+        ("sft", "SFTConfig", ["--optim.steps", "many"], "optim.steps"),
+        ("sft", "SFTConfig", ["--preset", "nope"], "--preset nope: unknown; the presets are"),
+        ("sft", "SFTConfig", ["--preset", "smoke", "--config_path", "x.yaml"], "either --preset or --config_path"),
+        ("grpo_multi_intent", "GRPOConfig", ["--groups.num_intents", "9"], "--groups.num_intents 9: must be <= 8"),
+        (
+            "grpo_multi_intent",
+            "GRPOConfig",
+            ["--groups.group_size", "12"],
+            "must be a multiple of --groups.num_intents",
+        ),
+        ("grpo_multi_intent", "GRPOConfig", ["--loss.kl_coef", "nan"], "--loss.kl_coef nan: must be a finite number"),
+        ("grpo_multi_intent", "GRPOConfig", ["--optim.iterations", "0"], "--optim.iterations 0: must be >= 1"),
+        ("grpo_multi_intent", "GRPOConfig", ["--groups.strategy", "best"], "--groups.strategy 'best': must be one of"),
+    ],
+)
 def test_config_fields_are_validated_at_parse_time(load_recipe, capsys, recipe, cls, argv, what):
     mod = load_recipe(recipe)
     with pytest.raises(SystemExit) as err:
@@ -466,17 +551,42 @@ def test_padding_raters_are_weighted_once_in_the_training_reward():
     assert padded.mask.tolist() == [[True, True, False]] and padded.scores.tolist() == [[9.0, 5.0, 5.0]]
     pred = torch.as_tensor(lane, dtype=torch.float32)[None, None]  # [G=1, K=1]: on the 5-rated rater
     # the reference: the same formula over the two real raters, no padding at all
-    two = shaped_rfs(pred[0], torch.as_tensor(np.stack([keep, lane]), dtype=torch.float32)[None],
-                     torch.tensor([[9.0, 5.0]]), torch.tensor([v]), "softmax", 0.3).score
+    two = shaped_rfs(
+        pred[0],
+        torch.as_tensor(np.stack([keep, lane]), dtype=torch.float32)[None],
+        torch.tensor([[9.0, 5.0]]),
+        torch.tensor([v]),
+        "softmax",
+        0.3,
+    ).score
     w5 = math.exp(0.3 * 5) / (math.exp(0.3 * 9) + math.exp(0.3 * 5))
-    assert float(two) == pytest.approx(5 * w5 + 9 * (1 - w5) * float(
-        shaped_rfs(pred[0], torch.as_tensor(keep, dtype=torch.float32)[None, None], torch.tensor([[1.0]]),
-                   torch.tensor([v]), "max", 0.0, floor=False).score), rel=1e-5)
-    scenes = {keys.STATE: torch.zeros(1, 16, 6), keys.INIT_SPEED: torch.tensor([[v]]), keys.ROUTE: torch.zeros(1, 1,
-              dtype=torch.long), keys.BEV: torch.zeros(1, 3, 64, 64, dtype=torch.uint8),
-              keys.ACTION: torch.as_tensor(keep, dtype=torch.float32)[None],
-              keys.RATER_TRAJECTORIES: padded.trajectories, keys.RATER_SCORES: padded.scores,
-              keys.RATER_MASK: padded.mask}
+    assert float(two) == pytest.approx(
+        5 * w5
+        + 9
+        * (1 - w5)
+        * float(
+            shaped_rfs(
+                pred[0],
+                torch.as_tensor(keep, dtype=torch.float32)[None, None],
+                torch.tensor([[1.0]]),
+                torch.tensor([v]),
+                "max",
+                0.0,
+                floor=False,
+            ).score
+        ),
+        rel=1e-5,
+    )
+    scenes = {
+        keys.STATE: torch.zeros(1, 16, 6),
+        keys.INIT_SPEED: torch.tensor([[v]]),
+        keys.ROUTE: torch.zeros(1, 1, dtype=torch.long),
+        keys.BEV: torch.zeros(1, 3, 64, 64, dtype=torch.uint8),
+        keys.ACTION: torch.as_tensor(keep, dtype=torch.float32)[None],
+        keys.RATER_TRAJECTORIES: padded.trajectories,
+        keys.RATER_SCORES: padded.scores,
+        keys.RATER_MASK: padded.mask,
+    }
     from tensordict import TensorDict
 
     env = SceneBanditEnv(TensorDict(scenes, batch_size=[1]), 1, 1, make_reward_fn("main"))
@@ -495,8 +605,9 @@ def test_mixed_episode_lengths_convert(tmp_path):
     rated = [(straight(8), 9.0), (straight(8, y=3.5), 4.0)]
     recs = [make_record("one", 0, rated)] + [make_record("three", i, rated) for i in range(3)]
     write_records(tmp_path / "val.tfrecord", recs)
-    stats = convert_wod_e2e([tmp_path / "val.tfrecord"], tmp_path / "val",
-                            ConvertOptions(split="val", cameras=("FRONT",)))
+    stats = convert_wod_e2e(
+        [tmp_path / "val.tfrecord"], tmp_path / "val", ConvertOptions(split="val", cameras=("FRONT",))
+    )
     table = load_frames(tmp_path / "val")
     assert stats.frames_written == 4 and table.frames.batch_size[0] == 4
     assert table.frames[keys.RATER_MASK].tolist() == [[True, True, False]] * 4
@@ -537,18 +648,29 @@ def test_submission_parameter_count_and_optional_fields():
     assert format_num_parameters(3_200_000_000) == "3200M" and format_num_parameters(25_000_000) == "25M"
     assert format_num_parameters(512) == "512"
     traj = torch.zeros(1, 20, 2)
-    data = build_submission(["f-000"], traj, "me@x.org", "dial", num_model_parameters=77994,
-                            method_link="https://example.org/dial", uses_public_model_pretraining=True,
-                            public_model_names=["pi0"])
+    data = build_submission(
+        ["f-000"],
+        traj,
+        "me@x.org",
+        "dial",
+        num_model_parameters=77994,
+        method_link="https://example.org/dial",
+        uses_public_model_pretraining=True,
+        public_model_names=["pi0"],
+    )
     sub = validate_submission(data, ["f-000"])
-    assert (sub.num_model_parameters, sub.method_link, sub.uses_public_model_pretraining,
-            list(sub.public_model_names)) == ("78K", "https://example.org/dial", True, ["pi0"])
+    assert (
+        sub.num_model_parameters,
+        sub.method_link,
+        sub.uses_public_model_pretraining,
+        list(sub.public_model_names),
+    ) == ("78K", "https://example.org/dial", True, ["pi0"])
     with pytest.raises(ValueError, match="multiplier suffix"):
         build_submission(["f-000"], traj, "me@x.org", "dial", num_model_parameters="77,994")
-    helptext = subprocess.run([sys.executable, "tools/write_submission.py", "--help"], cwd=ROOT,
-                              capture_output=True, text=True).stdout
-    for flag in ("--method-link", "--uses-public-model-pretraining", "--public-model-names",
-                 "--num-model-parameters"):
+    helptext = subprocess.run(
+        [sys.executable, "tools/write_submission.py", "--help"], cwd=ROOT, capture_output=True, text=True
+    ).stdout
+    for flag in ("--method-link", "--uses-public-model-pretraining", "--public-model-names", "--num-model-parameters"):
         assert flag in helptext
 
 
@@ -564,15 +686,19 @@ def kill_loop(cmd: list[str], run: Path, kills: int, rng: random.Random, max_del
     for attempt in range(kills + 1):
         resume = ["--run.resume", "true"] if (run / "checkpoints" / "last.pt").exists() else []
         started = len(machines.read_text().splitlines()) if machines.exists() else 0
-        proc = subprocess.Popen(cmd + resume, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            cmd + resume, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+        )
         if attempt == kills:
             _, err = proc.communicate(timeout=600)
             assert proc.returncode == 0, err.decode()[-3000:]
             break
         deadline = time.time() + 180
-        while proc.poll() is None and time.time() < deadline and (
-                not machines.exists() or len(machines.read_text().splitlines()) == started):
+        while (
+            proc.poll() is None
+            and time.time() < deadline
+            and (not machines.exists() or len(machines.read_text().splitlines()) == started)
+        ):
             time.sleep(0.05)
         time.sleep(rng.uniform(0.05, max_delay))
         if proc.poll() is None:
@@ -589,8 +715,24 @@ def weights(path: Path) -> dict:
 @pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_path, smoke_benchmark, load_recipe):
     rng = random.Random(14)
-    base = [sys.executable, "recipes/sft.py", "--preset", "smoke", "--data.dataset", str(smoke_benchmark),
-            "--run.wandb", "false", "--optim.steps", "24", "--run.checkpoint_every", "4", "--eval.every", "12", "--run.threads", "1"]
+    base = [
+        sys.executable,
+        "recipes/sft.py",
+        "--preset",
+        "smoke",
+        "--data.dataset",
+        str(smoke_benchmark),
+        "--run.wandb",
+        "false",
+        "--optim.steps",
+        "24",
+        "--run.checkpoint_every",
+        "4",
+        "--eval.every",
+        "12",
+        "--run.threads",
+        "1",
+    ]
     ref = tmp_path / "sft-ref"
     subprocess.run(base + ["--run.dir", str(ref)], cwd=ROOT, check=True, capture_output=True)
     killed = tmp_path / "sft-killed"
@@ -601,9 +743,24 @@ def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_p
     steps = [r["step"] for r in map(json.loads, (killed / "metrics.jsonl").read_text().splitlines())]
     assert steps == [r["step"] for r in map(json.loads, (ref / "metrics.jsonl").read_text().splitlines())]
 
-    grpo = [sys.executable, "recipes/grpo_multi_intent.py", "--preset", "smoke", "--init.sft_checkpoint",
-            str(ref / "checkpoints" / "last.pt"), "--run.wandb", "false", "--optim.iterations", "8", "--run.checkpoint_every", "1",
-            "--eval.every", "4", "--run.threads", "1"]
+    grpo = [
+        sys.executable,
+        "recipes/grpo_multi_intent.py",
+        "--preset",
+        "smoke",
+        "--init.sft_checkpoint",
+        str(ref / "checkpoints" / "last.pt"),
+        "--run.wandb",
+        "false",
+        "--optim.iterations",
+        "8",
+        "--run.checkpoint_every",
+        "1",
+        "--eval.every",
+        "4",
+        "--run.threads",
+        "1",
+    ]
     gref = tmp_path / "grpo-ref"
     subprocess.run(grpo + ["--run.dir", str(gref)], cwd=ROOT, check=True, capture_output=True)
     gkilled = tmp_path / "grpo-killed"
@@ -616,6 +773,16 @@ def test_sigkill_at_random_moments_then_resume_gives_bit_identical_weights(tmp_p
     # a GRPO checkpoint given as the SFT one is refused in one line (it used to suggest building over '.')
     grpo_recipe = load_recipe("grpo_multi_intent")
     with pytest.raises(SystemExit) as err:
-        grpo_recipe.main(["--preset", "smoke", "--init.sft_checkpoint", str(gref / "checkpoints" / "last.pt"),
-                          "--run.dir", str(tmp_path / "wrong"), "--run.wandb", "false"])
+        grpo_recipe.main(
+            [
+                "--preset",
+                "smoke",
+                "--init.sft_checkpoint",
+                str(gref / "checkpoints" / "last.pt"),
+                "--run.dir",
+                str(tmp_path / "wrong"),
+                "--run.wandb",
+                "false",
+            ]
+        )
     assert "not an SFT one" in str(err.value.code) and "--out ." not in str(err.value.code)

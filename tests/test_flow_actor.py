@@ -24,20 +24,29 @@ from dial_trl.policy.samplers import (
 
 def tiny_policy(seed=0):
     torch.manual_seed(seed)
-    norm = Normalizer(torch.randn(20, 2), torch.rand(20, 2) + 0.5, torch.zeros(16, 6), torch.ones(16, 6),
-                      torch.tensor([10.0]), torch.tensor([5.0]))
+    norm = Normalizer(
+        torch.randn(20, 2),
+        torch.rand(20, 2) + 0.5,
+        torch.zeros(16, 6),
+        torch.ones(16, 6),
+        torch.tensor([10.0]),
+        torch.tensor([5.0]),
+    )
     return FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2)
 
 
 def obs_td(batch, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return TensorDict({
-        keys.STATE: torch.randn(*batch, 16, 6, generator=g),
-        keys.INIT_SPEED: torch.rand(*batch, 1, generator=g) * 20,
-        keys.ROUTE: torch.randint(0, 4, (*batch, 1), generator=g),
-        keys.BEV: torch.randint(0, 256, (*batch, 3, 64, 64), generator=g, dtype=torch.uint8),
-        keys.INTENT: torch.randint(0, 8, (*batch, 1), generator=g),
-    }, batch_size=batch)
+    return TensorDict(
+        {
+            keys.STATE: torch.randn(*batch, 16, 6, generator=g),
+            keys.INIT_SPEED: torch.rand(*batch, 1, generator=g) * 20,
+            keys.ROUTE: torch.randint(0, 4, (*batch, 1), generator=g),
+            keys.BEV: torch.randint(0, 256, (*batch, 3, 64, 64), generator=g, dtype=torch.uint8),
+            keys.INTENT: torch.randint(0, 8, (*batch, 1), generator=g),
+        },
+        batch_size=batch,
+    )
 
 
 # ---------------------------------------------------------------- time convention and sampler maths
@@ -120,8 +129,14 @@ def test_last_cps_step_is_deterministic_and_excluded():
     times = flow_time.time_grid(10)
     chain, lp = sample_chain(linear_velocity, noise, intent, torch.arange(6), times, "cps", 0.5)
     assert (lp[:, -1] == 0).all() and (lp[:, :-1] != 0).all() and torch.isfinite(lp).all()
-    mean, std = step_mean_std("cps", chain[:, -2], times[-2].expand(6), times[-1].expand(6),
-                              linear_velocity(chain[:, -2], times[-2].expand(6), intent, None), 0.5)
+    mean, std = step_mean_std(
+        "cps",
+        chain[:, -2],
+        times[-2].expand(6),
+        times[-1].expand(6),
+        linear_velocity(chain[:, -2], times[-2].expand(6), intent, None),
+        0.5,
+    )
     assert (std == 0).all() and torch.allclose(chain[:, -1], mean)
 
 
@@ -219,8 +234,11 @@ def test_path_log_prob_gradients_reach_every_trainable_parameter():
     td = actor(obs_td((4,)))
     lp = actor.get_dist(td).log_prob(td[keys.ACTION]).sum()
     lp.backward()
-    no_grad = [n for n, p in policy.named_parameters()
-               if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0) and not n.startswith("classifier")]
+    no_grad = [
+        n
+        for n, p in policy.named_parameters()
+        if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0) and not n.startswith("classifier")
+    ]
     assert no_grad == []
 
 
@@ -254,8 +272,15 @@ def test_replay_under_direct_function_matches_actor():
     actor = IntentFlowActor(policy)
     td = actor(obs_td((3,)))
     prefix = policy.encode({k: td[k] for k in policy.observation_keys})
-    lp = replay_step_log_prob(lambda x, t, c, g: policy.velocity(prefix[g], x, t, c), td[keys.CHAIN],
-                              td[keys.INTENT].reshape(-1), torch.arange(3), td[keys.TIMES][0], "cps", 0.5)
+    lp = replay_step_log_prob(
+        lambda x, t, c, g: policy.velocity(prefix[g], x, t, c),
+        td[keys.CHAIN],
+        td[keys.INTENT].reshape(-1),
+        torch.arange(3),
+        td[keys.TIMES][0],
+        "cps",
+        0.5,
+    )
     assert torch.allclose(lp, td[keys.STEP_LOG_PROB], atol=1e-3)
 
 

@@ -8,8 +8,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_import_datasets_from_repo_root_gets_the_installed_package():
-    out = subprocess.run([sys.executable, "-c", "import datasets, os; print(os.path.realpath(datasets.__file__))"],
-                         cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+    out = subprocess.run(
+        [sys.executable, "-c", "import datasets, os; print(os.path.realpath(datasets.__file__))"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     assert "site-packages" in out, out
     assert not out.startswith(str(ROOT / "datasets")), out
     assert not (ROOT / "datasets" / "__init__.py").exists()

@@ -37,10 +37,17 @@ def pool(smoke_benchmark):
 
 def tiny_actor(**kw):
     torch.manual_seed(0)
-    norm = Normalizer(torch.zeros(20, 2), torch.full((20, 2), 5.0), torch.zeros(16, 6), torch.ones(16, 6),
-                      torch.tensor([10.0]), torch.tensor([5.0]))
-    return IntentFlowActor(FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2), num_steps=4,
-                           share_prefix=True, **kw)
+    norm = Normalizer(
+        torch.zeros(20, 2),
+        torch.full((20, 2), 5.0),
+        torch.zeros(16, 6),
+        torch.ones(16, 6),
+        torch.tensor([10.0]),
+        torch.tensor([5.0]),
+    )
+    return IntentFlowActor(
+        FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2), num_steps=4, share_prefix=True, **kw
+    )
 
 
 # ---------------------------------------------------------------- advantages
@@ -87,8 +94,10 @@ class FixedLogProbActor(nn.Module):
 
 def hand_batch(old, reward):
     g, k = reward.shape
-    return TensorDict({keys.ACTION: torch.zeros(g, k, 20, 2), keys.ACTION_LOG_PROB: old,
-                       ("next", keys.REWARD): reward.unsqueeze(-1)}, batch_size=[g, k])
+    return TensorDict(
+        {keys.ACTION: torch.zeros(g, k, 20, 2), keys.ACTION_LOG_PROB: old, ("next", keys.REWARD): reward.unsqueeze(-1)},
+        batch_size=[g, k],
+    )
 
 
 def test_loss_equals_hand_computation_with_clipping_on_both_sides():
@@ -138,8 +147,10 @@ def test_reference_is_frozen_and_costs_no_optimizer_state():
     with torch.no_grad():
         for p in actor.parameters():
             p.add_(1.0)
-    assert all(torch.equal(a, b) for a, b in zip(ref_before.values(True, True),
-                                                 loss_fn.reference_params.values(True, True), strict=True))
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(ref_before.values(True, True), loss_fn.reference_params.values(True, True), strict=True)
+    )
 
 
 def test_loss_with_the_flow_actor_ratio_is_one_before_the_update(pool):
@@ -158,8 +169,9 @@ def test_loss_works_with_a_plain_gaussian_actor_and_remapped_keys():
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(3, 4), NormalParamExtractor())
     module = TensorDictModule(net, in_keys=["obs"], out_keys=["loc", "scale"])
-    actor = ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["act"], distribution_class=TanhNormal,
-                               return_log_prob=True)
+    actor = ProbabilisticActor(
+        module, in_keys=["loc", "scale"], out_keys=["act"], distribution_class=TanhNormal, return_log_prob=True
+    )
     td = TensorDict({"obs": torch.randn(3, 4, 3)}, batch_size=[3, 4])
     with set_interaction_type(InteractionType.RANDOM), torch.no_grad():
         td = actor(td)
@@ -201,8 +213,16 @@ def test_collector_group_layout_and_intents(pool, strategy):
     coll = MultiIntentCollector(env, actor, strategy, samples_per_intent=s, intent_predictor=actor.predict_intent)
     b = coll.next()
     assert b.batch_size == (3, 16)
-    for k in (keys.ACTION, keys.CHAIN, keys.ACTION_LOG_PROB, keys.INTENT, keys.SAMPLE_INDEX, keys.GROUP_ID,
-              ("next", keys.REWARD), "scene.index"):
+    for k in (
+        keys.ACTION,
+        keys.CHAIN,
+        keys.ACTION_LOG_PROB,
+        keys.INTENT,
+        keys.SAMPLE_INDEX,
+        keys.GROUP_ID,
+        ("next", keys.REWARD),
+        "scene.index",
+    ):
         assert k in b.keys(True)
     intents = b[keys.INTENT][..., 0]
     if strategy == "multi":
@@ -252,8 +272,10 @@ def test_collector_with_another_env_and_policy():
 
         def _step(self, td):
             d = torch.ones(2, 8, 1, dtype=torch.bool)
-            return TensorDict({"x": td["x"], "reward": -(td["action"] - 3.0).abs(), "done": d, "terminated": d},
-                              batch_size=self.batch_size)
+            return TensorDict(
+                {"x": td["x"], "reward": -(td["action"] - 3.0).abs(), "done": d, "terminated": d},
+                batch_size=self.batch_size,
+            )
 
         def _set_seed(self, seed):
             pass
@@ -276,17 +298,45 @@ def sft_checkpoint(smoke_benchmark, tmp_path_factory, load_recipe):
     run = tmp_path_factory.mktemp("sft") / "run"
     sft = load_recipe("sft")
     old = signal.getsignal(signal.SIGINT)
-    path = sft.main(["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false",
-                     "--optim.steps", "10", "--eval.every", "100"])
+    path = sft.main(
+        [
+            "--preset",
+            "smoke",
+            "--data.dataset",
+            str(smoke_benchmark),
+            "--run.dir",
+            str(run),
+            "--run.wandb",
+            "false",
+            "--optim.steps",
+            "10",
+            "--eval.every",
+            "100",
+        ]
+    )
     signal.signal(signal.SIGINT, old)
     return path
 
 
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
     run = tmp_path / "grpo"
-    done = subprocess.run([sys.executable, "recipes/grpo_multi_intent.py", "--preset", "smoke", "--init.sft_checkpoint",
-                           str(sft_checkpoint), "--run.dir", str(run)], cwd=ROOT, capture_output=True, text=True,
-                          env={**os.environ, "WANDB_MODE": "offline"}, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "recipes/grpo_multi_intent.py",
+            "--preset",
+            "smoke",
+            "--init.sft_checkpoint",
+            str(sft_checkpoint),
+            "--run.dir",
+            str(run),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "WANDB_MODE": "offline"},
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "replay check passed" in done.stdout + done.stderr
     rows = read_metrics(run)
@@ -302,22 +352,55 @@ def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
 
 
 def test_missing_sft_checkpoint_is_a_clear_error(tmp_path):
-    done = subprocess.run([sys.executable, "recipes/grpo_multi_intent.py", "--init.sft_checkpoint",
-                           str(tmp_path / "none.pt"), "--run.dir", str(tmp_path / "r")], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "recipes/grpo_multi_intent.py",
+            "--init.sft_checkpoint",
+            str(tmp_path / "none.pt"),
+            "--run.dir",
+            str(tmp_path / "r"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode != 0 and "recipes/sft.py" in done.stderr
 
 
 def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
     grpo = load_recipe("grpo_multi_intent")
-    common = ["--preset", "smoke", "--init.sft_checkpoint", str(sft_checkpoint), "--run.wandb", "false", "--optim.iterations", "4",
-              "--eval.every", "100"]
+    common = [
+        "--preset",
+        "smoke",
+        "--init.sft_checkpoint",
+        str(sft_checkpoint),
+        "--run.wandb",
+        "false",
+        "--optim.iterations",
+        "4",
+        "--eval.every",
+        "100",
+    ]
     old = signal.getsignal(signal.SIGINT)
     grpo.main([*common, "--run.dir", str(tmp_path / "full"), "--run.checkpoint_every", "4"])
     split = tmp_path / "split"
     grpo.main([*common, "--optim.iterations", "2", "--run.dir", str(split), "--run.checkpoint_every", "2"])
-    grpo.main([*common, "--run.dir", str(split), "--run.checkpoint_every", "4", "--run.resume", "true", "--run.resume_override",
-               "optim.iterations", "run.checkpoint_every"])
+    grpo.main(
+        [
+            *common,
+            "--run.dir",
+            str(split),
+            "--run.checkpoint_every",
+            "4",
+            "--run.resume",
+            "true",
+            "--run.resume_override",
+            "optim.iterations",
+            "run.checkpoint_every",
+        ]
+    )
     signal.signal(signal.SIGINT, old)
     a = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]

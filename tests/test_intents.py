@@ -54,17 +54,20 @@ def test_vocabulary_matches_the_paper():
     assert Intent.LANE_CHANGE_LEFT == 1 and Intent.U_TURN == 5 and Intent.DECELERATE == 7
 
 
-@pytest.mark.parametrize("traj,v0,want", [
-    (straight(12.0), 12.0, Intent.CRUISE),
-    (lane_change(12.0, 3.5), 12.0, Intent.LANE_CHANGE_LEFT),
-    (lane_change(12.0, -3.5), 12.0, Intent.LANE_CHANGE_RIGHT),
-    (arc(8.0, math.pi / 2), 8.0, Intent.TURN_LEFT),
-    (arc(8.0, -math.pi / 2), 8.0, Intent.TURN_RIGHT),
-    (arc(5.0, math.pi), 5.0, Intent.U_TURN),
-    (arc(5.0, -math.pi), 5.0, Intent.U_TURN),
-    (straight(5.0, 15.0), 5.0, Intent.ACCELERATE),
-    (straight(15.0, 5.0), 15.0, Intent.DECELERATE),
-])
+@pytest.mark.parametrize(
+    "traj,v0,want",
+    [
+        (straight(12.0), 12.0, Intent.CRUISE),
+        (lane_change(12.0, 3.5), 12.0, Intent.LANE_CHANGE_LEFT),
+        (lane_change(12.0, -3.5), 12.0, Intent.LANE_CHANGE_RIGHT),
+        (arc(8.0, math.pi / 2), 8.0, Intent.TURN_LEFT),
+        (arc(8.0, -math.pi / 2), 8.0, Intent.TURN_RIGHT),
+        (arc(5.0, math.pi), 5.0, Intent.U_TURN),
+        (arc(5.0, -math.pi), 5.0, Intent.U_TURN),
+        (straight(5.0, 15.0), 5.0, Intent.ACCELERATE),
+        (straight(15.0, 5.0), 15.0, Intent.DECELERATE),
+    ],
+)
 def test_canonical_trajectory_per_intent(traj, v0, want):
     assert label(traj, v0) == want
 

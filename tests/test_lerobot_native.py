@@ -22,8 +22,9 @@ def test_timestamps_follow_the_frame_rate_and_delta_timestamps_land_on_the_next_
     info = json.loads((smoke_benchmark / "train" / "meta" / "info.json").read_text())
     assert info["fps"] == round(1 / every) == meta["fps"]
     root = smoke_benchmark / "train"
-    ds = LeRobotDataset(repo_id="local/train", root=root, video_backend="pyav",
-                        delta_timestamps={keys.ACTION: [0.0, every]})
+    ds = LeRobotDataset(
+        repo_id="local/train", root=root, video_backend="pyav", delta_timestamps={keys.ACTION: [0.0, every]}
+    )
     table = ds.hf_dataset.with_format("torch")[:]
     seq = meta["sequences"]["train"][0]
     sim = torch.tensor(seq["frame_times_s"])  # the simulator's own clock for the frames of episode 0

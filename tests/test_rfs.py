@@ -91,8 +91,15 @@ def test_one_and_a_half_lateral_threshold_is_floored_to_four():
     pred[11, 1] += 1.5 * S10 * 1.0
     pred[19, 1] += 1.5 * S10 * 1.8
     r, y = frame([straight()], [10.0])
-    raw = shaped_rfs(pred[None], r, y, torch.tensor([V], dtype=torch.float64), aggregation="max",
-                     anchors_s=STANDARD_ANCHORS_S, floor=False).score
+    raw = shaped_rfs(
+        pred[None],
+        r,
+        y,
+        torch.tensor([V], dtype=torch.float64),
+        aggregation="max",
+        anchors_s=STANDARD_ANCHORS_S,
+        floor=False,
+    ).score
     assert float(raw) == pytest.approx(10 * 0.1**0.5, abs=1e-9)  # 3.162
     assert score_one(pred, [straight()], [10.0]) == (pytest.approx(4.0), False)
 
@@ -172,8 +179,9 @@ def test_short_raters_are_padded_with_last_point():
     assert padded.mask.tolist() == [[True, False, False]]
     # The padded rater stands still after 3 s; a prediction that stops there scores its label.
     pred = padded.trajectories[0, 0].double()
-    res = rater_feedback_score(pred[None], padded.trajectories.double(), padded.scores.double(),
-                               torch.tensor([V], dtype=torch.float64))
+    res = rater_feedback_score(
+        pred[None], padded.trajectories.double(), padded.scores.double(), torch.tensor([V], dtype=torch.float64)
+    )
     assert float(res.score) == pytest.approx(9.0)
 
 
@@ -217,8 +225,13 @@ def test_bad_input_is_a_clear_error(bad):
 def test_frame_weights_give_the_weighted_sum():
     r, y = frame([straight()], [10.0])
     preds = torch.stack([straight(), straight() + torch.tensor([0.0, 30.0], dtype=torch.float64)])[None]
-    res = rater_feedback_score(preds, r, y, torch.tensor([V], dtype=torch.float64),
-                               frame_weights=torch.tensor([[0.25, 0.75]], dtype=torch.float64))
+    res = rater_feedback_score(
+        preds,
+        r,
+        y,
+        torch.tensor([V], dtype=torch.float64),
+        frame_weights=torch.tensor([[0.25, 0.75]], dtype=torch.float64),
+    )
     assert res.score.shape == (1, 2)
     assert float(res.frame_score[0]) == pytest.approx(0.25 * 10 + 0.75 * 4)
 
@@ -232,8 +245,9 @@ def random_case(b, i, dtype, seed):
     tt = torch.arange(1, 21, dtype=torch.float64) * 0.25
     curv = (torch.rand(b, 3, 1, generator=g, dtype=torch.float64) - 0.5) * 0.3
     ang = heading * 0 + curv * tt
-    raters = torch.stack([torch.cumsum(speed * 0.25 * torch.cos(ang), -1),
-                          torch.cumsum(speed * 0.25 * torch.sin(ang), -1)], dim=-1)
+    raters = torch.stack(
+        [torch.cumsum(speed * 0.25 * torch.cos(ang), -1), torch.cumsum(speed * 0.25 * torch.sin(ang), -1)], dim=-1
+    )
     raters[:, 2, 15:] = raters[:, 2, 14:15]  # a rater that stops: zero steps
     labels = torch.randint(0, 11, (b, 3), generator=g).double()
     base = raters[:, torch.randint(0, 3, (1,), generator=g).item()]
@@ -249,8 +263,9 @@ def test_random_parity_with_plain_reference(dtype, tol):
     n_inside = 0
     for b in range(64):
         for i in range(4):
-            want, inside = reference_rfs(preds[b, i].double().tolist(), raters[b].double().tolist(),
-                                         labels[b].double().tolist(), float(v[b]))
+            want, inside = reference_rfs(
+                preds[b, i].double().tolist(), raters[b].double().tolist(), labels[b].double().tolist(), float(v[b])
+            )
             assert abs(float(res.score[b, i]) - want) <= tol, (b, i)
             if dtype == torch.float64:
                 assert bool(res.inside[b, i]) == inside
@@ -261,8 +276,12 @@ def test_random_parity_with_plain_reference(dtype, tol):
 def test_grpo_layout_scores_each_group_against_its_own_raters():
     preds, raters, labels, v = random_case(8, 16, torch.float64, seed=1)
     grouped = rater_feedback_score(preds, raters, labels, v).score
-    flat = rater_feedback_score(preds.reshape(-1, 20, 2), raters.repeat_interleave(16, 0),
-                                labels.repeat_interleave(16, 0), v.repeat_interleave(16)).score
+    flat = rater_feedback_score(
+        preds.reshape(-1, 20, 2),
+        raters.repeat_interleave(16, 0),
+        labels.repeat_interleave(16, 0),
+        v.repeat_interleave(16),
+    ).score
     assert torch.allclose(grouped.reshape(-1), flat, atol=1e-12)
 
 
@@ -284,11 +303,27 @@ def test_softmax_weights_follow_labels_only():
     tau = 0.3
     w0 = math.exp(tau * 4) / (math.exp(tau * 4) + math.exp(tau * 10))
     far_decay = 0.1 ** (30 / (S10 * 1.0) - 1)  # negligible
-    got = shaped_rfs(a[None], r, y, torch.tensor([V], dtype=torch.float64), temperature=tau,
-                     anchors_s=STANDARD_ANCHORS_S, floor=False, rater_mask=mask).score
+    got = shaped_rfs(
+        a[None],
+        r,
+        y,
+        torch.tensor([V], dtype=torch.float64),
+        temperature=tau,
+        anchors_s=STANDARD_ANCHORS_S,
+        floor=False,
+        rater_mask=mask,
+    ).score
     assert float(got) == pytest.approx(w0 * 4 + (1 - w0) * 10 * far_decay, abs=1e-9)
-    mean = shaped_rfs(a[None], r, y, torch.tensor([V], dtype=torch.float64), aggregation="mean",
-                      anchors_s=STANDARD_ANCHORS_S, floor=False, rater_mask=mask).score
+    mean = shaped_rfs(
+        a[None],
+        r,
+        y,
+        torch.tensor([V], dtype=torch.float64),
+        aggregation="mean",
+        anchors_s=STANDARD_ANCHORS_S,
+        floor=False,
+        rater_mask=mask,
+    ).score
     assert float(mean) == pytest.approx(2.0, abs=1e-9)
 
 

@@ -20,20 +20,39 @@ from dial_trl.policy.normalizer import Normalizer
 from dial_trl.training import policy_from_checkpoint, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--model.dim", "32", "--model.encoder_depth", "1", "--model.head_depth", "1", "--model.heads", "2", "--optim.batch_size", "8",
-        "--eval.num_steps", "2", "--optim.warmup_steps", "2", "--run.wandb", "false"]
-
-
+TINY = [
+    "--model.dim",
+    "32",
+    "--model.encoder_depth",
+    "1",
+    "--model.head_depth",
+    "1",
+    "--model.heads",
+    "2",
+    "--optim.batch_size",
+    "8",
+    "--eval.num_steps",
+    "2",
+    "--optim.warmup_steps",
+    "2",
+    "--run.wandb",
+    "false",
+]
 
 
 def frames(n=12, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return TensorDict({
-        keys.STATE: torch.randn(n, 16, 6, generator=g), keys.INIT_SPEED: torch.rand(n, 1, generator=g) * 10,
-        keys.ROUTE: torch.randint(0, 4, (n, 1), generator=g),
-        keys.BEV: torch.randint(0, 256, (n, 3, 64, 64), generator=g, dtype=torch.uint8),
-        keys.ACTION: torch.randn(n, 20, 2, generator=g) * 5, keys.INTENT: torch.randint(0, 8, (n, 1), generator=g),
-    }, batch_size=[n])
+    return TensorDict(
+        {
+            keys.STATE: torch.randn(n, 16, 6, generator=g),
+            keys.INIT_SPEED: torch.rand(n, 1, generator=g) * 10,
+            keys.ROUTE: torch.randint(0, 4, (n, 1), generator=g),
+            keys.BEV: torch.randint(0, 256, (n, 3, 64, 64), generator=g, dtype=torch.uint8),
+            keys.ACTION: torch.randn(n, 20, 2, generator=g) * 5,
+            keys.INTENT: torch.randint(0, 8, (n, 1), generator=g),
+        },
+        batch_size=[n],
+    )
 
 
 def tiny_policy():
@@ -95,8 +114,23 @@ def test_bad_p_drop_is_rejected():
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark):
     run = tmp_path / "run"
     env = {**os.environ, "WANDB_MODE": "offline"}
-    done = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--data.dataset", str(smoke_benchmark),
-                           "--run.dir", str(run)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "recipes/sft.py",
+            "--preset",
+            "smoke",
+            "--data.dataset",
+            str(smoke_benchmark),
+            "--run.dir",
+            str(run),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"final checkpoint: {(run / 'checkpoints' / 'last.pt').resolve()}" in done.stdout
     rows = read_metrics(run)
@@ -110,16 +144,40 @@ def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark)
     policy, payload = policy_from_checkpoint(run / "checkpoints" / "last.pt")
     assert payload["step"] == 40 and policy.normalizer.action_std.shape == (20, 2)
     # a second run into the same directory is refused, not overwritten
-    again = subprocess.run([sys.executable, "recipes/sft.py", "--preset", "smoke", "--data.dataset",
-                            str(smoke_benchmark), "--run.dir", str(run)], cwd=ROOT, env=env, capture_output=True,
-                           text=True, timeout=300)
+    again = subprocess.run(
+        [
+            sys.executable,
+            "recipes/sft.py",
+            "--preset",
+            "smoke",
+            "--data.dataset",
+            str(smoke_benchmark),
+            "--run.dir",
+            str(run),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert again.returncode != 0 and "--run.resume true" in again.stderr
 
 
 def test_resume_is_exact(tmp_path, smoke_benchmark, load_recipe):
     """6 steps in one go == 3 steps, Ctrl-C, --resume, 3 more steps: same losses, same weights."""
     sft = load_recipe("sft")
-    common = ["--data.dataset", str(smoke_benchmark), *TINY, "--eval.every", "1000", "--run.log_every", "1", "--optim.steps", "6"]
+    common = [
+        "--data.dataset",
+        str(smoke_benchmark),
+        *TINY,
+        "--eval.every",
+        "1000",
+        "--run.log_every",
+        "1",
+        "--optim.steps",
+        "6",
+    ]
     full = sft.main([*common, "--run.dir", str(tmp_path / "full"), "--run.checkpoint_every", "6"])
     split = tmp_path / "split"
     argv = [*common, "--run.dir", str(split), "--run.checkpoint_every", "100"]
@@ -135,8 +193,12 @@ def test_resume_is_exact(tmp_path, smoke_benchmark, load_recipe):
     # Each segment records the machine it ran on (results are bit-exact per machine, not across CPU ISAs).
     segments = [json.loads(line) for line in (split / "machines.jsonl").read_text().splitlines()]
     assert [s["resume"] for s in segments] == [False, True]
-    assert all(s["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and s["threads"] == 2
-               and s["torch"] == torch.__version__ for s in segments)
+    assert all(
+        s["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        and s["threads"] == 2
+        and s["torch"] == torch.__version__
+        for s in segments
+    )
 
 
 def _interrupt_after(sft, argv, stop_at):
@@ -162,8 +224,9 @@ def _interrupt_after(sft, argv, stop_at):
         signal.signal(signal.SIGINT, old)
 
 
-def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tmp_path, smoke_benchmark,
-                                                                               monkeypatch, load_recipe):
+def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(
+    tmp_path, smoke_benchmark, monkeypatch, load_recipe
+):
     sft = load_recipe("sft")
     real = FlowMatchingLoss.forward
     calls = {"n": 0}
@@ -179,8 +242,21 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tm
     run = tmp_path / "nan"
     old = signal.getsignal(signal.SIGINT)
     with pytest.raises(SystemExit) as exc:
-        sft.main(["--data.dataset", str(smoke_benchmark), *TINY, "--run.dir", str(run), "--optim.steps", "10",
-                  "--run.checkpoint_every", "2", "--eval.every", "1000"])
+        sft.main(
+            [
+                "--data.dataset",
+                str(smoke_benchmark),
+                *TINY,
+                "--run.dir",
+                str(run),
+                "--optim.steps",
+                "10",
+                "--run.checkpoint_every",
+                "2",
+                "--eval.every",
+                "1000",
+            ]
+        )
     signal.signal(signal.SIGINT, old)
     assert "non-finite loss at step 5" in str(exc.value.code)
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 4
@@ -206,8 +282,19 @@ def test_missing_dataset_and_corrupt_checkpoint_are_clear_errors(tmp_path, load_
 def test_checkpoints_load_with_weights_only(tmp_path, smoke_benchmark, load_recipe):
     sft = load_recipe("sft")
     old = signal.getsignal(signal.SIGINT)
-    path = sft.main(["--data.dataset", str(smoke_benchmark), *TINY, "--run.dir", str(tmp_path / "w"), "--optim.steps", "2",
-                     "--eval.every", "1000"])
+    path = sft.main(
+        [
+            "--data.dataset",
+            str(smoke_benchmark),
+            *TINY,
+            "--run.dir",
+            str(tmp_path / "w"),
+            "--optim.steps",
+            "2",
+            "--eval.every",
+            "1000",
+        ]
+    )
     signal.signal(signal.SIGINT, old)
     payload = torch.load(path, weights_only=True)
     assert {"model", "optimizer", "scheduler", "rng", "config", "step", "model_config"} <= set(payload)

@@ -38,8 +38,12 @@ def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch)
     monkeypatch.setenv("WANDB_MODE", "online")
     log = MetricLogger(tmp_path, "t", {}, project="p", entity="team", group="g", tags=("a", "b"))
     assert log.mode == "online" and made[-1]["offline"] is False
-    assert (made[-1]["project"], made[-1]["entity"], made[-1]["group"], made[-1]["tags"]) == ("p", "team", "g",
-                                                                                               ["a", "b"])
+    assert (made[-1]["project"], made[-1]["entity"], made[-1]["group"], made[-1]["tags"]) == (
+        "p",
+        "team",
+        "g",
+        ["a", "b"],
+    )
     monkeypatch.delenv("WANDB_MODE")
     MetricLogger(tmp_path, "t", {})
     assert made[-1]["offline"] is True and made[-1]["id"] == made[0]["id"]  # a resume continues the same run
@@ -65,4 +69,6 @@ def test_figures_are_logged_as_images(tmp_path, monkeypatch, wandb_history):
     rows = [r for r in wandb_history(tmp_path / "run") if "report/curve/_type" in r]  # nested: <key>/<field>
     assert len(rows) == 1 and rows[0]["report/curve/_type"] == "image-file"
     assert rows[0]["report/curve/caption"] == "a line" and rows[0]["_step"] == 3
-    assert json.loads((tmp_path / "run" / "metrics.jsonl").read_text())["images"] == {"report/curve": str(tmp_path / "curve.png")}
+    assert json.loads((tmp_path / "run" / "metrics.jsonl").read_text())["images"] == {
+        "report/curve": str(tmp_path / "curve.png")
+    }

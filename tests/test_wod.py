@@ -127,15 +127,44 @@ def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_
     bench = load_benchmark(root, ("observation.images.front", "observation.images.front_left"))
     assert bench.pool.frames.batch_size[0] == 6
 
-
     old = signal.getsignal(signal.SIGINT)
     cams = ["observation.images.front", "observation.images.front_left"]
-    ckpt = load_recipe("sft").main(["--preset", "smoke", "--data.dataset", str(root), "--data.image_keys", *cams, "--run.dir",
-                                    str(tmp_path / "sft"), "--run.wandb", "false", "--optim.steps", "4", "--eval.every", "2",
-                                    "--optim.batch_size", "4"])
-    best = load_recipe("grpo_multi_intent").main(["--preset", "smoke", "--init.sft_checkpoint", str(ckpt), "--run.dir",
-                                           str(tmp_path / "grpo"), "--run.wandb", "false", "--optim.iterations", "2",
-                                           "--groups.scenes_per_batch", "1"])
+    ckpt = load_recipe("sft").main(
+        [
+            "--preset",
+            "smoke",
+            "--data.dataset",
+            str(root),
+            "--data.image_keys",
+            *cams,
+            "--run.dir",
+            str(tmp_path / "sft"),
+            "--run.wandb",
+            "false",
+            "--optim.steps",
+            "4",
+            "--eval.every",
+            "2",
+            "--optim.batch_size",
+            "4",
+        ]
+    )
+    best = load_recipe("grpo_multi_intent").main(
+        [
+            "--preset",
+            "smoke",
+            "--init.sft_checkpoint",
+            str(ckpt),
+            "--run.dir",
+            str(tmp_path / "grpo"),
+            "--run.wandb",
+            "false",
+            "--optim.iterations",
+            "2",
+            "--groups.scenes_per_batch",
+            "1",
+        ]
+    )
     signal.signal(signal.SIGINT, old)
     assert best.exists()
 
@@ -143,8 +172,9 @@ def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_
 def test_submission_round_trip(tmp_path):
     names = ["seqA-000", "seqA-001"]
     traj = torch.randn(2, 20, 2)
-    path = write_submission(tmp_path / "sub.binproto", names, traj, account_name="me@x", method_name="dial_trl",
-                            authors=["A", "B"])
+    path = write_submission(
+        tmp_path / "sub.binproto", names, traj, account_name="me@x", method_name="dial_trl", authors=["A", "B"]
+    )
     sub = validate_submission(path.read_bytes(), names)
     assert sub.unique_method_name == "dial_trl" and list(sub.authors) == ["A", "B"]
     assert np.allclose(sub.predictions[1].trajectory.pos_y, traj[1, :, 1].numpy(), atol=1e-6)

@@ -52,10 +52,15 @@ def main() -> None:
     b, k = args.scenes, args.group
     policy = FlowPolicy(Normalizer.identity(), dim=args.dim)
     actor = IntentFlowActor(policy, "cps", 0.5, args.steps, share_prefix=True)
-    scenes = TensorDict({
-        keys.STATE: torch.randn(b, 16, 6), keys.INIT_SPEED: torch.rand(b, 1) * 20,
-        keys.ROUTE: torch.randint(0, 4, (b, 1)), keys.BEV: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
-    }, batch_size=[b])
+    scenes = TensorDict(
+        {
+            keys.STATE: torch.randn(b, 16, 6),
+            keys.INIT_SPEED: torch.rand(b, 1) * 20,
+            keys.ROUTE: torch.randint(0, 4, (b, 1)),
+            keys.BEV: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
+        },
+        batch_size=[b],
+    )
     td = scenes.unsqueeze(1).expand(b, k).clone()
     td[keys.INTENT] = torch.arange(8).repeat_interleave(k // 8 if k >= 8 else 1)[:k].expand(b, k).unsqueeze(-1)
     n = b * k
@@ -77,12 +82,18 @@ def main() -> None:
     a, w = torch.randn(n * keys.FUTURE_STEPS, args.dim), torch.randn(args.dim, 4 * args.dim)
     t_mm = timed(lambda: a @ w, max(args.repeats, 10))
     mm_flops = 2 * a.shape[0] * a.shape[1] * w.shape[1] / t_mm
-    print(f"flow actor benchmark: B={b} scenes x K={k} rollouts, {args.steps} CPS steps, dim {args.dim}, "
-          f"{sum(q.numel() for q in policy.parameters()) / 1e6:.2f} M params, {torch.get_num_threads()} threads")
-    print(f"  sampling (with path log-prob): {t_sample * 1e3:8.1f} ms  {n / t_sample:9.0f} traj/s  "
-          f"{f_sample / t_sample / 1e9:6.1f} GFLOP/s  ({f_sample / t_sample / mm_flops:.2f}x matmul)")
-    print(f"  replay forward + backward    : {t_replay * 1e3:8.1f} ms  {n / t_replay:9.0f} traj/s  "
-          f"{f_replay / t_replay / 1e9:6.1f} GFLOP/s  ({f_replay / t_replay / mm_flops:.2f}x matmul)")
+    print(
+        f"flow actor benchmark: B={b} scenes x K={k} rollouts, {args.steps} CPS steps, dim {args.dim}, "
+        f"{sum(q.numel() for q in policy.parameters()) / 1e6:.2f} M params, {torch.get_num_threads()} threads"
+    )
+    print(
+        f"  sampling (with path log-prob): {t_sample * 1e3:8.1f} ms  {n / t_sample:9.0f} traj/s  "
+        f"{f_sample / t_sample / 1e9:6.1f} GFLOP/s  ({f_sample / t_sample / mm_flops:.2f}x matmul)"
+    )
+    print(
+        f"  replay forward + backward    : {t_replay * 1e3:8.1f} ms  {n / t_replay:9.0f} traj/s  "
+        f"{f_replay / t_replay / 1e9:6.1f} GFLOP/s  ({f_replay / t_replay / mm_flops:.2f}x matmul)"
+    )
     print(f"  plain matmul {tuple(a.shape)} @ {tuple(w.shape)}: {mm_flops / 1e9:6.1f} GFLOP/s (reference)")
 
 

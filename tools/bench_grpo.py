@@ -41,12 +41,18 @@ def torchrl_iteration(collector, loss_fn, optimizer, minibatches: int) -> dict[s
         (out["loss_objective"] + out["loss_kl_ref"]).backward()
         optimizer.step()
     t2 = time.perf_counter()
-    return {"collect": t1 - t0, "policy": collector.timings["policy"], "reward": collector.timings["env_step"],
-            "update": t2 - t1, "total": t2 - t0}
+    return {
+        "collect": t1 - t0,
+        "policy": collector.timings["policy"],
+        "reward": collector.timings["env_step"],
+        "update": t2 - t1,
+        "total": t2 - t0,
+    }
 
 
-def plain_iteration(policy, ref_policy, optimizer, scenes, order, g: int, k: int, steps: int, minibatches: int,
-                    gen: torch.Generator) -> dict[str, float]:
+def plain_iteration(
+    policy, ref_policy, optimizer, scenes, order, g: int, k: int, steps: int, minibatches: int, gen: torch.Generator
+) -> dict[str, float]:
     t0 = time.perf_counter()
     idx = order[:g]
     obs = {key: scenes[key][idx] for key in policy.observation_keys}
@@ -55,9 +61,16 @@ def plain_iteration(policy, ref_policy, optimizer, scenes, order, g: int, k: int
     times = flow_time.time_grid(steps)
     with torch.no_grad():
         prefix = policy.encode(obs)
-        chain, step_lp = sample_chain(lambda x, t, c, q: policy.velocity(prefix[q], x, t, c),
-                                      torch.randn(g * k, 20, 2, generator=gen), intents, group, times, "cps", 0.5,
-                                      generator=gen)
+        chain, step_lp = sample_chain(
+            lambda x, t, c, q: policy.velocity(prefix[q], x, t, c),
+            torch.randn(g * k, 20, 2, generator=gen),
+            intents,
+            group,
+            times,
+            "cps",
+            0.5,
+            generator=gen,
+        )
     old = step_lp.sum(-1).reshape(g, k)
     t1 = time.perf_counter()
     pred = policy.normalizer.denormalize_action(chain[:, -1]).reshape(g, k, 20, 2)
@@ -74,9 +87,19 @@ def plain_iteration(policy, ref_policy, optimizer, scenes, order, g: int, k: int
 
         def logp(p, mobs=mobs, mb=mb, grp=grp, m=m):
             pre = p.encode(mobs)
-            return replay_step_log_prob(lambda x, t, c, q: p.velocity(pre[q], x, t, c),
-                                        chain_g[mb].reshape(m * k, *chain.shape[1:]), intents_g[mb].reshape(-1),
-                                        grp, times, "cps", 0.5).sum(-1).reshape(m, k)
+            return (
+                replay_step_log_prob(
+                    lambda x, t, c, q: p.velocity(pre[q], x, t, c),
+                    chain_g[mb].reshape(m * k, *chain.shape[1:]),
+                    intents_g[mb].reshape(-1),
+                    grp,
+                    times,
+                    "cps",
+                    0.5,
+                )
+                .sum(-1)
+                .reshape(m, k)
+            )
 
         cur = logp(policy)
         with torch.no_grad():
@@ -119,8 +142,18 @@ def main() -> None:
     rows_a, rows_b = [], []
     for i in range(args.iterations + 1):  # the first iteration of each is a warm-up
         ra = torchrl_iteration(collector, loss_fn, opt_a, 2)
-        rb = plain_iteration(policy_b, ref_policy, opt_b, scenes, torch.randperm(64, generator=gen), args.scenes,
-                             args.group, args.steps, 2, gen)
+        rb = plain_iteration(
+            policy_b,
+            ref_policy,
+            opt_b,
+            scenes,
+            torch.randperm(64, generator=gen),
+            args.scenes,
+            args.group,
+            args.steps,
+            2,
+            gen,
+        )
         if i:
             rows_a.append(ra)
             rows_b.append(rb)
@@ -128,8 +161,10 @@ def main() -> None:
     def mean(rows, key):
         return sum(r[key] for r in rows) / len(rows)
 
-    print(f"GRPO iteration benchmark: {args.scenes} scenes x K={args.group}, CPS {args.steps} steps, dim {args.dim}, "
-          f"2 minibatches, {args.iterations} timed iterations, {torch.get_num_threads()} threads")
+    print(
+        f"GRPO iteration benchmark: {args.scenes} scenes x K={args.group}, CPS {args.steps} steps, dim {args.dim}, "
+        f"2 minibatches, {args.iterations} timed iterations, {torch.get_num_threads()} threads"
+    )
     print(f"  {'phase':10s} {'TorchRL (s)':>12s} {'plain (s)':>10s} {'ratio':>7s}")
     for key in ("policy", "reward", "update", "total"):
         a, b = mean(rows_a, key), mean(rows_b, key)

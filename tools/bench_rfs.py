@@ -61,8 +61,9 @@ def main() -> None:
     b, i = args.frames, args.trajectories
     tt = torch.arange(1, 21) * 0.25
     v = torch.rand(b, generator=g) * 20
-    raters = torch.stack([v[:, None, None] * tt * torch.ones(b, 3, 1),
-                          torch.randn(b, 3, 1, generator=g) * tt / 5], dim=-1)
+    raters = torch.stack(
+        [v[:, None, None] * tt * torch.ones(b, 3, 1), torch.randn(b, 3, 1, generator=g) * tt / 5], dim=-1
+    )
     labels = torch.randint(0, 11, (b, 3), generator=g).float()
     preds = raters[:, :1] + torch.randn(b, i, 20, 2, generator=g)
 
@@ -83,8 +84,7 @@ def main() -> None:
 
     print(f"RFS benchmark: B={b} frames x I={i} trajectories, torch threads={torch.get_num_threads()}")
     print(f"  vectorised torch : {torch_s * 1e3:9.2f} ms/batch  {b / torch_s:12.0f} frames/s")
-    print(f"  NumPy frame loop : {loop_s * 1e3:9.2f} ms/batch  {b / loop_s:12.0f} frames/s "
-          f"(timed on {n} frames)")
+    print(f"  NumPy frame loop : {loop_s * 1e3:9.2f} ms/batch  {b / loop_s:12.0f} frames/s (timed on {n} frames)")
     print(f"  speed-up         : {loop_s / torch_s:9.1f}x   (max |diff| on the subset {max_err:.2e})")
 
 

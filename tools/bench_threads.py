@@ -68,13 +68,20 @@ def run_config(threads: int, policy: str | None, neighbours: int, seconds: float
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
     if policy is not None:
         env["OMP_WAIT_POLICY"] = policy
-    others = [subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env={**env, "OMP_NUM_THREADS": "1"})
-              for _ in range(neighbours)]
+    others = [
+        subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env={**env, "OMP_NUM_THREADS": "1"})
+        for _ in range(neighbours)
+    ]
     if others:
         time.sleep(1.5)  # let them import torch and start computing
     try:
-        out = subprocess.run([sys.executable, "-c", WORKER, str(threads), str(seconds)], env=env,
-                             capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", WORKER, str(threads), str(seconds)],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
     finally:
         for other in others:
             other.kill()
@@ -96,24 +103,39 @@ def main() -> None:
             idle = run_config(threads, policy, 0, args.seconds)
             shared = run_config(threads, policy, 1, args.seconds)
             crowded = run_config(threads, policy, 2, args.seconds)
-            rows.append({"threads": threads, "wait_policy": policy or "unset (libgomp default)",
-                         "idle_steps_per_s": round(idle, 3), "neighbour_steps_per_s": round(shared, 3),
-                         "two_neighbours_steps_per_s": round(crowded, 3),
-                         "neighbour_over_idle": round(shared / idle, 3)})
+            rows.append(
+                {
+                    "threads": threads,
+                    "wait_policy": policy or "unset (libgomp default)",
+                    "idle_steps_per_s": round(idle, 3),
+                    "neighbour_steps_per_s": round(shared, 3),
+                    "two_neighbours_steps_per_s": round(crowded, 3),
+                    "neighbour_over_idle": round(shared / idle, 3),
+                }
+            )
     default = next(r for r in rows if r["threads"] == DEFAULT_THREADS and r["wait_policy"] == DEFAULT_WAIT_POLICY)
-    print(f"SFT steps/s (default model, batch 64), {os.cpu_count()} cores; default = {DEFAULT_THREADS} thread(s), "
-          f"OMP_WAIT_POLICY={DEFAULT_WAIT_POLICY}")
-    print(f"{'threads':>7} {'wait policy':>26} {'idle':>7} {'beside 1':>9} {'beside 2':>9} {'beside 1/idle':>13} "
-          f"{'idle/default idle':>17}")
+    print(
+        f"SFT steps/s (default model, batch 64), {os.cpu_count()} cores; default = {DEFAULT_THREADS} thread(s), "
+        f"OMP_WAIT_POLICY={DEFAULT_WAIT_POLICY}"
+    )
+    print(
+        f"{'threads':>7} {'wait policy':>26} {'idle':>7} {'beside 1':>9} {'beside 2':>9} {'beside 1/idle':>13} "
+        f"{'idle/default idle':>17}"
+    )
     for r in rows:
         r["idle_over_default_idle"] = round(r["idle_steps_per_s"] / default["idle_steps_per_s"], 3)
-        print(f"{r['threads']:>7} {r['wait_policy']:>26} {r['idle_steps_per_s']:>7.2f} "
-              f"{r['neighbour_steps_per_s']:>9.2f} {r['two_neighbours_steps_per_s']:>9.2f} "
-              f"{r['neighbour_over_idle']:>13.2f} {r['idle_over_default_idle']:>17.2f}")
+        print(
+            f"{r['threads']:>7} {r['wait_policy']:>26} {r['idle_steps_per_s']:>7.2f} "
+            f"{r['neighbour_steps_per_s']:>9.2f} {r['two_neighbours_steps_per_s']:>9.2f} "
+            f"{r['neighbour_over_idle']:>13.2f} {r['idle_over_default_idle']:>17.2f}"
+        )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"bench": "threads", "cpu_count": os.cpu_count(), "rows": rows,
-                                               "seconds": args.seconds}, indent=1))
+        Path(args.json).write_text(
+            json.dumps(
+                {"bench": "threads", "cpu_count": os.cpu_count(), "rows": rows, "seconds": args.seconds}, indent=1
+            )
+        )
 
 
 if __name__ == "__main__":

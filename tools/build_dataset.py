@@ -31,9 +31,12 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     p.add_argument("--train-sequences", type=int, default=None)
     p.add_argument("--pool-sequences", type=int, default=None)
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing build of another config (only ever a directory that is one of our "
-                        "builds: never a folder with other files, the working directory or the checkout)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing build of another config (only ever a directory that is one of our "
+        "builds: never a folder with other files, the working directory or the checkout)",
+    )
     p.add_argument("--properties", metavar="DIR", help="only measure and print the properties of a build")
     args = p.parse_args()
     if args.properties:

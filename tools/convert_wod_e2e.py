@@ -28,8 +28,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--input", required=True, help="glob of TFRecord shards (quote it)")
     p.add_argument("--out", required=True, help="output dataset directory, e.g. datasets/wod_e2e/val")
-    p.add_argument("--split", choices=["train", "val", "test"], default=None,
-                   help="default: from the --out folder name (train / val / test)")
+    p.add_argument(
+        "--split",
+        choices=["train", "val", "test"],
+        default=None,
+        help="default: from the --out folder name (train / val / test)",
+    )
     p.add_argument("--cameras", nargs="+", default=["FRONT_LEFT", "FRONT", "FRONT_RIGHT"])
     p.add_argument("--image-size", type=int, nargs=2, default=[64, 96], metavar=("H", "W"))
     p.add_argument("--sequences-per-part", type=int, default=50)
@@ -42,15 +46,22 @@ def main() -> None:
     split = args.split or out.name
     if split not in ("train", "val", "test"):
         sys.exit("error: pass --split (train, val or test)")
-    opts = ConvertOptions(split=split, cameras=tuple(args.cameras), image_size=tuple(args.image_size),
-                          sequences_per_part=args.sequences_per_part, verify_crc=not args.no_verify_crc)
+    opts = ConvertOptions(
+        split=split,
+        cameras=tuple(args.cameras),
+        image_size=tuple(args.image_size),
+        sequences_per_part=args.sequences_per_part,
+        verify_crc=not args.no_verify_crc,
+    )
     try:
         stats = convert_wod_e2e(inputs, out, opts)
     except (TFRecordError, FileExistsError, ValueError) as err:
         sys.exit(f"error: {err}")
-    print(f"converted {stats.records} records of {stats.sequences} sequences → {stats.frames_written} frames at "
-          f"{out} (dropped {stats.frames_without_raters} frames without rated raters, "
-          f"{stats.unrated_rater_trajectories} unrated rater trajectories)")
+    print(
+        f"converted {stats.records} records of {stats.sequences} sequences → {stats.frames_written} frames at "
+        f"{out} (dropped {stats.frames_without_raters} frames without rated raters, "
+        f"{stats.unrated_rater_trajectories} unrated rater trajectories)"
+    )
     if (out.parent / "train" / "meta").exists() and (out.parent / "val" / "meta").exists():
         print(f"benchmark root ready for the recipes: {write_benchmark_meta(out.parent)}")
 

@@ -1,6 +1,6 @@
 """Render rater-labelled pool frames as PNG: the BEV, the logged future, the raters with their scores.
 
-    python tools/show_frame.py --bench datasets/highway_e2e --frames 0 5 17 --out docs/pool_frames.png
+python tools/show_frame.py --bench datasets/highway_e2e --frames 0 5 17 --out docs/pool_frames.png
 """
 
 from __future__ import annotations
@@ -33,12 +33,14 @@ def main() -> None:
     fig, axes = plt.subplots(1, len(args.frames), figsize=(4.4 * len(args.frames), 4.6), squeeze=False)
     for ax, i in zip(axes[0], args.frames, strict=True):
         rt, rs, v = f[keys.RATER_TRAJECTORIES][i], f[keys.RATER_SCORES][i], f[keys.INIT_SPEED][i]
-        rfs = rater_feedback_score(f[keys.ACTION][i:i + 1], rt[None], rs[None], v).score
+        rfs = rater_feedback_score(f[keys.ACTION][i : i + 1], rt[None], rs[None], v).score
         ri = label_intents(rt, v.expand(3))
         seq = pool.sequence_ids[int(f[keys.EPISODE_INDEX][i])]
-        title = (f"{seq}  v0={float(v):.1f} m/s  logged RFS {float(rfs):.2f}\n"
-                 f"logged: {Intent(int(f[keys.INTENT][i])).name.lower()}; raters: "
-                 + ", ".join(Intent(int(k)).name.lower() for k in ri).replace("lane_change", "lc"))
+        title = (
+            f"{seq}  v0={float(v):.1f} m/s  logged RFS {float(rfs):.2f}\n"
+            f"logged: {Intent(int(f[keys.INTENT][i])).name.lower()}; raters: "
+            + ", ".join(Intent(int(k)).name.lower() for k in ri).replace("lane_change", "lc")
+        )
         plot_frame(ax, f[keys.BEV][i].numpy(), f[keys.ACTION][i].numpy(), rt.numpy(), rs.tolist(), title=title)
     fig.tight_layout()
     fig.savefig(args.out, dpi=150)

@@ -36,11 +36,17 @@ def main() -> None:
     p.add_argument("--affiliation", default="")
     p.add_argument("--description", default="DIAL: intent-conditioned CFG flow policy + multi-intent GRPO")
     p.add_argument("--method-link", default="", help="URL describing the method (paper, code)")
-    p.add_argument("--uses-public-model-pretraining", action="store_true",
-                   help="the model starts from publicly available pretrained weights")
+    p.add_argument(
+        "--uses-public-model-pretraining",
+        action="store_true",
+        help="the model starts from publicly available pretrained weights",
+    )
     p.add_argument("--public-model-names", nargs="*", default=[], help="names of those public models")
-    p.add_argument("--num-model-parameters", default="",
-                   help="parameter count as the proto asks (e.g. 200K); default: counted from the checkpoint")
+    p.add_argument(
+        "--num-model-parameters",
+        default="",
+        help="parameter count as the proto asks (e.g. 200K); default: counted from the checkpoint",
+    )
     p.add_argument("--cfg-weight", type=float, default=1.5)
     p.add_argument("--num-steps", type=int, default=10)
     args = p.parse_args()
@@ -53,11 +59,20 @@ def main() -> None:
     with torch.no_grad():
         traj, _ = deployment_trajectories(policy, table.frames, args.cfg_weight, args.num_steps)
     n_params = args.num_model_parameters or sum(q.numel() for q in policy.parameters())
-    path = write_submission(args.out, names, traj, account_name=args.account_name, method_name=args.method_name,
-                            authors=args.authors, affiliation=args.affiliation, description=args.description,
-                            method_link=args.method_link,
-                            uses_public_model_pretraining=args.uses_public_model_pretraining,
-                            public_model_names=args.public_model_names, num_model_parameters=n_params)
+    path = write_submission(
+        args.out,
+        names,
+        traj,
+        account_name=args.account_name,
+        method_name=args.method_name,
+        authors=args.authors,
+        affiliation=args.affiliation,
+        description=args.description,
+        method_link=args.method_link,
+        uses_public_model_pretraining=args.uses_public_model_pretraining,
+        public_model_names=args.public_model_names,
+        num_model_parameters=n_params,
+    )
     print(f"wrote and validated {path} ({len(names)} frames)")
 
 

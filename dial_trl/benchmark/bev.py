@@ -44,10 +44,17 @@ def _box(center: np.ndarray, heading: float, length: float, width: float) -> np.
     return center + corners @ np.array([[c, s], [-s, c]])
 
 
-def render_bev(road_map: RoadMap, ego_xy: np.ndarray, ego_heading: float, ego_size: tuple[float, float],
-               others_xy: np.ndarray, others_heading: np.ndarray, others_size: np.ndarray,
-               others_xy_past: np.ndarray | None = None, others_heading_past: np.ndarray | None = None
-               ) -> np.ndarray:
+def render_bev(
+    road_map: RoadMap,
+    ego_xy: np.ndarray,
+    ego_heading: float,
+    ego_size: tuple[float, float],
+    others_xy: np.ndarray,
+    others_heading: np.ndarray,
+    others_size: np.ndarray,
+    others_xy_past: np.ndarray | None = None,
+    others_heading_past: np.ndarray | None = None,
+) -> np.ndarray:
     """Rasterise one frame; returns uint8 [64, 64, 3]. Absent vehicles are NaN rows in ``others_*``."""
     layers = [Image.new("L", (BEV_SIZE, BEV_SIZE), 0) for _ in range(3)]
     draws = [ImageDraw.Draw(im) for im in layers]

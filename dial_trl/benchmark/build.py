@@ -53,7 +53,8 @@ class BuildConfig:
     frame_every_s: float = 0.5
     seed: int = 0
     scenario_weights: dict[str, float] = field(
-        default_factory=lambda: {name: s.weight for name, s in SCENARIOS.items()})
+        default_factory=lambda: {name: s.weight for name, s in SCENARIOS.items()}
+    )
 
     @property
     def fps(self) -> int:
@@ -69,8 +70,9 @@ class BuildConfig:
         frame and rater code) and the simulator's version. Worker count and machine never change the data."""
         from importlib.metadata import version
 
-        blob = json.dumps({"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **asdict(self)},
-                          sort_keys=True)
+        blob = json.dumps(
+            {"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **asdict(self)}, sort_keys=True
+        )
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -91,8 +93,11 @@ def features(labelled: bool) -> dict[str, dict]:
         keys.INTENT: {"dtype": "int64", "shape": (1,), "names": None},
     }
     if labelled:
-        f[keys.RATER_TRAJECTORIES] = {"dtype": "float32", "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
-                                      "names": None}
+        f[keys.RATER_TRAJECTORIES] = {
+            "dtype": "float32",
+            "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
+            "names": None,
+        }
         f[keys.RATER_SCORES] = {"dtype": "float32", "shape": (keys.NUM_RATERS,), "names": None}
     return f
 
@@ -103,15 +108,23 @@ def make_tasks(config: BuildConfig) -> tuple[list[SequenceTask], list[SequenceTa
     w = np.array([config.scenario_weights[n] for n in names], dtype=float)
     rng = np.random.default_rng(config.seed)
     out = []
-    for split, count, tag, offset in (("train", config.num_train_sequences, "t", 0),
-                                      ("pool", config.num_pool_sequences, "v", 5_000_000)):
+    for split, count, tag, offset in (
+        ("train", config.num_train_sequences, "t", 0),
+        ("pool", config.num_pool_sequences, "v", 5_000_000),
+    ):
         picks = rng.choice(len(names), size=count, p=w / w.sum())
         tasks = []
         for i, k in enumerate(picks):
             sc = SCENARIOS[names[k]]
-            tasks.append(SequenceTask(f"{sc.id_prefix}-{tag}{i:05d}", sc.name,
-                                      config.seed * 10_000_019 + offset + i, split == "pool",
-                                      config.frame_every_s))
+            tasks.append(
+                SequenceTask(
+                    f"{sc.id_prefix}-{tag}{i:05d}",
+                    sc.name,
+                    config.seed * 10_000_019 + offset + i,
+                    split == "pool",
+                    config.frame_every_s,
+                )
+            )
         out.append(tasks)
     return out[0], out[1]
 
@@ -134,12 +147,27 @@ def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list
             for fr in seq.frames:
                 ds.add_frame({**fr, "task": TASK})
             ds.save_episode()
-            table.append({"episode_index": ep, "sequence_id": seq.task.sequence_id, "scenario": seq.task.scenario,
-                          "seed": seq.task.seed, "num_frames": len(seq.frames), "frame_times_s": seq.frame_times_s,
-                          "style": seq.style, **({"raters": seq.raters} if labelled else {})})
-    (root / "meta" / SEQUENCES_FILE).write_text(json.dumps(
-        [{"episode_index": r["episode_index"], "sequence_id": r["sequence_id"], "scenario": r["scenario"]}
-         for r in table], indent=0))
+            table.append(
+                {
+                    "episode_index": ep,
+                    "sequence_id": seq.task.sequence_id,
+                    "scenario": seq.task.scenario,
+                    "seed": seq.task.seed,
+                    "num_frames": len(seq.frames),
+                    "frame_times_s": seq.frame_times_s,
+                    "style": seq.style,
+                    **({"raters": seq.raters} if labelled else {}),
+                }
+            )
+    (root / "meta" / SEQUENCES_FILE).write_text(
+        json.dumps(
+            [
+                {"episode_index": r["episode_index"], "sequence_id": r["sequence_id"], "scenario": r["scenario"]}
+                for r in table
+            ],
+            indent=0,
+        )
+    )
 
 
 BUILD_ENTRIES = frozenset({META_FILE, "README.md", TRAIN_DIR, POOL_DIR})
@@ -211,8 +239,7 @@ def remove_stale_build_dirs(out: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
-def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = None,
-                    overwrite: bool = False) -> Path:
+def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = None, overwrite: bool = False) -> Path:
     """Build into ``out`` (see module doc) and return it.
 
     An intact existing build with the same content hash is reused; one that fails its file manifest is rebuilt.
@@ -232,8 +259,10 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
     if out.exists():
         meta = read_build_meta(out) if out.is_dir() else None
         if meta is None:
-            raise BuildError(f"{out} exists and is not a benchmark build (no {META_FILE} of ours, or other files "
-                             "in it); it is never overwritten. Choose another --out.")
+            raise BuildError(
+                f"{out} exists and is not a benchmark build (no {META_FILE} of ours, or other files "
+                "in it); it is never overwritten. Choose another --out."
+            )
         found = meta.get("content_hash")
         if found == digest and build_is_intact(out, meta):
             print(f"[build] {out} already holds this build (hash {digest}); reusing it")
@@ -241,8 +270,10 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
         if found == digest:
             print(f"[build] {out} holds this build but its files are damaged or incomplete; rebuilding it")
         elif not overwrite:
-            raise BuildError(f"{out} holds another build ({found}), not {digest}. Choose another --out, or pass "
-                             "--overwrite to replace that build.")
+            raise BuildError(
+                f"{out} holds another build ({found}), not {digest}. Choose another --out, or pass "
+                "--overwrite to replace that build."
+            )
         why = protected_path(out)
         if why:
             raise BuildError(f"refusing to replace {out}: {why}")
@@ -255,12 +286,19 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
     try:
         train_tasks, pool_tasks = make_tasks(config)
         tables: dict[str, list[dict]] = {"train": [], "rfs_pool": []}
-        _write(tmp / TRAIN_DIR, _run_tasks(train_tasks, workers, "train sequences"), False, tables["train"],
-               config.fps)
-        _write(tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"],
-               config.fps)
-        meta = {"benchmark_version": BENCHMARK_VERSION, "content_hash": digest, "config": asdict(config),
-                "fps": config.fps, "sequences": tables, "build_seconds": None, "properties": None}
+        _write(tmp / TRAIN_DIR, _run_tasks(train_tasks, workers, "train sequences"), False, tables["train"], config.fps)
+        _write(
+            tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"], config.fps
+        )
+        meta = {
+            "benchmark_version": BENCHMARK_VERSION,
+            "content_hash": digest,
+            "config": asdict(config),
+            "fps": config.fps,
+            "sequences": tables,
+            "build_seconds": None,
+            "properties": None,
+        }
         (tmp / META_FILE).write_text(json.dumps(meta))
         meta["properties"] = measure_properties(tmp)
         meta["build_seconds"] = round(time.perf_counter() - t0, 1)
@@ -271,8 +309,9 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
     except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)  # nothing half-built survives an error, Ctrl-C or a full disk
         if isinstance(err, Exception) and is_disk_full(err):
-            raise BuildError(f"disk full while building {out} (nothing was left behind); free space on "
-                             f"{out.parent} and rerun") from err
+            raise BuildError(
+                f"disk full while building {out} (nothing was left behind); free space on {out.parent} and rerun"
+            ) from err
         raise
     if out.exists():
         shutil.rmtree(out)

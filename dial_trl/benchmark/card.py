@@ -16,7 +16,7 @@ def _features_table(labelled: bool) -> str:
         "observation.init_speed": "ego speed at t = 0, m/s",
         "observation.route": "routing command: UNKNOWN=0, GO_STRAIGHT=1, GO_LEFT=2, GO_RIGHT=3",
         "observation.images.bev": "BEV raster 64x64, 1.25 m/px, ego at row 52 col 32 facing up; "
-                                  "ch0 drivable, ch1 centrelines, ch2 agents (now 1.0, 1 s ago 0.4, ego 0.6)",
+        "ch0 drivable, ch1 centrelines, ch2 agents (now 1.0, 1 s ago 0.4, ego 0.6)",
         "action": "logged future positions at 0.25 ... 5.0 s (4 Hz), m",
         "intent": "rule-derived intent of `action` (dial_trl.intents.Intent, 0-7)",
         "rater.trajectories": "three rater trajectories, 20 points each, m (padded as WOD-E2E)",
@@ -38,16 +38,16 @@ def write_card(root: Path, meta: dict) -> None:
     )
     body = f"""# dial_trl embedded benchmark (highway-env, WOD-E2E-shaped)
 
-Built by `python tools/build_dataset.py` (benchmark version {meta['benchmark_version']}, content hash
-`{meta['content_hash']}`, {meta['build_seconds']} s). Config: `{json.dumps(cfg)}`.
+Built by `python tools/build_dataset.py` (benchmark version {meta["benchmark_version"]}, content hash
+`{meta["content_hash"]}`, {meta["build_seconds"]} s). Config: `{json.dumps(cfg)}`.
 
 {common}
 ## Datasets
-- `train/`: {props['num_train_frames']} frames from {props['num_train_sequences']} sequences (every
-  {cfg['frame_every_s']} s with >= 4 s of past and 5 s of future). Scenarios: {props['train_scenarios']}.
-- `rfs_pool/`: {props['num_pool_frames']} rater-labelled frames, one per sequence. Scenarios:
-  {props['pool_scenarios']}. Split by `dial_trl.splits.split_sequences` (split_seed 43):
-  {props['pool_split']['rl_train']} RL-train / {props['pool_split']['held_out']} held-out.
+- `train/`: {props["num_train_frames"]} frames from {props["num_train_sequences"]} sequences (every
+  {cfg["frame_every_s"]} s with >= 4 s of past and 5 s of future). Scenarios: {props["train_scenarios"]}.
+- `rfs_pool/`: {props["num_pool_frames"]} rater-labelled frames, one per sequence. Scenarios:
+  {props["pool_scenarios"]}. Split by `dial_trl.splits.split_sequences` (split_seed 43):
+  {props["pool_split"]["rl_train"]} RL-train / {props["pool_split"]["held_out"]} held-out.
 
 ## Features (train)
 {_features_table(False)}
@@ -61,14 +61,14 @@ The pool adds `rater.trajectories` [3, 20, 2] and `rater.scores` [3].
 ## Measured properties
 | property | value | target |
 |---|---|---|
-| standard RFS of the logged future (pool) | {props['logged_rfs']:.3f} | 7.0-8.8 (WOD-E2E: 8.13) |
-| logged trust-region rate | {props['logged_trust_region_rate']:.1f}% | |
-| pool frames whose raters span >= 2 intents | {100 * props['rater_intent_span_2plus']:.1f}% | >= 40% |
-| top-rated intent differs from logged | {100 * props['top_rater_intent_differs']:.1f}% | >= 15% |
-| mean rater score by rank | {props['rater_score_mean_by_rank']} | |
+| standard RFS of the logged future (pool) | {props["logged_rfs"]:.3f} | 7.0-8.8 (WOD-E2E: 8.13) |
+| logged trust-region rate | {props["logged_trust_region_rate"]:.1f}% | |
+| pool frames whose raters span >= 2 intents | {100 * props["rater_intent_span_2plus"]:.1f}% | >= 40% |
+| top-rated intent differs from logged | {100 * props["top_rater_intent_differs"]:.1f}% | >= 15% |
+| mean rater score by rank | {props["rater_score_mean_by_rank"]} | |
 
-Training intent histogram: {props['train_intent_histogram']} (target: every intent >= 2%).
-Pool intent histogram: {props['pool_intent_histogram']}.
+Training intent histogram: {props["train_intent_histogram"]} (target: every intent >= 2%).
+Pool intent histogram: {props["pool_intent_histogram"]}.
 """
     (root / "README.md").write_text(body)
     for sub in ("train", "rfs_pool"):

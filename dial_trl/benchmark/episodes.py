@@ -61,6 +61,8 @@ def make_sequence(task: SequenceTask) -> SequenceData:
     frame[keys.RATER_TRAJECTORIES] = traj
     frame[keys.RATER_SCORES] = np.array([c.score for c in shown], dtype=np.float32)
     intents = label_intents(torch.as_tensor(traj), torch.full((3,), float(frame[keys.INIT_SPEED][0]))).tolist()
-    raters = [{"candidate": c.name, "score": c.score, "intent": int(k), "penalties": c.penalties}
-              for c, k in zip(shown, intents, strict=True)]
+    raters = [
+        {"candidate": c.name, "score": c.score, "intent": int(k), "penalties": c.penalties}
+        for c, k in zip(shown, intents, strict=True)
+    ]
     return SequenceData(task, [frame], [i0 / 20.0], raters=raters, style=dict(log.style))

@@ -36,7 +36,7 @@ def route_command(log: EpisodeLog, i0: int) -> int:
     """GO_LEFT / GO_RIGHT when the logged ego's net heading change over the next 8 s exceeds ±45°, else
     GO_STRAIGHT (a U-turn is reached by going left in right-hand traffic)."""
     end = min(i0 + int(ROUTE_LOOKAHEAD_S * SIM_HZ), log.num_steps - 1)
-    dpsi = np.unwrap(log.ego[i0:end + 1, 2])
+    dpsi = np.unwrap(log.ego[i0 : end + 1, 2])
     change = dpsi[-1] - dpsi[0]
     if change > ROUTE_TURN_RAD:
         return int(Route.GO_LEFT)
@@ -47,7 +47,7 @@ def route_command(log: EpisodeLog, i0: int) -> int:
 
 def future_world(log: EpisodeLog, i0: int) -> np.ndarray:
     """Logged future ego positions (world) at 0.25 … 5 s, [20, 2]."""
-    return log.ego[i0 + STEP: i0 + FUTURE_SPAN + 1: STEP, :2]
+    return log.ego[i0 + STEP : i0 + FUTURE_SPAN + 1 : STEP, :2]
 
 
 def make_frame(log: EpisodeLog, road_map: RoadMap, i0: int) -> dict[str, np.ndarray]:
@@ -61,15 +61,22 @@ def make_frame(log: EpisodeLog, road_map: RoadMap, i0: int) -> dict[str, np.ndar
     vel = log.ego[:, 4:6]
     acc = (vel[past_idx + 1] - vel[past_idx - 1]) * (SIM_HZ / 2.0)
     acc[-1] = (vel[i0] - vel[i0 - 1]) * SIM_HZ  # no look-ahead at t = 0
-    state = np.concatenate([to_ego(log.ego[past_idx, :2], origin, heading), vel[past_idx] @ rot.T, acc @ rot.T],
-                           axis=1)
+    state = np.concatenate([to_ego(log.ego[past_idx, :2], origin, heading), vel[past_idx] @ rot.T, acc @ rot.T], axis=1)
     future = to_ego(future_world(log, i0), origin, heading)
     init_speed = float(np.hypot(*state[-1, 2:4]))
-    intent = int(label_intents(torch.as_tensor(future[None], dtype=torch.float32),
-                               torch.tensor([init_speed]))[0])
+    intent = int(label_intents(torch.as_tensor(future[None], dtype=torch.float32), torch.tensor([init_speed]))[0])
     trail = max(i0 - int(TRAIL_S * SIM_HZ), 0)
-    bev = render_bev(road_map, origin, heading, log.ego_size, log.others_xy[i0], log.others_heading[i0],
-                     log.others_size, log.others_xy[trail], log.others_heading[trail])
+    bev = render_bev(
+        road_map,
+        origin,
+        heading,
+        log.ego_size,
+        log.others_xy[i0],
+        log.others_heading[i0],
+        log.others_size,
+        log.others_xy[trail],
+        log.others_heading[trail],
+    )
     return {
         keys.STATE: state.astype(np.float32),
         keys.INIT_SPEED: np.array([init_speed], dtype=np.float32),

@@ -29,12 +29,14 @@ def measure_properties(root: str | Path) -> dict:
     pool = load_frames(root / "rfs_pool", image_keys=())
     p = pool.frames
     v0 = p[keys.INIT_SPEED].reshape(-1)
-    res = rater_feedback_score(p[keys.ACTION].double(), p[keys.RATER_TRAJECTORIES].double(),
-                               p[keys.RATER_SCORES].double(), v0.double())
+    res = rater_feedback_score(
+        p[keys.ACTION].double(), p[keys.RATER_TRAJECTORIES].double(), p[keys.RATER_SCORES].double(), v0.double()
+    )
     summary = summarize_rfs(res.score, res.inside)
     n = p.batch_size[0]
-    rater_intents = label_intents(p[keys.RATER_TRAJECTORIES].reshape(-1, keys.FUTURE_STEPS, 2),
-                                  v0.repeat_interleave(keys.NUM_RATERS)).reshape(n, keys.NUM_RATERS)
+    rater_intents = label_intents(
+        p[keys.RATER_TRAJECTORIES].reshape(-1, keys.FUTURE_STEPS, 2), v0.repeat_interleave(keys.NUM_RATERS)
+    ).reshape(n, keys.NUM_RATERS)
     span = torch.tensor([len(set(r.tolist())) >= 2 for r in rater_intents], dtype=torch.float64)
     top = p[keys.RATER_SCORES].argmax(-1)
     top_intent = rater_intents.gather(1, top[:, None]).squeeze(1)

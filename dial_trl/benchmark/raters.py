@@ -70,7 +70,7 @@ def _paths(road_map: RoadMap, start: tuple, s0: float, length: float) -> list[tu
         lane = road_map.lanes[index]
         seg = lane.xy[lane.s >= s0] if not pts else lane.xy
         pts = pts + [seg]
-        got += (lane.s[-1] - (s0 if len(pts) == 1 else 0.0))
+        got += lane.s[-1] - (s0 if len(pts) == 1 else 0.0)
         roads = roads + (index[:2],)
         nxt = road_map.successors(index)
         if got >= length or not nxt or len(roads) > 6:
@@ -147,12 +147,11 @@ def _roads_of(road_map: RoadMap, pts: np.ndarray, heading: float) -> tuple:
 
 
 def _logged_roads(log: EpisodeLog, road_map: RoadMap, i0: int) -> tuple:
-    pts = log.ego[i0::STEP * 2, :2]
+    pts = log.ego[i0 :: STEP * 2, :2]
     return _roads_of(road_map, pts, float(log.ego[i0, 2]))
 
 
-def score_candidates(cands: list[Candidate], log: EpisodeLog, road_map: RoadMap, i0: int, speed_limit: float
-                     ) -> None:
+def score_candidates(cands: list[Candidate], log: EpisodeLog, road_map: RoadMap, i0: int, speed_limit: float) -> None:
     """Fill ``score``, ``intent`` and ``penalties`` of every candidate in place (rules in the module doc)."""
     fut = np.arange(i0 + STEP, i0 + FUTURE_SPAN + 1, STEP)
     others = log.others_xy[fut]  # [20, M, 2]
@@ -162,13 +161,12 @@ def score_candidates(cands: list[Candidate], log: EpisodeLog, road_map: RoadMap,
     origin, heading = log.ego[i0, :2], float(log.ego[i0, 2])
     v0 = float(np.hypot(*log.ego[i0, 4:6]))
     ego_pts = np.stack([to_ego(c.world, origin, heading) for c in cands])
-    intents = label_intents(torch.as_tensor(ego_pts, dtype=torch.float32),
-                            torch.full((len(cands),), v0)).tolist()
+    intents = label_intents(torch.as_tensor(ego_pts, dtype=torch.float32), torch.full((len(cands),), v0)).tolist()
     progress = []
     for c, intent in zip(cands, intents, strict=True):
         pen: dict[str, float] = {}
         pts = c.world
-        prev = np.concatenate([log.ego[i0:i0 + 1, :2], pts[:-1]])
+        prev = np.concatenate([log.ego[i0 : i0 + 1, :2], pts[:-1]])
         d = pts - prev
         hd = np.arctan2(d[:, 1], d[:, 0])
         hd = np.where(np.linalg.norm(d, axis=1) < 0.05, heading, hd)
@@ -205,8 +203,9 @@ def score_candidates(cands: list[Candidate], log: EpisodeLog, road_map: RoadMap,
         elif acc.max() > 3.5:
             pen["comfort"] = 1.0
         c.penalties, c.intent = pen, int(intent)
-        travelled = float(np.linalg.norm(np.diff(np.concatenate([log.ego[i0:i0 + 1, :2], pts]), axis=0),
-                                         axis=1).sum())
+        travelled = float(
+            np.linalg.norm(np.diff(np.concatenate([log.ego[i0 : i0 + 1, :2], pts]), axis=0), axis=1).sum()
+        )
         progress.append(travelled)
     unsafe = {"collision", "route", "off_road"}
     safe = [p for c, p in zip(cands, progress, strict=True) if not unsafe & set(c.penalties)]

@@ -29,17 +29,38 @@ class Scenario:
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in [
-        Scenario("highway", "highway-fast-v0",
-                 {"lanes_count": 4, "vehicles_count": 14, "vehicles_density": 1.2}, 20.0, (20.0, 32.0),
-                 weight=2.0, id_prefix="hw"),
+        Scenario(
+            "highway",
+            "highway-fast-v0",
+            {"lanes_count": 4, "vehicles_count": 14, "vehicles_density": 1.2},
+            20.0,
+            (20.0, 32.0),
+            weight=2.0,
+            id_prefix="hw",
+        ),
         Scenario("merge", "merge-v0", {}, 20.0, (18.0, 30.0), weight=1.0, id_prefix="mg"),
         Scenario("two_way", "two-way-v0", {}, 20.0, (14.0, 26.0), weight=1.0, id_prefix="tw"),
-        Scenario("intersection", "intersection-v0",
-                 {"destination": None, "initial_vehicle_count": 8, "spawn_probability": 0.0}, 16.0, (6.0, 11.0),
-                 # o1 = left, o2 = straight, o3 = right; right turns are short and rare elsewhere, so twice.
-                 destinations=("o1", "o2", "o3", "o3"), weight=2.0, id_prefix="ix"),
-        Scenario("roundabout", "roundabout-v0", {}, 18.0, (6.0, 12.0),
-                 destinations=("exr", "nxr", "wxr", "sxr"), weight=1.5, id_prefix="rb"),
+        Scenario(
+            "intersection",
+            "intersection-v0",
+            {"destination": None, "initial_vehicle_count": 8, "spawn_probability": 0.0},
+            16.0,
+            (6.0, 11.0),
+            # o1 = left, o2 = straight, o3 = right; right turns are short and rare elsewhere, so twice.
+            destinations=("o1", "o2", "o3", "o3"),
+            weight=2.0,
+            id_prefix="ix",
+        ),
+        Scenario(
+            "roundabout",
+            "roundabout-v0",
+            {},
+            18.0,
+            (6.0, 12.0),
+            destinations=("exr", "nxr", "wxr", "sxr"),
+            weight=1.5,
+            id_prefix="rb",
+        ),
         Scenario("u_turn", "u-turn-v0", {}, 18.0, (8.0, 14.0), weight=1.0, id_prefix="ut"),
     ]
 }

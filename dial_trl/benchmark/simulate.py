@@ -37,12 +37,15 @@ def restore_vehicle_class_defaults() -> None:
 
     from highway_env.vehicle import behavior, controller, kinematics
 
-    classes = [c for m in (kinematics, controller, behavior) for c in vars(m).values()
-               if isinstance(c, type) and c.__module__ == m.__name__]
+    classes = [
+        c
+        for m in (kinematics, controller, behavior)
+        for c in vars(m).values()
+        if isinstance(c, type) and c.__module__ == m.__name__
+    ]
     if not _CLASS_DEFAULTS:
         for c in classes:
-            _CLASS_DEFAULTS[c] = {k: copy.deepcopy(v) for k, v in vars(c).items()
-                                  if k.isupper() and not callable(v)}
+            _CLASS_DEFAULTS[c] = {k: copy.deepcopy(v) for k, v in vars(c).items() if k.isupper() and not callable(v)}
     for c, attrs in _CLASS_DEFAULTS.items():
         for k in [k for k, v in vars(c).items() if k.isupper() and not callable(v) and k not in attrs]:
             delattr(c, k)  # set on the class later, shadowing an inherited value
@@ -150,5 +153,6 @@ def simulate_episode(scenario: Scenario, seed: int) -> EpisodeLog:
             xy[step, j] = (x, y)
             heading[step, j] = h
     others_size = np.array(sizes, dtype=float).reshape(-1, 2) if sizes else np.full((1, 2), np.nan)
-    return EpisodeLog(scenario.name, seed, ego_log, xy, heading, others_size,
-                      (float(ego.LENGTH), float(ego.WIDTH)), style, road)
+    return EpisodeLog(
+        scenario.name, seed, ego_log, xy, heading, others_size, (float(ego.LENGTH), float(ego.WIDTH)), style, road
+    )

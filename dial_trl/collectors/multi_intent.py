@@ -46,9 +46,14 @@ def intent_layout(strategy: str, num_intents: int, samples_per_intent: int) -> t
     return (num_intents, samples_per_intent) if strategy == "multi" else (1, samples_per_intent)
 
 
-def assign_intents(strategy: str, num_groups: int, num_intents: int, samples_per_intent: int,
-                   scene_intent: torch.Tensor | None = None, generator: torch.Generator | None = None
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+def assign_intents(
+    strategy: str,
+    num_groups: int,
+    num_intents: int,
+    samples_per_intent: int,
+    scene_intent: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Intents [G, K] and sample indices [G, K] for one batch.
 
     ``multi``: intents 0,0,1,1,…,C−1,C−1 (S each); single-intent strategies: one intent per group, from
@@ -83,15 +88,24 @@ class MultiIntentCollector(BaseCollector):
         seed: seed of the policy's sampling noise and of the random strategy.
     """
 
-    def __init__(self, env: EnvBase, policy: Callable[..., TensorDictBase], strategy: str = "multi",
-                 num_intents: int = NUM_INTENTS, samples_per_intent: int = 2,
-                 intent_predictor: Callable[[TensorDictBase], torch.Tensor] | None = None,
-                 total_batches: int = -1, seed: int = 0):
+    def __init__(
+        self,
+        env: EnvBase,
+        policy: Callable[..., TensorDictBase],
+        strategy: str = "multi",
+        num_intents: int = NUM_INTENTS,
+        samples_per_intent: int = 2,
+        intent_predictor: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        total_batches: int = -1,
+        seed: int = 0,
+    ):
         super().__init__()
         c, s = intent_layout(strategy, num_intents, samples_per_intent)
         if env.batch_dims != 2 or env.batch_size[-1] != c * s:
-            raise ValueError(f"env batch size must be [G, K={c * s}] for strategy {strategy!r} with C={c}, S={s}; "
-                             f"got {tuple(env.batch_size)}")
+            raise ValueError(
+                f"env batch size must be [G, K={c * s}] for strategy {strategy!r} with C={c}, S={s}; "
+                f"got {tuple(env.batch_size)}"
+            )
         if strategy == "predicted" and intent_predictor is None:
             raise ValueError("strategy 'predicted' needs an intent_predictor")
         self.env, self.policy, self.strategy = env, policy, strategy
@@ -121,8 +135,9 @@ class MultiIntentCollector(BaseCollector):
         """One batch of groups: reset → assign intents → sample → score."""
         td = self.env.reset()
         g = td.batch_size[0]
-        intents, sample = assign_intents(self.strategy, g, self.num_intents, self.samples_per_intent,
-                                         self._scene_intent(td), self.generator)
+        intents, sample = assign_intents(
+            self.strategy, g, self.num_intents, self.samples_per_intent, self._scene_intent(td), self.generator
+        )
         td.set(keys.INTENT, intents.unsqueeze(-1).to(td.device))
         td.set(keys.SAMPLE_INDEX, sample.to(td.device))
         t0 = time.perf_counter()

@@ -33,12 +33,16 @@ SCENE_INDEX = "scene.index"
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def default_reward(pred: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor,
-                   init_speed: torch.Tensor, rater_mask: torch.Tensor | None = None) -> torch.Tensor:
+def default_reward(
+    pred: torch.Tensor,
+    rater_trajectories: torch.Tensor,
+    rater_scores: torch.Tensor,
+    init_speed: torch.Tensor,
+    rater_mask: torch.Tensor | None = None,
+) -> torch.Tensor:
     """DIAL's main training reward (§3.3): label-softmax over raters, τ = 0.3, anchors 1…5 s, floor on; padding
     raters (``rater_mask`` False) are weighted zero."""
-    return shaped_rfs(pred, rater_trajectories, rater_scores, init_speed, "softmax", 0.3,
-                      rater_mask=rater_mask).score
+    return shaped_rfs(pred, rater_trajectories, rater_scores, init_speed, "softmax", 0.3, rater_mask=rater_mask).score
 
 
 class SceneBanditEnv(EnvBase):
@@ -47,9 +51,16 @@ class SceneBanditEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, scenes: TensorDictBase, num_scenes: int, group_size: int,
-                 reward_fn: RewardFn = default_reward, image_keys: Sequence[str] = (keys.BEV,),
-                 seed: int = 0, device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        scenes: TensorDictBase,
+        num_scenes: int,
+        group_size: int,
+        reward_fn: RewardFn = default_reward,
+        image_keys: Sequence[str] = (keys.BEV,),
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ):
         super().__init__(device=device, batch_size=torch.Size([num_scenes, group_size]))
         if scenes.batch_dims != 1 or scenes.batch_size[0] < num_scenes:
             raise ValueError(f"need a [N >= {num_scenes}] TensorDict of scenes, got {scenes.batch_size}")
@@ -58,12 +69,16 @@ class SceneBanditEnv(EnvBase):
                 raise KeyError(f"scenes lack {k!r}")
         self.image_keys = tuple(image_keys)
         self.reward_fn = reward_fn
-        self.scenes = scenes.select(keys.RATER_TRAJECTORIES, keys.RATER_SCORES, keys.ACTION,
-                                    *keys.OBSERVATION_KEYS, *self.image_keys).to(self.device)
+        self.scenes = scenes.select(
+            keys.RATER_TRAJECTORIES, keys.RATER_SCORES, keys.ACTION, *keys.OBSERVATION_KEYS, *self.image_keys
+        ).to(self.device)
         # The padding mask rides with the raters (all real when the scenes carry none, as the benchmark's do).
         mask = scenes.get(keys.RATER_MASK, None)
-        self.scenes[keys.RATER_MASK] = (torch.ones_like(self.scenes[keys.RATER_SCORES], dtype=torch.bool)
-                                        if mask is None else mask.to(self.device, torch.bool))
+        self.scenes[keys.RATER_MASK] = (
+            torch.ones_like(self.scenes[keys.RATER_SCORES], dtype=torch.bool)
+            if mask is None
+            else mask.to(self.device, torch.bool)
+        )
         v = self.scenes[keys.INIT_SPEED].reshape(-1)
         gt = label_intents(self.scenes[keys.ACTION], v)
         raters = self.scenes[keys.RATER_TRAJECTORIES]
@@ -101,12 +116,16 @@ class SceneBanditEnv(EnvBase):
         self.full_done_spec = Composite(
             done=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
             terminated=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
-            truncated=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device), shape=b)
+            truncated=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            shape=b,
+        )
         # Standard RFS and trust-region flag ride along in the step output, next to the reward.
         self.full_reward_spec = Composite(
             reward=Unbounded(shape=(*b, 1), device=self.device),
             rfs=Unbounded(shape=(*b, 1), device=self.device),
-            rfs_inside=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device), shape=b)
+            rfs_inside=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            shape=b,
+        )
 
     def _draw(self) -> torch.Tensor:
         idx = []
@@ -115,7 +134,7 @@ class SceneBanditEnv(EnvBase):
                 self._order = torch.randperm(self.scenes.batch_size[0], generator=self._rng)
                 self._cursor = 0
             take = min(self.num_scenes - len(idx), self._order.numel() - self._cursor)
-            idx += self._order[self._cursor:self._cursor + take].tolist()
+            idx += self._order[self._cursor : self._cursor + take].tolist()
             self._cursor += take
         return torch.tensor(idx, device=self.device)
 
@@ -141,12 +160,18 @@ class SceneBanditEnv(EnvBase):
         std = rater_feedback_score(action, raters, labels, v)
         b = self.batch_size
         done = torch.ones(*b, 1, dtype=torch.bool, device=self.device)
-        return TensorDict({
-            "reward": reward.reshape(*b, 1).float(), "rfs": std.score.reshape(*b, 1).float(),
-            "rfs_inside": std.inside.reshape(*b, 1), "done": done, "terminated": done.clone(),
-            "truncated": torch.zeros_like(done),
-            **{k: tensordict.get(k) for k in self.observation_spec.keys(True, True)},
-        }, batch_size=b)
+        return TensorDict(
+            {
+                "reward": reward.reshape(*b, 1).float(),
+                "rfs": std.score.reshape(*b, 1).float(),
+                "rfs_inside": std.inside.reshape(*b, 1),
+                "done": done,
+                "terminated": done.clone(),
+                "truncated": torch.zeros_like(done),
+                **{k: tensordict.get(k) for k in self.observation_spec.keys(True, True)},
+            },
+            batch_size=b,
+        )
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng.manual_seed(int(seed or 0))
@@ -155,8 +180,12 @@ class SceneBanditEnv(EnvBase):
 
     def sampler_state(self) -> dict:
         """The scene-order state, so a resumed run draws the same scenes."""
-        return {"rng": self._rng.get_state(), "order": self._order, "cursor": self._cursor,
-                "groups_drawn": self._groups_drawn}
+        return {
+            "rng": self._rng.get_state(),
+            "order": self._order,
+            "cursor": self._cursor,
+            "groups_drawn": self._groups_drawn,
+        }
 
     def load_sampler_state(self, state: dict) -> None:
         self._rng.set_state(state["rng"])

@@ -61,8 +61,7 @@ def expected_best_pooled(scores: torch.Tensor, n_per_group: int) -> torch.Tensor
     below = (s.unsqueeze(-1) <= values[:, None, None, :]).sum(dim=2).double()  # [F, C, V]
     log_den = _log_binom(_f64(n), _f64(n_per_group))
     ok = below >= n_per_group
-    log_f = torch.where(ok, _log_binom(below, _f64(n_per_group)) - log_den,
-                        torch.full_like(below, -torch.inf))
+    log_f = torch.where(ok, _log_binom(below, _f64(n_per_group)) - log_den, torch.full_like(below, -torch.inf))
     cdf = torch.exp(log_f.sum(dim=1))  # [F, V] pooled P(max <= v)
     prev = torch.cat([torch.zeros(f, 1, dtype=torch.float64), cdf[:, :-1]], dim=1)
     return (values * (cdf - prev)).sum(-1)

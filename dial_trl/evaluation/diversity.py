@@ -31,16 +31,29 @@ def scene_intents(policy: FlowPolicy, pool: TensorDict) -> dict[str, torch.Tenso
     with torch.no_grad():
         was = policy.training
         policy.eval()
-        logits = torch.cat([policy.intent_logits(policy.encode({k: pool[k][s:s + 256]
-                                                                for k in policy.observation_keys}))
-                            for s in range(0, pool.batch_size[0], 256)])
+        logits = torch.cat(
+            [
+                policy.intent_logits(policy.encode({k: pool[k][s : s + 256] for k in policy.observation_keys}))
+                for s in range(0, pool.batch_size[0], 256)
+            ]
+        )
         policy.train(was)
-    return {"gt": label_intents(pool[keys.ACTION], v), "top_rater": label_intents(top, v),
-            "predicted": logits.argmax(-1)}
+    return {
+        "gt": label_intents(pool[keys.ACTION], v),
+        "top_rater": label_intents(top, v),
+        "predicted": logits.argmax(-1),
+    }
 
 
-def strategy_proposals(policy: FlowPolicy, pool: TensorDict, strategy: str, n: int, cfg_weight: float = 1.5,
-                       num_steps: int = 10, seed: int = 0) -> torch.Tensor:
+def strategy_proposals(
+    policy: FlowPolicy,
+    pool: TensorDict,
+    strategy: str,
+    n: int,
+    cfg_weight: float = 1.5,
+    num_steps: int = 10,
+    seed: int = 0,
+) -> torch.Tensor:
     """Trajectories [F, N, 20, 2] for ``strategy`` (see module doc); ``pooled`` orders them intent-major."""
     if strategy not in PROPOSAL_STRATEGIES:
         raise ValueError(f"strategy must be one of {PROPOSAL_STRATEGIES}, got {strategy!r}")
@@ -63,8 +76,9 @@ def strategy_proposals(policy: FlowPolicy, pool: TensorDict, strategy: str, n: i
 
 def score_proposals(pool: TensorDict, proposals: torch.Tensor) -> torch.Tensor:
     """Standard RFS [F, N] of proposals [F, N, 20, 2]."""
-    return rater_feedback_score(proposals, pool[keys.RATER_TRAJECTORIES], pool[keys.RATER_SCORES],
-                                pool[keys.INIT_SPEED].reshape(-1)).score
+    return rater_feedback_score(
+        proposals, pool[keys.RATER_TRAJECTORIES], pool[keys.RATER_SCORES], pool[keys.INIT_SPEED].reshape(-1)
+    ).score
 
 
 def diversity_metrics(policy: FlowPolicy, pool: TensorDict, num_steps: int = 10, seed: int = 0) -> dict[str, float]:
@@ -77,10 +91,10 @@ def diversity_metrics(policy: FlowPolicy, pool: TensorDict, num_steps: int = 10,
     d2 = score_proposals(pool, per_intent).double().std(dim=-1, unbiased=False).mean()
     g = torch.Generator().manual_seed(seed)
     noise = torch.randn(f, 16, keys.FUTURE_STEPS, 2, generator=g)
-    props = decode(policy, pool, torch.arange(NUM_INTENTS).repeat_interleave(2).expand(f, -1).contiguous(), 1.0,
-                   num_steps, noise)
+    props = decode(
+        policy, pool, torch.arange(NUM_INTENTS).repeat_interleave(2).expand(f, -1).contiguous(), 1.0, num_steps, noise
+    )
     scores = score_proposals(pool, props)
     d3_1 = float(expected_best_of_k(scores, 1).mean())
     d3_16 = float(expected_best_of_k(scores, 16).mean())
     return {"D1": float(d1), "D2": float(d2), "D3@1": d3_1, "D3@16": d3_16, "gap": d3_16 - d3_1}
-

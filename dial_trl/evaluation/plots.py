@@ -36,28 +36,40 @@ def _finish(plt, fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> N
     plt.close(fig)
 
 
-def plot_best_of_k(curves: Mapping[str, Sequence[float]], ks: Sequence[int], logged_rfs: float, path: Path,
-                   title: str = "Expected best-of-K standard RFS (held-out)",
-                   stderr: Mapping[str, Sequence[float]] | None = None, ylabel: str = "E[best-of-K RFS]",
-                   reference: str | None = None) -> None:
+def plot_best_of_k(
+    curves: Mapping[str, Sequence[float]],
+    ks: Sequence[int],
+    logged_rfs: float,
+    path: Path,
+    title: str = "Expected best-of-K standard RFS (held-out)",
+    stderr: Mapping[str, Sequence[float]] | None = None,
+    ylabel: str = "E[best-of-K RFS]",
+    reference: str | None = None,
+) -> None:
     """One line per curve against K, with the logged trajectory's line at ``logged_rfs`` (labelled ``reference``);
     with ``stderr`` (per K) a ±2 SE band around each curve."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     for name, ys in curves.items():
         style = "--" if name.startswith("sft-uncond") else "-"
-        (line,) = ax.plot(list(ks)[:len(ys)], ys, style, marker="o", ms=3, label=name)
+        (line,) = ax.plot(list(ks)[: len(ys)], ys, style, marker="o", ms=3, label=name)
         if stderr and name in stderr:
             y, e = np.asarray(ys, dtype=float), 2 * np.asarray(stderr[name], dtype=float)
-            ax.fill_between(list(ks)[:len(ys)], y - e, y + e, color=line.get_color(), alpha=0.12, lw=0)
+            ax.fill_between(list(ks)[: len(ys)], y - e, y + e, color=line.get_color(), alpha=0.12, lw=0)
     ax.axhline(logged_rfs, color="red", ls="--", lw=1.2, label=reference or f"logged ({logged_rfs:.2f})")
     ax.set_xscale("log", base=2)
     _finish(plt, fig, ax, path, "K (proposals per scene)", ylabel, title)
 
 
-def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: Path, ylabel: str,
-                title: str, xlabel: str = "GRPO iteration", logy: bool = False,
-                styles: Mapping[str, Mapping[str, object]] | None = None) -> None:
+def plot_curves(
+    series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+    path: Path,
+    ylabel: str,
+    title: str,
+    xlabel: str = "GRPO iteration",
+    logy: bool = False,
+    styles: Mapping[str, Mapping[str, object]] | None = None,
+) -> None:
     """One line per name: (x, y); ``styles[name]`` adds matplotlib line options (colour, line style)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
@@ -68,24 +80,38 @@ def plot_curves(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], p
     _finish(plt, fig, ax, path, xlabel, ylabel, title)
 
 
-def plot_gallery(policy: FlowPolicy, pool: TensorDict, frames: Sequence[int], path: Path, cfg_weight: float = 1.5,
-                 num_steps: int = 10) -> None:
+def plot_gallery(
+    policy: FlowPolicy,
+    pool: TensorDict,
+    frames: Sequence[int],
+    path: Path,
+    cfg_weight: float = 1.5,
+    num_steps: int = 10,
+) -> None:
     """The eight intent-conditioned trajectories per frame on the BEV, with raters and each one's RFS."""
     from dial_trl.viz import plot_frame
 
     plt = _plt()
     sub = pool[torch.tensor(list(frames))]
-    props = decode(policy, sub, torch.arange(NUM_INTENTS).expand(len(frames), -1).contiguous(), cfg_weight,
-                   num_steps)
-    scores = rater_feedback_score(props, sub[keys.RATER_TRAJECTORIES], sub[keys.RATER_SCORES],
-                                  sub[keys.INIT_SPEED].reshape(-1)).score
+    props = decode(policy, sub, torch.arange(NUM_INTENTS).expand(len(frames), -1).contiguous(), cfg_weight, num_steps)
+    scores = rater_feedback_score(
+        props, sub[keys.RATER_TRAJECTORIES], sub[keys.RATER_SCORES], sub[keys.INIT_SPEED].reshape(-1)
+    ).score
     fig, axes = plt.subplots(1, len(frames), figsize=(4.6 * len(frames), 4.9), squeeze=False)
     for j, ax in enumerate(axes[0]):
-        labels = [f"{INTENT_NAMES[c].replace('lane_change', 'lc')} {float(scores[j, c]):.1f}"
-                  for c in range(NUM_INTENTS)]
-        plot_frame(ax, sub[keys.BEV][j].numpy(), sub[keys.ACTION][j].numpy(), sub[keys.RATER_TRAJECTORIES][j].numpy(),
-                   sub[keys.RATER_SCORES][j].tolist(), [p.numpy() for p in props[j]], labels,
-                   title=f"frame {frames[j]}: 8 intents (RFS)")
+        labels = [
+            f"{INTENT_NAMES[c].replace('lane_change', 'lc')} {float(scores[j, c]):.1f}" for c in range(NUM_INTENTS)
+        ]
+        plot_frame(
+            ax,
+            sub[keys.BEV][j].numpy(),
+            sub[keys.ACTION][j].numpy(),
+            sub[keys.RATER_TRAJECTORIES][j].numpy(),
+            sub[keys.RATER_SCORES][j].tolist(),
+            [p.numpy() for p in props[j]],
+            labels,
+            title=f"frame {frames[j]}: 8 intents (RFS)",
+        )
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

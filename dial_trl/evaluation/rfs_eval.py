@@ -20,8 +20,15 @@ from dial_trl.rewards.rfs import rater_feedback_score
 
 
 @torch.no_grad()
-def decode(policy: FlowPolicy, obs: TensorDict, intents: torch.Tensor, cfg_weight: float = 1.0,
-           num_steps: int = 10, noise: torch.Tensor | None = None, batch_size: int = 256) -> torch.Tensor:
+def decode(
+    policy: FlowPolicy,
+    obs: TensorDict,
+    intents: torch.Tensor,
+    cfg_weight: float = 1.0,
+    num_steps: int = 10,
+    noise: torch.Tensor | None = None,
+    batch_size: int = 256,
+) -> torch.Tensor:
     """ODE-decode trajectories (metres) for scenes ``obs`` [N] under intents [N, K] → [N, K, 20, 2].
 
     The prefix of each scene is encoded once for its K decodes. ``noise`` [N, K, 20, 2] defaults to zeros (the
@@ -37,10 +44,22 @@ def decode(policy: FlowPolicy, obs: TensorDict, intents: torch.Tensor, cfg_weigh
             e = min(s + batch_size, n)
             prefix = policy.encode({key: obs.get(key)[s:e] for key in policy.observation_keys})
             group = torch.arange(e - s).repeat_interleave(k)
-            x0 = (torch.zeros((e - s) * k, keys.FUTURE_STEPS, 2) if noise is None
-                  else noise[s:e].reshape(-1, keys.FUTURE_STEPS, 2))
-            chain, _ = sample_chain(lambda x, t, c, g, p=prefix: policy.velocity(p[g], x, t, c), x0,
-                                    intents[s:e].reshape(-1), group, times, "ode", 0.0, cfg_weight, NULL_INTENT)
+            x0 = (
+                torch.zeros((e - s) * k, keys.FUTURE_STEPS, 2)
+                if noise is None
+                else noise[s:e].reshape(-1, keys.FUTURE_STEPS, 2)
+            )
+            chain, _ = sample_chain(
+                lambda x, t, c, g, p=prefix: policy.velocity(p[g], x, t, c),
+                x0,
+                intents[s:e].reshape(-1),
+                group,
+                times,
+                "ode",
+                0.0,
+                cfg_weight,
+                NULL_INTENT,
+            )
             out.append(policy.normalizer.denormalize_action(chain[:, -1]).reshape(e - s, k, keys.FUTURE_STEPS, 2))
     finally:
         policy.train(was_training)
@@ -48,9 +67,14 @@ def decode(policy: FlowPolicy, obs: TensorDict, intents: torch.Tensor, cfg_weigh
 
 
 @torch.no_grad()
-def deployment_trajectories(policy: FlowPolicy, obs: TensorDict, cfg_weight: float = 1.5, num_steps: int = 10,
-                            unconditional: bool = False, batch_size: int = 256
-                            ) -> tuple[torch.Tensor, torch.Tensor]:
+def deployment_trajectories(
+    policy: FlowPolicy,
+    obs: TensorDict,
+    cfg_weight: float = 1.5,
+    num_steps: int = 10,
+    unconditional: bool = False,
+    batch_size: int = 256,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(trajectories [N, 20, 2], classifier intent [N]) of the deployment policy."""
     n = obs.batch_size[0]
     logits = []
@@ -58,7 +82,7 @@ def deployment_trajectories(policy: FlowPolicy, obs: TensorDict, cfg_weight: flo
     policy.eval()
     try:
         for s in range(0, n, batch_size):
-            prefix = policy.encode({key: obs.get(key)[s:s + batch_size] for key in policy.observation_keys})
+            prefix = policy.encode({key: obs.get(key)[s : s + batch_size] for key in policy.observation_keys})
             logits.append(policy.intent_logits(prefix))
     finally:
         policy.train(was_training)
@@ -71,14 +95,22 @@ def deployment_trajectories(policy: FlowPolicy, obs: TensorDict, cfg_weight: flo
 
 
 def _score(pool: TensorDict, traj: torch.Tensor):
-    return rater_feedback_score(traj, pool[keys.RATER_TRAJECTORIES], pool[keys.RATER_SCORES],
-                                pool[keys.INIT_SPEED].reshape(-1))
+    return rater_feedback_score(
+        traj, pool[keys.RATER_TRAJECTORIES], pool[keys.RATER_SCORES], pool[keys.INIT_SPEED].reshape(-1)
+    )
 
 
 @torch.no_grad()
-def evaluate_on_pool(policy: FlowPolicy, pool: TensorDict, held_out: torch.Tensor, cfg_weight: float = 1.5,
-                     num_steps: int = 10, unconditional: bool = False, best_of: bool = True, seed: int = 0
-                     ) -> dict[str, float]:
+def evaluate_on_pool(
+    policy: FlowPolicy,
+    pool: TensorDict,
+    held_out: torch.Tensor,
+    cfg_weight: float = 1.5,
+    num_steps: int = 10,
+    unconditional: bool = False,
+    best_of: bool = True,
+    seed: int = 0,
+) -> dict[str, float]:
     """Standard-RFS metrics of the deployment policy on ``pool`` [N]; ``held_out`` [N] bool marks the held split.
 
     Keys: ``rfs/{held_out,rl_train,full}``, ``tr/{held_out,full}`` (%), ``intent/accuracy``,

@@ -10,5 +10,13 @@ from dial_trl.objectives.grpo import (
     grouped_advantages,
 )
 
-__all__ = ["CLIP_EPSILON", "DEFAULT_P_DROP", "KL_COEF", "FlowMatchingLoss", "GroupAdvantage", "MultiIntentGRPOLoss",
-           "group_advantages", "grouped_advantages"]
+__all__ = [
+    "CLIP_EPSILON",
+    "DEFAULT_P_DROP",
+    "KL_COEF",
+    "FlowMatchingLoss",
+    "GroupAdvantage",
+    "MultiIntentGRPOLoss",
+    "group_advantages",
+    "grouped_advantages",
+]

@@ -57,9 +57,16 @@ class FlowMatchingLoss(LossModule):
     default_keys = _AcceptedKeys
     out_keys = ["loss_flow", "loss_intent", "intent_accuracy", "cfg_drop_fraction"]
 
-    def __init__(self, policy: FlowPolicy, p_drop: float = DEFAULT_P_DROP, intent_coef: float = 0.5,
-                 unconditional: bool = False, time_alpha: float = 1.5, time_beta: float = 1.0,
-                 time_min: float = 0.001):
+    def __init__(
+        self,
+        policy: FlowPolicy,
+        p_drop: float = DEFAULT_P_DROP,
+        intent_coef: float = 0.5,
+        unconditional: bool = False,
+        time_alpha: float = 1.5,
+        time_beta: float = 1.0,
+        time_min: float = 0.001,
+    ):
         super().__init__()
         if not 0.0 <= p_drop <= 1.0:
             raise ValueError(f"p_drop must be in [0, 1], got {p_drop}")
@@ -77,8 +84,7 @@ class FlowMatchingLoss(LossModule):
         actions = self.policy.normalizer.normalize_action(td.get(self.tensor_keys.action).float())
         labels = td.get(self.tensor_keys.intent).reshape(n).long()
         prefix = self.policy.encode(obs)
-        t = flow_time.sample_training_time((n,), self.time_alpha, self.time_beta, self.time_min,
-                                           device=actions.device)
+        t = flow_time.sample_training_time((n,), self.time_alpha, self.time_beta, self.time_min, device=actions.device)
         noise = torch.randn_like(actions)
         x_t = flow_time.interpolate(actions, noise, t)
         if self.unconditional:
@@ -90,9 +96,12 @@ class FlowMatchingLoss(LossModule):
         loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()
         logits = self.policy.intent_logits(prefix)
         loss_intent = self.intent_coef * nn.functional.cross_entropy(logits, labels)
-        return TensorDict({
-            "loss_flow": loss_flow,
-            "loss_intent": loss_intent,
-            "intent_accuracy": (logits.argmax(-1) == labels).float().mean().detach(),
-            "cfg_drop_fraction": drop.float().mean(),
-        }, batch_size=[])
+        return TensorDict(
+            {
+                "loss_flow": loss_flow,
+                "loss_intent": loss_intent,
+                "intent_accuracy": (logits.argmax(-1) == labels).float().mean().detach(),
+                "cfg_drop_fraction": drop.float().mean(),
+            },
+            batch_size=[],
+        )

@@ -74,9 +74,13 @@ def squeeze_time(td: TensorDictBase) -> TensorDictBase:
     return td
 
 
-def grouped_advantages(td: TensorDictBase, reward_key: NestedKey = ("next", keys.REWARD),
-                       group_dim: int = -1, group_key: NestedKey = keys.GROUP_ID,
-                       eps: float = ADVANTAGE_EPS) -> tuple[torch.Tensor, torch.Tensor]:
+def grouped_advantages(
+    td: TensorDictBase,
+    reward_key: NestedKey = ("next", keys.REWARD),
+    group_dim: int = -1,
+    group_key: NestedKey = keys.GROUP_ID,
+    eps: float = ADVANTAGE_EPS,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """DIAL eq. (3) for a batch: ``(advantages [td.batch_size], zero_spread [groups])``.
 
     ``td`` is ``[G, K]`` (groups along ``group_dim``; trailing size-1 dims squeezed by the caller) or flat ``[M]``
@@ -90,7 +94,8 @@ def grouped_advantages(td: TensorDictBase, reward_key: NestedKey = ("next", keys
             raise ValueError(
                 f"a flat batch {tuple(td.batch_size)} without an advantage entry cannot be grouped: pass [G, K] "
                 f"groups, or carry {group_key!r} ids, or compute advantages before the replay buffer "
-                "(dial_trl.objectives.GroupAdvantage as its transform)")
+                "(dial_trl.objectives.GroupAdvantage as its transform)"
+            )
         ids = ids.reshape(-1)
         order = torch.argsort(ids, stable=True)
         adv, zero = group_advantages(grouped_by_id(reward, ids), eps)
@@ -110,8 +115,14 @@ class GroupAdvantage(Transform):
     per sample, with their ``advantage``. Reading from the buffer passes data through unchanged.
     """
 
-    def __init__(self, reward_key: NestedKey = ("next", keys.REWARD), advantage_key: NestedKey = keys.ADVANTAGE,
-                 group_dim: int = -1, group_key: NestedKey = keys.GROUP_ID, eps: float = ADVANTAGE_EPS):
+    def __init__(
+        self,
+        reward_key: NestedKey = ("next", keys.REWARD),
+        advantage_key: NestedKey = keys.ADVANTAGE,
+        group_dim: int = -1,
+        group_key: NestedKey = keys.GROUP_ID,
+        eps: float = ADVANTAGE_EPS,
+    ):
         super().__init__(in_keys=[reward_key], out_keys=[advantage_key])
         self.reward_key, self.advantage_key = reward_key, advantage_key
         self.group_dim, self.group_key, self.eps = group_dim, group_key, eps
@@ -160,12 +171,29 @@ class MultiIntentGRPOLoss(LossModule):
         group_id: str = keys.GROUP_ID
 
     default_keys = _AcceptedKeys
-    out_keys = ["loss_objective", "loss_kl_ref", "clip_fraction", "ratio_mean", "ratio_std", "ess", "kl_ref",
-                "approx_kl_old", "zero_spread_fraction", "advantage_abs_mean"]
+    out_keys = [
+        "loss_objective",
+        "loss_kl_ref",
+        "clip_fraction",
+        "ratio_mean",
+        "ratio_std",
+        "ess",
+        "kl_ref",
+        "approx_kl_old",
+        "zero_spread_fraction",
+        "advantage_abs_mean",
+    ]
 
-    def __init__(self, actor_network: TensorDictModuleBase, clip_epsilon: float | tuple[float, float] = CLIP_EPSILON,
-                 kl_coef: float = KL_COEF, advantage_eps: float = ADVANTAGE_EPS, kl_delta_clamp: float = 20.0,
-                 *, group_dim: int = -1):
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        clip_epsilon: float | tuple[float, float] = CLIP_EPSILON,
+        kl_coef: float = KL_COEF,
+        advantage_eps: float = ADVANTAGE_EPS,
+        kl_delta_clamp: float = 20.0,
+        *,
+        group_dim: int = -1,
+    ):
         super().__init__()
         if not hasattr(actor_network, "get_dist"):
             raise TypeError("the actor must expose get_dist(td) (TorchRL convention)")
@@ -196,8 +224,14 @@ class MultiIntentGRPOLoss(LossModule):
     def in_keys(self) -> list[NestedKey]:
         """Every key the loss reads: its tensor keys and the actor's inputs."""
         k = self.tensor_keys
-        return [k.action, k.sample_log_prob, k.reward, k.advantage, k.group_id,
-                *getattr(self.actor_network, "in_keys", [])]
+        return [
+            k.action,
+            k.sample_log_prob,
+            k.reward,
+            k.advantage,
+            k.group_id,
+            *getattr(self.actor_network, "in_keys", []),
+        ]
 
     @torch.no_grad()
     def refresh_reference(self) -> None:
@@ -217,8 +251,10 @@ class MultiIntentGRPOLoss(LossModule):
             raise ValueError("GRPO needs a batch [G, K] of grouped samples (or a flat batch with advantages)")
         old = td.get(self.tensor_keys.sample_log_prob, None)
         if old is None:
-            raise KeyError(f"no stored log-prob {self.tensor_keys.sample_log_prob!r} in the batch; the rollout "
-                           "actor must write it (set_keys(sample_log_prob=...) to rename)")
+            raise KeyError(
+                f"no stored log-prob {self.tensor_keys.sample_log_prob!r} in the batch; the rollout "
+                "actor must write it (set_keys(sample_log_prob=...) to rename)"
+            )
         if old.requires_grad:
             raise RuntimeError("the stored log-prob must not require grad")
         while old.dim() > td.batch_dims:  # per-dimension log-probs (a Normal without Independent): sum them
@@ -227,8 +263,9 @@ class MultiIntentGRPOLoss(LossModule):
             adv = td.get(self.tensor_keys.advantage)
             zero = torch.zeros((), dtype=torch.bool, device=adv.device)
         else:
-            adv, zero = grouped_advantages(td, self.tensor_keys.reward, self.group_dim, self.tensor_keys.group_id,
-                                           self.advantage_eps)
+            adv, zero = grouped_advantages(
+                td, self.tensor_keys.reward, self.group_dim, self.tensor_keys.group_id, self.advantage_eps
+            )
         adv = adv.reshape(td.batch_size).detach()
         logp = self._log_prob(td)
         log_ratio = logp - old
@@ -248,13 +285,15 @@ class MultiIntentGRPOLoss(LossModule):
             out["kl_ref"] = torch.zeros((), device=logp.device)
         r = ratio.detach()
         n = r.numel()
-        out.update({
-            "clip_fraction": ((r < 1 - self.clip_low) | (r > 1 + self.clip_high)).float().mean(),
-            "ratio_mean": r.mean(),
-            "ratio_std": r.std(unbiased=False) if n > 1 else torch.zeros(()),
-            "ess": (r.sum() ** 2 / (r.pow(2).sum() * n)).clamp(max=1.0),
-            "approx_kl_old": (-log_ratio.detach()).mean(),
-            "zero_spread_fraction": zero.float().mean(),
-            "advantage_abs_mean": adv.abs().mean(),
-        })
+        out.update(
+            {
+                "clip_fraction": ((r < 1 - self.clip_low) | (r > 1 + self.clip_high)).float().mean(),
+                "ratio_mean": r.mean(),
+                "ratio_std": r.std(unbiased=False) if n > 1 else torch.zeros(()),
+                "ess": (r.sum() ** 2 / (r.pow(2).sum() * n)).clamp(max=1.0),
+                "approx_kl_old": (-log_ratio.detach()).mean(),
+                "zero_spread_fraction": zero.float().mean(),
+                "advantage_abs_mean": adv.abs().mean(),
+            }
+        )
         return TensorDict(out, batch_size=[])

@@ -25,8 +25,7 @@ from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import SAMPLERS, replay_step_log_prob, sample_chain
 
-FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.NOISE_LEVEL,
-                 keys.CFG_WEIGHT)
+FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.NOISE_LEVEL, keys.CFG_WEIGHT)
 
 
 class FlowPathDistribution:
@@ -42,16 +41,19 @@ class FlowPathDistribution:
 
     def log_prob(self, value: torch.Tensor | None = None) -> torch.Tensor:
         if value is not None and value.shape != self._endpoint.shape:
-            raise ValueError(f"action shape {tuple(value.shape)} does not match the stored chain "
-                             f"{tuple(self._endpoint.shape)}")
+            raise ValueError(
+                f"action shape {tuple(value.shape)} does not match the stored chain {tuple(self._endpoint.shape)}"
+            )
         return self.step_log_prob.sum(-1)
 
     def entropy(self) -> torch.Tensor:
         """Not defined: a flow path has no tractable entropy under the current parameters (each step's Gaussian
         transition has a parameter-free σ, so its entropy would carry no gradient, and the marginal over the
         endpoint has none in closed form). With torchrl's ``ClipPPOLoss`` pass ``entropy_bonus=False``."""
-        raise NotImplementedError("FlowPathDistribution has no entropy: use entropy_bonus=False (ClipPPOLoss) or "
-                                  "MultiIntentGRPOLoss, which needs none")
+        raise NotImplementedError(
+            "FlowPathDistribution has no entropy: use entropy_bonus=False (ClipPPOLoss) or "
+            "MultiIntentGRPOLoss, which needs none"
+        )
 
 
 def _flat_obs(td: TensorDictBase, obs_keys: Sequence[str], share_prefix: bool) -> tuple[dict, torch.Tensor, int]:
@@ -62,10 +64,10 @@ def _flat_obs(td: TensorDictBase, obs_keys: Sequence[str], share_prefix: bool) -
         k = batch[-1]
         src = td[..., 0]
         g = m // k
-        obs = {key: src.get(key).reshape(g, *src.get(key).shape[len(batch) - 1:]) for key in obs_keys}
+        obs = {key: src.get(key).reshape(g, *src.get(key).shape[len(batch) - 1 :]) for key in obs_keys}
         group = torch.arange(g, device=td.device).repeat_interleave(k)
     else:
-        obs = {key: td.get(key).reshape(m, *td.get(key).shape[len(batch):]) for key in obs_keys}
+        obs = {key: td.get(key).reshape(m, *td.get(key).shape[len(batch) :]) for key in obs_keys}
         group = torch.arange(m, device=td.device)
     return obs, group, m
 
@@ -89,9 +91,18 @@ class IntentFlowActor(TensorDictModuleBase):
         ratio = (actor.get_dist(td).log_prob(td["action"]) - td["action_log_prob"]).exp()   # 1 before updates
     """
 
-    def __init__(self, policy: FlowPolicy, sampler: str = "cps", noise_level: float = 0.5, num_steps: int = 10,
-                 cfg_weight: float = 1.0, intent_key: str = keys.INTENT, action_key: str = keys.ACTION,
-                 share_prefix: bool = False, default_interaction: InteractionType = InteractionType.RANDOM):
+    def __init__(
+        self,
+        policy: FlowPolicy,
+        sampler: str = "cps",
+        noise_level: float = 0.5,
+        num_steps: int = 10,
+        cfg_weight: float = 1.0,
+        intent_key: str = keys.INTENT,
+        action_key: str = keys.ACTION,
+        share_prefix: bool = False,
+        default_interaction: InteractionType = InteractionType.RANDOM,
+    ):
         super().__init__()
         if sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
@@ -114,7 +125,8 @@ class IntentFlowActor(TensorDictModuleBase):
                 f"IntentFlowActor needs the conditioning intent {self.intent_key!r} in its input, and the batch has "
                 "none (SceneBanditEnv emits no intent). Collect with MultiIntentCollector, which assigns one per "
                 "sample, or write one first (e.g. the scene's logged intent 'scene.gt_intent', or NULL = 8 for "
-                "unconditional sampling)")
+                "unconditional sampling)"
+            )
         return intent.reshape(m).long()
 
     def _stochastic(self) -> bool:
@@ -136,8 +148,18 @@ class IntentFlowActor(TensorDictModuleBase):
         try:
             prefix = self.policy.encode(obs)
             noise = torch.randn(m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, generator=generator, device=td.device)
-            chain, step_lp = sample_chain(self._velocity_fn(prefix), noise, intent, group, times, sampler,
-                                          noise_level, self.cfg_weight, NULL_INTENT, generator)
+            chain, step_lp = sample_chain(
+                self._velocity_fn(prefix),
+                noise,
+                intent,
+                group,
+                times,
+                sampler,
+                noise_level,
+                self.cfg_weight,
+                NULL_INTENT,
+                generator,
+            )
         finally:
             self.policy.train(was_training)
         batch = td.batch_size
@@ -156,7 +178,7 @@ class IntentFlowActor(TensorDictModuleBase):
         obs, group, m = _flat_obs(td, self.policy.observation_keys, self.share_prefix)
         chain = td.get(keys.CHAIN)
         batch = td.batch_size
-        chain = chain.reshape(m, *chain.shape[len(batch):])
+        chain = chain.reshape(m, *chain.shape[len(batch) :])
         times = td.get(keys.TIMES).reshape(m, -1)[0]
         noise = td.get(keys.NOISE_LEVEL).reshape(m)
         cfg = td.get(keys.CFG_WEIGHT).reshape(m)
@@ -169,8 +191,17 @@ class IntentFlowActor(TensorDictModuleBase):
         self.policy.eval()  # same mode as sampling: no dropout
         try:
             prefix = self.policy.encode(obs)
-            lp = replay_step_log_prob(self._velocity_fn(prefix), chain, intent, group, times, self.sampler,
-                                      float(noise[0]), float(cfg[0]), NULL_INTENT)
+            lp = replay_step_log_prob(
+                self._velocity_fn(prefix),
+                chain,
+                intent,
+                group,
+                times,
+                self.sampler,
+                float(noise[0]),
+                float(cfg[0]),
+                NULL_INTENT,
+            )
         finally:
             self.policy.train(was_training)
         return lp.reshape(*batch, -1)
@@ -193,8 +224,15 @@ class DeploymentPolicy(TensorDictModuleBase):
     and the action in metres [*, 20, 2].
     """
 
-    def __init__(self, policy: FlowPolicy, num_steps: int = 10, cfg_weight: float = 1.5,
-                 use_given_intent: bool = False, unconditional: bool = False, action_key: str = keys.ACTION):
+    def __init__(
+        self,
+        policy: FlowPolicy,
+        num_steps: int = 10,
+        cfg_weight: float = 1.5,
+        use_given_intent: bool = False,
+        unconditional: bool = False,
+        action_key: str = keys.ACTION,
+    ):
         super().__init__()
         self.policy, self.num_steps, self.cfg_weight = policy, num_steps, cfg_weight
         self.use_given_intent, self.unconditional = use_given_intent, unconditional
@@ -218,8 +256,17 @@ class DeploymentPolicy(TensorDictModuleBase):
                 intent, w = logits.argmax(-1), self.cfg_weight
             times = flow_time.time_grid(self.num_steps, device=td.device)
             noise = torch.zeros(m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, device=td.device)
-            chain, _ = sample_chain(lambda x, t, c, g: self.policy.velocity(prefix[g], x, t, c), noise, intent,
-                                    group, times, "ode", 0.0, w, NULL_INTENT)
+            chain, _ = sample_chain(
+                lambda x, t, c, g: self.policy.velocity(prefix[g], x, t, c),
+                noise,
+                intent,
+                group,
+                times,
+                "ode",
+                0.0,
+                w,
+                NULL_INTENT,
+            )
         finally:
             self.policy.train(was_training)
         batch = td.batch_size
@@ -240,6 +287,7 @@ def check_replay(actor: IntentFlowActor, td: TensorDictBase, tolerance: float = 
         replayed = actor.get_dist(td).log_prob(td.get(actor.action_key))
     err = float((replayed - td.get(actor.log_prob_key)).abs().max())
     if err > tolerance:
-        raise RuntimeError(f"replayed log-probs differ from the stored ones by {err:.3g} (max |log ratio|); "
-                           "refusing to train")
+        raise RuntimeError(
+            f"replayed log-probs differ from the stored ones by {err:.3g} (max |log ratio|); refusing to train"
+        )
     return err

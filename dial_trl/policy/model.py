@@ -47,9 +47,14 @@ class ImageTokenizer(nn.Module):
         super().__init__()
         c1, c2 = channels
         self.net = nn.Sequential(
-            nn.Conv2d(3, c1, 4, stride=4), nn.GroupNorm(8, c1), nn.SiLU(),
-            nn.Conv2d(c1, c2, 3, stride=2, padding=1), nn.GroupNorm(8, c2), nn.SiLU(),
-            nn.Conv2d(c2, dim, 3, stride=2, padding=1), nn.AdaptiveAvgPool2d(grid),
+            nn.Conv2d(3, c1, 4, stride=4),
+            nn.GroupNorm(8, c1),
+            nn.SiLU(),
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
+            nn.GroupNorm(8, c2),
+            nn.SiLU(),
+            nn.Conv2d(c2, dim, 3, stride=2, padding=1),
+            nn.AdaptiveAvgPool2d(grid),
         )
         self.pos = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
 
@@ -62,15 +67,21 @@ class ImageTokenizer(nn.Module):
 class SceneEncoder(nn.Module):
     """Observation → prefix tokens [B, P, D] (P = 16 per image key + 2)."""
 
-    def __init__(self, normalizer: Normalizer, image_keys: Sequence[str] = (keys.BEV,), dim: int = 128,
-                 depth: int = 2, heads: int = 4, dropout: float = 0.0):
+    def __init__(
+        self,
+        normalizer: Normalizer,
+        image_keys: Sequence[str] = (keys.BEV,),
+        dim: int = 128,
+        depth: int = 2,
+        heads: int = 4,
+        dropout: float = 0.0,
+    ):
         super().__init__()
         self.normalizer = normalizer
         self.image_keys = tuple(image_keys)
         self.images = nn.ModuleDict({k.replace(".", "_"): ImageTokenizer(dim) for k in self.image_keys})
         self.camera_embedding = nn.Parameter(torch.randn(max(len(self.image_keys), 1), dim) * 0.02)
-        self.ego = nn.Sequential(nn.Linear(keys.PAST_STEPS * keys.STATE_DIM + 1, dim), nn.SiLU(),
-                                 nn.Linear(dim, dim))
+        self.ego = nn.Sequential(nn.Linear(keys.PAST_STEPS * keys.STATE_DIM + 1, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.route = nn.Embedding(4, dim)
         layer = nn.TransformerEncoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
         self.encoder = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
@@ -79,8 +90,10 @@ class SceneEncoder(nn.Module):
     def forward(self, obs: Observation) -> torch.Tensor:
         state = self.normalizer.normalize_state(obs[keys.STATE].float())
         speed = self.normalizer.normalize_speed(obs[keys.INIT_SPEED].float().reshape(state.shape[0], 1))
-        tokens = [self.ego(torch.cat([state.flatten(1), speed], dim=-1)).unsqueeze(1),
-                  self.route(obs[keys.ROUTE].reshape(-1).long().clamp(0, 3)).unsqueeze(1)]
+        tokens = [
+            self.ego(torch.cat([state.flatten(1), speed], dim=-1)).unsqueeze(1),
+            self.route(obs[keys.ROUTE].reshape(-1).long().clamp(0, 3)).unsqueeze(1),
+        ]
         for i, k in enumerate(self.image_keys):
             tokens.append(self.images[k.replace(".", "_")](obs[k]) + self.camera_embedding[i])
         return self.norm(self.encoder(torch.cat(tokens, dim=1)))
@@ -89,8 +102,9 @@ class SceneEncoder(nn.Module):
 class FlowHead(nn.Module):
     """Suffix: (x_t [B, T, 2], t [B], intent [B], prefix [B, P, D]) → velocity [B, T, 2]."""
 
-    def __init__(self, dim: int = 128, depth: int = 3, heads: int = 4, horizon: int = keys.FUTURE_STEPS,
-                 dropout: float = 0.0):
+    def __init__(
+        self, dim: int = 128, depth: int = 3, heads: int = 4, horizon: int = keys.FUTURE_STEPS, dropout: float = 0.0
+    ):
         super().__init__()
         self.dim = dim
         self.action_in = nn.Linear(keys.WAYPOINT_DIM, dim)
@@ -101,8 +115,7 @@ class FlowHead(nn.Module):
         self.decoder = nn.TransformerDecoder(layer, depth)
         self.out = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, keys.WAYPOINT_DIM))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor, prefix: torch.Tensor
-                ) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         cond = self.time_mlp(sinusoidal_embedding(t, self.dim)) + self.intent(intent.reshape(-1).long())
         h = self.action_in(x) + self.pos + cond.unsqueeze(1)
         return self.out(self.decoder(h, prefix))
@@ -129,14 +142,23 @@ class FlowPolicy(nn.Module):
         True
     """
 
-    def __init__(self, normalizer: Normalizer, image_keys: Sequence[str] = (keys.BEV,), dim: int = 128,
-                 encoder_depth: int = 2, head_depth: int = 3, heads: int = 4, dropout: float = 0.0,
-                 encoder: nn.Module | None = None):
+    def __init__(
+        self,
+        normalizer: Normalizer,
+        image_keys: Sequence[str] = (keys.BEV,),
+        dim: int = 128,
+        encoder_depth: int = 2,
+        head_depth: int = 3,
+        heads: int = 4,
+        dropout: float = 0.0,
+        encoder: nn.Module | None = None,
+    ):
         super().__init__()
         self.normalizer = normalizer
         self.image_keys = tuple(image_keys)
-        self.encoder = encoder if encoder is not None else SceneEncoder(normalizer, image_keys, dim,
-                                                                        encoder_depth, heads, dropout)
+        self.encoder = (
+            encoder if encoder is not None else SceneEncoder(normalizer, image_keys, dim, encoder_depth, heads, dropout)
+        )
         self.head = FlowHead(dim, head_depth, heads, dropout=dropout)
         self.classifier = IntentClassifier(dim)
 
@@ -148,8 +170,7 @@ class FlowPolicy(nn.Module):
         """Prefix tokens [B, P, D] for a flat batch of observations."""
         return self.encoder(obs)
 
-    def velocity(self, prefix: torch.Tensor, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor
-                 ) -> torch.Tensor:
+    def velocity(self, prefix: torch.Tensor, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor) -> torch.Tensor:
         """Flow velocity in normalised action space; all inputs share the flat batch dimension."""
         return self.head(x, t, intent, prefix)
 

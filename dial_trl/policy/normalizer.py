@@ -23,12 +23,24 @@ def _guarded_std(x: torch.Tensor, dim: int = 0) -> torch.Tensor:
 class Normalizer(nn.Module):
     """Buffers ``action_mean/std`` [20, 2], ``state_mean/std`` [16, 6], ``speed_mean/std`` [1]."""
 
-    def __init__(self, action_mean: torch.Tensor, action_std: torch.Tensor, state_mean: torch.Tensor,
-                 state_std: torch.Tensor, speed_mean: torch.Tensor, speed_std: torch.Tensor):
+    def __init__(
+        self,
+        action_mean: torch.Tensor,
+        action_std: torch.Tensor,
+        state_mean: torch.Tensor,
+        state_std: torch.Tensor,
+        speed_mean: torch.Tensor,
+        speed_std: torch.Tensor,
+    ):
         super().__init__()
-        for name, value in (("action_mean", action_mean), ("action_std", action_std),
-                            ("state_mean", state_mean), ("state_std", state_std),
-                            ("speed_mean", speed_mean), ("speed_std", speed_std)):
+        for name, value in (
+            ("action_mean", action_mean),
+            ("action_std", action_std),
+            ("state_mean", state_mean),
+            ("state_std", state_std),
+            ("speed_mean", speed_mean),
+            ("speed_std", speed_std),
+        ):
             self.register_buffer(name, value.detach().float().clone())
         if (self.action_std <= 0).any() or (self.state_std <= 0).any() or (self.speed_std <= 0).any():
             raise ValueError("normalisation std must be positive")
@@ -39,8 +51,14 @@ class Normalizer(nn.Module):
         if actions.shape[0] < 2:
             raise ValueError("need at least two frames to fit normalisation statistics")
         speed = init_speed.reshape(-1, 1)
-        return cls(actions.double().mean(0).float(), _guarded_std(actions), states.double().mean(0).float(),
-                   _guarded_std(states), speed.double().mean(0).float(), _guarded_std(speed))
+        return cls(
+            actions.double().mean(0).float(),
+            _guarded_std(actions),
+            states.double().mean(0).float(),
+            _guarded_std(states),
+            speed.double().mean(0).float(),
+            _guarded_std(speed),
+        )
 
     @classmethod
     def identity(cls) -> Normalizer:

@@ -33,8 +33,15 @@ SAMPLERS: tuple[str, ...] = ("ode", "sde", "cps")
 VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def step_mean_std(sampler: str, x: torch.Tensor, t: torch.Tensor, t_next: torch.Tensor, velocity: torch.Tensor,
-                  noise_level: float, t_first: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def step_mean_std(
+    sampler: str,
+    x: torch.Tensor,
+    t: torch.Tensor,
+    t_next: torch.Tensor,
+    velocity: torch.Tensor,
+    noise_level: float,
+    t_first: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean [M, T, d] and std [M, 1, 1] of one step for times ``t``/``t_next`` [M].
 
     ``t_first`` is t_1, used by the SDE at t = 1 (defaults to ``t_next``).
@@ -69,21 +76,40 @@ def gaussian_log_prob(x_next: torch.Tensor, mean: torch.Tensor, std: torch.Tenso
     return torch.where(stochastic, lp, torch.zeros_like(lp))
 
 
-def guided_velocity(velocity_fn: VelocityFn, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor,
-                    group: torch.Tensor, cfg_weight: float, null_intent: int) -> torch.Tensor:
+def guided_velocity(
+    velocity_fn: VelocityFn,
+    x: torch.Tensor,
+    t: torch.Tensor,
+    intent: torch.Tensor,
+    group: torch.Tensor,
+    cfg_weight: float,
+    null_intent: int,
+) -> torch.Tensor:
     """v̂ = v_∅ + w·(v_c − v_∅), both branches in one forward; w = 1 skips the NULL branch."""
     if cfg_weight == 1.0:
         return velocity_fn(x, t, intent, group)
-    both = velocity_fn(torch.cat([x, x]), torch.cat([t, t]), torch.cat([intent, torch.full_like(intent, null_intent)]),
-                       torch.cat([group, group]))
+    both = velocity_fn(
+        torch.cat([x, x]),
+        torch.cat([t, t]),
+        torch.cat([intent, torch.full_like(intent, null_intent)]),
+        torch.cat([group, group]),
+    )
     v_c, v_null = both.chunk(2)
     return v_null + cfg_weight * (v_c - v_null)
 
 
-def sample_chain(velocity_fn: VelocityFn, noise: torch.Tensor, intent: torch.Tensor, group: torch.Tensor,
-                 times: torch.Tensor, sampler: str, noise_level: float, cfg_weight: float = 1.0,
-                 null_intent: int = 8, generator: torch.Generator | None = None
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_chain(
+    velocity_fn: VelocityFn,
+    noise: torch.Tensor,
+    intent: torch.Tensor,
+    group: torch.Tensor,
+    times: torch.Tensor,
+    sampler: str,
+    noise_level: float,
+    cfg_weight: float = 1.0,
+    null_intent: int = 8,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Run the sampler from ``noise`` [M, T, d] over ``times`` [N+1].
 
     Returns the chain [M, N+1, T, d] (x_0 = noise … x_N = sample) and per-step log-probs [M, N] (0 at
@@ -110,9 +136,17 @@ def sample_chain(velocity_fn: VelocityFn, noise: torch.Tensor, intent: torch.Ten
     return torch.stack(chain, dim=1), torch.stack(logps, dim=1)
 
 
-def replay_step_log_prob(velocity_fn: VelocityFn, chain: torch.Tensor, intent: torch.Tensor, group: torch.Tensor,
-                         times: torch.Tensor, sampler: str, noise_level: float, cfg_weight: float = 1.0,
-                         null_intent: int = 8) -> torch.Tensor:
+def replay_step_log_prob(
+    velocity_fn: VelocityFn,
+    chain: torch.Tensor,
+    intent: torch.Tensor,
+    group: torch.Tensor,
+    times: torch.Tensor,
+    sampler: str,
+    noise_level: float,
+    cfg_weight: float = 1.0,
+    null_intent: int = 8,
+) -> torch.Tensor:
     """Per-step log-probs [M, N] of a STORED chain [M, N+1, T, d] under the current velocity, in one batched
     network call over all steps; the Gaussians are evaluated at the stored x_{k+1} (never resampled)."""
     m, n1 = chain.shape[:2]
@@ -127,8 +161,9 @@ def replay_step_log_prob(velocity_fn: VelocityFn, chain: torch.Tensor, intent: t
     return lp.reshape(m, n)
 
 
-def stable_log_ratio(x_next: torch.Tensor, mean_new: torch.Tensor, mean_old: torch.Tensor, std: torch.Tensor
-                     ) -> torch.Tensor:
+def stable_log_ratio(
+    x_next: torch.Tensor, mean_new: torch.Tensor, mean_old: torch.Tensor, std: torch.Tensor
+) -> torch.Tensor:
     """ℓ_θ − ℓ_old at the stored x_{k+1} as Σ_i (ξ_i·δ_i − δ_i²/2), ξ = (x' − μ_old)/s, δ = (μ_θ − μ_old)/s.
 
     Equal to the difference of two :func:`gaussian_log_prob` calls, without the cancellation of two large terms.

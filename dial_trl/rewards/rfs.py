@@ -96,8 +96,9 @@ def rater_directions(rater_trajectories: torch.Tensor) -> torch.Tensor:
     return torch.where((last >= 0).unsqueeze(-1), gathered, default)
 
 
-def _validate(predictions: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor,
-              init_speed: torch.Tensor) -> tuple[torch.Tensor, bool]:
+def _validate(
+    predictions: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor, init_speed: torch.Tensor
+) -> tuple[torch.Tensor, bool]:
     if predictions.dim() not in (3, 4) or predictions.shape[-1] != 2:
         raise ValueError(f"predictions must be [B, T, 2] or [B, I, T, 2], got {tuple(predictions.shape)}")
     single = predictions.dim() == 3
@@ -106,27 +107,40 @@ def _validate(predictions: torch.Tensor, rater_trajectories: torch.Tensor, rater
     if rater_trajectories.dim() != 4 or rater_trajectories.shape[0] != b or rater_trajectories.shape[-1] != 2:
         raise ValueError(f"rater_trajectories must be [B={b}, R, T, 2], got {tuple(rater_trajectories.shape)}")
     if rater_trajectories.shape[2] != t:
-        raise ValueError(f"rater trajectories have {rater_trajectories.shape[2]} points, predictions {t}; "
-                         "pad them with pad_rater_trajectories")
+        raise ValueError(
+            f"rater trajectories have {rater_trajectories.shape[2]} points, predictions {t}; "
+            "pad them with pad_rater_trajectories"
+        )
     if tuple(rater_scores.shape) != tuple(rater_trajectories.shape[:2]):
-        raise ValueError(f"rater_scores must be [B, R]={tuple(rater_trajectories.shape[:2])}, "
-                         f"got {tuple(rater_scores.shape)}")
+        raise ValueError(
+            f"rater_scores must be [B, R]={tuple(rater_trajectories.shape[:2])}, got {tuple(rater_scores.shape)}"
+        )
     if tuple(init_speed.reshape(-1).shape) != (b,):
         raise ValueError(f"init_speed must have B={b} entries, got shape {tuple(init_speed.shape)}")
-    for name, x in (("predictions", preds), ("rater_trajectories", rater_trajectories),
-                    ("rater_scores", rater_scores), ("init_speed", init_speed)):
+    for name, x in (
+        ("predictions", preds),
+        ("rater_trajectories", rater_trajectories),
+        ("rater_scores", rater_scores),
+        ("init_speed", init_speed),
+    ):
         if not torch.isfinite(x).all():
             raise ValueError(f"{name} contains NaN or inf")
     if (rater_scores == UNRATED_SCORE).any():
-        raise ValueError("rater_scores contain -1 (unrated rater trajectories): filter them with "
-                         "pad_rater_trajectories before scoring")
+        raise ValueError(
+            "rater_scores contain -1 (unrated rater trajectories): filter them with "
+            "pad_rater_trajectories before scoring"
+        )
     if (rater_scores < 0).any() or (rater_scores > MAX_SCORE).any():
         raise ValueError("rater_scores must lie in [0, 10]")
     return preds, single
 
 
-def anchor_distances(predictions: torch.Tensor, rater_trajectories: torch.Tensor, init_speed: torch.Tensor,
-                     anchors_s: Sequence[float] = STANDARD_ANCHORS_S) -> torch.Tensor:
+def anchor_distances(
+    predictions: torch.Tensor,
+    rater_trajectories: torch.Tensor,
+    init_speed: torch.Tensor,
+    anchors_s: Sequence[float] = STANDARD_ANCHORS_S,
+) -> torch.Tensor:
     """Normalised box distances d_j(a), [B, I, R, A], for predictions [B, I, T, 2] and raters [B, R, T, 2].
 
     Raters are broadcast against the I predictions of their frame (no copy), which is the GRPO layout
@@ -136,8 +150,9 @@ def anchor_distances(predictions: torch.Tensor, rater_trajectories: torch.Tensor
     dirs = rater_directions(rater_trajectories)[:, :, idx]  # [B, R, A, 2]
     rater_at = rater_trajectories[:, :, idx]  # [B, R, A, 2]
     pred_at = predictions[:, :, idx]  # [B, I, A, 2]
-    base = torch.tensor([base_lateral_threshold(a) for a in anchors_s], dtype=predictions.dtype,
-                        device=predictions.device)
+    base = torch.tensor(
+        [base_lateral_threshold(a) for a in anchors_s], dtype=predictions.dtype, device=predictions.device
+    )
     tau_lat = LATERAL_MULTIPLIER * speed_scale(init_speed.reshape(-1, 1).to(predictions.dtype)) * base  # [B, A]
     tau_lng = LONGITUDINAL_MULTIPLIER * tau_lat
     err = pred_at.unsqueeze(2) - rater_at.unsqueeze(1)  # [B, I, R, A, 2]
@@ -151,8 +166,13 @@ def _decay(d: torch.Tensor) -> torch.Tensor:
     return torch.pow(torch.as_tensor(DECAY, dtype=d.dtype, device=d.device), torch.clamp(d - 1.0, min=0.0))
 
 
-def rater_feedback_score(predictions: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor,
-                         init_speed: torch.Tensor, frame_weights: torch.Tensor | None = None) -> RFSResult:
+def rater_feedback_score(
+    predictions: torch.Tensor,
+    rater_trajectories: torch.Tensor,
+    rater_scores: torch.Tensor,
+    init_speed: torch.Tensor,
+    frame_weights: torch.Tensor | None = None,
+) -> RFSResult:
     """Standard WOD-E2E RFS (see module doc), exactly as the leaderboard computes it.
 
     Args:
@@ -192,10 +212,17 @@ def rater_feedback_score(predictions: torch.Tensor, rater_trajectories: torch.Te
 Aggregation = Literal["max", "softmax", "mean"]
 
 
-def shaped_rfs(predictions: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor,
-               init_speed: torch.Tensor, aggregation: Aggregation = "softmax",
-               temperature: float = MAIN_TEMPERATURE, anchors_s: Sequence[float] = DENSE_ANCHORS_S,
-               floor: bool = True, rater_mask: torch.Tensor | None = None) -> RFSResult:
+def shaped_rfs(
+    predictions: torch.Tensor,
+    rater_trajectories: torch.Tensor,
+    rater_scores: torch.Tensor,
+    init_speed: torch.Tensor,
+    aggregation: Aggregation = "softmax",
+    temperature: float = MAIN_TEMPERATURE,
+    anchors_s: Sequence[float] = DENSE_ANCHORS_S,
+    floor: bool = True,
+    rater_mask: torch.Tensor | None = None,
+) -> RFSResult:
     """DIAL's training-side RFS (DIAL §3.3, eq. (4)); evaluation always uses :func:`rater_feedback_score`.
 
     Args:
@@ -252,9 +279,13 @@ class PaddedRaters:
     num_frames_without_raters: int
 
 
-def pad_rater_trajectories(trajectories: Sequence[Sequence[np.ndarray | torch.Tensor | Sequence]],
-                           scores: Sequence[Sequence[float]], num_raters: int = NUM_RATERS,
-                           num_points: int = NUM_WAYPOINTS, dtype: torch.dtype = torch.float32) -> PaddedRaters:
+def pad_rater_trajectories(
+    trajectories: Sequence[Sequence[np.ndarray | torch.Tensor | Sequence]],
+    scores: Sequence[Sequence[float]],
+    num_raters: int = NUM_RATERS,
+    num_points: int = NUM_WAYPOINTS,
+    dtype: torch.dtype = torch.float32,
+) -> PaddedRaters:
     """Pad ragged per-frame rater lists to fixed tensors, as the official metric pads.
 
     Per frame: rater trajectories whose score is −1 (or missing / non-finite), or that have no points, are
@@ -299,8 +330,7 @@ def pad_rater_trajectories(trajectories: Sequence[Sequence[np.ndarray | torch.Te
     return PaddedRaters(traj_t, score_t, mask_t, kept, unrated, missing)
 
 
-def summarize_rfs(score: torch.Tensor, inside: torch.Tensor, clusters: Sequence[str] | None = None
-                  ) -> dict[str, float]:
+def summarize_rfs(score: torch.Tensor, inside: torch.Tensor, clusters: Sequence[str] | None = None) -> dict[str, float]:
     """Dataset-level figures over frames: ``rfs`` (frame mean), ``trust_region_rate`` (% of frames inside) and,
     when a scenario cluster per frame is given, ``rfs_cluster_mean`` (mean over clusters of their frame mean, as
     the official leaderboard averages)."""
@@ -336,9 +366,23 @@ def make_reward_fn(variant: str = "main", floor: bool = True) -> Callable[..., t
         raise ValueError(f"reward variant must be one of {sorted(REWARD_VARIANTS)}, got {variant!r}")
     aggregation, tau, anchors = REWARD_VARIANTS[variant]
 
-    def reward(pred: torch.Tensor, raters: torch.Tensor, labels: torch.Tensor, v: torch.Tensor,
-               rater_mask: torch.Tensor | None = None) -> torch.Tensor:
-        return shaped_rfs(pred, raters, labels, v, aggregation, tau, anchors, floor,  # type: ignore[arg-type]
-                          rater_mask=rater_mask).score
+    def reward(
+        pred: torch.Tensor,
+        raters: torch.Tensor,
+        labels: torch.Tensor,
+        v: torch.Tensor,
+        rater_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        return shaped_rfs(
+            pred,
+            raters,
+            labels,
+            v,
+            aggregation,
+            tau,
+            anchors,
+            floor,  # type: ignore[arg-type]
+            rater_mask=rater_mask,
+        ).score
 
     return reward

@@ -85,8 +85,10 @@ def decode_frame(data: bytes, path: Path, offset: int) -> E2EDFrame:
     try:
         return E2EDFrame.FromString(data)
     except DecodeError as err:
-        raise TFRecordError(f"{path}: the record at byte offset {offset} is not an E2EDFrame ({err}); the file is "
-                            "damaged or not a WOD-E2E shard") from err
+        raise TFRecordError(
+            f"{path}: the record at byte offset {offset} is not an E2EDFrame ({err}); the file is "
+            "damaged or not a WOD-E2E shard"
+        ) from err
 
 
 def inputs_key(paths: list[Path], options: ConvertOptions) -> dict:
@@ -106,8 +108,9 @@ def build_index(paths: list[Path], verify: bool = True) -> list[dict]:
         for offset, data in tqdm(iter_records(path, verify), desc=f"index {path.name}", unit="rec", leave=False):
             rec = decode_frame(data, path, offset)
             seq, idx = split_name(rec.frame.context.name)
-            index.append({"sequence": seq, "frame": idx, "t": int(rec.frame.timestamp_micros), "shard": shard,
-                          "offset": offset})
+            index.append(
+                {"sequence": seq, "frame": idx, "t": int(rec.frame.timestamp_micros), "shard": shard, "offset": offset}
+            )
     return index
 
 
@@ -123,8 +126,11 @@ def features(options: ConvertOptions) -> dict[str, dict]:
     for cam in options.cameras:
         f[camera_key(cam)] = {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
     if options.split == "val":
-        f[keys.RATER_TRAJECTORIES] = {"dtype": "float32", "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
-                                      "names": None}
+        f[keys.RATER_TRAJECTORIES] = {
+            "dtype": "float32",
+            "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
+            "names": None,
+        }
         f[keys.RATER_SCORES] = {"dtype": "float32", "shape": (keys.NUM_RATERS,), "names": None}
         f[keys.RATER_MASK] = {"dtype": "int64", "shape": (keys.NUM_RATERS,), "names": None}
     return f
@@ -161,14 +167,19 @@ def record_to_frame(rec, options: ConvertOptions, stats: ConvertStats) -> dict[s
         action, intent = np.zeros((keys.FUTURE_STEPS, 2), np.float32), 0
     else:
         raise ValueError(f"{name}: future_states has {len(rec.future_states.pos_x)} points, expected 20")
-    frame = {keys.STATE: past, keys.INIT_SPEED: np.array([init_speed], np.float32),
-             keys.ROUTE: np.array([int(rec.intent)], np.int64), keys.ACTION: action,
-             keys.INTENT: np.array([intent], np.int64)}
+    frame = {
+        keys.STATE: past,
+        keys.INIT_SPEED: np.array([init_speed], np.float32),
+        keys.ROUTE: np.array([int(rec.intent)], np.int64),
+        keys.ACTION: action,
+        keys.INTENT: np.array([intent], np.int64),
+    }
     for cam in options.cameras:
         frame[camera_key(cam)] = _image(rec, cam, options.image_size, stats)
     if options.split == "val":
-        trajs = [np.stack([p.pos_x, p.pos_y], 1) if len(p.pos_x) else np.zeros((0, 2))
-                 for p in rec.preference_trajectories]
+        trajs = [
+            np.stack([p.pos_x, p.pos_y], 1) if len(p.pos_x) else np.zeros((0, 2)) for p in rec.preference_trajectories
+        ]
         scores = [p.preference_score if p.HasField("preference_score") else None for p in rec.preference_trajectories]
         padded = pad_rater_trajectories([trajs], [scores])
         stats.unrated_rater_trajectories += padded.num_unrated_raters
@@ -183,13 +194,25 @@ def record_to_frame(rec, options: ConvertOptions, stats: ConvertStats) -> dict[s
 
 def _calibrations(rec) -> dict:  # noqa: ANN001
     inv = {v: k for k, v in CAMERA_NAMES.items()}
-    return {inv.get(c.name, str(c.name)): {"intrinsic": list(c.intrinsic), "extrinsic": list(c.extrinsic.transform),
-                                           "width": c.width, "height": c.height}
-            for c in rec.frame.context.camera_calibrations}
+    return {
+        inv.get(c.name, str(c.name)): {
+            "intrinsic": list(c.intrinsic),
+            "extrinsic": list(c.extrinsic.transform),
+            "width": c.width,
+            "height": c.height,
+        }
+        for c in rec.frame.context.camera_calibrations
+    }
 
 
-def _write_part(root: Path, sequences: list[tuple[str, list[dict]]], paths: list[Path], options: ConvertOptions,
-                stats: ConvertStats, cameras: dict) -> list[dict]:
+def _write_part(
+    root: Path,
+    sequences: list[tuple[str, list[dict]]],
+    paths: list[Path],
+    options: ConvertOptions,
+    stats: ConvertStats,
+    cameras: dict,
+) -> list[dict]:
     tmp = root.with_name(root.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     table = []
@@ -259,7 +282,7 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
         by_seq[e["sequence"]].append(e)
     ordered = [(s, sorted(v, key=lambda e: (e["t"], e["frame"]))) for s, v in sorted(by_seq.items())]
     stats.sequences = len(ordered)
-    chunks = [ordered[i:i + options.sequences_per_part] for i in range(0, len(ordered), options.sequences_per_part)]
+    chunks = [ordered[i : i + options.sequences_per_part] for i in range(0, len(ordered), options.sequences_per_part)]
     cameras: dict = {}
     tables = []
     for i, chunk in enumerate(tqdm(chunks, desc=f"convert {options.split}", unit="part")):
@@ -277,9 +300,19 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     shutil.rmtree(tmp, ignore_errors=True)
     _merge_parts([p for p, _ in done], tmp, options)
     seqs = [r for _, t in done for r in t]
-    (tmp / "meta" / SEQUENCES_FILE).write_text(json.dumps(
-        [{"episode_index": i, "sequence_id": r["sequence_id"], "scenario": "wod_e2e", "frame_names": r["frame_names"]}
-         for i, r in enumerate(seqs)]))
+    (tmp / "meta" / SEQUENCES_FILE).write_text(
+        json.dumps(
+            [
+                {
+                    "episode_index": i,
+                    "sequence_id": r["sequence_id"],
+                    "scenario": "wod_e2e",
+                    "frame_names": r["frame_names"],
+                }
+                for i, r in enumerate(seqs)
+            ]
+        )
+    )
     if not cameras:
         first = E2EDFrame.FromString(read_record_at(paths[index[0]["shard"]], index[0]["offset"], False))
         cameras = _calibrations(first)
@@ -312,6 +345,7 @@ def _merge_parts(parts: list[Path], root: Path, options: ConvertOptions) -> None
                 out.add_frame(frame)
                 if i + 1 == len(src) or int(episodes[i + 1]) != int(episodes[i]):
                     out.save_episode()
+
 
 def write_card(root: Path, options: ConvertOptions, stats: ConvertStats) -> None:
     (root / "README.md").write_text(f"""# WOD-E2E {options.split} (converted by dial_trl)
@@ -347,8 +381,14 @@ def write_benchmark_meta(root: str | Path, train_dir: str = "train", pool_dir: s
         for name in ("info.json", SEQUENCES_FILE, "stats.json"):
             f = root / split / "meta" / name
             h.update(name.encode() + (f.read_bytes() if f.exists() else b"-"))
-    meta = {"benchmark_version": BENCHMARK_VERSION, "kind": "wod_e2e", "train_dir": train_dir, "pool_dir": pool_dir,
-            "content_hash": "wod-" + h.hexdigest()[:16], "config": {}}
+    meta = {
+        "benchmark_version": BENCHMARK_VERSION,
+        "kind": "wod_e2e",
+        "train_dir": train_dir,
+        "pool_dir": pool_dir,
+        "content_hash": "wod-" + h.hexdigest()[:16],
+        "config": {},
+    }
     path = root / META_FILE
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     tmp.write_text(json.dumps(meta, indent=1))

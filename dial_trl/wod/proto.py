@@ -52,8 +52,11 @@ def _build() -> dict[str, type]:
         mp = fp.message_type.add(name=msg)
         for label, typ, name, number, packed in fields:
             f = mp.field.add(name=name, number=number)
-            f.label = (descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED if label == "repeated"
-                       else descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL)
+            f.label = (
+                descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED
+                if label == "repeated"
+                else descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL
+            )
             if typ in _SCALARS:
                 f.type = _SCALARS[typ]
             elif typ in names:
@@ -65,14 +68,21 @@ def _build() -> dict[str, type]:
                 f.options.packed = True
     pool = descriptor_pool.DescriptorPool()
     pool.Add(fp)
-    return {msg: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{package}.{msg}"))
-            for msg, _ in parsed}
+    return {msg: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{package}.{msg}")) for msg, _ in parsed}
 
 
 MESSAGES = _build()
 E2EDFrame = MESSAGES["E2EDFrame"]
 EgoTrajectoryStates = MESSAGES["EgoTrajectoryStates"]
 E2EDChallengeSubmission = MESSAGES["E2EDChallengeSubmission"]
-CAMERA_NAMES = {"FRONT": 1, "FRONT_LEFT": 2, "FRONT_RIGHT": 3, "SIDE_LEFT": 4, "SIDE_RIGHT": 5, "REAR_LEFT": 6,
-                "REAR": 7, "REAR_RIGHT": 8}
+CAMERA_NAMES = {
+    "FRONT": 1,
+    "FRONT_LEFT": 2,
+    "FRONT_RIGHT": 3,
+    "SIDE_LEFT": 4,
+    "SIDE_RIGHT": 5,
+    "REAR_LEFT": 6,
+    "REAR": 7,
+    "REAR_RIGHT": 8,
+}
 E2ED_SUBMISSION = 1

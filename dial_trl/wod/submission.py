@@ -26,10 +26,19 @@ def format_num_parameters(n: int) -> str:
     return str(n)
 
 
-def build_submission(frame_names: Sequence[str], trajectories: torch.Tensor, account_name: str,
-                     method_name: str, authors: Sequence[str] = (), affiliation: str = "", description: str = "",
-                     method_link: str = "", uses_public_model_pretraining: bool = False,
-                     num_model_parameters: str | int = "", public_model_names: Sequence[str] = ()) -> bytes:
+def build_submission(
+    frame_names: Sequence[str],
+    trajectories: torch.Tensor,
+    account_name: str,
+    method_name: str,
+    authors: Sequence[str] = (),
+    affiliation: str = "",
+    description: str = "",
+    method_link: str = "",
+    uses_public_model_pretraining: bool = False,
+    num_model_parameters: str | int = "",
+    public_model_names: Sequence[str] = (),
+) -> bytes:
     """Serialise one 20-point trajectory (metres, ego frame, 0.25 … 5 s) per frame name.
 
     ``num_model_parameters`` is an int (formatted by :func:`format_num_parameters`) or a string already in the
@@ -40,8 +49,10 @@ def build_submission(frame_names: Sequence[str], trajectories: torch.Tensor, acc
     if isinstance(num_model_parameters, int):
         num_model_parameters = format_num_parameters(num_model_parameters)
     if num_model_parameters and not _PARAMS.match(num_model_parameters):
-        raise ValueError(f"num_model_parameters {num_model_parameters!r} must be an integer with an optional "
-                         "multiplier suffix K, M or B (e.g. '200K')")
+        raise ValueError(
+            f"num_model_parameters {num_model_parameters!r} must be an integer with an optional "
+            "multiplier suffix K, M or B (e.g. '200K')"
+        )
     traj = torch.as_tensor(trajectories, dtype=torch.float32)
     if traj.shape != (len(frame_names), keys.FUTURE_STEPS, 2):
         raise ValueError(f"trajectories must be [{len(frame_names)}, 20, 2], got {tuple(traj.shape)}")
@@ -49,10 +60,16 @@ def build_submission(frame_names: Sequence[str], trajectories: torch.Tensor, acc
         raise ValueError("trajectories contain NaN or inf")
     if len(set(frame_names)) != len(frame_names):
         raise ValueError("frame names must be unique")
-    sub = E2EDChallengeSubmission(submission_type=E2ED_SUBMISSION, account_name=account_name,
-                                  unique_method_name=method_name, affiliation=affiliation, description=description,
-                                  method_link=method_link, uses_public_model_pretraining=uses_public_model_pretraining,
-                                  num_model_parameters=num_model_parameters)
+    sub = E2EDChallengeSubmission(
+        submission_type=E2ED_SUBMISSION,
+        account_name=account_name,
+        unique_method_name=method_name,
+        affiliation=affiliation,
+        description=description,
+        method_link=method_link,
+        uses_public_model_pretraining=uses_public_model_pretraining,
+        num_model_parameters=num_model_parameters,
+    )
     sub.authors.extend(authors)
     sub.public_model_names.extend(public_model_names)
     for name, t in zip(frame_names, traj.tolist(), strict=True):
@@ -75,8 +92,7 @@ def validate_submission(data: bytes, frame_names: Sequence[str] | None = None) -
     return sub
 
 
-def write_submission(path: str | Path, frame_names: Sequence[str], trajectories: torch.Tensor, **meta: object
-                     ) -> Path:
+def write_submission(path: str | Path, frame_names: Sequence[str], trajectories: torch.Tensor, **meta: object) -> Path:
     data = build_submission(frame_names, trajectories, **meta)  # type: ignore[arg-type]
     validate_submission(data, frame_names)
     path = Path(path)

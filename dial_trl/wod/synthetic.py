@@ -29,8 +29,13 @@ def straight(v: float, n: int = 20, y: float = 0.0) -> np.ndarray:
     return np.stack([v * t, np.full(n, y)], 1)
 
 
-def make_record(seq: str, idx: int, raters: Sequence[tuple[np.ndarray, float | None]] | None = None,
-                speed: float = 8.0, with_future: bool = True) -> bytes:
+def make_record(
+    seq: str,
+    idx: int,
+    raters: Sequence[tuple[np.ndarray, float | None]] | None = None,
+    speed: float = 8.0,
+    with_future: bool = True,
+) -> bytes:
     """One serialised ``E2EDFrame`` named ``<seq>-<idx:03d>``; ``raters`` = (trajectory [n, 2], score or None)."""
     rec = E2EDFrame()
     rec.frame.context.name = f"{seq}-{idx:03d}"

@@ -81,8 +81,10 @@ def _read_record(f, path: Path, offset: int, header: bytes, verify: bool) -> byt
         raise TFRecordError(f"{path}: length CRC mismatch at byte offset {offset}")
     size = os.fstat(f.fileno()).st_size
     if offset + 12 + length + 4 > size:  # checked before reading: a damaged length must not allocate 2^40 bytes
-        raise TFRecordError(f"{path}: truncated record at byte offset {offset} (length field {length}, but the "
-                            f"file has {size - offset - 12} bytes after the header)")
+        raise TFRecordError(
+            f"{path}: truncated record at byte offset {offset} (length field {length}, but the "
+            f"file has {size - offset - 12} bytes after the header)"
+        )
     data = f.read(length)
     footer = f.read(4)
     if len(data) < length or len(footer) < 4:
