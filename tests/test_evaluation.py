@@ -64,8 +64,31 @@ def test_paired_margin_is_the_mean_difference_and_its_standard_error():
     assert math.isnan(paired_margin(torch.tensor([1.0]), 0.0)[1])
 
 
-def test_report_claims_are_checked_against_the_numbers(load_recipe):
-    report = load_recipe("report")
+def _inputs(runs, per_scene, strategies=("multi", "gt", "random")):
+    from dial_trl.evaluation.report import ReportInputs
+
+    return ReportInputs(
+        name="t",
+        invocation="",
+        seeds=(0, 1),
+        strategies=strategies,
+        best_of_k_samples=16,
+        sft_rows={},
+        runs=runs,
+        layouts={},
+        diversity={},
+        per_scene=per_scene,
+        logged_scenes=torch.full((4,), 8.5, dtype=torch.float64),
+        ks=[1, 8, 16],
+        commands=[],
+        timings={},
+        eval_seconds={},
+        machines={},
+    )
+
+
+def test_report_claims_are_checked_against_the_numbers():
+    from dial_trl.evaluation.report import claims_section
 
     def run(peak_value):  # a GRPO metrics log: init eval, then one peak
         return [
@@ -73,8 +96,6 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
             {"step": 10, "eval/rfs/held_out": peak_value, "eval/rfs/rl_train": peak_value},
         ]
 
-    cfg = report.ReportConfig(strategies=("multi", "gt", "random"), seeds=(0, 1))
-    ks = [1, 8, 16]
     # Four scenes; the logged trajectory scores 8.5 on each. A curve "c + a" has per-scene values c + a_f, so its
     # margin over the logged line is c - 8.5 with standard error std(a) / 2 (sample std over the 4 scenes).
     a = torch.tensor([0.1, -0.1, 0.1, -0.1], dtype=torch.float64)  # std = 0.1155 -> SE = 0.0577
@@ -84,19 +105,13 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
         return v + noise
 
     per_scene = {
-        "sft-uncond (ordinary SFT)": {1: c(7.0), 8: c(8.0), 16: c(8.2)},
-        "intent/gt": {1: c(7.1), 8: c(8.6), 16: c(8.9)},  # +0.1 at K = 8 is inside 2 SE (0.115)
-        "intent/random": {1: c(6.0), 8: c(8.0), 16: c(8.4)},
-        "intent/pooled (8 x n)": {1: None, 8: c(8.3), 16: c(9.1, b)},
-        "logged": torch.full((4,), 8.5, dtype=torch.float64),
-    }
-    bok = {
-        lbl: {k: float(v.mean()) if v is not None else float("nan") for k, v in cv.items()}
-        for lbl, cv in per_scene.items()
-        if lbl != "logged"
+        "uncond": {1: c(7.0), 8: c(8.0), 16: c(8.2)},
+        "gt": {1: c(7.1), 8: c(8.6), 16: c(8.9)},  # +0.1 at K = 8 is inside 2 SE (0.115)
+        "random": {1: c(6.0), 8: c(8.0), 16: c(8.4)},
+        "pooled": {1: None, 8: c(8.3), 16: c(9.1, b)},
     }
     runs = {"multi": [run(8.30), run(8.28)], "gt": [run(8.00), run(8.02)], "random": [run(8.31), run(8.25)]}
-    text = "\n".join(report.findings_section(runs, cfg, bok, ks, 8.5, per_scene))
+    text = "\n".join(claims_section(_inputs(runs, per_scene)))
     assert (
         "ordinary SFT reaches 8.200 at K = 16 against the logged 8.500 (margin -0.300 ± 0.058 over scenes) — **holds**"
     ) in text
@@ -105,12 +120,8 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
     assert "sft-uncond (ordinary SFT) never / never, gt 16 / 8, random never / never, pooled (8 x n) 16 / 16." in text
     # pooled - SFT at K = 16: 0.9 + (b - a) = 0.9 + [0, .2, -.2, 0]: std 0.1633, SE 0.0816.
     assert "pooled 9.100 vs ordinary SFT 8.200 at K = 16 (margin +0.900 ± 0.082 over scenes) — **holds**" in text
-    near = {**per_scene, "sft-uncond (ordinary SFT)": {1: c(7.0), 8: c(8.0), 16: c(8.55)}}  # +0.05 < 2 SE
-    bok_near = {**bok, "sft-uncond (ordinary SFT)": {1: 7.0, 8: 8.0, 16: 8.55}}
-    assert (
-        "— **not resolved** (within two standard errors)."
-        in report.findings_section({}, cfg, bok_near, ks, 8.5, near)[2]
-    )
+    near = {**per_scene, "uncond": {1: c(7.0), 8: c(8.0), 16: c(8.55)}}  # +0.05 < 2 SE
+    assert "— **not resolved** (within two standard errors)." in claims_section(_inputs({}, near))[2]
     # By hand: multi 8.29 (sample var 2e-4), gt 8.01 (2e-4), random 8.28 (1.8e-3).
     # gt: d = 0.28, SE = sqrt(1e-4 + 1e-4) = 0.0141 -> a win;
     # random: d = 0.01, SE = sqrt(1e-4 + 9e-4) = 0.0316 -> noise.
@@ -121,21 +132,22 @@ def test_report_claims_are_checked_against_the_numbers(load_recipe):
     runs["random"] = [run(8.10), run(8.12)]  # d = 0.18, SE = 0.0141: a win too
     assert (
         "multi 8.290 ± 0.010 — **holds**: it beats gt (+0.280 ± 0.014), random (+0.180 ± 0.014) (margin"
-        in report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
+        in claims_section(_inputs(runs, {}))[-2]
     )
     runs["random"] = [run(8.50), run(8.52)]  # d = -0.22, SE = 0.0141: random wins
-    line = report.findings_section(runs, cfg, {}, ks, 8.5)[-2]
+    line = claims_section(_inputs(runs, {}))[-2]
     assert "— **does not hold here**: random 8.510 ± 0.010 (-0.220 ± 0.014) beat it; it beats gt" in line
     assert "At the last iteration: multi 8.290 ± 0.010, gt 8.010 ± 0.010, random 8.510 ± 0.010." in line
     one = {"multi": [run(8.222)], "gt": [run(8.0)], "random": [run(8.214)]}  # one seed: no spread, no finding
     assert (
         "multi 8.222 — **nominally holds** (closest: random, margin +0.008); one seed has no spread"
-        in report.findings_section(one, cfg, {}, ks, 8.5)[-2]
+        in claims_section(_inputs(one, {}))[-2]
     )
 
 
-def test_report_sums_the_logged_time_of_resumed_segments(load_recipe):
-    report = load_recipe("report")
+def test_report_sums_the_logged_time_of_resumed_segments():
+    from dial_trl.evaluation.run_metrics import seed_mean_curve, training_seconds
+
     rows = [
         {"step": 0, "time_s": 1.0},
         {"step": 5},
@@ -143,8 +155,8 @@ def test_report_sums_the_logged_time_of_resumed_segments(load_recipe):
         {"step": 10, "time_s": 0.5},
         {"step": 20, "time_s": 3.0},
     ]  # resumed: its clock restarts
-    assert report.training_seconds(rows) == 8.0
-    assert report.seed_mean_curve(
+    assert training_seconds(rows) == 8.0
+    assert seed_mean_curve(
         [
             [{"step": 0, "eval/rfs/held_out": 1.0}, {"step": 20, "eval/rfs/held_out": 3.0}],
             [{"step": 0, "eval/rfs/held_out": 2.0}],
@@ -153,8 +165,9 @@ def test_report_sums_the_logged_time_of_resumed_segments(load_recipe):
     ) == ([0], [1.5])
 
 
-def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(load_recipe, tmp_path):
-    report = load_recipe("report")
+def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(tmp_path):
+    from dial_trl.evaluation.cache import EvalCache
+
     ckpt = tmp_path / "a.pt"
     ckpt.write_bytes(b"weights-1")
     calls = []
@@ -164,18 +177,18 @@ def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(load_reci
         time.sleep(0.05)
         return torch.tensor([float(len(calls))])
 
-    cache = report.EvalCache(tmp_path / "cache")
+    cache = EvalCache(tmp_path / "cache")
     first = cache.get("d", [ckpt], {"benchmark": "x", "n": 4}, compute)
     spent = cache.seconds
     assert spent >= 0.05
-    reader = report.EvalCache(tmp_path / "cache")  # a later report: reads the value and what it cost back
+    reader = EvalCache(tmp_path / "cache")  # a later report: reads the value and what it cost back
     assert torch.equal(reader.get("d", [ckpt], {"benchmark": "x", "n": 4}, compute), first)
     assert reader.computed == 0 and reader.seconds == pytest.approx(spent, abs=0.01)
     assert torch.equal(cache.get("d", [ckpt], {"n": 4, "benchmark": "x"}, compute), first)  # key order is irrelevant
     assert len(calls) == 1 and cache.computed == 1
     cache.get("d", [ckpt], {"benchmark": "y", "n": 4}, compute)  # another benchmark build
     ckpt.write_bytes(b"weights-2")
-    assert float(report.EvalCache(tmp_path / "cache").get("d", [ckpt], {"benchmark": "x", "n": 4}, compute)) == 3.0
+    assert float(EvalCache(tmp_path / "cache").get("d", [ckpt], {"benchmark": "x", "n": 4}, compute)) == 3.0
     assert len(calls) == 3
 
 

@@ -527,18 +527,19 @@ def test_model_config_mismatch_is_one_line(tmp_path):
         policy_from_checkpoint(tmp_path / "c.pt")
 
 
-def test_corrupt_eval_cache_entry_is_dropped_and_recomputed(tmp_path, load_recipe):
-    report = load_recipe("report")
+def test_corrupt_eval_cache_entry_is_dropped_and_recomputed(tmp_path):
+    from dial_trl.evaluation.cache import EvalCache
+
     ckpt = tmp_path / "m.pt"
     ckpt.write_bytes(b"weights")
-    cache = report.EvalCache(tmp_path / "cache")
+    cache = EvalCache(tmp_path / "cache")
     assert cache.get("x", [ckpt], {"a": 1}, lambda: {"v": torch.tensor(1.0)})["v"] == 1.0
     entry = next((tmp_path / "cache").glob("x-*.pt"))
     entry.write_bytes(b"\x80garbage")
-    again = report.EvalCache(tmp_path / "cache")
+    again = EvalCache(tmp_path / "cache")
     assert again.get("x", [ckpt], {"a": 1}, lambda: {"v": torch.tensor(2.0)})["v"] == 2.0
     assert again.computed == 1
-    assert report.EvalCache(tmp_path / "cache").get("x", [ckpt], {"a": 1}, lambda: 1 / 0)["v"] == 2.0
+    assert EvalCache(tmp_path / "cache").get("x", [ckpt], {"a": 1}, lambda: 1 / 0)["v"] == 2.0
 
 
 # --- 6. reward mask -----------------------------------------------------------------------------------------------
