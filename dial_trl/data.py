@@ -1,8 +1,14 @@
-"""Load LeRobot datasets in the frame schema (:mod:`dial_trl.keys`) into in-memory TensorDicts.
+"""The on-disk format of our datasets, and its loader: every writer (the highway-env benchmark build, the WOD-E2E
+converter) writes *into* this format and imports nothing from the other.
 
-Works for the embedded benchmark and for converted WOD-E2E data alike: a dataset root is a LeRobot v3 dataset
-whose features are the schema keys, plus (optionally) ``meta/dial_sequences.json`` mapping each episode to its
-sequence id; any other LeRobot dataset with the schema features loads too, its episodes named ``episode_NNNNNN``.
+A **benchmark root** holds ``benchmark.json`` (:data:`META_FILE`: the layout version, a content hash, and the
+names of its two splits) and two LeRobot v3 datasets: the SFT training split (:data:`TRAIN_DIR`, or the meta's
+``train_dir``) and the rater-labelled RFS pool (:data:`POOL_DIR`, or ``pool_dir``). Each split's features are the
+frame schema (:func:`features`, :data:`SCHEMA`, key names in :mod:`dial_trl.keys`), plus optionally
+``meta/dial_sequences.json`` (:data:`SEQUENCES_FILE`) mapping each episode to its sequence id; any other LeRobot
+dataset with the schema features loads too, its episodes named ``episode_NNNNNN``. :data:`LAYOUT_VERSION` changes
+when this layout does.
+
 Datasets here are small (thousands of frames), so the whole table is read once with the Arrow-backed
 ``hf_dataset`` rather than item by item; images stay uint8 to keep memory at a quarter.
 """
@@ -12,9 +18,10 @@ from __future__ import annotations
 import contextlib
 import json
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -22,6 +29,12 @@ from tensordict import TensorDict
 
 from dial_trl import keys
 
+#: Version of the layout below (a benchmark.json of an older dial_trl has only ``benchmark_version``, which was the
+#: layout version until both were separated).
+LAYOUT_VERSION = 3
+META_FILE = "benchmark.json"
+TRAIN_DIR = "train"
+POOL_DIR = "rfs_pool"
 SEQUENCES_FILE = "dial_sequences.json"
 BUILD_HINT = "build it with: python tools/build_dataset.py --preset default --out {path}"
 
@@ -122,6 +135,34 @@ RATER_SCHEMA: dict[str, tuple[tuple[int, ...], str]] = {
     keys.RATER_SCORES: ((keys.NUM_RATERS,), "float32"),
     keys.RATER_MASK: ((keys.NUM_RATERS,), "int64"),
 }
+
+
+def features(
+    images: Mapping[str, tuple[int, int]], *, labelled: bool, rater_mask: bool = False
+) -> dict[str, dict[str, Any]]:
+    """LeRobot feature specs of a split in the frame schema: :data:`SCHEMA`, one RGB ``image`` feature per entry of
+    ``images`` (key → (height, width)), and for a rater-labelled split the rater trajectories and scores
+    (:data:`RATER_SCHEMA`; ``rater_mask`` adds the mask of real raters, needed where frames have fewer than
+    ``keys.NUM_RATERS``)."""
+
+    def spec(key: str) -> dict[str, Any]:
+        shape, dtype = {**SCHEMA, **RATER_SCHEMA}[key]
+        return {"dtype": dtype, "shape": shape, "names": None}
+
+    f = {k: spec(k) for k in (keys.STATE, keys.INIT_SPEED, keys.ROUTE)}
+    for key, (h, w) in images.items():
+        f[key] = {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+    f.update({k: spec(k) for k in (keys.ACTION, keys.INTENT)})
+    if labelled:
+        f.update({k: spec(k) for k in (keys.RATER_TRAJECTORIES, keys.RATER_SCORES)})
+        if rater_mask:
+            f[keys.RATER_MASK] = spec(keys.RATER_MASK)
+    return f
+
+
+def layout_version(meta: Mapping[str, Any]) -> Any:
+    """The layout version a ``benchmark.json`` declares."""
+    return meta.get("layout_version", meta.get("benchmark_version"))
 
 
 def _read_info(root: Path) -> dict:
@@ -300,8 +341,6 @@ class Benchmark:
 def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) -> Benchmark:
     """Load a directory written by :func:`dial_trl.benchmark.build.build_benchmark` (or a converted WOD-E2E root
     with ``train_dir``/``pool_dir`` named in its meta, :func:`dial_trl.wod.convert.write_benchmark_meta`)."""
-    from dial_trl.benchmark.build import BENCHMARK_VERSION, META_FILE, POOL_DIR, TRAIN_DIR
-
     root = Path(root)
     meta_file = root / META_FILE
     if not meta_file.exists():
@@ -319,10 +358,10 @@ def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) 
         meta = json.loads(meta_file.read_text())
     except json.JSONDecodeError as err:
         raise DatasetError(f"{meta_file} is corrupt ({err}); delete {root} and rebuild") from err
-    if meta.get("benchmark_version") != BENCHMARK_VERSION:
+    if layout_version(meta) != LAYOUT_VERSION:
         raise DatasetError(
-            f"{root} was built by benchmark version {meta.get('benchmark_version')}, this code "
-            f"reads version {BENCHMARK_VERSION}; rebuild it into a new directory"
+            f"{root} was built by benchmark version {layout_version(meta)}, this code "
+            f"reads version {LAYOUT_VERSION}; rebuild it into a new directory"
         )
     pool_dir, train_dir = root / meta.get("pool_dir", POOL_DIR), root / meta.get("train_dir", TRAIN_DIR)
     pool = load_frames(pool_dir, image_keys)

@@ -46,6 +46,7 @@ def time_grid(num_steps: int, dtype: torch.dtype = torch.float32, device: torch.
 
 def sample_training_time(
     batch_shape: torch.Size | tuple[int, ...],
+    *,
     alpha: float = 1.5,
     beta: float = 1.0,
     t_min: float = 0.001,

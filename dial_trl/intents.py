@@ -150,3 +150,15 @@ def intent_histogram(labels: torch.Tensor) -> dict[str, float]:
     counts = torch.bincount(labels.clamp(0, NUM_INTENTS - 1), minlength=NUM_INTENTS).double()
     total = max(int(labels.numel()), 1)
     return {name: float(counts[i] / total) for i, name in enumerate(INTENT_NAMES)}
+
+
+def logged_and_top_rater_intents(
+    action: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor, init_speed: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-scene (logged, top-rater) intents [F]: :func:`label_intents` of the logged future ``action`` [F, 20, 2]
+    and of the highest-scored rater trajectory (``rater_trajectories`` [F, R, 20, 2], ``rater_scores`` [F, R];
+    padded raters score −1, so they are never the top). The scene intents of DIAL §4.4's ``gt`` and
+    ``top_rater`` strategies."""
+    v = init_speed.reshape(-1)
+    top = rater_trajectories[torch.arange(rater_trajectories.shape[0]), rater_scores.argmax(-1)]
+    return label_intents(action, v), label_intents(top, v)

@@ -80,6 +80,13 @@ REWARD = "reward"
 RFS = "rfs"
 RFS_INSIDE = "rfs_inside"
 GROUP_ID = "group_id"
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+# Per-scene entries the scene env emits beside the observation (scene intents for the single-intent strategies).
+SCENE_GT_INTENT = "scene.gt_intent"
+SCENE_TOP_RATER_INTENT = "scene.top_rater_intent"
+SCENE_INDEX = "scene.index"
 SAMPLE_INDEX = "sample_index"
 ADVANTAGE = "advantage"
 

@@ -14,6 +14,13 @@ from collections.abc import Sequence
 
 SPLIT_SEED = 43  # DIAL §4.1
 NUM_HELD_OUT = 100  # DIAL §4.1: 338 RL-train / 100 held-out of 438
+POOL_SIZE = 438  # DIAL §4.1: the RFS-labelled validation pool
+
+
+def held_out_count(num_sequences: int) -> int:
+    """How many of a pool's sequences are held out: DIAL's 100 of 438, scaled to the pool's size (rounded, at
+    least 1, at most 100), so a smaller benchmark keeps the paper's proportion."""
+    return min(NUM_HELD_OUT, max(1, round(NUM_HELD_OUT * num_sequences / POOL_SIZE)))
 
 
 def sequence_hash(sequence_id: str, split_seed: int = SPLIT_SEED) -> str:

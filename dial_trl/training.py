@@ -18,7 +18,7 @@ from dial_trl.data import Benchmark, DatasetError, load_benchmark
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.run_dir import RunDirError, RunDirLock, atomic_write_text
-from dial_trl.splits import NUM_HELD_OUT, held_out_mask
+from dial_trl.splits import held_out_count, held_out_mask
 
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
@@ -122,6 +122,14 @@ def ensure_benchmark(
         print(f"[data] {path} not found: building the '{preset}' benchmark there (first use)")
         build_benchmark(path, PRESETS[preset])
     bench = load_benchmark(path, image_keys)
+    if bench.meta.get("kind", "highway_env") == "highway_env":  # our simulator builds: their content version too
+        from dial_trl.benchmark.build import BENCHMARK_VERSION
+
+        if bench.meta.get("benchmark_version") != BENCHMARK_VERSION:
+            raise DatasetError(
+                f"{path} was built by benchmark version {bench.meta.get('benchmark_version')}, this code builds "
+                f"version {BENCHMARK_VERSION} (other episodes or raters); rebuild it into a new directory"
+            )
     found = bench.meta.get("content_hash")
     if expect_hash is not None and found != expect_hash:
         raise DatasetError(
@@ -134,7 +142,7 @@ def ensure_benchmark(
 def pool_held_out(bench: Benchmark) -> torch.Tensor:
     """Held-out mask [N] of the pool frames: the DIAL §4.1 hash split, scaled to the pool size (100 of 438)."""
     ids = bench.pool.frame_sequence_ids()
-    n_held = min(NUM_HELD_OUT, max(1, round(NUM_HELD_OUT * len(set(ids)) / 438)))
+    n_held = held_out_count(len(set(ids)))
     mask = dict(zip(bench.pool.sequence_ids, held_out_mask(bench.pool.sequence_ids, n_held), strict=True))
     return torch.tensor([mask[s] for s in ids])
 
@@ -166,6 +174,7 @@ class MetricLogger:
         run_dir: Path,
         exp_name: str,
         config: dict[str, Any],
+        *,
         use_wandb: bool = True,
         project: str = "dial_trl",
         entity: str = "",

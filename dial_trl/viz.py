@@ -43,6 +43,7 @@ def plot_frame(
     bev: np.ndarray,
     logged: np.ndarray | None = None,
     raters: np.ndarray | None = None,
+    *,
     rater_scores: Sequence[float] | None = None,
     proposals: Sequence[np.ndarray] = (),
     proposal_labels: Sequence[str] = (),

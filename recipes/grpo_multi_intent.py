@@ -240,13 +240,25 @@ def main(argv: list[str] | None = None) -> Path:
         cfg.groups.scenes_per_batch,
         c * s,
         make_reward_fn(cfg.reward.variant, cfg.reward.floor),
-        tuple(policy.image_keys),
+        image_keys=tuple(policy.image_keys),
         seed=cfg.seed,
     )
-    actor = IntentFlowActor(policy, cfg.sampler.kind, cfg.sampler.noise_level, cfg.sampler.num_steps, share_prefix=True)
+    actor = IntentFlowActor(
+        policy,
+        cfg.sampler.kind,
+        noise_level=cfg.sampler.noise_level,
+        num_steps=cfg.sampler.num_steps,
+        share_prefix=True,
+    )
     loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))  # reference = the SFT weights, frozen
     collector = MultiIntentCollector(
-        env, actor, cfg.groups.strategy, cfg.groups.num_intents, s, intent_predictor=actor.predict_intent, seed=cfg.seed
+        env,
+        actor,
+        cfg.groups.strategy,
+        num_intents=cfg.groups.num_intents,
+        samples_per_intent=s,
+        intent_predictor=actor.predict_intent,
+        seed=cfg.seed,
     )
     optimizer = torch.optim.Adam(
         policy.parameters(),
@@ -255,7 +267,15 @@ def main(argv: list[str] | None = None) -> Path:
         eps=cfg.optim.eps,
         weight_decay=cfg.optim.weight_decay,
     )
-    evaluate = partial(evaluate_on_pool, policy, pool, held, cfg.eval.cfg_weight, cfg.eval.num_steps, False, False)
+    evaluate = partial(
+        evaluate_on_pool,
+        policy,
+        pool,
+        held,
+        cfg_weight=cfg.eval.cfg_weight,
+        num_steps=cfg.eval.num_steps,
+        best_of=False,
+    )
 
     it, best, saved_it = 0, {"rfs/held_out": -1.0, "iteration": -1}, None
     if payload is not None:

@@ -297,7 +297,12 @@ def main(argv: list[str] | None = None) -> Path:
             bar.set_postfix(flow=f"{out['loss_flow'].item():.3f}", intent=f"{out['loss_intent'].item():.3f}")
         if step % cfg.eval.every == 0 or step == cfg.optim.steps:
             last_eval = evaluate_on_pool(
-                policy, pool, held, cfg.eval.cfg_weight, cfg.eval.num_steps, cfg.loss.unconditional
+                policy,
+                pool,
+                held,
+                cfg_weight=cfg.eval.cfg_weight,
+                num_steps=cfg.eval.num_steps,
+                unconditional=cfg.loss.unconditional,
             )
             logger.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
             bar.write(f"[sft] step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in last_eval.items()))

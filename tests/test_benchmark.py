@@ -1,6 +1,7 @@
 """The embedded benchmark: schema round-trip through LeRobot, labels, raters, determinism, build safety."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from dial_trl.benchmark.build import PRESETS, BuildConfig, BuildError, build_ben
 from dial_trl.benchmark.episodes import SequenceTask, make_sequence
 from dial_trl.data import DatasetError, load_benchmark, load_frames
 from dial_trl.intents import label_intents
+from dial_trl.training import ensure_benchmark
 
 
 def test_lerobot_items_have_the_public_schema(smoke_benchmark):
@@ -100,9 +102,15 @@ def test_missing_and_corrupt_datasets_are_clear_errors(tmp_path, smoke_benchmark
     meta = json.loads((smoke_benchmark / "benchmark.json").read_text())
     stale = tmp_path / "stale"
     stale.mkdir()
-    (stale / "benchmark.json").write_text(json.dumps({**meta, "benchmark_version": -1}))
-    with pytest.raises(DatasetError, match="version"):
+    (stale / "benchmark.json").write_text(json.dumps({**meta, "layout_version": -1}))
+    with pytest.raises(DatasetError, match="version -1"):  # another layout: no reader of this version loads it
         load_benchmark(stale)
+    (stale / "benchmark.json").write_text(json.dumps({**meta, "benchmark_version": -1}))
+    for split in ("train", "rfs_pool"):
+        shutil.copytree(smoke_benchmark / split, stale / split)
+    load_benchmark(stale)  # same layout: it loads...
+    with pytest.raises(DatasetError, match="benchmark version -1"):  # ...but a recipe never uses an older build
+        ensure_benchmark(stale, build_missing=False)
 
 
 def test_interrupted_build_leaves_nothing_loadable(tmp_path, monkeypatch):

@@ -122,12 +122,12 @@ def test_group_dim_other_than_last():
 def test_intent_flow_actor_with_scene_env_under_a_plain_collector():
     torch.manual_seed(0)
     policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2)
-    renamed = IntentFlowActor(policy, "cps", 0.5, num_steps=3, action_key="plan")
+    renamed = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3, action_key="plan")
     assert renamed.log_prob_key == "plan_log_prob" and "plan_log_prob" in renamed.out_keys
     named = MultiIntentGRPOLoss(renamed)  # keys follow the actor
     assert named.tensor_keys.sample_log_prob == "plan_log_prob" and named.tensor_keys.action == "plan"
     assert {"plan", "plan_log_prob", keys.INTENT, *policy.observation_keys} <= set(named.in_keys)
-    actor = IntentFlowActor(policy, "cps", 0.5, num_steps=3)
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3)
     bare = SceneBanditEnv(scenes(), G, K, make_reward_fn("main", floor=False))
     with pytest.raises(KeyError, match="needs the conditioning intent"):  # once: 'NoneType' has no 'reshape'
         actor(bare.reset())
@@ -147,7 +147,7 @@ def test_intent_flow_actor_with_scene_env_under_a_plain_collector():
 
 def test_refresh_reference_copies_the_current_weights():
     policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2)
-    loss_fn = MultiIntentGRPOLoss(IntentFlowActor(policy, "cps", 0.5, num_steps=3))
+    loss_fn = MultiIntentGRPOLoss(IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3))
     with torch.no_grad():
         for p in policy.parameters():
             p.add_(1.0)

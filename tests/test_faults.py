@@ -21,18 +21,24 @@ import torch
 from dial_trl import keys
 from dial_trl.benchmark import build as build_mod
 from dial_trl.benchmark.build import (
-    META_FILE,
     PRESETS,
     BuildError,
     build_benchmark,
-    features,
     make_tasks,
     protected_path,
     remove_stale_build_dirs,
 )
 from dial_trl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from dial_trl.config import parse_config
-from dial_trl.data import SEQUENCES_FILE, DatasetError, lerobot_writer, load_benchmark, load_frames
+from dial_trl.data import (
+    META_FILE,
+    SEQUENCES_FILE,
+    DatasetError,
+    features,
+    lerobot_writer,
+    load_benchmark,
+    load_frames,
+)
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.rewards.rfs import make_reward_fn, pad_rater_trajectories, shaped_rfs
 from dial_trl.run_dir import LOCK_FILE, RunDirError, RunDirLock, check_resume
@@ -373,9 +379,12 @@ def test_lerobot_writer_cleans_up_completely_on_disk_full(tmp_path):
     root = tmp_path / "ds"
     frame = {
         k: np.zeros(spec["shape"], dtype=np.uint8 if spec["dtype"] == "image" else spec["dtype"])
-        for k, spec in features(False).items()
+        for k, spec in features({keys.BEV: (64, 64)}, labelled=False).items()
     }
-    with pytest.raises(OSError, match="No space"), lerobot_writer(root, features(False), 2) as ds:
+    with (
+        pytest.raises(OSError, match="No space"),
+        lerobot_writer(root, features({keys.BEV: (64, 64)}, labelled=False), 2) as ds,
+    ):
         ds.add_frame({**frame, "task": "drive"})
         raise OSError(errno.ENOSPC, "No space left on device")
     gc.collect()
@@ -401,7 +410,7 @@ def test_checkpoint_disk_full_says_so_and_keeps_the_previous_one(tmp_path, monke
 
 
 def write_frames(root: Path, frames: list[dict], labelled: bool = True, seq: str = "s-0") -> Path:
-    with lerobot_writer(root, features(labelled), 2) as ds:
+    with lerobot_writer(root, features({keys.BEV: (64, 64)}, labelled=labelled), 2) as ds:
         for fr in frames:
             ds.add_frame({**fr, "task": "drive"})
         ds.save_episode()
@@ -557,8 +566,8 @@ def test_padding_raters_are_weighted_once_in_the_training_reward():
         torch.as_tensor(np.stack([keep, lane]), dtype=torch.float32)[None],
         torch.tensor([[9.0, 5.0]]),
         torch.tensor([v]),
-        "softmax",
-        0.3,
+        aggregation="softmax",
+        temperature=0.3,
     ).score
     w5 = math.exp(0.3 * 5) / (math.exp(0.3 * 9) + math.exp(0.3 * 5))
     assert float(two) == pytest.approx(
@@ -571,8 +580,8 @@ def test_padding_raters_are_weighted_once_in_the_training_reward():
                 torch.as_tensor(keep, dtype=torch.float32)[None, None],
                 torch.tensor([[1.0]]),
                 torch.tensor([v]),
-                "max",
-                0.0,
+                aggregation="max",
+                temperature=0.0,
                 floor=False,
             ).score
         ),
@@ -652,8 +661,8 @@ def test_submission_parameter_count_and_optional_fields():
     data = build_submission(
         ["f-000"],
         traj,
-        "me@x.org",
-        "dial",
+        account_name="me@x.org",
+        method_name="dial",
         num_model_parameters=77994,
         method_link="https://example.org/dial",
         uses_public_model_pretraining=True,
@@ -667,7 +676,7 @@ def test_submission_parameter_count_and_optional_fields():
         list(sub.public_model_names),
     ) == ("78K", "https://example.org/dial", True, ["pi0"])
     with pytest.raises(ValueError, match="multiplier suffix"):
-        build_submission(["f-000"], traj, "me@x.org", "dial", num_model_parameters="77,994")
+        build_submission(["f-000"], traj, account_name="me@x.org", method_name="dial", num_model_parameters="77,994")
     helptext = subprocess.run(
         [sys.executable, "tools/write_submission.py", "--help"], cwd=ROOT, capture_output=True, text=True
     ).stdout

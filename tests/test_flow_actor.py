@@ -25,12 +25,12 @@ from dial_trl.policy.samplers import (
 def tiny_policy(seed=0):
     torch.manual_seed(seed)
     norm = Normalizer(
-        torch.randn(20, 2),
-        torch.rand(20, 2) + 0.5,
-        torch.zeros(16, 6),
-        torch.ones(16, 6),
-        torch.tensor([10.0]),
-        torch.tensor([5.0]),
+        action_mean=torch.randn(20, 2),
+        action_std=torch.rand(20, 2) + 0.5,
+        state_mean=torch.zeros(16, 6),
+        state_std=torch.ones(16, 6),
+        speed_mean=torch.tensor([10.0]),
+        speed_std=torch.tensor([5.0]),
     )
     return FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2)
 
@@ -74,26 +74,28 @@ def test_training_time_distribution_is_reproducible_and_in_range():
 def test_sde_mean_and_std_match_hand_computation():
     x, v = torch.full((1, 20, 2), 0.5), torch.full((1, 20, 2), -0.2)
     t, tn, a = torch.tensor([0.6]), torch.tensor([0.5]), 0.7
-    mean, std = step_mean_std("sde", x, t, tn, v, a)
+    mean, std = step_mean_std("sde", x, t, tn, v, noise_level=a)
     sigma = a * math.sqrt(0.6 / 0.4)
     delta = 0.1
     want_mean = 0.5 * (1 - sigma**2 * delta / (2 * 0.6)) - delta * (-0.2) * (1 + sigma**2 * 0.4 / (2 * 0.6))
     assert torch.allclose(mean, torch.full_like(mean, want_mean), atol=1e-6)
     assert float(std) == pytest.approx(sigma * math.sqrt(delta), rel=1e-6)
     # at t = 1 the denominator uses t_1
-    _, std1 = step_mean_std("sde", x, torch.tensor([1.0]), torch.tensor([0.9]), v, a, torch.tensor([0.9]))
+    _, std1 = step_mean_std(
+        "sde", x, torch.tensor([1.0]), torch.tensor([0.9]), v, noise_level=a, t_first=torch.tensor([0.9])
+    )
     assert float(std1) == pytest.approx(a * math.sqrt(1.0 / 0.1) * math.sqrt(0.1), rel=1e-6)
 
 
 def test_cps_mean_std_and_eta_zero_is_euler():
     x, v = torch.randn(3, 20, 2), torch.randn(3, 20, 2)
     t, tn = torch.full((3,), 0.7), torch.full((3,), 0.6)
-    mean, std = step_mean_std("cps", x, t, tn, v, 0.5)
+    mean, std = step_mean_std("cps", x, t, tn, v, noise_level=0.5)
     x0, x1 = x - 0.7 * v, x + 0.3 * v
     assert torch.allclose(mean, 0.4 * x0 + 0.6 * math.cos(math.pi / 4) * x1, atol=1e-6)
     assert torch.allclose(std.reshape(-1), torch.full((3,), 0.6 * math.sin(math.pi / 4)))
-    euler, _ = step_mean_std("ode", x, t, tn, v, 0.0)
-    cps0, std0 = step_mean_std("cps", x, t, tn, v, 0.0)
+    euler, _ = step_mean_std("ode", x, t, tn, v, noise_level=0.0)
+    cps0, std0 = step_mean_std("cps", x, t, tn, v, noise_level=0.0)
     assert torch.allclose(cps0, euler, atol=1e-6) and (std0 == 0).all()
 
 
@@ -119,15 +121,17 @@ def linear_velocity(x, t, intent, group):
 def test_cps_with_eta_zero_reproduces_euler_chain():
     noise, intent, group = torch.randn(4, 20, 2), torch.arange(4), torch.arange(4)
     times = flow_time.time_grid(10)
-    euler, lp_e = sample_chain(linear_velocity, noise, intent, group, times, "ode", 0.0)
-    cps, lp_c = sample_chain(linear_velocity, noise, intent, group, times, "cps", 0.0)
+    euler, lp_e = sample_chain(linear_velocity, noise, intent, group, times=times, sampler="ode", noise_level=0.0)
+    cps, lp_c = sample_chain(linear_velocity, noise, intent, group, times=times, sampler="cps", noise_level=0.0)
     assert torch.allclose(euler, cps, atol=1e-5) and (lp_e == 0).all() and (lp_c == 0).all()
 
 
 def test_last_cps_step_is_deterministic_and_excluded():
     noise, intent = torch.randn(6, 20, 2), torch.zeros(6, dtype=torch.long)
     times = flow_time.time_grid(10)
-    chain, lp = sample_chain(linear_velocity, noise, intent, torch.arange(6), times, "cps", 0.5)
+    chain, lp = sample_chain(
+        linear_velocity, noise, intent, torch.arange(6), times=times, sampler="cps", noise_level=0.5
+    )
     assert (lp[:, -1] == 0).all() and (lp[:, :-1] != 0).all() and torch.isfinite(lp).all()
     mean, std = step_mean_std(
         "cps",
@@ -135,7 +139,7 @@ def test_last_cps_step_is_deterministic_and_excluded():
         times[-2].expand(6),
         times[-1].expand(6),
         linear_velocity(chain[:, -2], times[-2].expand(6), intent, None),
-        0.5,
+        noise_level=0.5,
     )
     assert (std == 0).all() and torch.allclose(chain[:, -1], mean)
 
@@ -143,10 +147,13 @@ def test_last_cps_step_is_deterministic_and_excluded():
 def test_cfg_weight_one_equals_conditional_and_combines_branches_otherwise():
     x, t = torch.randn(3, 20, 2), torch.full((3,), 0.5)
     c, g = torch.tensor([1, 2, 3]), torch.arange(3)
-    assert torch.equal(guided_velocity(linear_velocity, x, t, c, g, 1.0, NULL_INTENT), linear_velocity(x, t, c, g))
+    assert torch.equal(
+        guided_velocity(linear_velocity, x, t, c, g, cfg_weight=1.0, null_intent=NULL_INTENT),
+        linear_velocity(x, t, c, g),
+    )
     v_c = linear_velocity(x, t, c, g)
     v_n = linear_velocity(x, t, torch.full_like(c, NULL_INTENT), g)
-    got = guided_velocity(linear_velocity, x, t, c, g, 2.5, NULL_INTENT)
+    got = guided_velocity(linear_velocity, x, t, c, g, cfg_weight=2.5, null_intent=NULL_INTENT)
     assert torch.allclose(got, v_n + 2.5 * (v_c - v_n), atol=1e-6)
 
 
@@ -277,9 +284,9 @@ def test_replay_under_direct_function_matches_actor():
         td[keys.CHAIN],
         td[keys.INTENT].reshape(-1),
         torch.arange(3),
-        td[keys.TIMES][0],
-        "cps",
-        0.5,
+        times=td[keys.TIMES][0],
+        sampler="cps",
+        noise_level=0.5,
     )
     assert torch.allclose(lp, td[keys.STEP_LOG_PROB], atol=1e-3)
 

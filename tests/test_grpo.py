@@ -38,12 +38,12 @@ def pool(smoke_benchmark):
 def tiny_actor(**kw):
     torch.manual_seed(0)
     norm = Normalizer(
-        torch.zeros(20, 2),
-        torch.full((20, 2), 5.0),
-        torch.zeros(16, 6),
-        torch.ones(16, 6),
-        torch.tensor([10.0]),
-        torch.tensor([5.0]),
+        action_mean=torch.zeros(20, 2),
+        action_std=torch.full((20, 2), 5.0),
+        state_mean=torch.zeros(16, 6),
+        state_std=torch.ones(16, 6),
+        speed_mean=torch.tensor([10.0]),
+        speed_std=torch.tensor([5.0]),
     )
     return IntentFlowActor(
         FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2), num_steps=4, share_prefix=True, **kw

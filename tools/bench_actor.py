@@ -51,7 +51,7 @@ def main() -> None:
     torch.manual_seed(0)
     b, k = args.scenes, args.group
     policy = FlowPolicy(Normalizer.identity(), dim=args.dim)
-    actor = IntentFlowActor(policy, "cps", 0.5, args.steps, share_prefix=True)
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=args.steps, share_prefix=True)
     scenes = TensorDict(
         {
             keys.STATE: torch.randn(b, 16, 6),

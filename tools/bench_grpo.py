@@ -66,9 +66,9 @@ def plain_iteration(
             torch.randn(g * k, 20, 2, generator=gen),
             intents,
             group,
-            times,
-            "cps",
-            0.5,
+            times=times,
+            sampler="cps",
+            noise_level=0.5,
             generator=gen,
         )
     old = step_lp.sum(-1).reshape(g, k)
@@ -93,9 +93,9 @@ def plain_iteration(
                     chain_g[mb].reshape(m * k, *chain.shape[1:]),
                     intents_g[mb].reshape(-1),
                     grp,
-                    times,
-                    "cps",
-                    0.5,
+                    times=times,
+                    sampler="cps",
+                    noise_level=0.5,
                 )
                 .sum(-1)
                 .reshape(m, k)
@@ -129,7 +129,7 @@ def main() -> None:
     base = FlowPolicy(Normalizer.identity(), dim=args.dim)
     # TorchRL pipeline
     policy_a = copy.deepcopy(base)
-    actor = IntentFlowActor(policy_a, "cps", 0.5, args.steps, share_prefix=True)
+    actor = IntentFlowActor(policy_a, "cps", noise_level=0.5, num_steps=args.steps, share_prefix=True)
     env = SceneBanditEnv(scenes, args.scenes, args.group)
     collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=args.group // 8)
     loss_fn = MultiIntentGRPOLoss(actor)

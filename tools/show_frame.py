@@ -41,7 +41,9 @@ def main() -> None:
             f"logged: {Intent(int(f[keys.INTENT][i])).name.lower()}; raters: "
             + ", ".join(Intent(int(k)).name.lower() for k in ri).replace("lane_change", "lc")
         )
-        plot_frame(ax, f[keys.BEV][i].numpy(), f[keys.ACTION][i].numpy(), rt.numpy(), rs.tolist(), title=title)
+        plot_frame(
+            ax, f[keys.BEV][i].numpy(), f[keys.ACTION][i].numpy(), rt.numpy(), rater_scores=rs.tolist(), title=title
+        )
     fig.tight_layout()
     fig.savefig(args.out, dpi=150)
     print(f"wrote {args.out}")

@@ -22,7 +22,7 @@ def main() -> None:
     import torch
 
     from dial_trl.data import SEQUENCES_FILE, load_frames
-    from dial_trl.evaluation.rfs_eval import deployment_trajectories
+    from dial_trl.policy.deployment import deploy
     from dial_trl.training import policy_from_checkpoint
     from dial_trl.wod.submission import write_submission
 
@@ -57,7 +57,7 @@ def main() -> None:
     if len(names) != table.frames.batch_size[0]:
         raise SystemExit(f"{len(names)} frame names for {table.frames.batch_size[0]} frames: re-convert the split")
     with torch.no_grad():
-        traj, _ = deployment_trajectories(policy, table.frames, args.cfg_weight, args.num_steps)
+        traj = deploy(policy, table.frames, cfg_weight=args.cfg_weight, num_steps=args.num_steps).trajectory
     n_params = args.num_model_parameters or sum(q.numel() for q in policy.parameters())
     path = write_submission(
         args.out,

@@ -49,6 +49,7 @@ def render_bev(
     ego_xy: np.ndarray,
     ego_heading: float,
     ego_size: tuple[float, float],
+    *,
     others_xy: np.ndarray,
     others_heading: np.ndarray,
     others_size: np.ndarray,

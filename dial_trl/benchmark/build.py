@@ -31,17 +31,17 @@ from pathlib import Path
 import numpy as np
 
 from dial_trl import keys
+from dial_trl.benchmark.bev import BEV_SIZE
+from dial_trl.benchmark.card import write_card
 from dial_trl.benchmark.episodes import SequenceData, SequenceTask, make_sequence
+from dial_trl.benchmark.properties import measure_properties
 from dial_trl.benchmark.scenarios import SCENARIOS
-from dial_trl.data import SEQUENCES_FILE, lerobot_writer
+from dial_trl.data import LAYOUT_VERSION, META_FILE, POOL_DIR, SEQUENCES_FILE, TRAIN_DIR, features, lerobot_writer
 from dial_trl.run_dir import is_disk_full
 
 BENCHMARK_VERSION = 3  # bump when simulation, frames or rater rules change (3: episodes independent of process history)
 FPS = 2  # the default build: one frame every 0.5 s (a build's own rate is BuildConfig.fps)
 TASK = "drive"
-META_FILE = "benchmark.json"
-TRAIN_DIR = "train"
-POOL_DIR = "rfs_pool"
 
 
 @dataclass
@@ -80,26 +80,6 @@ PRESETS: dict[str, BuildConfig] = {
     "default": BuildConfig(),
     "smoke": BuildConfig(num_train_sequences=6, num_pool_sequences=12, frame_every_s=1.0),
 }
-
-
-def features(labelled: bool) -> dict[str, dict]:
-    """LeRobot feature specs of the frame schema (:mod:`dial_trl.keys`)."""
-    f = {
-        keys.STATE: {"dtype": "float32", "shape": (keys.PAST_STEPS, keys.STATE_DIM), "names": None},
-        keys.INIT_SPEED: {"dtype": "float32", "shape": (1,), "names": None},
-        keys.ROUTE: {"dtype": "int64", "shape": (1,), "names": None},
-        keys.BEV: {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
-        keys.ACTION: {"dtype": "float32", "shape": (keys.FUTURE_STEPS, keys.WAYPOINT_DIM), "names": None},
-        keys.INTENT: {"dtype": "int64", "shape": (1,), "names": None},
-    }
-    if labelled:
-        f[keys.RATER_TRAJECTORIES] = {
-            "dtype": "float32",
-            "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
-            "names": None,
-        }
-        f[keys.RATER_SCORES] = {"dtype": "float32", "shape": (keys.NUM_RATERS,), "names": None}
-    return f
 
 
 def make_tasks(config: BuildConfig) -> tuple[list[SequenceTask], list[SequenceTask]]:
@@ -142,7 +122,7 @@ def _run_tasks(tasks: list[SequenceTask], workers: int, desc: str):
 
 
 def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list[dict], fps: int = FPS) -> None:
-    with lerobot_writer(root, features(labelled), fps) as ds:
+    with lerobot_writer(root, features({keys.BEV: (BEV_SIZE, BEV_SIZE)}, labelled=labelled), fps) as ds:
         for ep, seq in enumerate(seqs):
             for fr in seq.frames:
                 ds.add_frame({**fr, "task": TASK})
@@ -248,8 +228,6 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
     does not depend on ``workers``.
     """
     import datasets as hf_datasets
-    from dial_trl.benchmark.card import write_card
-    from dial_trl.benchmark.properties import measure_properties
 
     hf_datasets.disable_progress_bars()
     out = Path(out).resolve()
@@ -291,6 +269,7 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
             tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"], config.fps
         )
         meta = {
+            "layout_version": LAYOUT_VERSION,
             "benchmark_version": BENCHMARK_VERSION,
             "content_hash": digest,
             "config": asdict(config),

@@ -6,8 +6,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from dial_trl import keys
 from dial_trl.benchmark import bev, raters
-from dial_trl.benchmark.build import features
+from dial_trl.data import features
 
 
 def _features_table(labelled: bool) -> str:
@@ -23,7 +24,7 @@ def _features_table(labelled: bool) -> str:
         "rater.scores": "rater labels 0-10",
     }
     rows = ["| feature | dtype | shape | meaning |", "|---|---|---|---|"]
-    for k, spec in features(labelled).items():
+    for k, spec in features({keys.BEV: (bev.BEV_SIZE, bev.BEV_SIZE)}, labelled=labelled).items():
         rows.append(f"| `{k}` | {spec['dtype']} | {tuple(spec['shape'])} | {units[k]} |")
     return "\n".join(rows)
 

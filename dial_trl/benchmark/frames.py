@@ -71,11 +71,11 @@ def make_frame(log: EpisodeLog, road_map: RoadMap, i0: int) -> dict[str, np.ndar
         origin,
         heading,
         log.ego_size,
-        log.others_xy[i0],
-        log.others_heading[i0],
-        log.others_size,
-        log.others_xy[trail],
-        log.others_heading[trail],
+        others_xy=log.others_xy[i0],
+        others_heading=log.others_heading[i0],
+        others_size=log.others_size,
+        others_xy_past=log.others_xy[trail],
+        others_heading_past=log.others_heading[trail],
     )
     return {
         keys.STATE: state.astype(np.float32),

@@ -20,7 +20,7 @@ from dial_trl import keys
 from dial_trl.data import load_frames
 from dial_trl.intents import intent_histogram, label_intents
 from dial_trl.rewards.rfs import rater_feedback_score, summarize_rfs
-from dial_trl.splits import split_sequences
+from dial_trl.splits import held_out_count, split_sequences
 
 
 def measure_properties(root: str | Path) -> dict:
@@ -41,7 +41,7 @@ def measure_properties(root: str | Path) -> dict:
     top = p[keys.RATER_SCORES].argmax(-1)
     top_intent = rater_intents.gather(1, top[:, None]).squeeze(1)
     differs = (top_intent != p[keys.INTENT].reshape(-1)).double()
-    rl, held = split_sequences(pool.sequence_ids, num_held_out=min(100, round(100 * n / 438)))
+    rl, held = split_sequences(pool.sequence_ids, num_held_out=held_out_count(n))
     scores = p[keys.RATER_SCORES].sort(dim=-1, descending=True).values
     return {
         "num_train_sequences": len(train.sequence_ids),

@@ -33,7 +33,6 @@ from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 
 from dial_trl import keys
-from dial_trl.envs.scene_bandit import GT_INTENT, TOP_RATER_INTENT
 from dial_trl.intents import NUM_INTENTS
 
 STRATEGIES = ("multi", "gt", "predicted", "top_rater", "random")
@@ -51,6 +50,7 @@ def assign_intents(
     num_groups: int,
     num_intents: int,
     samples_per_intent: int,
+    *,
     scene_intent: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,6 +93,7 @@ class MultiIntentCollector(BaseCollector):
         env: EnvBase,
         policy: Callable[..., TensorDictBase],
         strategy: str = "multi",
+        *,
         num_intents: int = NUM_INTENTS,
         samples_per_intent: int = 2,
         intent_predictor: Callable[[TensorDictBase], torch.Tensor] | None = None,
@@ -123,9 +124,9 @@ class MultiIntentCollector(BaseCollector):
 
     def _scene_intent(self, td: TensorDictBase) -> torch.Tensor | None:
         if self.strategy == "gt":
-            return td.get(GT_INTENT)[:, 0]
+            return td.get(keys.SCENE_GT_INTENT)[:, 0]
         if self.strategy == "top_rater":
-            return td.get(TOP_RATER_INTENT)[:, 0]
+            return td.get(keys.SCENE_TOP_RATER_INTENT)[:, 0]
         if self.strategy == "predicted":
             return self.intent_predictor(td[:, 0])
         return None
@@ -136,7 +137,12 @@ class MultiIntentCollector(BaseCollector):
         td = self.env.reset()
         g = td.batch_size[0]
         intents, sample = assign_intents(
-            self.strategy, g, self.num_intents, self.samples_per_intent, self._scene_intent(td), self.generator
+            self.strategy,
+            g,
+            self.num_intents,
+            self.samples_per_intent,
+            scene_intent=self._scene_intent(td),
+            generator=self.generator,
         )
         td.set(keys.INTENT, intents.unsqueeze(-1).to(td.device))
         td.set(keys.SAMPLE_INDEX, sample.to(td.device))

@@ -22,12 +22,12 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from dial_trl import keys
-from dial_trl.intents import label_intents
+from dial_trl.intents import logged_and_top_rater_intents
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
 
-GT_INTENT = "scene.gt_intent"
-TOP_RATER_INTENT = "scene.top_rater_intent"
-SCENE_INDEX = "scene.index"
+GT_INTENT = keys.SCENE_GT_INTENT  # names kept for the env's users; the keys live in dial_trl.keys
+TOP_RATER_INTENT = keys.SCENE_TOP_RATER_INTENT
+SCENE_INDEX = keys.SCENE_INDEX
 
 #: ``reward_fn(pred [G, K, 20, 2], raters [G, R, 20, 2], labels [G, R], init_speed [G], rater_mask [G, R])``
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -42,7 +42,15 @@ def default_reward(
 ) -> torch.Tensor:
     """DIAL's main training reward (§3.3): label-softmax over raters, τ = 0.3, anchors 1…5 s, floor on; padding
     raters (``rater_mask`` False) are weighted zero."""
-    return shaped_rfs(pred, rater_trajectories, rater_scores, init_speed, "softmax", 0.3, rater_mask=rater_mask).score
+    return shaped_rfs(
+        pred,
+        rater_trajectories,
+        rater_scores,
+        init_speed,
+        aggregation="softmax",
+        temperature=0.3,
+        rater_mask=rater_mask,
+    ).score
 
 
 class SceneBanditEnv(EnvBase):
@@ -57,6 +65,7 @@ class SceneBanditEnv(EnvBase):
         num_scenes: int,
         group_size: int,
         reward_fn: RewardFn = default_reward,
+        *,
         image_keys: Sequence[str] = (keys.BEV,),
         seed: int = 0,
         device: str | torch.device = "cpu",
@@ -79,13 +88,14 @@ class SceneBanditEnv(EnvBase):
             if mask is None
             else mask.to(self.device, torch.bool)
         )
-        v = self.scenes[keys.INIT_SPEED].reshape(-1)
-        gt = label_intents(self.scenes[keys.ACTION], v)
-        raters = self.scenes[keys.RATER_TRAJECTORIES]
-        top = self.scenes[keys.RATER_SCORES].argmax(-1)
-        top_traj = raters[torch.arange(raters.shape[0]), top]
+        gt, top = logged_and_top_rater_intents(
+            self.scenes[keys.ACTION],
+            self.scenes[keys.RATER_TRAJECTORIES],
+            self.scenes[keys.RATER_SCORES],
+            self.scenes[keys.INIT_SPEED],
+        )
         self.scenes[GT_INTENT] = gt.reshape(-1, 1)
-        self.scenes[TOP_RATER_INTENT] = label_intents(top_traj, v).reshape(-1, 1)
+        self.scenes[TOP_RATER_INTENT] = top.reshape(-1, 1)
         self.num_scenes, self.group_size = num_scenes, group_size
         self._order = torch.empty(0, dtype=torch.long)
         self._cursor = 0
@@ -150,7 +160,7 @@ class SceneBanditEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
+        action = tensordict.get(keys.ACTION)
         # Raters and speed are shared along the group dimension: score [G, K] against [G, 3] without copies.
         raters = tensordict.get(keys.RATER_TRAJECTORIES)[:, 0]
         labels = tensordict.get(keys.RATER_SCORES)[:, 0]
@@ -162,12 +172,12 @@ class SceneBanditEnv(EnvBase):
         done = torch.ones(*b, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {
-                "reward": reward.reshape(*b, 1).float(),
-                "rfs": std.score.reshape(*b, 1).float(),
-                "rfs_inside": std.inside.reshape(*b, 1),
-                "done": done,
-                "terminated": done.clone(),
-                "truncated": torch.zeros_like(done),
+                keys.REWARD: reward.reshape(*b, 1).float(),
+                keys.RFS: std.score.reshape(*b, 1).float(),
+                keys.RFS_INSIDE: std.inside.reshape(*b, 1),
+                keys.DONE: done,
+                keys.TERMINATED: done.clone(),
+                keys.TRUNCATED: torch.zeros_like(done),
                 **{k: tensordict.get(k) for k in self.observation_spec.keys(True, True)},
             },
             batch_size=b,

@@ -6,7 +6,7 @@ from dial_trl.evaluation.ceiling import CURVE_LABELS, proposal_ceiling
 from dial_trl.evaluation.claims import ceiling_claims, multi_intent_claim, seed_margin
 from dial_trl.evaluation.diversity import diversity_metrics
 from dial_trl.evaluation.report import ReportInputs, render_report, write_report
-from dial_trl.evaluation.rfs_eval import decode, deployment_trajectories, evaluate_on_pool
+from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.evaluation.run_metrics import peak, seed_mean_curve, training_seconds
 from dial_trl.evaluation.suite import evaluate_checkpoints
 
@@ -16,8 +16,6 @@ __all__ = [
     "ReportInputs",
     "best_of_k_curve",
     "ceiling_claims",
-    "decode",
-    "deployment_trajectories",
     "diversity_metrics",
     "evaluate_checkpoints",
     "evaluate_on_pool",

@@ -112,7 +112,7 @@ def write_ceiling_outputs(per_scene: PerScene, logged_scenes: torch.Tensor, ks: 
         ks,
         0.0,
         out / "best_of_k_margin.png",
-        "Best-of-K minus the logged trajectory, scene by scene",
+        title="Best-of-K minus the logged trajectory, scene by scene",
         stderr={lbl: [mk[k][1] if k in mk else float("nan") for k in ks] for lbl, mk in margins.items()},
         ylabel="mean over scenes of E[best-of-K] − logged RFS",
         reference="logged trajectory",

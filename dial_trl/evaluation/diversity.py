@@ -15,8 +15,8 @@ from tensordict import TensorDict
 
 from dial_trl import keys
 from dial_trl.evaluation.best_of_k import expected_best_of_k
-from dial_trl.evaluation.rfs_eval import decode
-from dial_trl.intents import NULL_INTENT, NUM_INTENTS, label_intents
+from dial_trl.intents import NULL_INTENT, NUM_INTENTS, logged_and_top_rater_intents
+from dial_trl.policy.deployment import intent_logits, ode_decode
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.rewards.rfs import rater_feedback_score
 
@@ -24,25 +24,12 @@ PROPOSAL_STRATEGIES = ("unconditional", "gt", "predicted", "top_rater", "random"
 
 
 def scene_intents(policy: FlowPolicy, pool: TensorDict) -> dict[str, torch.Tensor]:
-    """Per-scene intents [F] for the single-intent strategies."""
-    v = pool[keys.INIT_SPEED].reshape(-1)
-    raters = pool[keys.RATER_TRAJECTORIES]
-    top = raters[torch.arange(raters.shape[0]), pool[keys.RATER_SCORES].argmax(-1)]
-    with torch.no_grad():
-        was = policy.training
-        policy.eval()
-        logits = torch.cat(
-            [
-                policy.intent_logits(policy.encode({k: pool[k][s : s + 256] for k in policy.observation_keys}))
-                for s in range(0, pool.batch_size[0], 256)
-            ]
-        )
-        policy.train(was)
-    return {
-        "gt": label_intents(pool[keys.ACTION], v),
-        "top_rater": label_intents(top, v),
-        "predicted": logits.argmax(-1),
-    }
+    """Per-scene intents [F] for the single-intent strategies: ``gt`` and ``top_rater``
+    (:func:`dial_trl.intents.logged_and_top_rater_intents`) and ``predicted`` (the deployment classifier)."""
+    gt, top = logged_and_top_rater_intents(
+        pool[keys.ACTION], pool[keys.RATER_TRAJECTORIES], pool[keys.RATER_SCORES], pool[keys.INIT_SPEED]
+    )
+    return {"gt": gt, "top_rater": top, "predicted": intent_logits(policy, pool).argmax(-1)}
 
 
 def strategy_proposals(
@@ -50,6 +37,7 @@ def strategy_proposals(
     pool: TensorDict,
     strategy: str,
     n: int,
+    *,
     cfg_weight: float = 1.5,
     num_steps: int = 10,
     seed: int = 0,
@@ -71,7 +59,7 @@ def strategy_proposals(
         intents = torch.arange(NUM_INTENTS).repeat_interleave(n // NUM_INTENTS).expand(f, n)
     else:
         intents = scene_intents(policy, pool)[strategy][:, None].expand(f, n)
-    return decode(policy, pool, intents.contiguous(), w, num_steps, noise)
+    return ode_decode(policy, pool, intents.contiguous(), cfg_weight=w, num_steps=num_steps, noise=noise)
 
 
 def score_proposals(pool: TensorDict, proposals: torch.Tensor) -> torch.Tensor:
@@ -84,16 +72,16 @@ def score_proposals(pool: TensorDict, proposals: torch.Tensor) -> torch.Tensor:
 def diversity_metrics(policy: FlowPolicy, pool: TensorDict, num_steps: int = 10, seed: int = 0) -> dict[str, float]:
     """D1, D2, D3@1, D3@16 and the gap (Table 3) on ``pool`` (usually the held-out split)."""
     f = pool.batch_size[0]
-    per_intent = decode(policy, pool, torch.arange(NUM_INTENTS).expand(f, -1).contiguous(), 1.0, num_steps)
+    every = torch.arange(NUM_INTENTS).expand(f, -1).contiguous()
+    per_intent = ode_decode(policy, pool, every, cfg_weight=1.0, num_steps=num_steps)
     pair_ade = (per_intent[:, :, None] - per_intent[:, None, :]).norm(dim=-1).mean(-1)  # [F, 8, 8]
     iu = torch.triu_indices(NUM_INTENTS, NUM_INTENTS, offset=1)
     d1 = pair_ade[:, iu[0], iu[1]].mean()
     d2 = score_proposals(pool, per_intent).double().std(dim=-1, unbiased=False).mean()
     g = torch.Generator().manual_seed(seed)
     noise = torch.randn(f, 16, keys.FUTURE_STEPS, 2, generator=g)
-    props = decode(
-        policy, pool, torch.arange(NUM_INTENTS).repeat_interleave(2).expand(f, -1).contiguous(), 1.0, num_steps, noise
-    )
+    two_each = torch.arange(NUM_INTENTS).repeat_interleave(2).expand(f, -1).contiguous()
+    props = ode_decode(policy, pool, two_each, cfg_weight=1.0, num_steps=num_steps, noise=noise)
     scores = score_proposals(pool, props)
     d3_1 = float(expected_best_of_k(scores, 1).mean())
     d3_16 = float(expected_best_of_k(scores, 16).mean())

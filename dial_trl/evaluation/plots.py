@@ -10,8 +10,8 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.evaluation.rfs_eval import decode
 from dial_trl.intents import INTENT_NAMES, NUM_INTENTS
+from dial_trl.policy.deployment import ode_decode
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.rewards.rfs import rater_feedback_score
 
@@ -25,7 +25,7 @@ def _plt():
     return plt
 
 
-def _finish(plt, fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> None:  # noqa: ANN001
+def _finish(plt, fig, ax, path: Path, *, xlabel: str, ylabel: str, title: str) -> None:  # noqa: ANN001
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
@@ -41,6 +41,7 @@ def plot_best_of_k(
     ks: Sequence[int],
     logged_rfs: float,
     path: Path,
+    *,
     title: str = "Expected best-of-K standard RFS (held-out)",
     stderr: Mapping[str, Sequence[float]] | None = None,
     ylabel: str = "E[best-of-K RFS]",
@@ -58,7 +59,7 @@ def plot_best_of_k(
             ax.fill_between(list(ks)[: len(ys)], y - e, y + e, color=line.get_color(), alpha=0.12, lw=0)
     ax.axhline(logged_rfs, color="red", ls="--", lw=1.2, label=reference or f"logged ({logged_rfs:.2f})")
     ax.set_xscale("log", base=2)
-    _finish(plt, fig, ax, path, "K (proposals per scene)", ylabel, title)
+    _finish(plt, fig, ax, path, xlabel="K (proposals per scene)", ylabel=ylabel, title=title)
 
 
 def plot_curves(
@@ -66,6 +67,7 @@ def plot_curves(
     path: Path,
     ylabel: str,
     title: str,
+    *,
     xlabel: str = "GRPO iteration",
     logy: bool = False,
     styles: Mapping[str, Mapping[str, object]] | None = None,
@@ -77,7 +79,7 @@ def plot_curves(
         ax.plot(x, y, marker="o" if len(x) < 60 else None, ms=3, label=name, **dict((styles or {}).get(name, {})))
     if logy:
         ax.set_yscale("log")
-    _finish(plt, fig, ax, path, xlabel, ylabel, title)
+    _finish(plt, fig, ax, path, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
 def plot_gallery(
@@ -85,6 +87,7 @@ def plot_gallery(
     pool: TensorDict,
     frames: Sequence[int],
     path: Path,
+    *,
     cfg_weight: float = 1.5,
     num_steps: int = 10,
 ) -> None:
@@ -93,7 +96,8 @@ def plot_gallery(
 
     plt = _plt()
     sub = pool[torch.tensor(list(frames))]
-    props = decode(policy, sub, torch.arange(NUM_INTENTS).expand(len(frames), -1).contiguous(), cfg_weight, num_steps)
+    every = torch.arange(NUM_INTENTS).expand(len(frames), -1).contiguous()
+    props = ode_decode(policy, sub, every, cfg_weight=cfg_weight, num_steps=num_steps)
     scores = rater_feedback_score(
         props, sub[keys.RATER_TRAJECTORIES], sub[keys.RATER_SCORES], sub[keys.INIT_SPEED].reshape(-1)
     ).score
@@ -107,9 +111,9 @@ def plot_gallery(
             sub[keys.BEV][j].numpy(),
             sub[keys.ACTION][j].numpy(),
             sub[keys.RATER_TRAJECTORIES][j].numpy(),
-            sub[keys.RATER_SCORES][j].tolist(),
-            [p.numpy() for p in props[j]],
-            labels,
+            rater_scores=sub[keys.RATER_SCORES][j].tolist(),
+            proposals=[p.numpy() for p in props[j]],
+            proposal_labels=labels,
             title=f"frame {frames[j]}: 8 intents (RFS)",
         )
     fig.tight_layout()

@@ -60,6 +60,7 @@ class FlowMatchingLoss(LossModule):
     def __init__(
         self,
         policy: FlowPolicy,
+        *,
         p_drop: float = DEFAULT_P_DROP,
         intent_coef: float = 0.5,
         unconditional: bool = False,
@@ -84,7 +85,9 @@ class FlowMatchingLoss(LossModule):
         actions = self.policy.normalizer.normalize_action(td.get(self.tensor_keys.action).float())
         labels = td.get(self.tensor_keys.intent).reshape(n).long()
         prefix = self.policy.encode(obs)
-        t = flow_time.sample_training_time((n,), self.time_alpha, self.time_beta, self.time_min, device=actions.device)
+        t = flow_time.sample_training_time(
+            (n,), alpha=self.time_alpha, beta=self.time_beta, t_min=self.time_min, device=actions.device
+        )
         noise = torch.randn_like(actions)
         x_t = flow_time.interpolate(actions, noise, t)
         if self.unconditional:

@@ -117,6 +117,7 @@ class GroupAdvantage(Transform):
 
     def __init__(
         self,
+        *,
         reward_key: NestedKey = ("next", keys.REWARD),
         advantage_key: NestedKey = keys.ADVANTAGE,
         group_dim: int = -1,
@@ -187,11 +188,11 @@ class MultiIntentGRPOLoss(LossModule):
     def __init__(
         self,
         actor_network: TensorDictModuleBase,
+        *,
         clip_epsilon: float | tuple[float, float] = CLIP_EPSILON,
         kl_coef: float = KL_COEF,
         advantage_eps: float = ADVANTAGE_EPS,
         kl_delta_clamp: float = 20.0,
-        *,
         group_dim: int = -1,
     ):
         super().__init__()

@@ -1,18 +1,24 @@
 """The intent-conditioned flow policy: model, samplers with path log-probs, TensorDict actors, normaliser."""
 
 from dial_trl.policy.actor import DeploymentPolicy, FlowPathDistribution, IntentFlowActor, check_replay
+from dial_trl.policy.deployment import Deployment, deploy, eval_mode, intent_logits, ode_decode
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.samplers import SAMPLERS, replay_step_log_prob, sample_chain
 
 __all__ = [
     "SAMPLERS",
+    "Deployment",
     "DeploymentPolicy",
     "FlowPathDistribution",
     "FlowPolicy",
     "IntentFlowActor",
     "Normalizer",
     "check_replay",
+    "deploy",
+    "eval_mode",
+    "intent_logits",
+    "ode_decode",
     "replay_step_log_prob",
     "sample_chain",
 ]

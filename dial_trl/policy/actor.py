@@ -22,6 +22,7 @@ from tensordict.nn.probabilistic import interaction_type
 
 from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
+from dial_trl.policy.deployment import deploy, eval_mode, intent_logits
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import SAMPLERS, replay_step_log_prob, sample_chain
 
@@ -95,6 +96,7 @@ class IntentFlowActor(TensorDictModuleBase):
         self,
         policy: FlowPolicy,
         sampler: str = "cps",
+        *,
         noise_level: float = 0.5,
         num_steps: int = 10,
         cfg_weight: float = 1.0,
@@ -143,9 +145,7 @@ class IntentFlowActor(TensorDictModuleBase):
         sampler = self.sampler if stochastic else "ode"
         noise_level = self.noise_level if stochastic else 0.0
         times = flow_time.time_grid(self.num_steps, device=td.device)
-        was_training = self.policy.training
-        self.policy.eval()
-        try:
+        with eval_mode(self.policy):
             prefix = self.policy.encode(obs)
             noise = torch.randn(m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, generator=generator, device=td.device)
             chain, step_lp = sample_chain(
@@ -153,15 +153,13 @@ class IntentFlowActor(TensorDictModuleBase):
                 noise,
                 intent,
                 group,
-                times,
-                sampler,
-                noise_level,
-                self.cfg_weight,
-                NULL_INTENT,
-                generator,
+                times=times,
+                sampler=sampler,
+                noise_level=noise_level,
+                cfg_weight=self.cfg_weight,
+                null_intent=NULL_INTENT,
+                generator=generator,
             )
-        finally:
-            self.policy.train(was_training)
         batch = td.batch_size
         chain = chain.detach()
         td.set(self.action_key, self.policy.normalizer.denormalize_action(chain[:, -1]).reshape(*batch, -1, 2))
@@ -187,30 +185,26 @@ class IntentFlowActor(TensorDictModuleBase):
         if float(noise[0]) <= 0:
             raise ValueError("these chains were sampled deterministically (ODE): they have no path log-prob")
         intent = self._intent(td, m)
-        was_training = self.policy.training
-        self.policy.eval()  # same mode as sampling: no dropout
-        try:
+        with eval_mode(self.policy):  # same mode as sampling: no dropout
             prefix = self.policy.encode(obs)
             lp = replay_step_log_prob(
                 self._velocity_fn(prefix),
                 chain,
                 intent,
                 group,
-                times,
-                self.sampler,
-                float(noise[0]),
-                float(cfg[0]),
-                NULL_INTENT,
+                times=times,
+                sampler=self.sampler,
+                noise_level=float(noise[0]),
+                cfg_weight=float(cfg[0]),
+                null_intent=NULL_INTENT,
             )
-        finally:
-            self.policy.train(was_training)
         return lp.reshape(*batch, -1)
 
     @torch.no_grad()
     def predict_intent(self, td: TensorDictBase) -> torch.Tensor:
         """The intent classifier's argmax [*] on the scene prefix (the 'predicted' strategy, deployment)."""
         obs, _, m = _flat_obs(td, self.policy.observation_keys, False)
-        return self.policy.intent_logits(self.policy.encode(obs)).argmax(-1).reshape(td.batch_size)
+        return intent_logits(self.policy, obs).argmax(-1).reshape(td.batch_size)
 
     def get_dist(self, td: TensorDictBase) -> FlowPathDistribution:
         """TorchRL convention: a distribution whose ``log_prob`` is the replayed path log-prob."""
@@ -227,6 +221,7 @@ class DeploymentPolicy(TensorDictModuleBase):
     def __init__(
         self,
         policy: FlowPolicy,
+        *,
         num_steps: int = 10,
         cfg_weight: float = 1.5,
         use_given_intent: bool = False,
@@ -242,38 +237,21 @@ class DeploymentPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        obs, group, m = _flat_obs(td, self.policy.observation_keys, False)
-        was_training = self.policy.training
-        self.policy.eval()
-        try:
-            prefix = self.policy.encode(obs)
-            logits = self.policy.intent_logits(prefix)
-            if self.unconditional:  # the ordinary-SFT baseline: NULL intent, no guidance
-                intent, w = torch.full((m,), NULL_INTENT, dtype=torch.long, device=td.device), 1.0
-            elif self.use_given_intent:
-                intent, w = td.get(keys.INTENT).reshape(m).long(), self.cfg_weight
-            else:
-                intent, w = logits.argmax(-1), self.cfg_weight
-            times = flow_time.time_grid(self.num_steps, device=td.device)
-            noise = torch.zeros(m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, device=td.device)
-            chain, _ = sample_chain(
-                lambda x, t, c, g: self.policy.velocity(prefix[g], x, t, c),
-                noise,
-                intent,
-                group,
-                times,
-                "ode",
-                0.0,
-                w,
-                NULL_INTENT,
-            )
-        finally:
-            self.policy.train(was_training)
+        obs, _, m = _flat_obs(td, self.policy.observation_keys, False)
+        given = td.get(keys.INTENT).reshape(m) if self.use_given_intent and not self.unconditional else None
+        out = deploy(
+            self.policy,
+            obs,
+            cfg_weight=self.cfg_weight,
+            num_steps=self.num_steps,
+            unconditional=self.unconditional,
+            intent=given,
+        )
         batch = td.batch_size
-        td.set(keys.INTENT_LOGITS, logits.reshape(*batch, -1))
+        td.set(keys.INTENT_LOGITS, out.logits.reshape(*batch, -1))
         if not self.use_given_intent:
-            td.set(keys.INTENT, intent.reshape(*batch, 1))
-        td.set(self.action_key, self.policy.normalizer.denormalize_action(chain[:, -1]).reshape(*batch, -1, 2))
+            td.set(keys.INTENT, out.intent.reshape(*batch, 1))
+        td.set(self.action_key, out.trajectory.reshape(*batch, -1, 2))
         return td
 
 

@@ -70,6 +70,7 @@ class SceneEncoder(nn.Module):
     def __init__(
         self,
         normalizer: Normalizer,
+        *,
         image_keys: Sequence[str] = (keys.BEV,),
         dim: int = 128,
         depth: int = 2,
@@ -145,6 +146,7 @@ class FlowPolicy(nn.Module):
     def __init__(
         self,
         normalizer: Normalizer,
+        *,
         image_keys: Sequence[str] = (keys.BEV,),
         dim: int = 128,
         encoder_depth: int = 2,
@@ -157,7 +159,11 @@ class FlowPolicy(nn.Module):
         self.normalizer = normalizer
         self.image_keys = tuple(image_keys)
         self.encoder = (
-            encoder if encoder is not None else SceneEncoder(normalizer, image_keys, dim, encoder_depth, heads, dropout)
+            encoder
+            if encoder is not None
+            else SceneEncoder(
+                normalizer, image_keys=image_keys, dim=dim, depth=encoder_depth, heads=heads, dropout=dropout
+            )
         )
         self.head = FlowHead(dim, head_depth, heads, dropout=dropout)
         self.classifier = IntentClassifier(dim)

@@ -25,6 +25,7 @@ class Normalizer(nn.Module):
 
     def __init__(
         self,
+        *,
         action_mean: torch.Tensor,
         action_std: torch.Tensor,
         state_mean: torch.Tensor,
@@ -52,18 +53,25 @@ class Normalizer(nn.Module):
             raise ValueError("need at least two frames to fit normalisation statistics")
         speed = init_speed.reshape(-1, 1)
         return cls(
-            actions.double().mean(0).float(),
-            _guarded_std(actions),
-            states.double().mean(0).float(),
-            _guarded_std(states),
-            speed.double().mean(0).float(),
-            _guarded_std(speed),
+            action_mean=actions.double().mean(0).float(),
+            action_std=_guarded_std(actions),
+            state_mean=states.double().mean(0).float(),
+            state_std=_guarded_std(states),
+            speed_mean=speed.double().mean(0).float(),
+            speed_std=_guarded_std(speed),
         )
 
     @classmethod
     def identity(cls) -> Normalizer:
         a, s = (keys.FUTURE_STEPS, keys.WAYPOINT_DIM), (keys.PAST_STEPS, keys.STATE_DIM)
-        return cls(torch.zeros(a), torch.ones(a), torch.zeros(s), torch.ones(s), torch.zeros(1), torch.ones(1))
+        return cls(
+            action_mean=torch.zeros(a),
+            action_std=torch.ones(a),
+            state_mean=torch.zeros(s),
+            state_std=torch.ones(s),
+            speed_mean=torch.zeros(1),
+            speed_std=torch.ones(1),
+        )
 
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
         return (a - self.action_mean) / self.action_std

@@ -39,6 +39,7 @@ def step_mean_std(
     t: torch.Tensor,
     t_next: torch.Tensor,
     velocity: torch.Tensor,
+    *,
     noise_level: float,
     t_first: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -82,6 +83,7 @@ def guided_velocity(
     t: torch.Tensor,
     intent: torch.Tensor,
     group: torch.Tensor,
+    *,
     cfg_weight: float,
     null_intent: int,
 ) -> torch.Tensor:
@@ -103,6 +105,7 @@ def sample_chain(
     noise: torch.Tensor,
     intent: torch.Tensor,
     group: torch.Tensor,
+    *,
     times: torch.Tensor,
     sampler: str,
     noise_level: float,
@@ -123,8 +126,8 @@ def sample_chain(
     for k in range(times.shape[0] - 1):
         t = times[k].expand(m)
         t_next = times[k + 1].expand(m)
-        v = guided_velocity(velocity_fn, x, t, intent, group, cfg_weight, null_intent)
-        mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level, times[1].expand(m))
+        v = guided_velocity(velocity_fn, x, t, intent, group, cfg_weight=cfg_weight, null_intent=null_intent)
+        mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level=noise_level, t_first=times[1].expand(m))
         if bool((std == 0).all()):  # ODE steps and the last CPS step: no noise is drawn
             x_next = mean
         else:
@@ -141,6 +144,7 @@ def replay_step_log_prob(
     chain: torch.Tensor,
     intent: torch.Tensor,
     group: torch.Tensor,
+    *,
     times: torch.Tensor,
     sampler: str,
     noise_level: float,
@@ -155,8 +159,8 @@ def replay_step_log_prob(
     t = times[:-1].repeat(m)
     t_next = times[1:].repeat(m)
     rep = lambda z: z.repeat_interleave(n, dim=0)  # noqa: E731
-    v = guided_velocity(velocity_fn, x, t, rep(intent), rep(group), cfg_weight, null_intent)
-    mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level, times[1].expand(m * n))
+    v = guided_velocity(velocity_fn, x, t, rep(intent), rep(group), cfg_weight=cfg_weight, null_intent=null_intent)
+    mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level=noise_level, t_first=times[1].expand(m * n))
     lp = gaussian_log_prob(chain[:, 1:].reshape(m * n, *chain.shape[2:]), mean, std)
     return lp.reshape(m, n)
 

@@ -217,6 +217,7 @@ def shaped_rfs(
     rater_trajectories: torch.Tensor,
     rater_scores: torch.Tensor,
     init_speed: torch.Tensor,
+    *,
     aggregation: Aggregation = "softmax",
     temperature: float = MAIN_TEMPERATURE,
     anchors_s: Sequence[float] = DENSE_ANCHORS_S,
@@ -378,10 +379,10 @@ def make_reward_fn(variant: str = "main", floor: bool = True) -> Callable[..., t
             raters,
             labels,
             v,
-            aggregation,
-            tau,
-            anchors,
-            floor,  # type: ignore[arg-type]
+            aggregation=aggregation,
+            temperature=tau,
+            anchors_s=anchors,
+            floor=floor,  # type: ignore[arg-type]
             rater_mask=rater_mask,
         ).score
 

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from dial_trl import keys
-from dial_trl.data import SEQUENCES_FILE, lerobot_writer
+from dial_trl.data import LAYOUT_VERSION, META_FILE, SEQUENCES_FILE, features, lerobot_writer
 from dial_trl.intents import label_intents
 from dial_trl.rewards.rfs import pad_rater_trajectories
 from dial_trl.wod.proto import CAMERA_NAMES, E2EDFrame
@@ -114,26 +114,14 @@ def build_index(paths: list[Path], verify: bool = True) -> list[dict]:
     return index
 
 
-def features(options: ConvertOptions) -> dict[str, dict]:
-    h, w = options.image_size
-    f = {
-        keys.STATE: {"dtype": "float32", "shape": (keys.PAST_STEPS, keys.STATE_DIM), "names": None},
-        keys.INIT_SPEED: {"dtype": "float32", "shape": (1,), "names": None},
-        keys.ROUTE: {"dtype": "int64", "shape": (1,), "names": None},
-        keys.ACTION: {"dtype": "float32", "shape": (keys.FUTURE_STEPS, keys.WAYPOINT_DIM), "names": None},
-        keys.INTENT: {"dtype": "int64", "shape": (1,), "names": None},
-    }
-    for cam in options.cameras:
-        f[camera_key(cam)] = {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
-    if options.split == "val":
-        f[keys.RATER_TRAJECTORIES] = {
-            "dtype": "float32",
-            "shape": (keys.NUM_RATERS, keys.FUTURE_STEPS, 2),
-            "names": None,
-        }
-        f[keys.RATER_SCORES] = {"dtype": "float32", "shape": (keys.NUM_RATERS,), "names": None}
-        f[keys.RATER_MASK] = {"dtype": "int64", "shape": (keys.NUM_RATERS,), "names": None}
-    return f
+def split_features(options: ConvertOptions) -> dict[str, dict]:
+    """The LeRobot features of a converted split: the frame schema with one image per camera; ``val`` (the
+    rater-labelled pool) adds rater trajectories, scores and the mask of real raters (frames may have fewer)."""
+    return features(
+        {camera_key(cam): tuple(options.image_size) for cam in options.cameras},
+        labelled=options.split == "val",
+        rater_mask=True,
+    )
 
 
 def _states(traj, n: int, what: str, name: str) -> np.ndarray:  # noqa: ANN001
@@ -210,13 +198,14 @@ def _write_part(
     sequences: list[tuple[str, list[dict]]],
     paths: list[Path],
     options: ConvertOptions,
+    *,
     stats: ConvertStats,
     cameras: dict,
 ) -> list[dict]:
     tmp = root.with_name(root.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     table = []
-    with lerobot_writer(tmp, features(options), FPS) as ds:
+    with lerobot_writer(tmp, split_features(options), FPS) as ds:
         for seq, entries in sequences:
             names = []
             for e in entries:
@@ -288,7 +277,7 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     for i, chunk in enumerate(tqdm(chunks, desc=f"convert {options.split}", unit="part")):
         part = parts / f"part-{i:05d}"
         if not (part / "meta" / "part_sequences.json").exists():  # not finished before an interruption
-            _write_part(part, chunk, paths, options, ConvertStats(), cameras)
+            _write_part(part, chunk, paths, options, stats=ConvertStats(), cameras=cameras)
         tables.append(json.loads((part / "meta" / "part_sequences.json").read_text()))
         done_stats = json.loads((part / "meta" / "part_stats.json").read_text())
         for k in ("frames_without_raters", "unrated_rater_trajectories", "missing_camera_images"):
@@ -328,7 +317,7 @@ def _merge_parts(parts: list[Path], root: Path, options: ConvertOptions) -> None
     """Stream the frames of finished parts, episode by episode, into one LeRobot dataset at ``root``."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    feats = features(options)
+    feats = split_features(options)
     with lerobot_writer(root, feats, FPS) as out:
         for part in parts:
             src = LeRobotDataset(repo_id=f"local/{part.name}", root=part, video_backend="pyav")
@@ -371,8 +360,6 @@ def write_benchmark_meta(root: str | Path, train_dir: str = "train", pool_dir: s
     """Make ``root`` (holding converted ``train_dir`` and ``pool_dir``) loadable by :func:`load_benchmark`."""
     import hashlib
 
-    from dial_trl.benchmark.build import BENCHMARK_VERSION, META_FILE
-
     root = Path(root)
     # The content hash identifies the converted data (checkpoints record it; GRPO and resumes verify it): the
     # LeRobot metadata and the episode tables of both splits, which change with any other input or option.
@@ -382,7 +369,7 @@ def write_benchmark_meta(root: str | Path, train_dir: str = "train", pool_dir: s
             f = root / split / "meta" / name
             h.update(name.encode() + (f.read_bytes() if f.exists() else b"-"))
     meta = {
-        "benchmark_version": BENCHMARK_VERSION,
+        "layout_version": LAYOUT_VERSION,
         "kind": "wod_e2e",
         "train_dir": train_dir,
         "pool_dir": pool_dir,

@@ -29,6 +29,7 @@ def format_num_parameters(n: int) -> str:
 def build_submission(
     frame_names: Sequence[str],
     trajectories: torch.Tensor,
+    *,
     account_name: str,
     method_name: str,
     authors: Sequence[str] = (),

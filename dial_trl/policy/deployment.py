@@ -1,0 +1,162 @@
+"""Deployment inference, the one decode path of the project (DIAL §3.1): the intent classifier on the scene
+context picks the intent, and the ODE with classifier-free guidance decodes one trajectory
+
+    v_w(x, t | c) = v(x, t | ∅) + w · (v(x, t | c) − v(x, t | ∅)),    x_{t+Δ} = x_t + Δ · v_w(x_t, t | c)
+
+from x_0 = 0 (the prior's mode), 10 steps on the grid of :mod:`dial_trl.flow_time`. The ordinary-SFT baseline
+decodes with the NULL intent and no guidance (w = 1). Evaluation, the submission writer, the gallery, diversity
+and best-of-K proposals (many intents or noises per scene: :func:`ode_decode`) and the TensorDict module
+:class:`dial_trl.policy.actor.DeploymentPolicy` all decode through this module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from collections.abc import Iterator, Mapping
+
+import torch
+from torch import nn
+
+from dial_trl import flow_time, keys
+from dial_trl.intents import NULL_INTENT
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.samplers import sample_chain
+
+#: Scenes encoded per forward pass (bounds memory for a pool of any size).
+BATCH_SIZE = 256
+
+
+@contextlib.contextmanager
+def eval_mode(module: nn.Module) -> Iterator[nn.Module]:
+    """``module.eval()`` inside the block, the previous train/eval mode restored after it (also on errors)."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield module
+    finally:
+        module.train(was_training)
+
+
+def _obs(obs: Mapping[str, torch.Tensor], policy: FlowPolicy, s: int, e: int) -> dict[str, torch.Tensor]:
+    return {key: obs[key][s:e] for key in policy.observation_keys}
+
+
+def _ode(
+    policy: FlowPolicy,
+    prefix: torch.Tensor,
+    intents: torch.Tensor,
+    *,
+    cfg_weight: float,
+    num_steps: int,
+    noise: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Decode ``intents`` [B, K] for the B scenes of ``prefix`` → trajectories in metres [B, K, 20, 2]."""
+    b, k = intents.shape
+    x0 = (
+        torch.zeros(b * k, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, device=prefix.device)
+        if noise is None
+        else noise.reshape(-1, keys.FUTURE_STEPS, keys.WAYPOINT_DIM)
+    )
+    group = torch.arange(b, device=prefix.device).repeat_interleave(k)
+    chain, _ = sample_chain(
+        lambda x, t, c, g: policy.velocity(prefix[g], x, t, c),
+        x0,
+        intents.reshape(-1),
+        group,
+        times=flow_time.time_grid(num_steps, device=prefix.device),
+        sampler="ode",
+        noise_level=0.0,
+        cfg_weight=cfg_weight,
+        null_intent=NULL_INTENT,
+    )
+    return policy.normalizer.denormalize_action(chain[:, -1]).reshape(b, k, keys.FUTURE_STEPS, keys.WAYPOINT_DIM)
+
+
+@torch.no_grad()
+def ode_decode(
+    policy: FlowPolicy,
+    obs: Mapping[str, torch.Tensor],
+    intents: torch.Tensor,
+    *,
+    cfg_weight: float = 1.0,
+    num_steps: int = 10,
+    noise: torch.Tensor | None = None,
+    batch_size: int = BATCH_SIZE,
+) -> torch.Tensor:
+    """ODE-decode trajectories (metres) for scenes ``obs`` [N] under intents [N, K] → [N, K, 20, 2].
+
+    Each scene's prefix is encoded once for its K decodes. ``noise`` [N, K, 20, 2] defaults to zeros (a
+    deterministic decode); NULL intents with ``cfg_weight`` 1 are the unconditional decode.
+    """
+    n = intents.shape[0]
+    out = []
+    with eval_mode(policy):
+        for s in range(0, n, batch_size):
+            e = min(s + batch_size, n)
+            prefix = policy.encode(_obs(obs, policy, s, e))
+            out.append(
+                _ode(
+                    policy,
+                    prefix,
+                    intents[s:e],
+                    cfg_weight=cfg_weight,
+                    num_steps=num_steps,
+                    noise=None if noise is None else noise[s:e],
+                )
+            )
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def intent_logits(policy: FlowPolicy, obs: Mapping[str, torch.Tensor], *, batch_size: int = BATCH_SIZE) -> torch.Tensor:
+    """The intent classifier's logits [N, 8] for scenes ``obs`` [N]."""
+    n = obs[policy.observation_keys[0]].shape[0]
+    with eval_mode(policy):
+        return torch.cat(
+            [policy.intent_logits(policy.encode(_obs(obs, policy, s, s + batch_size))) for s in range(0, n, batch_size)]
+        )
+
+
+@dataclasses.dataclass
+class Deployment:
+    """What the deployment decode produced for N scenes."""
+
+    trajectory: torch.Tensor  # [N, 20, 2] metres, ego frame
+    intent: torch.Tensor  # [N] the intent decoded with (the classifier's, the given one, or NULL)
+    logits: torch.Tensor  # [N, 8] the classifier's
+
+
+@torch.no_grad()
+def deploy(
+    policy: FlowPolicy,
+    obs: Mapping[str, torch.Tensor],
+    *,
+    cfg_weight: float = 1.5,
+    num_steps: int = 10,
+    unconditional: bool = False,
+    intent: torch.Tensor | None = None,
+    batch_size: int = BATCH_SIZE,
+) -> Deployment:
+    """The deployed policy on scenes ``obs`` [N]: classifier intent → ODE with CFG weight ``cfg_weight``.
+
+    ``unconditional``: the ordinary-SFT baseline (NULL intent, w = 1). ``intent`` [N]: decode these intents instead
+    of the classifier's (to see what an intent does; the logits are still returned).
+    """
+    n = obs[policy.observation_keys[0]].shape[0]
+    trajs, intents, logits = [], [], []
+    with eval_mode(policy):
+        for s in range(0, n, batch_size):
+            e = min(s + batch_size, n)
+            prefix = policy.encode(_obs(obs, policy, s, e))
+            lg = policy.intent_logits(prefix)
+            if unconditional:
+                c, w = torch.full((e - s,), NULL_INTENT, dtype=torch.long, device=prefix.device), 1.0
+            elif intent is not None:
+                c, w = intent[s:e].reshape(-1).long(), cfg_weight
+            else:
+                c, w = lg.argmax(-1), cfg_weight
+            trajs.append(_ode(policy, prefix, c[:, None], cfg_weight=w, num_steps=num_steps)[:, 0])
+            intents.append(c)
+            logits.append(lg)
+    return Deployment(torch.cat(trajs), torch.cat(intents), torch.cat(logits))
