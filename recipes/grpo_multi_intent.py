@@ -19,51 +19,37 @@ from dial_trl.threads import set_wait_policy  # isort: skip
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
 
 import dataclasses
-import signal
 import sys
-import time
-from functools import partial
 from pathlib import Path
 
 import torch
+from torchrl._utils import timeit
 from tqdm import tqdm
 
 from dial_trl import keys
-from dial_trl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from dial_trl.checkpoint import CheckpointError, rng_state, set_rng_state
 from dial_trl.collectors.multi_intent import STRATEGIES, MultiIntentCollector, intent_layout
 from dial_trl.config import (
     RUN_OPTION_FIELDS,
-    ConfigError,
     RunConfig,
     config_dict,
-    config_from_dict,
-    flat_config,
     group,
     option,
     parse_config,
-    save_config,
 )
-from dial_trl.data import DatasetError
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
-from dial_trl.run_dir import RunDirError, check_resume, record_changes
-from dial_trl.threads import configure_threads
+from dial_trl.run_loop import TrainingRun
 from dial_trl.training import (
     CHECKPOINT_DIR,
-    LAST,
-    MetricLogger,
     ensure_benchmark,
     load_policy_state,
-    nonfinite_tensors,
     policy_from_checkpoint,
     pool_held_out,
-    prepare_run_dir,
-    record_machine,
     sft_dataset,
-    truncate_metrics,
 )
 
 #: Settings a resume may change (with --run.resume_override NAME): none alters what an iteration computes (the LR
@@ -189,30 +175,26 @@ def main(argv: list[str] | None = None) -> Path:
         description=__doc__,
         epilog=f"resume-overridable: {', '.join(RESUME_OVERRIDABLE)}",
     )
-    configure_threads(cfg.run.threads)
-    torch.manual_seed(cfg.seed)
     if not Path(cfg.init.sft_checkpoint).exists():
         sys.exit(
             f"[grpo] no SFT checkpoint at {cfg.init.sft_checkpoint}: run `python recipes/sft.py` first "
             "(or pass --init.sft_checkpoint PATH)"
         )
-    try:
-        run_dir, lock = prepare_run_dir(cfg.run.dir or f"runs/grpo/{cfg.run.exp_name}", cfg.run.resume)
-    except RunDirError as err:
-        sys.exit(f"[grpo] error: {err}")
-    last_path, best_path = run_dir / CHECKPOINT_DIR / LAST, run_dir / CHECKPOINT_DIR / "best.pt"
-    payload, changes = None, {}
-    try:  # validate everything before anything in the run directory is rewritten
+    run = TrainingRun.open(
+        "grpo",
+        cfg,
+        default_dir=f"runs/grpo/{cfg.run.exp_name}",
+        resume_overridable=RESUME_OVERRIDABLE,
+        unit="iteration",
+    )
+    payload, best_path = run.payload, run.run_dir / CHECKPOINT_DIR / "best.pt"
+    with run.validating():  # everything is validated before anything in the run directory is rewritten
         policy, sft = policy_from_checkpoint(cfg.init.sft_checkpoint)
         if sft.get("kind") != "sft":
             raise CheckpointError(
                 f"{cfg.init.sft_checkpoint} is a {sft.get('kind', 'unknown')!r} checkpoint, not an "
                 "SFT one: pass the runs/sft/<name>/checkpoints/last.pt of a recipes/sft.py run"
             )
-        if cfg.run.resume:
-            payload = load_checkpoint(last_path)
-            saved = config_from_dict(GRPOConfig, payload["config"])  # fields added since take their defaults
-            changes = check_resume(flat_config(saved), flat_config(cfg), RESUME_OVERRIDABLE, cfg.run.resume_override)
         if cfg.init.dataset:
             bench = ensure_benchmark(
                 cfg.init.dataset,
@@ -229,11 +211,11 @@ def main(argv: list[str] | None = None) -> Path:
                 expect_hash=sft.get("dataset_hash"),
                 build_missing=False,
             )
-    except (RunDirError, DatasetError, CheckpointError, ConfigError) as err:
-        sys.exit(f"[grpo] error: {err}")
     if sft.get("unconditional"):
         print("[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline)")
     pool, held = bench.pool.frames, pool_held_out(bench)
+
+    # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer.
     c, s = cfg.groups.layout()
     env = SceneBanditEnv(
         pool[~held],
@@ -243,14 +225,11 @@ def main(argv: list[str] | None = None) -> Path:
         image_keys=tuple(policy.image_keys),
         seed=cfg.seed,
     )
+    sampler = cfg.sampler
     actor = IntentFlowActor(
-        policy,
-        cfg.sampler.kind,
-        noise_level=cfg.sampler.noise_level,
-        num_steps=cfg.sampler.num_steps,
-        share_prefix=True,
+        policy, sampler.kind, noise_level=sampler.noise_level, num_steps=sampler.num_steps, share_prefix=True
     )
-    loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))  # reference = the SFT weights, frozen
+    loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))
     collector = MultiIntentCollector(
         env,
         actor,
@@ -260,163 +239,116 @@ def main(argv: list[str] | None = None) -> Path:
         intent_predictor=actor.predict_intent,
         seed=cfg.seed,
     )
+    optim = cfg.optim
     optimizer = torch.optim.Adam(
-        policy.parameters(),
-        lr=cfg.optim.lr,
-        betas=cfg.optim.betas,
-        eps=cfg.optim.eps,
-        weight_decay=cfg.optim.weight_decay,
+        policy.parameters(), lr=optim.lr, betas=optim.betas, eps=optim.eps, weight_decay=optim.weight_decay
     )
-    evaluate = partial(
-        evaluate_on_pool,
-        policy,
-        pool,
-        held,
-        cfg_weight=cfg.eval.cfg_weight,
-        num_steps=cfg.eval.num_steps,
-        best_of=False,
-    )
-
-    it, best, saved_it = 0, {"rfs/held_out": -1.0, "iteration": -1}, None
+    it, best = 0, {"rfs/held_out": -1.0, "iteration": -1}
     if payload is not None:
-        load_policy_state(policy, payload["model"], last_path)
+        with run.validating():
+            load_policy_state(policy, payload["model"], run.last_path)
         optimizer.load_state_dict(payload["optimizer"])
-        loss_fn.reference_params.data.update_(payload["reference"])
+        loss_fn.load_state_dict(payload["loss"])  # the frozen reference travels with the loss
         collector.load_state_dict(payload["collector"])
         set_rng_state(payload["rng"], {"collector": collector.generator})
         it, best = payload["iteration"], payload["best"]
-        saved_it = it
-    save_config(cfg, run_dir / "config.json")
-    record_changes(run_dir, it, changes)
-    record_machine(run_dir, cfg.run.resume)
-    truncate_metrics(run_dir, it if payload is not None else -1)  # a fresh start drops rows of a killed one
-    if payload is not None:
-        print(f"[grpo] resumed {last_path} at iteration {it}")
-    logger = MetricLogger(run_dir, cfg.run.exp_name, config_dict(cfg), **cfg.run.logger_kwargs())
-
-    def nan_stop(what: str, at: int, detail: str = "") -> None:
-        bar.close()
-        logger.close()
-        kept = (
-            f"The last checkpoint, with finite weights, is {last_path} (iteration {saved_it})"
-            if saved_it is not None
-            else "No checkpoint was written before it"
-        )
-        sys.exit(f"[grpo] {what} at iteration {at}{detail}; stopped before it could reach a checkpoint. {kept}.")
+    logger = run.start(
+        it,
+        total=optim.iterations,
+        desc=f"grpo {cfg.run.exp_name} [{cfg.groups.strategy}]",
+        saved_at=it if payload is not None else None,
+    )
 
     def checkpoint(path: Path, at: int) -> None:
-        nonlocal saved_it
-        bad = nonfinite_tensors({"model": policy.state_dict(), "optimizer": optimizer.state_dict()})
-        if bad:  # never replace a good checkpoint with a broken one
-            nan_stop(f"non-finite values in {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}", at)
-        try:
-            save_checkpoint(
-                path,
-                {
-                    "kind": "grpo",
-                    "iteration": at,
-                    "model": policy.state_dict(),
-                    "model_config": sft["model_config"],
-                    "optimizer": optimizer.state_dict(),
-                    "reference": loss_fn.reference_params.data.to_dict(),
-                    "collector": dict(collector.state_dict()),
-                    "rng": rng_state({"collector": collector.generator}),
-                    "config": config_dict(cfg),
-                    "best": best,
-                    "sft_checkpoint": cfg.init.sft_checkpoint,
-                    "dataset_hash": bench.meta.get("content_hash"),
-                },
-            )
-        except CheckpointError as err:  # e.g. a full disk: the previous checkpoint is intact
-            bar.close()
-            logger.close()
-            sys.exit(f"[grpo] error: {err}")
-        if path == last_path:
-            saved_it = at
+        run.save(
+            path,
+            lambda: {
+                "kind": "grpo",
+                "iteration": at,
+                "model": policy.state_dict(),
+                "model_config": sft["model_config"],
+                "optimizer": optimizer.state_dict(),
+                "loss": loss_fn.state_dict(),
+                "collector": dict(collector.state_dict()),
+                "rng": rng_state({"collector": collector.generator}),
+                "config": config_dict(cfg),
+                "best": best,
+                "sft_checkpoint": cfg.init.sft_checkpoint,
+                "dataset_hash": bench.meta.get("content_hash"),
+            },
+            at=at,
+            finite={"model": policy.state_dict(), "optimizer": optimizer.state_dict()},
+        )
 
     def run_eval(at: int) -> None:
-        metrics = evaluate()
+        with timeit("eval"):
+            metrics = evaluate_on_pool(
+                policy, pool, held, cfg_weight=cfg.eval.cfg_weight, num_steps=cfg.eval.num_steps, best_of=False
+            )
         logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
         tqdm.write(f"[grpo] iteration {at}: " + ", ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
         if metrics["rfs/held_out"] > best["rfs/held_out"]:
             best.update(metrics, iteration=at)
             checkpoint(best_path, at)
 
-    stop = {"requested": False}
-    signal.signal(signal.SIGINT, lambda *_: stop.update(requested=True))
-    bar = tqdm(
-        total=cfg.optim.iterations,
-        initial=it,
-        desc=f"grpo {cfg.run.exp_name} [{cfg.groups.strategy}]",
-        unit="it",
-        mininterval=2.0,
-        dynamic_ncols=True,
-    )
     if it == 0:
         run_eval(0)  # the step-0 evaluation every RL peak is compared with (DIAL §4.2)
-    while it < cfg.optim.iterations:
-        t0 = time.perf_counter()
-        batch = collector.next()  # [G, K]: intents, chains, stored log-probs, rewards
-        t_collect = time.perf_counter() - t0
+    while it < optim.iterations:
+        timeit.erase()
+        with timeit("collect"):
+            batch = collector.next()  # [G, K]: intents, chains, stored log-probs, rewards
         if it == 0:
             err = check_replay(actor, batch)
             tqdm.write(f"[grpo] replay check passed: max |log ratio| = {err:.2e} before the first update")
         batch.set(keys.REWARD, batch.get(("next", keys.REWARD)).squeeze(-1))
-        t1 = time.perf_counter()
         stats = []
-        for _ in range(cfg.optim.update_epochs):
-            for mb in torch.randperm(batch.batch_size[0], generator=collector.generator).chunk(cfg.optim.minibatches):
-                out = loss_fn(batch[mb])
-                loss = out["loss_objective"] + out["loss_kl_ref"]
-                if not torch.isfinite(loss):
-                    nan_stop(
-                        "non-finite loss", it + 1, f" ({float(out['loss_objective'])} + {float(out['loss_kl_ref'])})"
-                    )
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
-                if not torch.isfinite(grad_norm):
-                    nan_stop("non-finite gradient norm", it + 1, f" ({float(grad_norm)})")
-                optimizer.step()
-                stats.append({**{k: float(v.detach()) for k, v in out.items()}, "grad_norm": float(grad_norm)})
-        t_update = time.perf_counter() - t1
+        with timeit("update"):
+            for _ in range(optim.update_epochs):
+                for mb in torch.randperm(batch.batch_size[0], generator=collector.generator).chunk(optim.minibatches):
+                    out = loss_fn(batch[mb])
+                    loss = out["loss_objective"] + out["loss_kl_ref"]
+                    if not torch.isfinite(loss):
+                        detail = f" ({out['loss_objective'].item()} + {out['loss_kl_ref'].item()})"
+                        run.nan_stop("non-finite loss", it + 1, detail)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), optim.grad_clip)
+                    run.check_finite(it + 1, **{"gradient norm": grad_norm})
+                    optimizer.step()
+                    stats.append({**{k: float(v.detach()) for k, v in out.items()}, "grad_norm": float(grad_norm)})
         it += 1
-        bar.update(1)
+        run.bar.update(1)
         mean = {k: sum(d[k] for d in stats) / len(stats) for k in stats[0]}
-        if it % cfg.run.log_every == 0 or it == cfg.optim.iterations:
+        phases = timeit.todict(percall=False)
+        if it % cfg.run.log_every == 0 or it == optim.iterations:
             logger.log(
                 it,
                 {
                     **{f"losses/{k}": v for k, v in mean.items() if k.startswith("loss")},
                     **{f"train/{k}": v for k, v in mean.items() if not k.startswith("loss")},
                     "train/reward": batch.get(keys.REWARD).mean(),
-                    "train/rfs": batch.get(("next", "rfs")).mean(),
-                    "time/collect_s": t_collect,
+                    "train/rfs": batch.get(("next", keys.RFS)).mean(),
+                    "time/collect_s": phases["collect"],
                     "time/policy_s": collector.timings["policy"],
                     "time/reward_s": collector.timings["env_step"],
-                    "time/update_s": t_update,
+                    "time/update_s": phases["update"],
                 },
             )
-        bar.set_postfix(reward=f"{float(batch.get(keys.REWARD).mean()):.2f}", clip=f"{mean['clip_fraction']:.2f}")
-        if it % cfg.eval.every == 0 or it == cfg.optim.iterations:
+        run.bar.set_postfix(reward=f"{float(batch.get(keys.REWARD).mean()):.2f}", clip=f"{mean['clip_fraction']:.2f}")
+        if it % cfg.eval.every == 0 or it == optim.iterations:
             run_eval(it)
-        if it % cfg.run.checkpoint_every == 0 or it == cfg.optim.iterations or stop["requested"]:
-            checkpoint(last_path, it)
-        if stop["requested"]:
-            bar.close()
-            logger.close()
-            print(
-                f"[grpo] interrupted at iteration {it}; resumable checkpoint {last_path} (rerun with --run.resume true)"
-            )
-            sys.exit(130)
-    bar.close()
-    logger.close(summary={f"best/{k}": v for k, v in best.items()})
-    lock.release()
+        run.step_done(
+            it,
+            every=cfg.run.checkpoint_every,
+            total=optim.iterations,
+            checkpoint=lambda at: checkpoint(run.last_path, at),
+        )
+    run.finish(summary={f"best/{k}": v for k, v in best.items()})
     print(
         f"[grpo] selected (best held-out) checkpoint: {best_path.resolve()} at iteration {best['iteration']}: "
         f"held-out RFS {best['rfs/held_out']:.3f}, full {best.get('rfs/full', float('nan')):.3f}"
     )
-    print(f"[grpo] run directory {run_dir.resolve()}; final checkpoint: {last_path.resolve()}")
+    print(f"[grpo] run directory {run.run_dir.resolve()}; final checkpoint: {run.last_path.resolve()}")
     return best_path
 
 

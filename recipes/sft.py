@@ -19,45 +19,29 @@ from dial_trl.threads import set_wait_policy  # isort: skip
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
 
 import dataclasses
-import signal
-import sys
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from dial_trl import keys
-from dial_trl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from dial_trl.checkpoint import rng_state, set_rng_state
 from dial_trl.config import (
     RUN_OPTION_FIELDS,
-    ConfigError,
     RunConfig,
     config_dict,
-    config_from_dict,
-    flat_config,
     group,
     option,
     parse_config,
-    save_config,
 )
-from dial_trl.data import DatasetError
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
-from dial_trl.run_dir import RunDirError, check_resume, record_changes
-from dial_trl.threads import configure_threads
+from dial_trl.run_loop import TrainingRun
 from dial_trl.training import (
-    CHECKPOINT_DIR,
-    LAST,
-    MetricLogger,
     ensure_benchmark,
     fit_normalizer,
     load_policy_state,
     make_policy,
-    nonfinite_tensors,
     pool_held_out,
-    prepare_run_dir,
-    record_machine,
-    truncate_metrics,
     warmup_cosine,
 )
 
@@ -151,137 +135,85 @@ def main(argv: list[str] | None = None) -> Path:
         description=__doc__,
         epilog=f"resume-overridable: {', '.join(RESUME_OVERRIDABLE)}",
     )
-    configure_threads(cfg.run.threads)
-    torch.manual_seed(cfg.seed)
-    try:
-        run_dir, lock = prepare_run_dir(cfg.run.dir or f"runs/sft/{cfg.run.exp_name}", cfg.run.resume)
-    except RunDirError as err:
-        sys.exit(f"[sft] error: {err}")
-    last_path = run_dir / CHECKPOINT_DIR / LAST
-    payload, changes = None, {}
-    try:  # validate everything before anything in the run directory is rewritten
-        if cfg.run.resume:
-            payload = load_checkpoint(last_path)
-            saved = config_from_dict(SFTConfig, payload["config"])  # fields added since take their defaults
-            changes = check_resume(flat_config(saved), flat_config(cfg), RESUME_OVERRIDABLE, cfg.run.resume_override)
+    run = TrainingRun.open(
+        "sft", cfg, default_dir=f"runs/sft/{cfg.run.exp_name}", resume_overridable=RESUME_OVERRIDABLE, unit="step"
+    )
+    payload = run.payload
+    with run.validating():  # everything is validated before anything in the run directory is rewritten
         bench = ensure_benchmark(
             cfg.data.dataset,
             cfg.data.dataset_preset,
             cfg.data.image_keys,
-            build_missing=not cfg.run.resume,
+            build_missing=payload is None,
             expect_hash=payload.get("dataset_hash") if payload else None,
         )
-    except (RunDirError, DatasetError, CheckpointError, ConfigError) as err:
-        sys.exit(f"[sft] error: {err}")
     train, pool, held = bench.train.frames, bench.pool.frames, pool_held_out(bench)
-    model_config = {
-        "dim": cfg.model.dim,
-        "encoder_depth": cfg.model.encoder_depth,
-        "head_depth": cfg.model.head_depth,
-        "heads": cfg.model.heads,
-        "image_keys": list(cfg.data.image_keys),
-    }
+
+    # Model, loss, optimizer (DIAL §3.1).
+    model_config = {**dataclasses.asdict(cfg.model), "image_keys": list(cfg.data.image_keys)}
     policy = make_policy(model_config, fit_normalizer(train))
     loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))
+    optim = cfg.optim
     optimizer = torch.optim.AdamW(
-        policy.parameters(),
-        lr=cfg.optim.lr,
-        betas=cfg.optim.betas,
-        eps=cfg.optim.eps,
-        weight_decay=cfg.optim.weight_decay,
+        policy.parameters(), lr=optim.lr, betas=optim.betas, eps=optim.eps, weight_decay=optim.weight_decay
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: warmup_cosine(s, cfg.optim.warmup_steps, cfg.optim.steps)
+        optimizer, lambda s: warmup_cosine(s, optim.warmup_steps, optim.steps)
     )
     batches = torch.Generator().manual_seed(cfg.seed)
-    step, last_eval, saved_step = 0, {}, None
+    step, last_eval = 0, {}
     if payload is not None:
-        load_policy_state(policy, payload["model"], last_path)
+        with run.validating():
+            load_policy_state(policy, payload["model"], run.last_path)
         optimizer.load_state_dict(payload["optimizer"])
         scheduler.load_state_dict(payload["scheduler"])
         set_rng_state(payload["rng"], {"batches": batches})
         step, last_eval = payload["step"], payload.get("metrics", {})
-        saved_step = step
-    save_config(cfg, run_dir / "config.json")
-    record_changes(run_dir, step, changes)
-    record_machine(run_dir, cfg.run.resume)
-    truncate_metrics(run_dir, step if payload is not None else -1)  # a fresh start drops rows of a killed one
-    if payload is not None:
-        print(f"[sft] resumed {last_path} at step {step}")
-    logger = MetricLogger(run_dir, cfg.run.exp_name, config_dict(cfg), **cfg.run.logger_kwargs())
+    logger = run.start(
+        step, total=optim.steps, desc=f"sft {cfg.run.exp_name}", saved_at=step if payload is not None else None
+    )
     print(
         f"[sft] {sum(p.numel() for p in policy.parameters()) / 1e6:.2f} M parameters, "
         f"{train.batch_size[0]} training frames, {pool.batch_size[0]} pool frames ({int(held.sum())} held out)"
     )
 
-    def nan_stop(what: str, at: int, detail: str = "") -> None:
-        bar.close()
-        logger.close()
-        kept = (
-            f"The last checkpoint, with finite weights, is {last_path} (step {saved_step})"
-            if saved_step is not None
-            else "No checkpoint was written before it"
+    def checkpoint(at: int) -> None:
+        run.save(
+            run.last_path,
+            lambda: {
+                "kind": "sft",
+                "step": at,
+                "model": policy.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "model_config": model_config,
+                "scheduler": scheduler.state_dict(),
+                "rng": rng_state({"batches": batches}),
+                "config": config_dict(cfg),
+                "metrics": last_eval,
+                "unconditional": cfg.loss.unconditional,
+                "dataset": str(cfg.data.dataset),
+                "dataset_preset": cfg.data.dataset_preset,
+                "dataset_hash": bench.meta.get("content_hash"),
+            },
+            at=at,
+            finite={"model": policy.state_dict(), "optimizer": optimizer.state_dict()},
         )
-        sys.exit(f"[sft] {what} at step {at}{detail}; stopped before it could reach a checkpoint. {kept}.")
 
-    def checkpoint(at_step: int) -> Path:
-        nonlocal saved_step
-        state = {"model": policy.state_dict(), "optimizer": optimizer.state_dict()}
-        bad = nonfinite_tensors(state)
-        if bad:  # never replace a good checkpoint with a broken one
-            nan_stop(f"non-finite values in {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}", at_step)
-        try:
-            path = save_checkpoint(
-                last_path,
-                {
-                    "kind": "sft",
-                    "step": at_step,
-                    **state,
-                    "model_config": model_config,
-                    "scheduler": scheduler.state_dict(),
-                    "rng": rng_state({"batches": batches}),
-                    "config": config_dict(cfg),
-                    "metrics": last_eval,
-                    "unconditional": cfg.loss.unconditional,
-                    "dataset": str(cfg.data.dataset),
-                    "dataset_preset": cfg.data.dataset_preset,
-                    "dataset_hash": bench.meta.get("content_hash"),
-                },
-            )
-        except CheckpointError as err:  # e.g. a full disk: the previous checkpoint is intact
-            bar.close()
-            logger.close()
-            sys.exit(f"[sft] error: {err}")
-        saved_step = at_step
-        return path
-
-    stop = {"requested": False}
-    signal.signal(signal.SIGINT, lambda *_: stop.update(requested=True))  # finish the step, then save
-    bar = tqdm(
-        total=cfg.optim.steps,
-        initial=step,
-        desc=f"sft {cfg.run.exp_name}",
-        unit="step",
-        dynamic_ncols=True,
-        mininterval=2.0,
-    )
-    while step < cfg.optim.steps:
-        idx = torch.randint(0, train.batch_size[0], (cfg.optim.batch_size,), generator=batches)
+    while step < optim.steps:
+        idx = torch.randint(0, train.batch_size[0], (optim.batch_size,), generator=batches)
         out = loss_fn(train[idx])
         loss = out["loss_flow"] + out["loss_intent"]
         if not torch.isfinite(loss):
-            nan_stop(
-                "non-finite loss", step + 1, f" (flow {out['loss_flow'].item()}, intent {out['loss_intent'].item()})"
-            )
+            detail = f" (flow {out['loss_flow'].item()}, intent {out['loss_intent'].item()})"
+            run.nan_stop("non-finite loss", step + 1, detail)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
-        if not torch.isfinite(grad_norm):
-            nan_stop("non-finite gradient norm", step + 1, f" ({float(grad_norm)})")
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), optim.grad_clip)
+        run.check_finite(step + 1, **{"gradient norm": grad_norm})
         optimizer.step()
         scheduler.step()
         step += 1
-        bar.update(1)
+        run.bar.update(1)
         if step % cfg.run.log_every == 0:
             logger.log(
                 step,
@@ -294,8 +226,8 @@ def main(argv: list[str] | None = None) -> Path:
                     "charts/lr": scheduler.get_last_lr()[0],
                 },
             )
-            bar.set_postfix(flow=f"{out['loss_flow'].item():.3f}", intent=f"{out['loss_intent'].item():.3f}")
-        if step % cfg.eval.every == 0 or step == cfg.optim.steps:
+            run.bar.set_postfix(flow=f"{out['loss_flow'].item():.3f}", intent=f"{out['loss_intent'].item():.3f}")
+        if step % cfg.eval.every == 0 or step == optim.steps:
             last_eval = evaluate_on_pool(
                 policy,
                 pool,
@@ -305,24 +237,13 @@ def main(argv: list[str] | None = None) -> Path:
                 unconditional=cfg.loss.unconditional,
             )
             logger.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
-            bar.write(f"[sft] step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in last_eval.items()))
-        if step % cfg.run.checkpoint_every == 0 or step == cfg.optim.steps or stop["requested"]:
-            checkpoint(step)
-        if stop["requested"]:
-            bar.close()
-            logger.close()
-            print(
-                f"[sft] interrupted at step {step}; resumable checkpoint {last_path} "
-                f"(rerun with the same options and --run.resume true)"
-            )
-            sys.exit(130)
-    bar.close()
-    logger.close(summary={f"final/{k}": v for k, v in last_eval.items()})
-    lock.release()
+            run.bar.write(f"[sft] step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in last_eval.items()))
+        run.step_done(step, every=cfg.run.checkpoint_every, total=optim.steps, checkpoint=checkpoint)
+    run.finish(summary={f"final/{k}": v for k, v in last_eval.items()})
     print(f"[sft] final metrics: {last_eval}")
-    print(f"[sft] run directory {run_dir.resolve()}; W&B offline files under {run_dir.resolve() / 'wandb'}")
-    print(f"[sft] final checkpoint: {last_path.resolve()}")
-    return last_path
+    print(f"[sft] run directory {run.run_dir.resolve()}; W&B offline files under {run.run_dir.resolve() / 'wandb'}")
+    print(f"[sft] final checkpoint: {run.last_path.resolve()}")
+    return run.last_path
 
 
 if __name__ == "__main__":

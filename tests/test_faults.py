@@ -309,6 +309,7 @@ def test_a_sequence_does_not_depend_on_what_the_process_simulated_before():
     assert all(np.array_equal(a, b) for a, b in zip(alone, after, strict=True))
 
 
+@pytest.mark.slow
 def test_build_content_is_the_same_for_any_number_of_workers(tmp_path):
     from dial_trl.benchmark.build import _run_tasks
 

@@ -17,3 +17,53 @@ RUFF = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.whi
 def test_ruff(args):
     done = subprocess.run([RUFF, *args, "."], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, (done.stdout + done.stderr)[-4000:]
+
+
+def _tracked(*suffixes: str) -> list[Path]:
+    out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
+    if out.returncode != 0:  # not a git checkout (e.g. an sdist): walk the tree instead
+        return [p for s in suffixes for p in ROOT.rglob(f"*{s}") if ".venv" not in p.parts]
+    return [ROOT / f for f in out.stdout.splitlines() if f.endswith(suffixes) and (ROOT / f).exists()]
+
+
+def test_nothing_refers_outside_the_repository():
+    """The specs the code follows live in docs/specs/; no file points at the authors' private folders."""
+    bad = [
+        f"{p.relative_to(ROOT)}:{i}"
+        for p in _tracked(".py", ".md", ".yaml", ".toml", ".sh")
+        if p.name != "test_hygiene.py"
+        for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1)
+        if "../shared" in line or "shared/specs" in line or "shared/seed" in line
+    ]
+    assert bad == []
+    assert {p.name for p in (ROOT / "docs" / "specs").glob("*.md")} >= {
+        "rfs.md",
+        "flow_sampling.md",
+        "torchrl.md",
+        "wod_e2e.md",
+    }
+
+
+def test_relative_links_in_the_docs_resolve():
+    import re
+
+    broken = []
+    for doc in [ROOT / "README.md", ROOT / "reports" / "README.md", *(ROOT / "docs").rglob("*.md")]:
+        for target in re.findall(r"\]\(([^)#\s]+)\)", doc.read_text()):
+            if "://" not in target and not (doc.parent / target).exists():
+                broken.append(f"{doc.relative_to(ROOT)} -> {target}")
+    assert broken == []
+
+
+def test_library_settings_are_keyword_only():
+    """No function in dial_trl/ takes more than five positional parameters (settings go after ``*``)."""
+    import ast
+
+    wide = []
+    for p in sorted((ROOT / "dial_trl").rglob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                pos = [a.arg for a in node.args.posonlyargs + node.args.args if a.arg not in ("self", "cls")]
+                if len(pos) > 5:
+                    wide.append(f"{p.relative_to(ROOT)}:{node.lineno} {node.name}({', '.join(pos)})")
+    assert wide == []

@@ -19,7 +19,7 @@ from dial_trl.wod.submission import build_submission, validate_submission, write
 from dial_trl.wod.synthetic import FUTURE_T, make_record, straight
 from dial_trl.wod.tfrecord import TFRecordError, crc32c, crc32c_python, iter_records, write_records
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
-"""RFS: every probe and consequence of the metric as specified in dial_trl/rewards/rfs.py (WOD-E2E RFS and DIAL's
-training variant), and parity with a plain reference."""
+"""RFS: every probe and consequence of the metric as specified in docs/specs/rfs.md (WOD-E2E RFS and DIAL's
+training variant), and parity with a plain reference written from that spec."""
 
 import math
 

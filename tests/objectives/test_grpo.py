@@ -27,7 +27,7 @@ from dial_trl.policy.normalizer import Normalizer
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
 from dial_trl.training import read_metrics
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -318,6 +318,7 @@ def sft_checkpoint(smoke_benchmark, tmp_path_factory, load_recipe):
     return path
 
 
+@pytest.mark.slow
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
     run = tmp_path / "grpo"
     done = subprocess.run(

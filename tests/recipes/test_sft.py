@@ -19,7 +19,7 @@ from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.training import policy_from_checkpoint, read_metrics
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = [
     "--model.dim",
     "32",
@@ -111,6 +111,7 @@ def test_bad_p_drop_is_rejected():
 
 
 # ---------------------------------------------------------------- the recipe
+@pytest.mark.slow
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark):
     run = tmp_path / "run"
     env = {**os.environ, "WANDB_MODE": "offline"}

@@ -192,6 +192,7 @@ def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(tmp_path)
     assert len(calls) == 3
 
 
+@pytest.mark.slow
 def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     import json
     import os
@@ -199,7 +200,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     runs, out = tmp_path / "runs", tmp_path / "reports" / "smoke"
 
     def report(wandb_mode="disabled"):
