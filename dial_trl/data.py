@@ -35,6 +35,8 @@ LAYOUT_VERSION = 3
 META_FILE = "benchmark.json"
 TRAIN_DIR = "train"
 POOL_DIR = "rfs_pool"
+#: Optional third split: counterfactual demonstrations (other maneuvers from the training frames' states).
+COUNTERFACTUAL_DIR = "train_counterfactual"
 SEQUENCES_FILE = "dial_sequences.json"
 BUILD_HINT = "build it with: python tools/build_dataset.py --preset default --out {path}"
 
@@ -336,6 +338,7 @@ class Benchmark:
     meta: dict
     train: FrameTable
     pool: FrameTable
+    counterfactual: FrameTable | None = None  # extra demonstrations of other intents, when the build has them
 
 
 def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) -> Benchmark:
@@ -367,4 +370,6 @@ def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) 
     pool = load_frames(pool_dir, image_keys)
     if keys.RATER_TRAJECTORIES not in pool.frames.keys():
         raise DatasetError(f"{pool_dir} has no rater annotations")
-    return Benchmark(root, meta, load_frames(train_dir, image_keys), pool)
+    cf_dir = meta.get("counterfactual_dir")
+    counterfactual = load_frames(root / cf_dir, image_keys) if cf_dir else None
+    return Benchmark(root, meta, load_frames(train_dir, image_keys), pool, counterfactual)

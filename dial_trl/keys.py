@@ -65,6 +65,9 @@ RATER_TRAJECTORIES = "rater.trajectories"
 RATER_SCORES = "rater.scores"
 RATER_MASK = "rater.mask"
 EPISODE_INDEX = "episode_index"
+#: Per training frame, True for a counterfactual demonstration (another maneuver from a logged state), False for
+#: the logged driver; set at load time, not stored in the datasets.
+COUNTERFACTUAL = "demo.counterfactual"
 
 # Flow actor outputs.
 CHAIN = "flow.chain"

@@ -147,6 +147,15 @@ def pool_held_out(bench: Benchmark) -> torch.Tensor:
     return torch.tensor([mask[s] for s in ids])
 
 
+def intent_weights(intents: torch.Tensor, balance: float) -> torch.Tensor | None:
+    """Per-frame sampling weights ∝ (frequency of the frame's intent)^−balance (None for 0: uniform frames).
+    ``balance`` 1 makes every intent present equally likely per draw."""
+    if balance == 0:
+        return None
+    counts = torch.bincount(intents.long(), minlength=int(intents.max()) + 1).double()
+    return counts[intents.long()].pow(-balance)
+
+
 def warmup_cosine(step: int, warmup: int, total: int, final_fraction: float = 0.1) -> float:
     """LR multiplier: linear warm-up to 1 over ``warmup`` steps, cosine decay to ``final_fraction`` at ``total``."""
     if step < warmup:
@@ -272,6 +281,7 @@ def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPol
         encoder_depth=model_config["encoder_depth"],
         head_depth=model_config["head_depth"],
         heads=model_config["heads"],
+        conditioning=model_config.get("conditioning", "additive"),  # checkpoints from before the option: additive
     )
 
 

@@ -38,6 +38,7 @@ from dial_trl.config import (
     parse_config,
 )
 from dial_trl.envs.scene_bandit import SceneBanditEnv
+from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, adherence_metrics, console_summary, intent_adherence
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
@@ -76,7 +77,11 @@ class InitConfig:
 class GroupsConfig:
     """How the K samples of a scene group are assigned intents (DIAL §3.2, §4.4)."""
 
-    strategy: str = option("multi", "intent assignment per group (DIAL §4.4)", choices=STRATEGIES)
+    strategy: str = option(
+        "multi",
+        "intent assignment per group (DIAL §4.4); 'none': every sample NULL, the plain Flow-GRPO control",
+        choices=STRATEGIES,
+    )
     num_intents: int = option(
         8, "C, intents per group for 'multi' (DIAL §3.2: 8); single-intent strategies draw from the first C", ge=1, le=8
     )
@@ -109,6 +114,12 @@ class SamplerConfig:
     kind: str = option("cps", "stochastic sampler for rollouts (DIAL §4.1: CPS)", choices=("cps", "sde"))
     noise_level: float = option(0.5, "CPS eta (DIAL §4.1: 0.5)", gt=0.0)
     num_steps: int = option(10, "denoising steps", ge=1)
+    cfg_weight: float = option(
+        1.0,
+        "CFG weight w of the rollouts: guided velocity v_null + w (v_c - v_null); the stored and replayed path "
+        "log-probs are those of the guided chain (DIAL §4.1 'multi-intent CFG GRPO'); 1: no guidance",
+        ge=0.0,
+    )
 
 
 @dataclasses.dataclass
@@ -151,6 +162,11 @@ class GRPOEvalConfig:
     every: int = option(20, "evaluate every N iterations (and at 0 and the end)", ge=1)
     cfg_weight: float = option(1.5, "CFG weight of the deployment decode at evaluation", ge=0.0)
     num_steps: int = option(10, "ODE denoising steps of the deployment decode", ge=1)
+    adherence_weights: tuple[float, ...] = option(
+        ADHERENCE_WEIGHTS,
+        "CFG weights at which intent adherence is measured on the held-out frames (empty: off)",
+        ge=0.0,
+    )
 
 
 @dataclasses.dataclass
@@ -211,8 +227,12 @@ def main(argv: list[str] | None = None) -> Path:
                 expect_hash=sft.get("dataset_hash"),
                 build_missing=False,
             )
-    if sft.get("unconditional"):
-        print("[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline)")
+    unconditional = bool(sft.get("unconditional"))
+    if unconditional and cfg.groups.strategy != "none":
+        print(
+            "[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline); the plain "
+            "Flow-GRPO control on it is --groups.strategy none"
+        )
     pool, held = bench.pool.frames, pool_held_out(bench)
 
     # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer.
@@ -227,7 +247,12 @@ def main(argv: list[str] | None = None) -> Path:
     )
     sampler = cfg.sampler
     actor = IntentFlowActor(
-        policy, sampler.kind, noise_level=sampler.noise_level, num_steps=sampler.num_steps, share_prefix=True
+        policy,
+        sampler.kind,
+        noise_level=sampler.noise_level,
+        num_steps=sampler.num_steps,
+        cfg_weight=sampler.cfg_weight,
+        share_prefix=True,
     )
     loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))
     collector = MultiIntentCollector(
@@ -274,6 +299,7 @@ def main(argv: list[str] | None = None) -> Path:
                 "config": config_dict(cfg),
                 "best": best,
                 "sft_checkpoint": cfg.init.sft_checkpoint,
+                "unconditional": unconditional,
                 "dataset_hash": bench.meta.get("content_hash"),
             },
             at=at,
@@ -283,10 +309,21 @@ def main(argv: list[str] | None = None) -> Path:
     def run_eval(at: int) -> None:
         with timeit("eval"):
             metrics = evaluate_on_pool(
-                policy, pool, held, cfg_weight=cfg.eval.cfg_weight, num_steps=cfg.eval.num_steps, best_of=False
+                policy,
+                pool,
+                held,
+                cfg_weight=cfg.eval.cfg_weight,
+                num_steps=cfg.eval.num_steps,
+                unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
+                best_of=False,
             )
+            if cfg.eval.adherence_weights and not unconditional:
+                adherence = intent_adherence(
+                    policy, pool[held], cfg_weights=cfg.eval.adherence_weights, num_steps=cfg.eval.num_steps
+                )
+                metrics.update(adherence_metrics(adherence))
         logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
-        tqdm.write(f"[grpo] iteration {at}: " + ", ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
+        tqdm.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
         if metrics["rfs/held_out"] > best["rfs/held_out"]:
             best.update(metrics, iteration=at)
             checkpoint(best_path, at)

@@ -51,7 +51,10 @@ class ReportConfig:
         "auto", "run-directory prefix; 'auto': none for 'quick' (the README's runs), else '<name>-'"
     )
     seeds: tuple[int, ...] = option((0,), "GRPO seeds for the multi- vs single-intent comparison")
-    strategies: tuple[str, ...] = option(("multi", *SINGLE), "GRPO strategies to compare")
+    strategies: tuple[str, ...] = option(
+        ("multi", *SINGLE, "none"),
+        "GRPO strategies to compare; 'none' (the plain Flow-GRPO control) starts from the ordinary-SFT run",
+    )
     reward_variants: tuple[str, ...] = option((), "DIAL Table 4 rows to train (multi, seed 0); main is 'multi'")
     samples_per_intent: tuple[int, ...] = option((), "S sweep at C = 8 (DIAL Figure 4); S = 2 is the main run")
     best_of_k_samples: int = option(64, "N samples per held-out scene for the best-of-K curves (K <= N)")
@@ -99,7 +102,8 @@ def main(argv: list[str] | None = None) -> Path:
     variants: dict[str, list[Path]] = {}
     for name, seed, extra in grpo_jobs(cfg):
         d = root / "grpo" / f"{prefix}{name}-s{seed}"
-        args = ["--init.sft_checkpoint", str(sft_ckpt), *extra, *cfg.grpo_args, "--run.wandb", "false"]
+        start = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST if name == "none" else sft_ckpt
+        args = ["--init.sft_checkpoint", str(start), *extra, *cfg.grpo_args, "--run.wandb", "false"]
         iters = parse_config(GRPOConfig, args, presets_dir=GRPO_PRESETS).optim.iterations
         done = lambda p, w=iters: p["iteration"] >= w  # noqa: E731
         timings[f"grpo-{name}-s{seed}"] = run_recipe("grpo_multi_intent.py", d, args, done=done, data=data)
@@ -131,6 +135,7 @@ def main(argv: list[str] | None = None) -> Path:
         runs={name: [read_metrics(d) for d in dirs] for name, dirs in variants.items()},
         layouts=layouts,
         diversity=results.diversity,
+        adherence=results.adherence,
         per_scene=results.per_scene,
         logged_scenes=results.logged_scenes,
         ks=results.ks,

@@ -33,12 +33,15 @@ from dial_trl.config import (
     option,
     parse_config,
 )
+from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, adherence_metrics, console_summary, intent_adherence
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
+from dial_trl.policy.model import CONDITIONINGS
 from dial_trl.run_loop import TrainingRun
 from dial_trl.training import (
     ensure_benchmark,
     fit_normalizer,
+    intent_weights,
     load_policy_state,
     make_policy,
     pool_held_out,
@@ -57,6 +60,17 @@ class DataConfig:
     dataset: str = option("datasets/highway_e2e", "benchmark directory (built on first use when missing)")
     dataset_preset: str = option("default", "benchmark preset to build when the dataset is missing")
     image_keys: tuple[str, ...] = option((keys.BEV,), "image features the scene encoder reads")
+    counterfactual: bool = option(
+        True,
+        "also train on the build's counterfactual demonstrations when it has them (a *-cf benchmark preset; "
+        "never for the ordinary-SFT baseline, which imitates the logged driver only)",
+    )
+    intent_balance: float = option(
+        0.0,
+        "sample training frames with weight (intent frequency)^-b: 0 = as logged, 1 = every intent equally often",
+        ge=0.0,
+        le=1.0,
+    )
 
     def check(self) -> list[str]:
         return [] if self.image_keys else ["--data.image_keys needs at least one image feature"]
@@ -70,6 +84,12 @@ class ModelConfig:
     encoder_depth: int = option(2, "prefix transformer layers", ge=1)
     head_depth: int = option(3, "suffix (flow head) transformer layers", ge=1)
     heads: int = option(4, "attention heads", ge=1)
+    conditioning: str = option(
+        "additive",
+        "how the flow head takes time + intent: added to the action tokens once ('additive'), or also modulating "
+        "every suffix block (adaLN-Zero, as DiT and pi0.5's action expert: 'adaln')",
+        choices=CONDITIONINGS,
+    )
 
     def check(self) -> list[str]:
         return (
@@ -113,6 +133,11 @@ class EvalConfig:
     every: int = option(1000, "evaluate every N steps (and at the end)", ge=1)
     cfg_weight: float = option(1.5, "CFG weight w of the deployment decode; DIAL does not state one", ge=0.0)
     num_steps: int = option(10, "ODE denoising steps (DIAL / flow-sampling spec: 10)", ge=1)
+    adherence_weights: tuple[float, ...] = option(
+        ADHERENCE_WEIGHTS,
+        "CFG weights at which intent adherence is measured on the held-out frames (empty: off; intent models only)",
+        ge=0.0,
+    )
 
 
 @dataclasses.dataclass
@@ -148,10 +173,17 @@ def main(argv: list[str] | None = None) -> Path:
             expect_hash=payload.get("dataset_hash") if payload else None,
         )
     train, pool, held = bench.train.frames, bench.pool.frames, pool_held_out(bench)
+    train.set(keys.COUNTERFACTUAL, torch.zeros(train.batch_size[0], dtype=torch.bool))
+    if bench.counterfactual is not None and cfg.data.counterfactual and not cfg.loss.unconditional:
+        demos = bench.counterfactual.frames
+        demos.set(keys.COUNTERFACTUAL, torch.ones(demos.batch_size[0], dtype=torch.bool))
+        print(f"[sft] + {demos.batch_size[0]} counterfactual demonstrations ({bench.meta['counterfactual_dir']})")
+        train = torch.cat([train, demos.select(*train.keys(include_nested=True, leaves_only=True))])
+    weights = intent_weights(train[keys.INTENT].reshape(-1), cfg.data.intent_balance)
 
     # Model, loss, optimizer (DIAL §3.1).
     model_config = {**dataclasses.asdict(cfg.model), "image_keys": list(cfg.data.image_keys)}
-    policy = make_policy(model_config, fit_normalizer(train))
+    policy = make_policy(model_config, fit_normalizer(train))  # the statistics of what it trains on
     loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))
     optim = cfg.optim
     optimizer = torch.optim.AdamW(
@@ -200,7 +232,10 @@ def main(argv: list[str] | None = None) -> Path:
         )
 
     while step < optim.steps:
-        idx = torch.randint(0, train.batch_size[0], (optim.batch_size,), generator=batches)
+        if weights is None:
+            idx = torch.randint(0, train.batch_size[0], (optim.batch_size,), generator=batches)
+        else:
+            idx = torch.multinomial(weights, optim.batch_size, replacement=True, generator=batches)
         out = loss_fn(train[idx])
         loss = out["loss_flow"] + out["loss_intent"]
         if not torch.isfinite(loss):
@@ -236,8 +271,13 @@ def main(argv: list[str] | None = None) -> Path:
                 num_steps=cfg.eval.num_steps,
                 unconditional=cfg.loss.unconditional,
             )
+            if cfg.eval.adherence_weights and not cfg.loss.unconditional:
+                adherence = intent_adherence(
+                    policy, pool[held], cfg_weights=cfg.eval.adherence_weights, num_steps=cfg.eval.num_steps
+                )
+                last_eval.update(adherence_metrics(adherence))
             logger.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
-            run.bar.write(f"[sft] step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in last_eval.items()))
+            run.bar.write(f"[sft] step {step}: " + console_summary(last_eval, cfg.eval.cfg_weight))
         run.step_done(step, every=cfg.run.checkpoint_every, total=optim.steps, checkpoint=checkpoint)
     run.finish(summary={f"final/{k}": v for k, v in last_eval.items()})
     print(f"[sft] final metrics: {last_eval}")

@@ -30,7 +30,7 @@ import importlib.util, os, sys, warnings, dataclasses
 warnings.filterwarnings("error", message=".*set_wait_policy.*")
 spec = importlib.util.spec_from_file_location("r", {str(ROOT / "recipes" / (recipe + ".py"))!r})
 mod = importlib.util.module_from_spec(spec); sys.modules["r"] = mod; spec.loader.exec_module(mod)
-threads = {{f.name: f.default for f in dataclasses.fields(mod.{cls})}}["threads"]
+threads = mod.{cls}().run.threads
 print(os.environ["OMP_WAIT_POLICY"], threads)
 """
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}

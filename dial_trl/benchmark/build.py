@@ -18,13 +18,14 @@ overwritten silently, and ``overwrite`` never replaces anything that is not one 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import shutil
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -36,7 +37,16 @@ from dial_trl.benchmark.card import write_card
 from dial_trl.benchmark.episodes import SequenceData, SequenceTask, make_sequence
 from dial_trl.benchmark.properties import measure_properties
 from dial_trl.benchmark.scenarios import SCENARIOS
-from dial_trl.data import LAYOUT_VERSION, META_FILE, POOL_DIR, SEQUENCES_FILE, TRAIN_DIR, features, lerobot_writer
+from dial_trl.data import (
+    COUNTERFACTUAL_DIR,
+    LAYOUT_VERSION,
+    META_FILE,
+    POOL_DIR,
+    SEQUENCES_FILE,
+    TRAIN_DIR,
+    features,
+    lerobot_writer,
+)
 from dial_trl.run_dir import is_disk_full
 
 BENCHMARK_VERSION = 3  # bump when simulation, frames or rater rules change (3: episodes independent of process history)
@@ -55,6 +65,12 @@ class BuildConfig:
     scenario_weights: dict[str, float] = field(
         default_factory=lambda: {name: s.weight for name, s in SCENARIOS.items()}
     )
+    #: Counterfactual demonstrations (issue #19): for every training frame, the best rater candidate of each other
+    #: feasible intent (scored by the rater rule, at least ``counterfactual_min_score``) becomes one more
+    #: demonstration of that intent from the same state, written to the ``train_counterfactual`` split. Off by
+    #: default: real WOD-E2E has one demonstration per scene, and both settings stay measurable.
+    counterfactuals: bool = False
+    counterfactual_min_score: float = 7.0
 
     @property
     def fps(self) -> int:
@@ -70,8 +86,11 @@ class BuildConfig:
         frame and rater code) and the simulator's version. Worker count and machine never change the data."""
         from importlib.metadata import version
 
+        fields = asdict(self)
+        if not self.counterfactuals:  # builds without them hash as before the option existed
+            del fields["counterfactuals"], fields["counterfactual_min_score"]
         blob = json.dumps(
-            {"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **asdict(self)}, sort_keys=True
+            {"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **fields}, sort_keys=True
         )
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -79,6 +98,9 @@ class BuildConfig:
 PRESETS: dict[str, BuildConfig] = {
     "default": BuildConfig(),
     "smoke": BuildConfig(num_train_sequences=6, num_pool_sequences=12, frame_every_s=1.0),
+    # the same scenes (same pool, same training sequences) with counterfactual demonstrations added
+    "default-cf": BuildConfig(counterfactuals=True),
+    "smoke-cf": BuildConfig(num_train_sequences=6, num_pool_sequences=12, frame_every_s=1.0, counterfactuals=True),
 }
 
 
@@ -103,6 +125,9 @@ def make_tasks(config: BuildConfig) -> tuple[list[SequenceTask], list[SequenceTa
                     config.seed * 10_000_019 + offset + i,
                     split == "pool",
                     config.frame_every_s,
+                    counterfactual_min_score=config.counterfactual_min_score
+                    if config.counterfactuals and split == "train"
+                    else None,
                 )
             )
         out.append(tasks)
@@ -150,7 +175,7 @@ def _write(root: Path, seqs: Iterable[SequenceData], labelled: bool, table: list
     )
 
 
-BUILD_ENTRIES = frozenset({META_FILE, "README.md", TRAIN_DIR, POOL_DIR})
+BUILD_ENTRIES = frozenset({META_FILE, "README.md", TRAIN_DIR, POOL_DIR, COUNTERFACTUAL_DIR})
 
 
 class BuildError(RuntimeError):
@@ -160,7 +185,7 @@ class BuildError(RuntimeError):
 def file_manifest(root: Path) -> dict[str, str]:
     """sha256 of every file under the build's two datasets (relative path → digest)."""
     out = {}
-    for sub in (TRAIN_DIR, POOL_DIR):
+    for sub in (TRAIN_DIR, POOL_DIR, COUNTERFACTUAL_DIR):
         for f in sorted((root / sub).rglob("*")):
             if f.is_file():
                 out[str(f.relative_to(root))] = hashlib.sha256(f.read_bytes()).hexdigest()
@@ -264,13 +289,36 @@ def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = 
     try:
         train_tasks, pool_tasks = make_tasks(config)
         tables: dict[str, list[dict]] = {"train": [], "rfs_pool": []}
-        _write(tmp / TRAIN_DIR, _run_tasks(train_tasks, workers, "train sequences"), False, tables["train"], config.fps)
+        demos: list[SequenceData] = []  # counterfactual demonstrations, written as their own split
+
+        def keep_demos(seqs: Iterable[SequenceData]) -> Iterator[SequenceData]:
+            for seq in seqs:
+                if seq.counterfactual_frames:
+                    times = [seq.frame_times_s[d["frame"]] for d in seq.counterfactual_info]
+                    demos.append(
+                        dataclasses.replace(
+                            seq, frames=seq.counterfactual_frames, frame_times_s=times, counterfactual_frames=[]
+                        )
+                    )
+                seq.counterfactual_frames = []
+                yield seq
+
+        train_seqs = keep_demos(_run_tasks(train_tasks, workers, "train sequences"))
+        _write(tmp / TRAIN_DIR, train_seqs, False, tables["train"], config.fps)
+        if config.counterfactuals:
+            if not demos:
+                raise BuildError("no training frame had a counterfactual demonstration: lower counterfactual_min_score")
+            tables[COUNTERFACTUAL_DIR] = []
+            _write(tmp / COUNTERFACTUAL_DIR, demos, False, tables[COUNTERFACTUAL_DIR], config.fps)
+            for row, seq in zip(tables[COUNTERFACTUAL_DIR], demos, strict=True):
+                row["demonstrations"] = seq.counterfactual_info
         _write(
             tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"], config.fps
         )
         meta = {
             "layout_version": LAYOUT_VERSION,
             "benchmark_version": BENCHMARK_VERSION,
+            **({"counterfactual_dir": COUNTERFACTUAL_DIR} if config.counterfactuals else {}),
             "content_hash": digest,
             "config": asdict(config),
             "fps": config.fps,

@@ -17,7 +17,7 @@ from dial_trl.benchmark.frames import frame_steps, make_frame
 from dial_trl.benchmark.raters import build_candidates, score_candidates, select_raters
 from dial_trl.benchmark.road_map import RoadMap
 from dial_trl.benchmark.scenarios import SCENARIOS
-from dial_trl.benchmark.simulate import simulate_episode
+from dial_trl.benchmark.simulate import EpisodeLog, simulate_episode
 from dial_trl.intents import label_intents
 
 
@@ -28,6 +28,7 @@ class SequenceTask:
     seed: int
     labelled: bool  # RFS pool: one rater-labelled frame instead of every frame
     frame_every_s: float = 0.5
+    counterfactual_min_score: float | None = None  # training: also emit counterfactual demonstrations
 
 
 @dataclass
@@ -37,6 +38,34 @@ class SequenceData:
     frame_times_s: list[float]
     raters: list[dict] = field(default_factory=list)  # names, scores, intents, penalties of the shown raters
     style: dict = field(default_factory=dict)
+    counterfactual_frames: list[dict[str, np.ndarray]] = field(default_factory=list)
+    counterfactual_info: list[dict] = field(default_factory=list)  # frame, candidate, score, intent per demo
+
+
+def counterfactual_demonstrations(
+    log: EpisodeLog, road_map: RoadMap, i: int, frame: dict[str, np.ndarray], *, speed_limit: float, min_score: float
+) -> list[tuple[dict[str, np.ndarray], dict]]:
+    """Other maneuvers from the state of frame ``i``: the rater candidates (lanes × speed profiles, scored by the
+    rater rule against the logged traffic) grouped by intent; for every intent but the logged one, the
+    best-scored candidate if it scores at least ``min_score`` becomes a demonstration of that intent — the same
+    observation, its trajectory as ``action``."""
+    cands = build_candidates(log, road_map, i, speed_limit)
+    score_candidates(cands, log, road_map, i, speed_limit)
+    logged = int(frame[keys.INTENT][0])
+    best: dict[int, object] = {}
+    for c in cands:
+        if c.name == "logged" or c.intent == logged or c.score < min_score:
+            continue
+        if c.intent not in best or c.score > best[c.intent].score:
+            best[c.intent] = c
+    origin, heading = log.ego[i, :2], float(log.ego[i, 2])
+    out = []
+    for intent in sorted(best):
+        c = best[intent]
+        demo = {**frame, keys.ACTION: to_ego(c.world, origin, heading).astype(np.float32)}
+        demo[keys.INTENT] = np.array([intent], dtype=np.int64)
+        out.append((demo, {"candidate": c.name, "score": float(c.score), "intent": int(intent)}))
+    return out
 
 
 def make_sequence(task: SequenceTask) -> SequenceData:
@@ -49,7 +78,20 @@ def make_sequence(task: SequenceTask) -> SequenceData:
     rng = np.random.default_rng(task.seed + 7919)
     if not task.labelled:
         frames = [make_frame(log, road_map, i) for i in steps]
-        return SequenceData(task, frames, [i / 20.0 for i in steps], style=dict(log.style))
+        data = SequenceData(task, frames, [i / 20.0 for i in steps], style=dict(log.style))
+        if task.counterfactual_min_score is not None:
+            for k, (i, fr) in enumerate(zip(steps, frames, strict=True)):
+                for demo, info in counterfactual_demonstrations(
+                    log,
+                    road_map,
+                    int(i),
+                    fr,
+                    speed_limit=scenario.speed_range[1],
+                    min_score=task.counterfactual_min_score,
+                ):
+                    data.counterfactual_frames.append(demo)
+                    data.counterfactual_info.append({"frame": k, **info})
+        return data
     i0 = int(steps[rng.integers(len(steps))])
     frame = make_frame(log, road_map, i0)
     speed_limit = scenario.speed_range[1]

@@ -7,7 +7,9 @@ Per scene it draws K = C·S rollouts whose conditioning intents follow a strateg
 - the single-intent baselines (DIAL §4.4), C = 1 and S = K noise seeds of one intent: ``"gt"`` (the logged
   future's geometric intent), ``"predicted"`` (the deployment classifier's argmax), ``"top_rater"`` (the
   highest-rated rater trajectory's intent; a label-leakage upper bound) and ``"random"`` (a uniform draw per scene
-  at every batch).
+  at every batch);
+- ``"none"``, the plain Flow-GRPO control: every sample conditioned on the NULL intent (C = 1, S = K), i.e. GRPO
+  without intents — from an ordinary-SFT checkpoint, the question "does the intent help at all?".
 
 Each batch is a TensorDict [G, K] — one row per scene group — carrying the policy's outputs (action, chain,
 ``action_log_prob``), ``intent`` [G, K, 1], ``sample_index`` [G, K], ``group_id`` [G, K], the scene index, and the
@@ -33,9 +35,9 @@ from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 
 from dial_trl import keys
-from dial_trl.intents import NUM_INTENTS
+from dial_trl.intents import NULL_INTENT, NUM_INTENTS
 
-STRATEGIES = ("multi", "gt", "predicted", "top_rater", "random")
+STRATEGIES = ("multi", "gt", "predicted", "top_rater", "random", "none")
 
 
 def intent_layout(strategy: str, num_intents: int, samples_per_intent: int) -> tuple[int, int]:
@@ -57,7 +59,7 @@ def assign_intents(
     """Intents [G, K] and sample indices [G, K] for one batch.
 
     ``multi``: intents 0,0,1,1,…,C−1,C−1 (S each); single-intent strategies: one intent per group, from
-    ``scene_intent`` [G] (gt/predicted/top_rater) or a uniform draw (random).
+    ``scene_intent`` [G] (gt/predicted/top_rater), a uniform draw (random) or NULL for every sample (none).
     """
     c, s = intent_layout(strategy, num_intents, samples_per_intent)
     k = c * s
@@ -65,7 +67,9 @@ def assign_intents(
         intents = torch.arange(c).repeat_interleave(s).expand(num_groups, k)
         sample = torch.arange(s).repeat(c).expand(num_groups, k)
         return intents.clone(), sample.clone()
-    if strategy == "random":
+    if strategy == "none":
+        per_group = torch.full((num_groups,), NULL_INTENT, dtype=torch.long)
+    elif strategy == "random":
         per_group = torch.randint(0, NUM_INTENTS, (num_groups,), generator=generator)
     else:
         if scene_intent is None:

@@ -33,6 +33,7 @@ CURVE_LABELS = {
     "top_rater": "intent/top_rater",
     "random": "intent/random",
     "pooled": "intent/pooled (8 x n)",
+    "grpo_none": "grpo/none (Flow-GRPO on ordinary SFT, NULL)",
 }
 #: The per-sample intent strategies (one intent per proposal).
 SINGLE_CURVES = ("gt", "predicted", "top_rater", "random")
@@ -57,9 +58,11 @@ def proposal_ceiling(
     num_steps: int,
     cache: EvalCache,
     settings: Mapping[str, Any],
+    none_run: tuple[FlowPolicy, Path] | None = None,
 ) -> PerScene:
     """Per-scene expected best-of-K ``{curve id: {K: [F] or None}}`` (``None`` where the pooled curve has no
-    equal-budget point: K not a multiple of 8)."""
+    equal-budget point: K not a multiple of 8). ``none_run`` (policy, checkpoint) of the ``none`` GRPO control adds
+    its NULL-intent curve."""
     ks = k_values(n)
     settings = {**settings, "n": n}
 
@@ -72,6 +75,8 @@ def proposal_ceiling(
         )
 
     jobs = [("uncond", uncond, uncond_ckpt, "unconditional"), *[(s, policy, policy_ckpt, s) for s in SINGLE_CURVES]]
+    if none_run is not None:  # the plain Flow-GRPO control: NULL-intent proposals of its trained checkpoint
+        jobs.append(("grpo_none", none_run[0], none_run[1], "unconditional"))
     per_scene: PerScene = {}
     for curve, model, ckpt, strategy in tqdm(jobs, desc="best-of-K proposals", unit="strategy"):
         scores = scores_of(model, ckpt, strategy)

@@ -67,6 +67,27 @@ def multi_intent_claim(multi: Sequence[float], others: Mapping[str, Sequence[flo
     )
 
 
+#: Ceiling curves of models that use no intent (ordinary SFT, the Flow-GRPO control).
+NO_INTENT_CURVES = ("uncond", "grpo_none")
+
+
+def intents_help_claim(multi: Sequence[float], none: Sequence[float]) -> str:
+    """Does the intent help at all? Multi-intent GRPO (from the intent SFT model) against the plain Flow-GRPO
+    control (``none``: the same GRPO from ordinary SFT, NULL intent), held-out peaks over seeds."""
+    d, se = seed_margin(multi, none)
+    head = (
+        f"- *The intent helps* (multi-intent GRPO vs plain Flow-GRPO on ordinary SFT, held-out peak): multi "
+        f"{mean_spread(multi)}, none {mean_spread(none)} — "
+    )
+    if min(len(multi), len(none)) < 2:
+        return head + (
+            f"**nominally {'holds' if d > 0 else 'does not hold'}** (margin {d:+.3f}); one seed has no spread to "
+            "judge a margin by, so this is not a finding."
+        )
+    verdict = "holds" if d > 2 * se else "does not hold here" if d < -2 * se else "not shown here"
+    return head + f"**{verdict}** (margin {d:+.3f} ± {se:.3f} over seeds; it counts beyond two standard errors)."
+
+
 def _short(curve: str) -> str:
     return CURVE_LABELS.get(curve, curve).split("/", 1)[-1]
 
@@ -106,7 +127,8 @@ def ceiling_claims(per_scene: PerScene, logged_scenes: torch.Tensor, ks: Sequenc
     nominal = {c: next((k for k in ks if v[k] >= logged), None) for c, v in bok.items()}
     clear = {c: clear_cross(c) for c in bok}
     sft_k = clear.get("uncond")
-    earlier = [_short(c) for c, k in clear.items() if c != "uncond" and k is not None and (sft_k is None or k < sft_k)]
+    intent_curves = [c for c in bok if c not in NO_INTENT_CURVES]
+    earlier = [_short(c) for c in intent_curves if clear[c] is not None and (sft_k is None or clear[c] < sft_k)]
     verdict = (
         f"**holds** for {', '.join(earlier)} (clearly above the logged line at a smaller K than ordinary SFT)"
         if earlier
@@ -121,7 +143,7 @@ def ceiling_claims(per_scene: PerScene, logged_scenes: torch.Tensor, ks: Sequenc
     pooled = per_scene.get("pooled", {}).get(kmax)
     if pooled is not None and "uncond" in per_scene:
         m, se = paired_margin(pooled, per_scene["uncond"][kmax])
-        best_single = max((v[kmax], c) for c, v in bok.items() if c not in ("uncond", "pooled"))
+        best_single = max((bok[c][kmax], c) for c in intent_curves if c != "pooled")
         verdict = "**holds**" if m > 2 * se else "**does not hold here**" if m < -2 * se else "**not resolved**"
         out.append(
             f"- *Pooling over the eight intents lifts the ceiling*: pooled {float(pooled.mean()):.3f} vs "

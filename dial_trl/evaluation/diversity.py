@@ -69,18 +69,35 @@ def score_proposals(pool: TensorDict, proposals: torch.Tensor) -> torch.Tensor:
     ).score
 
 
-def diversity_metrics(policy: FlowPolicy, pool: TensorDict, num_steps: int = 10, seed: int = 0) -> dict[str, float]:
-    """D1, D2, D3@1, D3@16 and the gap (Table 3) on ``pool`` (usually the held-out split)."""
+def diversity_metrics(
+    policy: FlowPolicy, pool: TensorDict, num_steps: int = 10, seed: int = 0, *, unconditional: bool = False
+) -> dict[str, float]:
+    """D1, D2, D3@1, D3@16 and the gap (Table 3) on ``pool`` (usually the held-out split), CFG off.
+
+    D1: mean pairwise ADE (m) of the eight per-intent zero-noise decodes; D2: the spread (std) of their standard
+    RFS; D3@K: expected best-of-K RFS of 16 noisy decodes, two per intent. ``unconditional`` (a model trained
+    without intents, e.g. ordinary SFT or the ``none`` control): the eight decodes are NULL-intent decodes from
+    eight noise draws, and the 16 proposals NULL-intent decodes from 16 — the same budget, diversity from noise
+    alone.
+    """
     f = pool.batch_size[0]
-    every = torch.arange(NUM_INTENTS).expand(f, -1).contiguous()
-    per_intent = ode_decode(policy, pool, every, cfg_weight=1.0, num_steps=num_steps)
+    g = torch.Generator().manual_seed(seed)
+    if unconditional:
+        null8 = torch.full((f, NUM_INTENTS), NULL_INTENT)
+        eight_noise = torch.randn(f, NUM_INTENTS, keys.FUTURE_STEPS, 2, generator=g)
+        per_intent = ode_decode(policy, pool, null8, cfg_weight=1.0, num_steps=num_steps, noise=eight_noise)
+    else:
+        every = torch.arange(NUM_INTENTS).expand(f, -1).contiguous()
+        per_intent = ode_decode(policy, pool, every, cfg_weight=1.0, num_steps=num_steps)
     pair_ade = (per_intent[:, :, None] - per_intent[:, None, :]).norm(dim=-1).mean(-1)  # [F, 8, 8]
     iu = torch.triu_indices(NUM_INTENTS, NUM_INTENTS, offset=1)
     d1 = pair_ade[:, iu[0], iu[1]].mean()
     d2 = score_proposals(pool, per_intent).double().std(dim=-1, unbiased=False).mean()
-    g = torch.Generator().manual_seed(seed)
     noise = torch.randn(f, 16, keys.FUTURE_STEPS, 2, generator=g)
-    two_each = torch.arange(NUM_INTENTS).repeat_interleave(2).expand(f, -1).contiguous()
+    if unconditional:
+        two_each = torch.full((f, 16), NULL_INTENT)
+    else:
+        two_each = torch.arange(NUM_INTENTS).repeat_interleave(2).expand(f, -1).contiguous()
     props = ode_decode(policy, pool, two_each, cfg_weight=1.0, num_steps=num_steps, noise=noise)
     scores = score_proposals(pool, props)
     d3_1 = float(expected_best_of_k(scores, 1).mean())

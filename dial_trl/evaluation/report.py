@@ -18,15 +18,20 @@ from pathlib import Path
 
 import torch
 
+from dial_trl.evaluation.adherence import Adherence
 from dial_trl.evaluation.ceiling import CURVE_LABELS, PerScene, curve_means
-from dial_trl.evaluation.claims import ceiling_claims, multi_intent_claim
+from dial_trl.evaluation.claims import ceiling_claims, intents_help_claim, multi_intent_claim
 from dial_trl.evaluation.plots import markdown_table, mean_spread, plot_curves
 from dial_trl.evaluation.run_metrics import HELD_OUT, Rows, last_eval, peak, seed_mean_curve, training_seconds
 from dial_trl.rewards.rfs import REWARD_VARIANTS
 from dial_trl.training import describe_machine, machine_info
 
 #: Diversity rows: identifier → display label (the RL variants are shown by their run names).
-DIVERSITY_LABELS = {"sft_init": "SFT init (no RL)"}
+DIVERSITY_LABELS = {
+    "sft_init": "SFT init (no RL)",
+    "sft_uncond": "ordinary SFT (no RL; NULL, noise only)",
+    "none": "none (Flow-GRPO control; NULL, noise only)",
+}
 
 
 @dataclasses.dataclass
@@ -53,6 +58,7 @@ class ReportInputs:
     machines: dict[str, int]
     code_version: str = "unknown"
     generated: str = ""
+    adherence: dict[str, list[dict[float, Adherence]]] = dataclasses.field(default_factory=dict)
 
     @property
     def logged(self) -> float:
@@ -114,6 +120,48 @@ def sft_section(inp: ReportInputs) -> list[str]:
         markdown_table(["model", "held RFS", "full RFS", "TR (held)", "intent acc.", "best-of-8 (held)"], rows),
         "",
         "![sft loss](sft_loss.png)",
+        "",
+    ]
+
+
+def adherence_section(inp: ReportInputs) -> list[str]:
+    """Does a decode conditioned on intent c drive maneuver c? (DIAL's premise; ``dial_trl.evaluation.adherence``)"""
+    if not inp.adherence:
+        return []
+    weights = sorted(next(iter(inp.adherence.values()))[0])
+    labels = {"sft_init": "SFT init (no RL)"}
+    rows, per = [], []
+    for name, seeds in inp.adherence.items():
+        dep = [a[1.5] for a in seeds] if 1.5 in seeds[0] else [a[weights[0]] for a in seeds]
+        rows.append(
+            [
+                labels.get(name, name),
+                *[mean_spread([100 * a[w].non_logged for a in seeds], 1) for w in weights],
+                mean_spread([100 * a.logged for a in dep], 1),
+                mean_spread([100 * a.overall for a in dep], 1),
+            ]
+        )
+        names = list(dep[0].per_intent)
+        per.append(
+            [labels.get(name, name), *[f"{100 * sum(a.per_intent[n] for a in dep) / len(dep):.0f}" for n in names]]
+        )
+    head = ["model", *[f"non-logged, w = {w:g}" for w in weights], "logged (w = 1.5)", "all feasible (w = 1.5)"]
+    return [
+        "## Intent adherence",
+        "",
+        "For every held-out frame, each *feasible* intent (those of its rater trajectories, plus the logged one) is "
+        "decoded deterministically (ODE from zero noise, CFG weight w) and the decode is labelled with the same "
+        "rule as the data: the percentage that realise the requested intent. *Non-logged* intents are the "
+        "counterfactual maneuvers the scene allows — what multi-intent groups need to be maneuver-diverse. "
+        "GRPO rows: the last checkpoint (mean ± std over seeds).",
+        "",
+        markdown_table(head, rows),
+        "",
+        "Per intent at w = 1.5 (% realised where feasible; empty: never feasible):",
+        "",
+        markdown_table(["model", *names], [[r[0], *[v if v != "nan" else "" for v in r[1:]]] for r in per]),
+        "",
+        "![adherence confusion](adherence_confusion.png)",
         "",
     ]
 
@@ -265,7 +313,7 @@ def claims_section(inp: ReportInputs) -> list[str]:
         others = {
             name: [peak(r)["peak"][HELD_OUT] for r in inp.runs[name]]
             for name in inp.strategies
-            if name != "multi" and name in inp.runs
+            if name not in ("multi", "none") and name in inp.runs
         }
         end = {
             name: mean_spread([last_eval(r)[HELD_OUT] for r in inp.runs[name]])
@@ -279,6 +327,8 @@ def claims_section(inp: ReportInputs) -> list[str]:
                 + ", ".join(f"{k} {v}" for k, v in end.items())
                 + "."
             )
+        if "none" in inp.runs:
+            out.append(intents_help_claim(multi, [peak(r)["peak"][HELD_OUT] for r in inp.runs["none"]]))
     return ["## The paper's claims, as measured here", "", *out, ""] if out else []
 
 
@@ -384,6 +434,7 @@ def commands_and_time_section(inp: ReportInputs) -> list[str]:
 SECTIONS: tuple[Callable[[ReportInputs], list[str]], ...] = (
     header_section,
     sft_section,
+    adherence_section,
     main_result_section,
     strategies_section,
     reward_ablation_section,

@@ -47,6 +47,10 @@ class FlowMatchingLoss(LossModule):
         intent_coef: weight of the classifier cross-entropy.
         unconditional: train without intents (the ordinary-SFT baseline).
         time_alpha, time_beta, time_min: the Beta time distribution (pi0 defaults).
+
+    Frames with ``demo.counterfactual`` True (:data:`dial_trl.keys.COUNTERFACTUAL`: another maneuver demonstrated
+    from a logged state) are never dropped to NULL and do not train the classifier, so the NULL branch and the
+    classifier stay the logged driver's while the conditional branch learns every demonstrated maneuver.
     """
 
     @dataclass
@@ -90,20 +94,28 @@ class FlowMatchingLoss(LossModule):
         )
         noise = torch.randn_like(actions)
         x_t = flow_time.interpolate(actions, noise, t)
+        counterfactual = td.get(keys.COUNTERFACTUAL, None)
+        logged = (
+            torch.ones(n, dtype=torch.bool, device=actions.device)
+            if counterfactual is None
+            else ~counterfactual.reshape(n).bool()
+        )
         if self.unconditional:
             drop = torch.ones(n, dtype=torch.bool, device=actions.device)
-        else:
-            drop = torch.rand(n, device=actions.device) < self.p_drop
+        else:  # counterfactual demonstrations always keep their intent: NULL stays the logged driver's branch
+            drop = (torch.rand(n, device=actions.device) < self.p_drop) & logged
         cond = torch.where(drop, torch.full_like(labels, NULL_INTENT), labels)
         v = self.policy.velocity(prefix, x_t, t, cond)
         loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()
         logits = self.policy.intent_logits(prefix)
-        loss_intent = self.intent_coef * nn.functional.cross_entropy(logits, labels)
+        # the classifier learns the logged driver's intent only (counterfactual frames share its observation)
+        ce = nn.functional.cross_entropy(logits, labels, reduction="none")
+        loss_intent = self.intent_coef * (ce * logged).sum() / logged.sum().clamp(min=1)
         return TensorDict(
             {
                 "loss_flow": loss_flow,
                 "loss_intent": loss_intent,
-                "intent_accuracy": (logits.argmax(-1) == labels).float().mean().detach(),
+                "intent_accuracy": ((logits.argmax(-1) == labels) & logged).sum().detach() / logged.sum().clamp(min=1),
                 "cfg_drop_fraction": drop.float().mean(),
             },
             batch_size=[],

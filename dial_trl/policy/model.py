@@ -100,25 +100,80 @@ class SceneEncoder(nn.Module):
         return self.norm(self.encoder(torch.cat(tokens, dim=1)))
 
 
+class AdaLNBlock(nn.Module):
+    """A suffix block modulated by the conditioning (DiT's adaLN-Zero, as in pi0.5's action expert): from
+    c = time + intent embedding, per-block shift/scale/gate of the self-attention, cross-attention (to the prefix)
+    and MLP sub-layers, ``h ← h + g · f(LN(h)·(1 + s) + b)``. Gates start at zero, so each block starts as the
+    identity and the intent acts on every layer rather than once at the input."""
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.norms = nn.ModuleList([nn.LayerNorm(dim, elementwise_affine=False) for _ in range(3)])
+        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
+        nn.init.zeros_(self.modulation[1].weight)
+        nn.init.zeros_(self.modulation[1].bias)
+
+    def forward(self, h: torch.Tensor, cond: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        mods = self.modulation(cond).unsqueeze(1).chunk(9, dim=-1)
+        for i, f in enumerate(
+            (
+                lambda z: self.self_attn(z, z, z, need_weights=False)[0],
+                lambda z: self.cross_attn(z, prefix, prefix, need_weights=False)[0],
+                self.mlp,
+            )
+        ):
+            shift, scale, gate = mods[3 * i : 3 * i + 3]
+            h = h + gate * f(self.norms[i](h) * (1 + scale) + shift)
+        return h
+
+
+#: How the flow head takes its conditioning (time + intent embedding): added to the action tokens once
+#: (``additive``), or additionally modulating every block (``adaln``).
+CONDITIONINGS = ("additive", "adaln")
+
+
 class FlowHead(nn.Module):
-    """Suffix: (x_t [B, T, 2], t [B], intent [B], prefix [B, P, D]) → velocity [B, T, 2]."""
+    """Suffix: (x_t [B, T, 2], t [B], intent [B], prefix [B, P, D]) → velocity [B, T, 2].
+
+    The conditioning c = MLP(sinusoidal(t)) + E[intent] is added to every action token; with
+    ``conditioning="adaln"`` it also modulates every block (:class:`AdaLNBlock`).
+    """
 
     def __init__(
-        self, dim: int = 128, depth: int = 3, heads: int = 4, horizon: int = keys.FUTURE_STEPS, dropout: float = 0.0
+        self,
+        dim: int = 128,
+        depth: int = 3,
+        heads: int = 4,
+        horizon: int = keys.FUTURE_STEPS,
+        dropout: float = 0.0,
+        *,
+        conditioning: str = "additive",
     ):
         super().__init__()
-        self.dim = dim
+        if conditioning not in CONDITIONINGS:
+            raise ValueError(f"conditioning must be one of {CONDITIONINGS}, got {conditioning!r}")
+        self.dim, self.conditioning = dim, conditioning
         self.action_in = nn.Linear(keys.WAYPOINT_DIM, dim)
         self.pos = nn.Parameter(torch.randn(horizon, dim) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.intent = nn.Embedding(NUM_INTENTS + 1, dim)  # 0 … 7 and NULL = 8
-        layer = nn.TransformerDecoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
-        self.decoder = nn.TransformerDecoder(layer, depth)
+        if conditioning == "adaln":
+            self.blocks = nn.ModuleList([AdaLNBlock(dim, heads, dropout) for _ in range(depth)])
+        else:
+            layer = nn.TransformerDecoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
+            self.decoder = nn.TransformerDecoder(layer, depth)
         self.out = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, keys.WAYPOINT_DIM))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         cond = self.time_mlp(sinusoidal_embedding(t, self.dim)) + self.intent(intent.reshape(-1).long())
         h = self.action_in(x) + self.pos + cond.unsqueeze(1)
+        if self.conditioning == "adaln":
+            for block in self.blocks:
+                h = block(h, cond, prefix)
+            return self.out(h)
         return self.out(self.decoder(h, prefix))
 
 
@@ -154,6 +209,7 @@ class FlowPolicy(nn.Module):
         heads: int = 4,
         dropout: float = 0.0,
         encoder: nn.Module | None = None,
+        conditioning: str = "additive",
     ):
         super().__init__()
         self.normalizer = normalizer
@@ -165,7 +221,7 @@ class FlowPolicy(nn.Module):
                 normalizer, image_keys=image_keys, dim=dim, depth=encoder_depth, heads=heads, dropout=dropout
             )
         )
-        self.head = FlowHead(dim, head_depth, heads, dropout=dropout)
+        self.head = FlowHead(dim, head_depth, heads, dropout=dropout, conditioning=conditioning)
         self.classifier = IntentClassifier(dim)
 
     @property

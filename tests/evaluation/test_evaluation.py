@@ -244,11 +244,15 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     ):
         assert section in text
     assert "| reward-A | max | -- | standard (3, 5) s |" in text
-    # 2 SFT + multi, random, reward-A, S1: six runs, one segment each, all on this machine.
+    # 2 SFT + multi, random, none, reward-A, S1: seven runs, one segment each, all on this machine.
     from dial_trl.training import describe_machine, machine_info
 
     here = describe_machine({**machine_info(), "threads": 2})  # the recipes' default --threads
-    assert f"the trainings ran on {here} (6 run segments)." in text
+    assert f"the trainings ran on {here} (7 run segments)." in text
+    assert "## Intent adherence" in text and "| SFT init (no RL) |" in text
+    assert "| none | 1 | 16 | 16 |" in text  # the plain Flow-GRPO control in the strategy table
+    assert "*The intent helps*" in text and "| none (Flow-GRPO control; NULL, noise only) |" in text
+    assert any(label.startswith("grpo/none") for label in json.loads((out / "best_of_k.json").read_text())["curves"])
     for png in (
         "best_of_k.png",
         "best_of_k_margin.png",
@@ -256,6 +260,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
         "train_vs_held.png",
         "gallery_sft.png",
         "samples_per_intent.png",
+        "adherence_confusion.png",
     ):
         assert (out / png).stat().st_size > 1000
     bok_text = (out / "best_of_k.json").read_text()
@@ -266,8 +271,17 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     assert any(n.startswith("proposals-pooled-") for n in cached)
     assert any(n.startswith("diversity-") for n in cached)
     # A second run reuses every training and every evaluation: the same numbers, nothing new in the cache.
-    assert report().count("reusing finished run") == 6  # 2 SFT + multi, random, reward-A, S1
+    assert report().count("reusing finished run") == 7  # 2 SFT + multi, random, none, reward-A, S1
     assert (out / "best_of_k.json").read_text() == bok_text
     assert sorted(p.name for p in (runs / "eval-cache").iterdir()) == cached
     timing = re.search(r"\| eval-best-of-k \| cached \| (\d+) \|", (out / "report.md").read_text())
     assert timing is not None  # written from the cache, the table still shows what the evaluation cost
+
+
+def test_intents_help_claim_against_the_seed_noise():
+    from dial_trl.evaluation.claims import intents_help_claim
+
+    # multi 8.29 (sample var 2e-4), none 8.01 (2e-4): d = 0.28, SE = sqrt(1e-4 + 1e-4) = 0.0141 -> holds
+    assert "**holds** (margin +0.280 ± 0.014" in intents_help_claim([8.30, 8.28], [8.00, 8.02])
+    assert "**not shown here** (margin +0.010" in intents_help_claim([8.30, 8.28], [8.31, 8.25])
+    assert "**nominally holds** (margin +0.100)" in intents_help_claim([8.1], [8.0])

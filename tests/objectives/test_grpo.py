@@ -409,3 +409,12 @@ def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
     la = [r["losses/loss_objective"] for r in read_metrics(tmp_path / "full") if "losses/loss_objective" in r]
     lb = [r["losses/loss_objective"] for r in read_metrics(split) if "losses/loss_objective" in r]
     assert la == lb and len(la) == 4
+
+
+def test_none_strategy_conditions_every_sample_on_null():
+    from dial_trl.collectors.multi_intent import assign_intents, intent_layout
+    from dial_trl.intents import NULL_INTENT
+
+    intents, sample = assign_intents("none", 3, 8, 16)
+    assert intents.shape == (3, 16) and bool((intents == NULL_INTENT).all())
+    assert sample[0].tolist() == list(range(16)) and intent_layout("none", 8, 16) == (1, 16)

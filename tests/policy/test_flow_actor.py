@@ -159,7 +159,7 @@ def test_cfg_weight_one_equals_conditional_and_combines_branches_otherwise():
 
 # ---------------------------------------------------------------- the model and its TensorDict modules
 @pytest.mark.parametrize("sampler,noise_level", [("cps", 0.5), ("sde", 0.7)])
-@pytest.mark.parametrize("cfg_weight", [1.0, 2.0])
+@pytest.mark.parametrize("cfg_weight", [1.0, 1.5, 2.0])
 def test_replayed_log_probs_equal_stored_right_after_sampling(sampler, noise_level, cfg_weight):
     actor = IntentFlowActor(tiny_policy(), sampler=sampler, noise_level=noise_level, cfg_weight=cfg_weight)
     td = actor(obs_td((6,)), generator=torch.Generator().manual_seed(0))
@@ -299,3 +299,42 @@ def test_normalizer_guards_constant_dimensions_and_round_trips():
     assert (norm.state_std[-1, :2] == 1.0).all() and torch.isfinite(norm.normalize_state(states)).all()
     assert torch.allclose(norm.denormalize_action(norm.normalize_action(actions)), actions, atol=1e-5)
     assert "normalizer.action_mean" in dict(FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1).state_dict())
+
+
+def test_unguided_rollouts_are_bit_identical_to_a_plain_cps_loop():
+    """w = 1 must be exactly the conditional sampler (no NULL branch evaluated, nothing mixed in): a CPS loop
+    written here from the flow spec, with the same noise draws, gives the same chain bit for bit."""
+    import math
+
+    from dial_trl import flow_time
+    from dial_trl.intents import NULL_INTENT
+
+    policy = tiny_policy()
+    actor = IntentFlowActor(policy, sampler="cps", noise_level=0.5, num_steps=4, cfg_weight=1.0)
+    td = actor(obs_td((3,)), generator=torch.Generator().manual_seed(7))
+    g = torch.Generator().manual_seed(7)
+    obs = obs_td((3,))
+    with torch.no_grad():
+        policy.eval()
+        prefix = policy.encode({k: obs[k] for k in policy.observation_keys})
+        intent = obs[keys.INTENT].reshape(-1)
+        x = torch.randn(3, 20, 2, generator=g)
+        times = flow_time.time_grid(4)
+        eta = 0.5 * math.pi / 2
+        for k in range(4):
+            t, t2 = times[k].expand(3), times[k + 1].expand(3)
+            v = policy.velocity(prefix, x, t, intent)
+            x0 = x - t[:, None, None] * v
+            x1 = x + (1 - t[:, None, None]) * v
+            mean = (1 - t2[:, None, None]) * x0 + t2[:, None, None] * math.cos(eta) * x1
+            std = t2[:, None, None] * math.sin(eta)
+            x = mean if bool((std == 0).all()) else mean + std * torch.randn(x.shape, generator=g)
+    assert NULL_INTENT not in intent.tolist()
+    assert torch.allclose(td[keys.CHAIN][:, -1], x, atol=1e-6)
+    before = IntentFlowActor(policy, sampler="cps", noise_level=0.5, num_steps=4)  # how the recipe built it before
+    old = before(obs_td((3,)), generator=torch.Generator().manual_seed(7))
+    assert torch.equal(old[keys.CHAIN], td[keys.CHAIN]) and torch.equal(old[keys.STEP_LOG_PROB], td[keys.STEP_LOG_PROB])
+    guided = IntentFlowActor(policy, sampler="cps", noise_level=0.5, num_steps=4, cfg_weight=1.5)
+    gtd = guided(obs_td((3,)), generator=torch.Generator().manual_seed(7))
+    assert not torch.allclose(gtd[keys.CHAIN][:, -1], x, atol=1e-3)  # guidance changes the chain
+    assert float(gtd[keys.CFG_WEIGHT][0]) == 1.5  # and is stored for replay

@@ -7,6 +7,6 @@ grpo_args: [--optim.iterations, "2", --eval.every, "1", --groups.scenes_per_batc
             --eval.num_steps, "2"]
 gallery_frames: 2
 num_steps: 2
-strategies: [multi, random]
+strategies: [multi, random, none]
 reward_variants: [A]
 samples_per_intent: [1]

@@ -1,0 +1,103 @@
+"""Intent adherence on hand-built frames with a stub decoder whose trajectories are known."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dial_trl import keys
+from dial_trl.evaluation.adherence import adherence_metrics, feasible_intents, intent_adherence, plot_confusion
+from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, Intent, label_intents
+
+T = torch.arange(1, 21, dtype=torch.float32) * 0.25
+
+
+def cruise(v=10.0):
+    return torch.stack([v * T, torch.zeros_like(T)], -1)
+
+
+def lane_change(shift, v=10.0):
+    s = torch.clamp(T / 4.0, max=1.0)
+    return torch.stack([v * T, shift * (10 * s**3 - 15 * s**4 + 6 * s**5)], -1)
+
+
+C, L, R = cruise(), lane_change(3.5), lane_change(-3.5)
+
+
+def test_the_prototypes_are_what_the_test_says():
+    labels = label_intents(torch.stack([C, L, R]), torch.full((3,), 10.0))
+    assert labels.tolist() == [Intent.CRUISE, Intent.LANE_CHANGE_LEFT, Intent.LANE_CHANGE_RIGHT]
+
+
+def pool():
+    """Frame 0: raters cruise / left / right, logged cruise. Frame 1: cruise, cruise, left; logged left.
+    Frame 2: cruise, right and a *padded* left rater (score −1, masked): logged cruise."""
+    raters = torch.stack([torch.stack([C, L, R]), torch.stack([C, C, L]), torch.stack([C, R, L])])
+    return TensorDict(
+        {
+            keys.RATER_TRAJECTORIES: raters,
+            keys.RATER_SCORES: torch.tensor([[10.0, 8.0, 5.0], [10.0, 9.0, 6.0], [10.0, 7.0, -1.0]]),
+            keys.RATER_MASK: torch.tensor([[True, True, True], [True, True, True], [True, True, False]]),
+            keys.INIT_SPEED: torch.full((3, 1), 10.0),
+            keys.INTENT: torch.tensor([[Intent.CRUISE], [Intent.LANE_CHANGE_LEFT], [Intent.CRUISE]]),
+        },
+        batch_size=[3],
+    )
+
+
+def stub(calls):
+    """Realises cruise and lane-change-left; everything else (right lane change included) comes out as cruise."""
+
+    def decode(p, intents, w):
+        calls.append(w)
+        out = C.expand(*intents.shape, 20, 2).clone()
+        out[intents == Intent.LANE_CHANGE_LEFT] = L
+        return out
+
+    return decode
+
+
+def test_feasible_intents_are_rater_intents_plus_the_logged_one_without_padding():
+    f = feasible_intents(pool())
+    want = torch.zeros(3, NUM_INTENTS, dtype=torch.bool)
+    want[0, [Intent.CRUISE, Intent.LANE_CHANGE_LEFT, Intent.LANE_CHANGE_RIGHT]] = True
+    want[1, [Intent.CRUISE, Intent.LANE_CHANGE_LEFT]] = True
+    want[2, [Intent.CRUISE, Intent.LANE_CHANGE_RIGHT]] = True  # the masked left rater does not count
+    assert torch.equal(f, want)
+
+
+def test_adherence_fractions_and_confusion_by_hand():
+    calls = []
+    res = intent_adherence(None, pool(), cfg_weights=(1.0, 3.0), decode=stub(calls))
+    assert calls == [1.0, 3.0] and set(res) == {1.0, 3.0}
+    a = res[3.0]
+    # feasible pairs: f0 {C ✓, L ✓, R ✗}, f1 {C ✓, L ✓}, f2 {C ✓, R ✗}
+    assert a.overall == pytest.approx(5 / 7) and a.counts == {"overall": 7, "logged": 3, "non_logged": 4}
+    assert a.logged == 1.0  # C, L, C all realised
+    assert a.non_logged == pytest.approx(2 / 4)  # f0 L ✓ R ✗, f1 C ✓, f2 R ✗
+    per = a.per_intent
+    assert per["cruise"] == 1.0 and per["lane_change_left"] == 1.0 and per["lane_change_right"] == 0.0
+    assert all(math.isnan(per[n]) for n in INTENT_NAMES[3:])
+    want = torch.zeros(NUM_INTENTS, NUM_INTENTS, dtype=torch.long)
+    want[:, Intent.CRUISE] = 3
+    want[Intent.LANE_CHANGE_LEFT] = 0
+    want[Intent.LANE_CHANGE_LEFT, Intent.LANE_CHANGE_LEFT] = 3
+    assert torch.equal(a.confusion, want)
+    m = adherence_metrics(res)
+    assert m["adherence/w3/non_logged"] == 0.5 and m["adherence/w1/overall"] == pytest.approx(5 / 7)
+
+
+def test_a_real_policy_decodes_every_intent_and_the_figure_renders(tmp_path):
+    from dial_trl.policy.model import FlowPolicy
+    from dial_trl.policy.normalizer import Normalizer
+
+    torch.manual_seed(0)
+    policy = FlowPolicy(Normalizer.identity(), image_keys=(), dim=16, encoder_depth=1, head_depth=1, heads=2)
+    p = pool()
+    p[keys.STATE] = torch.zeros(3, keys.PAST_STEPS, keys.STATE_DIM)
+    p[keys.ROUTE] = torch.ones(3, 1, dtype=torch.long)
+    res = intent_adherence(policy, p, cfg_weights=(1.5,), num_steps=2)
+    assert int(res[1.5].confusion.sum()) == 3 * NUM_INTENTS
+    plot_confusion({"tiny": res[1.5]}, str(tmp_path / "c.png"))
+    assert (tmp_path / "c.png").stat().st_size > 1000
