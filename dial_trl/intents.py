@@ -152,6 +152,13 @@ def intent_histogram(labels: torch.Tensor) -> dict[str, float]:
     return {name: float(counts[i] / total) for i, name in enumerate(INTENT_NAMES)}
 
 
+def rater_intents(rater_trajectories: torch.Tensor, init_speed: torch.Tensor) -> torch.Tensor:
+    """:func:`label_intents` of every rater trajectory: [F, R, 20, 2] with init speeds [F] → [F, R]."""
+    f, r = rater_trajectories.shape[:2]
+    v = init_speed.reshape(-1).repeat_interleave(r)
+    return label_intents(rater_trajectories.reshape(f * r, *rater_trajectories.shape[2:]), v).reshape(f, r)
+
+
 def logged_and_top_rater_intents(
     action: torch.Tensor, rater_trajectories: torch.Tensor, rater_scores: torch.Tensor, init_speed: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:

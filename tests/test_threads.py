@@ -26,10 +26,9 @@ def test_recipes_default_to_the_policy_and_set_it_before_torch(recipe, cls):
     # A clean interpreter without OMP_WAIT_POLICY: loading the recipe must set PASSIVE before torch is imported
     # (set_wait_policy warns otherwise; the warning is turned into an error here).
     code = f"""
-import importlib.util, os, sys, warnings, dataclasses
+import importlib, os, warnings
 warnings.filterwarnings("error", message=".*set_wait_policy.*")
-spec = importlib.util.spec_from_file_location("r", {str(ROOT / "recipes" / (recipe + ".py"))!r})
-mod = importlib.util.module_from_spec(spec); sys.modules["r"] = mod; spec.loader.exec_module(mod)
+mod = importlib.import_module("recipes.{recipe}")
 threads = mod.{cls}().run.threads
 print(os.environ["OMP_WAIT_POLICY"], threads)
 """

@@ -18,7 +18,7 @@ import torch
 
 from dial_trl import keys
 from dial_trl.data import load_frames
-from dial_trl.intents import intent_histogram, label_intents
+from dial_trl.intents import intent_histogram, rater_intents
 from dial_trl.rewards.rfs import rater_feedback_score, summarize_rfs
 from dial_trl.splits import held_out_count, split_sequences
 
@@ -34,12 +34,10 @@ def measure_properties(root: str | Path) -> dict:
     )
     summary = summarize_rfs(res.score, res.inside)
     n = p.batch_size[0]
-    rater_intents = label_intents(
-        p[keys.RATER_TRAJECTORIES].reshape(-1, keys.FUTURE_STEPS, 2), v0.repeat_interleave(keys.NUM_RATERS)
-    ).reshape(n, keys.NUM_RATERS)
-    span = torch.tensor([len(set(r.tolist())) >= 2 for r in rater_intents], dtype=torch.float64)
+    per_rater = rater_intents(p[keys.RATER_TRAJECTORIES], v0)
+    span = torch.tensor([len(set(r.tolist())) >= 2 for r in per_rater], dtype=torch.float64)
     top = p[keys.RATER_SCORES].argmax(-1)
-    top_intent = rater_intents.gather(1, top[:, None]).squeeze(1)
+    top_intent = per_rater.gather(1, top[:, None]).squeeze(1)
     differs = (top_intent != p[keys.INTENT].reshape(-1)).double()
     rl, held = split_sequences(pool.sequence_ids, num_held_out=held_out_count(n))
     scores = p[keys.RATER_SCORES].sort(dim=-1, descending=True).values

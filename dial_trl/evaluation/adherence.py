@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, label_intents
+from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, label_intents, rater_intents
 from dial_trl.policy.deployment import ode_decode
 from dial_trl.policy.model import FlowPolicy
 
@@ -37,10 +37,8 @@ Decoder = Callable[[TensorDict, torch.Tensor, float], torch.Tensor]
 
 def feasible_intents(pool: TensorDict) -> torch.Tensor:
     """[F, 8] bool: the intents of each frame's real rater trajectories, plus its logged intent."""
-    raters = pool[keys.RATER_TRAJECTORIES]  # [F, R, 20, 2]
-    f, r = raters.shape[:2]
-    v = pool[keys.INIT_SPEED].reshape(-1)
-    labels = label_intents(raters.reshape(f * r, keys.FUTURE_STEPS, 2), v.repeat_interleave(r)).reshape(f, r)
+    labels = rater_intents(pool[keys.RATER_TRAJECTORIES], pool[keys.INIT_SPEED])  # [F, R]
+    f, r = labels.shape
     real = pool[keys.RATER_SCORES] >= 0
     mask = pool.get(keys.RATER_MASK, None)
     if mask is not None:

@@ -133,3 +133,39 @@ def test_interrupted_build_leaves_nothing_loadable(tmp_path, monkeypatch):
     assert not list(tmp_path.glob(".bench.building-*"))
     with pytest.raises(DatasetError):
         load_benchmark(out)
+
+
+@pytest.mark.slow
+def test_counterfactual_demonstrations_are_other_maneuvers_from_the_same_states(tmp_path, smoke_benchmark):
+    import dataclasses
+    import hashlib
+    from importlib.metadata import version
+
+    from dial_trl.benchmark.build import BENCHMARK_VERSION
+
+    # the option leaves every build without it hashing exactly as before it existed
+    plain = dataclasses.asdict(PRESETS["smoke"])
+    del plain["counterfactuals"], plain["counterfactual_min_score"]
+    blob = json.dumps({"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **plain}, sort_keys=True)
+    assert PRESETS["smoke"].content_hash() == hashlib.sha256(blob.encode()).hexdigest()[:16]
+    assert PRESETS["smoke-cf"].content_hash() != PRESETS["smoke"].content_hash()
+
+    bench = load_benchmark(build_benchmark(tmp_path / "cf", PRESETS["smoke-cf"], workers=2))
+    smoke = load_benchmark(smoke_benchmark)
+    assert smoke.counterfactual is None and bench.counterfactual is not None
+    assert torch.equal(bench.pool.frames[keys.ACTION], smoke.pool.frames[keys.ACTION])  # the same scenes
+    assert torch.equal(bench.train.frames[keys.ACTION], smoke.train.frames[keys.ACTION])
+    meta = json.loads((tmp_path / "cf" / "benchmark.json").read_text())
+    first = {}  # sequence id -> index of its first training frame
+    for row in meta["sequences"]["train"]:
+        first[row["sequence_id"]] = sum(r["num_frames"] for r in meta["sequences"]["train"][: row["episode_index"]])
+    demos, n = bench.counterfactual.frames, 0
+    for row in meta["sequences"]["train_counterfactual"]:
+        for d in row["demonstrations"]:
+            src = bench.train.frames[first[row["sequence_id"]] + d["frame"]]
+            demo = demos[n]
+            assert torch.equal(demo[keys.STATE], src[keys.STATE]) and torch.equal(demo[keys.BEV], src[keys.BEV])
+            assert int(demo[keys.INTENT]) == d["intent"] != int(src[keys.INTENT]) and d["score"] >= 7.0
+            assert int(label_intents(demo[keys.ACTION][None], demo[keys.INIT_SPEED])) == d["intent"]
+            n += 1
+    assert n == demos.batch_size[0] > 0

@@ -105,6 +105,27 @@ def test_cfg_dropout_rate_is_respected_and_uses_null():
     assert (seen[-1] == NULL_INTENT).all()
 
 
+def test_counterfactual_frames_keep_their_intent_and_do_not_train_the_classifier():
+    policy = tiny_policy()
+    seen = []
+    real = policy.head.forward
+    policy.head.forward = lambda x, t, intent, prefix: (seen.append(intent.clone()), real(x, t, intent, prefix))[1]
+    torch.manual_seed(0)
+    batch = frames(400)
+    batch[keys.BEV] = torch.zeros(400, 3, 8, 8, dtype=torch.uint8)
+    cf = torch.arange(400) % 2 == 1  # every other frame is a counterfactual demonstration
+    batch[keys.COUNTERFACTUAL] = cf
+    out = FlowMatchingLoss(policy, p_drop=0.5)(batch)
+    dropped = seen[-1] == NULL_INTENT
+    assert not dropped[cf].any() and 0.35 < float(dropped[~cf].float().mean()) < 0.65
+    # the classifier's loss is the cross-entropy over the logged frames only (by hand from the same logits)
+    with torch.no_grad():
+        policy.eval()
+        logits = policy.intent_logits(policy.encode({k: batch[k] for k in policy.observation_keys}))
+    ce = torch.nn.functional.cross_entropy(logits[~cf], batch[keys.INTENT].reshape(-1)[~cf])
+    assert float(out["loss_intent"]) == pytest.approx(0.5 * float(ce), rel=1e-5)
+
+
 def test_bad_p_drop_is_rejected():
     with pytest.raises(ValueError):
         FlowMatchingLoss(tiny_policy(), p_drop=1.5)

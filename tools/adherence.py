@@ -1,0 +1,113 @@
+"""Intent adherence, diversity and deployment RFS of checkpoints on their benchmark's held-out frames (issue #19).
+
+    python tools/adherence.py runs/sft/default/checkpoints/last.pt [more checkpoints] --json out.json --figure c.png
+
+For each checkpoint: adherence (non-logged / logged / all feasible intents realised, per CFG weight; per intent at
+the deployment weight), D1 (mean pairwise ADE of the eight intent decodes, CFG off) and the deployment RFS
+(classifier intent + CFG; NULL for ordinary SFT) on the held-out and full pool. Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()
+
+import argparse
+import json
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+", type=Path)
+    p.add_argument("--cfg-weight", type=float, default=1.5, help="deployment CFG weight (default 1.5)")
+    p.add_argument("--num-steps", type=int, default=10)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", type=Path, default=None, help="write every number here")
+    p.add_argument("--figure", type=Path, default=None, help="confusion matrices at the deployment weight")
+    args = p.parse_args(argv)
+
+    from dial_trl.data import load_benchmark
+    from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, intent_adherence, plot_confusion
+    from dial_trl.evaluation.diversity import diversity_metrics
+    from dial_trl.evaluation.plots import markdown_table
+    from dial_trl.evaluation.rfs_eval import evaluate_on_pool
+    from dial_trl.threads import configure_threads
+    from dial_trl.training import policy_from_checkpoint, pool_held_out, sft_dataset
+
+    configure_threads(args.threads)
+    weights = sorted({*ADHERENCE_WEIGHTS, args.cfg_weight})
+    results, rows, confusion = {}, [], {}
+    for ckpt in args.checkpoints:
+        policy, payload = policy_from_checkpoint(ckpt)
+        bench = load_benchmark(
+            sft_dataset(payload)[0] if payload.get("kind") == "sft" else payload["dataset"], tuple(policy.image_keys)
+        )
+        pool, held = bench.pool.frames, pool_held_out(bench)
+        unconditional = bool(payload.get("unconditional"))
+        rfs = evaluate_on_pool(
+            policy,
+            pool,
+            held,
+            cfg_weight=args.cfg_weight,
+            num_steps=args.num_steps,
+            unconditional=unconditional,
+            best_of=False,
+        )
+        div = diversity_metrics(policy, pool[held], args.num_steps, unconditional=unconditional)
+        adh = (
+            {} if unconditional else intent_adherence(policy, pool[held], cfg_weights=weights, num_steps=args.num_steps)
+        )
+        name = str(ckpt)
+        results[name] = {
+            "rfs": rfs,
+            "diversity": div,
+            "adherence": {
+                str(w): {
+                    "overall": a.overall,
+                    "logged": a.logged,
+                    "non_logged": a.non_logged,
+                    "per_intent": a.per_intent,
+                    "confusion": a.confusion.tolist(),
+                    "counts": a.counts,
+                }
+                for w, a in adh.items()
+            },
+        }
+        dep = adh.get(args.cfg_weight)
+        rows.append(
+            [
+                name,
+                *[f"{100 * adh[w].non_logged:.1f}" if adh else "--" for w in weights],
+                f"{100 * dep.logged:.1f}" if dep else "--",
+                f"{div['D1']:.2f}",
+                f"{rfs['rfs/held_out']:.3f}",
+                f"{rfs['rfs/full']:.3f}",
+                f"{rfs['intent/accuracy']:.3f}",
+            ]
+        )
+        if dep is not None:
+            confusion[ckpt.parent.parent.name] = dep
+    print(
+        markdown_table(
+            [
+                "checkpoint",
+                *[f"non-logged w={w:g} %" for w in weights],
+                f"logged w={args.cfg_weight:g} %",
+                "D1 (m)",
+                "held RFS",
+                "full RFS",
+                "intent acc.",
+            ],
+            rows,
+        )
+    )
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    if args.figure and confusion:
+        plot_confusion(confusion, str(args.figure))
+
+
+if __name__ == "__main__":
+    main()
