@@ -85,9 +85,11 @@ class ModelConfig:
     head_depth: int = option(3, "suffix (flow head) transformer layers", ge=1)
     heads: int = option(4, "attention heads", ge=1)
     conditioning: str = option(
-        "additive",
-        "how the flow head takes time + intent: added to the action tokens once ('additive'), or also modulating "
-        "every suffix block (adaLN-Zero, as DiT and pi0.5's action expert: 'adaln')",
+        "adaln",
+        "how the flow head takes time + intent: added to the action tokens once ('additive', the wave-1 model), or "
+        "also modulating every suffix block (adaLN-Zero, as DiT and pi0.5's action expert: 'adaln'; measured on "
+        "the default benchmark, 2000 steps: non-logged intent adherence at w = 1.5 46% -> 69%, D1 2.84 -> 5.70 m, "
+        "held-out RFS 7.79 -> 7.86; issue #19)",
         choices=CONDITIONINGS,
     )
 
