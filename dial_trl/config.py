@@ -51,7 +51,7 @@ def option(
         "gt": gt,
         "le": le,
         "choices": tuple(choices) if choices is not None else None,
-        "custom_args": {"help": shown},
+        "custom_args": {"help": shown.replace("%", "%%")},
     }
     if isinstance(default, list | dict | set):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)

@@ -338,3 +338,30 @@ def test_unguided_rollouts_are_bit_identical_to_a_plain_cps_loop():
     gtd = guided(obs_td((3,)), generator=torch.Generator().manual_seed(7))
     assert not torch.allclose(gtd[keys.CHAIN][:, -1], x, atol=1e-3)  # guidance changes the chain
     assert float(gtd[keys.CFG_WEIGHT][0]) == 1.5  # and is stored for replay
+
+
+def test_adaln_conditioning_learns_and_its_intent_changes_the_velocity():
+    from dial_trl.objectives.flow_matching import FlowMatchingLoss
+
+    torch.manual_seed(0)
+    policy = FlowPolicy(
+        Normalizer.identity(), image_keys=(), dim=32, encoder_depth=1, head_depth=2, heads=2, conditioning="adaln"
+    )
+    td = obs_td((16,))
+    td[keys.ACTION] = torch.randn(16, 20, 2)
+    loss_fn = FlowMatchingLoss(policy, p_drop=0.0)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    first = None
+    for _ in range(60):
+        torch.manual_seed(1)  # the same noise and times every step: a fixed objective
+        loss = loss_fn(td)["loss_flow"]
+        first = float(loss) if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.7 * first
+    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
+    x, t = torch.randn(16, 20, 2), torch.full((16,), 0.5)
+    v0 = policy.velocity(prefix, x, t, torch.zeros(16, dtype=torch.long))
+    v1 = policy.velocity(prefix, x, t, torch.ones(16, dtype=torch.long))
+    assert (v0 - v1).abs().max() > 1e-4  # the intent reaches the output through the modulated blocks

@@ -7,6 +7,8 @@ data:
   dataset: datasets/highway_e2e_smoke
   dataset_preset: smoke
 model:
+  # additive: adaLN-Zero's zero-initialised gates learn too slowly to show a falling loss in 40 tiny steps
+  conditioning: additive
   dim: 32
   encoder_depth: 1
   head_depth: 1
