@@ -38,7 +38,7 @@ from dial_trl.config import (
     parse_config,
 )
 from dial_trl.envs.scene_bandit import SceneBanditEnv
-from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, adherence_metrics, console_summary, intent_adherence
+from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
@@ -315,13 +315,9 @@ def main(argv: list[str] | None = None) -> Path:
                 cfg_weight=cfg.eval.cfg_weight,
                 num_steps=cfg.eval.num_steps,
                 unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
+                adherence_weights=cfg.eval.adherence_weights,
                 best_of=False,
             )
-            if cfg.eval.adherence_weights and not unconditional:
-                adherence = intent_adherence(
-                    policy, pool[held], cfg_weights=cfg.eval.adherence_weights, num_steps=cfg.eval.num_steps
-                )
-                metrics.update(adherence_metrics(adherence))
         logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
         tqdm.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
         if metrics["rfs/held_out"] > best["rfs/held_out"]:

@@ -33,7 +33,7 @@ from dial_trl.config import (
     option,
     parse_config,
 )
-from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, adherence_metrics, console_summary, intent_adherence
+from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
 from dial_trl.policy.model import CONDITIONINGS
@@ -272,12 +272,8 @@ def main(argv: list[str] | None = None) -> Path:
                 cfg_weight=cfg.eval.cfg_weight,
                 num_steps=cfg.eval.num_steps,
                 unconditional=cfg.loss.unconditional,
+                adherence_weights=cfg.eval.adherence_weights,
             )
-            if cfg.eval.adherence_weights and not cfg.loss.unconditional:
-                adherence = intent_adherence(
-                    policy, pool[held], cfg_weights=cfg.eval.adherence_weights, num_steps=cfg.eval.num_steps
-                )
-                last_eval.update(adherence_metrics(adherence))
             logger.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
             run.bar.write(f"[sft] step {step}: " + console_summary(last_eval, cfg.eval.cfg_weight))
         run.step_done(step, every=cfg.run.checkpoint_every, total=optim.steps, checkpoint=checkpoint)

@@ -26,14 +26,17 @@ def _tracked(*suffixes: str) -> list[Path]:
     return [ROOT / f for f in out.stdout.splitlines() if f.endswith(suffixes) and (ROOT / f).exists()]
 
 
+#: Paths of the authors' private folders beside the checkout (built here so this file does not contain them).
+OUTSIDE_MARKERS = tuple("/".join(parts) for parts in (("..", "shared"), ("shared", "specs"), ("shared", "seed")))
+
+
 def test_nothing_refers_outside_the_repository():
     """The specs the code follows live in docs/specs/; no file points at the authors' private folders."""
     bad = [
         f"{p.relative_to(ROOT)}:{i}"
         for p in _tracked(".py", ".md", ".yaml", ".toml", ".sh")
-        if p.name != "test_hygiene.py"
         for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1)
-        if "../shared" in line or "shared/specs" in line or "shared/seed" in line
+        if any(marker in line for marker in OUTSIDE_MARKERS)
     ]
     assert bad == []
     assert {p.name for p in (ROOT / "docs" / "specs").glob("*.md")} >= {

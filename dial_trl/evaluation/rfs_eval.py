@@ -9,6 +9,8 @@ eight random-noise decodes) and the best standard RFS among them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDict
 
@@ -36,8 +38,11 @@ def evaluate_on_pool(
     unconditional: bool = False,
     best_of: bool = True,
     seed: int = 0,
+    adherence_weights: Sequence[float] = (),
 ) -> dict[str, float]:
     """Standard-RFS metrics of the deployment policy on ``pool`` [N]; ``held_out`` [N] bool marks the held split.
+    With ``adherence_weights`` (and an intent model) the intent adherence of the held-out frames at those CFG
+    weights is added (``adherence/w<w>/...``, :mod:`dial_trl.evaluation.adherence`).
 
     Keys: ``rfs/{held_out,rl_train,full}``, ``tr/{held_out,full}`` (%), ``intent/accuracy``,
     ``rfs/best_of_8_{held_out,full}``.
@@ -68,4 +73,9 @@ def evaluate_on_pool(
         best = _score(pool, props).score.double().amax(-1)
         out["rfs/best_of_8_held_out"] = float(best[held].mean()) if held.any() else float("nan")
         out["rfs/best_of_8_full"] = float(best.mean())
+    if adherence_weights and not unconditional:
+        from dial_trl.evaluation.adherence import adherence_metrics, intent_adherence
+
+        res = intent_adherence(policy, pool[held], cfg_weights=adherence_weights, num_steps=num_steps)
+        out.update(adherence_metrics(res))
     return out
