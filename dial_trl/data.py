@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import shutil
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -122,6 +122,22 @@ def _shape_for(key: str, value: torch.Tensor, n: int) -> torch.Tensor:
     if key in (keys.INIT_SPEED, keys.ROUTE, keys.INTENT):
         return value.reshape(n, 1)
     return value
+
+
+def frames_to_tensordict(frames: Sequence[Mapping[str, Any]]) -> TensorDict:
+    """Frames as the simulator makes them (numpy arrays per key; images H x W x 3 uint8) → the tensors
+    :func:`load_frames` gives for the same frames read back from LeRobot (images 3 x H x W uint8, scalars [N, 1]).
+    The closed-loop evaluation feeds a policy through this, so it sees exactly what it was trained on."""
+    if not frames:
+        raise ValueError("no frames")
+    n = len(frames)
+    out = {}
+    for k in frames[0]:
+        v = torch.as_tensor(np.stack([np.asarray(f[k]) for f in frames]))
+        if k.startswith("observation.images."):
+            v = v.permute(0, 3, 1, 2).contiguous()
+        out[k] = _shape_for(k, v, n)
+    return TensorDict(out, batch_size=[n])
 
 
 #: Expected per-frame shapes and dtypes of the schema features (images: any H x W, 3 channels).

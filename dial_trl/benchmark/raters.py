@@ -151,13 +151,29 @@ def _logged_roads(log: EpisodeLog, road_map: RoadMap, i0: int) -> tuple:
     return _roads_of(road_map, pts, float(log.ego[i0, 2]))
 
 
-def score_candidates(cands: list[Candidate], log: EpisodeLog, road_map: RoadMap, i0: int, speed_limit: float) -> None:
-    """Fill ``score``, ``intent`` and ``penalties`` of every candidate in place (rules in the module doc)."""
+def route_roads(road_map: RoadMap, track: np.ndarray, start: int) -> set:
+    """Roads (from, to) a 20 Hz ego track [N, >=3] visits from step ``start`` on, sampled every 0.5 s: the route
+    that the route-compliance rule holds candidates to."""
+    return set(_roads_of(road_map, track[start :: STEP * 2, :2], float(track[start, 2])))
+
+
+def score_candidates(
+    cands: list[Candidate],
+    log: EpisodeLog,
+    road_map: RoadMap,
+    i0: int,
+    speed_limit: float,
+    *,
+    route: set | None = None,
+) -> None:
+    """Fill ``score``, ``intent`` and ``penalties`` of every candidate in place (rules in the module doc).
+
+    ``route``: the roads the route takes (:func:`route_roads`); default: those of the logged future."""
     fut = np.arange(i0 + STEP, i0 + FUTURE_SPAN + 1, STEP)
     others = log.others_xy[fut]  # [20, M, 2]
     lengths, widths = log.others_size[:, 0], log.others_size[:, 1]
     ego_l, ego_w = log.ego_size
-    logged_roads = set(_logged_roads(log, road_map, i0))
+    logged_roads = set(_logged_roads(log, road_map, i0)) if route is None else route
     origin, heading = log.ego[i0, :2], float(log.ego[i0, 2])
     v0 = float(np.hypot(*log.ego[i0, 4:6]))
     ego_pts = np.stack([to_ego(c.world, origin, heading) for c in cands])

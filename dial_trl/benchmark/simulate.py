@@ -2,8 +2,9 @@
 
 The env's own ego is replaced by ``IDMVehicle.create_from(ego)`` (route kept or re-planned to a random exit), whose
 style is drawn per episode (desired speed, headway, politeness, lane-change eagerness, comfort limits). The
-simulation is stepped with ``road.act()`` / ``road.step(dt)`` directly, so the env's own reward and action
-machinery never runs. Every vehicle's pose is recorded at every step.
+simulation is stepped with ``road.act()`` / ``road.step(dt)`` directly (:class:`Simulation`), so the env's own
+reward and action machinery never runs; a closed-loop evaluation takes the ego over from the demonstrator
+(:meth:`Simulation.take_over`) and drives it with its own controller. Every vehicle's pose is recorded at every step.
 
 highway-env draws its world with the y axis pointing down (screen coordinates), which makes its right-hand
 traffic look left-handed in a standard x-right/y-up frame. The log flips y (and the headings) so that the recorded
@@ -79,7 +80,7 @@ def to_world(xy: np.ndarray) -> np.ndarray:
     return out
 
 
-def _make_env(scenario: Scenario, seed: int):
+def _make_env(scenario: Scenario, seed: int, render: bool = False):
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     with warnings.catch_warnings():
@@ -87,72 +88,149 @@ def _make_env(scenario: Scenario, seed: int):
         import gymnasium as gym
         import highway_env  # noqa: F401  (registers the envs)
 
-        env = gym.make(scenario.env_id)
-        env.unwrapped.configure({**scenario.config, "simulation_frequency": SIM_HZ, "policy_frequency": SIM_HZ})
+        env = gym.make(scenario.env_id, render_mode="rgb_array" if render else None)
+        extra = {"offscreen_rendering": True} if render else {}  # rendering never changes the simulation
+        env.unwrapped.configure(
+            {**scenario.config, "simulation_frequency": SIM_HZ, "policy_frequency": SIM_HZ, **extra}
+        )
         env.reset(seed=seed)
     return env.unwrapped
 
 
-def simulate_episode(scenario: Scenario, seed: int) -> EpisodeLog:
-    """Run ``scenario`` for its duration with a randomised demonstrator; deterministic for ``seed``."""
-    from highway_env.vehicle.behavior import IDMVehicle
+class Simulation:
+    """One episode of ``scenario`` stepped one 1/20 s step at a time, deterministic for ``seed``.
 
-    rng = np.random.default_rng(seed)
-    restore_vehicle_class_defaults()
-    env = _make_env(scenario, seed)
-    road = env.road
-    old = env.vehicle
-    ego = IDMVehicle.create_from(old)
-    style = {k: float(rng.uniform(*r)) for k, r in STYLE_RANGES.items()}
-    for k, v in style.items():
-        setattr(ego, k, v)
-    ego.target_speed = float(rng.uniform(*scenario.speed_range))
-    style["target_speed"] = ego.target_speed
-    if scenario.destinations:
-        dest = str(rng.choice(scenario.destinations))
-        ego.route = None
-        ego.plan_route_to(dest)
-        style["destination"] = dest  # type: ignore[assignment]
-    road.vehicles[road.vehicles.index(old)] = ego
-    env.vehicle = ego
-    env.controlled_vehicles = [ego]
+    The ego starts as the randomised IDM/MOBIL demonstrator (the logged driver). :meth:`take_over` hands it to an
+    external controller: the ego becomes a plain kinematic bicycle (highway-env's ``Vehicle``) driven by the
+    ``{"steering", "acceleration"}`` actions given to :meth:`advance`, while the other vehicles keep reacting to it
+    with IDM/MOBIL. :meth:`log` is the :class:`EpisodeLog` of the steps recorded so far, so the dataset's frames
+    and a closed-loop policy's observations are cut by the same code from the same kind of record.
+    """
 
-    n = int(round(scenario.duration_s * SIM_HZ)) + 1
-    dt = 1.0 / SIM_HZ
-    ids: dict[int, int] = {}
-    seen: list = []  # keeps every recorded vehicle alive, so that no new vehicle can reuse an id() of an old one
-    sizes: list[tuple[float, float]] = []
-    ego_log = np.zeros((n, 6))
-    frames: list[list[tuple[int, float, float, float]]] = []
-    next_redraw = rng.exponential(SPEED_REDRAW_MEAN_S)
-    for step in range(n):
-        t = step * dt
-        ego_log[step] = [ego.position[0], -ego.position[1], -ego.heading, ego.speed, ego.velocity[0], -ego.velocity[1]]
+    def __init__(self, scenario: Scenario, seed: int, *, render: bool = False):
+        from highway_env.vehicle.behavior import IDMVehicle
+
+        self.scenario = scenario
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        restore_vehicle_class_defaults()
+        self.env = env = _make_env(scenario, seed, render)
+        self.road = env.road
+        old = env.vehicle
+        ego = IDMVehicle.create_from(old)
+        style = {k: float(self.rng.uniform(*r)) for k, r in STYLE_RANGES.items()}
+        for k, v in style.items():
+            setattr(ego, k, v)
+        ego.target_speed = float(self.rng.uniform(*scenario.speed_range))
+        style["target_speed"] = ego.target_speed
+        if scenario.destinations:
+            dest = str(self.rng.choice(scenario.destinations))
+            ego.route = None
+            ego.plan_route_to(dest)
+            style["destination"] = dest  # type: ignore[assignment]
+        self.road.vehicles[self.road.vehicles.index(old)] = ego
+        env.vehicle = ego
+        env.controlled_vehicles = [ego]
+        self.ego = ego
+        self.style = style
+        self.num_steps = int(round(scenario.duration_s * SIM_HZ)) + 1  # the logged episode's length
+        self.step = 0  # index of the current (latest recorded) state
+        self.taken_over = False
+        self._ids: dict[int, int] = {}
+        self._seen: list = []  # keeps every recorded vehicle alive, so no new vehicle can reuse an id() of an old one
+        self._sizes: list[tuple[float, float]] = []
+        self._ego_rows: list[list[float]] = []
+        self._frames: list[list[tuple[int, float, float, float]]] = []
+        self._next_redraw = self.rng.exponential(SPEED_REDRAW_MEAN_S)
+        self._record()
+
+    def _record(self) -> None:
+        ego = self.ego
+        self._ego_rows.append(
+            [ego.position[0], -ego.position[1], -ego.heading, ego.speed, ego.velocity[0], -ego.velocity[1]]
+        )
         row = []
-        for v in road.vehicles:
+        for v in self.road.vehicles:
             if v is ego:
                 continue
-            j = ids.setdefault(id(v), len(ids))
-            if j == len(sizes):
-                seen.append(v)
-                sizes.append((float(v.LENGTH), float(v.WIDTH)))
+            j = self._ids.setdefault(id(v), len(self._ids))
+            if j == len(self._sizes):
+                self._seen.append(v)
+                self._sizes.append((float(v.LENGTH), float(v.WIDTH)))
             row.append((j, float(v.position[0]), -float(v.position[1]), -float(v.heading)))
-        frames.append(row)
-        if step == n - 1:
-            break
-        if t >= next_redraw:
-            ego.target_speed = float(rng.uniform(*scenario.speed_range))
-            next_redraw = t + rng.exponential(SPEED_REDRAW_MEAN_S)
-        road.act()
-        road.step(dt)
-    m = max(len(sizes), 1)
-    xy = np.full((n, m, 2), np.nan)
-    heading = np.full((n, m), np.nan)
-    for step, row in enumerate(frames):
-        for j, x, y, h in row:
-            xy[step, j] = (x, y)
-            heading[step, j] = h
-    others_size = np.array(sizes, dtype=float).reshape(-1, 2) if sizes else np.full((1, 2), np.nan)
-    return EpisodeLog(
-        scenario.name, seed, ego_log, xy, heading, others_size, (float(ego.LENGTH), float(ego.WIDTH)), style, road
-    )
+        self._frames.append(row)
+
+    def take_over(self) -> None:
+        """Replace the demonstrator by a kinematic vehicle in the same state, driven by :meth:`advance`'s actions."""
+        from highway_env.vehicle.kinematics import Vehicle
+
+        old = self.ego
+        ego = Vehicle(self.road, np.array(old.position, dtype=float), float(old.heading), float(old.speed))
+        ego.LENGTH, ego.WIDTH = old.LENGTH, old.WIDTH
+        self.road.vehicles[self.road.vehicles.index(old)] = ego
+        self.env.vehicle = ego
+        self.env.controlled_vehicles = [ego]
+        self._ids[id(ego)] = self._ids.get(id(old), -1)  # never listed as another vehicle
+        self._seen.append(old)
+        self.ego = ego
+        self.taken_over = True
+
+    def advance(self, action: dict[str, float] | None = None) -> None:
+        """One simulation step: the demonstrator's occasional change of desired speed (before :meth:`take_over`),
+        every vehicle's behaviour, then ``action`` for a taken-over ego, integration, collisions; then record.
+
+        ``action`` is in the log's right-handed frame: ``steering`` (rad) > 0 turns left, ``acceleration`` m/s²
+        (highway-env's y-down frame turns the other way, so the steering sign is flipped for it)."""
+        if self.taken_over:
+            if action is None:
+                raise ValueError("a taken-over ego needs an action {'steering', 'acceleration'} every step")
+        elif self.step * (1.0 / SIM_HZ) >= self._next_redraw:  # t = step · dt, computed as the build always did
+            self.ego.target_speed = float(self.rng.uniform(*self.scenario.speed_range))
+            self._next_redraw = self.step * (1.0 / SIM_HZ) + self.rng.exponential(SPEED_REDRAW_MEAN_S)
+        self.road.act()
+        if self.taken_over:
+            self.ego.act({"steering": -float(action["steering"]), "acceleration": float(action["acceleration"])})
+        self.road.step(1.0 / SIM_HZ)
+        self.step += 1
+        self._record()
+
+    @property
+    def crashed(self) -> bool:
+        return bool(self.ego.crashed)
+
+    def ego_state(self) -> tuple[np.ndarray, float, float]:
+        """(position [2], heading, speed) of the ego now, in the log's world frame."""
+        ego = self.ego
+        return np.array([ego.position[0], -ego.position[1]]), -float(ego.heading), float(ego.speed)
+
+    def log(self) -> EpisodeLog:
+        """The recorded steps 0 … :attr:`step` as an :class:`EpisodeLog`."""
+        n = len(self._ego_rows)
+        m = max(len(self._sizes), 1)
+        xy = np.full((n, m, 2), np.nan)
+        heading = np.full((n, m), np.nan)
+        for step, row in enumerate(self._frames):
+            for j, x, y, h in row:
+                xy[step, j] = (x, y)
+                heading[step, j] = h
+        sizes = self._sizes
+        others_size = np.array(sizes, dtype=float).reshape(-1, 2) if sizes else np.full((1, 2), np.nan)
+        return EpisodeLog(
+            self.scenario.name,
+            self.seed,
+            np.array(self._ego_rows, dtype=float).reshape(n, 6),
+            xy,
+            heading,
+            others_size,
+            (float(self.ego.LENGTH), float(self.ego.WIDTH)),
+            dict(self.style),
+            self.road,
+        )
+
+
+def simulate_episode(scenario: Scenario, seed: int) -> EpisodeLog:
+    """Run ``scenario`` for its duration with a randomised demonstrator; deterministic for ``seed``."""
+    sim = Simulation(scenario, seed)
+    while sim.step < sim.num_steps - 1:
+        sim.advance()
+    return sim.log()

@@ -1,0 +1,124 @@
+"""Closed-loop driving in highway-env: does a better open-loop RFS drive better? (issue #16)
+
+    python recipes/closed_loop.py --checkpoint runs/grpo/multi/checkpoints/best.pt
+    python recipes/closed_loop.py --policy demonstrator          # or constant_velocity, stand_still
+    python recipes/closed_loop.py --checkpoint PATH --intent lane_change_left   # one intent for every plan
+    python recipes/closed_loop.py --preset smoke --policy stand_still           # < 60 s (tests)
+
+For each of the six scenarios, held-out episodes (seeds the benchmark build never uses): the demonstrator drives
+the first 4 s, then every 0.5 s the policy sees the dataset's observation (same builder as the frames), plans 5 s,
+and a pure-pursuit + PI controller follows the first 0.5 s while IDM/MOBIL traffic reacts. Outputs in
+runs/closed_loop/<name>/: episodes.jsonl (one line per episode, as they finish: a rerun continues), closed_loop.json
+and closed_loop.md (per scenario and overall, mean ± standard error over episodes), videos/ (GIF per recorded
+episode, the current plan in magenta). Metric definitions: dial_trl/closed_loop/metrics.py and docs/closed_loop.md.
+"""
+
+from __future__ import annotations
+
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()  # before torch loads (dial_trl/threads.py)
+
+import dataclasses
+from pathlib import Path
+
+from dial_trl.closed_loop import POLICY_KINDS, PolicySpec, closed_loop_episodes
+from dial_trl.closed_loop.results import run_closed_loop
+from dial_trl.config import config_dict, option, parse_config
+from dial_trl.intents import INTENT_NAMES
+
+PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "closed_loop"
+VIDEO_FORMATS = ("gif", "mp4")
+
+
+@dataclasses.dataclass
+class ClosedLoopConfig:
+    preset: str = option("default", "the preset this config started from (recorded, not read)")
+    checkpoint: str = option("", "an SFT or GRPO checkpoint to drive with (implies --policy checkpoint)")
+    policy: str = option("", "what drives: a checkpoint, or a reference policy", choices=("", *POLICY_KINDS))
+    intent: str = option("", "force one intent for every plan (name or index; default: the classifier's)")
+    cfg_weight: float = option(1.5, "deployment CFG weight (DIAL §4.1: w = 1.5; ordinary SFT decodes with 1)", ge=0.0)
+    num_steps: int = option(10, "ODE steps of the deployment decode (DIAL §4.1: 10)", ge=1)
+    episodes_per_scenario: int = option(17, "held-out episodes of each scenario (6 × 17 = 102 by default)", ge=1)
+    scenarios: tuple[str, ...] = option((), "scenarios to drive (default: all six)")
+    videos_per_scenario: int = option(1, "episodes recorded as video, per scenario (the first ones)", ge=0)
+    video_format: str = option("gif", "video container", choices=VIDEO_FORMATS)
+    rate_plans_every: int = option(4, "score the RFS of every n-th plan (4 = every 2 s; 0 = none)", ge=0)
+    workers: int = option(2, "episode worker processes", ge=1)
+    threads: int = option(1, "torch threads per worker", ge=1)
+    out: str = option("", "output directory (default runs/closed_loop/<policy name>)")
+    reference_cache: str = option(
+        "runs/closed_loop/reference-cache", "cache of the demonstrator's reference tracks ('' = none)"
+    )
+    overwrite: bool = option(False, "start over when the output directory holds other settings")
+
+    def check(self) -> list[str]:
+        problems = []
+        if self.checkpoint and self.policy not in ("", "checkpoint"):
+            problems.append(
+                f"--checkpoint drives with the checkpoint; it cannot be combined with --policy {self.policy}"
+            )
+        if not self.checkpoint and self.policy in ("", "checkpoint"):
+            problems.append("give --checkpoint PATH, or --policy demonstrator|constant_velocity|stand_still")
+        if self.checkpoint and not Path(self.checkpoint).is_file():
+            problems.append(f"--checkpoint {self.checkpoint}: no such file")
+        if self.intent and parse_intent(self.intent) is None:
+            problems.append(f"--intent {self.intent}: not one of {', '.join(INTENT_NAMES)} (or 0-7)")
+        return problems
+
+
+def parse_intent(text: str) -> int | None:
+    if text.isdigit() and int(text) < len(INTENT_NAMES):
+        return int(text)
+    return INTENT_NAMES.index(text) if text in INTENT_NAMES else None
+
+
+def default_name(cfg: ClosedLoopConfig) -> str:
+    if cfg.checkpoint:
+        p = Path(cfg.checkpoint)
+        run = p.parent.parent.name if p.parent.name == "checkpoints" else p.parent.name
+        name = f"{run}-{p.stem}"
+    else:
+        name = cfg.policy
+    return name + (f"-{cfg.intent}" if cfg.intent else "") + ("" if cfg.preset == "default" else f"-{cfg.preset}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg: ClosedLoopConfig = parse_config(ClosedLoopConfig, argv, presets_dir=PRESETS_DIR, description=__doc__)
+    spec = PolicySpec(
+        "checkpoint" if cfg.checkpoint else cfg.policy,
+        checkpoint=cfg.checkpoint,
+        intent=parse_intent(cfg.intent) if cfg.intent else None,
+        cfg_weight=cfg.cfg_weight,
+        num_steps=cfg.num_steps,
+    )
+    episodes = closed_loop_episodes(
+        cfg.episodes_per_scenario, cfg.scenarios or None, videos_per_scenario=cfg.videos_per_scenario
+    )
+    out = Path(cfg.out or Path("runs") / "closed_loop" / default_name(cfg))
+    settings = {
+        k: v
+        for k, v in config_dict(cfg).items()
+        if k not in ("workers", "threads", "out", "overwrite", "reference_cache")
+    }
+    summary = run_closed_loop(
+        spec,
+        episodes,
+        out,
+        settings=settings,
+        workers=cfg.workers,
+        threads=cfg.threads,
+        rate_plans_every=cfg.rate_plans_every,
+        video_format=cfg.video_format,
+        overwrite=cfg.overwrite,
+        reference_dir=cfg.reference_cache or None,
+    )
+    print((out / "closed_loop.md").read_text())
+    if summary["failed"]:
+        print(f"{summary['failed']} of {summary['episodes']} episodes failed (listed above and in closed_loop.json)")
+    print(f"written to {out}/")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
