@@ -23,7 +23,7 @@ import dataclasses
 from pathlib import Path
 
 from dial_trl.closed_loop import POLICY_KINDS, PolicySpec, closed_loop_episodes
-from dial_trl.closed_loop.results import run_closed_loop
+from dial_trl.closed_loop.results import policy_settings, run_closed_loop
 from dial_trl.config import config_dict, option, parse_config
 from dial_trl.intents import INTENT_NAMES
 
@@ -62,6 +62,8 @@ class ClosedLoopConfig:
             problems.append("give --checkpoint PATH, or --policy demonstrator|constant_velocity|stand_still")
         if self.checkpoint and not Path(self.checkpoint).is_file():
             problems.append(f"--checkpoint {self.checkpoint}: no such file")
+        if self.intent and not self.checkpoint:
+            problems.append(f"--intent needs an intent-conditioned --checkpoint; the {self.policy} policy has none")
         if self.intent and parse_intent(self.intent) is None:
             problems.append(f"--intent {self.intent}: not one of {', '.join(INTENT_NAMES)} (or 0-7)")
         return problems
@@ -96,11 +98,8 @@ def main(argv: list[str] | None = None) -> dict:
         cfg.episodes_per_scenario, cfg.scenarios or None, videos_per_scenario=cfg.videos_per_scenario
     )
     out = Path(cfg.out or Path("runs") / "closed_loop" / default_name(cfg))
-    settings = {
-        k: v
-        for k, v in config_dict(cfg).items()
-        if k not in ("workers", "threads", "out", "overwrite", "reference_cache")
-    }
+    ignored = ("workers", "threads", "out", "overwrite", "reference_cache")  # do not change the episodes
+    settings = {k: v for k, v in config_dict(cfg).items() if k not in ignored} | {"policy": policy_settings(spec)}
     summary = run_closed_loop(
         spec,
         episodes,

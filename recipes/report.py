@@ -19,13 +19,17 @@ set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial
 import dataclasses
 import json
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
+from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
+from dial_trl.closed_loop.results import policy_settings, read_episodes, run_closed_loop
 from dial_trl.config import config_dict, config_from_dict, option, parse_config
 from dial_trl.evaluation.cache import EvalCache
+from dial_trl.evaluation.closed_loop_report import ClosedLoopEntry
 from dial_trl.evaluation.report import ReportInputs, code_version, write_report
-from dial_trl.evaluation.run_metrics import training_machines
+from dial_trl.evaluation.run_metrics import HELD_OUT, training_machines
 from dial_trl.evaluation.suite import evaluate_checkpoints
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.orchestration import run_recipe
@@ -60,6 +64,11 @@ class ReportConfig:
     best_of_k_samples: int = option(64, "N samples per held-out scene for the best-of-K curves (K <= N)")
     gallery_frames: int = option(4, "held-out frames in the gallery")
     num_steps: int = option(10, "ODE steps of every evaluation decode")
+    closed_loop_episodes: int = option(
+        4, "closed-loop episodes per scenario for every compared policy (0: no closed-loop section)", ge=0
+    )
+    closed_loop_scenarios: tuple[str, ...] = option((), "closed-loop scenarios (default: all six)")
+    closed_loop_workers: int = option(2, "closed-loop episode worker processes (1 torch thread each)", ge=1)
     wandb: bool = option(
         True,
         "log the report's figures and galleries to W&B as images (offline unless WANDB_MODE "
@@ -76,6 +85,60 @@ def grpo_jobs(cfg: ReportConfig) -> list[tuple[str, int, list[str]]]:
     jobs += [(f"reward-{rv}", 0, ["--reward.variant", rv]) for rv in cfg.reward_variants]
     jobs += [(f"S{s}", 0, ["--groups.group_size", str(NUM_INTENTS * s)]) for s in cfg.samples_per_intent]  # K = 8·S
     return jobs
+
+
+def closed_loop_inputs(
+    cfg: ReportConfig, root: Path, prefix: str, sft_dirs: dict[str, Path], variants: dict[str, list[Path]], out: Path
+) -> dict:
+    """Drive every compared policy in the closed loop (resumable run directories under ``root``; a changed
+    checkpoint is re-driven) → the closed-loop fields of :class:`ReportInputs`. The multi-intent seed-0 run's first
+    episode per scenario is recorded; its videos are copied next to the report."""
+    if not cfg.closed_loop_episodes:
+        return {}
+    episodes = closed_loop_episodes(cfg.closed_loop_episodes, cfg.closed_loop_scenarios or None)
+    recorded = closed_loop_episodes(cfg.closed_loop_episodes, cfg.closed_loop_scenarios or None, videos_per_scenario=1)
+    policies = [(k, [(k, PolicySpec(k), None)]) for k in ("demonstrator", "constant_velocity", "stand_still")]
+    for label, kind in (("SFT", "intent"), ("ordinary SFT", "uncond")):
+        d = sft_dirs[kind]
+        policies.append((label, [(f"sft-{kind}", PolicySpec("checkpoint", str(d / CHECKPOINT_DIR / LAST)), d)]))
+    for name, dirs in variants.items():
+        if name in cfg.strategies:
+            runs = [(f"grpo-{d.name}", PolicySpec("checkpoint", str(d / CHECKPOINT_DIR / LAST)), d) for d in dirs]
+            policies.append((name, runs))
+    rows, points, videos = {}, [], []
+    for label, runs in policies:
+        for slug, spec, run_dir in runs:
+            video = label == "multi" and slug.endswith("-s0")
+            summary = run_closed_loop(
+                spec,
+                recorded if video else episodes,
+                root / f"{prefix}{slug}",
+                settings={"policy": policy_settings(spec), "episodes_per_scenario": cfg.closed_loop_episodes},
+                workers=cfg.closed_loop_workers,
+                overwrite=True,
+                reference_dir=root / "reference-cache",
+            )
+            eps = read_episodes(root / f"{prefix}{slug}")
+            eps = [e for e in eps if "error" not in e]
+            rfs = None
+            if run_dir is not None:
+                evals = [r for r in read_metrics(run_dir) if HELD_OUT in r]
+                rfs = float(evals[-1][HELD_OUT]) if evals else None
+            entry = ClosedLoopEntry(label if len(runs) == 1 else f"{label} {slug[-2:]}", eps, rfs, summary["failed"])
+            rows.setdefault(label, []).append(entry)
+            if run_dir is not None:
+                points.append(entry)
+            if video:
+                (out / "closed_loop").mkdir(exist_ok=True)
+                for v in summary["videos"]:
+                    shutil.copy2(v, out / "closed_loop" / Path(v).name)
+                    videos.append(f"closed_loop/{Path(v).name}")
+    return {
+        "closed_loop_rows": rows,
+        "closed_loop_points": points,
+        "closed_loop_episodes": cfg.closed_loop_episodes,
+        "closed_loop_videos": videos,
+    }
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -121,6 +184,7 @@ def main(argv: list[str] | None = None) -> Path:
         cache=EvalCache(root / "eval-cache"),
         out=out,
     )
+    closed = closed_loop_inputs(cfg, root / "closed_loop", prefix, sft_dirs, variants, out)
     layouts = {
         name: config_from_dict(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
         for name, dirs in variants.items()
@@ -144,6 +208,7 @@ def main(argv: list[str] | None = None) -> Path:
         eval_seconds=results.eval_seconds,
         machines=training_machines([*sft_dirs.values(), *(d for dirs in variants.values() for d in dirs)]),
         code_version=code_version(),
+        **closed,
     )
     report = write_report(inputs, out)
     print(f"[report] wrote {report.resolve()}")

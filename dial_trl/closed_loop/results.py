@@ -45,6 +45,22 @@ class ClosedLoopRunError(RuntimeError):
     """The output directory holds episodes made with other settings."""
 
 
+def policy_settings(policy: PolicySpec) -> dict[str, Any]:
+    """What a policy's episodes depend on, for :func:`run_closed_loop`'s ``settings``: the spec, and for a
+    checkpoint the sha256 of its bytes (a retrained checkpoint at the same path is not the same policy)."""
+    import dataclasses
+    import hashlib
+
+    out: dict[str, Any] = dataclasses.asdict(policy)
+    if policy.checkpoint:
+        h = hashlib.sha256()
+        with open(policy.checkpoint, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        out["checkpoint_sha256"] = h.hexdigest()
+    return out
+
+
 def _finite(v: Any) -> Any:
     """NaN/inf → None, recursively (standard JSON)."""
     if isinstance(v, float) and not math.isfinite(v):

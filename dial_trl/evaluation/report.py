@@ -5,7 +5,7 @@ other driver); nothing here trains or decodes. Keys are identifiers (run names s
 ``reward-A``, curve ids from :data:`dial_trl.evaluation.ceiling.CURVE_LABELS`); display labels are looked up only
 when a line is written. Sections: header, stage 1, main result (DIAL Table 1), multi vs single intent (Table 2),
 reward ablation (Table 4), samples per intent (Figure 4), claims, proposal ceiling (Figure 3), diversity
-(Table 3), training curves (Figure 5), gallery, commands, wall time.
+(Table 3), closed-loop driving, training curves (Figure 5), gallery, commands, wall time.
 """
 
 from __future__ import annotations
@@ -21,6 +21,12 @@ import torch
 from dial_trl.evaluation.adherence import Adherence
 from dial_trl.evaluation.ceiling import CURVE_LABELS, PerScene, curve_means
 from dial_trl.evaluation.claims import ceiling_claims, intents_help_claim, multi_intent_claim
+from dial_trl.evaluation.closed_loop_report import (
+    ClosedLoopEntry,
+    closed_loop_section,
+    plot_rfs_vs_driving,
+    rfs_driving_correlations,
+)
 from dial_trl.evaluation.plots import markdown_table, mean_spread, plot_curves
 from dial_trl.evaluation.run_metrics import HELD_OUT, Rows, last_eval, peak, seed_mean_curve, training_seconds
 from dial_trl.rewards.rfs import REWARD_VARIANTS
@@ -59,6 +65,11 @@ class ReportInputs:
     code_version: str = "unknown"
     generated: str = ""
     adherence: dict[str, list[dict[float, Adherence]]] = dataclasses.field(default_factory=dict)
+    #: Closed-loop driving: table row label → its evaluated policies (seeds); the scatter's checkpoints.
+    closed_loop_rows: dict[str, list[ClosedLoopEntry]] = dataclasses.field(default_factory=dict)
+    closed_loop_points: list[ClosedLoopEntry] = dataclasses.field(default_factory=list)
+    closed_loop_episodes: int = 0  # per scenario
+    closed_loop_videos: list[str] = dataclasses.field(default_factory=list)  # paths relative to the report
 
     @property
     def logged(self) -> float:
@@ -430,6 +441,19 @@ def commands_and_time_section(inp: ReportInputs) -> list[str]:
     ]
 
 
+def closed_loop_report_section(inp: ReportInputs) -> list[str]:
+    """Closed-loop driving in highway-env (:mod:`dial_trl.evaluation.closed_loop_report`)."""
+    if not inp.closed_loop_rows:
+        return []
+    return closed_loop_section(
+        inp.closed_loop_rows,
+        inp.closed_loop_points,
+        rfs_driving_correlations(inp.closed_loop_points),
+        episodes_per_scenario=inp.closed_loop_episodes,
+        videos=inp.closed_loop_videos,
+    )
+
+
 #: The report's sections, in order.
 SECTIONS: tuple[Callable[[ReportInputs], list[str]], ...] = (
     header_section,
@@ -442,6 +466,7 @@ SECTIONS: tuple[Callable[[ReportInputs], list[str]], ...] = (
     claims_section,
     ceiling_section,
     diversity_section,
+    closed_loop_report_section,
     curves_and_gallery_section,
     commands_and_time_section,
 )
@@ -503,5 +528,7 @@ def write_report(inp: ReportInputs, out: Path) -> Path:
     """Write the figures from run metrics and ``report.md`` into ``out``; returns the report's path."""
     out.mkdir(parents=True, exist_ok=True)
     write_figures(inp, out)
+    if inp.closed_loop_points:
+        plot_rfs_vs_driving(inp.closed_loop_points, out / "closed_loop_vs_rfs.png")
     (out / "report.md").write_text(render_report(inp))
     return out / "report.md"

@@ -215,3 +215,25 @@ def test_aggregate_mean_and_standard_error_by_hand():
     assert m["collision"]["se"] == pytest.approx(math.sqrt(((2 / 3) ** 2 + 2 * (1 / 3) ** 2) / 2) / math.sqrt(3))
     assert m["progress_m"]["mean"] == pytest.approx(20.0) and m["progress_m"]["se"] == pytest.approx(10 / math.sqrt(3))
     assert m["time_to_collision_s"]["n"] == 1 and math.isnan(m["time_to_collision_s"]["se"])
+
+
+def test_recipe_smoke_writes_results_resumes_and_refuses_other_settings(tmp_path, load_recipe):
+    recipe = load_recipe("closed_loop")
+    out = tmp_path / "cl"
+    args = ["--preset", "smoke", "--policy", "stand_still", "--out", str(out), "--reference_cache", str(tmp_path / "r")]
+    summary = recipe.main(args)
+    assert summary["episodes"] == 2 and summary["failed"] == 0
+    assert {p.name for p in out.iterdir()} >= {"episodes.jsonl", "settings.json", "closed_loop.json", "closed_loop.md"}
+    assert len(list((out / "videos").glob("*.gif"))) == 2 and len(summary["videos"]) == 2
+    assert "| **overall** | 2 |" in (out / "closed_loop.md").read_text()
+    assert len(list((tmp_path / "r").glob("*.npy"))) == 2  # reference tracks cached
+    # a second call finds both episodes done and runs none (the file keeps one line per episode)
+    again = recipe.main(args)
+    assert again["metrics"]["overall"]["progress_m"] == summary["metrics"]["overall"]["progress_m"]
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 2
+    from dial_trl.closed_loop.results import ClosedLoopRunError
+
+    with pytest.raises(ClosedLoopRunError, match="other settings"):
+        recipe.main([*args, "--cfg_weight", "2.0"])
+    with pytest.raises(SystemExit):
+        recipe.main(["--preset", "smoke", "--policy", "stand_still", "--intent", "turn_left", "--out", str(out)])

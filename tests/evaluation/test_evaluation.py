@@ -261,8 +261,15 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
         "gallery_sft.png",
         "samples_per_intent.png",
         "adherence_confusion.png",
+        "closed_loop_vs_rfs.png",
     ):
         assert (out / png).stat().st_size > 1000
+    # closed loop: the reference policies, both SFT models and every strategy drove; multi's episode recorded
+    assert "## Closed-loop driving (highway-env)" in text
+    for row in ("demonstrator", "constant_velocity", "stand_still", "SFT", "ordinary SFT", "multi", "random", "none"):
+        assert f"| {row} | 1 |" in text, row
+    assert (out / "closed_loop" / "merge-9000000.gif").stat().st_size > 1000
+    assert "over 5 checkpoints" not in text and "Across the 5 checkpoints" in text  # 2 SFT + 3 GRPO
     bok_text = (out / "best_of_k.json").read_text()
     for curve in json.loads(bok_text)["curves"].values():
         vals = [v for v in curve.values() if v == v]

@@ -10,3 +10,6 @@ num_steps: 2
 strategies: [multi, random, none]
 reward_variants: [A]
 samples_per_intent: [1]
+closed_loop_episodes: 1
+closed_loop_scenarios: [merge]
+closed_loop_workers: 1

@@ -1,0 +1,88 @@
+"""Drive several checkpoints (and the reference policies) in the closed loop and compare them (issue #16).
+
+    python tools/closed_loop_compare.py sft=runs/sft/default/checkpoints/last.pt \
+        multi=runs/grpo/multi-s0/checkpoints/last.pt --episodes 4 --out reports/closed_loop
+
+Writes OUT/report.md (the report's closed-loop table: mean ± standard error over episodes) and
+OUT/closed_loop_vs_rfs.png (open-loop held-out RFS from each checkpoint's run, against closed-loop collision rate
+and progress, with Pearson's r). Each policy's episodes live in <runs-root>/<label>/ (resumable; see
+recipes/closed_loop.py); a checkpoint whose file changed is driven again.
+"""
+
+from __future__ import annotations
+
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()
+
+import argparse
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> Path:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="*", help="LABEL=PATH of each checkpoint to drive")
+    p.add_argument("--episodes", type=int, default=4, help="episodes per scenario (default 4: 24 per policy)")
+    p.add_argument("--references", nargs="*", default=["demonstrator", "constant_velocity", "stand_still"])
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--runs-root", type=Path, default=Path("runs/closed_loop"))
+    p.add_argument("--out", type=Path, default=Path("reports/closed_loop"))
+    args = p.parse_args(argv)
+
+    from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
+    from dial_trl.closed_loop.results import policy_settings, read_episodes, run_closed_loop
+    from dial_trl.evaluation.closed_loop_report import (
+        ClosedLoopEntry,
+        closed_loop_section,
+        plot_rfs_vs_driving,
+        rfs_driving_correlations,
+    )
+    from dial_trl.evaluation.run_metrics import HELD_OUT
+    from dial_trl.training import read_metrics
+
+    pairs = []
+    for item in args.checkpoints:
+        label, sep, path = item.partition("=")
+        if not sep or not Path(path).is_file():
+            p.error(f"{item!r}: expected LABEL=PATH of an existing checkpoint")
+        pairs.append((label, PolicySpec("checkpoint", path), Path(path).parent.parent))
+    pairs = [(r, PolicySpec(r), None) for r in args.references] + pairs
+    episodes = closed_loop_episodes(args.episodes)
+    rows, points = {}, []
+    for label, spec, run_dir in pairs:
+        d = args.runs_root / f"compare-{label}"
+        summary = run_closed_loop(
+            spec,
+            episodes,
+            d,
+            settings={"policy": policy_settings(spec), "episodes_per_scenario": args.episodes},
+            workers=args.workers,
+            overwrite=True,
+            reference_dir=args.runs_root / "reference-cache",
+        )
+        rfs = None
+        if run_dir is not None and (run_dir / "metrics.jsonl").exists():
+            evals = [r for r in read_metrics(run_dir) if HELD_OUT in r]
+            rfs = float(evals[-1][HELD_OUT]) if evals else None
+        entry = ClosedLoopEntry(label, [e for e in read_episodes(d) if "error" not in e], rfs, summary["failed"])
+        rows[label] = [entry]
+        if run_dir is not None:
+            points.append(entry)
+    args.out.mkdir(parents=True, exist_ok=True)
+    corr = plot_rfs_vs_driving(points, args.out / "closed_loop_vs_rfs.png") if points else {}
+    lines = closed_loop_section(
+        rows, points, corr or rfs_driving_correlations(points), episodes_per_scenario=args.episodes
+    )
+    held = [
+        f"- `{label}`: `{spec.checkpoint}` (held-out RFS {entry[0].held_out_rfs})"
+        for (label, spec, _), entry in zip(pairs, rows.values(), strict=True)
+        if spec.checkpoint
+    ]
+    text = "\n".join(["# Closed-loop comparison", "", *lines, "Checkpoints:", "", *held, ""])
+    (args.out / "report.md").write_text(text)
+    print(text)
+    return args.out / "report.md"
+
+
+if __name__ == "__main__":
+    main()
