@@ -90,9 +90,10 @@ def grpo_jobs(cfg: ReportConfig) -> list[tuple[str, int, list[str]]]:
 def closed_loop_inputs(
     cfg: ReportConfig, root: Path, prefix: str, sft_dirs: dict[str, Path], variants: dict[str, list[Path]], out: Path
 ) -> dict:
-    """Drive every compared policy in the closed loop (resumable run directories under ``root``; a changed
-    checkpoint is re-driven) → the closed-loop fields of :class:`ReportInputs`. The multi-intent seed-0 run's first
-    episode per scenario is recorded; its videos are copied next to the report."""
+    """Drive every compared policy in the closed loop (resumable run directories under ``root``, the reference
+    tracks cached beside it; a changed checkpoint is driven again) → the closed-loop fields of
+    :class:`ReportInputs`. The multi-intent seed-0 run's first episode per scenario is recorded; its videos are
+    copied next to the report."""
     if not cfg.closed_loop_episodes:
         return {}
     episodes = closed_loop_episodes(cfg.closed_loop_episodes, cfg.closed_loop_scenarios or None)
@@ -116,7 +117,7 @@ def closed_loop_inputs(
                 settings={"policy": policy_settings(spec), "episodes_per_scenario": cfg.closed_loop_episodes},
                 workers=cfg.closed_loop_workers,
                 overwrite=True,
-                reference_dir=root / "reference-cache",
+                reference_dir=root.parent / "reference-cache",
             )
             eps = read_episodes(root / f"{prefix}{slug}")
             eps = [e for e in eps if "error" not in e]
@@ -184,7 +185,7 @@ def main(argv: list[str] | None = None) -> Path:
         cache=EvalCache(root / "eval-cache"),
         out=out,
     )
-    closed = closed_loop_inputs(cfg, root / "closed_loop", prefix, sft_dirs, variants, out)
+    closed = closed_loop_inputs(cfg, root / "closed_loop" / f"report-{cfg.name}", prefix, sft_dirs, variants, out)
     layouts = {
         name: config_from_dict(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
         for name, dirs in variants.items()
