@@ -158,7 +158,9 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
         if dataclasses.is_dataclass(f.default_factory)
         if f.default_factory is not dataclasses.MISSING
     ]
-    if groups and not any(isinstance(data.get(g), Mapping) for g in groups):
+    top_level = {f.name for f in dataclasses.fields(cls)}
+    strays = [k for k in data if k not in top_level]  # an old flat config's leaves (steps, lr, ...) at the top
+    if groups and strays and not any(isinstance(data.get(g), Mapping) for g in groups):
         raise ConfigError(
             "this config is flat (written by dial_trl before configs had groups such as "
             f"{', '.join(groups[:3])}): it cannot be resumed or reloaded by this version"

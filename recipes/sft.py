@@ -1,6 +1,6 @@
 """Stage 1 of DIAL: intent-conditioned CFG imitation on the LeRobot benchmark (DIAL §3.1, §4.1).
 
-    python recipes/sft.py                          # default: ~15 min on 2 CPU cores
+    python recipes/sft.py                          # default: ~8 min on 2 CPU cores
     python recipes/sft.py --preset baseline        # ordinary SFT (no intents): the mode-collapse baseline
     python recipes/sft.py --preset smoke           # < 60 s end to end (tests)
     python recipes/sft.py --optim.steps 2000 --optim.lr 1e-3   # any field can be overridden; --help lists them
@@ -118,7 +118,12 @@ class LossConfig:
 
 @dataclasses.dataclass
 class OptimConfig:
-    steps: int = option(4000, "optimizer steps", ge=1)
+    steps: int = option(
+        2000,
+        "optimizer steps (2000: intent adherence falls with longer training, 69% of feasible non-logged intents at "
+        "w = 1.5 after 2000 steps, 51% after 4000, at the same held-out RFS; reports/README.md, issue #19)",
+        ge=1,
+    )
     batch_size: int = option(64, "frames per step", ge=1)
     lr: float = option(5e-4, "AdamW peak learning rate", gt=0.0)
     betas: tuple[float, float] = option((0.9, 0.999), "AdamW betas (torch defaults)", ge=0.0, le=1.0)

@@ -86,6 +86,23 @@ def test_help_shows_the_presets_values(capsys):
     assert "(default: smoke)" in out and "baseline, default, smoke-baseline, smoke" in out
 
 
+@pytest.mark.parametrize("name", ["sft", "grpo_multi_intent", "report", "closed_loop"])
+def test_help_works_with_the_default_preset(capsys, name):
+    """Regression: the default presets are empty files ({}), which the flat-config check took for an old flat
+    config, so a plain ``python recipes/<recipe>.py --help`` failed."""
+    import importlib
+
+    mod = importlib.import_module(f"recipes.{name}")
+    cls = next(
+        v for k, v in vars(mod).items() if k.endswith("Config") and dataclasses.is_dataclass(v) and k != "RunConfig"
+    )
+    cls = {"sft": sft.SFTConfig, "grpo_multi_intent": grpo_multi_intent.GRPOConfig}.get(name, cls)
+    with pytest.raises(SystemExit) as err:
+        parse_config(cls, ["--help"], presets_dir=mod.PRESETS_DIR)
+    assert err.value.code == 0
+    assert "(default: default)" in " ".join(capsys.readouterr().out.split())
+
+
 def test_resume_overridable_names_are_real_fields():
     for mod, cls in RECIPES[:2]:
         names = {n for n, _, _ in leaves(cls())}
@@ -95,6 +112,8 @@ def test_resume_overridable_names_are_real_fields():
 def test_a_flat_config_of_an_older_version_is_refused_clearly():
     with pytest.raises(ConfigError, match="flat"):
         config_from_dict(sft.SFTConfig, {"steps": 40, "lr": 5e-4, "dim": 32})
+    assert config_from_dict(sft.SFTConfig, {}) == sft.SFTConfig()  # an empty preset is not flat
+    assert config_from_dict(sft.SFTConfig, {"seed": 3}).seed == 3  # nor is one setting a top-level field
     with pytest.raises(ConfigError, match="optim"):
         config_from_dict(sft.SFTConfig, {"optim": {"stepz": 3}})
 
