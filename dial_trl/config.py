@@ -26,6 +26,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from dial_trl.distributed import DEFAULT_TIMEOUT_S, DEVICES
 from dial_trl.threads import DEFAULT_THREADS
 
 #: The top-level field that records which preset a config came from (a label: never compared on resume).
@@ -332,6 +333,12 @@ class RunConfig:
         DEFAULT_THREADS,
         "torch intra-op CPU threads; idle OpenMP threads sleep (OMP_WAIT_POLICY=PASSIVE), see dial_trl/threads.py",
         ge=1,
+    )
+    device: str = option(
+        "auto", "where the model runs: auto = CUDA when available; one GPU per torchrun process", choices=DEVICES
+    )
+    collective_timeout_s: float = option(
+        DEFAULT_TIMEOUT_S, "under torchrun: seconds a collective waits for a dead or stuck rank before failing", gt=0
     )
     log_every: int = option(50, "log training metrics every N steps", ge=1)
     checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)", ge=1)

@@ -68,6 +68,13 @@ EPISODE_INDEX = "episode_index"
 #: Per training frame, True for a counterfactual demonstration (another maneuver from a logged state), False for
 #: the logged driver; set at load time, not stored in the datasets.
 COUNTERFACTUAL = "demo.counterfactual"
+#: Optional inputs of :class:`dial_trl.objectives.FlowMatchingLoss`: the batch's randomness drawn by the caller
+#: (multi-process training draws it for the global batch and keeps its slice): flow time [B], noise [B, T, 2],
+#: the uniform [B] compared with p_drop, and the intent loss's denominator (logged frames per rank).
+FLOW_TIME = "flow.time"
+FLOW_NOISE = "flow.noise"
+FLOW_DROP_UNIFORM = "flow.drop_uniform"
+FLOW_INTENT_DENOMINATOR = "flow.intent_denominator"
 
 # Flow actor outputs.
 CHAIN = "flow.chain"

@@ -13,6 +13,10 @@ same way for SFT and GRPO:
 - :meth:`TrainingRun.save` — atomic checkpoints that never replace a good one with non-finite weights;
 - :meth:`TrainingRun.nan_stop` — stops on a non-finite loss or gradient, naming the last finite checkpoint;
 - :meth:`TrainingRun.finish` — final summary, lock released.
+
+Under torchrun (``dist``, :mod:`dial_trl.distributed`) rank 0 alone owns the run directory: it takes the lock,
+writes the config, metrics, W&B and checkpoints; the other ranks read the resumed checkpoint, log nothing, wait
+at a barrier after each checkpoint, and every rank stops together (a Ctrl-C or error on one is seen by all).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from tqdm import tqdm
 from dial_trl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from dial_trl.config import ConfigError, config_dict, config_from_dict, flat_config, save_config
 from dial_trl.data import DatasetError
+from dial_trl.distributed import Distributed
 from dial_trl.run_dir import RunDirError, RunDirLock, check_resume, record_changes
 from dial_trl.threads import configure_threads
 from dial_trl.training import (
@@ -52,8 +57,11 @@ class TrainingRun:
     overridden on resume), ``logger`` and ``bar`` (after :meth:`start`), ``saved_at`` (step of the last good
     checkpoint, or None)."""
 
-    def __init__(self, name: str, cfg: Any, run_dir: Path, lock: RunDirLock, unit: str) -> None:
+    def __init__(
+        self, name: str, cfg: Any, run_dir: Path, lock: RunDirLock | None, unit: str, dist: Distributed | None = None
+    ) -> None:
         self.name, self.cfg, self.run_dir, self.lock, self.unit = name, cfg, run_dir, lock, unit
+        self.dist = dist or Distributed()
         self.last_path = run_dir / CHECKPOINT_DIR / LAST
         self.payload: dict[str, Any] | None = None
         self.changes: dict[str, tuple[Any, Any]] = {}
@@ -64,18 +72,32 @@ class TrainingRun:
 
     @classmethod
     def open(
-        cls, name: str, cfg: Any, *, default_dir: str, resume_overridable: Sequence[str], unit: str
+        cls,
+        name: str,
+        cfg: Any,
+        *,
+        default_dir: str,
+        resume_overridable: Sequence[str],
+        unit: str,
+        dist: Distributed | None = None,
     ) -> TrainingRun:
         """Threads, seed, run directory (``cfg.run.dir`` or ``default_dir``) and, on resume, the checkpoint with
         its config checked against ``cfg`` (only ``resume_overridable`` fields named in
-        ``cfg.run.resume_override`` may differ)."""
+        ``cfg.run.resume_override`` may differ). Under torchrun (``dist``) rank 0 prepares the directory and the
+        others learn whether it could."""
+        dist = dist or Distributed()
         configure_threads(cfg.run.threads)
         torch.manual_seed(cfg.seed)
-        try:
-            run_dir, lock = prepare_run_dir(cfg.run.dir or default_dir, cfg.run.resume)
-        except RunDirError as err:
-            sys.exit(f"[{name}] error: {err}")
-        run = cls(name, cfg, run_dir, lock, unit)
+        run_dir, lock, error = Path(cfg.run.dir or default_dir), None, None
+        if dist.is_main:
+            try:
+                run_dir, lock = prepare_run_dir(cfg.run.dir or default_dir, cfg.run.resume)
+            except RunDirError as err:
+                error = str(err)
+        error = dist.broadcast_object(error)
+        if error is not None:
+            sys.exit(f"[{name}] error: {error}")
+        run = cls(name, cfg, run_dir, lock, unit, dist)
         if cfg.run.resume:
             with run.validating():
                 run.payload = load_checkpoint(run.last_path)
@@ -98,9 +120,15 @@ class TrainingRun:
             self.fail(err)
 
     def start(self, at: int, *, total: int, desc: str, saved_at: int | None = None) -> MetricLogger:
-        """Write the config and run records, open logger and progress bar at step ``at``, catch Ctrl-C."""
+        """Write the config and run records, open logger and progress bar at step ``at``, catch Ctrl-C (rank 0;
+        the other ranks get a logger that drops everything and no progress bar)."""
         cfg = self.cfg
         self.saved_at = saved_at
+        if not self.dist.is_main:
+            signal.signal(signal.SIGINT, self._request_stop)
+            self.logger = NullLogger()
+            self.bar = tqdm(total=total, initial=at, disable=True)
+            return self.logger
         save_config(cfg, self.run_dir / "config.json")
         record_changes(self.run_dir, at, self.changes)
         record_machine(self.run_dir, cfg.run.resume)
@@ -118,6 +146,12 @@ class TrainingRun:
     @property
     def stop_requested(self) -> bool:
         return self._stop
+
+    def log(self, step: int, metrics: dict[str, Any]) -> None:
+        """Log ``metrics`` of ``step`` (rank 0; under torchrun call it on every rank with values already reduced
+        across ranks)."""
+        if self.dist.is_main and self.logger is not None:
+            self.logger.log(step, metrics)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -149,16 +183,25 @@ class TrainingRun:
         bad = nonfinite_tensors(finite)
         if bad:
             self.nan_stop(f"non-finite values in {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}", at)
-        try:
-            save_checkpoint(path, payload())
-        except CheckpointError as err:
-            self.fail(err)
+        error = None
+        if self.dist.is_main:
+            try:
+                save_checkpoint(path, payload())
+            except CheckpointError as err:
+                error = err
+        if self.dist.enabled:
+            error = self.dist.broadcast_object(None if error is None else str(error))
+        if error is not None:
+            self.fail(error)
         if path == self.last_path:
             self.saved_at = at
         return path
 
     def step_done(self, at: int, *, every: int, total: int, checkpoint: Callable[[int], Any]) -> None:
-        """After step ``at``: checkpoint every ``every`` steps, at the end and on Ctrl-C (then exit 130)."""
+        """After step ``at``: checkpoint every ``every`` steps, at the end and on Ctrl-C (then exit 130). Under
+        torchrun a stop requested on any rank stops every rank at the same step."""
+        if self.dist.enabled:
+            self._stop = self.dist.any(self._stop)
         if at % every == 0 or at == total or self._stop:
             checkpoint(at)
         if self._stop:
@@ -174,4 +217,18 @@ class TrainingRun:
             self.bar.close()
         if self.logger is not None:
             self.logger.close(summary=summary)
-        self.lock.release()
+        if self.lock is not None:
+            self.lock.release()
+
+
+class NullLogger:
+    """What ranks other than 0 log to: nothing."""
+
+    def log(self, step: int, metrics: dict[str, Any]) -> None:
+        pass
+
+    def log_images(self, step: int, images: dict, captions: dict | None = None) -> None:
+        pass
+
+    def close(self, summary: dict[str, Any] | None = None) -> None:
+        pass

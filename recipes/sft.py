@@ -6,6 +6,7 @@
     python recipes/sft.py --optim.steps 2000 --optim.lr 1e-3   # any field can be overridden; --help lists them
     python recipes/sft.py --run.resume true        # continue runs/sft/<exp_name> from its last checkpoint
     python recipes/sft.py --config_path runs/sft/default/config.json   # a saved config, reproduced
+    torchrun --standalone --nproc_per_node 2 recipes/sft.py   # 2 processes (DDP; gloo on CPU, NCCL on GPUs)
 
 Presets are the YAML files in recipes/configs/sft/ (each holds only what it changes). Outputs in
 runs/sft/<exp_name>/: config.json (the resolved config, a valid --config_path), metrics.jsonl,
@@ -22,6 +23,7 @@ import dataclasses
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
 from dial_trl import keys
 from dial_trl.checkpoint import rng_state, set_rng_state
@@ -33,6 +35,7 @@ from dial_trl.config import (
     option,
     parse_config,
 )
+from dial_trl.distributed import init_distributed, shutdown
 from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
@@ -159,6 +162,23 @@ class SFTConfig:
     eval: EvalConfig = group(EvalConfig)
 
 
+def global_slice(batch: TensorDict, loss_fn: FlowMatchingLoss, shard: slice, world_size: int) -> TensorDict:
+    """This rank's slice of the global ``batch``, with the global batch's flow randomness (drawn here exactly as
+    one process would draw it) and the intent loss's denominator (logged frames over all ranks / world size),
+    so that averaging the ranks' gradients gives the single-process gradient."""
+    n = batch.batch_size[0]
+    t, noise, drop_u = loss_fn.draw_randomness(n)
+    logged = ~batch[keys.COUNTERFACTUAL].reshape(n).bool()
+    part = batch[shard].clone(False)
+    part.set(keys.FLOW_TIME, t[shard])
+    part.set(keys.FLOW_NOISE, noise[shard])
+    if drop_u is not None:
+        part.set(keys.FLOW_DROP_UNIFORM, drop_u[shard])
+    denominator = logged.sum().clamp(min=1).float() / world_size
+    part.set(keys.FLOW_INTENT_DENOMINATOR, denominator.expand(part.batch_size[0]).clone())
+    return part
+
+
 def main(argv: list[str] | None = None) -> Path:
     cfg: SFTConfig = parse_config(
         SFTConfig,
@@ -167,8 +187,18 @@ def main(argv: list[str] | None = None) -> Path:
         description=__doc__,
         epilog=f"resume-overridable: {', '.join(RESUME_OVERRIDABLE)}",
     )
+    try:
+        dist = init_distributed(cfg.run.device, timeout_s=cfg.run.collective_timeout_s)
+        shard = dist.shard(cfg.optim.batch_size, "--optim.batch_size (the global batch)")
+    except (ValueError, RuntimeError) as err:
+        raise SystemExit(f"[sft] error: {err}") from err
     run = TrainingRun.open(
-        "sft", cfg, default_dir=f"runs/sft/{cfg.run.exp_name}", resume_overridable=RESUME_OVERRIDABLE, unit="step"
+        "sft",
+        cfg,
+        default_dir=f"runs/sft/{cfg.run.exp_name}",
+        resume_overridable=RESUME_OVERRIDABLE,
+        unit="step",
+        dist=dist,
     )
     payload = run.payload
     with run.validating():  # everything is validated before anything in the run directory is rewritten
@@ -192,6 +222,12 @@ def main(argv: list[str] | None = None) -> Path:
     model_config = {**dataclasses.asdict(cfg.model), "image_keys": list(cfg.data.image_keys)}
     policy = make_policy(model_config, fit_normalizer(train))  # the statistics of what it trains on
     loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))
+    policy.to(dist.device)
+    train_loss = loss_fn
+    if dist.enabled:  # DDP over the loss module: its forward runs the policy, its backward all-reduces gradients
+        from torch.nn.parallel import DistributedDataParallel
+
+        train_loss = DistributedDataParallel(loss_fn)
     optim = cfg.optim
     optimizer = torch.optim.AdamW(
         policy.parameters(), lr=optim.lr, betas=optim.betas, eps=optim.eps, weight_decay=optim.weight_decay
@@ -208,7 +244,7 @@ def main(argv: list[str] | None = None) -> Path:
         scheduler.load_state_dict(payload["scheduler"])
         set_rng_state(payload["rng"], {"batches": batches})
         step, last_eval = payload["step"], payload.get("metrics", {})
-    logger = run.start(
+    run.start(
         step, total=optim.steps, desc=f"sft {cfg.run.exp_name}", saved_at=step if payload is not None else None
     )
     print(
@@ -243,9 +279,15 @@ def main(argv: list[str] | None = None) -> Path:
             idx = torch.randint(0, train.batch_size[0], (optim.batch_size,), generator=batches)
         else:
             idx = torch.multinomial(weights, optim.batch_size, replacement=True, generator=batches)
-        out = loss_fn(train[idx])
+        batch = train[idx]
+        if dist.enabled:  # every rank draws the global batch's randomness, keeps its slice (dial_trl.distributed)
+            batch = global_slice(batch, loss_fn, shard, dist.world_size)
+        out = train_loss(batch.to(dist.device))
         loss = out["loss_flow"] + out["loss_intent"]
-        if not torch.isfinite(loss):
+        if dist.enabled:
+            reduced = dist.mean({k: out[k].detach() for k in out.keys()})
+            out = {k: torch.tensor(v) for k, v in reduced.items()}
+        if not torch.isfinite(out["loss_flow"] + out["loss_intent"]):
             detail = f" (flow {out['loss_flow'].item()}, intent {out['loss_intent'].item()})"
             run.nan_stop("non-finite loss", step + 1, detail)
         optimizer.zero_grad(set_to_none=True)
@@ -257,7 +299,7 @@ def main(argv: list[str] | None = None) -> Path:
         step += 1
         run.bar.update(1)
         if step % cfg.run.log_every == 0:
-            logger.log(
+            run.log(
                 step,
                 {
                     "losses/flow": out["loss_flow"],
@@ -270,19 +312,24 @@ def main(argv: list[str] | None = None) -> Path:
             )
             run.bar.set_postfix(flow=f"{out['loss_flow'].item():.3f}", intent=f"{out['loss_intent'].item():.3f}")
         if step % cfg.eval.every == 0 or step == optim.steps:
-            last_eval = evaluate_on_pool(
-                policy,
-                pool,
-                held,
-                cfg_weight=cfg.eval.cfg_weight,
-                num_steps=cfg.eval.num_steps,
-                unconditional=cfg.loss.unconditional,
-                adherence_weights=cfg.eval.adherence_weights,
-            )
-            logger.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
-            run.bar.write(f"[sft] step {step}: " + console_summary(last_eval, cfg.eval.cfg_weight))
+            if dist.is_main:  # the single-process evaluation, on rank 0 (exactly its numbers); the others wait
+                last_eval = evaluate_on_pool(
+                    policy,
+                    pool,
+                    held,
+                    cfg_weight=cfg.eval.cfg_weight,
+                    num_steps=cfg.eval.num_steps,
+                    unconditional=cfg.loss.unconditional,
+                    adherence_weights=cfg.eval.adherence_weights,
+                )
+                run.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
+                run.bar.write(f"[sft] step {step}: " + console_summary(last_eval, cfg.eval.cfg_weight))
+            dist.barrier()
         run.step_done(step, every=cfg.run.checkpoint_every, total=optim.steps, checkpoint=checkpoint)
     run.finish(summary={f"final/{k}": v for k, v in last_eval.items()})
+    shutdown(dist)
+    if not dist.is_main:
+        return run.last_path
     print(f"[sft] final metrics: {last_eval}")
     print(f"[sft] run directory {run.run_dir.resolve()}; W&B offline files under {run.run_dir.resolve() / 'wandb'}")
     print(f"[sft] final checkpoint: {run.last_path.resolve()}")

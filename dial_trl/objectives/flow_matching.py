@@ -82,6 +82,21 @@ class FlowMatchingLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator: advantages are group-relative (or given)
 
+    def draw_randomness(
+        self, n: int, *, device: torch.device | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The randomness of a batch of ``n`` frames from torch's default generator, in the order
+        :meth:`forward` draws it: flow times [n], noise [n, 20, 2], dropout uniforms [n] (None when
+        unconditional). Multi-process training draws it for the global batch on every rank and passes each
+        rank's slice as ``flow.time`` / ``flow.noise`` / ``flow.drop_uniform``, so any world size trains on the
+        same samples as one process."""
+        t = flow_time.sample_training_time(
+            (n,), alpha=self.time_alpha, beta=self.time_beta, t_min=self.time_min, device=device
+        )
+        noise = torch.randn(n, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, device=device)
+        drop_u = None if self.unconditional else torch.rand(n, device=device)
+        return t, noise, drop_u
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = tensordict.reshape(-1)
         n = td.batch_size[0]
@@ -89,10 +104,11 @@ class FlowMatchingLoss(LossModule):
         actions = self.policy.normalizer.normalize_action(td.get(self.tensor_keys.action).float())
         labels = td.get(self.tensor_keys.intent).reshape(n).long()
         prefix = self.policy.encode(obs)
-        t = flow_time.sample_training_time(
-            (n,), alpha=self.time_alpha, beta=self.time_beta, t_min=self.time_min, device=actions.device
-        )
-        noise = torch.randn_like(actions)
+        t, noise, drop_u = td.get(keys.FLOW_TIME, None), td.get(keys.FLOW_NOISE, None), None
+        if t is None or noise is None:  # drawn here, in this order: time, noise, dropout uniforms
+            t, noise, drop_u = self.draw_randomness(n, device=actions.device)
+        else:
+            drop_u = td.get(keys.FLOW_DROP_UNIFORM, None)
         x_t = flow_time.interpolate(actions, noise, t)
         counterfactual = td.get(keys.COUNTERFACTUAL, None)
         logged = (
@@ -103,14 +119,18 @@ class FlowMatchingLoss(LossModule):
         if self.unconditional:
             drop = torch.ones(n, dtype=torch.bool, device=actions.device)
         else:  # counterfactual demonstrations always keep their intent: NULL stays the logged driver's branch
-            drop = (torch.rand(n, device=actions.device) < self.p_drop) & logged
+            if drop_u is None:
+                drop_u = torch.rand(n, device=actions.device)
+            drop = (drop_u.reshape(n) < self.p_drop) & logged
         cond = torch.where(drop, torch.full_like(labels, NULL_INTENT), labels)
         v = self.policy.velocity(prefix, x_t, t, cond)
         loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()
         logits = self.policy.intent_logits(prefix)
         # the classifier learns the logged driver's intent only (counterfactual frames share its observation)
         ce = nn.functional.cross_entropy(logits, labels, reduction="none")
-        loss_intent = self.intent_coef * (ce * logged).sum() / logged.sum().clamp(min=1)
+        denominator = td.get(keys.FLOW_INTENT_DENOMINATOR, None)
+        denominator = logged.sum().clamp(min=1) if denominator is None else denominator.reshape(-1)[0]
+        loss_intent = self.intent_coef * (ce * logged).sum() / denominator
         return TensorDict(
             {
                 "loss_flow": loss_flow,
