@@ -1,7 +1,7 @@
 """Closed-loop driving in highway-env: does a better open-loop RFS drive better? (issue #16)
 
     python recipes/closed_loop.py --checkpoint runs/grpo/multi/checkpoints/best.pt
-    python recipes/closed_loop.py --policy demonstrator          # or constant_velocity, stand_still
+    python recipes/closed_loop.py --policy demonstrator          # or log_replay, constant_velocity, stand_still
     python recipes/closed_loop.py --checkpoint PATH --intent lane_change_left   # one intent for every plan
     python recipes/closed_loop.py --preset smoke --policy stand_still           # < 60 s (tests)
 
@@ -59,7 +59,7 @@ class ClosedLoopConfig:
                 f"--checkpoint drives with the checkpoint; it cannot be combined with --policy {self.policy}"
             )
         if not self.checkpoint and self.policy in ("", "checkpoint"):
-            problems.append("give --checkpoint PATH, or --policy demonstrator|constant_velocity|stand_still")
+            problems.append("give --checkpoint PATH, or --policy demonstrator|log_replay|constant_velocity|stand_still")
         if self.checkpoint and not Path(self.checkpoint).is_file():
             problems.append(f"--checkpoint {self.checkpoint}: no such file")
         if self.intent and not self.checkpoint:

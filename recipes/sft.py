@@ -244,9 +244,7 @@ def main(argv: list[str] | None = None) -> Path:
         scheduler.load_state_dict(payload["scheduler"])
         set_rng_state(payload["rng"], {"batches": batches})
         step, last_eval = payload["step"], payload.get("metrics", {})
-    run.start(
-        step, total=optim.steps, desc=f"sft {cfg.run.exp_name}", saved_at=step if payload is not None else None
-    )
+    run.start(step, total=optim.steps, desc=f"sft {cfg.run.exp_name}", saved_at=step if payload is not None else None)
     print(
         f"[sft] {sum(p.numel() for p in policy.parameters()) / 1e6:.2f} M parameters, "
         f"{train.batch_size[0]} training frames, {pool.batch_size[0]} pool frames ({int(held.sum())} held out)"

@@ -9,6 +9,8 @@ history, speed, routing command, BEV raster, numpy arrays) every 0.5 s and retur
 - :class:`CheckpointPolicy`: an SFT or GRPO checkpoint, deployed as everywhere else
   (:func:`dial_trl.policy.deployment.deploy`: classifier intent + CFG, or NULL for ordinary SFT; or one forced
   intent for every plan);
+- :class:`LogReplay`: the demonstrator's own next 5 s (from the reference route) as the plan, tracked by the
+  controller — what the controller alone costs, since the plans are the logged driver's;
 - :class:`ConstantVelocity`: the current velocity held for 5 s (in the ego frame);
 - :class:`StandStill`: every plan stays where the ego is (it brakes to a stop and stays).
 
@@ -25,7 +27,7 @@ import numpy as np
 
 from dial_trl import keys
 
-POLICY_KINDS = ("checkpoint", "demonstrator", "constant_velocity", "stand_still")
+POLICY_KINDS = ("checkpoint", "demonstrator", "log_replay", "constant_velocity", "stand_still")
 _TIMES = np.arange(1, keys.FUTURE_STEPS + 1) * 0.25
 
 
@@ -50,6 +52,25 @@ class Demonstrator:
 
     def plan(self, observation: Mapping[str, np.ndarray]) -> Plan | None:
         return None
+
+
+class LogReplay:
+    """Plan the demonstrator's next 5 s from where the ego is matched on the reference route (the runner calls
+    :meth:`set_reference_future` before every plan)."""
+
+    name = "log_replay"
+    drives_itself = False
+
+    def __init__(self) -> None:
+        self._future: np.ndarray | None = None
+
+    def set_reference_future(self, future_ego: np.ndarray) -> None:
+        self._future = np.asarray(future_ego, dtype=np.float32)
+
+    def plan(self, observation: Mapping[str, np.ndarray]) -> Plan:
+        if self._future is None:
+            raise RuntimeError("log_replay needs the reference future (set_reference_future) before each plan")
+        return Plan(self._future)
 
 
 class ConstantVelocity:
@@ -139,6 +160,9 @@ class PolicySpec:
             return CheckpointPolicy(
                 self.checkpoint, cfg_weight=self.cfg_weight, num_steps=self.num_steps, intent=self.intent
             )
-        return {"demonstrator": Demonstrator, "constant_velocity": ConstantVelocity, "stand_still": StandStill}[
-            self.kind
-        ]()
+        return {
+            "demonstrator": Demonstrator,
+            "log_replay": LogReplay,
+            "constant_velocity": ConstantVelocity,
+            "stand_still": StandStill,
+        }[self.kind]()

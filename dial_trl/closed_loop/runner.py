@@ -173,6 +173,10 @@ def run_episode(
                 obs = make_observation(sim.log(), road_map, sim.step, route.route_command())
                 if on_observation is not None:
                     on_observation(sim.step, obs)
+                if hasattr(policy, "set_reference_future"):  # log replay: the demonstrator's next 5 s
+                    j = route.index + np.arange(1, keys.FUTURE_STEPS + 1) * (SIM_HZ // 4)
+                    fut = reference[np.minimum(j, len(reference) - 1), :2]
+                    policy.set_reference_future(to_ego(fut, xy, heading))
                 plan = policy.plan(obs)
                 if not policy.drives_itself:
                     traj = np.asarray(plan.trajectory, dtype=float)

@@ -266,3 +266,13 @@ def test_report_rows_pool_seeds_and_correlation_by_hand(tmp_path):
     )
     assert r["progress_m"] == pytest.approx(by_hand) and math.isnan(pearson([1.0, 2.0], [3.0, 4.0]))
     assert plot_rfs_vs_driving([a, b, c], tmp_path / "s.png") == r and (tmp_path / "s.png").stat().st_size > 1000
+
+
+def test_log_replay_tracks_the_demonstrator_on_the_highway():
+    """The controller alone: replaying the demonstrator's own future as plans stays on the road, does not collide
+    and makes the demonstrator's progress to within 2%."""
+    from dial_trl.closed_loop import LogReplay
+
+    r = run_episode(LogReplay(), EpisodeSpec("highway", EVAL_SEED_BASE + 1), rate_plans_every=0)
+    assert r["collision"] == 0.0 and r["off_road"] == 0.0
+    assert r["progress_m"] == pytest.approx(r["reference_progress_m"], rel=0.02)
