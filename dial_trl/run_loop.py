@@ -58,7 +58,7 @@ class TrainingRun:
     checkpoint, or None)."""
 
     def __init__(
-        self, name: str, cfg: Any, run_dir: Path, lock: RunDirLock | None, unit: str, dist: Distributed | None = None
+        self, name: str, cfg: Any, run_dir: Path, lock: RunDirLock | None, unit: str, *, dist: Distributed | None = None
     ) -> None:
         self.name, self.cfg, self.run_dir, self.lock, self.unit = name, cfg, run_dir, lock, unit
         self.dist = dist or Distributed()
@@ -97,7 +97,7 @@ class TrainingRun:
         error = dist.broadcast_object(error)
         if error is not None:
             sys.exit(f"[{name}] error: {error}")
-        run = cls(name, cfg, run_dir, lock, unit, dist)
+        run = cls(name, cfg, run_dir, lock, unit, dist=dist)
         if cfg.run.resume:
             with run.validating():
                 run.payload = load_checkpoint(run.last_path)
