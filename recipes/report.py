@@ -24,12 +24,11 @@ import sys
 from pathlib import Path
 
 from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
-from dial_trl.closed_loop.results import policy_settings, read_episodes, run_closed_loop
 from dial_trl.config import config_dict, config_from_dict, option, parse_config
 from dial_trl.evaluation.cache import EvalCache
-from dial_trl.evaluation.closed_loop_report import ClosedLoopEntry
+from dial_trl.evaluation.closed_loop_report import drive
 from dial_trl.evaluation.report import ReportInputs, code_version, write_report
-from dial_trl.evaluation.run_metrics import HELD_OUT, training_machines
+from dial_trl.evaluation.run_metrics import training_machines
 from dial_trl.evaluation.suite import evaluate_checkpoints
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.orchestration import run_recipe
@@ -110,22 +109,15 @@ def closed_loop_inputs(
     for label, runs in policies:
         for slug, spec, run_dir in runs:
             video = label == "multi" and slug.endswith("-s0")
-            summary = run_closed_loop(
+            entry, summary = drive(
+                label if len(runs) == 1 else f"{label} {slug[-2:]}",
                 spec,
-                recorded if video else episodes,
                 root / f"{prefix}{slug}",
-                settings={"policy": policy_settings(spec), "episodes_per_scenario": cfg.closed_loop_episodes},
+                recorded if video else episodes,
+                run_dir=run_dir,
                 workers=cfg.closed_loop_workers,
-                overwrite=True,
                 reference_dir=root.parent / "reference-cache",
             )
-            eps = read_episodes(root / f"{prefix}{slug}")
-            eps = [e for e in eps if "error" not in e]
-            rfs = None
-            if run_dir is not None:
-                evals = [r for r in read_metrics(run_dir) if HELD_OUT in r]
-                rfs = float(evals[-1][HELD_OUT]) if evals else None
-            entry = ClosedLoopEntry(label if len(runs) == 1 else f"{label} {slug[-2:]}", eps, rfs, summary["failed"])
             rows.setdefault(label, []).append(entry)
             if run_dir is not None:
                 points.append(entry)

@@ -30,15 +30,12 @@ def main(argv: list[str] | None = None) -> Path:
     args = p.parse_args(argv)
 
     from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
-    from dial_trl.closed_loop.results import policy_settings, read_episodes, run_closed_loop
     from dial_trl.evaluation.closed_loop_report import (
-        ClosedLoopEntry,
         closed_loop_section,
+        drive,
         plot_rfs_vs_driving,
         rfs_driving_correlations,
     )
-    from dial_trl.evaluation.run_metrics import HELD_OUT
-    from dial_trl.training import read_metrics
 
     pairs = []
     for item in args.checkpoints:
@@ -50,29 +47,22 @@ def main(argv: list[str] | None = None) -> Path:
     episodes = closed_loop_episodes(args.episodes)
     rows, points = {}, []
     for label, spec, run_dir in pairs:
-        d = args.runs_root / f"compare-{label}"
-        summary = run_closed_loop(
+        entry, _ = drive(
+            label,
             spec,
+            args.runs_root / f"compare-{label}",
             episodes,
-            d,
-            settings={"policy": policy_settings(spec), "episodes_per_scenario": args.episodes},
+            run_dir=run_dir,
             workers=args.workers,
-            overwrite=True,
             reference_dir=args.runs_root / "reference-cache",
         )
-        rfs = None
-        if run_dir is not None and (run_dir / "metrics.jsonl").exists():
-            evals = [r for r in read_metrics(run_dir) if HELD_OUT in r]
-            rfs = float(evals[-1][HELD_OUT]) if evals else None
-        entry = ClosedLoopEntry(label, [e for e in read_episodes(d) if "error" not in e], rfs, summary["failed"])
         rows[label] = [entry]
         if run_dir is not None:
             points.append(entry)
     args.out.mkdir(parents=True, exist_ok=True)
-    corr = plot_rfs_vs_driving(points, args.out / "closed_loop_vs_rfs.png") if points else {}
-    lines = closed_loop_section(
-        rows, points, corr or rfs_driving_correlations(points), episodes_per_scenario=args.episodes
-    )
+    if points:
+        plot_rfs_vs_driving(points, args.out / "closed_loop_vs_rfs.png")
+    lines = closed_loop_section(rows, points, rfs_driving_correlations(points), episodes_per_scenario=args.episodes)
     held = [
         f"- `{label}`: `{spec.checkpoint}` (held-out RFS {entry[0].held_out_rfs})"
         for (label, spec, _), entry in zip(pairs, rows.values(), strict=True)

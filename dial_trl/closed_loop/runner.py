@@ -209,8 +209,7 @@ def run_episode(
     log = sim.log()
     end = sim.step
     progress = route.progress(log.ego[end, :2]) - progress0
-    ref_route = ReferenceRoute(reference, handover)
-    ref_progress = float(ref_route.s[min(last, len(reference) - 1)] - ref_route.s[handover])
+    ref_progress = float(route.s[min(last, len(reference) - 1)] - route.s[handover])
     if policy.drives_itself:  # its executed future is its plan
         for p in plans:
             if p.step + FUTURE_SPAN <= end:

@@ -18,7 +18,9 @@ from typing import Any
 import numpy as np
 
 from dial_trl.closed_loop.metrics import aggregate
-from dial_trl.closed_loop.results import TABLE_COLUMNS, cell
+from dial_trl.closed_loop.policies import PolicySpec
+from dial_trl.closed_loop.results import TABLE_COLUMNS, cell, policy_settings, read_episodes, run_closed_loop
+from dial_trl.closed_loop.runner import EpisodeSpec
 from dial_trl.evaluation.plots import markdown_table
 
 
@@ -30,6 +32,45 @@ class ClosedLoopEntry:
     episodes: list[dict[str, Any]]
     held_out_rfs: float | None = None
     failed: int = 0
+
+
+def final_held_out_rfs(run_dir: Path) -> float | None:
+    """The held-out RFS of a training run's last evaluation (its last checkpoint's open-loop score)."""
+    from dial_trl.evaluation.run_metrics import HELD_OUT
+    from dial_trl.training import read_metrics
+
+    if not (Path(run_dir) / "metrics.jsonl").exists():
+        return None
+    evals = [r for r in read_metrics(run_dir) if HELD_OUT in r]
+    return float(evals[-1][HELD_OUT]) if evals else None
+
+
+def drive(
+    label: str,
+    spec: PolicySpec,
+    out_dir: Path,
+    episodes: Sequence[EpisodeSpec],
+    *,
+    run_dir: Path | None = None,
+    workers: int = 2,
+    reference_dir: Path | None = None,
+) -> tuple[ClosedLoopEntry, dict[str, Any]]:
+    """Drive ``spec`` on ``episodes`` into ``out_dir`` (resumable; driven again when the checkpoint changed) →
+    its :class:`ClosedLoopEntry` (with the open-loop RFS of ``run_dir``, the checkpoint's training run) and the
+    run's summary."""
+    per_scenario = max(sum(e.scenario == episodes[0].scenario for e in episodes), 1)
+    summary = run_closed_loop(
+        spec,
+        episodes,
+        out_dir,
+        settings={"policy": policy_settings(spec), "episodes_per_scenario": per_scenario},
+        workers=workers,
+        overwrite=True,
+        reference_dir=reference_dir,
+    )
+    eps = [e for e in read_episodes(out_dir) if "error" not in e]
+    rfs = final_held_out_rfs(run_dir) if run_dir is not None else None
+    return ClosedLoopEntry(label, eps, rfs, summary["failed"]), summary
 
 
 def pearson(x: Sequence[float], y: Sequence[float]) -> float:
