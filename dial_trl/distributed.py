@@ -8,10 +8,14 @@ returns the single-process context, and nothing below changes what a single proc
 
 What the recipes shard and what they replicate:
 
-- every rank holds the whole model and optimizer (DDP: gradients are averaged by all-reduce after each
-  backward), the same data tables, and draws the *global* batch's indices and randomness from the same seeded
-  streams, keeping only its own contiguous slice — so for a fixed global batch the update is the single-process
-  update up to the floating-point order of the all-reduce, at any world size;
+- every rank holds the whole model and optimizer, the same data tables, and draws the *global* batch's indices
+  and randomness from the same seeded streams, keeping only its own contiguous slice — so for a fixed global
+  batch the update is the single-process update up to the floating-point order of the all-reduce, at any world
+  size, and the RNG state saved in a checkpoint is the same on every rank (a run resumes at another world size);
+- SFT averages gradients with DDP (equal per-rank batches). GRPO (a scene group never spans two ranks; each
+  minibatch is a set of whole groups of the global batch, so a rank may hold more or fewer of them, or none)
+  weights each rank's loss by its share of the minibatch and sums the gradients with one all-reduce
+  (:meth:`Distributed.sum_gradients`);
 - rank 0 alone writes the run directory (config, metrics, W&B, checkpoints) and evaluates; the others wait at a
   barrier;
 - the training metrics of a step are averaged over ranks before they are logged.
@@ -22,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -91,6 +95,54 @@ class Distributed:
             torch.distributed.all_reduce(vals)
             vals = vals.cpu() / self.world_size
         return dict(zip(names, vals.tolist(), strict=True))
+
+    def sum(self, metrics: Mapping[str, float | torch.Tensor]) -> dict[str, float]:
+        """Each value summed over ranks (one all-reduce), e.g. shares of a mean weighted by each rank's part."""
+        import torch
+
+        names = list(metrics)
+        vals = torch.tensor([float(metrics[k]) for k in names], dtype=torch.float64)
+        if self.enabled:
+            vals = vals.to(self.device)
+            torch.distributed.all_reduce(vals)
+            vals = vals.cpu()
+        return dict(zip(names, vals.tolist(), strict=True))
+
+    def max(self, value: float) -> float:
+        """The largest ``value`` over ranks."""
+        import torch
+
+        if not self.enabled:
+            return value
+        t = torch.tensor([float(value)], dtype=torch.float64, device=self.device)
+        torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+        return float(t.item())
+
+    def sum_gradients(self, parameters: Iterable[torch.nn.Parameter]) -> None:
+        """Sum every parameter's gradient over ranks, in place (one all-reduce of the flattened gradients).
+
+        For losses a rank has already weighted by its share of the global batch, so that the sum is the
+        single-process gradient even when the ranks hold unequal parts of it (GRPO's group-atomic minibatches).
+        A rank without a gradient for a parameter (it held no sample of the minibatch) adds zeros; a parameter no
+        rank has a gradient for keeps none, as in one process (Adam skips it rather than decaying its moments).
+        """
+        import torch
+
+        params = list(parameters)
+        if not self.enabled or not params:
+            return
+        has = torch.tensor([p.grad is not None for p in params], dtype=torch.float32, device=self.device)
+        torch.distributed.all_reduce(has)
+        used = [p for p, h in zip(params, has.tolist(), strict=True) if h > 0]
+        if not used:
+            return
+        flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in used])
+        torch.distributed.all_reduce(flat)
+        offset = 0
+        for p in used:
+            n = p.numel()
+            p.grad = flat[offset : offset + n].view_as(p).clone()
+            offset += n
 
     def any(self, flag: bool) -> bool:
         """True on every rank when ``flag`` is True on any (a stop request, a non-finite value)."""

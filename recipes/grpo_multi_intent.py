@@ -6,10 +6,17 @@
     python recipes/grpo_multi_intent.py --preset smoke                   # < 60 s end to end (tests)
     python recipes/grpo_multi_intent.py --run.resume true                # continue runs/grpo/<exp_name>
     python recipes/grpo_multi_intent.py --config_path runs/grpo/default/config.json   # a saved config, reproduced
+    torchrun --standalone --nproc_per_node 2 recipes/grpo_multi_intent.py    # 2 processes, 2 scene groups each
 
 Presets are the YAML files in recipes/configs/grpo/. Outputs in runs/grpo/<exp_name>/: config.json (the resolved
 config, a valid --config_path), metrics.jsonl (iteration-wise training and eval metrics), checkpoints/last.pt and
 checkpoints/best.pt (the highest held-out RFS: the selected checkpoint), wandb/.
+
+Under torchrun each rank collects its share of the iteration's scene groups (a group's K samples never span two
+ranks, so advantages stay local), replays its own chains and the frozen reference on them, and the ranks' loss
+gradients are summed with one all-reduce, each weighted by its share of the minibatch; every random number is
+drawn for the global batch on every rank, so the update is the single-process one at any world size and a
+checkpoint resumes at another (dial_trl/distributed.py). Rank 0 evaluates and writes the run directory.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ import sys
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from torchrl._utils import timeit
 from tqdm import tqdm
 
@@ -37,6 +45,7 @@ from dial_trl.config import (
     option,
     parse_config,
 )
+from dial_trl.distributed import Distributed, init_distributed, shutdown
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
@@ -185,6 +194,37 @@ class GRPOConfig:
     eval: GRPOEvalConfig = group(GRPOEvalConfig)
 
 
+def minibatch_loss(
+    loss_fn: MultiIntentGRPOLoss, batch: TensorDictBase, groups: torch.Tensor, dist: Distributed
+) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+    """The GRPO loss of the minibatch of scene groups ``groups`` (indices into the global batch) → (its outputs,
+    the loss to backpropagate, or None when this rank holds none of its groups).
+
+    One process: ``loss_fn(batch[groups])``. Under torchrun this rank holds groups r·g … (r + 1)·g − 1 of the
+    global batch (``g`` its own count); it computes the loss on those in the minibatch and weights it by their
+    share of the minibatch, so that summing the ranks' gradients (:meth:`Distributed.sum_gradients`) gives the
+    one-process gradient of the mean over all its samples. The outputs are the same weighted sums; ``ratio_std``
+    and ``ess`` are rebuilt from the global first and second moments of the ratio (population std, as the loss).
+    """
+    if not dist.enabled:
+        out = loss_fn(batch[groups])
+        return {k: v.detach() for k, v in out.items()}, out["loss_objective"] + out["loss_kl_ref"]
+    g = batch.batch_size[0]
+    mine = groups[(groups >= dist.rank * g) & (groups < (dist.rank + 1) * g)] - dist.rank * g
+    share = mine.numel() / groups.numel()
+    loss, local = None, dict.fromkeys([*loss_fn.out_keys, "ratio_sq_mean"], 0.0)
+    if mine.numel():
+        out = loss_fn(batch[mine.to(batch.device)])
+        loss = (out["loss_objective"] + out["loss_kl_ref"]) * share
+        local = {k: float(out[k].detach()) * share for k in loss_fn.out_keys}
+        local["ratio_sq_mean"] = (float(out["ratio_std"]) ** 2 + float(out["ratio_mean"]) ** 2) * share  # E[r^2]
+    total = dist.sum(local)
+    mean, sq = total["ratio_mean"], total.pop("ratio_sq_mean")
+    total["ratio_std"] = max(sq - mean**2, 0.0) ** 0.5
+    total["ess"] = min(mean**2 / sq, 1.0) if sq > 0 else 0.0  # (sum r)^2 / (n sum r^2)
+    return {k: torch.tensor(v) for k, v in total.items()}, loss
+
+
 def main(argv: list[str] | None = None) -> Path:
     cfg: GRPOConfig = parse_config(
         GRPOConfig,
@@ -198,12 +238,18 @@ def main(argv: list[str] | None = None) -> Path:
             f"[grpo] no SFT checkpoint at {cfg.init.sft_checkpoint}: run `python recipes/sft.py` first "
             "(or pass --init.sft_checkpoint PATH)"
         )
+    try:
+        dist = init_distributed(cfg.run.device, timeout_s=cfg.run.collective_timeout_s)
+        dist.shard(cfg.groups.scenes_per_batch, "--groups.scenes_per_batch (scene groups per iteration, all ranks)")
+    except (ValueError, RuntimeError) as err:
+        raise SystemExit(f"[grpo] error: {err}") from err
     run = TrainingRun.open(
         "grpo",
         cfg,
         default_dir=f"runs/grpo/{cfg.run.exp_name}",
         resume_overridable=RESUME_OVERRIDABLE,
         unit="iteration",
+        dist=dist,
     )
     payload, best_path = run.payload, run.run_dir / CHECKPOINT_DIR / "best.pt"
     with run.validating():  # everything is validated before anything in the run directory is rewritten
@@ -230,7 +276,7 @@ def main(argv: list[str] | None = None) -> Path:
                 build_missing=False,
             )
     unconditional = bool(sft.get("unconditional"))
-    if unconditional and cfg.groups.strategy != "none":
+    if unconditional and cfg.groups.strategy != "none" and dist.is_main:
         print(
             "[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline); the plain "
             "Flow-GRPO control on it is --groups.strategy none"
@@ -246,7 +292,11 @@ def main(argv: list[str] | None = None) -> Path:
         make_reward_fn(cfg.reward.variant, cfg.reward.floor),
         image_keys=tuple(policy.image_keys),
         seed=cfg.seed,
+        device=dist.device,
+        rank=dist.rank,
+        world_size=dist.world_size,
     )
+    policy.to(dist.device)
     sampler = cfg.sampler
     actor = IntentFlowActor(
         policy,
@@ -265,6 +315,8 @@ def main(argv: list[str] | None = None) -> Path:
         samples_per_intent=s,
         intent_predictor=actor.predict_intent,
         seed=cfg.seed,
+        rank=dist.rank,
+        world_size=dist.world_size,
     )
     optim = cfg.optim
     optimizer = torch.optim.Adam(
@@ -309,19 +361,22 @@ def main(argv: list[str] | None = None) -> Path:
         )
 
     def run_eval(at: int) -> None:
-        with timeit("eval"):
-            metrics = evaluate_on_pool(
-                policy,
-                pool,
-                held,
-                cfg_weight=cfg.eval.cfg_weight,
-                num_steps=cfg.eval.num_steps,
-                unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
-                adherence_weights=cfg.eval.adherence_weights,
-                best_of=False,
-            )
-        logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
-        tqdm.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
+        metrics = None
+        if dist.is_main:  # the single-process evaluation on rank 0 (exactly its numbers); the others wait for them
+            with timeit("eval"):
+                metrics = evaluate_on_pool(
+                    policy,
+                    pool,
+                    held,
+                    cfg_weight=cfg.eval.cfg_weight,
+                    num_steps=cfg.eval.num_steps,
+                    unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
+                    adherence_weights=cfg.eval.adherence_weights,
+                    best_of=False,
+                )
+            logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
+            tqdm.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
+        metrics = dist.broadcast_object(metrics)  # every rank keeps the same best and saves it together
         if metrics["rfs/held_out"] > best["rfs/held_out"]:
             best.update(metrics, iteration=at)
             checkpoint(best_path, at)
@@ -333,40 +388,48 @@ def main(argv: list[str] | None = None) -> Path:
         with timeit("collect"):
             batch = collector.next()  # [G, K]: intents, chains, stored log-probs, rewards
         if it == 0:
-            err = check_replay(actor, batch)
-            tqdm.write(f"[grpo] replay check passed: max |log ratio| = {err:.2e} before the first update")
+            err = dist.max(check_replay(actor, batch))
+            if dist.is_main:
+                tqdm.write(f"[grpo] replay check passed: max |log ratio| = {err:.2e} before the first update")
         batch.set(keys.REWARD, batch.get(("next", keys.REWARD)).squeeze(-1))
         stats = []
         with timeit("update"):
             for _ in range(optim.update_epochs):
-                for mb in torch.randperm(batch.batch_size[0], generator=collector.generator).chunk(optim.minibatches):
-                    out = loss_fn(batch[mb])
-                    loss = out["loss_objective"] + out["loss_kl_ref"]
-                    if not torch.isfinite(loss):
+                groups = cfg.groups.scenes_per_batch  # all ranks': the minibatches are drawn over the global batch
+                for mb in torch.randperm(groups, generator=collector.generator).chunk(optim.minibatches):
+                    out, loss = minibatch_loss(loss_fn, batch, mb, dist)
+                    if not torch.isfinite(out["loss_objective"] + out["loss_kl_ref"]):
                         detail = f" ({out['loss_objective'].item()} + {out['loss_kl_ref'].item()})"
                         run.nan_stop("non-finite loss", it + 1, detail)
                     optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
+                    if loss is not None:
+                        loss.backward()
+                    dist.sum_gradients(policy.parameters())
                     grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), optim.grad_clip)
                     run.check_finite(it + 1, **{"gradient norm": grad_norm})
                     optimizer.step()
-                    stats.append({**{k: float(v.detach()) for k, v in out.items()}, "grad_norm": float(grad_norm)})
+                    stats.append({**{k: float(v) for k, v in out.items()}, "grad_norm": float(grad_norm)})
         it += 1
         run.bar.update(1)
         mean = {k: sum(d[k] for d in stats) / len(stats) for k in stats[0]}
         phases = timeit.todict(percall=False)
         if it % cfg.run.log_every == 0 or it == optim.iterations:
-            logger.log(
-                it,
+            shared = dist.mean(  # equal shares per rank: the mean of the ranks' means is the global mean
                 {
-                    **{f"losses/{k}": v for k, v in mean.items() if k.startswith("loss")},
-                    **{f"train/{k}": v for k, v in mean.items() if not k.startswith("loss")},
                     "train/reward": batch.get(keys.REWARD).mean(),
                     "train/rfs": batch.get(("next", keys.RFS)).mean(),
                     "time/collect_s": phases["collect"],
                     "time/policy_s": collector.timings["policy"],
                     "time/reward_s": collector.timings["env_step"],
                     "time/update_s": phases["update"],
+                }
+            )
+            logger.log(
+                it,
+                {
+                    **{f"losses/{k}": v for k, v in mean.items() if k.startswith("loss")},
+                    **{f"train/{k}": v for k, v in mean.items() if not k.startswith("loss")},
+                    **shared,
                 },
             )
         run.bar.set_postfix(reward=f"{float(batch.get(keys.REWARD).mean()):.2f}", clip=f"{mean['clip_fraction']:.2f}")
@@ -379,6 +442,9 @@ def main(argv: list[str] | None = None) -> Path:
             checkpoint=lambda at: checkpoint(run.last_path, at),
         )
     run.finish(summary={f"best/{k}": v for k, v in best.items()})
+    shutdown(dist)
+    if not dist.is_main:
+        return best_path
     print(
         f"[grpo] selected (best held-out) checkpoint: {best_path.resolve()} at iteration {best['iteration']}: "
         f"held-out RFS {best['rfs/held_out']:.3f}, full {best.get('rfs/full', float('nan')):.3f}"

@@ -19,6 +19,13 @@ once when it shares prefixes along the last dim (:class:`~dial_trl.policy.actor.
 
 Any env with batch size [G, K] whose observations are constant along K, and any policy that reads ``intent``,
 can be used; ``gt``/``top_rater`` need the env to expose those intents, ``predicted`` needs ``intent_predictor``.
+
+Multi-process (torchrun, issue #18): with ``world_size`` N each rank's env holds its G/N groups of the global
+batch (:class:`~dial_trl.envs.SceneBanditEnv` with ``rank``/``world_size``); the collector of rank r then draws
+every random number of the *global* batch — the random strategy's intents and the policy's sampling noise (a
+policy whose ``forward`` takes ``shard``, :class:`~dial_trl.policy.samplers.NoiseShard`) — and keeps its rows.
+Each sample therefore gets what one process would have drawn for it, and the generator state is the same on
+every rank and at every world size.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from torchrl.envs import EnvBase
 
 from dial_trl import keys
 from dial_trl.intents import NULL_INTENT, NUM_INTENTS
+from dial_trl.policy.samplers import NoiseShard
 
 STRATEGIES = ("multi", "gt", "predicted", "top_rater", "random", "none")
 
@@ -90,6 +98,7 @@ class MultiIntentCollector(BaseCollector):
         intent_predictor: td [G] → intents [G], for ``"predicted"``.
         total_batches: stop after this many batches (−1: never).
         seed: seed of the policy's sampling noise and of the random strategy.
+        rank, world_size: this process's place in a torchrun job; the env holds this rank's groups (module doc).
     """
 
     def __init__(
@@ -103,6 +112,8 @@ class MultiIntentCollector(BaseCollector):
         intent_predictor: Callable[[TensorDictBase], torch.Tensor] | None = None,
         total_batches: int = -1,
         seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
     ):
         super().__init__()
         c, s = intent_layout(strategy, num_intents, samples_per_intent)
@@ -123,7 +134,14 @@ class MultiIntentCollector(BaseCollector):
         self._batches = 0
         self.generator = torch.Generator().manual_seed(seed)
         forward = getattr(policy, "forward", policy)
-        self._policy_takes_generator = "generator" in inspect.signature(forward).parameters
+        params = inspect.signature(forward).parameters
+        self._policy_takes_generator = "generator" in params
+        if world_size > 1 and not ("generator" in params and "shard" in params):
+            raise ValueError(
+                "a multi-process collector needs a policy whose forward takes generator= and shard= (e.g. "
+                "IntentFlowActor), so that every rank draws the global batch's noise and keeps its rows"
+            )
+        self.rank, self.world_size = rank, world_size
         self.timings: dict[str, float] = {}
 
     def _scene_intent(self, td: TensorDictBase) -> torch.Tensor | None:
@@ -139,20 +157,25 @@ class MultiIntentCollector(BaseCollector):
     def rollout(self) -> TensorDictBase:
         """One batch of groups: reset → assign intents → sample → score."""
         td = self.env.reset()
-        g = td.batch_size[0]
-        intents, sample = assign_intents(
-            self.strategy,
-            g,
-            self.num_intents,
-            self.samples_per_intent,
-            scene_intent=self._scene_intent(td),
-            generator=self.generator,
-        )
+        g, k = td.batch_size
+        rows = slice(self.rank * g, (self.rank + 1) * g)  # this rank's groups of the global batch
+        if self.strategy == "random":  # drawn for the global batch, this rank's rows kept (module doc)
+            intents, sample = assign_intents(
+                "random", g * self.world_size, self.num_intents, self.samples_per_intent, generator=self.generator
+            )
+            intents, sample = intents[rows], sample[rows]
+        else:
+            intents, sample = assign_intents(
+                self.strategy, g, self.num_intents, self.samples_per_intent, scene_intent=self._scene_intent(td)
+            )
         td.set(keys.INTENT, intents.unsqueeze(-1).to(td.device))
         td.set(keys.SAMPLE_INDEX, sample.to(td.device))
         t0 = time.perf_counter()
         with set_interaction_type(InteractionType.RANDOM):
-            if self._policy_takes_generator:
+            if self.world_size > 1:
+                shard = NoiseShard(g * k * self.world_size, slice(rows.start * k, rows.stop * k))
+                td = self.policy(td, generator=self.generator, shard=shard)
+            elif self._policy_takes_generator:
                 td = self.policy(td, generator=self.generator)
             else:
                 td = self.policy(td)

@@ -10,6 +10,11 @@ Observations: the frame keys the policy reads, the raters and their padding mask
 them; padding raters never count twice in the reward), the logged
 future's intent (``scene.gt_intent``), the top-rated rater trajectory's intent (``scene.top_rater_intent``),
 the dataset index of the scene (``scene.index``) and a unique ``group_id`` per drawn scene.
+
+Multi-process (torchrun, issue #18): with ``world_size`` N the env of rank r has batch [G / N, K] and holds
+groups r·G/N … (r + 1)·G/N − 1 of the global draw of G scenes, which every rank makes from the same seeded scene
+order; so the ranks' groups together are the single-process batch, and its sampler state is the same on every
+rank and at every world size (a checkpoint resumes at another N).
 """
 
 from __future__ import annotations
@@ -69,8 +74,18 @@ class SceneBanditEnv(EnvBase):
         image_keys: Sequence[str] = (keys.BEV,),
         seed: int = 0,
         device: str | torch.device = "cpu",
+        rank: int = 0,
+        world_size: int = 1,
     ):
-        super().__init__(device=device, batch_size=torch.Size([num_scenes, group_size]))
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} of world_size {world_size}: need 0 <= rank < world_size")
+        if num_scenes % world_size:
+            raise ValueError(
+                f"{num_scenes} scene groups per batch do not divide over {world_size} processes (a group never "
+                f"spans two ranks): choose a multiple of {world_size}"
+            )
+        self.rank, self.world_size = rank, world_size
+        super().__init__(device=device, batch_size=torch.Size([num_scenes // world_size, group_size]))
         if scenes.batch_dims != 1 or scenes.batch_size[0] < num_scenes:
             raise ValueError(f"need a [N >= {num_scenes}] TensorDict of scenes, got {scenes.batch_size}")
         for k in (keys.RATER_TRAJECTORIES, keys.RATER_SCORES, keys.ACTION, *keys.OBSERVATION_KEYS, *image_keys):
@@ -149,14 +164,15 @@ class SceneBanditEnv(EnvBase):
         return torch.tensor(idx, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        idx = self._draw()
-        g, k = self.num_scenes, self.group_size
+        g, k = self.batch_size
+        first = self.rank * g  # this rank's groups of the global draw (module doc)
+        idx = self._draw()[first : first + g]
         drawn = self.scenes[idx]
         out = drawn.select(*self.observation_spec.keys(True, True), strict=False).unsqueeze(1).expand(g, k).clone()
         out[SCENE_INDEX] = idx.reshape(g, 1, 1).expand(g, k, 1).clone()
-        out[keys.GROUP_ID] = (self._groups_drawn + torch.arange(g, device=self.device)).reshape(g, 1).expand(g, k)
-        out[keys.GROUP_ID] = out[keys.GROUP_ID].clone()
-        self._groups_drawn += g
+        ids = self._groups_drawn + first + torch.arange(g, device=self.device)
+        out[keys.GROUP_ID] = ids.reshape(g, 1).expand(g, k).clone()
+        self._groups_drawn += self.num_scenes
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

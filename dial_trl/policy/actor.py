@@ -24,7 +24,7 @@ from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.deployment import deploy, eval_mode, intent_logits
 from dial_trl.policy.model import FlowPolicy
-from dial_trl.policy.samplers import SAMPLERS, replay_step_log_prob, sample_chain
+from dial_trl.policy.samplers import SAMPLERS, NoiseShard, replay_step_log_prob, sample_chain, standard_normal
 
 FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.NOISE_LEVEL, keys.CFG_WEIGHT)
 
@@ -138,7 +138,11 @@ class IntentFlowActor(TensorDictModuleBase):
     def _velocity_fn(self, prefix: torch.Tensor):
         return lambda x, t, intent, group: self.policy.velocity(prefix[group], x, t, intent)
 
-    def forward(self, td: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
+    def forward(
+        self, td: TensorDictBase, generator: torch.Generator | None = None, shard: NoiseShard | None = None
+    ) -> TensorDictBase:
+        """Sample; ``generator`` seeds the noise, ``shard`` says these rows are part of a larger batch whose noise
+        is drawn whole (one rank's groups under torchrun, :class:`~dial_trl.policy.samplers.NoiseShard`)."""
         obs, group, m = _flat_obs(td, self.policy.observation_keys, self.share_prefix)
         intent = self._intent(td, m)
         stochastic = self._stochastic()
@@ -147,7 +151,8 @@ class IntentFlowActor(TensorDictModuleBase):
         times = flow_time.time_grid(self.num_steps, device=td.device)
         with eval_mode(self.policy):
             prefix = self.policy.encode(obs)
-            noise = torch.randn(m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, generator=generator, device=td.device)
+            shape = (m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM)
+            noise = standard_normal(shape, generator=generator, device=td.device, shard=shard)
             chain, step_lp = sample_chain(
                 self._velocity_fn(prefix),
                 noise,
@@ -159,6 +164,7 @@ class IntentFlowActor(TensorDictModuleBase):
                 cfg_weight=self.cfg_weight,
                 null_intent=NULL_INTENT,
                 generator=generator,
+                shard=shard,
             )
         batch = td.batch_size
         chain = chain.detach()

@@ -38,8 +38,14 @@ def eval_mode(module: nn.Module) -> Iterator[nn.Module]:
         module.train(was_training)
 
 
+def _device(policy: FlowPolicy) -> torch.device:
+    return next(policy.parameters()).device
+
+
 def _obs(obs: Mapping[str, torch.Tensor], policy: FlowPolicy, s: int, e: int) -> dict[str, torch.Tensor]:
-    return {key: obs[key][s:e] for key in policy.observation_keys}
+    """Scenes s…e of ``obs`` on the policy's device (the decodes below return CPU tensors, wherever it runs)."""
+    device = _device(policy)
+    return {key: obs[key][s:e].to(device, non_blocking=True) for key in policy.observation_keys}
 
 
 def _ode(
@@ -99,11 +105,11 @@ def ode_decode(
                 _ode(
                     policy,
                     prefix,
-                    intents[s:e],
+                    intents[s:e].to(prefix.device),
                     cfg_weight=cfg_weight,
                     num_steps=num_steps,
-                    noise=None if noise is None else noise[s:e],
-                )
+                    noise=None if noise is None else noise[s:e].to(prefix.device),
+                ).cpu()
             )
     return torch.cat(out)
 
@@ -114,7 +120,10 @@ def intent_logits(policy: FlowPolicy, obs: Mapping[str, torch.Tensor], *, batch_
     n = obs[policy.observation_keys[0]].shape[0]
     with eval_mode(policy):
         return torch.cat(
-            [policy.intent_logits(policy.encode(_obs(obs, policy, s, s + batch_size))) for s in range(0, n, batch_size)]
+            [
+                policy.intent_logits(policy.encode(_obs(obs, policy, s, s + batch_size))).cpu()
+                for s in range(0, n, batch_size)
+            ]
         )
 
 
@@ -153,10 +162,10 @@ def deploy(
             if unconditional:
                 c, w = torch.full((e - s,), NULL_INTENT, dtype=torch.long, device=prefix.device), 1.0
             elif intent is not None:
-                c, w = intent[s:e].reshape(-1).long(), cfg_weight
+                c, w = intent[s:e].reshape(-1).long().to(prefix.device), cfg_weight
             else:
                 c, w = lg.argmax(-1), cfg_weight
-            trajs.append(_ode(policy, prefix, c[:, None], cfg_weight=w, num_steps=num_steps)[:, 0])
-            intents.append(c)
-            logits.append(lg)
+            trajs.append(_ode(policy, prefix, c[:, None], cfg_weight=w, num_steps=num_steps)[:, 0].cpu())
+            intents.append(c.cpu())
+            logits.append(lg.cpu())
     return Deployment(torch.cat(trajs), torch.cat(intents), torch.cat(logits))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -31,6 +32,42 @@ SamplerName = Literal["ode", "sde", "cps"]
 SAMPLERS: tuple[str, ...] = ("ode", "sde", "cps")
 #: velocity_fn(x [M, T, d], t [M], intent [M], group [M]) → v [M, T, d]; ``group`` indexes the prefix row.
 VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class NoiseShard:
+    """This process's ``rows`` of a batch of ``total`` samples whose Gaussian noise is drawn whole.
+
+    Under torchrun every rank draws the noise of the *global* batch from the same seeded stream and keeps its own
+    rows, so each sample gets the noise one process would have drawn for it, at any world size (issue #18; the
+    draws are a few floats per sample, negligible beside the network). ``rows`` is contiguous in the flattened
+    batch order.
+    """
+
+    total: int
+    rows: slice
+
+
+def standard_normal(
+    shape: tuple[int, ...],
+    *,
+    generator: torch.Generator | None,
+    device: torch.device | str,
+    dtype: torch.dtype = torch.float32,
+    shard: NoiseShard | None = None,
+) -> torch.Tensor:
+    """N(0, I) of ``shape`` [M, ...] from ``generator``, on ``device``.
+
+    The numbers come from the generator's own device (a CPU generator feeding a CUDA batch draws on the CPU and
+    copies: the same stream as a CPU run); with ``shard`` they are the shard's rows of a [total, ...] draw.
+    """
+    where = generator.device if generator is not None else device
+    if shard is None:
+        return torch.randn(shape, generator=generator, device=where, dtype=dtype).to(device)
+    if shard.rows.stop - shard.rows.start != shape[0] or shard.rows.stop > shard.total:
+        raise ValueError(f"noise shard rows {shard.rows} of {shard.total} do not match a batch of {shape[0]}")
+    full = torch.randn((shard.total, *shape[1:]), generator=generator, device=where, dtype=dtype)
+    return full[shard.rows].to(device)
 
 
 def step_mean_std(
@@ -112,11 +149,13 @@ def sample_chain(
     cfg_weight: float = 1.0,
     null_intent: int = 8,
     generator: torch.Generator | None = None,
+    shard: NoiseShard | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Run the sampler from ``noise`` [M, T, d] over ``times`` [N+1].
 
     Returns the chain [M, N+1, T, d] (x_0 = noise … x_N = sample) and per-step log-probs [M, N] (0 at
-    deterministic steps). All maths in float32.
+    deterministic steps). All maths in float32. ``shard``: these M rows are part of a larger batch whose step
+    noise is drawn whole (:class:`NoiseShard`).
     """
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
@@ -131,7 +170,7 @@ def sample_chain(
         if bool((std == 0).all()):  # ODE steps and the last CPS step: no noise is drawn
             x_next = mean
         else:
-            xi = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+            xi = standard_normal(x.shape, generator=generator, device=x.device, dtype=x.dtype, shard=shard)
             x_next = mean + std * xi
         logps.append(gaussian_log_prob(x_next, mean, std))
         chain.append(x_next)
