@@ -51,6 +51,7 @@ from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
+from dial_trl.precision import PRECISIONS
 from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
 from dial_trl.run_loop import TrainingRun
 from dial_trl.training import (
@@ -184,6 +185,12 @@ class GRPOEvalConfig:
 class GRPOConfig:
     preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
     seed: int = option(0, "seed of scene order, sampling noise and the random strategy")
+    precision: str = option(
+        "fp32",
+        "network matmuls: fp32, or bf16 under autocast with every log-prob, ratio, loss and the RFS in fp32 "
+        "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)",
+        choices=PRECISIONS,
+    )
     run: GRPORunConfig = group(GRPORunConfig)
     init: InitConfig = group(InitConfig)
     groups: GroupsConfig = group(GroupsConfig)
@@ -296,7 +303,7 @@ def main(argv: list[str] | None = None) -> Path:
         rank=dist.rank,
         world_size=dist.world_size,
     )
-    policy.to(dist.device)
+    policy.to(dist.device).set_precision(cfg.precision)
     sampler = cfg.sampler
     actor = IntentFlowActor(
         policy,

@@ -40,6 +40,7 @@ from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
 from dial_trl.policy.model import CONDITIONINGS
+from dial_trl.precision import PRECISIONS
 from dial_trl.run_loop import TrainingRun
 from dial_trl.training import (
     ensure_benchmark,
@@ -154,6 +155,12 @@ class EvalConfig:
 class SFTConfig:
     preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
     seed: int = option(0, "seed of weights, batches, noise and CFG dropout")
+    precision: str = option(
+        "fp32",
+        "network matmuls: fp32, or bf16 under autocast with every log-prob, ratio, loss and the RFS in fp32 "
+        "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)",
+        choices=PRECISIONS,
+    )
     run: RunConfig = group(RunConfig)
     data: DataConfig = group(DataConfig)
     model: ModelConfig = group(ModelConfig)
@@ -221,6 +228,7 @@ def main(argv: list[str] | None = None) -> Path:
     # Model, loss, optimizer (DIAL §3.1).
     model_config = {**dataclasses.asdict(cfg.model), "image_keys": list(cfg.data.image_keys)}
     policy = make_policy(model_config, fit_normalizer(train))  # the statistics of what it trains on
+    policy.set_precision(cfg.precision)
     loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))
     policy.to(dist.device)
     train_loss = loss_fn

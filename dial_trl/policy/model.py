@@ -27,6 +27,7 @@ from torch import nn
 from dial_trl import keys
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.policy.normalizer import Normalizer
+from dial_trl.precision import autocast, check_precision
 
 Observation = Mapping[str, torch.Tensor]
 
@@ -223,18 +224,32 @@ class FlowPolicy(nn.Module):
         )
         self.head = FlowHead(dim, head_depth, heads, dropout=dropout, conditioning=conditioning)
         self.classifier = IntentClassifier(dim)
+        self.precision = "fp32"
 
     @property
     def observation_keys(self) -> tuple[str, ...]:
         return (*keys.OBSERVATION_KEYS, *self.image_keys)
 
+    def set_precision(self, precision: str) -> FlowPolicy:
+        """``"fp32"`` (default) or ``"bf16"``: the network's matmuls under bf16 autocast, its outputs float32
+        (:mod:`dial_trl.precision`). Not part of the state dict: a run's config sets it."""
+        self.precision = check_precision(precision)
+        return self
+
+    def _run(self, module: nn.Module, *args: object) -> torch.Tensor:
+        if self.precision == "fp32":
+            return module(*args)
+        first = args[0] if isinstance(args[0], torch.Tensor) else next(iter(args[0].values()))
+        with autocast(first.device, self.precision):  # the inputs' device (a functional call has no parameters)
+            return module(*args).float()
+
     def encode(self, obs: Observation) -> torch.Tensor:
         """Prefix tokens [B, P, D] for a flat batch of observations."""
-        return self.encoder(obs)
+        return self._run(self.encoder, obs)
 
     def velocity(self, prefix: torch.Tensor, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor) -> torch.Tensor:
         """Flow velocity in normalised action space; all inputs share the flat batch dimension."""
-        return self.head(x, t, intent, prefix)
+        return self._run(self.head, x, t, intent, prefix)
 
     def intent_logits(self, prefix: torch.Tensor) -> torch.Tensor:
-        return self.classifier(prefix)
+        return self._run(self.classifier, prefix)
