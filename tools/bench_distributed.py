@@ -1,0 +1,105 @@
+"""Benchmark GRPO under torchrun on this machine: iterations/s with 1 and 2 processes, as ratios in one run.
+
+    python tools/bench_distributed.py [--sft-checkpoint runs/sft/default/checkpoints/last.pt] [--iterations 12]
+                                      [--json reports/bench/distributed.json]
+
+Each configuration is a real ``recipes/grpo_multi_intent.py`` run (default model, K = 16, the checkpoint's own
+benchmark) into a scratch directory, evaluated only at its start and end: 1 process with 1 thread (the baseline),
+1 process with 2 threads, and ``torchrun`` with 2 processes of 1 thread each (the global batch of
+``--scenes`` groups split over them). Throughput is read from the run's own metrics: (N − 1) iterations over the
+time between the first and the last iteration's rows, so neither start-up nor the evaluations count. Prints
+iterations/s, trajectories/s and each configuration's ratio to the baseline, with the machine it ran on. On a
+2-core machine the 2-process figure is bounded by the cores, not by the code: it says how much of the second
+core the process group turns into work compared with a second intra-op thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CONFIGS = (  # (name, processes, threads per process)
+    ("1 process x 1 thread", 1, 1),
+    ("1 process x 2 threads", 1, 2),
+    ("2 processes x 1 thread (torchrun)", 2, 1),
+)
+
+
+def iterations_per_s(run_dir: Path) -> float:
+    """(N − 1) / (t_N − t_1) over the run's training rows (those with a reward)."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    times = [r["time_s"] for r in rows if "train/reward" in r]
+    if len(times) < 2:
+        raise SystemExit(f"[bench] {run_dir} logged {len(times)} training rows: use --iterations >= 3")
+    return (len(times) - 1) / (times[-1] - times[0])
+
+
+def run(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path) -> float:
+    recipe = [
+        "recipes/grpo_multi_intent.py",
+        "--init.sft_checkpoint",
+        checkpoint,
+        "--optim.iterations",
+        str(args.iterations),
+        "--eval.every",
+        str(10 * args.iterations),
+        "--groups.scenes_per_batch",
+        str(args.scenes),
+        "--run.threads",
+        str(threads),
+        "--run.wandb",
+        "false",
+        "--run.device",
+        "cpu",
+        "--run.dir",
+        str(out),
+    ]
+    launch = [sys.executable]
+    if processes > 1:
+        launch += ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}"]
+    done = subprocess.run([*launch, *recipe], cwd=ROOT, capture_output=True, text=True)
+    if done.returncode:
+        raise SystemExit(f"[bench] {' '.join(recipe[:1])} with {processes} processes failed:\n{done.stderr[-2000:]}")
+    return iterations_per_s(out)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt")
+    p.add_argument("--iterations", type=int, default=12, help="GRPO iterations per configuration")
+    p.add_argument("--scenes", type=int, default=4, help="scene groups per iteration (global; K = 16 each)")
+    p.add_argument("--json", default="", help="also write the figures to this JSON file")
+    args = p.parse_args()
+    if not Path(args.sft_checkpoint).exists():
+        raise SystemExit(f"[bench] no SFT checkpoint at {args.sft_checkpoint}: run the README main job first")
+    from dial_trl.training import describe_machine, machine_info
+
+    results = []
+    with tempfile.TemporaryDirectory(prefix="bench-distributed-") as tmp:
+        for i, (name, procs, threads) in enumerate(CONFIGS):
+            rate = run(args.sft_checkpoint, procs, threads, args, Path(tmp) / str(i))
+            results.append({"config": name, "processes": procs, "threads": threads, "iterations_per_s": rate})
+            print(f"[bench] {name}: {rate:.3f} iterations/s", flush=True)
+    base = results[0]["iterations_per_s"]
+    machine = machine_info()
+    print(f"\nGRPO, K = 16 x {args.scenes} scenes, {args.iterations} iterations; {describe_machine(machine)}")
+    print(f"{'configuration':<36} {'it/s':>7} {'traj/s':>8} {'vs 1x1':>7}")
+    for r in results:
+        r["trajectories_per_s"] = r["iterations_per_s"] * 16 * args.scenes
+        r["ratio"] = r["iterations_per_s"] / base
+        print(f"{r['config']:<36} {r['iterations_per_s']:>7.3f} {r['trajectories_per_s']:>8.1f} {r['ratio']:>6.2f}x")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        payload = {"benchmark": "distributed", "machine": machine, "scenes": args.scenes, "results": results}
+        Path(args.json).write_text(json.dumps(payload, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
