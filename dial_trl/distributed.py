@@ -16,8 +16,9 @@ What the recipes shard and what they replicate:
   minibatch is a set of whole groups of the global batch, so a rank may hold more or fewer of them, or none)
   weights each rank's loss by its share of the minibatch and sums the gradients with one all-reduce
   (:meth:`Distributed.sum_gradients`);
-- rank 0 alone writes the run directory (config, metrics, W&B, checkpoints) and evaluates; the others wait at a
-  barrier;
+- rank 0 alone writes the run directory (config, metrics, W&B, checkpoints); the evaluation is sharded: each
+  rank decodes its contiguous share of the pool frames and the decodes are gathered, so every rank computes the
+  single-process metrics (to float round-off: the decode batches are cut differently);
 - the training metrics of a step are averaged over ranks before they are logged.
 """
 
@@ -143,6 +144,22 @@ class Distributed:
             n = p.numel()
             p.grad = flat[offset : offset + n].view_as(p).clone()
             offset += n
+
+    def rows(self, n: int) -> slice:
+        """This rank's contiguous share of ``n`` rows (the first ``n % world_size`` ranks take one more)."""
+        per, extra = divmod(n, self.world_size)
+        start = self.rank * per + min(self.rank, extra)
+        return slice(start, start + per + (self.rank < extra))
+
+    def gather_rows(self, local: torch.Tensor) -> torch.Tensor:
+        """The ranks' :meth:`rows` results concatenated in rank order, on every rank (CPU)."""
+        import torch
+
+        if not self.enabled:
+            return local
+        parts = [None] * self.world_size
+        torch.distributed.all_gather_object(parts, local.cpu())
+        return torch.cat(parts)
 
     def any(self, flag: bool) -> bool:
         """True on every rank when ``flag`` is True on any (a stop request, a non-finite value)."""

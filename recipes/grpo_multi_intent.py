@@ -16,7 +16,8 @@ Under torchrun each rank collects its share of the iteration's scene groups (a g
 ranks, so advantages stay local), replays its own chains and the frozen reference on them, and the ranks' loss
 gradients are summed with one all-reduce, each weighted by its share of the minibatch; every random number is
 drawn for the global batch on every rank, so the update is the single-process one at any world size and a
-checkpoint resumes at another (dial_trl/distributed.py). Rank 0 evaluates and writes the run directory.
+checkpoint resumes at another (dial_trl/distributed.py). The evaluation is sharded over the ranks (each decodes
+its share of the pool frames); rank 0 writes the run directory.
 """
 
 from __future__ import annotations
@@ -368,22 +369,21 @@ def main(argv: list[str] | None = None) -> Path:
         )
 
     def run_eval(at: int) -> None:
-        metrics = None
-        if dist.is_main:  # the single-process evaluation on rank 0 (exactly its numbers); the others wait for them
-            with timeit("eval"):
-                metrics = evaluate_on_pool(
-                    policy,
-                    pool,
-                    held,
-                    cfg_weight=cfg.eval.cfg_weight,
-                    num_steps=cfg.eval.num_steps,
-                    unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
-                    adherence_weights=cfg.eval.adherence_weights,
-                    best_of=False,
-                )
-            logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
+        with timeit("eval"):  # sharded over the ranks; every rank gets the metrics, keeps the same best
+            metrics = evaluate_on_pool(
+                policy,
+                pool,
+                held,
+                cfg_weight=cfg.eval.cfg_weight,
+                num_steps=cfg.eval.num_steps,
+                unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
+                adherence_weights=cfg.eval.adherence_weights,
+                best_of=False,
+                dist=dist,
+            )
+        logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
+        if dist.is_main:
             tqdm.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
-        metrics = dist.broadcast_object(metrics)  # every rank keeps the same best and saves it together
         if metrics["rfs/held_out"] > best["rfs/held_out"]:
             best.update(metrics, iteration=at)
             checkpoint(best_path, at)

@@ -318,19 +318,19 @@ def main(argv: list[str] | None = None) -> Path:
             )
             run.bar.set_postfix(flow=f"{out['loss_flow'].item():.3f}", intent=f"{out['loss_intent'].item():.3f}")
         if step % cfg.eval.every == 0 or step == optim.steps:
-            if dist.is_main:  # the single-process evaluation, on rank 0 (exactly its numbers); the others wait
-                last_eval = evaluate_on_pool(
-                    policy,
-                    pool,
-                    held,
-                    cfg_weight=cfg.eval.cfg_weight,
-                    num_steps=cfg.eval.num_steps,
-                    unconditional=cfg.loss.unconditional,
-                    adherence_weights=cfg.eval.adherence_weights,
-                )
-                run.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
+            last_eval = evaluate_on_pool(  # sharded over the ranks (each decodes its share of the frames)
+                policy,
+                pool,
+                held,
+                cfg_weight=cfg.eval.cfg_weight,
+                num_steps=cfg.eval.num_steps,
+                unconditional=cfg.loss.unconditional,
+                adherence_weights=cfg.eval.adherence_weights,
+                dist=dist,
+            )
+            run.log(step, {f"eval/{k}": v for k, v in last_eval.items()})
+            if dist.is_main:
                 run.bar.write(f"[sft] step {step}: " + console_summary(last_eval, cfg.eval.cfg_weight))
-            dist.barrier()
         run.step_done(step, every=cfg.run.checkpoint_every, total=optim.steps, checkpoint=checkpoint)
     run.finish(summary={f"final/{k}": v for k, v in last_eval.items()})
     shutdown(dist)

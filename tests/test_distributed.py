@@ -57,6 +57,12 @@ def test_sft_two_processes_give_the_one_process_weights(tmp_path, smoke_benchmar
     assert diff <= 1e-5, diff
     # rank 0 alone wrote the run directory: one metrics file, one config, one machine record per segment
     assert len((tmp_path / "two" / "machines.jsonl").read_text().splitlines()) == 1
+    # the sharded evaluation (each rank decodes its share of the pool) gives the one-process metrics
+    got, ref = _metrics_by_step(tmp_path / "two"), _metrics_by_step(tmp_path / "one")
+    evals = [k for k in ref[4] if k.startswith("eval/") and ref[4][k] == ref[4][k]]  # (NaN: an absent intent)
+    assert "eval/rfs/full" in evals and "eval/adherence/w1.5/overall" in evals
+    for k in evals:
+        assert got[4][k] == pytest.approx(ref[4][k], rel=1e-4, abs=1e-6), k
 
 
 def test_global_batch_must_divide_over_the_processes(tmp_path, smoke_benchmark):
@@ -191,7 +197,16 @@ def test_grpo_two_processes_and_resume_across_world_sizes(tmp_path, smoke_sft):
     got, ref = _metrics_by_step(tmp_path / "seg"), _metrics_by_step(tmp_path / "one")
     assert set(ref) <= set(got)  # (a segment's end adds an evaluation: at 3 here)
     for step, q in ref.items():  # the logged (reduced across ranks) metrics are the one-process ones
-        for k in ("train/reward", "train/ratio_mean", "train/ratio_std", "train/ess", "eval/rfs/full"):
+        for k in (
+            "train/reward",
+            "train/ratio_mean",
+            "train/ratio_std",
+            "train/ess",
+            "eval/rfs/full",  # the sharded evaluation: each rank decoded its share of the frames
+            "eval/rfs/held_out",
+            "eval/intent/accuracy",
+            "eval/adherence/w1.5/overall",
+        ):
             if k in q:
                 assert got[step][k] == pytest.approx(q[k], rel=1e-4, abs=1e-6), (step, k)
 

@@ -5,16 +5,21 @@ ordinary-SFT baseline decodes unconditionally (NULL intent, no guidance). Report
 the hash split, rl_train = the other 338, full = all 438): RFS frame mean, trust-region rate, classifier accuracy
 against the logged future's intent, and a quick best-of-8 ceiling: one ODE decode per intent (for the baseline,
 eight random-noise decodes) and the best standard RFS among them.
+
+Under torchrun (``dist``) every rank calls :func:`evaluate_on_pool`; each decodes its contiguous share of the frames
+and the decodes are gathered before scoring, so all ranks return the single-process metrics (to float round-off:
+the decode batches are cut at other frames). The scoring itself is cheap and runs on every rank.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
+from dial_trl.distributed import Distributed
 from dial_trl.intents import NULL_INTENT, NUM_INTENTS
 from dial_trl.policy.deployment import deploy, ode_decode
 from dial_trl.policy.model import FlowPolicy
@@ -25,6 +30,14 @@ def _score(pool: TensorDict, traj: torch.Tensor):
     return rater_feedback_score(
         traj, pool[keys.RATER_TRAJECTORIES], pool[keys.RATER_SCORES], pool[keys.INIT_SPEED].reshape(-1)
     )
+
+
+def sharded(decode: Callable[[slice], torch.Tensor], n: int, dist: Distributed | None) -> torch.Tensor:
+    """``decode(rows)`` → a tensor over those rows of ``n``: one call over all of them in one process; under
+    torchrun each rank's share (:meth:`Distributed.rows`), gathered in row order on every rank."""
+    if dist is None or not dist.enabled or n < dist.world_size:
+        return decode(slice(0, n))
+    return dist.gather_rows(decode(dist.rows(n)))
 
 
 @torch.no_grad()
@@ -39,16 +52,24 @@ def evaluate_on_pool(
     best_of: bool = True,
     seed: int = 0,
     adherence_weights: Sequence[float] = (),
+    dist: Distributed | None = None,
 ) -> dict[str, float]:
     """Standard-RFS metrics of the deployment policy on ``pool`` [N]; ``held_out`` [N] bool marks the held split.
     With ``adherence_weights`` (and an intent model) the intent adherence of the held-out frames at those CFG
     weights is added (``adherence/w<w>/...``, :mod:`dial_trl.evaluation.adherence`).
 
     Keys: ``rfs/{held_out,rl_train,full}``, ``tr/{held_out,full}`` (%), ``intent/accuracy``,
-    ``rfs/best_of_8_{held_out,full}``.
+    ``rfs/best_of_8_{held_out,full}``. ``dist``: sharded over the ranks of a torchrun job (module doc).
     """
-    dep = deploy(policy, pool, cfg_weight=cfg_weight, num_steps=num_steps, unconditional=unconditional)
-    traj, predicted = dep.trajectory, dep.logits.argmax(-1)
+    n = pool.batch_size[0]
+
+    def deployed(rows: slice) -> torch.Tensor:  # trajectory [N, 20, 2] and logits [N, 8], packed in one tensor
+        dep = deploy(policy, pool[rows], cfg_weight=cfg_weight, num_steps=num_steps, unconditional=unconditional)
+        return torch.cat([dep.trajectory.reshape(-1, keys.FUTURE_STEPS * 2), dep.logits], dim=-1)
+
+    packed = sharded(deployed, n, dist)
+    traj = packed[:, : keys.FUTURE_STEPS * 2].reshape(n, keys.FUTURE_STEPS, 2)
+    predicted = packed[:, keys.FUTURE_STEPS * 2 :].argmax(-1)
     res = _score(pool, traj)
     score, inside = res.score.double(), res.inside.double()
     held = held_out.bool()
@@ -61,21 +82,33 @@ def evaluate_on_pool(
         "intent/accuracy": float((predicted == pool[keys.INTENT].reshape(-1)).double().mean()),
     }
     if best_of:
-        n = pool.batch_size[0]
         if unconditional:
             g = torch.Generator().manual_seed(seed)
             noise = torch.randn(n, NUM_INTENTS, keys.FUTURE_STEPS, 2, generator=g)
             null = torch.full((n, NUM_INTENTS), NULL_INTENT)
-            props = ode_decode(policy, pool, null, cfg_weight=1.0, num_steps=num_steps, noise=noise)
+            props = sharded(
+                lambda r: ode_decode(policy, pool[r], null[r], cfg_weight=1.0, num_steps=num_steps, noise=noise[r]),
+                n,
+                dist,
+            )
         else:
             every = torch.arange(NUM_INTENTS).expand(n, -1)
-            props = ode_decode(policy, pool, every, cfg_weight=cfg_weight, num_steps=num_steps)
+            props = sharded(
+                lambda r: ode_decode(policy, pool[r], every[r], cfg_weight=cfg_weight, num_steps=num_steps), n, dist
+            )
         best = _score(pool, props).score.double().amax(-1)
         out["rfs/best_of_8_held_out"] = float(best[held].mean()) if held.any() else float("nan")
         out["rfs/best_of_8_full"] = float(best.mean())
     if adherence_weights and not unconditional:
         from dial_trl.evaluation.adherence import adherence_metrics, intent_adherence
 
-        res = intent_adherence(policy, pool[held], cfg_weights=adherence_weights, num_steps=num_steps)
+        def decode(p: TensorDict, intents: torch.Tensor, w: float) -> torch.Tensor:
+            return sharded(
+                lambda r: ode_decode(policy, p[r], intents[r], cfg_weight=w, num_steps=num_steps),
+                p.batch_size[0],
+                dist,
+            )
+
+        res = intent_adherence(policy, pool[held], cfg_weights=adherence_weights, num_steps=num_steps, decode=decode)
         out.update(adherence_metrics(res))
     return out

@@ -1,0 +1,135 @@
+"""Throughput of the default model on one device and precision: SFT steps/s and GRPO iterations.
+
+    python tools/bench_device.py --device cpu                      # this machine's CPU, fp32
+    python tools/bench_device.py --device cuda --precision bf16    # a GPU (tools/gpu_check.sh runs both)
+    python tools/bench_device.py --device cuda --scenes 4 32 --json reports/bench/device-cuda-bf16.json
+
+Synthetic frames and scenes of the real shapes (no dataset needed): the default FlowPolicy (dim 128), SFT at
+batch 64 with AdamW, and GRPO iterations (collect with CPS 10 steps + 2 minibatch updates with the k3 reference)
+at K = 16 for each ``--scenes`` count. CUDA timings synchronise before reading the clock. Prints one table and
+optionally writes JSON with the machine it ran on.
+"""
+
+from __future__ import annotations
+
+from dial_trl.threads import set_wait_policy  # isort: skip
+
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from dial_trl import keys
+from dial_trl.collectors.multi_intent import MultiIntentCollector
+from dial_trl.distributed import resolve_device
+from dial_trl.envs.scene_bandit import SceneBanditEnv
+from dial_trl.envs.synthetic import synthetic_scenes
+from dial_trl.objectives.flow_matching import FlowMatchingLoss
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.policy.actor import IntentFlowActor
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.normalizer import Normalizer
+from dial_trl.precision import PRECISIONS
+from dial_trl.training import describe_machine, machine_info
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device: torch.device, warmup: int, seconds: float) -> float:
+    """Calls per second of ``fn`` for about ``seconds`` after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds or n < 2:
+        fn()
+        n += 1
+    _sync(device)
+    return n / (time.perf_counter() - t0)
+
+
+def sft_rate(device: torch.device, precision: str, seconds: float) -> float:
+    b = 64
+    frames = TensorDict(
+        {
+            keys.STATE: torch.randn(b, 16, 6),
+            keys.INIT_SPEED: torch.rand(b, 1) * 15,
+            keys.ROUTE: torch.randint(0, 4, (b, 1)),
+            keys.ACTION: torch.randn(b, 20, 2) * 5,
+            keys.BEV: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
+            keys.INTENT: torch.randint(0, 8, (b, 1)),
+        },
+        batch_size=[b],
+    ).to(device)
+    policy = FlowPolicy(Normalizer.identity()).to(device).set_precision(precision)
+    loss_fn = FlowMatchingLoss(policy)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+
+    def step() -> None:
+        out = loss_fn(frames)
+        opt.zero_grad(set_to_none=True)
+        (out["loss_flow"] + out["loss_intent"]).backward()
+        opt.step()
+
+    return timed(step, device, 3, seconds)
+
+
+def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float) -> float:
+    pool = synthetic_scenes(max(2 * scenes, 8), speed_range=(4.0, 14.0), rater_scores=torch.tensor([9.0, 6.0, 3.0]))
+    policy = FlowPolicy(Normalizer.identity()).to(device).set_precision(precision)
+    env = SceneBanditEnv(pool, scenes, 16, device=device)
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=10, share_prefix=True)
+    collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=2, seed=0)
+    loss_fn = MultiIntentGRPOLoss(actor, kl_coef=0.002)
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-5)
+
+    def iteration() -> None:
+        batch = collector.next()
+        batch.set(keys.REWARD, batch.get(("next", keys.REWARD)).squeeze(-1))
+        for mb in torch.randperm(scenes).chunk(2):
+            out = loss_fn(batch[mb.to(batch.device)])
+            opt.zero_grad(set_to_none=True)
+            (out["loss_objective"] + out["loss_kl_ref"]).backward()
+            opt.step()
+
+    return timed(iteration, device, 2, seconds)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
+    p.add_argument("--precision", default="fp32", choices=PRECISIONS)
+    p.add_argument("--scenes", type=int, nargs="+", default=[4, 32], help="GRPO scene groups per iteration")
+    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per figure (after warm-up)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--json", default="")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    torch.manual_seed(0)
+    rows = [{"what": "SFT steps/s (batch 64)", "value": sft_rate(device, args.precision, args.seconds)}]
+    for s in args.scenes:
+        rate = grpo_rate(device, args.precision, s, args.seconds)
+        rows.append({"what": f"GRPO iterations/s (K = 16 x {s} scenes)", "value": rate})
+        rows.append({"what": f"GRPO trajectories/s (K = 16 x {s} scenes)", "value": rate * 16 * s})
+    machine = machine_info()
+    print(f"{device.type}, {args.precision}; {describe_machine(machine)}")
+    for r in rows:
+        print(f"  {r['what']:<44} {r['value']:>10.2f}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        payload = {"benchmark": "device", "device": str(device), "precision": args.precision, "machine": machine}
+        Path(args.json).write_text(json.dumps({**payload, "results": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
