@@ -82,6 +82,9 @@ def to_world(xy: np.ndarray) -> np.ndarray:
 
 def _make_env(scenario: Scenario, seed: int, render: bool = False):
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+    # SDL catches SIGINT and SIGTERM by default: a process that ever rendered would then survive a SIGTERM, and a
+    # worker pool shutting down (multiprocessing terminates its workers) would wait for it forever.
+    os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -331,5 +331,12 @@ def iter_episodes(
     if not isinstance(policy, PolicySpec):
         raise ValueError("parallel workers build their own policy: pass a PolicySpec, or workers=1")
     # spawn, not fork: the parent may have torch threads running (see dial_trl.benchmark.build)
-    with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(policy, threads, options)) as pool:
+    pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(policy, threads, options))
+    try:
         yield from pool.imap(_worker_episode, episodes, chunksize=1)
+        pool.close()  # done: the workers exit on their own
+    except BaseException:  # an error, Ctrl-C or a consumer that stopped early: stop the workers now
+        pool.terminate()
+        raise
+    finally:
+        pool.join()

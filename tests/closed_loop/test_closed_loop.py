@@ -2,6 +2,10 @@
 reproducibility and failure reporting."""
 
 import math
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -276,3 +280,26 @@ def test_log_replay_tracks_the_demonstrator_on_the_highway():
     r = run_episode(LogReplay(), EpisodeSpec("highway", EVAL_SEED_BASE + 1), rate_plans_every=0)
     assert r["collision"] == 0.0 and r["off_road"] == 0.0
     assert r["progress_m"] == pytest.approx(r["reference_progress_m"], rel=0.02)
+
+
+def test_a_process_that_rendered_still_dies_on_sigterm():
+    """SDL catches SIGTERM by default, so a worker that had rendered a video frame survived the SIGTERM of its pool's
+    shutdown and the evaluation waited for it forever (seen as a hung CI run); the simulator now turns SDL's
+    signal handlers off."""
+    script = (
+        "import time\n"
+        "from dial_trl.benchmark.scenarios import SCENARIOS\n"
+        "from dial_trl.benchmark.simulate import Simulation\n"
+        "from dial_trl.closed_loop.video import render_frame\n"
+        "render_frame(Simulation(SCENARIOS['merge'], 9_000_001, render=True), None)\n"
+        "print('ready', flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == -signal.SIGTERM
+    finally:
+        proc.kill()
