@@ -87,15 +87,7 @@ class Distributed:
 
     def mean(self, metrics: Mapping[str, float | torch.Tensor]) -> dict[str, float]:
         """Each value averaged over ranks (one all-reduce)."""
-        import torch
-
-        names = list(metrics)
-        vals = torch.tensor([float(metrics[k]) for k in names], dtype=torch.float64)
-        if self.enabled:
-            vals = vals.to(self.device)
-            torch.distributed.all_reduce(vals)
-            vals = vals.cpu() / self.world_size
-        return dict(zip(names, vals.tolist(), strict=True))
+        return {k: v / self.world_size for k, v in self.sum(metrics).items()}
 
     def sum(self, metrics: Mapping[str, float | torch.Tensor]) -> dict[str, float]:
         """Each value summed over ranks (one all-reduce), e.g. shares of a mean weighted by each rank's part."""
@@ -207,7 +199,14 @@ def init_distributed(device: str = "auto", *, timeout_s: float = DEFAULT_TIMEOUT
 
 
 def shutdown(ctx: Distributed) -> None:
+    """Leave the process group: a barrier first, then destroy it.
+
+    Without the barrier a gloo rank could hang at exit (seen once in the SFT exactness test): its communication
+    thread was still releasing the last collective's Python-owned tensors, which needs the GIL, while the main
+    thread, holding the GIL, destroyed the process group and waited for that thread. After a barrier the last
+    work on the thread is the barrier's own, whose tensors Python never saw."""
     import torch
 
     if ctx.enabled and torch.distributed.is_initialized():
+        torch.distributed.barrier()
         torch.distributed.destroy_process_group()

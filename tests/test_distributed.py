@@ -65,16 +65,22 @@ def test_sft_two_processes_give_the_one_process_weights(tmp_path, smoke_benchmar
         assert got[4][k] == pytest.approx(ref[4][k], rel=1e-4, abs=1e-6), k
 
 
-def test_global_batch_must_divide_over_the_processes(tmp_path, smoke_benchmark):
-    args = ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--optim.batch_size", "15"]
+def _refused_by_two_processes(script, args, run_dir):
+    """``script`` under a 2-process torchrun exits non-zero; its stderr."""
     done = subprocess.run(
-        _torchrun(2, "recipes/sft.py", [*args, "--run.dir", str(tmp_path / "r"), "--run.threads", "1"]),
+        _torchrun(2, script, [*args, "--run.dir", str(run_dir), "--run.threads", "1"]),
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=300,
     )
-    assert done.returncode != 0 and "not divisible by the 2 processes" in done.stderr
+    assert done.returncode != 0
+    return done.stderr
+
+
+def test_global_batch_must_divide_over_the_processes(tmp_path, smoke_benchmark):
+    args = ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--optim.batch_size", "15"]
+    assert "not divisible by the 2 processes" in _refused_by_two_processes("recipes/sft.py", args, tmp_path / "r")
 
 
 def test_device_cuda_without_a_gpu_is_refused():
@@ -213,11 +219,5 @@ def test_grpo_two_processes_and_resume_across_world_sizes(tmp_path, smoke_sft):
 
 def test_grpo_scene_groups_must_divide_over_the_processes(tmp_path, smoke_sft):
     args = ["--preset", "smoke", "--init.sft_checkpoint", str(smoke_sft), "--groups.scenes_per_batch", "3"]
-    done = subprocess.run(
-        _torchrun(2, "recipes/grpo_multi_intent.py", [*args, "--run.dir", str(tmp_path / "r"), "--run.threads", "1"]),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert done.returncode != 0 and "not divisible by the 2 processes" in done.stderr
+    err = _refused_by_two_processes("recipes/grpo_multi_intent.py", args, tmp_path / "r")
+    assert "not divisible by the 2 processes" in err and "--groups.scenes_per_batch" in err
