@@ -7,7 +7,8 @@
 2. ``recipes/report.py --preset quick``: SFT with intents and the ordinary-SFT baseline, multi-intent GRPO and the
    four single-intent baselines (same budget), then best-of-K ceilings, diversity, training curves and a gallery,
    written to reports/quick/report.md;
-3. the speed benchmarks (RFS, flow actor, GRPO iteration).
+3. the speed benchmarks (RFS, flow actor, GRPO iteration) through ``tools/bench_all.py``: records in reports/bench/,
+   the table in the README's "Speed" section.
 
 Each stage is a separate process running a recipe or tool that can also be run on its own; finished trainings are
 reused, so rerunning the job after an interruption continues where it stopped. The job stops at the first failing
@@ -55,9 +56,11 @@ STAGES: list[tuple[str, list[str], str]] = [
         [sys.executable, "recipes/report.py", "--preset", "quick"],
         "reports/quick/report.md, runs/sft/, runs/grpo/",
     ),
-    ("RFS metric benchmark", [sys.executable, "tools/bench_rfs.py"], "(printed)"),
-    ("flow actor benchmark", [sys.executable, "tools/bench_actor.py"], "(printed)"),
-    ("GRPO iteration benchmark", [sys.executable, "tools/bench_grpo.py"], "(printed)"),
+    (
+        "speed benchmarks (RFS, flow actor, GRPO iteration)",
+        [sys.executable, "tools/bench_all.py", "--only", "rfs", "actor", "grpo", "--readme", "README.md"],
+        "reports/bench/{rfs,actor,grpo}.json, the README's speed table",
+    ),
 ]
 
 

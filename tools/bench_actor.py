@@ -21,6 +21,7 @@ from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
 from dial_trl import keys
+from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
@@ -47,6 +48,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--dim", type=int, default=128)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
     args = p.parse_args()
     torch.manual_seed(0)
     b, k = args.scenes, args.group
@@ -95,6 +97,16 @@ def main() -> None:
         f"{f_replay / t_replay / 1e9:6.1f} GFLOP/s  ({f_replay / t_replay / mm_flops:.2f}x matmul)"
     )
     print(f"  plain matmul {tuple(a.shape)} @ {tuple(w.shape)}: {mm_flops / 1e9:6.1f} GFLOP/s (reference)")
+    if args.json:
+        shape = f"{b} x K = {k}, {args.steps} CPS steps"
+        results = [
+            result(f"sampling with path log-prob, {shape}", n / t_sample, "traj/s"),
+            result("sampling FLOP/s / matmul FLOP/s", f_sample / t_sample / mm_flops, "x"),
+            result(f"replay forward + backward, {shape}", n / t_replay, "traj/s"),
+            result("replay FLOP/s / matmul FLOP/s", f_replay / t_replay / mm_flops, "x"),
+            result("plain matmul of the head's shape", mm_flops / 1e9, "GFLOP/s"),
+        ]
+        write_record(args.json, make_record("actor", results, vars(args)))
 
 
 if __name__ == "__main__":

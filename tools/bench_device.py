@@ -17,14 +17,13 @@ from dial_trl.threads import set_wait_policy  # isort: skip
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
+from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.distributed import resolve_device
 from dial_trl.envs.scene_bandit import SceneBanditEnv
@@ -116,19 +115,21 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     torch.manual_seed(0)
-    rows = [{"what": "SFT steps/s (batch 64)", "value": sft_rate(device, args.precision, args.seconds)}]
+    rows = [
+        {"what": "SFT steps/s (batch 64)", "value": sft_rate(device, args.precision, args.seconds), "unit": "steps/s"}
+    ]
     for s in args.scenes:
         rate = grpo_rate(device, args.precision, s, args.seconds)
-        rows.append({"what": f"GRPO iterations/s (K = 16 x {s} scenes)", "value": rate})
-        rows.append({"what": f"GRPO trajectories/s (K = 16 x {s} scenes)", "value": rate * 16 * s})
+        rows.append({"what": f"GRPO iterations/s (K = 16 x {s} scenes)", "value": rate, "unit": "it/s"})
+        rows.append({"what": f"GRPO trajectories/s (K = 16 x {s} scenes)", "value": rate * 16 * s, "unit": "traj/s"})
     machine = machine_info()
     print(f"{device.type}, {args.precision}; {describe_machine(machine)}")
     for r in rows:
         print(f"  {r['what']:<44} {r['value']:>10.2f}")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        payload = {"benchmark": "device", "device": str(device), "precision": args.precision, "machine": machine}
-        Path(args.json).write_text(json.dumps({**payload, "results": rows}, indent=2) + "\n")
+        results = [result(r["what"], r["value"], r["unit"]) for r in rows]
+        details = {"device": str(device), "precision": args.precision}
+        write_record(args.json, make_record(f"device-{device.type}-{args.precision}", results, vars(args), details))
 
 
 if __name__ == "__main__":

@@ -96,9 +96,12 @@ def main() -> None:
         r["ratio"] = r["iterations_per_s"] / base
         print(f"{r['config']:<36} {r['iterations_per_s']:>7.3f} {r['trajectories_per_s']:>8.1f} {r['ratio']:>6.2f}x")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        payload = {"benchmark": "distributed", "machine": machine, "scenes": args.scenes, "results": results}
-        Path(args.json).write_text(json.dumps(payload, indent=2) + "\n")
+        from dial_trl.benchmarking import make_record, result, write_record
+
+        figures = [result(f"GRPO, {r['config']}", r["iterations_per_s"], "it/s") for r in results]
+        figures += [result(f"GRPO, {r['config']} / {results[0]['config']}", r["ratio"], "x") for r in results[1:]]
+        details = {"scenes": args.scenes, "configs": results}
+        write_record(args.json, make_record("distributed", figures, vars(args), details))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import time
 import torch
 
 from dial_trl import flow_time, keys
+from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.envs.synthetic import synthetic_scenes
@@ -123,6 +124,7 @@ def main() -> None:
     p.add_argument("--group", type=int, default=16)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--dim", type=int, default=128)
+    p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
     args = p.parse_args()
     torch.manual_seed(0)
     scenes = synthetic_scenes(64)
@@ -170,6 +172,18 @@ def main() -> None:
         a, b = mean(rows_a, key), mean(rows_b, key)
         print(f"  {key:10s} {a:12.3f} {b:10.3f} {a / b:7.2f}")
     print(f"  TorchRL pipeline overhead: {mean(rows_a, 'total') / mean(rows_b, 'total'):.3f}x the plain loop")
+    if args.json:
+        shape = f"{args.scenes} scenes x K = {args.group}"
+        results = [result(f"TorchRL iteration, {shape}", mean(rows_a, "total"), "s")]
+        results += [
+            result(f"{key} phase (TorchRL)", mean(rows_a, key), "s") for key in ("policy", "reward", "update")
+        ]
+        results += [
+            result("plain-PyTorch iteration (same computation)", mean(rows_b, "total"), "s"),
+            result("TorchRL / plain", mean(rows_a, "total") / mean(rows_b, "total"), "x"),
+        ]
+        details = {"torchrl": rows_a, "plain": rows_b}
+        write_record(args.json, make_record("grpo", results, vars(args), details))
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import rater_feedback_score
 
 
@@ -56,6 +57,7 @@ def main() -> None:
     p.add_argument("--trajectories", type=int, default=16)
     p.add_argument("--loop-frames", type=int, default=256)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
     args = p.parse_args()
     g = torch.Generator().manual_seed(0)
     b, i = args.frames, args.trajectories
@@ -86,6 +88,13 @@ def main() -> None:
     print(f"  vectorised torch : {torch_s * 1e3:9.2f} ms/batch  {b / torch_s:12.0f} frames/s")
     print(f"  NumPy frame loop : {loop_s * 1e3:9.2f} ms/batch  {b / loop_s:12.0f} frames/s (timed on {n} frames)")
     print(f"  speed-up         : {loop_s / torch_s:9.1f}x   (max |diff| on the subset {max_err:.2e})")
+    if args.json:
+        results = [
+            result(f"vectorised RFS, {b} frames x {i} trajectories", b / torch_s, "frames/s"),
+            result("per-frame NumPy loop (same data)", b / loop_s, "frames/s"),
+            result("vectorised / loop", loop_s / torch_s, "x"),
+        ]
+        write_record(args.json, make_record("rfs", results, vars(args), {"max_abs_diff": max_err}))
 
 
 if __name__ == "__main__":

@@ -13,12 +13,10 @@ every configuration to the project default (:mod:`dial_trl.threads`) measured id
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 WORKER = r"""
 import sys, time, os
@@ -113,7 +111,9 @@ def main() -> None:
                     "neighbour_over_idle": round(shared / idle, 3),
                 }
             )
-    default = next(r for r in rows if r["threads"] == DEFAULT_THREADS and r["wait_policy"] == DEFAULT_WAIT_POLICY)
+    default = next(  # the project default, when it was among the configurations measured
+        (r for r in rows if r["threads"] == DEFAULT_THREADS and r["wait_policy"] == DEFAULT_WAIT_POLICY), None
+    )
     print(
         f"SFT steps/s (default model, batch 64), {os.cpu_count()} cores; default = {DEFAULT_THREADS} thread(s), "
         f"OMP_WAIT_POLICY={DEFAULT_WAIT_POLICY}"
@@ -123,19 +123,25 @@ def main() -> None:
         f"{'idle/default idle':>17}"
     )
     for r in rows:
-        r["idle_over_default_idle"] = round(r["idle_steps_per_s"] / default["idle_steps_per_s"], 3)
+        r["idle_over_default_idle"] = round(r["idle_steps_per_s"] / default["idle_steps_per_s"], 3) if default else None
+        vs_default = f"{r['idle_over_default_idle']:>17.2f}" if default else f"{'(not measured)':>17}"
         print(
             f"{r['threads']:>7} {r['wait_policy']:>26} {r['idle_steps_per_s']:>7.2f} "
             f"{r['neighbour_steps_per_s']:>9.2f} {r['two_neighbours_steps_per_s']:>9.2f} "
-            f"{r['neighbour_over_idle']:>13.2f} {r['idle_over_default_idle']:>17.2f}"
+            f"{r['neighbour_over_idle']:>13.2f} {vs_default}"
         )
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(
-            json.dumps(
-                {"bench": "threads", "cpu_count": os.cpu_count(), "rows": rows, "seconds": args.seconds}, indent=1
-            )
-        )
+        from dial_trl.benchmarking import make_record, result, write_record
+
+        results = []
+        for r in rows:
+            name = f"{r['threads']} thread(s), OMP_WAIT_POLICY {r['wait_policy']}"
+            results += [
+                result(f"SFT, {name}: idle", r["idle_steps_per_s"], "steps/s"),
+                result(f"SFT, {name}: beside 1 neighbour / idle", r["neighbour_over_idle"], "x"),
+            ]
+        details = {"cpu_count": os.cpu_count(), "rows": rows}
+        write_record(args.json, make_record("threads", results, vars(args), details))
 
 
 if __name__ == "__main__":
