@@ -114,6 +114,13 @@ class LossConfig:
         ge=0.0,
         le=1.0,
     )
+    p_scene_drop: float = option(
+        0.0,
+        "share of frames that keep their intent but train the flow head on a zero prefix (no scene), so the intent "
+        "alone must carry the maneuver (ours, not DIAL's; issue #19 ablation); 0 = off",
+        ge=0.0,
+        le=1.0,
+    )
     intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy", ge=0.0)
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)

@@ -7,9 +7,12 @@ With the logged future a (normalised), noise ε ~ N(0, I) and a flow time t from
 
 where the conditioning intent c̃ is the rule-derived label c, replaced by NULL with probability ``p_drop``
 (classifier-free-guidance dropout: "the same generator learns both conditional and unconditional action
-distributions"). The intent classifier on the pooled prefix is trained jointly with cross-entropy,
-``loss_intent = coef · CE(logits, c)``. With ``unconditional=True`` every sample uses NULL: the "ordinary SFT"
-mode-collapse baseline of DIAL §4.2, same network and data.
+distributions"). Optionally (``p_scene_drop``, ours, not DIAL's) a further share of the frames keeps its intent but
+loses its scene: the flow head sees a zero prefix, so it must learn from the intent alone what the maneuver looks
+like (independent condition dropout, as in multi-condition CFG). One uniform u per frame decides both, exclusively:
+u < p_drop → NULL intent; p_drop ≤ u < p_drop + p_scene_drop → no scene. The intent classifier on the pooled
+prefix is trained jointly with cross-entropy, ``loss_intent = coef · CE(logits, c)``. With ``unconditional=True``
+every sample uses NULL: the "ordinary SFT" mode-collapse baseline of DIAL §4.2, same network and data.
 
 Example:
     >>> from dial_trl.policy.model import FlowPolicy
@@ -44,6 +47,8 @@ class FlowMatchingLoss(LossModule):
     Args:
         policy: the :class:`FlowPolicy` (its normaliser maps logged actions to the flow space).
         p_drop: CFG dropout probability of the intent to NULL.
+        p_scene_drop: probability that a frame keeps its intent but the flow head gets a zero prefix (no scene);
+            0 (default) trains exactly as without the option.
         intent_coef: weight of the classifier cross-entropy.
         unconditional: train without intents (the ordinary-SFT baseline).
         time_alpha, time_beta, time_min: the Beta time distribution (pi0 defaults).
@@ -59,13 +64,14 @@ class FlowMatchingLoss(LossModule):
         intent: str = keys.INTENT
 
     default_keys = _AcceptedKeys
-    out_keys = ["loss_flow", "loss_intent", "intent_accuracy", "cfg_drop_fraction"]
+    out_keys = ["loss_flow", "loss_intent", "intent_accuracy", "cfg_drop_fraction", "scene_drop_fraction"]
 
     def __init__(
         self,
         policy: FlowPolicy,
         *,
         p_drop: float = DEFAULT_P_DROP,
+        p_scene_drop: float = 0.0,
         intent_coef: float = 0.5,
         unconditional: bool = False,
         time_alpha: float = 1.5,
@@ -75,6 +81,9 @@ class FlowMatchingLoss(LossModule):
         super().__init__()
         if not 0.0 <= p_drop <= 1.0:
             raise ValueError(f"p_drop must be in [0, 1], got {p_drop}")
+        if not (0.0 <= p_scene_drop and p_drop + p_scene_drop <= 1.0):
+            raise ValueError(f"p_scene_drop must be >= 0 with p_drop + p_scene_drop <= 1, got {p_scene_drop}")
+        self.p_scene_drop = p_scene_drop
         self.policy: nn.Module = policy
         self.p_drop, self.intent_coef, self.unconditional = p_drop, intent_coef, unconditional
         self.time_alpha, self.time_beta, self.time_min = time_alpha, time_beta, time_min
@@ -122,8 +131,14 @@ class FlowMatchingLoss(LossModule):
             if drop_u is None:
                 drop_u = torch.rand(n, device=actions.device)
             drop = (drop_u.reshape(n) < self.p_drop) & logged
+        no_scene = torch.zeros(n, dtype=torch.bool, device=actions.device)
+        if self.p_scene_drop > 0 and not self.unconditional:
+            no_scene = (drop_u.reshape(n) >= self.p_drop) & (drop_u.reshape(n) < self.p_drop + self.p_scene_drop)
         cond = torch.where(drop, torch.full_like(labels, NULL_INTENT), labels)
-        v = self.policy.velocity(prefix, x_t, t, cond)
+        head_prefix = (
+            torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix) if no_scene.any() else prefix
+        )
+        v = self.policy.velocity(head_prefix, x_t, t, cond)
         loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()
         logits = self.policy.intent_logits(prefix)
         # the classifier learns the logged driver's intent only (counterfactual frames share its observation)
@@ -137,6 +152,7 @@ class FlowMatchingLoss(LossModule):
                 "loss_intent": loss_intent,
                 "intent_accuracy": ((logits.argmax(-1) == labels) & logged).sum().detach() / logged.sum().clamp(min=1),
                 "cfg_drop_fraction": drop.float().mean(),
+                "scene_drop_fraction": no_scene.float().mean(),
             },
             batch_size=[],
         )

@@ -64,7 +64,13 @@ def tiny_policy():
 def test_output_keys_and_backward_reaches_every_parameter():
     policy = tiny_policy()
     out = FlowMatchingLoss(policy)(frames())
-    assert set(out.keys()) == {"loss_flow", "loss_intent", "intent_accuracy", "cfg_drop_fraction"}
+    assert set(out.keys()) == {
+        "loss_flow",
+        "loss_intent",
+        "intent_accuracy",
+        "cfg_drop_fraction",
+        "scene_drop_fraction",
+    }
     (out["loss_flow"] + out["loss_intent"]).backward()
     missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
     assert missing == []
@@ -129,6 +135,37 @@ def test_counterfactual_frames_keep_their_intent_and_do_not_train_the_classifier
 def test_bad_p_drop_is_rejected():
     with pytest.raises(ValueError):
         FlowMatchingLoss(tiny_policy(), p_drop=1.5)
+    for bad in (-0.1, 0.95):  # negative, or p_drop + p_scene_drop > 1
+        with pytest.raises(ValueError, match="p_scene_drop"):
+            FlowMatchingLoss(tiny_policy(), p_drop=0.1, p_scene_drop=bad)
+
+
+def test_scene_dropout_gives_the_head_a_zero_prefix_and_keeps_the_intent():
+    """u < p_drop: NULL intent with the scene; p_drop <= u < p_drop + p_scene_drop: the intent without the scene;
+    the loss equals the hand computation from the same randomness, and the classifier still sees the scene."""
+    policy = tiny_policy()
+    td = frames(6)
+    u = torch.tensor([0.05, 0.15, 0.25, 0.35, 0.5, 0.9])  # NULL, no scene, no scene, with both, with both, both
+    t = torch.full((6,), 0.4)
+    eps = torch.randn(6, 20, 2, generator=torch.Generator().manual_seed(3))
+    td.update({keys.FLOW_TIME: t, keys.FLOW_NOISE: eps, keys.FLOW_DROP_UNIFORM: u})
+    out = FlowMatchingLoss(policy, p_drop=0.1, p_scene_drop=0.2)(td)
+    a = td[keys.ACTION]
+    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
+    cond = td[keys.INTENT].reshape(-1).clone()
+    cond[0] = NULL_INTENT
+    no_scene = torch.tensor([False, True, True, False, False, False])
+    head_prefix = torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix)
+    x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
+    v = policy.velocity(head_prefix, x_t, t, cond)
+    assert float(out["loss_flow"]) == pytest.approx(float(((v - (eps - a)) ** 2).mean()), rel=1e-6)
+    assert float(out["scene_drop_fraction"]) == pytest.approx(2 / 6)
+    assert float(out["cfg_drop_fraction"]) == pytest.approx(1 / 6)
+    # off by default: the same randomness gives the plain loss (the zero prefix is never used)
+    plain = FlowMatchingLoss(policy, p_drop=0.1)(td)
+    v_plain = policy.velocity(prefix, x_t, t, cond)
+    assert float(plain["loss_flow"]) == pytest.approx(float(((v_plain - (eps - a)) ** 2).mean()), rel=1e-6)
+    assert float(plain["scene_drop_fraction"]) == 0.0
 
 
 # ---------------------------------------------------------------- the recipe
