@@ -84,20 +84,29 @@ def _fraction(hit: torch.Tensor, where: torch.Tensor) -> float:
 
 
 def adherence_from_labels(
-    realised: torch.Tensor, feasible: torch.Tensor, logged: torch.Tensor, cfg_weight: float
+    realised: torch.Tensor,
+    feasible: torch.Tensor,
+    logged: torch.Tensor,
+    cfg_weight: float,
+    decoded: torch.Tensor | None = None,
 ) -> Adherence:
     """Adherence from the realised labels [F, 8] of the decodes of intents 0 … 7, the feasible mask [F, 8] and the
-    logged intents [F]."""
+    logged intents [F]. ``decoded`` [F, 8] marks the pairs that were decoded (default: all); the others'
+    ``realised`` entries are ignored and stay out of the confusion matrix. Every fraction counts feasible pairs
+    only, so it needs only those decoded."""
     f = realised.shape[0]
     requested = torch.arange(NUM_INTENTS).expand(f, -1)
-    hit = realised == requested
+    decoded = torch.ones_like(feasible) if decoded is None else decoded.bool()
+    if (feasible & ~decoded).any():
+        raise ValueError("every feasible (frame, intent) pair must be decoded")
+    hit = (realised == requested) & decoded
     is_logged = torch.zeros_like(feasible)
     is_logged[torch.arange(f), logged.reshape(-1).long()] = True
     non_logged = feasible & ~is_logged
     confusion = torch.zeros(NUM_INTENTS, NUM_INTENTS, dtype=torch.long)
     confusion.index_put_(
-        (requested.reshape(-1), realised.reshape(-1).long()),
-        torch.ones(f * NUM_INTENTS, dtype=torch.long),
+        (requested[decoded], realised[decoded].long()),
+        torch.ones(int(decoded.sum()), dtype=torch.long),
         accumulate=True,
     )
     return Adherence(
@@ -118,11 +127,15 @@ def intent_adherence(
     cfg_weights: Sequence[float] = ADHERENCE_WEIGHTS,
     num_steps: int = 10,
     decode: Decoder | None = None,
+    all_intents: bool = True,
 ) -> dict[float, Adherence]:
     """Adherence of ``policy`` on the rater-labelled frames ``pool`` [F] at each CFG weight.
 
     ``decode`` replaces the policy's ODE decode (``policy`` may then be None), e.g. to evaluate another model's
-    proposals or, in tests, a stub whose trajectories are known.
+    proposals or, in tests, a stub whose trajectories are known. ``all_intents`` decodes all eight intents of every
+    frame, for the full 8 × 8 confusion matrix; with False only each frame's feasible intents are decoded (about
+    3 of 8 on the benchmark): the same fractions at a third of the cost, and a confusion matrix of the feasible
+    requests only — what the training evaluations use.
     """
     if decode is None:
         if policy is None:
@@ -135,12 +148,25 @@ def intent_adherence(
     feasible = feasible_intents(pool)
     logged = pool[keys.INTENT].reshape(-1)
     v = pool[keys.INIT_SPEED].reshape(-1)
-    every = torch.arange(NUM_INTENTS).expand(f, -1).contiguous()
+    if all_intents:
+        requested = torch.arange(NUM_INTENTS).expand(f, -1).contiguous()
+        valid = torch.ones_like(requested, dtype=torch.bool)
+    else:  # each frame's feasible intents first (argsort of a stable key), padded with its first one
+        k = int(feasible.sum(-1).max())
+        order = torch.argsort((~feasible).to(torch.int8), dim=-1, stable=True)[:, :k]
+        valid = torch.gather(feasible, 1, order)
+        requested = torch.where(valid, order, order[:, :1]).contiguous()
+    decoded = torch.zeros_like(feasible)
+    decoded.scatter_(1, requested, True)
     out = {}
     for w in cfg_weights:
-        traj = decode(pool, every, float(w))  # [F, 8, 20, 2]
-        realised = label_intents(traj.reshape(f * NUM_INTENTS, keys.FUTURE_STEPS, 2), v.repeat_interleave(NUM_INTENTS))
-        out[float(w)] = adherence_from_labels(realised.reshape(f, NUM_INTENTS), feasible, logged, w)
+        traj = decode(pool, requested, float(w))  # [F, K, 20, 2]
+        k = requested.shape[1]
+        labels = label_intents(traj.reshape(f * k, keys.FUTURE_STEPS, 2), v.repeat_interleave(k)).reshape(f, k)
+        realised = torch.full((f, NUM_INTENTS), -1, dtype=labels.dtype)
+        rows = torch.arange(f)[:, None].expand_as(requested)
+        realised[rows[valid], requested[valid]] = labels[valid]  # padded duplicates are not read
+        out[float(w)] = adherence_from_labels(realised, feasible, logged, w, decoded)
     return out
 
 

@@ -109,6 +109,8 @@ def evaluate_on_pool(
                 dist,
             )
 
-        res = intent_adherence(policy, pool[held], cfg_weights=adherence_weights, num_steps=num_steps, decode=decode)
+        res = intent_adherence(  # feasible intents only: the same fractions as the report's all-intent decode
+            policy, pool[held], cfg_weights=adherence_weights, num_steps=num_steps, decode=decode, all_intents=False
+        )
         out.update(adherence_metrics(res))
     return out

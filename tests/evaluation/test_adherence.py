@@ -88,6 +88,31 @@ def test_adherence_fractions_and_confusion_by_hand():
     assert m["adherence/w3/non_logged"] == 0.5 and m["adherence/w1/overall"] == pytest.approx(5 / 7)
 
 
+def test_feasible_only_decodes_give_the_same_fractions_and_decode_nothing_else():
+    asked = []
+
+    def decode(p, intents, w):
+        asked.append(intents.clone())
+        return stub([])(p, intents, w)
+
+    every = intent_adherence(None, pool(), cfg_weights=(1.5,), decode=stub([]))[1.5]
+    only = intent_adherence(None, pool(), cfg_weights=(1.5,), decode=decode, all_intents=False)[1.5]
+    a, b = only.metrics(), every.metrics()
+    assert a.keys() == b.keys() and only.counts == every.counts
+    assert all(a[k] == b[k] or (math.isnan(a[k]) and math.isnan(b[k])) for k in a)
+    # f0 has 3 feasible intents, f1 and f2 two each: [3, 3] requests, the short rows padded with their first one
+    (req,) = asked
+    assert req.shape == (3, 3)
+    assert [sorted(set(r.tolist())) for r in req] == [
+        [Intent.CRUISE, Intent.LANE_CHANGE_LEFT, Intent.LANE_CHANGE_RIGHT],
+        [Intent.CRUISE, Intent.LANE_CHANGE_LEFT],
+        [Intent.CRUISE, Intent.LANE_CHANGE_RIGHT],
+    ]
+    # the confusion matrix counts the 7 feasible requests only (all-intent: 3 frames x 8)
+    assert int(only.confusion.sum()) == 7 and int(every.confusion.sum()) == 24
+    assert int(only.confusion[Intent.LANE_CHANGE_RIGHT, Intent.CRUISE]) == 2  # both right requests came out cruise
+
+
 def test_a_real_policy_decodes_every_intent_and_the_figure_renders(tmp_path):
     from dial_trl.policy.model import FlowPolicy
     from dial_trl.policy.normalizer import Normalizer
