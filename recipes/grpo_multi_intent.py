@@ -48,7 +48,7 @@ from dial_trl.config import (
 )
 from dial_trl.distributed import Distributed, init_distributed, shutdown
 from dial_trl.envs.scene_bandit import SceneBanditEnv
-from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
+from dial_trl.evaluation.adherence import console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
@@ -176,8 +176,10 @@ class GRPOEvalConfig:
     cfg_weight: float = option(1.5, "CFG weight of the deployment decode at evaluation", ge=0.0)
     num_steps: int = option(10, "ODE denoising steps of the deployment decode", ge=1)
     adherence_weights: tuple[float, ...] = option(
-        ADHERENCE_WEIGHTS,
-        "CFG weights at which intent adherence is measured on the held-out frames (empty: off)",
+        (1.5,),
+        "CFG weights at which intent adherence is measured on the held-out frames at every evaluation (empty: "
+        "off); default the deployment weight only: the sweep over 1, 1.5, 2, 3 cost more than the rest of an "
+        "evaluation (reports/perf.md), and recipes/report.py measures it on every final checkpoint",
         ge=0.0,
     )
 

@@ -25,6 +25,11 @@ from dial_trl.policy.samplers import sample_chain
 
 #: Scenes encoded per forward pass (bounds memory for a pool of any size).
 BATCH_SIZE = 256
+#: Trajectories (scenes x decodes per scene) per ODE forward of :func:`ode_decode`. Measured on 2 CPU cores
+#: (reports/perf.md): decoding 64 proposals for each of 24 scenes took 60.6 s as one chunk of 1536 rows and 36.4 s
+#: in chunks of 512, with bit-identical trajectories; chunks under 256 rows changed the trajectories by ~2e-5
+#: (other matmul kernels), so 512 is both fast and exact.
+MAX_ROWS = 512
 
 
 @contextlib.contextmanager
@@ -89,17 +94,21 @@ def ode_decode(
     num_steps: int = 10,
     noise: torch.Tensor | None = None,
     batch_size: int = BATCH_SIZE,
+    max_rows: int = MAX_ROWS,
 ) -> torch.Tensor:
     """ODE-decode trajectories (metres) for scenes ``obs`` [N] under intents [N, K] → [N, K, 20, 2].
 
     Each scene's prefix is encoded once for its K decodes. ``noise`` [N, K, 20, 2] defaults to zeros (a
-    deterministic decode); NULL intents with ``cfg_weight`` 1 are the unconditional decode.
+    deterministic decode); NULL intents with ``cfg_weight`` 1 are the unconditional decode. Scenes are decoded in
+    chunks of at most ``batch_size`` scenes and ``max_rows`` trajectories (at least one scene): large activations
+    fall out of the CPU caches (:data:`MAX_ROWS`).
     """
-    n = intents.shape[0]
+    n, k = intents.shape[0], max(int(intents.shape[1]), 1)
+    chunk = max(1, min(batch_size, max_rows // k))
     out = []
     with eval_mode(policy):
-        for s in range(0, n, batch_size):
-            e = min(s + batch_size, n)
+        for s in range(0, n, chunk):
+            e = min(s + chunk, n)
             prefix = policy.encode(_obs(obs, policy, s, e))
             out.append(
                 _ode(

@@ -365,3 +365,26 @@ def test_adaln_conditioning_learns_and_its_intent_changes_the_velocity():
     v0 = policy.velocity(prefix, x, t, torch.zeros(16, dtype=torch.long))
     v1 = policy.velocity(prefix, x, t, torch.ones(16, dtype=torch.long))
     assert (v0 - v1).abs().max() > 1e-4  # the intent reaches the output through the modulated blocks
+
+
+def test_ode_decode_chunks_by_trajectories_and_gives_the_same_decodes():
+    """``max_rows`` bounds the trajectories per network call (scenes x K, never below one scene); the decodes are
+    the same as one big chunk (to matmul round-off: other chunk shapes may use other kernels)."""
+    from dial_trl.policy.deployment import ode_decode
+
+    policy = tiny_policy()
+    obs = obs_td((10,))
+    intents = torch.arange(8).repeat(2).expand(10, -1)  # K = 16
+    noise = torch.randn(10, 16, 20, 2, generator=torch.Generator().manual_seed(1))
+    rows = []
+    real = policy.head.forward
+    policy.head.forward = lambda x, t, c, p: (rows.append(x.shape[0]), real(x, t, c, p))[1]
+    whole = ode_decode(policy, obs, intents, cfg_weight=1.5, noise=noise, num_steps=3, max_rows=10**6)
+    assert set(rows) == {2 * 10 * 16}  # one chunk: conditional + NULL rows of every trajectory
+    rows.clear()
+    chunked = ode_decode(policy, obs, intents, cfg_weight=1.5, noise=noise, num_steps=3, max_rows=48)
+    assert set(rows) == {2 * 3 * 16, 2 * 1 * 16}  # 48 // 16 = 3 scenes per chunk: 3, 3, 3, then 1
+    assert torch.allclose(chunked, whole, atol=1e-5)
+    rows.clear()
+    ode_decode(policy, obs, intents, cfg_weight=1.5, noise=noise, num_steps=3, max_rows=5)
+    assert set(rows) == {2 * 16}  # fewer rows than one scene's K: one scene at a time
