@@ -175,9 +175,7 @@ def main() -> None:
     if args.json:
         shape = f"{args.scenes} scenes x K = {args.group}"
         results = [result(f"TorchRL iteration, {shape}", mean(rows_a, "total"), "s")]
-        results += [
-            result(f"{key} phase (TorchRL)", mean(rows_a, key), "s") for key in ("policy", "reward", "update")
-        ]
+        results += [result(f"{key} phase (TorchRL)", mean(rows_a, key), "s") for key in ("policy", "reward", "update")]
         results += [
             result("plain-PyTorch iteration (same computation)", mean(rows_b, "total"), "s"),
             result("TorchRL / plain", mean(rows_a, "total") / mean(rows_b, "total"), "x"),
