@@ -42,8 +42,11 @@ find_python312() {
   return 1
 }
 
+# Bump when setup() changes what it builds, so existing environments are rebuilt.
+SETUP_VERSION="2"  # 2: bytecode compiled at install
+
 lock_stamp() {
-  cat requirements.lock pyproject.toml | sha256sum | cut -c1-16
+  { cat requirements.lock pyproject.toml; echo "setup $SETUP_VERSION"; } | sha256sum | cut -c1-16
 }
 
 setup() {
@@ -67,7 +70,10 @@ MSG
     "$py" -m venv "$VENV"
   fi
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check "uv==$UV_VERSION"
-  "$VENV/bin/uv" pip sync --python "$VENV/bin/python" requirements.lock
+  # Bytecode compiled once here: with PYTHONDONTWRITEBYTECODE set (as on some CI machines) every process would
+  # otherwise recompile torch, sympy and tensordict from source on import (18.9 s -> 7.5 s per process measured
+  # on a 2-core machine; reports/perf.md).
+  "$VENV/bin/uv" pip sync --python "$VENV/bin/python" --compile-bytecode requirements.lock
   "$VENV/bin/uv" pip install --python "$VENV/bin/python" --no-deps -e .
   echo "$stamp" > "$VENV/.dial_lock_stamp"
 }
