@@ -59,11 +59,6 @@ def read_record(path: str | Path) -> dict[str, Any]:
     return rec
 
 
-def _machine(m: Mapping[str, Any]) -> str:
-    gpu = f", {m['cuda']}" if m.get("cuda") else ""
-    return f"{m.get('cpu', '?')} ({m.get('cpu_capability', '?')}, {m.get('threads', '?')} threads{gpu})"
-
-
 def _number(v: float) -> str:
     a = abs(v)
     if a >= 1000:
@@ -78,20 +73,20 @@ def _number(v: float) -> str:
 def results_table(records: Iterable[Mapping[str, Any]]) -> str:
     """A Markdown table of every record's figures and the machine it ran on: one line under the table when all
     records share a machine, else a machine column whose letters the lines under the table resolve."""
+    from dial_trl.training import describe_machine
+
     records = list(records)
     if not records:
         return "No benchmark record."
     machines: list[str] = []
     for rec in records:
-        m = f"{_machine(rec['machine'])}, torch {rec['machine'].get('torch', '?')}"
-        if m not in machines:
+        if (m := describe_machine(rec["machine"])) not in machines:
             machines.append(m)
     several = len(machines) > 1
     lines = ["| benchmark | figure | value | unit |" + (" machine |" if several else ""), "|---|---|---|---|"]
     lines[1] += "---|" if several else ""
     for rec in records:
-        m = f"{_machine(rec['machine'])}, torch {rec['machine'].get('torch', '?')}"
-        tag = f" {chr(ord('A') + machines.index(m))} |" if several else ""
+        tag = f" {chr(ord('A') + machines.index(describe_machine(rec['machine'])))} |" if several else ""
         for r in rec["results"]:
             lines.append(f"| {rec['benchmark']} | {r['what']} | {_number(r['value'])} | {r['unit']} |{tag}")
     lines.append("")

@@ -55,10 +55,13 @@ class Phases:
     def __init__(self) -> None:
         self.total: dict[str, float] = {}
 
+    def add(self, name: str, seconds: float) -> None:
+        self.total[name] = self.total.get(name, 0.0) + seconds
+
     def time(self, name: str, fn: Callable[[], object]) -> object:
         t0 = time.perf_counter()
         out = fn()
-        self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - t0
+        self.add(name, time.perf_counter() - t0)
         return out
 
 
@@ -124,18 +127,15 @@ def profile_grpo(policy, pool, held, repeats: int, top: int) -> list[dict]:
     def iteration(ph: Phases) -> None:
         t0 = time.perf_counter()
         batch = collector.next()
-        collect = time.perf_counter() - t0
-        ph.total["collect: policy sampling"] = ph.total.get("collect: policy sampling", 0) + collector.timings["policy"]
-        ph.total["collect: env step (reward)"] = (
-            ph.total.get("collect: env step (reward)", 0) + collector.timings["env_step"]
-        )
-        rest = collect - collector.timings["policy"] - collector.timings["env_step"]
-        ph.total["collect: collector bookkeeping"] = ph.total.get("collect: collector bookkeeping", 0) + rest
+        policy_s, env_s = collector.timings["policy"], collector.timings["env_step"]
+        ph.add("collect: policy sampling", policy_s)
+        ph.add("collect: env step (reward)", env_s)
+        ph.add("collect: collector bookkeeping", time.perf_counter() - t0 - policy_s - env_s)
         for mb in torch.randperm(4).chunk(2):
             sub = batch[mb]
-            # the loss's own forward, split in its two replays (the rest of the loss is element-wise)
+            # the loss forward holds both replays: the reference one is timed alone and subtracted below
             ph.time("update: reference replay (no grad)", lambda s=sub: loss_fn.reference_log_prob(s))
-            out = ph.time("update: loss forward (current replay + reference)", lambda s=sub: loss_fn(s))
+            out = ph.time("update: current replay + loss", lambda s=sub: loss_fn(s))
             opt.zero_grad(set_to_none=True)
             ph.time("update: backward", (out["loss_objective"] + out["loss_kl_ref"]).backward)
             ph.time("update: optimizer step", opt.step)
@@ -143,14 +143,7 @@ def profile_grpo(policy, pool, held, repeats: int, top: int) -> list[dict]:
     iteration(Phases())
     for _ in range(repeats):
         iteration(phases)
-    ref = phases.total.pop("update: reference replay (no grad)")
-    # the loss forward contains the reference replay: report the current replay as the difference
-    phases.total["update: loss forward (current replay + reference)"] -= ref
-    phases.total = {
-        ("update: current replay + loss" if k.startswith("update: loss forward") else k): v
-        for k, v in phases.total.items()
-    }
-    phases.total["update: reference replay (no grad)"] = ref
+    phases.total["update: current replay + loss"] -= phases.total["update: reference replay (no grad)"]
     rows = print_phases("GRPO iteration", phases, repeats, "iteration")
     print_ops("one GRPO iteration", top_ops(lambda: iteration(Phases()), top))
     return rows

@@ -156,8 +156,7 @@ def intent_adherence(
         order = torch.argsort((~feasible).to(torch.int8), dim=-1, stable=True)[:, :k]
         valid = torch.gather(feasible, 1, order)
         requested = torch.where(valid, order, order[:, :1]).contiguous()
-    decoded = torch.zeros_like(feasible)
-    decoded.scatter_(1, requested, True)
+    decoded = torch.ones_like(feasible) if all_intents else feasible
     out = {}
     for w in cfg_weights:
         traj = decode(pool, requested, float(w))  # [F, K, 20, 2]

@@ -131,13 +131,12 @@ class FlowMatchingLoss(LossModule):
             if drop_u is None:
                 drop_u = torch.rand(n, device=actions.device)
             drop = (drop_u.reshape(n) < self.p_drop) & logged
-        no_scene = torch.zeros(n, dtype=torch.bool, device=actions.device)
-        if self.p_scene_drop > 0 and not self.unconditional:
-            no_scene = (drop_u.reshape(n) >= self.p_drop) & (drop_u.reshape(n) < self.p_drop + self.p_scene_drop)
         cond = torch.where(drop, torch.full_like(labels, NULL_INTENT), labels)
-        head_prefix = (
-            torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix) if no_scene.any() else prefix
-        )
+        no_scene = torch.zeros(n, dtype=torch.bool, device=actions.device)
+        head_prefix = prefix
+        if self.p_scene_drop > 0 and not self.unconditional:  # off: nothing drawn or computed beyond the plain loss
+            no_scene = (drop_u.reshape(n) >= self.p_drop) & (drop_u.reshape(n) < self.p_drop + self.p_scene_drop)
+            head_prefix = torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix)
         v = self.policy.velocity(head_prefix, x_t, t, cond)
         loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()
         logits = self.policy.intent_logits(prefix)
