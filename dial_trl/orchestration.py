@@ -1,15 +1,26 @@
-"""Run a recipe as its own process, reusing a finished run and resuming an interrupted one (drivers such as
+"""Run recipes as their own processes, reusing a finished run and resuming an interrupted one (drivers such as
 ``recipes/report.py`` and ``recipes/main_job.py`` build on it).
 
 A run is reused or resumed only if it was trained on the data now at ``data`` (same content hash): runs made from
 an older or different build are never mixed into a report.
+
+:func:`run_recipes` runs independent trainings side by side (``jobs`` at a time). Each then gets
+``cpus // jobs`` torch threads (``--run.threads``, unless its arguments set it) so that the processes never
+oversubscribe the cores, and writes its output to a log file instead of the terminal. On the project's 2-core
+machines two 1-thread trainings side by side make about twice the progress of one 2-thread training
+(``reports/perf.md``); a 1-thread run is not bit-identical to a 2-thread one (other reduction order in the
+matmuls), so ``jobs`` is part of what a report records.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import dataclasses
 import json
+import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -19,12 +30,21 @@ from dial_trl.checkpoint import load_checkpoint
 from dial_trl.training import CHECKPOINT_DIR, LAST
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
+THREADS_FLAG = "--run.threads"
 
 
 def dataset_hash(data: str | Path) -> str | None:
     """The content hash in ``<data>/benchmark.json`` (None when there is none)."""
     meta = Path(data) / "benchmark.json"
     return json.loads(meta.read_text()).get("content_hash") if meta.exists() else None
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (the affinity mask where the OS has one, else ``os.cpu_count()``)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
 
 
 def run_recipe(
@@ -35,10 +55,13 @@ def run_recipe(
     done: Callable[[dict[str, Any]], bool],
     data: str | Path,
     recipes_dir: Path = RECIPES_DIR,
+    log: Path | None = None,
 ) -> float:
     """Run ``recipes/<script>`` into ``run_dir`` unless its last checkpoint says it is ``done``; resume it if it
     was interrupted. Returns the seconds spent (0.0 when reused). Raises ``SystemExit`` with the way forward when
-    the run was trained on other data than ``data`` holds now."""
+    the run was trained on other data than ``data`` holds now. With ``log``, the process's stdout and stderr are
+    appended to that file (a resumed run's segments follow one another) instead of going to this terminal; a
+    failure then raises ``RuntimeError`` naming the log and quoting its end."""
     last = run_dir / CHECKPOINT_DIR / LAST
     if last.exists():
         payload = load_checkpoint(last)
@@ -54,7 +77,88 @@ def run_recipe(
             return 0.0
     cmd = [sys.executable, str(recipes_dir / script), *args, "--run.dir", str(run_dir)]
     cmd += ["--run.resume", "true"] if last.exists() else []
-    print("[report] $ " + " ".join([f"recipes/{script}", *cmd[2:]]), flush=True)
+    shown = " ".join([f"recipes/{script}", *cmd[2:]])
+    print(f"[report] $ {shown}" + (f"  (output: {log})" if log is not None else ""), flush=True)
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True)
+    if log is None:
+        subprocess.run(cmd, check=True)
+        return time.perf_counter() - t0
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as f:
+        f.write(f"$ {shown}\n")
+        f.flush()
+        code = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+    if code != 0:
+        tail = "".join(log.read_text(errors="replace").replace("\r", "\n").splitlines(keepends=True)[-15:])
+        raise RuntimeError(f"recipes/{script} into {run_dir} exited with status {code}; its log {log} ends:\n{tail}")
     return time.perf_counter() - t0
+
+
+@dataclasses.dataclass(frozen=True)
+class RecipeRun:
+    """One training a driver needs: ``recipes/<script> <args> --run.dir <run_dir>``, finished once ``done`` holds
+    for its last checkpoint's payload (e.g. ``lambda p: p["step"] >= 2000``)."""
+
+    script: str
+    run_dir: Path
+    args: tuple[str, ...]
+    done: Callable[[dict[str, Any]], bool]
+
+    @property
+    def name(self) -> str:
+        return f"{self.run_dir.parent.name}/{self.run_dir.name}"
+
+
+def threads_per_job(jobs: int, cpus: int | None = None) -> int:
+    """Torch threads for each of ``jobs`` side-by-side trainings: the available CPUs shared out, at least 1."""
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
+    return max(1, (available_cpus() if cpus is None else cpus) // jobs)
+
+
+def run_recipes(
+    runs: Sequence[RecipeRun],
+    *,
+    data: str | Path,
+    jobs: int = 1,
+    log_dir: Path | None = None,
+    recipes_dir: Path = RECIPES_DIR,
+) -> dict[str, float]:
+    """Run every one of ``runs`` (see :func:`run_recipe`), ``jobs`` at a time; returns seconds per run name.
+
+    ``jobs = 1`` runs them one after another in this terminal, exactly as :func:`run_recipe` does. With
+    ``jobs > 1`` they run side by side, each with :func:`threads_per_job` torch threads (unless its arguments
+    set ``--run.threads``) and its output in ``<log_dir>/<group>-<run>.log``; a line is printed as each starts
+    and ends. When one fails, no further run is started, the ones in flight finish (they are resumable anyway),
+    and ``SystemExit`` lists every failure with the end of its log.
+    """
+    threads = threads_per_job(jobs)
+    if jobs == 1:
+        return {
+            r.name: run_recipe(r.script, r.run_dir, r.args, done=r.done, data=data, recipes_dir=recipes_dir)
+            for r in runs
+        }
+    if log_dir is None:
+        raise ValueError("run_recipes with jobs > 1 needs a log_dir for the runs' output")
+    stop, failures, seconds = threading.Event(), {}, {}
+
+    def one(r: RecipeRun) -> None:
+        if stop.is_set():
+            return
+        args = list(r.args) if THREADS_FLAG in r.args else [*r.args, THREADS_FLAG, str(threads)]
+        log = log_dir / f"{r.run_dir.parent.name}-{r.run_dir.name}.log"
+        try:
+            seconds[r.name] = run_recipe(
+                r.script, r.run_dir, args, done=r.done, data=data, recipes_dir=recipes_dir, log=log
+            )
+            if seconds[r.name]:
+                print(f"[report] finished {r.name} in {seconds[r.name]:.0f} s", flush=True)
+        except (RuntimeError, SystemExit) as err:
+            failures[r.name] = str(err)
+            stop.set()
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        list(pool.map(one, runs))
+    if failures:
+        raise SystemExit("[report] trainings failed:\n" + "\n".join(f"- {k}: {v}" for k, v in failures.items()))
+    return seconds

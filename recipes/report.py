@@ -1,11 +1,13 @@
-"""Run the trainings the paper's claims need, one after another, and write reports/<name>/report.md.
+"""Run the trainings the paper's claims need and write reports/<name>/report.md.
 
     python recipes/report.py --preset quick    # the README main job: 1 seed, multi vs 4 single-intent recipes
     python recipes/report.py --preset full     # 3 seeds, + reward ablation (Table 4) and S sweep (Figure 4)
     python recipes/report.py --preset smoke    # seconds, on the smoke benchmark (tests)
 
 Every training is a separate `recipes/sft.py` / `recipes/grpo_multi_intent.py` process; a finished run is reused
-and an interrupted one resumed, so rerunning the driver continues where it stopped. Then the evaluation (best-of-K
+and an interrupted one resumed, so rerunning the driver continues where it stopped. `--jobs N` runs N trainings
+side by side (the two SFT runs, then the GRPO runs), each with cpus // N torch threads and its output in
+<runs_root>/logs/. Then the evaluation (best-of-K
 ceilings, diversity, training curves, gallery) runs in this process, cached in <runs_root>/eval-cache, and the
 report is written with its figures (dial_trl.evaluation.report). Presets: recipes/configs/report/*.yaml.
 """
@@ -31,7 +33,7 @@ from dial_trl.evaluation.report import ReportInputs, code_version, write_report
 from dial_trl.evaluation.run_metrics import training_machines
 from dial_trl.evaluation.suite import evaluate_checkpoints
 from dial_trl.intents import NUM_INTENTS
-from dial_trl.orchestration import run_recipe
+from dial_trl.orchestration import RecipeRun, run_recipes, threads_per_job
 from dial_trl.training import CHECKPOINT_DIR, LAST, MetricLogger, read_metrics
 from recipes.grpo_multi_intent import PRESETS_DIR as GRPO_PRESETS
 from recipes.grpo_multi_intent import GRPOConfig
@@ -50,6 +52,13 @@ class ReportConfig:
     grpo_args: tuple[str, ...] = option((), "extra arguments for every GRPO run")
     sft_preset: str = option("default", "recipes/sft.py preset of the intent model ('baseline' variant is derived)")
     runs_root: str = option("runs", "where trainings write their run directories")
+    jobs: int = option(
+        1,
+        "trainings run side by side, each with cpus // jobs torch threads and its output in <runs_root>/logs/ "
+        "(1: one after another in this terminal; 2 roughly doubles training throughput on 2 cores, but 1-thread "
+        "runs are not bit-identical to 2-thread ones; see dial_trl/orchestration.py)",
+        ge=1,
+    )
     run_prefix: str = option(
         "auto", "run-directory prefix; 'auto': none for 'quick' (the README's runs), else '<name>-'"
     )
@@ -140,31 +149,40 @@ def main(argv: list[str] | None = None) -> Path:
     out, root = Path(cfg.reports_root) / cfg.name, Path(cfg.runs_root)
     out.mkdir(parents=True, exist_ok=True)
     commands, timings = [], {}
+    # side by side, every training gets its share of the cores (the flag is then in the recorded commands too)
+    threads = [] if cfg.jobs == 1 else ["--run.threads", str(threads_per_job(cfg.jobs))]
 
     # 1. SFT: intent-conditioned and ordinary (no intents).
     prefix = cfg.run_prefix if cfg.run_prefix != "auto" else ("" if cfg.name == "quick" else f"{cfg.name}-")
     sft_dirs = {"intent": root / "sft" / f"{prefix}default", "uncond": root / "sft" / f"{prefix}default-uncond"}
+    sft_runs = []
     for kind, d in sft_dirs.items():
         uncond = ["--loss.unconditional", "true"] if kind == "uncond" else []
-        args = ["--preset", cfg.sft_preset, *uncond, *cfg.sft_args]
+        args = ["--preset", cfg.sft_preset, *uncond, *threads, *cfg.sft_args]
         sft_cfg = parse_config(SFTConfig, args, presets_dir=SFT_PRESETS)
         data = Path(sft_cfg.data.dataset)
         done = lambda p, w=sft_cfg.optim.steps: p["step"] >= w  # noqa: E731
-        timings[f"sft-{kind}"] = run_recipe("sft.py", d, args, done=done, data=data)
+        sft_runs.append(RecipeRun("sft.py", d, tuple(args), done))
         commands.append(f"python recipes/sft.py {' '.join(args)} --run.dir {d}")
+    logs = root / "logs"
+    spent = run_recipes(sft_runs, data=data, jobs=cfg.jobs, log_dir=logs)
+    timings.update({f"sft-{kind}": spent[r.name] for kind, r in zip(sft_dirs, sft_runs, strict=True)})
     sft_ckpt = sft_dirs["intent"] / CHECKPOINT_DIR / LAST
 
-    # 2. GRPO variants, each from the intent SFT checkpoint.
+    # 2. GRPO variants, each from the intent SFT checkpoint (the 'none' control from the ordinary one).
     variants: dict[str, list[Path]] = {}
+    grpo_runs = {}
     for name, seed, extra in grpo_jobs(cfg):
         d = root / "grpo" / f"{prefix}{name}-s{seed}"
         start = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST if name == "none" else sft_ckpt
-        args = ["--init.sft_checkpoint", str(start), *extra, *cfg.grpo_args, "--run.wandb", "false"]
+        args = ["--init.sft_checkpoint", str(start), *extra, *threads, *cfg.grpo_args, "--run.wandb", "false"]
         iters = parse_config(GRPOConfig, args, presets_dir=GRPO_PRESETS).optim.iterations
         done = lambda p, w=iters: p["iteration"] >= w  # noqa: E731
-        timings[f"grpo-{name}-s{seed}"] = run_recipe("grpo_multi_intent.py", d, args, done=done, data=data)
+        grpo_runs[f"grpo-{name}-s{seed}"] = RecipeRun("grpo_multi_intent.py", d, tuple(args), done)
         commands.append(f"python recipes/grpo_multi_intent.py {' '.join(args)} --run.dir {d}")
         variants.setdefault(name, []).append(d)
+    spent = run_recipes(list(grpo_runs.values()), data=data, jobs=cfg.jobs, log_dir=logs)
+    timings.update({key: spent[r.name] for key, r in grpo_runs.items()})
 
     # 3. Evaluation on the held-out split, then the report.
     results = evaluate_checkpoints(

@@ -1,4 +1,5 @@
-"""Benchmark GRPO under torchrun on this machine: iterations/s with 1 and 2 processes, as ratios in one run.
+"""Benchmark GRPO with 1 and 2 processes on this machine (torchrun, and independent runs side by side): iterations/s
+as ratios in one run.
 
     python tools/bench_distributed.py [--sft-checkpoint runs/sft/default/checkpoints/last.pt] [--iterations 12]
                                       [--json reports/bench/distributed.json]
@@ -6,7 +7,8 @@
 Each configuration is a real ``recipes/grpo_multi_intent.py`` run (default model, K = 16, the checkpoint's own
 benchmark) into a scratch directory, evaluated only at its start and end: 1 process with 1 thread (the baseline),
 1 process with 2 threads, and ``torchrun`` with 2 processes of 1 thread each (the global batch of
-``--scenes`` groups split over them). Throughput is read from the run's own metrics: (N − 1) iterations over the
+``--scenes`` groups split over them), and two independent 1-thread runs side by side (what ``recipes/report.py
+--jobs 2`` does; their iterations/s summed). Throughput is read from the run's own metrics: (N − 1) iterations over the
 time between the first and the last iteration's rows, so neither start-up nor the evaluations count. Prints
 iterations/s, trajectories/s and each configuration's ratio to the baseline, with the machine it ran on. On a
 2-core machine the 2-process figure is bounded by the cores, not by the code: it says how much of the second
@@ -25,10 +27,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-CONFIGS = (  # (name, processes, threads per process)
-    ("1 process x 1 thread", 1, 1),
-    ("1 process x 2 threads", 1, 2),
-    ("2 processes x 1 thread (torchrun)", 2, 1),
+CONFIGS = (  # (name, processes, threads per process, independent runs side by side)
+    ("1 process x 1 thread", 1, 1, 1),
+    ("1 process x 2 threads", 1, 2, 1),
+    ("2 processes x 1 thread (torchrun)", 2, 1, 1),
+    ("2 independent runs x 1 thread (side by side)", 1, 1, 2),
 )
 
 
@@ -41,7 +44,33 @@ def iterations_per_s(run_dir: Path) -> float:
     return (len(times) - 1) / (times[-1] - times[0])
 
 
-def run(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path) -> float:
+def run(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path, lanes: int = 1) -> float:
+    """Iterations/s of one run (``processes`` > 1: under torchrun), or summed over ``lanes`` independent runs
+    started together."""
+    if lanes > 1:
+        outs = [out.with_name(f"{out.name}-lane{i}") for i in range(lanes)]
+        live = [
+            subprocess.Popen(
+                command(checkpoint, processes, threads, args, o),
+                cwd=ROOT,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for o in outs
+        ]
+        for proc in live:
+            _, err = proc.communicate()
+            if proc.returncode:
+                raise SystemExit(f"[bench] a side-by-side run failed:\n{err[-2000:]}")
+        return sum(iterations_per_s(o) for o in outs)
+    done = subprocess.run(command(checkpoint, processes, threads, args, out), cwd=ROOT, capture_output=True, text=True)
+    if done.returncode:
+        raise SystemExit(f"[bench] the GRPO recipe with {processes} processes failed:\n{done.stderr[-2000:]}")
+    return iterations_per_s(out)
+
+
+def command(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path) -> list[str]:
     recipe = [
         "recipes/grpo_multi_intent.py",
         "--init.sft_checkpoint",
@@ -64,10 +93,7 @@ def run(checkpoint: str, processes: int, threads: int, args: argparse.Namespace,
     launch = [sys.executable]
     if processes > 1:
         launch += ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}"]
-    done = subprocess.run([*launch, *recipe], cwd=ROOT, capture_output=True, text=True)
-    if done.returncode:
-        raise SystemExit(f"[bench] {' '.join(recipe[:1])} with {processes} processes failed:\n{done.stderr[-2000:]}")
-    return iterations_per_s(out)
+    return [*launch, *recipe]
 
 
 def main() -> None:
@@ -83,18 +109,18 @@ def main() -> None:
 
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-distributed-") as tmp:
-        for i, (name, procs, threads) in enumerate(CONFIGS):
-            rate = run(args.sft_checkpoint, procs, threads, args, Path(tmp) / str(i))
-            results.append({"config": name, "processes": procs, "threads": threads, "iterations_per_s": rate})
+        for i, (name, procs, threads, lanes) in enumerate(CONFIGS):
+            rate = run(args.sft_checkpoint, procs, threads, args, Path(tmp) / str(i), lanes)
+            results.append({"config": name, "processes": procs * lanes, "threads": threads, "iterations_per_s": rate})
             print(f"[bench] {name}: {rate:.3f} iterations/s", flush=True)
     base = results[0]["iterations_per_s"]
     machine = machine_info()
     print(f"\nGRPO, K = 16 x {args.scenes} scenes, {args.iterations} iterations; {describe_machine(machine)}")
-    print(f"{'configuration':<36} {'it/s':>7} {'traj/s':>8} {'vs 1x1':>7}")
+    print(f"{'configuration':<46} {'it/s':>7} {'traj/s':>8} {'vs 1x1':>7}")
     for r in results:
         r["trajectories_per_s"] = r["iterations_per_s"] * 16 * args.scenes
         r["ratio"] = r["iterations_per_s"] / base
-        print(f"{r['config']:<36} {r['iterations_per_s']:>7.3f} {r['trajectories_per_s']:>8.1f} {r['ratio']:>6.2f}x")
+        print(f"{r['config']:<46} {r['iterations_per_s']:>7.3f} {r['trajectories_per_s']:>8.1f} {r['ratio']:>6.2f}x")
     if args.json:
         from dial_trl.benchmarking import make_record, result, write_record
 

@@ -203,7 +203,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     root = Path(__file__).resolve().parents[2]
     runs, out = tmp_path / "runs", tmp_path / "reports" / "smoke"
 
-    def report(wandb_mode="disabled"):
+    def report(wandb_mode="disabled", *extra):
         done = subprocess.run(
             [
                 sys.executable,
@@ -214,6 +214,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
                 str(runs),
                 "--reports_root",
                 str(out.parent),
+                *extra,
             ],
             cwd=root,
             capture_output=True,
@@ -224,7 +225,9 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
         assert done.returncode == 0, done.stderr[-3000:]
         return done.stdout
 
-    report("offline")  # the trainings never log to W&B here (the report passes --run.wandb false); its figures do
+    # Two trainings side by side (each with its share of the cores, its output in <runs>/logs/); the trainings
+    # never log to W&B here (the report passes --run.wandb false); its figures do.
+    report("offline", "--jobs", "2")
     images = {
         k.removesuffix("/_type")
         for r in wandb_history(runs / "report-wandb" / "smoke")
@@ -245,9 +248,10 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
         assert section in text
     assert "| reward-A | max | -- | standard (3, 5) s |" in text
     # 2 SFT + multi, random, none, reward-A, S1: seven runs, one segment each, all on this machine.
+    from dial_trl.orchestration import threads_per_job
     from dial_trl.training import describe_machine, machine_info
 
-    here = describe_machine({**machine_info(), "threads": 2})  # the recipes' default --threads
+    here = describe_machine({**machine_info(), "threads": threads_per_job(2)})  # --jobs 2: the cores shared out
     assert f"the trainings ran on {here} (7 run segments)." in text
     assert "## Intent adherence" in text and "| SFT init (no RL) |" in text
     assert "| none | 1 | 16 | 16 |" in text  # the plain Flow-GRPO control in the strategy table
@@ -279,6 +283,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     assert any(n.startswith("diversity-") for n in cached)
     # A second run reuses every training and every evaluation: the same numbers, nothing new in the cache.
     assert report().count("reusing finished run") == 7  # 2 SFT + multi, random, none, reward-A, S1
+    assert "--run.threads" in (runs / "logs" / "grpo-smoke-multi-s0.log").read_text()  # the side-by-side run's log
     assert (out / "best_of_k.json").read_text() == bok_text
     assert sorted(p.name for p in (runs / "eval-cache").iterdir()) == cached
     timing = re.search(r"\| eval-best-of-k \| cached \| (\d+) \|", (out / "report.md").read_text())

@@ -1,0 +1,90 @@
+"""dial_trl.orchestration: trainings one after another, or side by side with their share of the cores."""
+
+import json
+import textwrap
+
+import pytest
+
+from dial_trl.orchestration import RecipeRun, run_recipes, threads_per_job
+
+# A stand-in recipe: records its arguments, announces itself, then (``--wait_for NAME``) waits until the run
+# NAME has announced itself too, which only happens when the two run at the same time; ``--fail`` exits 3.
+STUB = textwrap.dedent(
+    """
+    import json, sys, time
+    from pathlib import Path
+    argv = sys.argv[1:]
+    run_dir = Path(argv[argv.index("--run.dir") + 1])
+    marks = Path(argv[argv.index("--marks") + 1])
+    run_dir.mkdir(parents=True)
+    (run_dir / "argv.json").write_text(json.dumps(argv))
+    (marks / run_dir.name).touch()
+    print(f"stub {run_dir.name} says hello", flush=True)
+    if "--fail" in argv:
+        print("boom: the stub was told to fail", file=sys.stderr)
+        sys.exit(3)
+    if "--wait_for" in argv:
+        other = marks / argv[argv.index("--wait_for") + 1]
+        t0 = time.time()
+        while not other.exists():
+            if time.time() - t0 > 60:
+                sys.exit(f"{other.name} never started beside {run_dir.name}")
+            time.sleep(0.05)
+    """
+)
+
+
+@pytest.fixture
+def stub(tmp_path):
+    recipes = tmp_path / "recipes"
+    recipes.mkdir()
+    (recipes / "stub.py").write_text(STUB)
+    marks = tmp_path / "marks"
+    marks.mkdir()
+
+    def run(name, *extra):
+        return RecipeRun("stub.py", tmp_path / "runs" / "grp" / name, ("--marks", str(marks), *extra), lambda p: True)
+
+    return recipes, run, tmp_path
+
+
+def test_threads_per_job_shares_the_cpus_out():
+    assert [threads_per_job(j, cpus=2) for j in (1, 2, 3)] == [2, 1, 1]
+    assert threads_per_job(4, cpus=16) == 4
+    with pytest.raises(ValueError, match="jobs must be an integer >= 1"):
+        threads_per_job(0)
+
+
+def test_two_jobs_run_side_by_side_with_a_thread_each_and_their_own_logs(stub):
+    recipes, run, tmp = stub
+    runs = [run("a", "--wait_for", "b"), run("b", "--wait_for", "a"), run("c", "--run.threads", "7")]
+    spent = run_recipes(runs, data=tmp, jobs=2, log_dir=tmp / "logs", recipes_dir=recipes)
+    assert set(spent) == {"grp/a", "grp/b", "grp/c"}  # a and b each waited for the other: they overlapped
+    argv = {r.run_dir.name: json.loads((r.run_dir / "argv.json").read_text()) for r in runs}
+    threads = str(threads_per_job(2))
+    assert argv["a"][argv["a"].index("--run.threads") + 1] == threads
+    assert argv["c"].count("--run.threads") == 1 and "7" in argv["c"]  # a run's own setting is kept
+    assert "stub b says hello" in (tmp / "logs" / "grp-b.log").read_text()
+
+
+def test_a_failing_job_stops_new_starts_lets_the_others_finish_and_names_its_log(stub):
+    recipes, run, tmp = stub
+    runs = [run("bad", "--fail"), run("slow", "--wait_for", "bad"), run("later")]
+    with pytest.raises(SystemExit) as err:
+        run_recipes(runs, data=tmp, jobs=2, log_dir=tmp / "logs", recipes_dir=recipes)
+    msg = str(err.value)
+    assert "grp/bad" in msg and "status 3" in msg and "boom: the stub was told to fail" in msg
+    assert str(tmp / "logs" / "grp-bad.log") in msg
+    assert (runs[1].run_dir / "argv.json").exists()  # in flight beside the failure: finished
+    assert not runs[2].run_dir.exists()  # never started after it
+
+
+def test_one_job_runs_in_this_terminal_without_a_threads_flag(stub, capfd):
+    recipes, run, tmp = stub
+    r = run("solo")
+    run_recipes([r], data=tmp, jobs=1, recipes_dir=recipes)
+    assert "--run.threads" not in json.loads((r.run_dir / "argv.json").read_text())
+    assert "stub solo says hello" in capfd.readouterr().out
+    assert not (tmp / "logs").exists()
+    with pytest.raises(ValueError, match="needs a log_dir"):
+        run_recipes([run("x")], data=tmp, jobs=2, recipes_dir=recipes)
