@@ -93,7 +93,7 @@ class ModelConfig:
         "how the flow head takes time + intent: added to the action tokens once ('additive', the wave-1 model), or "
         "also modulating every suffix block (adaLN-Zero, as DiT and pi0.5's action expert: 'adaln'; measured on "
         "the default benchmark, 2000 steps: non-logged intent adherence at w = 1.5 46% -> 69%, D1 2.84 -> 5.70 m, "
-        "held-out RFS 7.79 -> 7.86; issue #19)",
+        "held-out RFS 7.79 -> 7.86; issue #19); 'adaln_token' adds a separate intent token to the suffix",
         choices=CONDITIONINGS,
     )
 

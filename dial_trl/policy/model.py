@@ -132,15 +132,18 @@ class AdaLNBlock(nn.Module):
 
 
 #: How the flow head takes its conditioning (time + intent embedding): added to the action tokens once
-#: (``additive``), or additionally modulating every block (``adaln``).
-CONDITIONINGS = ("additive", "adaln")
+#: (``additive``), additionally modulating every block (``adaln``), or that plus a separate intent token in the
+#: suffix that every waypoint token attends to in every block (``adaln_token``).
+CONDITIONINGS = ("additive", "adaln", "adaln_token")
 
 
 class FlowHead(nn.Module):
     """Suffix: (x_t [B, T, 2], t [B], intent [B], prefix [B, P, D]) → velocity [B, T, 2].
 
     The conditioning c = MLP(sinusoidal(t)) + E[intent] is added to every action token; with
-    ``conditioning="adaln"`` it also modulates every block (:class:`AdaLNBlock`).
+    ``conditioning="adaln"`` it also modulates every block (:class:`AdaLNBlock`); ``"adaln_token"`` adds a
+    separate intent token, E_tok[intent] (its own embedding, NULL included), in front of the waypoint tokens: the
+    blocks' self-attention reads it at every layer, and it is dropped before the output layer.
     """
 
     def __init__(
@@ -161,8 +164,10 @@ class FlowHead(nn.Module):
         self.pos = nn.Parameter(torch.randn(horizon, dim) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.intent = nn.Embedding(NUM_INTENTS + 1, dim)  # 0 … 7 and NULL = 8
-        if conditioning == "adaln":
+        if conditioning in ("adaln", "adaln_token"):
             self.blocks = nn.ModuleList([AdaLNBlock(dim, heads, dropout) for _ in range(depth)])
+        if conditioning == "adaln_token":
+            self.intent_token = nn.Embedding(NUM_INTENTS + 1, dim)
         else:
             layer = nn.TransformerDecoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
             self.decoder = nn.TransformerDecoder(layer, depth)
@@ -171,11 +176,15 @@ class FlowHead(nn.Module):
     def forward(self, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         cond = self.time_mlp(sinusoidal_embedding(t, self.dim)) + self.intent(intent.reshape(-1).long())
         h = self.action_in(x) + self.pos + cond.unsqueeze(1)
-        if self.conditioning == "adaln":
-            for block in self.blocks:
-                h = block(h, cond, prefix)
-            return self.out(h)
-        return self.out(self.decoder(h, prefix))
+        if self.conditioning == "additive":
+            return self.out(self.decoder(h, prefix))
+        extra = 0
+        if self.conditioning == "adaln_token":
+            h = torch.cat([self.intent_token(intent.reshape(-1).long()).unsqueeze(1), h], dim=1)
+            extra = 1
+        for block in self.blocks:
+            h = block(h, cond, prefix)
+        return self.out(h[:, extra:])
 
 
 class IntentClassifier(nn.Module):

@@ -6,11 +6,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, set_interaction_type
+from torch import nn
 
 from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.actor import DeploymentPolicy, IntentFlowActor
-from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.model import FlowPolicy, sinusoidal_embedding
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.samplers import (
     gaussian_log_prob,
@@ -340,12 +341,13 @@ def test_unguided_rollouts_are_bit_identical_to_a_plain_cps_loop():
     assert float(gtd[keys.CFG_WEIGHT][0]) == 1.5  # and is stored for replay
 
 
-def test_adaln_conditioning_learns_and_its_intent_changes_the_velocity():
+@pytest.mark.parametrize("conditioning", ["adaln", "adaln_token"])
+def test_adaln_conditioning_learns_and_its_intent_changes_the_velocity(conditioning):
     from dial_trl.objectives.flow_matching import FlowMatchingLoss
 
     torch.manual_seed(0)
     policy = FlowPolicy(
-        Normalizer.identity(), image_keys=(), dim=32, encoder_depth=1, head_depth=2, heads=2, conditioning="adaln"
+        Normalizer.identity(), image_keys=(), dim=32, encoder_depth=1, head_depth=2, heads=2, conditioning=conditioning
     )
     td = obs_td((16,))
     td[keys.ACTION] = torch.randn(16, 20, 2)
@@ -365,6 +367,31 @@ def test_adaln_conditioning_learns_and_its_intent_changes_the_velocity():
     v0 = policy.velocity(prefix, x, t, torch.zeros(16, dtype=torch.long))
     v1 = policy.velocity(prefix, x, t, torch.ones(16, dtype=torch.long))
     assert (v0 - v1).abs().max() > 1e-4  # the intent reaches the output through the modulated blocks
+    assert v0.shape == (16, 20, 2)  # the intent token (adaln_token) is not an output waypoint
+
+
+def test_intent_token_is_read_by_the_blocks_and_alone_carries_the_intent():
+    """adaln_token: with the adaLN path's intent embedding zeroed, the intent still reaches the velocity, and only
+    through the separate token: the velocity equals a by-hand pass with the token prepended and dropped."""
+    torch.manual_seed(0)
+    policy = FlowPolicy(
+        Normalizer.identity(), image_keys=(), dim=16, encoder_depth=1, head_depth=2, heads=2, conditioning="adaln_token"
+    )
+    head = policy.head
+    with torch.no_grad():
+        head.intent.weight.zero_()  # the additive/adaLN intent path carries nothing now
+        for block in head.blocks:  # non-zero gates so every block acts (adaLN-Zero starts as the identity)
+            nn.init.normal_(block.modulation[1].weight, std=0.1)
+    prefix, x, t = torch.randn(4, 3, 16), torch.randn(4, 20, 2), torch.full((4,), 0.3)
+    v = {c: head(x, t, torch.full((4,), c), prefix) for c in (0, 5)}
+    assert (v[0] - v[5]).abs().max() > 1e-4
+    cond = head.time_mlp(sinusoidal_embedding(t, 16))
+    h = torch.cat(
+        [head.intent_token(torch.full((4,), 5)).unsqueeze(1), head.action_in(x) + head.pos + cond[:, None]], 1
+    )
+    for block in head.blocks:
+        h = block(h, cond, prefix)
+    torch.testing.assert_close(v[5], head.out(h[:, 1:]), rtol=0, atol=1e-6)
 
 
 def test_ode_decode_chunks_by_trajectories_and_gives_the_same_decodes():
