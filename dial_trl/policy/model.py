@@ -164,13 +164,13 @@ class FlowHead(nn.Module):
         self.pos = nn.Parameter(torch.randn(horizon, dim) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.intent = nn.Embedding(NUM_INTENTS + 1, dim)  # 0 … 7 and NULL = 8
-        if conditioning in ("adaln", "adaln_token"):
+        if conditioning == "additive":
+            layer = nn.TransformerDecoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
+            self.decoder = nn.TransformerDecoder(layer, depth)
+        else:
             self.blocks = nn.ModuleList([AdaLNBlock(dim, heads, dropout) for _ in range(depth)])
         if conditioning == "adaln_token":
             self.intent_token = nn.Embedding(NUM_INTENTS + 1, dim)
-        else:
-            layer = nn.TransformerDecoderLayer(dim, heads, 4 * dim, dropout, batch_first=True, norm_first=True)
-            self.decoder = nn.TransformerDecoder(layer, depth)
         self.out = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, keys.WAYPOINT_DIM))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, intent: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:

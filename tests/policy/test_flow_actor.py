@@ -370,6 +370,25 @@ def test_adaln_conditioning_learns_and_its_intent_changes_the_velocity(condition
     assert v0.shape == (16, 20, 2)  # the intent token (adaln_token) is not an output waypoint
 
 
+def test_each_conditioning_builds_only_its_own_modules():
+    """A head holds the modules its conditioning uses and no others (an unused module would make checkpoints of
+    one conditioning refuse to load into the same architecture built by the other recipe)."""
+    heads = {
+        c: {
+            k.split(".")[1]
+            for k in FlowPolicy(Normalizer.identity(), dim=16, conditioning=c).state_dict()
+            if k.startswith("head.")
+        }
+        for c in ("additive", "adaln", "adaln_token")
+    }
+    common = {"action_in", "pos", "time_mlp", "intent", "out"}
+    assert heads == {
+        "additive": common | {"decoder"},
+        "adaln": common | {"blocks"},
+        "adaln_token": common | {"blocks", "intent_token"},
+    }
+
+
 def test_intent_token_is_read_by_the_blocks_and_alone_carries_the_intent():
     """adaln_token: with the adaLN path's intent embedding zeroed, the intent still reaches the velocity, and only
     through the separate token: the velocity equals a by-hand pass with the token prepended and dropped."""
