@@ -146,7 +146,7 @@ def run_recipes(
         if stop.is_set():
             return
         args = list(r.args) if THREADS_FLAG in r.args else [*r.args, THREADS_FLAG, str(threads)]
-        log = log_dir / f"{r.run_dir.parent.name}-{r.run_dir.name}.log"
+        log = log_dir / f"{r.name.replace('/', '-')}.log"
         try:
             seconds[r.name] = run_recipe(
                 r.script, r.run_dir, args, done=r.done, data=data, recipes_dir=recipes_dir, log=log

@@ -45,29 +45,26 @@ def iterations_per_s(run_dir: Path) -> float:
 
 
 def run(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path, lanes: int = 1) -> float:
-    """Iterations/s of one run (``processes`` > 1: under torchrun), or summed over ``lanes`` independent runs
-    started together."""
-    if lanes > 1:
-        outs = [out.with_name(f"{out.name}-lane{i}") for i in range(lanes)]
-        live = [
-            subprocess.Popen(
-                command(checkpoint, processes, threads, args, o),
-                cwd=ROOT,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-                text=True,
+    """Iterations/s of one run (``processes`` > 1: under torchrun), summed over ``lanes`` independent runs
+    started together (1: a single run)."""
+    outs = [out] if lanes == 1 else [out.with_name(f"{out.name}-lane{i}") for i in range(lanes)]
+    live = [
+        subprocess.Popen(
+            command(checkpoint, processes, threads, args, o),
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for o in outs
+    ]
+    for proc in live:
+        _, err = proc.communicate()
+        if proc.returncode:
+            raise SystemExit(
+                f"[bench] the GRPO recipe ({processes} process(es), {lanes} run(s)) failed:\n{err[-2000:]}"
             )
-            for o in outs
-        ]
-        for proc in live:
-            _, err = proc.communicate()
-            if proc.returncode:
-                raise SystemExit(f"[bench] a side-by-side run failed:\n{err[-2000:]}")
-        return sum(iterations_per_s(o) for o in outs)
-    done = subprocess.run(command(checkpoint, processes, threads, args, out), cwd=ROOT, capture_output=True, text=True)
-    if done.returncode:
-        raise SystemExit(f"[bench] the GRPO recipe with {processes} processes failed:\n{done.stderr[-2000:]}")
-    return iterations_per_s(out)
+    return sum(iterations_per_s(o) for o in outs)
 
 
 def command(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path) -> list[str]:
