@@ -7,8 +7,8 @@
 Every training is a separate `recipes/sft.py` / `recipes/grpo_multi_intent.py` process; a finished run is reused
 and an interrupted one resumed, so rerunning the driver continues where it stopped. `--jobs N` runs N trainings
 side by side (the two SFT runs, then the GRPO runs), each with cpus // N torch threads and its output in
-<runs_root>/logs/. Then the evaluation (best-of-K
-ceilings, diversity, training curves, gallery) runs in this process, cached in <runs_root>/eval-cache, and the
+<runs_root>/logs/. Then the evaluation (best-of-K ceilings, diversity, adherence, training curves, gallery) is
+cached in <runs_root>/eval-cache (with --jobs N the missing entries are computed in N worker processes first), and the
 report is written with its figures (dial_trl.evaluation.report). Presets: recipes/configs/report/*.yaml.
 """
 
@@ -54,9 +54,10 @@ class ReportConfig:
     runs_root: str = option("runs", "where trainings write their run directories")
     jobs: int = option(
         1,
-        "trainings run side by side, each with cpus // jobs torch threads and its output in <runs_root>/logs/ "
-        "(1: one after another in this terminal; 2 roughly doubles training throughput on 2 cores, but 1-thread "
-        "runs are not bit-identical to 2-thread ones; see dial_trl/orchestration.py)",
+        "trainings run side by side, each with cpus // jobs torch threads and its output in <runs_root>/logs/, and "
+        "the evaluations the cache lacks in as many worker processes (1: one after another in this process and "
+        "terminal; 2 roughly doubles throughput on 2 cores, but 1-thread results are not bit-identical to "
+        "2-thread ones; see dial_trl/orchestration.py, dial_trl/evaluation/tasks.py)",
         ge=1,
     )
     run_prefix: str = option(
@@ -194,6 +195,7 @@ def main(argv: list[str] | None = None) -> Path:
         gallery_frames=cfg.gallery_frames,
         cache=EvalCache(root / "eval-cache"),
         out=out,
+        jobs=cfg.jobs,
     )
     closed = closed_loop_inputs(cfg, root / "closed_loop" / f"report-{cfg.name}", prefix, sft_dirs, variants, out)
     layouts = {

@@ -15,7 +15,9 @@ The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documen
 - ``device``: SFT steps/s and GRPO iterations/s of the default model on this machine's CPU;
 - ``threads``: SFT steps/s idle and beside a CPU-bound neighbour, per thread count and OpenMP wait policy;
 - ``distributed``: GRPO iterations/s with 1 and 2 processes under ``torchrun`` (needs an SFT checkpoint:
-  ``--sft-checkpoint``; skipped, and said so, when there is none).
+  ``--sft-checkpoint``; skipped, and said so, when there is none);
+- ``eval``: the report's evaluations of the two SFT checkpoints in one process against worker processes side by
+  side (needs ``--sft-checkpoint`` and ``--uncond-checkpoint``; skipped, and said so, without them).
 
 Every figure that compares is a ratio against a baseline measured in the same process or run. Run it on an idle
 machine: a neighbour process changes every number (``tools/bench_threads.py`` shows by how much). Each record is
@@ -44,7 +46,10 @@ BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {
     "device": (["--device", "cpu", "--seconds", "10"], ["--device", "cpu", "--seconds", "0.5", "--scenes", "1"]),
     "threads": (["--seconds", "8"], ["--seconds", "0.5", "--threads", "1"]),
     "distributed": (["--iterations", "12"], ["--iterations", "3", "--scenes", "2"]),
+    "eval": ([], ["--frames", "4", "--n", "8", "--num-steps", "2"]),
 }
+#: benchmarks that measure trained checkpoints: name -> the options that pass them
+NEEDS_CHECKPOINTS = {"distributed": ("sft_checkpoint",), "eval": ("sft_checkpoint", "uncond_checkpoint")}
 
 
 def stored(out: Path) -> list[dict]:
@@ -65,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", nargs="+", choices=tuple(BENCHMARKS), help="run these (default: all)")
     p.add_argument("--out", type=Path, default=Path("reports/bench"), help="where the JSON records are written")
     p.add_argument("--quick", action="store_true", help="tiny sizes: checks the wiring, the figures mean nothing")
-    p.add_argument("--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="for 'distributed'")
+    p.add_argument(
+        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="for 'distributed' and 'eval'"
+    )
+    p.add_argument(
+        "--uncond-checkpoint", default="runs/sft/default-uncond/checkpoints/last.pt", help="ordinary SFT, for 'eval'"
+    )
     p.add_argument("--readme", type=Path, default=None, help="rewrite the table between this file's markers")
     args = p.parse_args(argv)
     names = args.only or list(BENCHMARKS)
@@ -73,12 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         full, quick = BENCHMARKS[name]
         extra = list(quick if args.quick else full)
-        if name == "distributed":
-            if not Path(args.sft_checkpoint).exists():
-                skipped.append(f"distributed (no SFT checkpoint at {args.sft_checkpoint})")
-                print(f"[bench_all] skipping distributed: no SFT checkpoint at {args.sft_checkpoint}", flush=True)
+        if name in NEEDS_CHECKPOINTS:
+            paths = {f: getattr(args, f) for f in NEEDS_CHECKPOINTS[name]}
+            missing = [p for p in paths.values() if not Path(p).exists()]
+            if missing:
+                skipped.append(f"{name} (no checkpoint at {', '.join(missing)})")
+                print(f"[bench_all] skipping {name}: no checkpoint at {', '.join(missing)}", flush=True)
                 continue
-            extra += ["--sft-checkpoint", args.sft_checkpoint]
+            extra += [a for f, p in paths.items() for a in ("--" + f.replace("_", "-"), p)]
         out = args.out / f"{name}.json"
         out.unlink(missing_ok=True)  # a failed benchmark must not leave an old record to be read as new
         cmd = [sys.executable, str(ROOT / "tools" / f"bench_{name}.py"), *extra, "--json", str(out)]

@@ -9,10 +9,12 @@ from dial_trl.evaluation.report import ReportInputs, render_report, write_report
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.evaluation.run_metrics import peak, seed_mean_curve, training_seconds
 from dial_trl.evaluation.suite import evaluate_checkpoints
+from dial_trl.evaluation.tasks import EvalTask, warm_cache
 
 __all__ = [
     "CURVE_LABELS",
     "EvalCache",
+    "EvalTask",
     "ReportInputs",
     "best_of_k_curve",
     "ceiling_claims",
@@ -29,5 +31,6 @@ __all__ = [
     "seed_margin",
     "seed_mean_curve",
     "training_seconds",
+    "warm_cache",
     "write_report",
 ]

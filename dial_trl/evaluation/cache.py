@@ -40,9 +40,17 @@ class EvalCache:
             self._digests[ckpt] = hashlib.sha256(Path(ckpt).read_bytes()).hexdigest()[:16]
         return self._digests[ckpt]
 
-    def get(self, what: str, ckpts: Sequence[Path], settings: Mapping[str, Any], compute: Callable[[], Any]) -> Any:
+    def key(self, what: str, ckpts: Sequence[Path], settings: Mapping[str, Any]) -> tuple[str, Path]:
+        """(the entry's key as JSON, its file) for ``what`` of ``ckpts`` under ``settings``."""
         key = json.dumps({"what": what, "ckpts": [self.digest(c) for c in ckpts], **settings}, sort_keys=True)
-        path = self.root / f"{what}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pt"
+        return key, self.root / f"{what}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pt"
+
+    def has(self, what: str, ckpts: Sequence[Path], settings: Mapping[str, Any]) -> bool:
+        """Whether an entry is stored (it may still turn out damaged when read; :meth:`get` then recomputes)."""
+        return self.key(what, ckpts, settings)[1].exists()
+
+    def get(self, what: str, ckpts: Sequence[Path], settings: Mapping[str, Any], compute: Callable[[], Any]) -> Any:
+        key, path = self.key(what, ckpts, settings)
         stamp = path.with_suffix(".json")
         if path.exists():
             try:

@@ -20,8 +20,8 @@ from tqdm import tqdm
 
 from dial_trl.evaluation.best_of_k import expected_best_of_k, expected_best_pooled, paired_margin
 from dial_trl.evaluation.cache import EvalCache
-from dial_trl.evaluation.diversity import score_proposals, strategy_proposals
 from dial_trl.evaluation.plots import plot_best_of_k
+from dial_trl.evaluation.tasks import EvalTask
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.policy.model import FlowPolicy
 
@@ -47,6 +47,19 @@ def k_values(n: int) -> list[int]:
     return [k for k in K_GRID if k <= n]
 
 
+def ceiling_tasks(
+    policy_ckpt: Path, uncond_ckpt: Path, n: int, settings: Mapping[str, Any], none_ckpt: Path | None = None
+) -> dict[str, EvalTask]:
+    """Curve id → the cached proposal scoring behind it (``pooled``: the intent model's 8-intent pool)."""
+    settings = {**settings, "n": n}
+    tasks = {"uncond": EvalTask("proposals-unconditional", uncond_ckpt, settings)}
+    tasks.update({s: EvalTask(f"proposals-{s}", policy_ckpt, settings) for s in SINGLE_CURVES})
+    if none_ckpt is not None:  # the plain Flow-GRPO control: NULL-intent proposals of its trained checkpoint
+        tasks["grpo_none"] = EvalTask("proposals-unconditional", none_ckpt, settings)
+    tasks["pooled"] = EvalTask("proposals-pooled", policy_ckpt, settings)
+    return tasks
+
+
 def proposal_ceiling(
     *,
     policy: FlowPolicy,
@@ -62,30 +75,23 @@ def proposal_ceiling(
 ) -> PerScene:
     """Per-scene expected best-of-K ``{curve id: {K: [F] or None}}`` (``None`` where the pooled curve has no
     equal-budget point: K not a multiple of 8). ``none_run`` (policy, checkpoint) of the ``none`` GRPO control adds
-    its NULL-intent curve."""
+    its NULL-intent curve. ``settings`` must hold ``num_steps`` (the ODE steps of every decode)."""
+    if settings.get("num_steps") != num_steps:
+        raise ValueError(f"settings {dict(settings)} do not record num_steps = {num_steps}")
     ks = k_values(n)
-    settings = {**settings, "n": n}
-
-    def scores_of(model: FlowPolicy, ckpt: Path, strategy: str) -> torch.Tensor:
-        return cache.get(
-            f"proposals-{strategy}",
-            [ckpt],
-            settings,
-            lambda: score_proposals(pool, strategy_proposals(model, pool, strategy, n, num_steps=num_steps)),
-        )
-
-    jobs = [("uncond", uncond, uncond_ckpt, "unconditional"), *[(s, policy, policy_ckpt, s) for s in SINGLE_CURVES]]
-    if none_run is not None:  # the plain Flow-GRPO control: NULL-intent proposals of its trained checkpoint
-        jobs.append(("grpo_none", none_run[0], none_run[1], "unconditional"))
+    tasks = ceiling_tasks(policy_ckpt, uncond_ckpt, n, settings, none_run[1] if none_run is not None else None)
+    models = {"uncond": uncond, "grpo_none": none_run[0] if none_run is not None else None}
     per_scene: PerScene = {}
-    for curve, model, ckpt, strategy in tqdm(jobs, desc="best-of-K proposals", unit="strategy"):
-        scores = scores_of(model, ckpt, strategy)
-        per_scene[curve] = {k: expected_best_of_k(scores, k) for k in ks}
-    pooled = scores_of(policy, policy_ckpt, "pooled").reshape(-1, NUM_INTENTS, n // NUM_INTENTS)
-    per_scene["pooled"] = {
-        k: expected_best_pooled(pooled, k // NUM_INTENTS) if k >= NUM_INTENTS and k % NUM_INTENTS == 0 else None
-        for k in ks
-    }
+    for curve, task in tqdm(tasks.items(), desc="best-of-K proposals", unit="strategy"):
+        scores = task.get(cache, models.get(curve, policy), pool)
+        if curve == "pooled":
+            pooled = scores.reshape(-1, NUM_INTENTS, n // NUM_INTENTS)
+            per_scene[curve] = {
+                k: expected_best_pooled(pooled, k // NUM_INTENTS) if k >= NUM_INTENTS and k % NUM_INTENTS == 0 else None
+                for k in ks
+            }
+        else:
+            per_scene[curve] = {k: expected_best_of_k(scores, k) for k in ks}
     return per_scene
 
 

@@ -423,7 +423,8 @@ def commands_and_time_section(inp: ReportInputs) -> list[str]:
         "## Wall time (s, this machine)",
         "",
         "`this invocation`: what the driver spent on the job now (`reused`: it had finished before; "
-        "`cached`: every evaluation was read from the cache); `own time`: a training run's logged time, "
+        "`cached`: every evaluation was read from the cache; `workers`: computed by the evaluation worker processes, "
+        "whose wall time together is the `eval-workers` row); `own time`: a training run's logged time, "
         "summed over resumed segments, or what an evaluation took when it ran (kept with the cache).",
         "",
         markdown_table(

@@ -13,12 +13,13 @@ import torch
 from tqdm import tqdm
 
 from dial_trl import keys
+from dial_trl.checkpoint import load_checkpoint
 from dial_trl.data import load_benchmark
-from dial_trl.evaluation.adherence import Adherence, intent_adherence, plot_confusion
+from dial_trl.evaluation.adherence import Adherence, plot_confusion
 from dial_trl.evaluation.cache import EvalCache
-from dial_trl.evaluation.ceiling import PerScene, k_values, proposal_ceiling, write_ceiling_outputs
-from dial_trl.evaluation.diversity import diversity_metrics
+from dial_trl.evaluation.ceiling import PerScene, ceiling_tasks, k_values, proposal_ceiling, write_ceiling_outputs
 from dial_trl.evaluation.plots import plot_gallery
+from dial_trl.evaluation.tasks import EvalTask, warm_cache
 from dial_trl.rewards.rfs import rater_feedback_score
 from dial_trl.training import CHECKPOINT_DIR, LAST, policy_from_checkpoint, pool_held_out, sft_dataset
 
@@ -47,10 +48,13 @@ def evaluate_checkpoints(
     gallery_frames: int,
     cache: EvalCache,
     out: Path,
+    jobs: int = 1,
 ) -> SuiteResults:
     """Evaluate the intent SFT model, ordinary SFT and every GRPO run directory of ``variants`` (name → one run
     per seed) on the held-out pool of the SFT model's benchmark; writes the ceiling's and galleries' figures into
-    ``out``."""
+    ``out``. ``jobs`` > 1 first computes the evaluations the cache lacks in that many worker processes
+    (:func:`dial_trl.evaluation.tasks.warm_cache`; equal to the sequential results to float round-off); their wall
+    time is the ``eval-workers`` timing, and the stages they served read ``workers``."""
     policy, sft_payload = policy_from_checkpoint(sft_ckpt)
     uncond, _ = policy_from_checkpoint(uncond_ckpt)
     bench = load_benchmark(sft_dataset(sft_payload)[0], tuple(policy.image_keys))
@@ -67,14 +71,35 @@ def evaluate_checkpoints(
         "scenes": int(held.sum()),
         "num_steps": num_steps,
     }
+    last = {name: [d / CHECKPOINT_DIR / LAST for d in dirs] for name, dirs in variants.items()}
+    # the plain Flow-GRPO control's proposals, NULL intent (its seed-0 last checkpoint)
+    none_ckpt = last["none"][0] if "none" in last else None
+
+    def diversity_task(ckpt: Path) -> EvalTask:  # no intents: diversity from noise alone (a separate entry)
+        return EvalTask("diversity-null" if load_checkpoint(ckpt).get("unconditional") else "diversity", ckpt, settings)
+
+    ceiling = ceiling_tasks(sft_ckpt, uncond_ckpt, n, settings, none_ckpt) if n else {}
+    div_tasks = {"sft_init": [diversity_task(sft_ckpt)]}
+    if none_ckpt is not None:  # its starting point, for the control's row
+        div_tasks["sft_uncond"] = [diversity_task(uncond_ckpt)]
+    div_tasks.update({name: [diversity_task(c) for c in ckpts] for name, ckpts in last.items()})
+    adh_tasks = {"sft_init": [EvalTask("adherence", sft_ckpt, settings)]}
+    adh_tasks.update({k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in last.items() if k != "none"})
+    everything = [*ceiling.values(), *(t for ts in (*div_tasks.values(), *adh_tasks.values()) for t in ts)]
+    warmed = warm_cache(everything, cache, hpool, jobs=jobs)  # the long proposal scorings first
     timings: dict[str, float | str] = {}
+    if warmed["computed"]:
+        timings["eval-workers"] = warmed["seconds"]
+
+    def stage_timing(t0: float, before: int, prefix: str) -> float | str:
+        if any(what.startswith(prefix) for what in warmed["computed"]):
+            return "workers"
+        return (time.perf_counter() - t0) if cache.computed > before else "cached"
+
     t0 = time.perf_counter()
     per_scene: PerScene = {}
-    none_run = None
-    if "none" in variants:  # the plain Flow-GRPO control's proposals, NULL intent (its seed-0 last checkpoint)
-        none_ckpt = variants["none"][0] / CHECKPOINT_DIR / LAST
-        none_run = (policy_from_checkpoint(none_ckpt)[0], none_ckpt)
     if n:
+        none_run = (policy_from_checkpoint(none_ckpt)[0], none_ckpt) if none_ckpt is not None else None
         per_scene = proposal_ceiling(
             policy=policy,
             uncond=uncond,
@@ -88,47 +113,23 @@ def evaluate_checkpoints(
             none_run=none_run,
         )
         write_ceiling_outputs(per_scene, logged_scenes, ks, out)
-    timings["eval-best-of-k"] = (time.perf_counter() - t0) if cache.computed else "cached"
+    timings["eval-best-of-k"] = stage_timing(t0, 0, "proposals-")
     eval_seconds = {"eval-best-of-k": cache.seconds}
+
     t0, before = time.perf_counter(), cache.computed
-
-    def diversity_of(ckpt: Path) -> dict[str, float]:
-        model, payload = policy_from_checkpoint(ckpt)
-        if payload.get("unconditional"):  # no intents: diversity from noise alone (a separate cache entry)
-            return cache.get(
-                "diversity-null",
-                [ckpt],
-                settings,
-                lambda: diversity_metrics(model, hpool, num_steps, unconditional=True),
-            )
-        return cache.get("diversity", [ckpt], settings, lambda: diversity_metrics(model, hpool, num_steps))
-
-    diversity = {"sft_init": {k: [v] for k, v in diversity_of(sft_ckpt).items()}}
-    if "none" in variants:  # its starting point, for the control's row
-        diversity["sft_uncond"] = {k: [v] for k, v in diversity_of(uncond_ckpt).items()}
-    for name, dirs in tqdm(list(variants.items()), desc="diversity", unit="recipe"):
-        ds = [diversity_of(d / CHECKPOINT_DIR / LAST) for d in dirs]
+    diversity = {}
+    for name, tasks in tqdm(list(div_tasks.items()), desc="diversity", unit="recipe"):
+        ds = [t.get(cache, None, hpool) for t in tasks]
         diversity[name] = {k: [x[k] for x in ds] for k in ds[0]}
-    timings["eval-diversity"] = (time.perf_counter() - t0) if cache.computed > before else "cached"
+    timings["eval-diversity"] = stage_timing(t0, before, "diversity")
     eval_seconds["eval-diversity"] = cache.seconds - eval_seconds["eval-best-of-k"]
 
     t0, before = time.perf_counter(), cache.computed
-
-    def adherence_of(ckpt: Path) -> dict[float, Adherence]:
-        model = policy_from_checkpoint(ckpt)[0]
-        state = cache.get(
-            "adherence",
-            [ckpt],
-            settings,
-            lambda: {w: a.to_state() for w, a in intent_adherence(model, hpool, num_steps=num_steps).items()},
-        )
-        return {w: Adherence.from_state(a) for w, a in state.items()}
-
-    adherence = {"sft_init": [adherence_of(sft_ckpt)]}
-    for name, dirs in tqdm(list(variants.items()), desc="adherence", unit="recipe"):
-        if name != "none":
-            adherence[name] = [adherence_of(d / CHECKPOINT_DIR / LAST) for d in dirs]
-    timings["eval-adherence"] = (time.perf_counter() - t0) if cache.computed > before else "cached"
+    adherence = {
+        name: [{w: Adherence.from_state(a) for w, a in t.get(cache, None, hpool).items()} for t in tasks]
+        for name, tasks in tqdm(list(adh_tasks.items()), desc="adherence", unit="recipe")
+    }
+    timings["eval-adherence"] = stage_timing(t0, before, "adherence")
     eval_seconds["eval-adherence"] = cache.seconds - eval_seconds["eval-best-of-k"] - eval_seconds["eval-diversity"]
     if "multi" in adherence:
         plot_confusion(

@@ -236,6 +236,8 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     }  # an image is a nested value: <key>/_type, /path, ...
     assert {"report/best_of_k", "report/gallery_sft", "report/training_curves"} <= images
     text = (out / "report.md").read_text()
+    # --jobs 2 computed the evaluations in two worker processes first (the sequential pass then read them back)
+    assert re.search(r"\| eval-workers \| \d+ \|", text) and "| eval-best-of-k | workers |" in text
     for section in (
         "Multi- vs single-intent",
         "best-of-K",

@@ -1,0 +1,90 @@
+"""The report's evaluations as tasks, computed ahead in worker processes (dial_trl/evaluation/tasks.py, issue #13)."""
+
+import pytest
+import torch
+
+from dial_trl import keys
+from dial_trl.checkpoint import save_checkpoint
+from dial_trl.data import load_benchmark
+from dial_trl.evaluation.cache import EvalCache
+from dial_trl.evaluation.tasks import EvalTask, warm_cache
+from dial_trl.policy.normalizer import Normalizer
+from dial_trl.training import make_policy, policy_from_checkpoint
+
+CFG = {"dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2, "image_keys": [keys.BEV]}
+SETTINGS = {"benchmark": "smoke", "num_steps": 3}
+
+
+def checkpoint(path, seed, **extra):
+    torch.manual_seed(seed)
+    policy = make_policy(CFG, Normalizer.identity())
+    save_checkpoint(path, {"model": policy.state_dict(), "model_config": CFG, **extra})
+    return path
+
+
+@pytest.fixture()
+def setup(smoke_benchmark, tmp_path):
+    pool = load_benchmark(smoke_benchmark, (keys.BEV,)).pool.frames[:5]
+    a, b = checkpoint(tmp_path / "a.pt", 0), checkpoint(tmp_path / "b.pt", 1, unconditional=True)
+    props = {**SETTINGS, "n": 8}
+    tasks = [
+        EvalTask("proposals-gt", a, props),
+        EvalTask("proposals-pooled", a, props),
+        EvalTask("proposals-unconditional", b, props),
+        EvalTask("diversity", a, SETTINGS),
+        EvalTask("diversity-null", b, SETTINGS),
+        EvalTask("adherence", a, SETTINGS),
+    ]
+    return pool, tasks, tmp_path
+
+
+def same(x, y):
+    if isinstance(x, dict):
+        return x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
+    if isinstance(x, torch.Tensor):
+        return torch.equal(x, y)
+    return x == y
+
+
+def test_workers_fill_the_cache_with_what_the_sequential_pass_computes(setup):
+    pool, tasks, tmp = setup
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the workers' thread count: then the results are the same bits
+    try:
+        want = [t.compute(policy_from_checkpoint(t.ckpt)[0], pool) for t in tasks]
+    finally:
+        torch.set_num_threads(threads)
+    cache = EvalCache(tmp / "cache")
+    got = warm_cache([*tasks, tasks[0]], cache, pool, jobs=2, threads=1)  # a repeated task runs once
+    assert sorted(got["computed"]) == sorted(t.what for t in tasks) and got["jobs"] == 2
+    reader = EvalCache(tmp / "cache")
+    for task, value in zip(tasks, want, strict=True):
+        assert same(task.get(reader, None, pool), value), task.what
+    assert reader.computed == 0  # everything was read back
+    assert warm_cache(tasks, reader, pool, jobs=2)["computed"] == []  # nothing left to do
+    assert tasks[0].get(reader, None, pool).shape == (5, 8)  # scores [F, N]
+
+
+def test_one_job_computes_nothing_ahead(setup):
+    pool, tasks, tmp = setup
+    assert warm_cache(tasks, EvalCache(tmp / "cache"), pool, jobs=1) == {"computed": [], "seconds": 0.0, "jobs": 1}
+    assert not (tmp / "cache").exists()
+
+
+def test_a_failing_task_names_its_checkpoint_and_keeps_what_finished(setup):
+    pool, tasks, tmp = setup
+    broken = tmp / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    cache = EvalCache(tmp / "cache")
+    with pytest.raises(RuntimeError, match=r"adherence of .*broken\.pt failed in a worker"):
+        warm_cache([tasks[3], EvalTask("adherence", broken, SETTINGS)], cache, pool, jobs=2, threads=1)
+    assert cache.has("diversity", [tasks[3].ckpt], SETTINGS)  # the other worker's result was stored
+
+
+def test_a_task_states_what_it_needs():
+    with pytest.raises(ValueError, match="one of"):
+        EvalTask("best-of-k", "a.pt", SETTINGS)
+    with pytest.raises(ValueError, match=r"needs \['n'\]"):
+        EvalTask("proposals-gt", "a.pt", SETTINGS)
+    with pytest.raises(ValueError, match=r"needs \['num_steps'\]"):
+        EvalTask("diversity", "a.pt", {"benchmark": "x"})

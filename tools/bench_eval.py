@@ -1,0 +1,111 @@
+"""Benchmark the report's evaluations: one process in turn (as ``recipes/report.py --jobs 1``) against worker
+processes side by side (``--jobs 2``: :func:`dial_trl.evaluation.tasks.warm_cache`), as a ratio in one run.
+
+    python tools/bench_eval.py [--sft-checkpoint runs/sft/default/checkpoints/last.pt]
+                               [--uncond-checkpoint runs/sft/default-uncond/checkpoints/last.pt]
+                               [--n 16] [--frames 100] [--json reports/bench/eval.json]
+
+The tasks are the report's own for the two SFT checkpoints on their benchmark's held-out frames: the scores of
+``--n`` proposals per scene for the gt, pooled and unconditional strategies, the diversity metrics of both models
+and the intent model's adherence at its four CFG weights. Each configuration starts from an empty cache and does
+everything the report would: load the checkpoints, decode, score, store. ``1 process x T threads`` computes them in
+turn in this process; ``W workers x 1 thread`` spawns the workers (their start-up counts) and waits for the last
+entry. The values of the two are compared (max abs difference over every stored tensor and number: float round-off
+of the different thread counts, nothing more).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def max_difference(a, b) -> float:
+    """Max abs difference between two cached values (tensors, numbers, nested dicts of them)."""
+    import torch
+
+    if isinstance(a, dict):
+        if a.keys() != b.keys():
+            raise SystemExit("[bench] the two configurations stored different fields")
+        return max((max_difference(a[k], b[k]) for k in a), default=0.0)
+    if isinstance(a, torch.Tensor):
+        return float((a.double() - b.double()).abs().max()) if a.numel() else 0.0
+    return abs(float(a) - float(b))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt")
+    p.add_argument("--uncond-checkpoint", default="runs/sft/default-uncond/checkpoints/last.pt")
+    p.add_argument("--n", type=int, default=16, help="proposals per scene (a multiple of 8)")
+    p.add_argument("--frames", type=int, default=100, help="held-out frames evaluated (at most the split)")
+    p.add_argument("--num-steps", type=int, default=10, help="ODE steps of every decode")
+    p.add_argument("--threads", type=int, default=2, help="torch threads of the one-process configuration")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (1 thread each)")
+    p.add_argument("--json", default="", help="also write the figures to this JSON file")
+    args = p.parse_args()
+    for ckpt in (args.sft_checkpoint, args.uncond_checkpoint):
+        if not Path(ckpt).exists():
+            raise SystemExit(f"[bench] no checkpoint at {ckpt}: run the README main job first")
+
+    from dial_trl.data import load_benchmark
+    from dial_trl.evaluation.cache import EvalCache
+    from dial_trl.evaluation.tasks import EvalTask, warm_cache
+    from dial_trl.threads import configure_threads
+    from dial_trl.training import describe_machine, machine_info, policy_from_checkpoint, pool_held_out, sft_dataset
+
+    sft, uncond = Path(args.sft_checkpoint), Path(args.uncond_checkpoint)
+    policy, payload = policy_from_checkpoint(sft)
+    bench = load_benchmark(sft_dataset(payload)[0], tuple(policy.image_keys))
+    pool = bench.pool.frames[pool_held_out(bench)][: args.frames]
+    settings = {"bench": "tools/bench_eval.py", "scenes": pool.batch_size[0], "num_steps": args.num_steps}
+    props = {**settings, "n": args.n}
+    tasks = [
+        EvalTask("proposals-pooled", sft, props),
+        EvalTask("proposals-gt", sft, props),
+        EvalTask("proposals-unconditional", uncond, props),
+        EvalTask("adherence", sft, settings),
+        EvalTask("diversity", sft, settings),
+        EvalTask("diversity-null", uncond, settings),
+    ]
+    with tempfile.TemporaryDirectory(prefix="bench-eval-") as tmp:
+        configure_threads(args.threads)
+        one = EvalCache(Path(tmp) / "one")
+        t0 = time.perf_counter()
+        sequential = [t.get(one, None, pool) for t in tasks]
+        t_one = time.perf_counter() - t0
+        print(f"[bench] 1 process x {args.threads} threads: {t_one:.1f} s", flush=True)
+        side = EvalCache(Path(tmp) / "side")
+        t0 = time.perf_counter()
+        warm_cache(tasks, side, pool, jobs=args.workers, threads=1)
+        t_side = time.perf_counter() - t0
+        print(f"[bench] {args.workers} workers x 1 thread: {t_side:.1f} s", flush=True)
+        diff = max(max_difference(v, t.get(side, None, pool)) for t, v in zip(tasks, sequential, strict=True))
+        if side.computed:
+            raise SystemExit("[bench] the workers left entries to compute")
+    one_name, side_name = f"1 process x {args.threads} threads", f"{args.workers} workers x 1 thread"
+    print(
+        f"\nevaluations of 2 SFT checkpoints ({len(tasks)} tasks, n = {args.n}, {pool.batch_size[0]} frames); "
+        f"{describe_machine(machine_info())}"
+    )
+    print(f"{one_name:<24} {t_one:>8.1f} s  1.00x")
+    print(f"{side_name:<24} {t_side:>8.1f} s  {t_one / t_side:.2f}x (speed-up); max |difference| {diff:.2e}")
+    if args.json:
+        from dial_trl.benchmarking import make_record, result, write_record
+
+        figures = [
+            result(f"report evaluations, {one_name}", t_one, "s"),
+            result(f"report evaluations, {side_name}", t_side, "s"),
+            result(f"report evaluations, speed-up of {side_name}", t_one / t_side, "x"),
+        ]
+        write_record(args.json, make_record("eval", figures, vars(args), {"max_abs_difference": diff}))
+
+
+if __name__ == "__main__":
+    main()
