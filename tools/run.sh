@@ -96,8 +96,9 @@ case "$cmd" in
   test)
     setup
     # pytest exits 5 when it collected no test: that is a failure here, never a silent pass.
+    # --durations: every run lists its slowest tests, so where the suite's time goes is always on record.
     set +e
-    "$VENV/bin/python" -m pytest "$@"
+    "$VENV/bin/python" -m pytest --durations=25 "$@"
     rc=$?
     set -e
     if [ "$rc" -eq 5 ]; then echo "[test] pytest collected no tests: failing." >&2; exit 1; fi
