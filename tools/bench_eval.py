@@ -25,6 +25,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dial_trl.threads import set_wait_policy  # noqa: E402
+
+set_wait_policy()  # before torch loads, as recipes/report.py does: idle OpenMP threads sleep
+
 
 def max_difference(a, b) -> float:
     """Max abs difference between two cached values (tensors, numbers, nested dicts of them)."""
