@@ -83,10 +83,8 @@ def _init_worker(root: str, pool: TensorDict, threads: int) -> None:
     _WORKER.update(cache=EvalCache(root), pool=pool)
 
 
-def _run_task(task: EvalTask) -> float:
-    t0 = time.perf_counter()
-    task.get(_WORKER["cache"], None, _WORKER["pool"])
-    return time.perf_counter() - t0
+def _run_task(task: EvalTask) -> None:
+    task.get(_WORKER["cache"], None, _WORKER["pool"])  # stored in the cache; the caller reads it back
 
 
 def warm_cache(
@@ -106,12 +104,12 @@ def warm_cache(
     threads = threads if threads is not None else threads_per_job(jobs)
     t0 = time.perf_counter()
     # spawn, not fork: this process may have torch threads running
-    with ProcessPoolExecutor(
-        min(jobs, len(todo)), mp_context=mp.get_context("spawn"), initializer=_init_worker,
-        initargs=(str(cache.root), pool, threads),
-    ) as ex:  # fmt: skip
+    context = mp.get_context("spawn")
+    init = (str(cache.root), pool, threads)
+    desc = f"evaluations ({jobs} workers x {threads} thread{'s' if threads > 1 else ''})"
+    with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=context, initializer=_init_worker, initargs=init) as ex:
         futures = {ex.submit(_run_task, t): t for t in todo}
-        with tqdm(total=len(todo), desc=f"evaluations ({jobs} workers x {threads} thread)", unit="eval") as bar:
+        with tqdm(total=len(todo), desc=desc, unit="eval") as bar:
             pending = set(futures)
             while pending:
                 done, pending = wait(pending, return_when=FIRST_EXCEPTION)
