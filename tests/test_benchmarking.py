@@ -82,6 +82,7 @@ def test_read_record_refuses_what_is_not_a_record(tmp_path: Path) -> None:
         read_record(tmp_path / "old.json")
 
 
+@pytest.mark.slow
 def test_bench_all_runs_a_benchmark_and_rewrites_the_readme_block(tmp_path: Path) -> None:
     readme = tmp_path / "README.md"
     readme.write_text(f"# speed\n{BEGIN}\nstale\n{END}\n")

@@ -27,6 +27,7 @@ def _weights(run_dir):
     return load_checkpoint(Path(run_dir) / "checkpoints" / "last.pt")["model"]
 
 
+@pytest.mark.slow
 def test_sft_two_processes_give_the_one_process_weights(tmp_path, smoke_benchmark):
     """Same global batch (16): 2 gloo processes x 8 frames = 1 process x 16, within float round-off (the
     all-reduce adds the two halves' gradients in another order; Adam's normalisation amplifies the round-off of
@@ -78,6 +79,7 @@ def _refused_by_two_processes(script, args, run_dir):
     return done.stderr
 
 
+@pytest.mark.slow
 def test_global_batch_must_divide_over_the_processes(tmp_path, smoke_benchmark):
     args = ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--optim.batch_size", "15"]
     assert "not divisible by the 2 processes" in _refused_by_two_processes("recipes/sft.py", args, tmp_path / "r")
@@ -160,6 +162,7 @@ def smoke_sft(tmp_path_factory, smoke_benchmark):
     return d / "checkpoints" / "last.pt"
 
 
+@pytest.mark.slow
 def test_grpo_two_processes_and_resume_across_world_sizes(tmp_path, smoke_sft):
     """The 'random' strategy (every rank draws the global intents and noise), 4 scene groups, 2 minibatches
     drawn over the global batch (a rank holds 0, 1 or 2 groups of one). 1 process x 4 iterations vs one run in
@@ -217,6 +220,7 @@ def test_grpo_two_processes_and_resume_across_world_sizes(tmp_path, smoke_sft):
                 assert got[step][k] == pytest.approx(q[k], rel=1e-4, abs=1e-6), (step, k)
 
 
+@pytest.mark.slow
 def test_grpo_scene_groups_must_divide_over_the_processes(tmp_path, smoke_sft):
     args = ["--preset", "smoke", "--init.sft_checkpoint", str(smoke_sft), "--groups.scenes_per_batch", "3"]
     err = _refused_by_two_processes("recipes/grpo_multi_intent.py", args, tmp_path / "r")

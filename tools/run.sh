@@ -2,7 +2,8 @@
 # dial_trl's one entry point for people and CI.
 #
 #   bash tools/run.sh main   # set up .venv if needed, then run the main job on the embedded default
-#   bash tools/run.sh test   # set up .venv if needed, then run the default test suite
+#   bash tools/run.sh test   # set up .venv if needed, then run the default test suite (not the `slow` tier)
+#   bash tools/run.sh test-all  # the same, with the `slow` end-to-end tier (what CI runs)
 #   bash tools/run.sh setup  # only create/refresh .venv from requirements.lock
 #   bash tools/run.sh py ARGS...  # run the project's Python with ARGS (e.g. recipes/sft.py --preset smoke)
 #
@@ -93,12 +94,17 @@ cmd="${1:-}"
 case "$cmd" in
   setup)
     setup ;;
-  test)
+  test|test-all)
     setup
+    # `test` is the default suite: everything but the long end-to-end checks marked `slow` (torchrun, the report
+    # driver, kill -9 and resume, worker pools, recipes as subprocesses, simulator episodes, extra builds);
+    # `test-all` runs those too, as CI does. A -m of the caller's own comes later on the command line and wins.
     # pytest exits 5 when it collected no test: that is a failure here, never a silent pass.
     # --durations: every run lists its slowest tests, so where the suite's time goes is always on record.
+    tier=(-m "not slow")
+    [ "$cmd" = "test-all" ] && tier=()
     set +e
-    "$VENV/bin/python" -m pytest --durations=25 "$@"
+    "$VENV/bin/python" -m pytest --durations=25 "${tier[@]}" "$@"
     rc=$?
     set -e
     if [ "$rc" -eq 5 ]; then echo "[test] pytest collected no tests: failing." >&2; exit 1; fi
@@ -110,6 +116,6 @@ case "$cmd" in
     setup
     exec "$VENV/bin/python" "$@" ;;
   *)
-    echo "usage: bash tools/run.sh {main|test|setup|py ARGS...}" >&2
+    echo "usage: bash tools/run.sh {main|test|test-all|setup|py ARGS...}" >&2
     exit 2 ;;
 esac

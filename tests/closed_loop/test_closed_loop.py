@@ -45,6 +45,7 @@ class Recorder(Demonstrator):
         return None
 
 
+@pytest.mark.slow
 def test_closed_loop_observation_is_the_dataset_frame(smoke_benchmark):
     """The demonstrator driving a training episode in the loop is shown, at each dataset frame time, exactly the
     frame the builder wrote for it (read back from LeRobot)."""
@@ -118,6 +119,7 @@ def test_controller_tracks_a_straight_plan_and_a_circle():
     assert np.abs(np.diff(states[:, 3])).max() <= 8.0 * 0.05 + 1e-9
 
 
+@pytest.mark.slow
 def test_stand_still_makes_no_progress_beyond_braking():
     """Stand-still brakes to a halt: it travels its braking distance and no more; the demonstrator drives on."""
     spec = EpisodeSpec("highway", EVAL_SEED_BASE + 3)
@@ -143,6 +145,7 @@ def test_stand_still_makes_no_progress_beyond_braking():
     assert demo["route_completion"] == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_constant_velocity_collides_more_than_the_demonstrator_at_intersections():
     """Crossing traffic: constant velocity ignores it; the demonstrator yields. Reported rates, by construction."""
     eps = [EpisodeSpec("intersection", EVAL_SEED_BASE + i) for i in range(6)]
@@ -221,6 +224,7 @@ def test_aggregate_mean_and_standard_error_by_hand():
     assert m["time_to_collision_s"]["n"] == 1 and math.isnan(m["time_to_collision_s"]["se"])
 
 
+@pytest.mark.slow
 def test_recipe_smoke_writes_results_resumes_and_refuses_other_settings(tmp_path, load_recipe):
     recipe = load_recipe("closed_loop")
     out = tmp_path / "cl"

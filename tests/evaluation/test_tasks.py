@@ -46,6 +46,7 @@ def same(x, y):
     return x == y
 
 
+@pytest.mark.slow
 def test_workers_fill_the_cache_with_what_the_sequential_pass_computes(setup):
     pool, tasks, tmp = setup
     threads = torch.get_num_threads()
@@ -71,6 +72,7 @@ def test_one_job_computes_nothing_ahead(setup):
     assert not (tmp / "cache").exists()
 
 
+@pytest.mark.slow
 def test_a_failing_task_names_its_checkpoint_and_keeps_what_finished(setup):
     pool, tasks, tmp = setup
     broken = tmp / "broken.pt"
