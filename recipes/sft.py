@@ -39,7 +39,7 @@ from dial_trl.distributed import init_distributed, shutdown
 from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
-from dial_trl.policy.model import CONDITIONINGS
+from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING
 from dial_trl.precision import PRECISIONS
 from dial_trl.run_loop import TrainingRun
 from dial_trl.training import (
@@ -89,7 +89,7 @@ class ModelConfig:
     head_depth: int = option(3, "suffix (flow head) transformer layers", ge=1)
     heads: int = option(4, "attention heads", ge=1)
     conditioning: str = option(
-        "adaln",
+        RECIPE_CONDITIONING,
         "how the flow head takes time + intent: added to the action tokens once ('additive', the wave-1 model), or "
         "also modulating every suffix block (adaLN-Zero, as DiT and pi0.5's action expert: 'adaln'; measured on "
         "the default benchmark, 2000 steps: non-logged intent adherence at w = 1.5 46% -> 69%, D1 2.84 -> 5.70 m, "

@@ -23,7 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from dial_trl import keys
 from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.policy.actor import IntentFlowActor
-from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 
 
@@ -47,12 +47,18 @@ def main() -> None:
     p.add_argument("--group", type=int, default=16)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--dim", type=int, default=128)
+    p.add_argument(
+        "--conditioning",
+        default=RECIPE_CONDITIONING,
+        choices=CONDITIONINGS,
+        help="flow-head conditioning (default: the one recipes/sft.py trains)",
+    )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
     args = p.parse_args()
     torch.manual_seed(0)
     b, k = args.scenes, args.group
-    policy = FlowPolicy(Normalizer.identity(), dim=args.dim)
+    policy = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning)
     actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=args.steps, share_prefix=True)
     scenes = TensorDict(
         {

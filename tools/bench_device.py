@@ -31,7 +31,7 @@ from dial_trl.envs.synthetic import synthetic_scenes
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
-from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.model import RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.precision import PRECISIONS
 from dial_trl.training import describe_machine, machine_info
@@ -68,7 +68,7 @@ def sft_rate(device: torch.device, precision: str, seconds: float) -> float:
         },
         batch_size=[b],
     ).to(device)
-    policy = FlowPolicy(Normalizer.identity()).to(device).set_precision(precision)
+    policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device).set_precision(precision)
     loss_fn = FlowMatchingLoss(policy)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
 
@@ -83,7 +83,7 @@ def sft_rate(device: torch.device, precision: str, seconds: float) -> float:
 
 def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float) -> float:
     pool = synthetic_scenes(max(2 * scenes, 8), speed_range=(4.0, 14.0), rater_scores=torch.tensor([9.0, 6.0, 3.0]))
-    policy = FlowPolicy(Normalizer.identity()).to(device).set_precision(precision)
+    policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device).set_precision(precision)
     env = SceneBanditEnv(pool, scenes, 16, device=device)
     actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=10, share_prefix=True)
     collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=2, seed=0)

@@ -26,7 +26,7 @@ from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.envs.synthetic import synthetic_scenes
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
-from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.samplers import replay_step_log_prob, sample_chain
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
@@ -124,11 +124,17 @@ def main() -> None:
     p.add_argument("--group", type=int, default=16)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--dim", type=int, default=128)
+    p.add_argument(
+        "--conditioning",
+        default=RECIPE_CONDITIONING,
+        choices=CONDITIONINGS,
+        help="flow-head conditioning (default: the one recipes/sft.py trains)",
+    )
     p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
     args = p.parse_args()
     torch.manual_seed(0)
     scenes = synthetic_scenes(64)
-    base = FlowPolicy(Normalizer.identity(), dim=args.dim)
+    base = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning)
     # TorchRL pipeline
     policy_a = copy.deepcopy(base)
     actor = IntentFlowActor(policy_a, "cps", noise_level=0.5, num_steps=args.steps, share_prefix=True)

@@ -25,7 +25,7 @@ import torch
 from tensordict import TensorDict
 from dial_trl import keys
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
-from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.model import RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 torch.set_num_threads(threads)
 torch.manual_seed(0)
@@ -34,7 +34,7 @@ frames = TensorDict({keys.STATE: torch.randn(b, 16, 6), keys.INIT_SPEED: torch.r
                      keys.ROUTE: torch.randint(0, 4, (b, 1)), keys.ACTION: torch.randn(b, 20, 2) * 5,
                      keys.BEV: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
                      keys.INTENT: torch.randint(0, 8, (b, 1))}, batch_size=[b])
-policy = FlowPolicy(Normalizer.identity())
+policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING)
 loss_fn = FlowMatchingLoss(policy)
 opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
 def step():

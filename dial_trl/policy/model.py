@@ -135,6 +135,9 @@ class AdaLNBlock(nn.Module):
 #: (``additive``), additionally modulating every block (``adaln``), or that plus a separate intent token in the
 #: suffix that every waypoint token attends to in every block (``adaln_token``).
 CONDITIONINGS = ("additive", "adaln", "adaln_token")
+#: What ``recipes/sft.py`` trains (its ``--model.conditioning`` default; issue #19's measurements) and the speed
+#: benchmarks therefore time. The classes' own default stays ``additive``, the wave-1 model.
+RECIPE_CONDITIONING = "adaln"
 
 
 class FlowHead(nn.Module):
