@@ -2,7 +2,9 @@
 ``recipes/report.py`` and ``recipes/main_job.py`` build on it).
 
 A run is reused or resumed only if it was trained on the data now at ``data`` (same content hash): runs made from
-an older or different build are never mixed into a report.
+an older or different build are never mixed into a report. A finished run is reused only with the settings asked
+for now (:func:`settings_check`; an unfinished one is checked by its recipe on resume): a report whose arguments
+changed never shows old runs under its new commands.
 
 :func:`run_recipes` runs independent trainings side by side (``jobs`` at a time). Each then gets
 ``cpus // jobs`` torch threads (``--run.threads``, unless its arguments set it) so that the processes never
@@ -27,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from dial_trl.checkpoint import load_checkpoint
+from dial_trl.config import config_from_dict, flat_config
+from dial_trl.run_dir import config_differences
 from dial_trl.training import CHECKPOINT_DIR, LAST
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
@@ -47,6 +51,23 @@ def available_cpus() -> int:
         return os.cpu_count() or 1
 
 
+#: ``differs(payload)`` → ``{field: (the checkpoint's value, the value asked for)}``; empty when they agree.
+Differs = Callable[[dict[str, Any]], dict[str, tuple[Any, Any]]]
+
+
+def settings_check(cls: type, requested: Any, may_differ: Sequence[str] = ()) -> Differs:
+    """A :data:`Differs` for runs of the recipe config ``cls``: the checkpoint's config (fields added since then
+    at their defaults, as a resume reads it) against ``requested``, except the dotted fields in ``may_differ``
+    (e.g. a recipe's resume-overridable ones: the run length, which ``done`` judges, and the run options)."""
+    wanted, skip = flat_config(requested), set(may_differ)
+
+    def differs(payload: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+        saved = flat_config(config_from_dict(cls, payload.get("config", {})))
+        return {k: v for k, v in config_differences(saved, wanted).items() if k not in skip}
+
+    return differs
+
+
 def run_recipe(
     script: str,
     run_dir: Path,
@@ -56,12 +77,14 @@ def run_recipe(
     data: str | Path,
     recipes_dir: Path = RECIPES_DIR,
     log: Path | None = None,
+    differs: Differs | None = None,
 ) -> float:
     """Run ``recipes/<script>`` into ``run_dir`` unless its last checkpoint says it is ``done``; resume it if it
     was interrupted. Returns the seconds spent (0.0 when reused). Raises ``SystemExit`` with the way forward when
-    the run was trained on other data than ``data`` holds now. With ``log``, the process's stdout and stderr are
-    appended to that file (a resumed run's segments follow one another) instead of going to this terminal; a
-    failure then raises ``RuntimeError`` naming the log and quoting its end."""
+    the run was trained on other data than ``data`` holds now, or when it is done but ``differs`` finds settings
+    other than those asked for. With ``log``, the process's stdout and stderr are appended to that file (a
+    resumed run's segments follow one another) instead of going to this terminal; a failure then raises
+    ``RuntimeError`` naming the log and quoting its end."""
     last = run_dir / CHECKPOINT_DIR / LAST
     if last.exists():
         payload = load_checkpoint(last)
@@ -73,6 +96,13 @@ def run_recipe(
                 "away to retrain it, or use another --run_prefix"
             )
         if done(payload):
+            diff = differs(payload) if differs is not None else {}
+            if diff:
+                lines = "\n".join(f"  {k}: {a!r} (the run) -> {b!r} (asked for now)" for k, (a, b) in diff.items())
+                raise SystemExit(
+                    f"[report] {run_dir} is finished, but with other settings than asked for now:\n{lines}\n"
+                    f"Move {run_dir} away to retrain it, or use another --run_prefix."
+                )
             print(f"[report] reusing finished run {run_dir}")
             return 0.0
     cmd = [sys.executable, str(recipes_dir / script), *args, "--run.dir", str(run_dir)]
@@ -97,12 +127,14 @@ def run_recipe(
 @dataclasses.dataclass(frozen=True)
 class RecipeRun:
     """One training a driver needs: ``recipes/<script> <args> --run.dir <run_dir>``, finished once ``done`` holds
-    for its last checkpoint's payload (e.g. ``lambda p: p["step"] >= 2000``)."""
+    for its last checkpoint's payload (e.g. ``lambda p: p["step"] >= 2000``); with ``differs``
+    (:func:`settings_check`), a finished run is reused only if it finds no difference."""
 
     script: str
     run_dir: Path
     args: tuple[str, ...]
     done: Callable[[dict[str, Any]], bool]
+    differs: Differs | None = None
 
     @property
     def name(self) -> str:
@@ -135,7 +167,9 @@ def run_recipes(
     threads = threads_per_job(jobs)
     if jobs == 1:
         return {
-            r.name: run_recipe(r.script, r.run_dir, r.args, done=r.done, data=data, recipes_dir=recipes_dir)
+            r.name: run_recipe(
+                r.script, r.run_dir, r.args, done=r.done, data=data, recipes_dir=recipes_dir, differs=r.differs
+            )
             for r in runs
         }
     if log_dir is None:
@@ -149,7 +183,7 @@ def run_recipes(
         log = log_dir / f"{r.name.replace('/', '-')}.log"
         try:
             seconds[r.name] = run_recipe(
-                r.script, r.run_dir, args, done=r.done, data=data, recipes_dir=recipes_dir, log=log
+                r.script, r.run_dir, args, done=r.done, data=data, recipes_dir=recipes_dir, log=log, differs=r.differs
             )
             if seconds[r.name]:
                 print(f"[report] finished {r.name} in {seconds[r.name]:.0f} s", flush=True)

@@ -5,7 +5,8 @@
     python recipes/report.py --preset smoke    # seconds, on the smoke benchmark (tests)
 
 Every training is a separate `recipes/sft.py` / `recipes/grpo_multi_intent.py` process; a finished run is reused
-and an interrupted one resumed, so rerunning the driver continues where it stopped. `--jobs N` runs N trainings
+(only if it trained with the settings asked for now: otherwise the report stops and lists the differences) and an
+interrupted one resumed, so rerunning the driver continues where it stopped. `--jobs N` runs N trainings
 side by side (the two SFT runs, then the GRPO runs), each with cpus // N torch threads and its output in
 <runs_root>/logs/. Then the evaluation (best-of-K ceilings, diversity, adherence, training curves, gallery) is
 cached in <runs_root>/eval-cache (with --jobs N the missing entries are computed in N worker processes first), and the
@@ -33,14 +34,19 @@ from dial_trl.evaluation.report import ReportInputs, code_version, write_report
 from dial_trl.evaluation.run_metrics import training_machines
 from dial_trl.evaluation.suite import evaluate_checkpoints
 from dial_trl.intents import NUM_INTENTS
-from dial_trl.orchestration import RecipeRun, run_recipes, threads_per_job
+from dial_trl.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
 from dial_trl.training import CHECKPOINT_DIR, LAST, MetricLogger, read_metrics
 from recipes.grpo_multi_intent import PRESETS_DIR as GRPO_PRESETS
+from recipes.grpo_multi_intent import RESUME_OVERRIDABLE as GRPO_OVERRIDABLE
 from recipes.grpo_multi_intent import GRPOConfig
 from recipes.sft import PRESETS_DIR as SFT_PRESETS
+from recipes.sft import RESUME_OVERRIDABLE as SFT_OVERRIDABLE
 from recipes.sft import SFTConfig
 
 SINGLE = ("gt", "predicted", "top_rater", "random")
+#: Run fields a reused finished run may differ in besides its recipe's resume-overridable ones: they only name
+#: its directory (the report passes --run.dir itself).
+NAMING_FIELDS = ("run.dir", "run.exp_name")
 
 
 @dataclasses.dataclass
@@ -163,7 +169,8 @@ def main(argv: list[str] | None = None) -> Path:
         sft_cfg = parse_config(SFTConfig, args, presets_dir=SFT_PRESETS)
         data = Path(sft_cfg.data.dataset)
         done = lambda p, w=sft_cfg.optim.steps: p["step"] >= w  # noqa: E731
-        sft_runs.append(RecipeRun("sft.py", d, tuple(args), done))
+        same = settings_check(SFTConfig, sft_cfg, (*SFT_OVERRIDABLE, *NAMING_FIELDS))
+        sft_runs.append(RecipeRun("sft.py", d, tuple(args), done, same))
         commands.append(f"python recipes/sft.py {' '.join(args)} --run.dir {d}")
     logs = root / "logs"
     spent = run_recipes(sft_runs, data=data, jobs=cfg.jobs, log_dir=logs)
@@ -177,9 +184,10 @@ def main(argv: list[str] | None = None) -> Path:
         d = root / "grpo" / f"{prefix}{name}-s{seed}"
         start = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST if name == "none" else sft_ckpt
         args = ["--init.sft_checkpoint", str(start), *extra, *threads, *cfg.grpo_args, "--run.wandb", "false"]
-        iters = parse_config(GRPOConfig, args, presets_dir=GRPO_PRESETS).optim.iterations
-        done = lambda p, w=iters: p["iteration"] >= w  # noqa: E731
-        grpo_runs[f"grpo-{name}-s{seed}"] = RecipeRun("grpo_multi_intent.py", d, tuple(args), done)
+        grpo_cfg = parse_config(GRPOConfig, args, presets_dir=GRPO_PRESETS)
+        done = lambda p, w=grpo_cfg.optim.iterations: p["iteration"] >= w  # noqa: E731
+        same = settings_check(GRPOConfig, grpo_cfg, (*GRPO_OVERRIDABLE, *NAMING_FIELDS))
+        grpo_runs[f"grpo-{name}-s{seed}"] = RecipeRun("grpo_multi_intent.py", d, tuple(args), done, same)
         commands.append(f"python recipes/grpo_multi_intent.py {' '.join(args)} --run.dir {d}")
         variants.setdefault(name, []).append(d)
     spent = run_recipes(list(grpo_runs.values()), data=data, jobs=cfg.jobs, log_dir=logs)

@@ -2,6 +2,7 @@
 
 import json
 import textwrap
+from dataclasses import replace as dataclasses_replace
 
 import pytest
 
@@ -88,3 +89,45 @@ def test_one_job_runs_in_this_terminal_without_a_threads_flag(stub, capfd):
     assert not (tmp / "logs").exists()
     with pytest.raises(ValueError, match="needs a log_dir"):
         run_recipes([run("x")], data=tmp, jobs=2, recipes_dir=recipes)
+
+
+def _finished_sft_run(run_dir, **changes):
+    """A finished run directory as the SFT recipe leaves it: its last checkpoint records the config it trained."""
+    import dataclasses
+
+    from dial_trl.checkpoint import save_checkpoint
+    from dial_trl.config import config_dict
+    from recipes.sft import SFTConfig
+
+    cfg = SFTConfig()
+    for group, fields in changes.items():
+        setattr(cfg, group, dataclasses.replace(getattr(cfg, group), **fields))
+    save_checkpoint(
+        run_dir / "checkpoints" / "last.pt",
+        {"config": config_dict(cfg), "step": cfg.optim.steps, "dataset_hash": None},
+    )
+
+
+def test_a_finished_run_is_reused_only_with_the_settings_asked_for(stub):
+    from dial_trl.config import parse_config
+    from dial_trl.orchestration import settings_check
+    from recipes.sft import RESUME_OVERRIDABLE, SFTConfig
+
+    recipes, run, tmp = stub
+    may_differ = (*RESUME_OVERRIDABLE, "run.dir", "run.exp_name")
+    old = tmp / "runs" / "grp" / "old"
+    _finished_sft_run(old, optim={"lr": 3e-4})
+    # asked for another learning rate: refused with the field and both values, and nothing is started
+    asked = parse_config(SFTConfig, ["--optim.lr", "1e-3"])
+    r = RecipeRun(
+        "stub.py", old, ("--marks", str(tmp / "marks")), lambda p: True, settings_check(SFTConfig, asked, may_differ)
+    )
+    with pytest.raises(SystemExit) as err:
+        run_recipes([r], data=tmp, recipes_dir=recipes)
+    assert "optim.lr: 0.0003 (the run) -> 0.001 (asked for now)" in str(err.value) and "--run_prefix" in str(err.value)
+    assert not (old / "argv.json").exists()
+    # the same settings but for the run options and the run length (judged by `done`): reused, nothing started
+    asked = parse_config(SFTConfig, ["--optim.lr", "3e-4", "--run.threads", "1", "--optim.steps", "10"])
+    r = dataclasses_replace(r, differs=settings_check(SFTConfig, asked, may_differ))
+    assert run_recipes([r], data=tmp, recipes_dir=recipes) == {"grp/old": 0.0}
+    assert not (old / "argv.json").exists()
