@@ -21,6 +21,7 @@ set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial
 
 import dataclasses
 import json
+import re
 import shlex
 import shutil
 import sys
@@ -75,6 +76,18 @@ class ReportConfig:
         "GRPO strategies to compare; 'none' (the plain Flow-GRPO control) starts from the ordinary-SFT run",
     )
     reward_variants: tuple[str, ...] = option((), "DIAL Table 4 rows to train (multi, seed 0); main is 'multi'")
+    sft_seeds: tuple[int, ...] = option(
+        (0,),
+        "seeds of the intent SFT recipe in the SFT ablation table (0 is the model every GRPO run starts from; seed "
+        "s > 0 trains into runs/sft/<prefix>default-s<s>); the table appears with more than one seed or any "
+        "--sft_ablation row",
+    )
+    sft_ablation: tuple[str, ...] = option(
+        (),
+        "SFT ablation rows (issue #19), each 'NAME[@SEEDS]=ARGS': recipes/sft.py ARGS on top of the intent model's "
+        "arguments, trained into runs/sft/<prefix>NAME (seed 0) and <prefix>NAME-s<seed> for each of SEEDS "
+        "(comma-separated, default 0), tabled beside the default recipe: adherence, D1, RFS",
+    )
     samples_per_intent: tuple[int, ...] = option((), "S sweep at C = 8 (DIAL Figure 4); S = 2 is the main run")
     best_of_k_samples: int = option(64, "N samples per held-out scene for the best-of-K curves (K <= N)")
     gallery_frames: int = option(4, "held-out frames in the gallery")
@@ -90,8 +103,41 @@ class ReportConfig:
         "is set; files under <runs_root>/report-wandb/<name>)",
     )
 
+    def check(self) -> list[str]:
+        out = []
+        for entry in self.sft_ablation:
+            try:
+                name, _, _ = ablation_row(entry)
+            except ValueError as err:
+                out.append(str(err))
+                continue
+            if name == "default" or name.endswith("-uncond"):
+                out.append(f"--sft_ablation {entry!r}: the name {name!r} is the report's own SFT run's")
+        names = [e.split("=", 1)[0].split("@", 1)[0] for e in self.sft_ablation]
+        out += [
+            f"--sft_ablation: the name {n!r} is used twice" for n in sorted({n for n in names if names.count(n) > 1})
+        ]
+        return out
+
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "report"
+ABLATION_ROW = re.compile(r"^(?P<name>[A-Za-z0-9][A-Za-z0-9_.-]*)(@(?P<seeds>\d+(,\d+)*))?=(?P<args>.*\S.*)$")
+
+
+def ablation_row(entry: str) -> tuple[str, tuple[int, ...], list[str]]:
+    """``'NAME[@SEEDS]=ARGS'`` → (name, seeds, recipes/sft.py arguments); ValueError naming the form otherwise."""
+    m = ABLATION_ROW.match(entry.strip())
+    if m is None:
+        raise ValueError(
+            f"--sft_ablation {entry!r}: expected NAME[@SEEDS]=ARGS, e.g. 'scene01@0,1,2=--loss.p_scene_drop 0.1'"
+        )
+    seeds = tuple(int(x) for x in m["seeds"].split(",")) if m["seeds"] else (0,)
+    return m["name"], seeds, shlex.split(m["args"])
+
+
+def sft_seed_dir(root: Path, prefix: str, name: str, seed: int) -> Path:
+    """``runs/sft/<prefix><name>`` for seed 0, ``…<name>-s<seed>`` otherwise (the GRPO runs' naming)."""
+    return root / "sft" / (f"{prefix}{name}" if seed == 0 else f"{prefix}{name}-s{seed}")
 
 
 def grpo_jobs(cfg: ReportConfig) -> list[tuple[str, int, list[str]]]:
@@ -190,6 +236,26 @@ def main(argv: list[str] | None = None) -> Path:
         grpo_runs[f"grpo-{name}-s{seed}"] = RecipeRun("grpo_multi_intent.py", d, tuple(args), done, same)
         commands.append(f"python recipes/grpo_multi_intent.py {' '.join(args)} --run.dir {d}")
         variants.setdefault(name, []).append(d)
+    # The SFT ablation (issue #19): more seeds of the intent recipe and variants of it, queued after the GRPO runs
+    # (nothing else starts from them).
+    ablation: dict[str, list[Path]] = {}
+    ablation_args: dict[str, str] = {}
+    if cfg.sft_ablation or len(cfg.sft_seeds) > 1:
+        rows = [("default", tuple(cfg.sft_seeds), []), *(ablation_row(e) for e in cfg.sft_ablation)]
+        for name, seeds, row_args in rows:
+            ablation_args[name] = shlex.join(row_args) if row_args else "(recipes/sft.py defaults)"
+            for seed in seeds:
+                d = sft_seed_dir(root, prefix, name, seed)
+                ablation.setdefault(name, []).append(d)
+                if d == sft_dirs["intent"]:
+                    continue  # the report's own SFT run, trained above
+                args = ["--preset", cfg.sft_preset, *threads, *cfg.sft_args, *row_args]
+                args += ["--seed", str(seed)] if seed else []
+                sft_cfg = parse_config(SFTConfig, args, presets_dir=SFT_PRESETS)
+                done = lambda p, w=sft_cfg.optim.steps: p["step"] >= w  # noqa: E731
+                same = settings_check(SFTConfig, sft_cfg, (*SFT_OVERRIDABLE, *NAMING_FIELDS))
+                grpo_runs[f"sft-{d.name}"] = RecipeRun("sft.py", d, tuple(args), done, same)
+                commands.append(f"python recipes/sft.py {' '.join(args)} --run.dir {d}")
     spent = run_recipes(list(grpo_runs.values()), data=data, jobs=cfg.jobs, log_dir=logs)
     timings.update({key: spent[r.name] for key, r in grpo_runs.items()})
 
@@ -204,6 +270,7 @@ def main(argv: list[str] | None = None) -> Path:
         cache=EvalCache(root / "eval-cache"),
         out=out,
         jobs=cfg.jobs,
+        sft_variants=ablation,
     )
     closed = closed_loop_inputs(cfg, root / "closed_loop" / f"report-{cfg.name}", prefix, sft_dirs, variants, out)
     layouts = {
@@ -227,8 +294,17 @@ def main(argv: list[str] | None = None) -> Path:
         commands=commands,
         timings={**timings, **results.timings},
         eval_seconds=results.eval_seconds,
-        machines=training_machines([*sft_dirs.values(), *(d for dirs in variants.values() for d in dirs)]),
+        machines=training_machines(
+            [
+                *sft_dirs.values(),
+                *(d for dirs in variants.values() for d in dirs),
+                *(d for dirs in ablation.values() for d in dirs if d != sft_dirs["intent"]),
+            ]
+        ),
         code_version=code_version(),
+        sft_ablation={name: [read_metrics(d) for d in dirs] for name, dirs in ablation.items()},
+        sft_ablation_args=ablation_args,
+        sft_ablation_d1={name: ds["D1"] for name, ds in results.sft_diversity.items()},
         **closed,
     )
     report = write_report(inputs, out)

@@ -3,9 +3,10 @@
 The inputs are plain data — run metrics, evaluation results, timings — gathered by ``recipes/report.py`` (or any
 other driver); nothing here trains or decodes. Keys are identifiers (run names such as ``multi`` or
 ``reward-A``, curve ids from :data:`dial_trl.evaluation.ceiling.CURVE_LABELS`); display labels are looked up only
-when a line is written. Sections: header, stage 1, main result (DIAL Table 1), multi vs single intent (Table 2),
-reward ablation (Table 4), samples per intent (Figure 4), claims, proposal ceiling (Figure 3), diversity
-(Table 3), closed-loop driving, training curves (Figure 5), gallery, commands, wall time.
+when a line is written. Sections: header, stage 1, intent adherence, the SFT ablation, main result (DIAL
+Table 1), multi vs single intent (Table 2), reward ablation (Table 4), samples per intent (Figure 4), claims,
+proposal ceiling (Figure 3), diversity (Table 3), closed-loop driving, training curves (Figure 5), gallery,
+commands, wall time.
 """
 
 from __future__ import annotations
@@ -70,6 +71,11 @@ class ReportInputs:
     closed_loop_points: list[ClosedLoopEntry] = dataclasses.field(default_factory=list)
     closed_loop_episodes: int = 0  # per scenario
     closed_loop_videos: list[str] = dataclasses.field(default_factory=list)  # paths relative to the report
+    #: SFT ablation (issue #19): row name → one metrics row list per seed ("default" first: the recipe's own
+    #: settings), the arguments that define each row, and its D1 per seed.
+    sft_ablation: dict[str, list[Rows]] = dataclasses.field(default_factory=dict)
+    sft_ablation_args: dict[str, str] = dataclasses.field(default_factory=dict)
+    sft_ablation_d1: dict[str, list[float]] = dataclasses.field(default_factory=dict)
 
     @property
     def logged(self) -> float:
@@ -173,6 +179,91 @@ def adherence_section(inp: ReportInputs) -> list[str]:
         markdown_table(["model", *names], [[r[0], *[v if v != "nan" else "" for v in r[1:]]] for r in per]),
         "",
         "![adherence confusion](adherence_confusion.png)",
+        "",
+    ]
+
+
+#: Issue #19's SFT targets at the deployment weight w = 1.5: non-logged and logged adherence (fractions), D1 (m:
+#: twice wave 1's 2.45 m) and the most RFS (held-out and full pool) the default recipe's may be given up.
+SFT_TARGETS = {"non_logged": 0.80, "logged": 0.95, "d1": 4.9, "rfs_loss": 0.05}
+
+
+def _mean(values: Sequence[float]) -> float:
+    v = [x for x in values if x == x]
+    return sum(v) / len(v) if v else float("nan")
+
+
+def sft_ablation_section(inp: ReportInputs) -> list[str]:
+    """What was tried to make the intent steer (issue #19): every row's final evaluation (its own log: adherence
+    per CFG weight, deployment RFS) and D1 of its final checkpoint, mean ± std over its seeds, against the targets."""
+    if not inp.sft_ablation:
+        return []
+    finals = {name: [last_eval(r) for r in seeds] for name, seeds in inp.sft_ablation.items()}
+    weights = sorted(
+        {float(k.split("/")[2][1:]) for evs in finals.values() for e in evs for k in e if k.endswith("/non_logged")}
+    )
+
+    def values(evs: list[dict], key: str, scale: float = 1.0) -> list[float]:
+        return [scale * e[key] if key in e else float("nan") for e in evs]
+
+    base = finals.get("default")
+    rows = []
+    for name, evs in finals.items():
+        nl15 = values(evs, "eval/adherence/w1.5/non_logged")
+        logged = values(evs, "eval/adherence/w1.5/logged")
+        d1 = list(inp.sft_ablation_d1.get(name, []))
+        held, full = values(evs, HELD_OUT), values(evs, "eval/rfs/full")
+        d_held = _mean(held) - _mean(values(base, HELD_OUT)) if base else float("nan")
+        d_full = _mean(full) - _mean(values(base, "eval/rfs/full")) if base else float("nan")
+        missed = [
+            label
+            for label, ok in (
+                ("non-logged", _mean(nl15) >= SFT_TARGETS["non_logged"]),
+                ("logged", _mean(logged) >= SFT_TARGETS["logged"]),
+                ("D1", _mean(d1) >= SFT_TARGETS["d1"]),
+                ("RFS", min(d_held, d_full) >= -SFT_TARGETS["rfs_loss"] if base else False),
+            )
+            if not ok
+        ]
+        rows.append(
+            [
+                name,
+                f"`{inp.sft_ablation_args.get(name, '')}`",
+                len(evs),
+                *[mean_spread(values(evs, f"eval/adherence/w{w:g}/non_logged", 100), 1) for w in weights],
+                mean_spread([100 * x for x in logged], 1),
+                mean_spread(d1, 2) if d1 else "n/a",
+                mean_spread(held),
+                mean_spread(full),
+                f"{d_held:+.3f} / {d_full:+.3f}" if name != "default" else "--",
+                "all" if not missed else "missed: " + ", ".join(missed),
+            ]
+        )
+    head = [
+        "SFT row",
+        "arguments",
+        "seeds",
+        *[f"non-logged, w = {w:g}" for w in weights],
+        "logged (w = 1.5)",
+        "D1 (m)",
+        "held RFS",
+        "full RFS",
+        "Δ held / full vs default",
+        "targets",
+    ]
+    t = SFT_TARGETS
+    return [
+        "## SFT ablation: what makes the intent steer (issue #19)",
+        "",
+        "Each row is recipes/sft.py with the arguments shown, trained for every seed listed; the numbers are each "
+        "run's final evaluation (its own log: adherence on the held-out frames' feasible intents per CFG weight, "
+        "the deployment decode's RFS with the classifier's intent at w = 1.5) and D1 of its final checkpoint (CFG "
+        "off), mean ± std over seeds. Targets at the deployment weight: non-logged adherence ≥ "
+        f"{100 * t['non_logged']:.0f}%, logged ≥ {100 * t['logged']:.0f}%, D1 ≥ {t['d1']:g} m, and at most "
+        f"{t['rfs_loss']:g} held-out and full RFS below the default row (judged on the means: with one or two "
+        "seeds a row's difference from the default is often inside the seed spread).",
+        "",
+        markdown_table(head, rows),
         "",
     ]
 
@@ -460,6 +551,7 @@ SECTIONS: tuple[Callable[[ReportInputs], list[str]], ...] = (
     header_section,
     sft_section,
     adherence_section,
+    sft_ablation_section,
     main_result_section,
     strategies_section,
     reward_ablation_section,

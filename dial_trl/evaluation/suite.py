@@ -36,6 +36,8 @@ class SuiteResults:
     adherence: dict[str, list[dict[float, Adherence]]]  # model id → one result per seed (weight → adherence)
     timings: dict[str, float | str]  # what this process spent ("cached" when it read everything back)
     eval_seconds: dict[str, float]  # what the evaluations cost when they ran
+    #: SFT ablation row → diversity metric → one value per seed (``sft_variants``; CFG off, like every row)
+    sft_diversity: dict[str, dict[str, list[float]]] = dataclasses.field(default_factory=dict)
 
 
 def evaluate_checkpoints(
@@ -49,12 +51,15 @@ def evaluate_checkpoints(
     cache: EvalCache,
     out: Path,
     jobs: int = 1,
+    sft_variants: Mapping[str, Sequence[Path]] | None = None,
 ) -> SuiteResults:
     """Evaluate the intent SFT model, ordinary SFT and every GRPO run directory of ``variants`` (name → one run
     per seed) on the held-out pool of the SFT model's benchmark; writes the ceiling's and galleries' figures into
     ``out``. ``jobs`` > 1 first computes the evaluations the cache lacks in that many worker processes
     (:func:`dial_trl.evaluation.tasks.warm_cache`; equal to the sequential results to float round-off); their wall
-    time is the ``eval-workers`` timing, and the stages they served read ``workers``."""
+    time is the ``eval-workers`` timing, and the stages they served read ``workers``. ``sft_variants`` (SFT
+    ablation row → one run directory per seed) adds the diversity of those final checkpoints (their adherence and
+    RFS are in their own evaluation logs)."""
     policy, sft_payload = policy_from_checkpoint(sft_ckpt)
     uncond, _ = policy_from_checkpoint(uncond_ckpt)
     bench = load_benchmark(sft_dataset(sft_payload)[0], tuple(policy.image_keys))
@@ -83,9 +88,15 @@ def evaluate_checkpoints(
     if none_ckpt is not None:  # its starting point, for the control's row
         div_tasks["sft_uncond"] = [diversity_task(uncond_ckpt)]
     div_tasks.update({name: [diversity_task(c) for c in ckpts] for name, ckpts in last.items()})
+    sft_div_tasks = {
+        name: [diversity_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
+    }
     adh_tasks = {"sft_init": [EvalTask("adherence", sft_ckpt, settings)]}
     adh_tasks.update({k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in last.items() if k != "none"})
-    everything = [*ceiling.values(), *(t for ts in (*div_tasks.values(), *adh_tasks.values()) for t in ts)]
+    everything = [
+        *ceiling.values(),
+        *(t for ts in (*div_tasks.values(), *adh_tasks.values(), *sft_div_tasks.values()) for t in ts),
+    ]
     warmed = warm_cache(everything, cache, hpool, jobs=jobs)  # the long proposal scorings first
     timings: dict[str, float | str] = {}
     if warmed["computed"]:
@@ -117,10 +128,16 @@ def evaluate_checkpoints(
     eval_seconds = {"eval-best-of-k": cache.seconds}
 
     t0, before = time.perf_counter(), cache.computed
-    diversity = {}
-    for name, tasks in tqdm(list(div_tasks.items()), desc="diversity", unit="recipe"):
-        ds = [t.get(cache, None, hpool) for t in tasks]
-        diversity[name] = {k: [x[k] for x in ds] for k in ds[0]}
+
+    def metrics_per_seed(tasks: dict[str, list[EvalTask]], desc: str) -> dict[str, dict[str, list[float]]]:
+        out = {}
+        for name, ts in tqdm(list(tasks.items()), desc=desc, unit="row"):
+            ds = [t.get(cache, None, hpool) for t in ts]
+            out[name] = {k: [x[k] for x in ds] for k in ds[0]}
+        return out
+
+    diversity = metrics_per_seed(div_tasks, "diversity")
+    sft_diversity = metrics_per_seed(sft_div_tasks, "diversity (SFT ablation)")
     timings["eval-diversity"] = stage_timing(t0, before, "diversity")
     eval_seconds["eval-diversity"] = cache.seconds - eval_seconds["eval-best-of-k"]
 
@@ -145,4 +162,4 @@ def evaluate_checkpoints(
     if "multi" in variants:
         best_multi = policy_from_checkpoint(variants["multi"][0] / CHECKPOINT_DIR / "best.pt")[0]
         plot_gallery(best_multi, pool, frames, out / "gallery_multi_peak.png", num_steps=num_steps)
-    return SuiteResults(per_scene, logged_scenes, ks, diversity, adherence, timings, eval_seconds)
+    return SuiteResults(per_scene, logged_scenes, ks, diversity, adherence, timings, eval_seconds, sft_diversity)

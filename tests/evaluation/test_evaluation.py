@@ -145,6 +145,52 @@ def test_report_claims_are_checked_against_the_numbers():
     )
 
 
+def test_sft_ablation_table_by_hand():
+    import dataclasses
+
+    from dial_trl.evaluation.report import sft_ablation_section
+
+    def log(nl15, logged, held, full, nl2=0.9):  # an SFT metrics log: a training row, then the final evaluation
+        return [
+            {"step": 10, "losses/flow": 1.0},
+            {
+                "step": 20,
+                "eval/rfs/held_out": held,
+                "eval/rfs/full": full,
+                "eval/adherence/w1.5/non_logged": nl15,
+                "eval/adherence/w1.5/logged": logged,
+                "eval/adherence/w2/non_logged": nl2,
+                "eval/adherence/w2/logged": 0.9,
+            },
+        ]
+
+    inp = dataclasses.replace(
+        _inputs({}, {}),
+        sft_ablation={
+            "default": [log(0.70, 0.97, 7.80, 7.50), log(0.76, 0.95, 7.70, 7.60)],
+            "drop": [log(0.82, 0.96, 7.74, 7.52)],
+            "bad": [log(0.90, 0.90, 7.50, 7.55, nl2=0.95)],
+        },
+        sft_ablation_args={"default": "(recipes/sft.py defaults)", "drop": "--loss.p_scene_drop 0.1", "bad": "--x 1"},
+        sft_ablation_d1={"default": [6.0, 5.0], "drop": [7.0], "bad": [4.0]},
+    )
+    text = "\n".join(sft_ablation_section(inp))
+    assert "| SFT row | arguments | seeds | non-logged, w = 1.5 | non-logged, w = 2 | logged (w = 1.5) |" in text
+    # default: non-logged 73 ± 3 (population std), logged 96 ± 1, D1 5.50 ± 0.50, held 7.750 ± 0.050, full 7.550 ± 0.050
+    assert (
+        "| default | `(recipes/sft.py defaults)` | 2 | 73.0 ± 3.0 | 90.0 ± 0.0 | 96.0 ± 1.0 | 5.50 ± 0.50 | "
+        "7.750 ± 0.050 | 7.550 ± 0.050 | -- | missed: non-logged |"
+    ) in text
+    # drop: every target met; its RFS is 0.010 held-out below and 0.030 on the full pool below the default's means
+    assert (
+        "| drop | `--loss.p_scene_drop 0.1` | 1 | 82.0 | 90.0 | 96.0 | 7.00 | 7.740 | 7.520 | -0.010 / -0.030 | all |"
+        in text
+    )
+    # bad: logged 90% < 95%, D1 4.0 < 4.9, held-out 0.25 below the default: three targets missed
+    assert "| -0.250 / +0.000 | missed: logged, D1, RFS |" in text
+    assert sft_ablation_section(_inputs({}, {})) == []
+
+
 def test_report_sums_the_logged_time_of_resumed_segments():
     from dial_trl.evaluation.run_metrics import seed_mean_curve, training_seconds
 
@@ -249,12 +295,16 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     ):
         assert section in text
     assert "| reward-A | max | -- | standard (3, 5) s |" in text
-    # 2 SFT + multi, random, none, reward-A, S1: seven runs, one segment each, all on this machine.
+    # 2 SFT + multi, random, none, reward-A, S1 + the SFT ablation row: eight runs, one segment each, here.
     from dial_trl.orchestration import threads_per_job
     from dial_trl.training import describe_machine, machine_info
 
     here = describe_machine({**machine_info(), "threads": threads_per_job(2)})  # --jobs 2: the cores shared out
-    assert f"the trainings ran on {here} (7 run segments)." in text
+    assert f"the trainings ran on {here} (8 run segments)." in text
+    assert "## SFT ablation: what makes the intent steer" in text
+    assert (
+        "| drop | `--loss.p_scene_drop 0.5` | 1 |" in text and "| default | `(recipes/sft.py defaults)` | 1 |" in text
+    )
     assert "## Intent adherence" in text and "| SFT init (no RL) |" in text
     assert "| none | 1 | 16 | 16 |" in text  # the plain Flow-GRPO control in the strategy table
     assert "*The intent helps*" in text and "| none (Flow-GRPO control; NULL, noise only) |" in text
@@ -284,7 +334,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     assert any(n.startswith("proposals-pooled-") for n in cached)
     assert any(n.startswith("diversity-") for n in cached)
     # A second run reuses every training and every evaluation: the same numbers, nothing new in the cache.
-    assert report().count("reusing finished run") == 7  # 2 SFT + multi, random, none, reward-A, S1
+    assert report().count("reusing finished run") == 8  # 2 SFT + multi, random, none, reward-A, S1, SFT drop
     assert "--run.threads" in (runs / "logs" / "grpo-smoke-multi-s0.log").read_text()  # the side-by-side run's log
     assert (out / "best_of_k.json").read_text() == bok_text
     assert sorted(p.name for p in (runs / "eval-cache").iterdir()) == cached

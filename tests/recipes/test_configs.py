@@ -145,3 +145,24 @@ def test_group_size_sets_samples_per_intent_without_sentinels():
     assert g().layout() == (8, 2)  # DIAL main: C = 8, S = 2, K = 16
     assert g(strategy="random").layout() == (1, 16)  # single-intent: same K
     assert g(group_size=24).layout() == (8, 3)
+
+
+def test_sft_ablation_rows_parse_or_are_refused_at_parse_time(capsys):
+    assert report.ablation_row("scene01@0,1,2=--loss.p_scene_drop 0.1") == (
+        "scene01",
+        (0, 1, 2),
+        ["--loss.p_scene_drop", "0.1"],
+    )
+    assert report.ablation_row("token=--model.conditioning adaln_token")[1] == (0,)  # seeds default to 0
+    for bad, why in [
+        ("scene01", "expected NAME[@SEEDS]=ARGS"),
+        ("scene01@=--x 1", "expected NAME[@SEEDS]=ARGS"),
+        ("../x=--x 1", "expected NAME[@SEEDS]=ARGS"),
+        ("default=--loss.p_drop 0.2", "is the report's own SFT run's"),
+    ]:
+        with pytest.raises(SystemExit):
+            parse_config(report.ReportConfig, ["--sft_ablation", f"[{bad}]"], presets_dir=report.PRESETS_DIR)
+        assert why in capsys.readouterr().err, bad
+    with pytest.raises(SystemExit):
+        parse_config(report.ReportConfig, ["--sft_ablation", "[a=--x 1, a@1=--y 2]"], presets_dir=report.PRESETS_DIR)
+    assert "the name 'a' is used twice" in capsys.readouterr().err

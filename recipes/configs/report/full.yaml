@@ -5,3 +5,11 @@ reward_variants: [A, B, C, D, tau0.5, mean]
 samples_per_intent: [1, 3, 4]
 best_of_k_samples: 128
 jobs: 2  # trainings side by side, as in the quick preset
+# The SFT ablation of issue #19 (what makes the intent steer), beside three seeds of the default recipe.
+sft_seeds: [0, 1, 2]
+sft_ablation:
+  - "scene01@0,1,2=--loss.p_scene_drop 0.1"
+  - "scene02=--loss.p_scene_drop 0.2"
+  - "pdrop02=--loss.p_drop 0.2"
+  - "bal05=--data.intent_balance 0.5"
+  - "token=--model.conditioning adaln_token"

@@ -13,3 +13,4 @@ samples_per_intent: [1]
 closed_loop_episodes: 1
 closed_loop_scenarios: [merge]
 closed_loop_workers: 1
+sft_ablation: ["drop=--loss.p_scene_drop 0.5"]
