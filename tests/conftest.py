@@ -83,3 +83,9 @@ def history_rows(run_dir: Path) -> list[dict]:
 def wandb_history():
     """``history_rows(run_dir)``: the history rows of every offline W&B run under ``run_dir/wandb``."""
     return history_rows
+
+
+@pytest.fixture(scope="session")
+def wandb_records():
+    """``read_wandb_records(path)``: every record of one offline ``run-*.wandb`` file."""
+    return read_wandb_records

@@ -9,7 +9,7 @@ import pytest
 from dial_trl.training import MetricLogger
 
 
-def test_offline_history_has_every_logged_step(tmp_path, monkeypatch, wandb_history):
+def test_offline_history_has_every_logged_step(tmp_path, monkeypatch, wandb_history, wandb_records):
     monkeypatch.setenv("WANDB_MODE", "offline")
     log = MetricLogger(tmp_path, "t", {"lr": 1e-3}, use_wandb=True)
     assert log.mode == "offline"
@@ -19,6 +19,11 @@ def test_offline_history_has_every_logged_step(tmp_path, monkeypatch, wandb_hist
     log.close(summary={"final/rfs": 8.5})
     rows = wandb_history(tmp_path)
     flow = [r for r in rows if "losses/flow" in r]
+    # Once (CI, beside two trainings) no history row was read back; what was on disk then was not recorded, so a
+    # failure now names the offline files, their sizes and the record types they hold.
+    files = {str(f.relative_to(tmp_path)): f.stat().st_size for f in sorted(tmp_path.rglob("*")) if f.is_file()}
+    kinds = [r.WhichOneof("record_type") for f in tmp_path.glob("wandb/*/run-*.wandb") for r in wandb_records(f)]
+    assert flow, f"no history rows; files {files}; records {kinds}"
     assert [r["losses/flow"] for r in flow] == pytest.approx([1.0 / s for s in range(1, 8)])
     assert [r["losses/step"] for r in flow] == list(range(1, 8))
     assert any(r.get("eval/rfs") == 8.5 for r in rows)
