@@ -168,11 +168,11 @@ def test_sft_ablation_table_by_hand():
         _inputs({}, {}),
         sft_ablation={
             "default": [log(0.70, 0.97, 7.80, 7.50), log(0.76, 0.95, 7.70, 7.60)],
-            "drop": [log(0.82, 0.96, 7.74, 7.52)],
+            "drop": [log(0.82, 0.95, 7.74, 7.52), log(0.82, 0.94, 7.74, 7.52), log(0.82, 0.96, 7.74, 7.52)],
             "bad": [log(0.90, 0.90, 7.50, 7.55, nl2=0.95)],
         },
         sft_ablation_args={"default": "(recipes/sft.py defaults)", "drop": "--loss.p_scene_drop 0.1", "bad": "--x 1"},
-        sft_ablation_d1={"default": [6.0, 5.0], "drop": [7.0], "bad": [4.0]},
+        sft_ablation_d1={"default": [6.0, 5.0], "drop": [7.0, 7.0, 7.0], "bad": [4.0]},
     )
     text = "\n".join(sft_ablation_section(inp))
     assert "| SFT row | arguments | seeds | non-logged, w = 1.5 | non-logged, w = 2 | logged (w = 1.5) |" in text
@@ -181,11 +181,12 @@ def test_sft_ablation_table_by_hand():
         "| default | `(recipes/sft.py defaults)` | 2 | 73.0 ± 3.0 | 90.0 ± 0.0 | 96.0 ± 1.0 | 5.50 ± 0.50 | "
         "7.750 ± 0.050 | 7.550 ± 0.050 | -- | missed: non-logged |"
     ) in text
-    # drop: every target met; its RFS is 0.010 held-out below and 0.030 on the full pool below the default's means
+    # drop: every target met — logged (0.95 + 0.94 + 0.96) / 3 is 95% up to round-off — and its RFS is 0.010
+    # held-out and 0.030 full-pool below the default's means
     assert (
-        "| drop | `--loss.p_scene_drop 0.1` | 1 | 82.0 | 90.0 | 96.0 | 7.00 | 7.740 | 7.520 | -0.010 / -0.030 | all |"
-        in text
-    )
+        "| drop | `--loss.p_scene_drop 0.1` | 3 | 82.0 ± 0.0 | 90.0 ± 0.0 | 95.0 ± 0.8 | 7.00 ± 0.00 | 7.740 ± 0.000 | "
+        "7.520 ± 0.000 | -0.010 / -0.030 | all |"
+    ) in text
     # bad: logged 90% < 95%, D1 4.0 < 4.9, held-out 0.25 below the default: three targets missed
     assert "| -0.250 / +0.000 | missed: logged, D1, RFS |" in text
     assert sft_ablation_section(_inputs({}, {})) == []
