@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     # 2. GRPO variants, each from the intent SFT checkpoint (the 'none' control from the ordinary one).
     variants: dict[str, list[Path]] = {}
-    grpo_runs = {}
+    stage2_runs = {}  # the GRPO runs, then the SFT ablation's (one queue, side by side)
     for name, seed, extra in grpo_jobs(cfg):
         d = root / "grpo" / f"{prefix}{name}-s{seed}"
         start = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST if name == "none" else sft_ckpt
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> Path:
         grpo_cfg = parse_config(GRPOConfig, args, presets_dir=GRPO_PRESETS)
         done = lambda p, w=grpo_cfg.optim.iterations: p["iteration"] >= w  # noqa: E731
         same = settings_check(GRPOConfig, grpo_cfg, (*GRPO_OVERRIDABLE, *NAMING_FIELDS))
-        grpo_runs[f"grpo-{name}-s{seed}"] = RecipeRun("grpo_multi_intent.py", d, tuple(args), done, same)
+        stage2_runs[f"grpo-{name}-s{seed}"] = RecipeRun("grpo_multi_intent.py", d, tuple(args), done, same)
         commands.append(f"python recipes/grpo_multi_intent.py {' '.join(args)} --run.dir {d}")
         variants.setdefault(name, []).append(d)
     # The SFT ablation (issue #19): more seeds of the intent recipe and variants of it, queued after the GRPO runs
@@ -254,10 +254,10 @@ def main(argv: list[str] | None = None) -> Path:
                 sft_cfg = parse_config(SFTConfig, args, presets_dir=SFT_PRESETS)
                 done = lambda p, w=sft_cfg.optim.steps: p["step"] >= w  # noqa: E731
                 same = settings_check(SFTConfig, sft_cfg, (*SFT_OVERRIDABLE, *NAMING_FIELDS))
-                grpo_runs[f"sft-{d.name}"] = RecipeRun("sft.py", d, tuple(args), done, same)
+                stage2_runs[f"sft-{d.name}"] = RecipeRun("sft.py", d, tuple(args), done, same)
                 commands.append(f"python recipes/sft.py {' '.join(args)} --run.dir {d}")
-    spent = run_recipes(list(grpo_runs.values()), data=data, jobs=cfg.jobs, log_dir=logs)
-    timings.update({key: spent[r.name] for key, r in grpo_runs.items()})
+    spent = run_recipes(list(stage2_runs.values()), data=data, jobs=cfg.jobs, log_dir=logs)
+    timings.update({key: spent[r.name] for key, r in stage2_runs.items()})
 
     # 3. Evaluation on the held-out split, then the report.
     results = evaluate_checkpoints(
