@@ -23,7 +23,7 @@ def test_offline_history_has_every_logged_step(tmp_path, monkeypatch, wandb_hist
     # failure now names the offline files, their sizes and the record types they hold.
     files = {str(f.relative_to(tmp_path)): f.stat().st_size for f in sorted(tmp_path.rglob("*")) if f.is_file()}
     kinds = [r.WhichOneof("record_type") for f in tmp_path.glob("wandb/*/run-*.wandb") for r in wandb_records(f)]
-    assert flow, f"no history rows; files {files}; records {kinds}"
+    assert flow, f"no history rows with losses/flow; rows {rows}; files {files}; records {kinds}"
     assert [r["losses/flow"] for r in flow] == pytest.approx([1.0 / s for s in range(1, 8)])
     assert [r["losses/step"] for r in flow] == list(range(1, 8))
     assert any(r.get("eval/rfs") == 8.5 for r in rows)
