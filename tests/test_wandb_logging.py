@@ -3,26 +3,40 @@ survives a resume. The offline ``.wandb`` file is read back with a small reader 
 in tests/conftest.py (records are ``wandb_internal_pb2.Record`` protobufs)."""
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 
 from dial_trl.training import MetricLogger
 
 
-def test_offline_history_has_every_logged_step(tmp_path, monkeypatch, wandb_history, wandb_records):
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    log = MetricLogger(tmp_path, "t", {"lr": 1e-3}, use_wandb=True)
-    assert log.mode == "offline"
-    for step in range(1, 8):
-        log.log(step, {"losses/flow": 1.0 / step, "charts/lr": 0.1 * step})
-    log.log(7, {"eval/rfs": 8.5})
-    log.close(summary={"final/rfs": 8.5})
+def test_offline_history_has_every_logged_step(tmp_path, wandb_history, wandb_records):
+    # The logger runs in a fresh interpreter, as in a recipe process. In the pytest process, after the default
+    # tier's other tests, it twice (of three fresh-clone runs, both under load) left a complete offline file
+    # (header … history × 8 … exit) from which no history row with these keys was read back; not reproduced alone,
+    # under load, or in ten other full runs, and not explained.
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from dial_trl.training import MetricLogger\n"
+        "log = MetricLogger(Path(sys.argv[1]), 't', {'lr': 1e-3}, use_wandb=True)\n"
+        "assert log.mode == 'offline', log.mode\n"
+        "for step in range(1, 8):\n"
+        "    log.log(step, {'losses/flow': 1.0 / step, 'charts/lr': 0.1 * step})\n"
+        "log.log(7, {'eval/rfs': 8.5})\n"
+        "log.close(summary={'final/rfs': 8.5})\n"
+    )
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
     rows = wandb_history(tmp_path)
     flow = [r for r in rows if "losses/flow" in r]
-    # Once (CI, beside two trainings) no history row was read back; what was on disk then was not recorded, so a
-    # failure now names the offline files, their sizes and the record types they hold.
     files = {str(f.relative_to(tmp_path)): f.stat().st_size for f in sorted(tmp_path.rglob("*")) if f.is_file()}
-    kinds = [r.WhichOneof("record_type") for f in tmp_path.glob("wandb/*/run-*.wandb") for r in wandb_records(f)]
+    kinds = [
+        r.WhichOneof("record_type") for f in tmp_path.glob("wandb/offline-run-*/run-*.wandb") for r in wandb_records(f)
+    ]
     assert flow, f"no history rows with losses/flow; rows {rows}; files {files}; records {kinds}"
     assert [r["losses/flow"] for r in flow] == pytest.approx([1.0 / s for s in range(1, 8)])
     assert [r["losses/step"] for r in flow] == list(range(1, 8))
