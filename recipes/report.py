@@ -26,6 +26,7 @@ import shlex
 import shutil
 import sys
 from pathlib import Path
+from typing import Any
 
 from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
 from dial_trl.config import config_dict, config_from_dict, option, parse_config
@@ -104,20 +105,17 @@ class ReportConfig:
     )
 
     def check(self) -> list[str]:
-        out = []
+        out, names = [], []
         for entry in self.sft_ablation:
             try:
-                name, _, _ = ablation_row(entry)
+                names.append(name := ablation_row(entry)[0])
             except ValueError as err:
                 out.append(str(err))
                 continue
             if name == "default" or name.endswith("-uncond"):
                 out.append(f"--sft_ablation {entry!r}: the name {name!r} is the report's own SFT run's")
-        names = [e.split("=", 1)[0].split("@", 1)[0] for e in self.sft_ablation]
-        out += [
-            f"--sft_ablation: the name {n!r} is used twice" for n in sorted({n for n in names if names.count(n) > 1})
-        ]
-        return out
+        twice = sorted({n for n in names if names.count(n) > 1})
+        return out + [f"--sft_ablation: the name {n!r} is used twice" for n in twice]
 
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "report"
@@ -138,6 +136,28 @@ def ablation_row(entry: str) -> tuple[str, tuple[int, ...], list[str]]:
 def sft_seed_dir(root: Path, prefix: str, name: str, seed: int) -> Path:
     """``runs/sft/<prefix><name>`` for seed 0, ``…<name>-s<seed>`` otherwise (the GRPO runs' naming)."""
     return root / "sft" / (f"{prefix}{name}" if seed == 0 else f"{prefix}{name}-s{seed}")
+
+
+#: recipe → (config class, presets, resume-overridable fields, the payload field that counts its progress)
+RECIPES = {
+    "sft.py": (SFTConfig, SFT_PRESETS, SFT_OVERRIDABLE, "step"),
+    "grpo_multi_intent.py": (GRPOConfig, GRPO_PRESETS, GRPO_OVERRIDABLE, "iteration"),
+}
+
+
+def recipe_run(script: str, run_dir: Path, args: list[str]) -> tuple[RecipeRun, Any]:
+    """``recipes/<script> <args>`` into ``run_dir`` as a :class:`RecipeRun` — finished at its configured length,
+    reused only if it trained with these settings — and its parsed config."""
+    cls, presets, overridable, progress = RECIPES[script]
+    cfg = parse_config(cls, args, presets_dir=presets)
+    length = cfg.optim.steps if progress == "step" else cfg.optim.iterations
+    done = lambda p: p[progress] >= length  # noqa: E731
+    same = settings_check(cls, cfg, (*overridable, *NAMING_FIELDS))
+    return RecipeRun(script, run_dir, tuple(args), done, same), cfg
+
+
+def command(run: RecipeRun) -> str:
+    return f"python recipes/{run.script} {' '.join(run.args)} --run.dir {run.run_dir}"
 
 
 def grpo_jobs(cfg: ReportConfig) -> list[tuple[str, int, list[str]]]:
@@ -211,13 +231,10 @@ def main(argv: list[str] | None = None) -> Path:
     sft_runs = []
     for kind, d in sft_dirs.items():
         uncond = ["--loss.unconditional", "true"] if kind == "uncond" else []
-        args = ["--preset", cfg.sft_preset, *uncond, *threads, *cfg.sft_args]
-        sft_cfg = parse_config(SFTConfig, args, presets_dir=SFT_PRESETS)
+        run, sft_cfg = recipe_run("sft.py", d, ["--preset", cfg.sft_preset, *uncond, *threads, *cfg.sft_args])
         data = Path(sft_cfg.data.dataset)
-        done = lambda p, w=sft_cfg.optim.steps: p["step"] >= w  # noqa: E731
-        same = settings_check(SFTConfig, sft_cfg, (*SFT_OVERRIDABLE, *NAMING_FIELDS))
-        sft_runs.append(RecipeRun("sft.py", d, tuple(args), done, same))
-        commands.append(f"python recipes/sft.py {' '.join(args)} --run.dir {d}")
+        sft_runs.append(run)
+        commands.append(command(run))
     logs = root / "logs"
     spent = run_recipes(sft_runs, data=data, jobs=cfg.jobs, log_dir=logs)
     timings.update({f"sft-{kind}": spent[r.name] for kind, r in zip(sft_dirs, sft_runs, strict=True)})
@@ -230,11 +247,9 @@ def main(argv: list[str] | None = None) -> Path:
         d = root / "grpo" / f"{prefix}{name}-s{seed}"
         start = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST if name == "none" else sft_ckpt
         args = ["--init.sft_checkpoint", str(start), *extra, *threads, *cfg.grpo_args, "--run.wandb", "false"]
-        grpo_cfg = parse_config(GRPOConfig, args, presets_dir=GRPO_PRESETS)
-        done = lambda p, w=grpo_cfg.optim.iterations: p["iteration"] >= w  # noqa: E731
-        same = settings_check(GRPOConfig, grpo_cfg, (*GRPO_OVERRIDABLE, *NAMING_FIELDS))
-        stage2_runs[f"grpo-{name}-s{seed}"] = RecipeRun("grpo_multi_intent.py", d, tuple(args), done, same)
-        commands.append(f"python recipes/grpo_multi_intent.py {' '.join(args)} --run.dir {d}")
+        run, _ = recipe_run("grpo_multi_intent.py", d, args)
+        stage2_runs[f"grpo-{name}-s{seed}"] = run
+        commands.append(command(run))
         variants.setdefault(name, []).append(d)
     # The SFT ablation (issue #19): more seeds of the intent recipe and variants of it, queued after the GRPO runs
     # (nothing else starts from them).
@@ -250,12 +265,9 @@ def main(argv: list[str] | None = None) -> Path:
                 if d == sft_dirs["intent"]:
                     continue  # the report's own SFT run, trained above
                 args = ["--preset", cfg.sft_preset, *threads, *cfg.sft_args, *row_args]
-                args += ["--seed", str(seed)] if seed else []
-                sft_cfg = parse_config(SFTConfig, args, presets_dir=SFT_PRESETS)
-                done = lambda p, w=sft_cfg.optim.steps: p["step"] >= w  # noqa: E731
-                same = settings_check(SFTConfig, sft_cfg, (*SFT_OVERRIDABLE, *NAMING_FIELDS))
-                stage2_runs[f"sft-{d.name}"] = RecipeRun("sft.py", d, tuple(args), done, same)
-                commands.append(f"python recipes/sft.py {' '.join(args)} --run.dir {d}")
+                run, _ = recipe_run("sft.py", d, args + (["--seed", str(seed)] if seed else []))
+                stage2_runs[f"sft-{d.name}"] = run
+                commands.append(command(run))
     spent = run_recipes(list(stage2_runs.values()), data=data, jobs=cfg.jobs, log_dir=logs)
     timings.update({key: spent[r.name] for key, r in stage2_runs.items()})
 
