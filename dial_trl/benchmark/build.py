@@ -13,7 +13,9 @@ build leaves nothing that :func:`dial_trl.data.load_benchmark` would accept (and
 killed one left). The content hash covers the config, :data:`BENCHMARK_VERSION` and the simulator version, and the
 content is the same for any number of workers; ``benchmark.json`` records the sha256 of every data file, so a
 damaged build is rebuilt rather than reused. An existing directory with another hash is never reused or
-overwritten silently, and ``overwrite`` never replaces anything that is not one of our builds.
+overwritten silently, and ``overwrite`` never replaces anything that is not one of our builds. Processes that
+build one directory at the same time take turns on a lock file beside it (``.NAME.lock``): one builds, the rest
+reuse its build.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import os
 import shutil
 import time
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -244,19 +247,49 @@ def remove_stale_build_dirs(out: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
+@contextmanager
+def build_lock(out: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``.NAME.lock`` beside ``out`` (POSIX ``flock``; released when the process dies,
+    so a killed build never leaves it held). Builders of one directory take turns: two trainings that start
+    together on a missing dataset build it once, and the second reuses the first's build instead of renaming its
+    own over the directory the first is already reading."""
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): concurrent builds of one directory are the caller's to avoid
+        yield
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f".{out.name}.lock", "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"[build] another process is building {out}; waiting for it")
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = None, overwrite: bool = False) -> Path:
     """Build into ``out`` (see module doc) and return it.
 
     An intact existing build with the same content hash is reused; one that fails its file manifest is rebuilt.
     ``overwrite`` replaces only a directory that is one of our builds (its ``benchmark.json`` says so and it holds
     nothing else), never a protected place (:func:`protected_path`) or a folder with other files. The content
-    does not depend on ``workers``.
+    does not depend on ``workers``. Concurrent calls for one ``out`` are serialised (:func:`build_lock`): the
+    first builds, the others then find its build and reuse it.
     """
+    out = Path(out).resolve()
+    config.fps  # noqa: B018 - validates frame_every_s before any work
+    with build_lock(out):
+        return _build_locked(out, config, workers, overwrite)
+
+
+def _build_locked(out: Path, config: BuildConfig, workers: int | None, overwrite: bool) -> Path:
     import datasets as hf_datasets
 
     hf_datasets.disable_progress_bars()
-    out = Path(out).resolve()
-    config.fps  # noqa: B018 - validates frame_every_s before any work
     digest = config.content_hash()
     remove_stale_build_dirs(out)
     if out.exists():

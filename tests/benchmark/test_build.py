@@ -169,3 +169,43 @@ def test_counterfactual_demonstrations_are_other_maneuvers_from_the_same_states(
             assert int(label_intents(demo[keys.ACTION][None], demo[keys.INIT_SPEED])) == d["intent"]
             n += 1
     assert n == demos.batch_size[0] > 0
+
+
+def test_two_processes_building_the_same_directory_build_it_once(tmp_path):
+    """Two trainings that start together on a missing dataset (``report.py --jobs 2`` on a fresh clone) must not
+    both build it: the second used to rename its build over the first's while the first was reading it."""
+    import subprocess
+    import sys
+    import time
+
+    out, go = tmp_path / "bench", tmp_path / "go"
+    script = (
+        "import sys, time, pathlib\n"
+        "from dial_trl.benchmark.build import BuildConfig, build_benchmark\n"
+        "from dial_trl.data import load_benchmark\n"
+        "go = pathlib.Path(sys.argv[2])\n"
+        "pathlib.Path(sys.argv[3]).touch()\n"
+        "while not go.exists(): time.sleep(0.01)\n"
+        "out = build_benchmark(sys.argv[1], BuildConfig(num_train_sequences=3, num_pool_sequences=2, "
+        "frame_every_s=1.0), workers=1)\n"
+        "print('loaded', len(load_benchmark(out).pool.sequence_ids))\n"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", script, str(out), str(go), str(tmp_path / f"ready{i}")],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    deadline = time.monotonic() + 120
+    while not all((tmp_path / f"ready{i}").exists() for i in range(2)) and time.monotonic() < deadline:
+        time.sleep(0.05)  # both imported and waiting at the start line
+    go.touch()
+    logs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], logs
+    assert all("loaded 2" in log for log in logs), logs
+    reused = [("already holds this build" in log) for log in logs]
+    assert sorted(reused) == [False, True], logs  # one built it, the other waited and reused that build
+    assert not list(tmp_path.glob(".bench.building-*"))
