@@ -371,7 +371,9 @@ def test_disk_full_during_a_build_says_so_and_leaves_nothing(tmp_path, monkeypat
     out = tmp_path / "bench"
     with pytest.raises(BuildError, match="disk full"):
         build_benchmark(out, build_mod.BuildConfig(num_train_sequences=1, num_pool_sequences=1), workers=1)
-    assert list(tmp_path.iterdir()) == []
+    # nothing of the build; only the (empty) lock file that concurrent builders of this directory take turns on
+    assert [p.name for p in tmp_path.iterdir()] == [".bench.lock"]
+    assert (tmp_path / ".bench.lock").stat().st_size == 0
 
 
 def test_lerobot_writer_cleans_up_completely_on_disk_full(tmp_path):
