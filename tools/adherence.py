@@ -5,6 +5,8 @@
 For each checkpoint: adherence (non-logged / logged / all feasible intents realised, per CFG weight; per intent at
 the deployment weight), D1 (mean pairwise ADE of the eight intent decodes, CFG off) and the deployment RFS
 (classifier intent + CFG; NULL for ordinary SFT) on the held-out and full pool. Prints a Markdown table.
+``--min-confidence 0.7 0.9`` adds the deployment RFS with the classifier abstaining (NULL, unguided) below each
+top-intent probability, and the fraction of frames it abstained on.
 """
 
 from __future__ import annotations
@@ -23,6 +25,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("checkpoints", nargs="+", type=Path)
     p.add_argument("--cfg-weight", type=float, default=1.5, help="deployment CFG weight (default 1.5)")
     p.add_argument("--num-steps", type=int, default=10)
+    p.add_argument(
+        "--min-confidence",
+        type=float,
+        nargs="*",
+        default=[],
+        help="also the deployment RFS when the classifier abstains below each of these top-intent probabilities",
+    )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", type=Path, default=None, help="write every number here")
     p.add_argument("--figure", type=Path, default=None, help="confusion matrices at the deployment weight")
@@ -59,9 +68,22 @@ def main(argv: list[str] | None = None) -> None:
         adh = (
             {} if unconditional else intent_adherence(policy, pool[held], cfg_weights=weights, num_steps=args.num_steps)
         )
+        abstain = {
+            tau: evaluate_on_pool(
+                policy,
+                pool,
+                held,
+                cfg_weight=args.cfg_weight,
+                num_steps=args.num_steps,
+                min_confidence=tau,
+                best_of=False,
+            )
+            for tau in ([] if unconditional else args.min_confidence)
+        }
         name = str(ckpt)
         results[name] = {
             "rfs": rfs,
+            "abstain": {str(tau): m for tau, m in abstain.items()},
             "diversity": div,
             "adherence": {
                 str(w): {
@@ -85,6 +107,13 @@ def main(argv: list[str] | None = None) -> None:
                 f"{rfs['rfs/held_out']:.3f}",
                 f"{rfs['rfs/full']:.3f}",
                 f"{rfs['intent/accuracy']:.3f}",
+                *[
+                    f"{abstain[t]['rfs/held_out']:.3f} / {abstain[t]['rfs/full']:.3f} "
+                    f"({100 * abstain[t]['intent/abstained']:.0f}%)"
+                    if t in abstain
+                    else "--"
+                    for t in args.min_confidence
+                ],
             ]
         )
         if dep is not None:
@@ -99,6 +128,7 @@ def main(argv: list[str] | None = None) -> None:
                 "held RFS",
                 "full RFS",
                 "intent acc.",
+                *[f"held / full RFS, abstain below p={t:g} (abstained)" for t in args.min_confidence],
             ],
             rows,
         )

@@ -52,6 +52,7 @@ def evaluate_on_pool(
     best_of: bool = True,
     seed: int = 0,
     adherence_weights: Sequence[float] = (),
+    min_confidence: float = 0.0,
     dist: Distributed | None = None,
 ) -> dict[str, float]:
     """Standard-RFS metrics of the deployment policy on ``pool`` [N]; ``held_out`` [N] bool marks the held split.
@@ -59,17 +60,27 @@ def evaluate_on_pool(
     weights is added (``adherence/w<w>/...``, :mod:`dial_trl.evaluation.adherence`).
 
     Keys: ``rfs/{held_out,rl_train,full}``, ``tr/{held_out,full}`` (%), ``intent/accuracy``,
-    ``rfs/best_of_8_{held_out,full}``. ``dist``: sharded over the ranks of a torchrun job (module doc).
+    ``rfs/best_of_8_{held_out,full}``. With ``min_confidence`` > 0 the deployment decode abstains to NULL where the
+    classifier is less sure than that (:func:`~dial_trl.policy.deployment.deploy`), and ``intent/abstained`` (the
+    fraction of frames that did) is added. ``dist``: sharded over the ranks of a torchrun job (module doc).
     """
     n = pool.batch_size[0]
 
     def deployed(rows: slice) -> torch.Tensor:  # trajectory [N, 20, 2] and logits [N, 8], packed in one tensor
-        dep = deploy(policy, pool[rows], cfg_weight=cfg_weight, num_steps=num_steps, unconditional=unconditional)
+        dep = deploy(
+            policy,
+            pool[rows],
+            cfg_weight=cfg_weight,
+            num_steps=num_steps,
+            unconditional=unconditional,
+            min_confidence=min_confidence,
+        )
         return torch.cat([dep.trajectory.reshape(-1, keys.FUTURE_STEPS * 2), dep.logits], dim=-1)
 
     packed = sharded(deployed, n, dist)
     traj = packed[:, : keys.FUTURE_STEPS * 2].reshape(n, keys.FUTURE_STEPS, 2)
-    predicted = packed[:, keys.FUTURE_STEPS * 2 :].argmax(-1)
+    logits = packed[:, keys.FUTURE_STEPS * 2 :]
+    predicted = logits.argmax(-1)
     res = _score(pool, traj)
     score, inside = res.score.double(), res.inside.double()
     held = held_out.bool()
@@ -81,6 +92,8 @@ def evaluate_on_pool(
         "tr/full": 100 * float(inside.mean()),
         "intent/accuracy": float((predicted == pool[keys.INTENT].reshape(-1)).double().mean()),
     }
+    if min_confidence > 0 and not unconditional:
+        out["intent/abstained"] = float((logits.softmax(-1).amax(-1) < min_confidence).double().mean())
     if best_of:
         if unconditional:
             g = torch.Generator().manual_seed(seed)

@@ -220,8 +220,9 @@ class IntentFlowActor(TensorDictModuleBase):
 class DeploymentPolicy(TensorDictModuleBase):
     """Classifier intent → ODE with CFG weight w → trajectory (DIAL §3.1 inference), as one module.
 
-    Writes ``intent_logits`` [*, 8], ``intent`` [*, 1] (the classifier's argmax, unless ``use_given_intent``)
-    and the action in metres [*, 20, 2].
+    Writes ``intent_logits`` [*, 8], ``intent`` [*, 1] (the classifier's argmax, unless ``use_given_intent``;
+    NULL where the classifier's top probability is below ``min_confidence``, which then decodes unguided) and the
+    action in metres [*, 20, 2].
     """
 
     def __init__(
@@ -232,10 +233,14 @@ class DeploymentPolicy(TensorDictModuleBase):
         cfg_weight: float = 1.5,
         use_given_intent: bool = False,
         unconditional: bool = False,
+        min_confidence: float = 0.0,
         action_key: str = keys.ACTION,
     ):
         super().__init__()
+        if not 0.0 <= min_confidence <= 1.0:
+            raise ValueError(f"min_confidence is a probability in [0, 1], got {min_confidence}")
         self.policy, self.num_steps, self.cfg_weight = policy, num_steps, cfg_weight
+        self.min_confidence = min_confidence
         self.use_given_intent, self.unconditional = use_given_intent, unconditional
         self.action_key = action_key
         self.in_keys = list(policy.observation_keys) + ([keys.INTENT] if use_given_intent else [])
@@ -252,6 +257,7 @@ class DeploymentPolicy(TensorDictModuleBase):
             num_steps=self.num_steps,
             unconditional=self.unconditional,
             intent=given,
+            min_confidence=self.min_confidence,
         )
         batch = td.batch_size
         td.set(keys.INTENT_LOGITS, out.logits.reshape(*batch, -1))

@@ -4,9 +4,12 @@ context picks the intent, and the ODE with classifier-free guidance decodes one 
     v_w(x, t | c) = v(x, t | ∅) + w · (v(x, t | c) − v(x, t | ∅)),    x_{t+Δ} = x_t + Δ · v_w(x_t, t | c)
 
 from x_0 = 0 (the prior's mode), 10 steps on the grid of :mod:`dial_trl.flow_time`. The ordinary-SFT baseline
-decodes with the NULL intent and no guidance (w = 1). Evaluation, the submission writer, the gallery, diversity
-and best-of-K proposals (many intents or noises per scene: :func:`ode_decode`) and the TensorDict module
-:class:`dial_trl.policy.actor.DeploymentPolicy` all decode through this module.
+decodes with the NULL intent and no guidance (w = 1). Optionally the classifier may abstain: a scene whose top
+intent probability is below ``min_confidence`` decodes with NULL (then v_w = v(x, t | ∅), the unguided decode of
+the same model) instead of amplifying an uncertain intent with CFG; the default 0 never abstains. Evaluation, the
+submission writer, the gallery, diversity and best-of-K proposals (many intents or noises per scene:
+:func:`ode_decode`) and the TensorDict module :class:`dial_trl.policy.actor.DeploymentPolicy` all decode through
+this module.
 """
 
 from __future__ import annotations
@@ -154,13 +157,18 @@ def deploy(
     num_steps: int = 10,
     unconditional: bool = False,
     intent: torch.Tensor | None = None,
+    min_confidence: float = 0.0,
     batch_size: int = BATCH_SIZE,
 ) -> Deployment:
     """The deployed policy on scenes ``obs`` [N]: classifier intent → ODE with CFG weight ``cfg_weight``.
 
     ``unconditional``: the ordinary-SFT baseline (NULL intent, w = 1). ``intent`` [N]: decode these intents instead
-    of the classifier's (to see what an intent does; the logits are still returned).
+    of the classifier's (to see what an intent does; the logits are still returned). ``min_confidence`` in [0, 1]:
+    scenes whose classifier puts less probability than this on its top intent decode with NULL (module doc); their
+    ``Deployment.intent`` is then NULL. It applies to the classifier's intent only.
     """
+    if not 0.0 <= min_confidence <= 1.0:
+        raise ValueError(f"min_confidence is a probability in [0, 1], got {min_confidence}")
     n = obs[policy.observation_keys[0]].shape[0]
     trajs, intents, logits = [], [], []
     with eval_mode(policy):
@@ -174,6 +182,9 @@ def deploy(
                 c, w = intent[s:e].reshape(-1).long().to(prefix.device), cfg_weight
             else:
                 c, w = lg.argmax(-1), cfg_weight
+                if min_confidence > 0:
+                    sure = lg.softmax(-1).amax(-1) >= min_confidence
+                    c = torch.where(sure, c, torch.full_like(c, NULL_INTENT))
             trajs.append(_ode(policy, prefix, c[:, None], cfg_weight=w, num_steps=num_steps)[:, 0].cpu())
             intents.append(c.cpu())
             logits.append(lg.cpu())

@@ -275,6 +275,39 @@ def test_deployment_policy_uses_classifier_argmax_and_is_deterministic():
     assert torch.equal(td[keys.ACTION], again[keys.ACTION])
 
 
+def test_an_unsure_classifier_abstains_to_the_unguided_null_decode():
+    from dial_trl.policy.deployment import deploy, intent_logits, ode_decode
+
+    policy = tiny_policy()
+    td = obs_td((8,))
+    obs = {k: td[k] for k in policy.observation_keys}
+    top = intent_logits(policy, obs).softmax(-1).amax(-1)
+    tau = float(top.median())
+    sure = top >= tau
+    assert 0 < int(sure.sum()) < 8  # both kinds of scene present
+    dep = deploy(policy, obs, cfg_weight=1.5, num_steps=4, min_confidence=tau)
+    argmax = intent_logits(policy, obs).argmax(-1)
+    # reference, decoded separately: the classifier's intent with CFG where sure, NULL unguided (w = 1) elsewhere
+    guided = ode_decode(policy, obs, argmax[:, None], cfg_weight=1.5, num_steps=4)[:, 0]
+    null = ode_decode(policy, obs, torch.full((8, 1), NULL_INTENT), cfg_weight=1.0, num_steps=4)[:, 0]
+    assert torch.equal(dep.intent, torch.where(sure, argmax, torch.full_like(argmax, NULL_INTENT)))
+    torch.testing.assert_close(dep.trajectory[sure], guided[sure], atol=1e-5, rtol=0)
+    torch.testing.assert_close(dep.trajectory[~sure], null[~sure], atol=1e-5, rtol=0)
+    assert not torch.allclose(guided[~sure], null[~sure], atol=1e-3)  # abstaining changed those decodes
+    # 0 (the default) never abstains: bit-identical to the plain deployment decode
+    plain = deploy(policy, obs, cfg_weight=1.5, num_steps=4)
+    assert torch.equal(
+        deploy(policy, obs, cfg_weight=1.5, num_steps=4, min_confidence=0.0).trajectory, plain.trajectory
+    )
+    module = DeploymentPolicy(policy, num_steps=4, cfg_weight=1.5, min_confidence=tau)(obs_td((8,)))
+    assert torch.equal(module[keys.INTENT].reshape(-1), dep.intent)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="min_confidence"):
+            deploy(policy, obs, min_confidence=bad)
+        with pytest.raises(ValueError, match="min_confidence"):
+            DeploymentPolicy(policy, min_confidence=bad)
+
+
 def test_replay_under_direct_function_matches_actor():
     policy = tiny_policy()
     actor = IntentFlowActor(policy)

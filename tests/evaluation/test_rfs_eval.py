@@ -1,0 +1,33 @@
+"""The deployment evaluation on a pool (dial_trl/evaluation/rfs_eval.py)."""
+
+import torch
+
+from dial_trl import keys
+from dial_trl.data import load_benchmark
+from dial_trl.evaluation.rfs_eval import evaluate_on_pool
+from dial_trl.policy.deployment import intent_logits
+from dial_trl.policy.normalizer import Normalizer
+from dial_trl.training import make_policy
+
+CFG = {"dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2, "image_keys": [keys.BEV]}
+
+
+def test_abstaining_classifier_metrics(smoke_benchmark):
+    pool = load_benchmark(smoke_benchmark, (keys.BEV,)).pool.frames
+    held = torch.arange(pool.batch_size[0]) % 3 == 0
+    torch.manual_seed(0)
+    policy = make_policy(CFG, Normalizer.identity())
+    kw = {"num_steps": 3, "best_of": False}
+    plain = evaluate_on_pool(policy, pool, held, **kw)
+    assert "intent/abstained" not in plain
+    top = intent_logits(policy, pool).softmax(-1).amax(-1)
+    tau = float(top.median())
+    gated = evaluate_on_pool(policy, pool, held, min_confidence=tau, **kw)
+    assert gated["intent/abstained"] == float((top < tau).double().mean())
+    assert gated["intent/accuracy"] == plain["intent/accuracy"]  # the classifier is scored on its argmax either way
+    # abstaining everywhere is the unguided NULL decode: the ordinary-SFT path of the same model
+    everywhere = evaluate_on_pool(policy, pool, held, min_confidence=1.0, **kw)
+    null = evaluate_on_pool(policy, pool, held, unconditional=True, **kw)
+    assert everywhere["intent/abstained"] == 1.0
+    for k in ("rfs/held_out", "rfs/rl_train", "rfs/full"):
+        assert abs(everywhere[k] - null[k]) < 1e-4, k
