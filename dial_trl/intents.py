@@ -125,23 +125,43 @@ def label_intents(positions: torch.Tensor, init_speed: torch.Tensor) -> torch.Te
         LongTensor [N] of :class:`Intent` values in 0 … 7.
     """
     f = trajectory_features(positions, init_speed)
-    moving = f["path_length"] >= MIN_MANEUVER_PATH_M
-    dpsi, shift, dv = f["heading_change"], f["lateral_shift"], f["speed_change"]
-    v0 = init_speed.reshape(-1).to(positions.dtype)
-    speed_threshold = torch.clamp(SPEED_CHANGE_MIN_REL * v0, min=SPEED_CHANGE_MIN_ABS)
+    return _labels(f, init_speed.reshape(-1).to(positions.dtype), 1.0)
 
-    labels = torch.full(dpsi.shape, int(Intent.CRUISE), dtype=torch.long, device=positions.device)
+
+def _labels(f: dict[str, torch.Tensor], v0: torch.Tensor, scale: float) -> torch.Tensor:
+    """The rules of :func:`label_intents` on features ``f``, every threshold multiplied by ``scale``."""
+    moving = f["path_length"] >= MIN_MANEUVER_PATH_M * scale
+    dpsi, shift, dv = f["heading_change"], f["lateral_shift"], f["speed_change"]
+    speed_threshold = torch.clamp(SPEED_CHANGE_MIN_REL * scale * v0, min=SPEED_CHANGE_MIN_ABS * scale)
+
+    labels = torch.full(dpsi.shape, int(Intent.CRUISE), dtype=torch.long, device=dpsi.device)
     # Assign from the lowest priority up so that higher-priority rules overwrite.
     labels[dv <= -speed_threshold] = int(Intent.DECELERATE)
     labels[dv >= speed_threshold] = int(Intent.ACCELERATE)
-    lane_change = moving & (shift.abs() >= LANE_CHANGE_MIN_SHIFT_M)
+    lane_change = moving & (shift.abs() >= LANE_CHANGE_MIN_SHIFT_M * scale)
     labels[lane_change & (shift > 0)] = int(Intent.LANE_CHANGE_LEFT)
     labels[lane_change & (shift < 0)] = int(Intent.LANE_CHANGE_RIGHT)
-    turn = moving & (dpsi.abs() >= TURN_MIN_HEADING_RAD)
+    turn = moving & (dpsi.abs() >= TURN_MIN_HEADING_RAD * scale)
     labels[turn & (dpsi > 0)] = int(Intent.TURN_LEFT)
     labels[turn & (dpsi < 0)] = int(Intent.TURN_RIGHT)
-    labels[moving & (dpsi.abs() >= U_TURN_MIN_HEADING_RAD)] = int(Intent.U_TURN)
+    labels[moving & (dpsi.abs() >= U_TURN_MIN_HEADING_RAD * scale)] = int(Intent.U_TURN)
     return labels
+
+
+def ambiguous_labels(positions: torch.Tensor, init_speed: torch.Tensor, margin: float) -> torch.Tensor:
+    """Which trajectories have a label near a rule boundary: [N] bool, True where :func:`label_intents` with every
+    threshold scaled by (1 − ``margin``) or by (1 + ``margin``) gives another intent than with the thresholds as
+    they are. A 1.9 m lane change (threshold 2 m) or a 130° turn (U-turn from 135°) is ambiguous at margin 0.1:
+    the rule's choice there is arbitrary, and a demonstration labelled by it teaches the intent little.
+    ``margin`` 0 marks nothing."""
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"margin must be in [0, 1), got {margin}")
+    f = trajectory_features(positions, init_speed)
+    v0 = init_speed.reshape(-1).to(positions.dtype)
+    nominal = _labels(f, v0, 1.0)
+    if margin == 0.0:
+        return torch.zeros_like(nominal, dtype=torch.bool)
+    return (_labels(f, v0, 1.0 - margin) != nominal) | (_labels(f, v0, 1.0 + margin) != nominal)
 
 
 def intent_histogram(labels: torch.Tensor) -> dict[str, float]:

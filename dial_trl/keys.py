@@ -68,6 +68,10 @@ EPISODE_INDEX = "episode_index"
 #: Per training frame, True for a counterfactual demonstration (another maneuver from a logged state), False for
 #: the logged driver; set at load time, not stored in the datasets.
 COUNTERFACTUAL = "demo.counterfactual"
+#: Per training frame, True where its rule-derived intent lies near a labeller boundary
+#: (:func:`dial_trl.intents.ambiguous_labels`); such frames train the flow head's NULL branch only. Set at load
+#: time (``recipes/sft.py --data.label_margin``), not stored in the datasets; absent means none.
+AMBIGUOUS_INTENT = "demo.ambiguous_intent"
 #: Optional inputs of :class:`dial_trl.objectives.FlowMatchingLoss`: the batch's randomness drawn by the caller
 #: (multi-process training draws it for the global batch and keeps its slice): flow time [B], noise [B, T, 2],
 #: the uniform [B] compared with p_drop, and the intent loss's denominator (logged frames per rank).

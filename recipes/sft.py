@@ -38,6 +38,7 @@ from dial_trl.config import (
 from dial_trl.distributed import init_distributed, shutdown
 from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
+from dial_trl.intents import ambiguous_labels
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
 from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING
 from dial_trl.precision import PRECISIONS
@@ -74,6 +75,14 @@ class DataConfig:
         "sample training frames with weight (intent frequency)^-b: 0 = as logged, 1 = every intent equally often",
         ge=0.0,
         le=1.0,
+    )
+    label_margin: float = option(
+        0.0,
+        "train frames whose intent label lies within this relative margin of a labeller threshold on the NULL "
+        "branch only (dial_trl.intents.ambiguous_labels; 0.1 marks 8.4% of the default build's frames; 0 = off; "
+        "ours, not DIAL's; issue #19)",
+        ge=0.0,
+        le=0.9,
     )
 
     def check(self) -> list[str]:
@@ -230,6 +239,14 @@ def main(argv: list[str] | None = None) -> Path:
         demos.set(keys.COUNTERFACTUAL, torch.ones(demos.batch_size[0], dtype=torch.bool))
         print(f"[sft] + {demos.batch_size[0]} counterfactual demonstrations ({bench.meta['counterfactual_dir']})")
         train = torch.cat([train, demos.select(*train.keys(include_nested=True, leaves_only=True))])
+    if cfg.data.label_margin > 0 and not cfg.loss.unconditional:
+        ambiguous = ambiguous_labels(train[keys.ACTION].float(), train[keys.INIT_SPEED], cfg.data.label_margin)
+        ambiguous &= ~train[keys.COUNTERFACTUAL]
+        train.set(keys.AMBIGUOUS_INTENT, ambiguous)
+        print(
+            f"[sft] {int(ambiguous.sum())} of {train.batch_size[0]} frames have an ambiguous intent label (margin "
+            f"{cfg.data.label_margin:g}): NULL branch only"
+        )
     weights = intent_weights(train[keys.INTENT].reshape(-1), cfg.data.intent_balance)
 
     # Model, loss, optimizer (DIAL §3.1).

@@ -10,7 +10,9 @@ where the conditioning intent c̃ is the rule-derived label c, replaced by NULL 
 distributions"). Optionally (``p_scene_drop``, ours, not DIAL's) a further share of the frames keeps its intent but
 loses its scene: the flow head sees a zero prefix, so it must learn from the intent alone what the maneuver looks
 like (independent condition dropout, as in multi-condition CFG). One uniform u per frame decides both, exclusively:
-u < p_drop → NULL intent; p_drop ≤ u < p_drop + p_scene_drop → no scene. The intent classifier on the pooled
+u < p_drop → NULL intent; p_drop ≤ u < p_drop + p_scene_drop → no scene. Frames marked ``keys.AMBIGUOUS_INTENT``
+(ours: a label near a rule boundary, :func:`dial_trl.intents.ambiguous_labels`) always take NULL and keep their
+scene, so an intent is only ever learnt from demonstrations that clearly show it. The intent classifier on the pooled
 prefix is trained jointly with cross-entropy, ``loss_intent = coef · CE(logits, c)``. With ``unconditional=True``
 every sample uses NULL: the "ordinary SFT" mode-collapse baseline of DIAL §4.2, same network and data.
 
@@ -130,12 +132,17 @@ class FlowMatchingLoss(LossModule):
         else:  # counterfactual demonstrations always keep their intent: NULL stays the logged driver's branch
             if drop_u is None:
                 drop_u = torch.rand(n, device=actions.device)
-            drop = (drop_u.reshape(n) < self.p_drop) & logged
+            drop = drop_u.reshape(n) < self.p_drop
+            ambiguous = td.get(keys.AMBIGUOUS_INTENT, None)
+            if ambiguous is not None:  # a label the rule could as well have made another: NULL branch only
+                drop = drop | ambiguous.reshape(n).bool()
+            drop = drop & logged
         cond = torch.where(drop, torch.full_like(labels, NULL_INTENT), labels)
         no_scene = torch.zeros(n, dtype=torch.bool, device=actions.device)
         head_prefix = prefix
         if self.p_scene_drop > 0 and not self.unconditional:  # off: nothing drawn or computed beyond the plain loss
             no_scene = (drop_u.reshape(n) >= self.p_drop) & (drop_u.reshape(n) < self.p_drop + self.p_scene_drop)
+            no_scene = no_scene & ~drop  # an ambiguous frame's NULL sample keeps its scene
             head_prefix = torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix)
         v = self.policy.velocity(head_prefix, x_t, t, cond)
         loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()

@@ -13,3 +13,4 @@ sft_ablation:
   - "pdrop02=--loss.p_drop 0.2"
   - "bal05=--data.intent_balance 0.5"
   - "token=--model.conditioning adaln_token"
+  - "margin01@0,1,2=--data.label_margin 0.1"
