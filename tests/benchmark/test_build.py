@@ -185,7 +185,8 @@ def test_two_processes_building_the_same_directory_build_it_once(tmp_path):
         "from dial_trl.data import load_benchmark\n"
         "go = pathlib.Path(sys.argv[2])\n"
         "pathlib.Path(sys.argv[3]).touch()\n"
-        "while not go.exists(): time.sleep(0.01)\n"
+        "stop = time.monotonic() + 300\n"
+        "while not go.exists() and time.monotonic() < stop: time.sleep(0.01)\n"
         "out = build_benchmark(sys.argv[1], BuildConfig(num_train_sequences=3, num_pool_sequences=2, "
         "frame_every_s=1.0), workers=1)\n"
         "print('loaded', len(load_benchmark(out).pool.sequence_ids))\n"
@@ -199,11 +200,15 @@ def test_two_processes_building_the_same_directory_build_it_once(tmp_path):
         )
         for i in range(2)
     ]
-    deadline = time.monotonic() + 120
-    while not all((tmp_path / f"ready{i}").exists() for i in range(2)) and time.monotonic() < deadline:
-        time.sleep(0.05)  # both imported and waiting at the start line
-    go.touch()
-    logs = [p.communicate(timeout=300)[0] for p in procs]
+    try:
+        deadline = time.monotonic() + 120
+        while not all((tmp_path / f"ready{i}").exists() for i in range(2)) and time.monotonic() < deadline:
+            time.sleep(0.05)  # both imported and waiting at the start line
+        go.touch()
+        logs = [p.communicate(timeout=300)[0] for p in procs]
+    finally:  # never leave a builder behind (waiting at the start line) when the test fails
+        for p in procs:
+            p.kill()
     assert [p.returncode for p in procs] == [0, 0], logs
     assert all("loaded 2" in log for log in logs), logs
     reused = [("already holds this build" in log) for log in logs]

@@ -168,6 +168,72 @@ def test_scene_dropout_gives_the_head_a_zero_prefix_and_keeps_the_intent():
     assert float(plain["scene_drop_fraction"]) == 0.0
 
 
+def test_ambiguous_frames_train_the_null_branch_with_their_scene():
+    """keys.AMBIGUOUS_INTENT: NULL intent whatever u says, the scene kept even where u asks for scene dropout;
+    a counterfactual demonstration keeps its intent (as with CFG dropout); the loss is the hand computation."""
+    policy = tiny_policy()
+    td = frames(6)
+    u = torch.tensor([0.05, 0.15, 0.15, 0.5, 0.5, 0.9])  # NULL, no scene, no scene, both, both, both
+    ambiguous = torch.tensor([False, True, False, True, False, True])
+    counterfactual = torch.tensor([False, False, False, False, False, True])
+    t = torch.full((6,), 0.7)
+    eps = torch.randn(6, 20, 2, generator=torch.Generator().manual_seed(4))
+    td.update(
+        {
+            keys.FLOW_TIME: t,
+            keys.FLOW_NOISE: eps,
+            keys.FLOW_DROP_UNIFORM: u,
+            keys.AMBIGUOUS_INTENT: ambiguous,
+            keys.COUNTERFACTUAL: counterfactual,
+        }
+    )
+    out = FlowMatchingLoss(policy, p_drop=0.1, p_scene_drop=0.2)(td)
+    a = td[keys.ACTION]
+    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
+    cond = td[keys.INTENT].reshape(-1).clone()
+    cond[[0, 1, 3]] = NULL_INTENT  # frame 0 by u; frames 1 and 3 ambiguous; frame 5 ambiguous but counterfactual
+    no_scene = torch.tensor([False, False, True, False, False, False])  # frame 1 asked for it but is ambiguous
+    head_prefix = torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix)
+    x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
+    with torch.no_grad():
+        v = policy.velocity(head_prefix, x_t, t, cond)
+    assert float(out["loss_flow"].detach()) == pytest.approx(float(((v - (eps - a)) ** 2).mean()), rel=1e-6)
+    assert float(out["cfg_drop_fraction"]) == pytest.approx(3 / 6)
+    assert float(out["scene_drop_fraction"]) == pytest.approx(1 / 6)
+
+
+def test_ambiguous_labels_are_those_near_a_rule_threshold():
+    """Hand-built 5 s trajectories at 4 Hz: constant deceleration from 10 m/s, so Δv = v_end − v0 = −a·4.75 s
+    exactly (v_end is the mean speed over the last 0.5 s); the speed threshold at 10 m/s is max(2, 0.1·10) = 2."""
+    from dial_trl.intents import Intent, ambiguous_labels, label_intents
+
+    t = torch.arange(1, 21, dtype=torch.float64) * 0.25
+
+    def braking(dv, lateral=0.0):
+        a = -dv / 4.75
+        x = 10 * t - a * t**2 / 2
+        y = lateral * (t / 5) ** 2 * (3 - 2 * t / 5)  # a smooth shift to `lateral` metres, level at the end
+        return torch.stack([x, y], -1)
+
+    trajs = torch.stack([braking(0.0), braking(-2.1), braking(-3.0), braking(-1.9), braking(-2.1, lateral=3.5)])
+    v0 = torch.full((5,), 10.0, dtype=torch.float64)
+    assert label_intents(trajs, v0).tolist() == [
+        Intent.CRUISE,
+        Intent.DECELERATE,
+        Intent.DECELERATE,
+        Intent.CRUISE,
+        Intent.LANE_CHANGE_LEFT,
+    ]
+    # within 10% of the 2 m/s threshold: −2.1 and −1.9; −3.0 and 0 are clear. The lane change with −2.1 m/s is
+    # not ambiguous: lane changes outrank speed changes, so the speed threshold cannot change its label.
+    assert ambiguous_labels(trajs, v0, 0.1).tolist() == [False, True, False, True, False]
+    assert ambiguous_labels(trajs, v0, 0.04).tolist() == [False, False, False, False, False]  # 2.1 ∉ [1.92, 2.08)
+    assert not ambiguous_labels(trajs, v0, 0.0).any()
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="margin"):
+            ambiguous_labels(trajs, v0, bad)
+
+
 # ---------------------------------------------------------------- the recipe
 @pytest.mark.slow
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark):
