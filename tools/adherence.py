@@ -16,6 +16,7 @@ from dial_trl.threads import set_wait_policy  # isort: skip
 set_wait_policy()
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -55,7 +56,9 @@ def main(argv: list[str] | None = None) -> None:
         )
         pool, held = bench.pool.frames, pool_held_out(bench)
         unconditional = bool(payload.get("unconditional"))
-        rfs = evaluate_on_pool(
+
+        deployment_rfs = functools.partial(
+            evaluate_on_pool,
             policy,
             pool,
             held,
@@ -64,22 +67,12 @@ def main(argv: list[str] | None = None) -> None:
             unconditional=unconditional,
             best_of=False,
         )
+        rfs = deployment_rfs()
         div = diversity_metrics(policy, pool[held], args.num_steps, unconditional=unconditional)
         adh = (
             {} if unconditional else intent_adherence(policy, pool[held], cfg_weights=weights, num_steps=args.num_steps)
         )
-        abstain = {
-            tau: evaluate_on_pool(
-                policy,
-                pool,
-                held,
-                cfg_weight=args.cfg_weight,
-                num_steps=args.num_steps,
-                min_confidence=tau,
-                best_of=False,
-            )
-            for tau in ([] if unconditional else args.min_confidence)
-        }
+        abstain = {tau: deployment_rfs(min_confidence=tau) for tau in ([] if unconditional else args.min_confidence)}
         name = str(ckpt)
         results[name] = {
             "rfs": rfs,

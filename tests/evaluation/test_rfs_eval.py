@@ -1,5 +1,6 @@
 """The deployment evaluation on a pool (dial_trl/evaluation/rfs_eval.py)."""
 
+import pytest
 import torch
 
 from dial_trl import keys
@@ -31,3 +32,33 @@ def test_abstaining_classifier_metrics(smoke_benchmark):
     assert everywhere["intent/abstained"] == 1.0
     for k in ("rfs/held_out", "rfs/rl_train", "rfs/full"):
         assert abs(everywhere[k] - null[k]) < 1e-4, k
+
+
+def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_path, capsys):
+    """tools/adherence.py --min-confidence: one RFS entry per threshold, equal to evaluate_on_pool's own."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from dial_trl.checkpoint import save_checkpoint
+    from dial_trl.training import pool_held_out
+
+    torch.manual_seed(0)
+    policy = make_policy(CFG, Normalizer.identity())
+    ckpt = tmp_path / "last.pt"
+    payload = {"kind": "sft", "model": policy.state_dict(), "model_config": CFG, "dataset": str(smoke_benchmark)}
+    save_checkpoint(ckpt, payload)
+    spec = importlib.util.spec_from_file_location("adherence_tool", Path(__file__).parents[2] / "tools/adherence.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = tmp_path / "out.json"
+    tool.main([str(ckpt), "--num-steps", "3", "--threads", "1", "--min-confidence", "0.2", "1.0", "--json", str(out)])
+    got = json.loads(out.read_text())[str(ckpt)]["abstain"]
+    assert sorted(got) == ["0.2", "1.0"]
+    bench = load_benchmark(smoke_benchmark, (keys.BEV,))
+    want = evaluate_on_pool(
+        policy, bench.pool.frames, pool_held_out(bench), num_steps=3, min_confidence=0.2, best_of=False
+    )
+    assert got["0.2"] == pytest.approx(want, abs=1e-6)
+    assert got["1.0"]["intent/abstained"] == 1.0
+    assert "abstain below p=0.2" in capsys.readouterr().out
