@@ -9,7 +9,8 @@ import pytest
 from dial_trl.orchestration import RecipeRun, run_recipes, threads_per_job
 
 # A stand-in recipe: records its arguments, announces itself, then (``--wait_for NAME``) waits until the run
-# NAME has announced itself too, which only happens when the two run at the same time; ``--fail`` exits 3.
+# NAME has announced itself too, which only happens when the two run at the same time; ``--fail`` exits 3;
+# ``--linger S`` stays S seconds longer.
 STUB = textwrap.dedent(
     """
     import json, sys, time
@@ -31,6 +32,8 @@ STUB = textwrap.dedent(
             if time.time() - t0 > 60:
                 sys.exit(f"{other.name} never started beside {run_dir.name}")
             time.sleep(0.05)
+    if "--linger" in argv:  # stay in flight a while longer (after the run it waited for has come and gone)
+        time.sleep(float(argv[argv.index("--linger") + 1]))
     """
 )
 
@@ -70,7 +73,9 @@ def test_two_jobs_run_side_by_side_with_a_thread_each_and_their_own_logs(stub):
 
 def test_a_failing_job_stops_new_starts_lets_the_others_finish_and_names_its_log(stub):
     recipes, run, tmp = stub
-    runs = [run("bad", "--fail"), run("slow", "--wait_for", "bad"), run("later")]
+    # "slow" outlives "bad" by seconds, so its slot frees only after the failure was seen (without --linger it could
+    # finish in the same instant as "bad" and hand its slot to "later" first: a CI run once did)
+    runs = [run("bad", "--fail"), run("slow", "--wait_for", "bad", "--linger", "3"), run("later")]
     with pytest.raises(SystemExit) as err:
         run_recipes(runs, data=tmp, jobs=2, log_dir=tmp / "logs", recipes_dir=recipes)
     msg = str(err.value)
