@@ -217,13 +217,14 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         d_full = _mean(full) - _mean(values(base, "eval/rfs/full")) if base else float("nan")
         missed = [
             label
-            for label, ok in (  # 1e-9: a mean of 0.95, 0.94, 0.96 is 0.95 to round-off and meets 95%
-                ("non-logged", _mean(nl15) >= SFT_TARGETS["non_logged"] - 1e-9),
-                ("logged", _mean(logged) >= SFT_TARGETS["logged"] - 1e-9),
-                ("D1", _mean(d1) >= SFT_TARGETS["d1"] - 1e-9),
-                ("RFS", min(d_held, d_full) >= -SFT_TARGETS["rfs_loss"] - 1e-9 if base else False),
+            for label, value, target in (
+                ("non-logged", _mean(nl15), SFT_TARGETS["non_logged"]),
+                ("logged", _mean(logged), SFT_TARGETS["logged"]),
+                ("D1", _mean(d1), SFT_TARGETS["d1"]),
+                ("RFS", min(d_held, d_full) if base else float("nan"), -SFT_TARGETS["rfs_loss"]),
             )
-            if not ok
+            # 1e-9: a mean of 0.95, 0.94, 0.96 is 0.95 to round-off and meets 95%; NaN (no default row) never meets
+            if not value >= target - 1e-9
         ]
         rows.append(
             [

@@ -21,7 +21,7 @@ from tensordict import TensorDict
 from dial_trl import keys
 from dial_trl.distributed import Distributed
 from dial_trl.intents import NULL_INTENT, NUM_INTENTS
-from dial_trl.policy.deployment import deploy, ode_decode
+from dial_trl.policy.deployment import abstains, deploy, ode_decode
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.rewards.rfs import rater_feedback_score
 
@@ -93,7 +93,7 @@ def evaluate_on_pool(
         "intent/accuracy": float((predicted == pool[keys.INTENT].reshape(-1)).double().mean()),
     }
     if min_confidence > 0 and not unconditional:
-        out["intent/abstained"] = float((logits.softmax(-1).amax(-1) < min_confidence).double().mean())
+        out["intent/abstained"] = float(abstains(logits, min_confidence).double().mean())
     if best_of:
         if unconditional:
             g = torch.Generator().manual_seed(seed)

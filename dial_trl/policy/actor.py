@@ -22,7 +22,7 @@ from tensordict.nn.probabilistic import interaction_type
 
 from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
-from dial_trl.policy.deployment import deploy, eval_mode, intent_logits
+from dial_trl.policy.deployment import check_min_confidence, deploy, eval_mode, intent_logits
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import SAMPLERS, NoiseShard, replay_step_log_prob, sample_chain, standard_normal
 
@@ -237,10 +237,8 @@ class DeploymentPolicy(TensorDictModuleBase):
         action_key: str = keys.ACTION,
     ):
         super().__init__()
-        if not 0.0 <= min_confidence <= 1.0:
-            raise ValueError(f"min_confidence is a probability in [0, 1], got {min_confidence}")
         self.policy, self.num_steps, self.cfg_weight = policy, num_steps, cfg_weight
-        self.min_confidence = min_confidence
+        self.min_confidence = check_min_confidence(min_confidence)
         self.use_given_intent, self.unconditional = use_given_intent, unconditional
         self.action_key = action_key
         self.in_keys = list(policy.observation_keys) + ([keys.INTENT] if use_given_intent else [])

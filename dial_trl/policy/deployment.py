@@ -139,6 +139,21 @@ def intent_logits(policy: FlowPolicy, obs: Mapping[str, torch.Tensor], *, batch_
         )
 
 
+def check_min_confidence(min_confidence: float) -> float:
+    """``min_confidence`` itself; ``ValueError`` unless it is a probability in [0, 1]."""
+    if not 0.0 <= min_confidence <= 1.0:
+        raise ValueError(f"min_confidence is a probability in [0, 1], got {min_confidence}")
+    return min_confidence
+
+
+def abstains(logits: torch.Tensor, min_confidence: float) -> torch.Tensor:
+    """[N] bool: where the classifier (``logits`` [N, 8]) puts less than ``min_confidence`` on its top intent, so
+    the deployment decode uses NULL (module doc); 0 never abstains."""
+    if check_min_confidence(min_confidence) == 0.0:
+        return torch.zeros(logits.shape[0], dtype=torch.bool, device=logits.device)
+    return logits.softmax(-1).amax(-1) < min_confidence
+
+
 @dataclasses.dataclass
 class Deployment:
     """What the deployment decode produced for N scenes."""
@@ -167,8 +182,7 @@ def deploy(
     scenes whose classifier puts less probability than this on its top intent decode with NULL (module doc); their
     ``Deployment.intent`` is then NULL. It applies to the classifier's intent only.
     """
-    if not 0.0 <= min_confidence <= 1.0:
-        raise ValueError(f"min_confidence is a probability in [0, 1], got {min_confidence}")
+    check_min_confidence(min_confidence)
     n = obs[policy.observation_keys[0]].shape[0]
     trajs, intents, logits = [], [], []
     with eval_mode(policy):
@@ -183,8 +197,7 @@ def deploy(
             else:
                 c, w = lg.argmax(-1), cfg_weight
                 if min_confidence > 0:
-                    sure = lg.softmax(-1).amax(-1) >= min_confidence
-                    c = torch.where(sure, c, torch.full_like(c, NULL_INTENT))
+                    c = torch.where(abstains(lg, min_confidence), torch.full_like(c, NULL_INTENT), c)
             trajs.append(_ode(policy, prefix, c[:, None], cfg_weight=w, num_steps=num_steps)[:, 0].cpu())
             intents.append(c.cpu())
             logits.append(lg.cpu())
