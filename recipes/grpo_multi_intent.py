@@ -182,6 +182,13 @@ class GRPOEvalConfig:
         "evaluation (reports/perf.md), and recipes/report.py measures it on every final checkpoint",
         ge=0.0,
     )
+    adherence_slopes: tuple[float, ...] = option(
+        (),
+        "slopes a of the intent-adaptive CFG weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance) at which "
+        "adherence is also measured at every evaluation, at the deployment weight (default: off; recipes/report.py "
+        "measures it on every final checkpoint)",
+        ge=0.0,
+    )
 
 
 @dataclasses.dataclass
@@ -380,6 +387,7 @@ def main(argv: list[str] | None = None) -> Path:
                 num_steps=cfg.eval.num_steps,
                 unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
                 adherence_weights=cfg.eval.adherence_weights,
+                adherence_slopes=cfg.eval.adherence_slopes,
                 best_of=False,
                 dist=dist,
             )

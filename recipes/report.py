@@ -317,6 +317,8 @@ def main(argv: list[str] | None = None) -> Path:
         sft_ablation={name: [read_metrics(d) for d in dirs] for name, dirs in ablation.items()},
         sft_ablation_args=ablation_args,
         sft_ablation_d1={name: ds["D1"] for name, ds in results.sft_diversity.items()},
+        adaptive=results.adaptive,
+        sft_adaptive=results.sft_adaptive,
         **closed,
     )
     report = write_report(inputs, out)

@@ -40,6 +40,7 @@ from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.intents import ambiguous_labels
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
+from dial_trl.policy.guidance import ADAPTIVE_SLOPE
 from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING
 from dial_trl.precision import PRECISIONS
 from dial_trl.run_loop import TrainingRun
@@ -163,6 +164,14 @@ class EvalConfig:
     adherence_weights: tuple[float, ...] = option(
         ADHERENCE_WEIGHTS,
         "CFG weights at which intent adherence is measured on the held-out frames (empty: off; intent models only)",
+        ge=0.0,
+    )
+    adherence_slopes: tuple[float, ...] = option(
+        (ADAPTIVE_SLOPE,),
+        "slopes a of the intent-adaptive CFG weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance) at which "
+        "adherence is also measured, at the deployment weight (empty: off); the default a = "
+        f"{ADAPTIVE_SLOPE:g} was chosen on the RL-train pool frames of three default SFT seeds (reports/README.md, "
+        "session 10)",
         ge=0.0,
     )
 
@@ -350,6 +359,7 @@ def main(argv: list[str] | None = None) -> Path:
                 num_steps=cfg.eval.num_steps,
                 unconditional=cfg.loss.unconditional,
                 adherence_weights=cfg.eval.adherence_weights,
+                adherence_slopes=cfg.eval.adherence_slopes,
                 dist=dist,
             )
             run.log(step, {f"eval/{k}": v for k, v in last_eval.items()})

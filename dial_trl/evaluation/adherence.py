@@ -25,14 +25,16 @@ from tensordict import TensorDict
 
 from dial_trl import keys
 from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, label_intents, rater_intents
-from dial_trl.policy.deployment import ode_decode
+from dial_trl.policy.deployment import intent_logits, ode_decode
+from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
 
 #: The CFG weights of the adherence sweep (1: no guidance; 1.5: the recipes' deployment weight).
 ADHERENCE_WEIGHTS = (1.0, 1.5, 2.0, 3.0)
 
-#: ``decode(pool, intents [F, K], cfg_weight) -> trajectories [F, K, 20, 2]`` (metres).
-Decoder = Callable[[TensorDict, torch.Tensor, float], torch.Tensor]
+#: ``decode(pool, intents [F, K], cfg_weight) -> trajectories [F, K, 20, 2]`` (metres); ``cfg_weight`` is a float,
+#: or one weight per decode [F, K] when adherence is measured under the intent-adaptive weight.
+Decoder = Callable[[TensorDict, torch.Tensor, "float | torch.Tensor"], torch.Tensor]
 
 
 def feasible_intents(pool: TensorDict) -> torch.Tensor:
@@ -61,6 +63,7 @@ class Adherence:
     per_intent: dict[str, float]  # intent name → realised fraction where feasible
     confusion: torch.Tensor  # [8, 8] counts, requested (rows) × realised (columns), over all intents
     counts: dict[str, int]  # feasible pairs: overall, logged, non_logged
+    cfg_slope: float = 0.0  # α of the intent-adaptive weight w + α·(max_j p_j − p_c); 0: the fixed weight w
 
     def to_state(self) -> dict:
         """Plain types and tensors (what ``torch.load(weights_only=True)`` reads back, e.g. from the eval cache)."""
@@ -71,8 +74,9 @@ class Adherence:
         return cls(**state)
 
     def metrics(self, prefix: str = "adherence") -> dict[str, float]:
-        """Flat scalars for metrics.jsonl / W&B: ``<prefix>/w<w>/{overall,logged,non_logged,<intent>}``."""
-        head = f"{prefix}/w{self.cfg_weight:g}"
+        """Flat scalars for metrics.jsonl / W&B: ``<prefix>/w<w>/{overall,logged,non_logged,<intent>}``; under the
+        intent-adaptive weight ``<prefix>-a<α>/w<w>/…`` (w the weight of the classifier's top intent)."""
+        head = f"{prefix}{f'-a{self.cfg_slope:g}' if self.cfg_slope else ''}/w{self.cfg_weight:g}"
         out = {f"{head}/overall": self.overall, f"{head}/logged": self.logged, f"{head}/non_logged": self.non_logged}
         out.update({f"{head}/{name}": v for name, v in self.per_intent.items()})
         return out
@@ -89,6 +93,8 @@ def adherence_from_labels(
     logged: torch.Tensor,
     cfg_weight: float,
     decoded: torch.Tensor | None = None,
+    *,
+    cfg_slope: float = 0.0,
 ) -> Adherence:
     """Adherence from the realised labels [F, 8] of the decodes of intents 0 … 7, the feasible mask [F, 8] and the
     logged intents [F]. ``decoded`` [F, 8] marks the pairs that were decoded (default: all); the others'
@@ -117,6 +123,7 @@ def adherence_from_labels(
         per_intent={name: _fraction(hit[:, i], feasible[:, i]) for i, name in enumerate(INTENT_NAMES)},
         confusion=confusion,
         counts={"overall": int(feasible.sum()), "logged": f, "non_logged": int(non_logged.sum())},
+        cfg_slope=float(cfg_slope),
     )
 
 
@@ -128,6 +135,8 @@ def intent_adherence(
     num_steps: int = 10,
     decode: Decoder | None = None,
     all_intents: bool = True,
+    cfg_slope: float = 0.0,
+    logits: torch.Tensor | None = None,
 ) -> dict[float, Adherence]:
     """Adherence of ``policy`` on the rater-labelled frames ``pool`` [F] at each CFG weight.
 
@@ -136,12 +145,22 @@ def intent_adherence(
     frame, for the full 8 × 8 confusion matrix; with False only each frame's feasible intents are decoded (about
     3 of 8 on the benchmark): the same fractions at a third of the cost, and a confusion matrix of the feasible
     requests only — what the training evaluations use.
+
+    ``cfg_slope`` α > 0 measures adherence under the intent-adaptive weight (:mod:`dial_trl.policy.guidance`):
+    each w of ``cfg_weights`` is the weight of the classifier's top intent, and a request c is decoded with
+    w + α·(max_j p_j − p_c), p the softmax of ``logits`` [F, 8] (default: the policy's own classifier); the
+    decode function then receives one weight per decode [F, K].
     """
+    check_cfg_slope(cfg_slope)
+    if cfg_slope > 0 and logits is None:
+        if policy is None:
+            raise ValueError("the intent-adaptive weight needs the classifier's logits or a policy that has them")
+        logits = intent_logits(policy, pool)
     if decode is None:
         if policy is None:
             raise ValueError("intent_adherence needs a policy or a decode function")
 
-        def decode(p: TensorDict, intents: torch.Tensor, w: float) -> torch.Tensor:
+        def decode(p: TensorDict, intents: torch.Tensor, w: float | torch.Tensor) -> torch.Tensor:
             return ode_decode(policy, p, intents, cfg_weight=w, num_steps=num_steps)
 
     f = pool.batch_size[0]
@@ -159,13 +178,14 @@ def intent_adherence(
     decoded = torch.ones_like(feasible) if all_intents else feasible
     out = {}
     for w in cfg_weights:
-        traj = decode(pool, requested, float(w))  # [F, K, 20, 2]
+        weight = adaptive_cfg_weight(logits, requested, float(w), cfg_slope) if cfg_slope > 0 else float(w)
+        traj = decode(pool, requested, weight)  # [F, K, 20, 2]
         k = requested.shape[1]
         labels = label_intents(traj.reshape(f * k, keys.FUTURE_STEPS, 2), v.repeat_interleave(k)).reshape(f, k)
         realised = torch.full((f, NUM_INTENTS), -1, dtype=labels.dtype)
         rows = torch.arange(f)[:, None].expand_as(requested)
         realised[rows[valid], requested[valid]] = labels[valid]  # padded duplicates are not read
-        out[float(w)] = adherence_from_labels(realised, feasible, logged, w, decoded)
+        out[float(w)] = adherence_from_labels(realised, feasible, logged, w, decoded, cfg_slope=cfg_slope)
     return out
 
 

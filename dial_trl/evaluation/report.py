@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -76,6 +76,9 @@ class ReportInputs:
     sft_ablation: dict[str, list[Rows]] = dataclasses.field(default_factory=dict)
     sft_ablation_args: dict[str, str] = dataclasses.field(default_factory=dict)
     sft_ablation_d1: dict[str, list[float]] = dataclasses.field(default_factory=dict)
+    #: adherence under the intent-adaptive CFG weight (model id as ``adherence`` / SFT ablation row → per seed)
+    adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
+    sft_adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
 
     @property
     def logged(self) -> float:
@@ -148,14 +151,21 @@ def adherence_section(inp: ReportInputs) -> list[str]:
     weights = sorted(next(iter(inp.adherence.values()))[0])
     labels = {"sft_init": "SFT init (no RL)"}
     rows, per = [], []
+    adaptive = _adaptive_label(inp.adaptive)
     for name, seeds in inp.adherence.items():
         dep = [a[1.5] for a in seeds] if 1.5 in seeds[0] else [a[weights[0]] for a in seeds]
+        ada = inp.adaptive.get(name, [])
         rows.append(
             [
                 labels.get(name, name),
                 *[mean_spread([100 * a[w].non_logged for a in seeds], 1) for w in weights],
                 mean_spread([100 * a.logged for a in dep], 1),
                 mean_spread([100 * a.overall for a in dep], 1),
+                *(
+                    [mean_spread([100 * a.non_logged for a in ada], 1), mean_spread([100 * a.logged for a in ada], 1)]
+                    if adaptive
+                    else []
+                ),
             ]
         )
         names = list(dep[0].per_intent)
@@ -163,6 +173,8 @@ def adherence_section(inp: ReportInputs) -> list[str]:
             [labels.get(name, name), *[f"{100 * sum(a.per_intent[n] for a in dep) / len(dep):.0f}" for n in names]]
         )
     head = ["model", *[f"non-logged, w = {w:g}" for w in weights], "logged (w = 1.5)", "all feasible (w = 1.5)"]
+    if adaptive:
+        head += [f"non-logged, {adaptive}", f"logged, {adaptive}"]
     return [
         "## Intent adherence",
         "",
@@ -170,7 +182,14 @@ def adherence_section(inp: ReportInputs) -> list[str]:
         "decoded deterministically (ODE from zero noise, CFG weight w) and the decode is labelled with the same "
         "rule as the data: the percentage that realise the requested intent. *Non-logged* intents are the "
         "counterfactual maneuvers the scene allows — what multi-intent groups need to be maneuver-diverse. "
-        "GRPO rows: the last checkpoint (mean ± std over seeds).",
+        "GRPO rows: the last checkpoint (mean ± std over seeds)."
+        + (
+            f" *{adaptive}*: the intent-adaptive weight (dial_trl.policy.guidance) — a request c is decoded with "
+            "1.5 + α·(max_j p_j − p_c), p the model's own intent classifier, so the classifier's top intent (what "
+            "deployment decodes) keeps w = 1.5 and counterfactual requests get more guidance; feasible intents only."
+            if adaptive
+            else ""
+        ),
         "",
         markdown_table(head, rows),
         "",
@@ -188,6 +207,12 @@ def adherence_section(inp: ReportInputs) -> list[str]:
 SFT_TARGETS = {"non_logged": 0.80, "logged": 0.95, "d1": 4.9, "rfs_loss": 0.05}
 
 
+def _adaptive_label(results: Mapping[str, Sequence[Adherence]]) -> str:
+    """The column label of adherence under the intent-adaptive weight ("" when there is none)."""
+    first = next((a for seeds in results.values() for a in seeds), None)
+    return "" if first is None else f"adaptive (α = {first.cfg_slope:g})"
+
+
 def _mean(values: Sequence[float]) -> float:
     v = [x for x in values if x == x]
     return sum(v) / len(v) if v else float("nan")
@@ -200,32 +225,53 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         return []
     finals = {name: [last_eval(r) for r in seeds] for name, seeds in inp.sft_ablation.items()}
     weights = sorted(
-        {float(k.split("/")[2][1:]) for evs in finals.values() for e in evs for k in e if k.endswith("/non_logged")}
+        {
+            float(k.split("/")[2][1:])
+            for evs in finals.values()
+            for e in evs
+            for k in e
+            if k.startswith("eval/adherence/") and k.endswith("/non_logged")
+        }
     )
 
     def values(evs: list[dict], key: str, scale: float = 1.0) -> list[float]:
         return [scale * e[key] if key in e else float("nan") for e in evs]
 
     base = finals.get("default")
+    adaptive = _adaptive_label(inp.sft_adaptive)
     rows = []
     for name, evs in finals.items():
         nl15 = values(evs, "eval/adherence/w1.5/non_logged")
         logged = values(evs, "eval/adherence/w1.5/logged")
+        ada = inp.sft_adaptive.get(name, [])
         d1 = list(inp.sft_ablation_d1.get(name, []))
         held, full = values(evs, HELD_OUT), values(evs, "eval/rfs/full")
         d_held = _mean(held) - _mean(values(base, HELD_OUT)) if base else float("nan")
         d_full = _mean(full) - _mean(values(base, "eval/rfs/full")) if base else float("nan")
-        missed = [
-            label
-            for label, value, target in (
-                ("non-logged", _mean(nl15), SFT_TARGETS["non_logged"]),
-                ("logged", _mean(logged), SFT_TARGETS["logged"]),
-                ("D1", _mean(d1), SFT_TARGETS["d1"]),
-                ("RFS", min(d_held, d_full) if base else float("nan"), -SFT_TARGETS["rfs_loss"]),
-            )
-            # 1e-9: a mean of 0.95, 0.94, 0.96 is 0.95 to round-off and meets 95%; NaN (no default row) never meets
-            if not value >= target - 1e-9
-        ]
+        rfs_change = min(d_held, d_full) if base else float("nan")
+
+        def missed(non_logged: float, logged: float, d1: float = _mean(d1), rfs_change: float = rfs_change) -> str:
+            out = [
+                label
+                for label, value, target in (
+                    ("non-logged", non_logged, SFT_TARGETS["non_logged"]),
+                    ("logged", logged, SFT_TARGETS["logged"]),
+                    ("D1", d1, SFT_TARGETS["d1"]),
+                    ("RFS", rfs_change, -SFT_TARGETS["rfs_loss"]),
+                )
+                # 1e-9: a mean of 0.95, 0.94, 0.96 is 0.95 to round-off and meets 95%; NaN (no default row) misses
+                if not value >= target - 1e-9
+            ]
+            return "all" if not out else "missed: " + ", ".join(out)
+
+        ada_cells = (
+            [
+                mean_spread([100 * a.non_logged for a in ada], 1) if ada else "n/a",
+                mean_spread([100 * a.logged for a in ada], 1) if ada else "n/a",
+            ]
+            if adaptive
+            else []
+        )
         rows.append(
             [
                 name,
@@ -237,7 +283,13 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
                 mean_spread(held),
                 mean_spread(full),
                 f"{d_held:+.3f} / {d_full:+.3f}" if name != "default" else "--",
-                "all" if not missed else "missed: " + ", ".join(missed),
+                missed(_mean(nl15), _mean(logged)),
+                *ada_cells,
+                *(
+                    [missed(_mean([a.non_logged for a in ada]), _mean([a.logged for a in ada])) if ada else "n/a"]
+                    if adaptive
+                    else []
+                ),
             ]
         )
     head = [
@@ -251,6 +303,7 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         "full RFS",
         "Δ held / full vs default",
         "targets",
+        *([f"non-logged, {adaptive}", f"logged, {adaptive}", f"targets, {adaptive}"] if adaptive else []),
     ]
     t = SFT_TARGETS
     return [
@@ -262,7 +315,14 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         "off), mean ± std over seeds. Targets at the deployment weight: non-logged adherence ≥ "
         f"{100 * t['non_logged']:.0f}%, logged ≥ {100 * t['logged']:.0f}%, D1 ≥ {t['d1']:g} m, and at most "
         f"{t['rfs_loss']:g} held-out and full RFS below the default row (judged on the means: with one or two "
-        "seeds a row's difference from the default is often inside the seed spread).",
+        "seeds a row's difference from the default is often inside the seed spread)."
+        + (
+            f" The *{adaptive}* columns decode each request under the intent-adaptive weight (the adherence "
+            "section says how); the deployment decode, so RFS and D1, is the same under it, so its targets column "
+            "judges the same RFS and D1 with those adherence values."
+            if adaptive
+            else ""
+        ),
         "",
         markdown_table(head, rows),
         "",

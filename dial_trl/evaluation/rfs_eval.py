@@ -52,12 +52,15 @@ def evaluate_on_pool(
     best_of: bool = True,
     seed: int = 0,
     adherence_weights: Sequence[float] = (),
+    adherence_slopes: Sequence[float] = (),
     min_confidence: float = 0.0,
     dist: Distributed | None = None,
 ) -> dict[str, float]:
     """Standard-RFS metrics of the deployment policy on ``pool`` [N]; ``held_out`` [N] bool marks the held split.
     With ``adherence_weights`` (and an intent model) the intent adherence of the held-out frames at those CFG
-    weights is added (``adherence/w<w>/...``, :mod:`dial_trl.evaluation.adherence`).
+    weights is added (``adherence/w<w>/...``, :mod:`dial_trl.evaluation.adherence`); each α of
+    ``adherence_slopes`` adds it under the intent-adaptive weight at the deployment weight ``cfg_weight``
+    (``adherence-a<α>/w<w>/...``, :mod:`dial_trl.policy.guidance`).
 
     Keys: ``rfs/{held_out,rl_train,full}``, ``tr/{held_out,full}`` (%), ``intent/accuracy``,
     ``rfs/best_of_8_{held_out,full}``. With ``min_confidence`` > 0 the deployment decode abstains to NULL where the
@@ -112,18 +115,30 @@ def evaluate_on_pool(
         best = _score(pool, props).score.double().amax(-1)
         out["rfs/best_of_8_held_out"] = float(best[held].mean()) if held.any() else float("nan")
         out["rfs/best_of_8_full"] = float(best.mean())
-    if adherence_weights and not unconditional:
+    if (adherence_weights or adherence_slopes) and not unconditional:
         from dial_trl.evaluation.adherence import adherence_metrics, intent_adherence
 
-        def decode(p: TensorDict, intents: torch.Tensor, w: float) -> torch.Tensor:
+        def decode(p: TensorDict, intents: torch.Tensor, w: float | torch.Tensor) -> torch.Tensor:
+            per_row = isinstance(w, torch.Tensor)
             return sharded(
-                lambda r: ode_decode(policy, p[r], intents[r], cfg_weight=w, num_steps=num_steps),
+                lambda r: ode_decode(policy, p[r], intents[r], cfg_weight=w[r] if per_row else w, num_steps=num_steps),
                 p.batch_size[0],
                 dist,
             )
 
-        res = intent_adherence(  # feasible intents only: the same fractions as the report's all-intent decode
-            policy, pool[held], cfg_weights=adherence_weights, num_steps=num_steps, decode=decode, all_intents=False
-        )
-        out.update(adherence_metrics(res))
+        held_logits = logits[held]
+        for slope, weights in ((0.0, adherence_weights), *((a, (cfg_weight,)) for a in adherence_slopes)):
+            if not weights:
+                continue
+            res = intent_adherence(  # feasible intents only: the same fractions as the report's all-intent decode
+                policy,
+                pool[held],
+                cfg_weights=weights,
+                num_steps=num_steps,
+                decode=decode,
+                all_intents=False,
+                cfg_slope=slope,
+                logits=held_logits if slope > 0 else None,
+            )
+            out.update(adherence_metrics(res))
     return out

@@ -20,6 +20,7 @@ from dial_trl.evaluation.cache import EvalCache
 from dial_trl.evaluation.ceiling import PerScene, ceiling_tasks, k_values, proposal_ceiling, write_ceiling_outputs
 from dial_trl.evaluation.plots import plot_gallery
 from dial_trl.evaluation.tasks import EvalTask, warm_cache
+from dial_trl.policy.guidance import ADAPTIVE_SLOPE
 from dial_trl.rewards.rfs import rater_feedback_score
 from dial_trl.training import CHECKPOINT_DIR, LAST, policy_from_checkpoint, pool_held_out, sft_dataset
 
@@ -38,6 +39,10 @@ class SuiteResults:
     eval_seconds: dict[str, float]  # what the evaluations cost when they ran
     #: SFT ablation row → diversity metric → one value per seed (``sft_variants``; CFG off, like every row)
     sft_diversity: dict[str, dict[str, list[float]]] = dataclasses.field(default_factory=dict)
+    #: model id (as ``adherence``) and SFT ablation row → one result per seed: adherence under the intent-adaptive
+    #: weight at the deployment weight (:data:`~dial_trl.policy.guidance.ADAPTIVE_SLOPE`)
+    adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
+    sft_adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
 
 
 def evaluate_checkpoints(
@@ -93,9 +98,24 @@ def evaluate_checkpoints(
     }
     adh_tasks = {"sft_init": [EvalTask("adherence", sft_ckpt, settings)]}
     adh_tasks.update({k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in last.items() if k != "none"})
+    adaptive_settings = {**settings, "cfg_weight": DEPLOYMENT_WEIGHT, "cfg_slope": ADAPTIVE_SLOPE}
+
+    def adaptive_task(ckpt: Path) -> EvalTask:
+        return EvalTask("adherence-adaptive", ckpt, adaptive_settings)
+
+    ada_tasks = {"sft_init": [adaptive_task(sft_ckpt)]}
+    ada_tasks.update({k: [adaptive_task(c) for c in cs] for k, cs in last.items() if k != "none"})
+    sft_ada_tasks = {
+        name: [adaptive_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
+    }
     everything = [
         *ceiling.values(),
-        *(t for ts in (*div_tasks.values(), *adh_tasks.values(), *sft_div_tasks.values()) for t in ts),
+        *(
+            t
+            for ts in (*div_tasks.values(), *adh_tasks.values(), *sft_div_tasks.values(), *ada_tasks.values())
+            for t in ts
+        ),
+        *(t for ts in sft_ada_tasks.values() for t in ts),
     ]
     warmed = warm_cache(everything, cache, hpool, jobs=jobs)  # the long proposal scorings first
     timings: dict[str, float | str] = {}
@@ -146,6 +166,10 @@ def evaluate_checkpoints(
         name: [{w: Adherence.from_state(a) for w, a in t.get(cache, None, hpool).items()} for t in tasks]
         for name, tasks in tqdm(list(adh_tasks.items()), desc="adherence", unit="recipe")
     }
+    adaptive, sft_adaptive = (
+        {name: [Adherence.from_state(t.get(cache, None, hpool)) for t in tasks] for name, tasks in group.items()}
+        for group in (ada_tasks, sft_ada_tasks)
+    )
     timings["eval-adherence"] = stage_timing(t0, before, "adherence")
     eval_seconds["eval-adherence"] = cache.seconds - eval_seconds["eval-best-of-k"] - eval_seconds["eval-diversity"]
     if "multi" in adherence:
@@ -162,4 +186,6 @@ def evaluate_checkpoints(
     if "multi" in variants:
         best_multi = policy_from_checkpoint(variants["multi"][0] / CHECKPOINT_DIR / "best.pt")[0]
         plot_gallery(best_multi, pool, frames, out / "gallery_multi_peak.png", num_steps=num_steps)
-    return SuiteResults(per_scene, logged_scenes, ks, diversity, adherence, timings, eval_seconds, sft_diversity)
+    return SuiteResults(
+        per_scene, logged_scenes, ks, diversity, adherence, timings, eval_seconds, sft_diversity, adaptive, sft_adaptive
+    )

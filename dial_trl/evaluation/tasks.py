@@ -33,14 +33,21 @@ from dial_trl.threads import configure_threads
 from dial_trl.training import policy_from_checkpoint
 
 #: What a task may evaluate (its cache entry's name).
-TASK_KINDS = (*(f"proposals-{s}" for s in PROPOSAL_STRATEGIES), "diversity", "diversity-null", "adherence")
+TASK_KINDS = (
+    *(f"proposals-{s}" for s in PROPOSAL_STRATEGIES),
+    "diversity",
+    "diversity-null",
+    "adherence",
+    "adherence-adaptive",
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalTask:
     """One evaluation of ``ckpt``: ``what`` (one of :data:`TASK_KINDS`) under ``settings`` (the cache key's
     settings; ``num_steps`` — the ODE steps — is read from them, and ``n`` — proposals per scene — for the
-    ``proposals-*`` kinds)."""
+    ``proposals-*`` kinds; ``cfg_weight`` and ``cfg_slope`` for ``adherence-adaptive``, the feasible intents'
+    adherence under the intent-adaptive CFG weight, :mod:`dial_trl.policy.guidance`)."""
 
     what: str
     ckpt: Path
@@ -50,6 +57,8 @@ class EvalTask:
         if self.what not in TASK_KINDS:
             raise ValueError(f"an evaluation task is one of {TASK_KINDS}, got {self.what!r}")
         need = ("num_steps", "n") if self.what.startswith("proposals-") else ("num_steps",)
+        if self.what == "adherence-adaptive":
+            need = ("num_steps", "cfg_weight", "cfg_slope")
         missing = [k for k in need if k not in self.settings]
         if missing:
             raise ValueError(f"{self.what} needs {missing} in its settings")
@@ -64,6 +73,10 @@ class EvalTask:
             return score_proposals(pool, strategy_proposals(model, pool, strategy, n, num_steps=steps))
         if self.what == "adherence":
             return {w: a.to_state() for w, a in intent_adherence(model, pool, num_steps=steps).items()}
+        if self.what == "adherence-adaptive":
+            w, slope = float(self.settings["cfg_weight"]), float(self.settings["cfg_slope"])
+            res = intent_adherence(model, pool, cfg_weights=(w,), cfg_slope=slope, num_steps=steps, all_intents=False)
+            return res[w].to_state()
         return diversity_metrics(model, pool, steps, unconditional=self.what == "diversity-null")
 
     def get(self, cache: EvalCache, model: FlowPolicy | None, pool: TensorDict) -> Any:

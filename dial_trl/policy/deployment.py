@@ -4,9 +4,11 @@ context picks the intent, and the ODE with classifier-free guidance decodes one 
     v_w(x, t | c) = v(x, t | ∅) + w · (v(x, t | c) − v(x, t | ∅)),    x_{t+Δ} = x_t + Δ · v_w(x_t, t | c)
 
 from x_0 = 0 (the prior's mode), 10 steps on the grid of :mod:`dial_trl.flow_time`. The ordinary-SFT baseline
-decodes with the NULL intent and no guidance (w = 1). Optionally the classifier may abstain: a scene whose top
-intent probability is below ``min_confidence`` decodes with NULL (then v_w = v(x, t | ∅), the unguided decode of
-the same model) instead of amplifying an uncertain intent with CFG; the default 0 never abstains. Evaluation, the
+decodes with the NULL intent and no guidance (w = 1). A decode of a *requested* intent may use the intent-adaptive
+weight of :mod:`dial_trl.policy.guidance` (more guidance for requests the classifier finds unlikely). Optionally
+the classifier may abstain: a scene whose top intent probability is below ``min_confidence`` decodes with NULL
+(then v_w = v(x, t | ∅), the unguided decode of the same model) instead of amplifying an uncertain intent with
+CFG; the default 0 never abstains. Evaluation, the
 submission writer, the gallery, diversity and best-of-K proposals (many intents or noises per scene:
 :func:`ode_decode`) and the TensorDict module :class:`dial_trl.policy.actor.DeploymentPolicy` all decode through
 this module.
@@ -23,6 +25,7 @@ from torch import nn
 
 from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
+from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import sample_chain
 
@@ -61,12 +64,17 @@ def _ode(
     prefix: torch.Tensor,
     intents: torch.Tensor,
     *,
-    cfg_weight: float,
+    cfg_weight: float | torch.Tensor,
     num_steps: int,
     noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Decode ``intents`` [B, K] for the B scenes of ``prefix`` → trajectories in metres [B, K, 20, 2]."""
+    """Decode ``intents`` [B, K] for the B scenes of ``prefix`` → trajectories in metres [B, K, 20, 2];
+    ``cfg_weight`` one weight or one per decode, [B, K]."""
     b, k = intents.shape
+    if isinstance(cfg_weight, torch.Tensor):
+        if cfg_weight.shape != intents.shape:
+            raise ValueError(f"per-decode CFG weights must be {tuple(intents.shape)}, got {tuple(cfg_weight.shape)}")
+        cfg_weight = cfg_weight.reshape(-1).to(prefix.device)
     x0 = (
         torch.zeros(b * k, keys.FUTURE_STEPS, keys.WAYPOINT_DIM, device=prefix.device)
         if noise is None
@@ -93,7 +101,7 @@ def ode_decode(
     obs: Mapping[str, torch.Tensor],
     intents: torch.Tensor,
     *,
-    cfg_weight: float = 1.0,
+    cfg_weight: float | torch.Tensor = 1.0,
     num_steps: int = 10,
     noise: torch.Tensor | None = None,
     batch_size: int = BATCH_SIZE,
@@ -102,7 +110,8 @@ def ode_decode(
     """ODE-decode trajectories (metres) for scenes ``obs`` [N] under intents [N, K] → [N, K, 20, 2].
 
     Each scene's prefix is encoded once for its K decodes. ``noise`` [N, K, 20, 2] defaults to zeros (a
-    deterministic decode); NULL intents with ``cfg_weight`` 1 are the unconditional decode. Scenes are decoded in
+    deterministic decode); NULL intents with ``cfg_weight`` 1 are the unconditional decode. ``cfg_weight`` is one
+    weight or one per decode, [N, K] (e.g. :func:`dial_trl.policy.guidance.adaptive_cfg_weight`). Scenes are decoded in
     chunks of at most ``batch_size`` scenes and ``max_rows`` trajectories (at least one scene): large activations
     fall out of the CPU caches (:data:`MAX_ROWS`).
     """
@@ -118,7 +127,7 @@ def ode_decode(
                     policy,
                     prefix,
                     intents[s:e].to(prefix.device),
-                    cfg_weight=cfg_weight,
+                    cfg_weight=cfg_weight[s:e] if isinstance(cfg_weight, torch.Tensor) else cfg_weight,
                     num_steps=num_steps,
                     noise=None if noise is None else noise[s:e].to(prefix.device),
                 ).cpu()
@@ -173,6 +182,7 @@ def deploy(
     unconditional: bool = False,
     intent: torch.Tensor | None = None,
     min_confidence: float = 0.0,
+    cfg_slope: float = 0.0,
     batch_size: int = BATCH_SIZE,
 ) -> Deployment:
     """The deployed policy on scenes ``obs`` [N]: classifier intent → ODE with CFG weight ``cfg_weight``.
@@ -180,9 +190,13 @@ def deploy(
     ``unconditional``: the ordinary-SFT baseline (NULL intent, w = 1). ``intent`` [N]: decode these intents instead
     of the classifier's (to see what an intent does; the logits are still returned). ``min_confidence`` in [0, 1]:
     scenes whose classifier puts less probability than this on its top intent decode with NULL (module doc); their
-    ``Deployment.intent`` is then NULL. It applies to the classifier's intent only.
+    ``Deployment.intent`` is then NULL. It applies to the classifier's intent only. ``cfg_slope`` α ≥ 0: a given
+    ``intent`` is decoded with the intent-adaptive weight w + α·(max_j p_j − p_c) of the classifier's
+    probabilities (:mod:`dial_trl.policy.guidance`); the classifier's own intent always gets w itself, so α does
+    not change the deployed decode.
     """
     check_min_confidence(min_confidence)
+    check_cfg_slope(cfg_slope)
     n = obs[policy.observation_keys[0]].shape[0]
     trajs, intents, logits = [], [], []
     with eval_mode(policy):
@@ -194,6 +208,8 @@ def deploy(
                 c, w = torch.full((e - s,), NULL_INTENT, dtype=torch.long, device=prefix.device), 1.0
             elif intent is not None:
                 c, w = intent[s:e].reshape(-1).long().to(prefix.device), cfg_weight
+                if cfg_slope > 0:
+                    w = adaptive_cfg_weight(lg, c[:, None], cfg_weight, cfg_slope)
             else:
                 c, w = lg.argmax(-1), cfg_weight
                 if min_confidence > 0:

@@ -14,7 +14,8 @@ A stochastic step draws x' = μ + s·ξ. Its log-density, in float32,
 log-prob (DIAL §3.4: "its cumulative path log-probability is stored for policy-ratio replay"). Deterministic steps
 are excluded (their density is a delta), and so is the θ-independent initial-noise term log N(x_0; 0, I).
 
-Classifier-free guidance: v̂ = v_∅ + w·(v_c − v_∅), the conditional and NULL branches in one batched forward.
+Classifier-free guidance: v̂ = v_∅ + w·(v_c − v_∅), the conditional and NULL branches in one batched forward; w
+is one number or one per row (the intent-adaptive weight of :mod:`dial_trl.policy.guidance`).
 """
 
 from __future__ import annotations
@@ -121,11 +122,16 @@ def guided_velocity(
     intent: torch.Tensor,
     group: torch.Tensor,
     *,
-    cfg_weight: float,
+    cfg_weight: float | torch.Tensor,
     null_intent: int,
 ) -> torch.Tensor:
-    """v̂ = v_∅ + w·(v_c − v_∅), both branches in one forward; w = 1 skips the NULL branch."""
-    if cfg_weight == 1.0:
+    """v̂ = v_∅ + w·(v_c − v_∅), both branches in one forward; a float w = 1 skips the NULL branch. ``cfg_weight``
+    may be one weight per row, [M] (:mod:`dial_trl.policy.guidance`)."""
+    if isinstance(cfg_weight, torch.Tensor):
+        if cfg_weight.shape != (x.shape[0],):
+            raise ValueError(f"per-row CFG weights must be [{x.shape[0]}], got {tuple(cfg_weight.shape)}")
+        cfg_weight = cfg_weight.to(device=x.device, dtype=torch.float32).reshape(-1, *([1] * (x.dim() - 1)))
+    elif cfg_weight == 1.0:
         return velocity_fn(x, t, intent, group)
     both = velocity_fn(
         torch.cat([x, x]),
@@ -146,7 +152,7 @@ def sample_chain(
     times: torch.Tensor,
     sampler: str,
     noise_level: float,
-    cfg_weight: float = 1.0,
+    cfg_weight: float | torch.Tensor = 1.0,
     null_intent: int = 8,
     generator: torch.Generator | None = None,
     shard: NoiseShard | None = None,
@@ -154,8 +160,8 @@ def sample_chain(
     """Run the sampler from ``noise`` [M, T, d] over ``times`` [N+1].
 
     Returns the chain [M, N+1, T, d] (x_0 = noise … x_N = sample) and per-step log-probs [M, N] (0 at
-    deterministic steps). All maths in float32. ``shard``: these M rows are part of a larger batch whose step
-    noise is drawn whole (:class:`NoiseShard`).
+    deterministic steps). ``cfg_weight``: one weight, or one per row [M]. All maths in float32. ``shard``: these
+    M rows are part of a larger batch whose step noise is drawn whole (:class:`NoiseShard`).
     """
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
@@ -187,18 +193,20 @@ def replay_step_log_prob(
     times: torch.Tensor,
     sampler: str,
     noise_level: float,
-    cfg_weight: float = 1.0,
+    cfg_weight: float | torch.Tensor = 1.0,
     null_intent: int = 8,
 ) -> torch.Tensor:
     """Per-step log-probs [M, N] of a STORED chain [M, N+1, T, d] under the current velocity, in one batched
-    network call over all steps; the Gaussians are evaluated at the stored x_{k+1} (never resampled)."""
+    network call over all steps; the Gaussians are evaluated at the stored x_{k+1} (never resampled).
+    ``cfg_weight``: one weight, or the rollout's per-row weights [M]."""
     m, n1 = chain.shape[:2]
     n = n1 - 1
     x = chain[:, :-1].reshape(m * n, *chain.shape[2:])
     t = times[:-1].repeat(m)
     t_next = times[1:].repeat(m)
     rep = lambda z: z.repeat_interleave(n, dim=0)  # noqa: E731
-    v = guided_velocity(velocity_fn, x, t, rep(intent), rep(group), cfg_weight=cfg_weight, null_intent=null_intent)
+    w = rep(cfg_weight) if isinstance(cfg_weight, torch.Tensor) else cfg_weight
+    v = guided_velocity(velocity_fn, x, t, rep(intent), rep(group), cfg_weight=w, null_intent=null_intent)
     mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level=noise_level, t_first=times[1].expand(m * n))
     lp = gaussian_log_prob(chain[:, 1:].reshape(m * n, *chain.shape[2:]), mean, std)
     return lp.reshape(m, n)

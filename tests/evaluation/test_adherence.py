@@ -126,3 +126,52 @@ def test_a_real_policy_decodes_every_intent_and_the_figure_renders(tmp_path):
     assert int(res[1.5].confusion.sum()) == 3 * NUM_INTENTS
     plot_confusion({"tiny": res[1.5]}, str(tmp_path / "c.png"))
     assert (tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_adherence_under_the_intent_adaptive_weight_by_hand():
+    """The stub realises right lane changes only when decoded with a weight of at least 2: at the fixed weight
+    1.5 none is realised; under w + α·(max p − p_c) with α = 1 the classifier gives each right request a gap
+    that decides it (hand-computed weights)."""
+    seen = []
+
+    def decode(p, intents, w):
+        seen.append(w.clone())
+        out = stub([])(p, intents, w)
+        out[(intents == Intent.LANE_CHANGE_RIGHT) & (w >= 2.0)] = R
+        return out
+
+    # classifier probabilities per frame (softmax of the log-probabilities): frame 0 sure of cruise (0.9, right
+    # 0.0 → gap 0.9, w = 2.4), frame 2 unsure (cruise 0.5, right 0.4 → gap 0.1, w = 1.6)
+    probs = torch.full((3, NUM_INTENTS), 1e-12)
+    probs[0, Intent.CRUISE], probs[0, Intent.LANE_CHANGE_LEFT] = 0.9, 0.1
+    probs[1, Intent.LANE_CHANGE_LEFT], probs[1, Intent.CRUISE] = 0.7, 0.3
+    probs[2, Intent.CRUISE], probs[2, Intent.LANE_CHANGE_RIGHT], probs[2, Intent.LANE_CHANGE_LEFT] = 0.5, 0.4, 0.1
+    logits = probs.log()
+    fixed = intent_adherence(None, pool(), cfg_weights=(1.5,), decode=stub([]), all_intents=False)[1.5]
+    res = intent_adherence(
+        None, pool(), cfg_weights=(1.5,), decode=decode, all_intents=False, cfg_slope=1.0, logits=logits
+    )
+    a = res[1.5]
+    (w,) = seen
+    p = logits.softmax(-1)
+    # every request's weight: 1.5 + (max p − p_c), by the feasible-first request layout checked above
+    asked = torch.argsort((~feasible_intents(pool())).to(torch.int8), dim=-1, stable=True)[:, :3]
+    asked = torch.where(torch.gather(feasible_intents(pool()), 1, asked), asked, asked[:, :1])
+    for f in range(3):
+        for k in range(3):
+            c = int(asked[f, k])
+            assert float(w[f, k]) == pytest.approx(1.5 + float(p[f].max() - p[f, c]), abs=1e-6)
+    # the right request of frame 0 (w ≈ 2.4) is realised, frame 2's (w ≈ 1.6) is not; the rest as before
+    assert fixed.non_logged == pytest.approx(2 / 4) and a.non_logged == pytest.approx(3 / 4)
+    assert a.logged == 1.0 and a.cfg_slope == 1.0 and a.cfg_weight == 1.5
+    m = a.metrics()
+    assert m["adherence-a1/w1.5/non_logged"] == pytest.approx(0.75) and not any(k.startswith("adherence/") for k in m)
+    back = type(a).from_state(a.to_state())
+    assert back.cfg_slope == 1.0 and back.metrics() == m
+
+
+def test_the_adaptive_weight_needs_logits_or_a_policy():
+    with pytest.raises(ValueError, match="logits"):
+        intent_adherence(None, pool(), cfg_weights=(1.5,), decode=stub([]), cfg_slope=1.0)
+    with pytest.raises(ValueError, match="slope"):
+        intent_adherence(None, pool(), cfg_weights=(1.5,), decode=stub([]), cfg_slope=-1.0)

@@ -189,7 +189,28 @@ def test_sft_ablation_table_by_hand():
     ) in text
     # bad: logged 90% < 95%, D1 4.0 < 4.9, held-out 0.25 below the default: three targets missed
     assert "| -0.250 / +0.000 | missed: logged, D1, RFS |" in text
+    assert "adaptive" not in text  # no adaptive measurements: no columns for them
     assert sft_ablation_section(_inputs({}, {})) == []
+
+    # Under the intent-adaptive weight: the same RFS and D1, these adherence values; the default meets every
+    # target with them (non-logged (0.84 + 0.86) / 2 = 85%, logged 96%), 'bad' still misses D1 and RFS, and a row
+    # without the measurement says so.
+    def ada(non_logged, logged):
+        from dial_trl.evaluation.adherence import Adherence
+
+        return Adherence(1.5, 0.9, logged, non_logged, {}, torch.zeros(8, 8, dtype=torch.long), {}, cfg_slope=0.75)
+
+    inp = dataclasses.replace(
+        inp, sft_adaptive={"default": [ada(0.84, 0.97), ada(0.86, 0.95)], "bad": [ada(0.95, 0.96)]}
+    )
+    text = "\n".join(sft_ablation_section(inp))
+    assert (
+        "| Δ held / full vs default | targets | non-logged, adaptive (α = 0.75) | logged, adaptive (α = 0.75) | "
+        in text
+    )
+    assert "| -- | missed: non-logged | 85.0 ± 1.0 | 96.0 ± 1.0 | all |" in text
+    assert "| -0.250 / +0.000 | missed: logged, D1, RFS | 95.0 | 96.0 | missed: D1, RFS |" in text
+    assert "| -0.010 / -0.030 | all | n/a | n/a | n/a |" in text
 
 
 def test_report_sums_the_logged_time_of_resumed_segments():
