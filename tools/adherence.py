@@ -6,7 +6,9 @@ For each checkpoint: adherence (non-logged / logged / all feasible intents reali
 the deployment weight), D1 (mean pairwise ADE of the eight intent decodes, CFG off) and the deployment RFS
 (classifier intent + CFG; NULL for ordinary SFT) on the held-out and full pool. Prints a Markdown table.
 ``--min-confidence 0.7 0.9`` adds the deployment RFS with the classifier abstaining (NULL, unguided) below each
-top-intent probability, and the fraction of frames it abstained on.
+top-intent probability, and the fraction of frames it abstained on. ``--cfg-slope 0.5 0.75`` adds the adherence
+under the intent-adaptive CFG weight w + α·(max_j p_j − p_c) at the deployment weight, one column pair per α
+(:mod:`dial_trl.policy.guidance`; the deployment RFS does not change with α).
 """
 
 from __future__ import annotations
@@ -32,6 +34,13 @@ def main(argv: list[str] | None = None) -> None:
         nargs="*",
         default=[],
         help="also the deployment RFS when the classifier abstains below each of these top-intent probabilities",
+    )
+    p.add_argument(
+        "--cfg-slope",
+        type=float,
+        nargs="*",
+        default=[],
+        help="also the adherence under the intent-adaptive CFG weight with each of these slopes (alpha)",
     )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", type=Path, default=None, help="write every number here")
@@ -73,6 +82,12 @@ def main(argv: list[str] | None = None) -> None:
             {} if unconditional else intent_adherence(policy, pool[held], cfg_weights=weights, num_steps=args.num_steps)
         )
         abstain = {tau: deployment_rfs(min_confidence=tau) for tau in ([] if unconditional else args.min_confidence)}
+        adaptive = {
+            a: intent_adherence(
+                policy, pool[held], cfg_weights=(args.cfg_weight,), num_steps=args.num_steps, cfg_slope=a
+            )[args.cfg_weight]
+            for a in ([] if unconditional else args.cfg_slope)
+        }
         name = str(ckpt)
         results[name] = {
             "rfs": rfs,
@@ -88,6 +103,10 @@ def main(argv: list[str] | None = None) -> None:
                     "counts": a.counts,
                 }
                 for w, a in adh.items()
+            },
+            "adaptive": {
+                str(alpha): {"overall": a.overall, "logged": a.logged, "non_logged": a.non_logged, "counts": a.counts}
+                for alpha, a in adaptive.items()
             },
         }
         dep = adh.get(args.cfg_weight)
@@ -107,6 +126,10 @@ def main(argv: list[str] | None = None) -> None:
                     else "--"
                     for t in args.min_confidence
                 ],
+                *[
+                    f"{100 * adaptive[a].non_logged:.1f} / {100 * adaptive[a].logged:.1f}" if a in adaptive else "--"
+                    for a in args.cfg_slope
+                ],
             ]
         )
         if dep is not None:
@@ -122,6 +145,7 @@ def main(argv: list[str] | None = None) -> None:
                 "full RFS",
                 "intent acc.",
                 *[f"held / full RFS, abstain below p={t:g} (abstained)" for t in args.min_confidence],
+                *[f"non-logged / logged %, adaptive a={a:g}" for a in args.cfg_slope],
             ],
             rows,
         )

@@ -52,8 +52,12 @@ def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_pa
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     out = tmp_path / "out.json"
-    tool.main([str(ckpt), "--num-steps", "3", "--threads", "1", "--min-confidence", "0.2", "1.0", "--json", str(out)])
-    got = json.loads(out.read_text())[str(ckpt)]["abstain"]
+    tool.main(
+        [str(ckpt), "--num-steps", "3", "--threads", "1", "--min-confidence", "0.2", "1.0", "--json", str(out)]
+        + ["--cfg-slope", "0", "2"]
+    )
+    record = json.loads(out.read_text())[str(ckpt)]
+    got = record["abstain"]
     assert sorted(got) == ["0.2", "1.0"]
     bench = load_benchmark(smoke_benchmark, (keys.BEV,))
     want = evaluate_on_pool(
@@ -61,4 +65,16 @@ def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_pa
     )
     assert got["0.2"] == pytest.approx(want, abs=1e-6)
     assert got["1.0"]["intent/abstained"] == 1.0
-    assert "abstain below p=0.2" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "abstain below p=0.2" in printed and "adaptive a=2" in printed
+    # slope 0 is the fixed deployment weight; slope 2 is the library's adaptive adherence of the same frames
+    fixed = record["adherence"]["1.5"]
+    assert {k: record["adaptive"]["0.0"][k] for k in ("overall", "logged", "non_logged")} == {
+        k: fixed[k] for k in ("overall", "logged", "non_logged")
+    }
+    from dial_trl.evaluation.adherence import intent_adherence
+
+    frames = bench.pool.frames[pool_held_out(bench)]
+    two = intent_adherence(policy, frames, cfg_weights=(1.5,), num_steps=3, cfg_slope=2.0)[1.5]
+    assert record["adaptive"]["2.0"]["non_logged"] == pytest.approx(two.non_logged, nan_ok=True)
+    assert record["adaptive"]["2.0"]["counts"] == two.counts
