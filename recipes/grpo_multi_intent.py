@@ -133,6 +133,13 @@ class SamplerConfig:
         "(one seed, within noise; reports/README.md)",
         ge=0.0,
     )
+    cfg_slope: float = option(
+        0.0,
+        "slope a of the intent-adaptive rollout weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance; ours): "
+        "intents the classifier finds unlikely on a scene are guided harder; each sample's weight is stored for "
+        "replay. 0: the fixed weight w (default; not measured in GRPO yet)",
+        ge=0.0,
+    )
 
 
 @dataclasses.dataclass
@@ -321,6 +328,7 @@ def main(argv: list[str] | None = None) -> Path:
         noise_level=sampler.noise_level,
         num_steps=sampler.num_steps,
         cfg_weight=sampler.cfg_weight,
+        cfg_slope=sampler.cfg_slope,
         share_prefix=True,
     )
     loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))

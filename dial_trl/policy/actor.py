@@ -23,6 +23,7 @@ from tensordict.nn.probabilistic import interaction_type
 from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.deployment import check_min_confidence, deploy, eval_mode, intent_logits
+from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import SAMPLERS, NoiseShard, replay_step_log_prob, sample_chain, standard_normal
 
@@ -82,6 +83,10 @@ class IntentFlowActor(TensorDictModuleBase):
         noise_level: η for CPS (DIAL: 0.5) or a for the Flow-GRPO SDE.
         num_steps: denoising steps N (default 10).
         cfg_weight: CFG weight w while sampling (1 = no guidance; RL samples pure intent-conditional proposals).
+        cfg_slope: α ≥ 0 of the intent-adaptive weight w + α·(max_j p_j − p_c) (:mod:`dial_trl.policy.guidance`),
+            p the policy's classifier on the scene at sampling time; 0: the fixed weight w. Each sample's weight is
+            stored (``cfg_weight`` key) and replay uses it, so later changes of the classifier do not move the
+            ratio.
         share_prefix: encode the scene once per group along the last batch dim.
         default_interaction: what to do when no exploration type is set (RANDOM: this is the RL actor).
 
@@ -100,6 +105,7 @@ class IntentFlowActor(TensorDictModuleBase):
         noise_level: float = 0.5,
         num_steps: int = 10,
         cfg_weight: float = 1.0,
+        cfg_slope: float = 0.0,
         intent_key: str = keys.INTENT,
         action_key: str = keys.ACTION,
         share_prefix: bool = False,
@@ -112,6 +118,7 @@ class IntentFlowActor(TensorDictModuleBase):
             raise ValueError("a stochastic sampler needs noise_level > 0 (use sampler='ode' for none)")
         self.policy = policy
         self.sampler, self.noise_level, self.num_steps, self.cfg_weight = sampler, noise_level, num_steps, cfg_weight
+        self.cfg_slope = check_cfg_slope(cfg_slope)
         self.intent_key, self.action_key = intent_key, action_key
         #: TorchRL's convention ``<action_key>_log_prob``; losses built on this actor read it from here.
         self.log_prob_key = f"{action_key}_log_prob" if isinstance(action_key, str) else keys.ACTION_LOG_PROB
@@ -151,6 +158,10 @@ class IntentFlowActor(TensorDictModuleBase):
         times = flow_time.time_grid(self.num_steps, device=td.device)
         with eval_mode(self.policy):
             prefix = self.policy.encode(obs)
+            weight: float | torch.Tensor = self.cfg_weight
+            if self.cfg_slope > 0:  # one weight per sample, from the classifier on its scene's prefix
+                logits = self.policy.intent_logits(prefix)[group]
+                weight = adaptive_cfg_weight(logits, intent[:, None], self.cfg_weight, self.cfg_slope)[:, 0].detach()
             shape = (m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM)
             noise = standard_normal(shape, generator=generator, device=td.device, shard=shard)
             chain, step_lp = sample_chain(
@@ -161,7 +172,7 @@ class IntentFlowActor(TensorDictModuleBase):
                 times=times,
                 sampler=sampler,
                 noise_level=noise_level,
-                cfg_weight=self.cfg_weight,
+                cfg_weight=weight,
                 null_intent=NULL_INTENT,
                 generator=generator,
                 shard=shard,
@@ -174,7 +185,10 @@ class IntentFlowActor(TensorDictModuleBase):
         td.set(keys.STEP_LOG_PROB, step_lp.detach().reshape(*batch, -1))
         td.set(self.log_prob_key, step_lp.detach().sum(-1).reshape(batch))
         td.set(keys.NOISE_LEVEL, torch.full(batch, noise_level, device=td.device))
-        td.set(keys.CFG_WEIGHT, torch.full(batch, self.cfg_weight, device=td.device))
+        if isinstance(weight, torch.Tensor):
+            td.set(keys.CFG_WEIGHT, weight.detach().reshape(batch))
+        else:
+            td.set(keys.CFG_WEIGHT, torch.full(batch, weight, device=td.device))
         return td
 
     def replay_step_log_prob(self, td: TensorDictBase) -> torch.Tensor:
@@ -186,8 +200,10 @@ class IntentFlowActor(TensorDictModuleBase):
         times = td.get(keys.TIMES).reshape(m, -1)[0]
         noise = td.get(keys.NOISE_LEVEL).reshape(m)
         cfg = td.get(keys.CFG_WEIGHT).reshape(m)
-        if not (torch.all(noise == noise[0]) and torch.all(cfg == cfg[0])):
-            raise ValueError("replay needs one noise level and CFG weight per batch")
+        if not torch.all(noise == noise[0]):
+            raise ValueError("replay needs one noise level per batch")
+        # one weight for the batch (fixed guidance) or each sample's own (the intent-adaptive weight)
+        weight = float(cfg[0]) if bool(torch.all(cfg == cfg[0])) else cfg.float()
         if float(noise[0]) <= 0:
             raise ValueError("these chains were sampled deterministically (ODE): they have no path log-prob")
         intent = self._intent(td, m)
@@ -201,7 +217,7 @@ class IntentFlowActor(TensorDictModuleBase):
                 times=times,
                 sampler=self.sampler,
                 noise_level=float(noise[0]),
-                cfg_weight=float(cfg[0]),
+                cfg_weight=weight,
                 null_intent=NULL_INTENT,
             )
         return lp.reshape(*batch, -1)

@@ -153,8 +153,9 @@ def test_reference_is_frozen_and_costs_no_optimizer_state():
     )
 
 
-def test_loss_with_the_flow_actor_ratio_is_one_before_the_update(pool):
-    actor = tiny_actor()
+@pytest.mark.parametrize("guidance", [{}, {"cfg_weight": 1.5, "cfg_slope": 0.75}], ids=["unguided", "adaptive"])
+def test_loss_with_the_flow_actor_ratio_is_one_before_the_update(pool, guidance):
+    actor = tiny_actor(**guidance)
     env = SceneBanditEnv(pool, num_scenes=2, group_size=16, image_keys=(keys.BEV,))
     batch = MultiIntentCollector(env, actor, "multi", samples_per_intent=2).next()
     out = MultiIntentGRPOLoss(actor)(batch)

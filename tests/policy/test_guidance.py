@@ -131,3 +131,39 @@ def test_deploy_with_a_slope_changes_requested_decodes_only():
     want = ode_decode(policy, obs, asked[:, None], cfg_weight=w, num_steps=3)[:, 0]
     assert torch.equal(got.trajectory, want)
     assert not torch.allclose(got.trajectory, deploy(policy, obs, cfg_weight=1.5, num_steps=3, intent=asked).trajectory)
+
+
+def test_adaptive_rollouts_store_each_samples_weight_and_replay_with_it():
+    """IntentFlowActor(cfg_slope=α) on a [scenes, K] batch: each sample's stored weight is the rule's, computed
+    here from the classifier on its scene; the replay reproduces the stored path log-probs, and replaying with
+    one weight for all instead does not."""
+    from tensordict import TensorDict
+
+    from dial_trl.policy.actor import IntentFlowActor, check_replay
+
+    policy = tiny_policy()
+    torch.manual_seed(3)
+    scenes, k = 3, 4
+    obs = tiny_obs(scenes)
+    td = TensorDict(
+        {key: v[:, None].expand(scenes, k, *v.shape[1:]).clone() for key, v in obs.items()}, batch_size=[scenes, k]
+    )
+    td[keys.INTENT] = torch.tensor([[0, 3, 5, 7], [1, 1, 2, 6], [4, 0, 7, NULL_INTENT]])[..., None]
+    actor = IntentFlowActor(
+        policy, "cps", noise_level=0.5, num_steps=4, cfg_weight=1.0, cfg_slope=2.0, share_prefix=True
+    )
+    td = actor(td, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        logits = policy.intent_logits(policy.encode(obs))
+    want = adaptive_cfg_weight(logits, td[keys.INTENT][..., 0], 1.0, 2.0)
+    assert torch.allclose(td[keys.CFG_WEIGHT], want, atol=1e-6)
+    assert len(set(td[keys.CFG_WEIGHT].reshape(-1).tolist())) > 2  # the weights differ between samples
+    assert check_replay(actor, td, tolerance=1e-5) <= 1e-5
+    flat = td.clone()
+    flat[keys.CFG_WEIGHT] = torch.full_like(flat[keys.CFG_WEIGHT], float(want.mean()))
+    with torch.no_grad():
+        assert float((actor.replay_step_log_prob(flat) - td[keys.STEP_LOG_PROB]).abs().max()) > 1e-3
+    # slope 0 writes the one fixed weight, as before
+    fixed = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=4, cfg_weight=1.5, share_prefix=True)
+    out = fixed(td.clone(), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out[keys.CFG_WEIGHT], torch.full((scenes, k), 1.5))
