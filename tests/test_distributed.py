@@ -62,6 +62,7 @@ def test_sft_two_processes_give_the_one_process_weights(tmp_path, smoke_benchmar
     got, ref = _metrics_by_step(tmp_path / "two"), _metrics_by_step(tmp_path / "one")
     evals = [k for k in ref[4] if k.startswith("eval/") and ref[4][k] == ref[4][k]]  # (NaN: an absent intent)
     assert "eval/rfs/full" in evals and "eval/adherence/w1.5/overall" in evals
+    assert "eval/adherence-a0.75/w1.5/overall" in evals  # the intent-adaptive weight's, sharded the same way
     for k in evals:
         assert got[4][k] == pytest.approx(ref[4][k], rel=1e-4, abs=1e-6), k
 
