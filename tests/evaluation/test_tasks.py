@@ -34,6 +34,7 @@ def setup(smoke_benchmark, tmp_path):
         EvalTask("diversity", a, SETTINGS),
         EvalTask("diversity-null", b, SETTINGS),
         EvalTask("adherence", a, SETTINGS),
+        EvalTask("adherence-adaptive", a, {**SETTINGS, "cfg_weight": 1.5, "cfg_slope": 0.75}),
     ]
     return pool, tasks, tmp_path
 
@@ -90,3 +91,18 @@ def test_a_task_states_what_it_needs():
         EvalTask("proposals-gt", "a.pt", SETTINGS)
     with pytest.raises(ValueError, match=r"needs \['num_steps'\]"):
         EvalTask("diversity", "a.pt", {"benchmark": "x"})
+    with pytest.raises(ValueError, match=r"needs \['cfg_slope'\]"):
+        EvalTask("adherence-adaptive", "a.pt", {**SETTINGS, "cfg_weight": 1.5})
+
+
+def test_the_adaptive_adherence_task_is_intent_adherence_under_its_slope(setup):
+    from dial_trl.evaluation.adherence import Adherence, intent_adherence
+
+    pool, tasks, _ = setup
+    task = tasks[-1]
+    policy = policy_from_checkpoint(task.ckpt)[0]
+    got = Adherence.from_state(task.compute(policy, pool))
+    want = intent_adherence(policy, pool, cfg_weights=(1.5,), num_steps=3, cfg_slope=0.75, all_intents=False)[1.5]
+    assert got.cfg_slope == 0.75 and got.counts == want.counts
+    assert got.metrics() == pytest.approx(want.metrics(), nan_ok=True)
+    assert "adherence-a0.75/w1.5/non_logged" in got.metrics()
