@@ -218,6 +218,23 @@ def _mean(values: Sequence[float]) -> float:
     return sum(v) / len(v) if v else float("nan")
 
 
+def _targets(non_logged: float, logged: float, d1: float, rfs_change: float) -> str:
+    """ "all", or "missed: …" naming the :data:`SFT_TARGETS` these means miss (``rfs_change``: the lower of the
+    held-out and full-pool RFS differences from the default row)."""
+    missed = [
+        label
+        for label, value, target in (
+            ("non-logged", non_logged, SFT_TARGETS["non_logged"]),
+            ("logged", logged, SFT_TARGETS["logged"]),
+            ("D1", d1, SFT_TARGETS["d1"]),
+            ("RFS", rfs_change, -SFT_TARGETS["rfs_loss"]),
+        )
+        # 1e-9: a mean of 0.95, 0.94, 0.96 is 0.95 to round-off and meets 95%; NaN (no default row) never meets
+        if not value >= target - 1e-9
+    ]
+    return "all" if not missed else "missed: " + ", ".join(missed)
+
+
 def sft_ablation_section(inp: ReportInputs) -> list[str]:
     """What was tried to make the intent steer (issue #19): every row's final evaluation (its own log: adherence
     per CFG weight, deployment RFS) and D1 of its final checkpoint, mean ± std over its seeds, against the targets."""
@@ -249,29 +266,16 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         d_held = _mean(held) - _mean(values(base, HELD_OUT)) if base else float("nan")
         d_full = _mean(full) - _mean(values(base, "eval/rfs/full")) if base else float("nan")
         rfs_change = min(d_held, d_full) if base else float("nan")
-
-        def missed(non_logged: float, logged: float, d1: float = _mean(d1), rfs_change: float = rfs_change) -> str:
-            out = [
-                label
-                for label, value, target in (
-                    ("non-logged", non_logged, SFT_TARGETS["non_logged"]),
-                    ("logged", logged, SFT_TARGETS["logged"]),
-                    ("D1", d1, SFT_TARGETS["d1"]),
-                    ("RFS", rfs_change, -SFT_TARGETS["rfs_loss"]),
-                )
-                # 1e-9: a mean of 0.95, 0.94, 0.96 is 0.95 to round-off and meets 95%; NaN (no default row) misses
-                if not value >= target - 1e-9
+        ada_cells = []  # under the intent-adaptive weight: the same RFS and D1, its own adherence
+        if adaptive and ada:
+            ada_nl, ada_logged = [a.non_logged for a in ada], [a.logged for a in ada]
+            ada_cells = [
+                mean_spread([100 * x for x in ada_nl], 1),
+                mean_spread([100 * x for x in ada_logged], 1),
+                _targets(_mean(ada_nl), _mean(ada_logged), _mean(d1), rfs_change),
             ]
-            return "all" if not out else "missed: " + ", ".join(out)
-
-        ada_cells = (
-            [
-                mean_spread([100 * a.non_logged for a in ada], 1) if ada else "n/a",
-                mean_spread([100 * a.logged for a in ada], 1) if ada else "n/a",
-            ]
-            if adaptive
-            else []
-        )
+        elif adaptive:
+            ada_cells = ["n/a"] * 3
         rows.append(
             [
                 name,
@@ -283,13 +287,8 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
                 mean_spread(held),
                 mean_spread(full),
                 f"{d_held:+.3f} / {d_full:+.3f}" if name != "default" else "--",
-                missed(_mean(nl15), _mean(logged)),
+                _targets(_mean(nl15), _mean(logged), _mean(d1), rfs_change),
                 *ada_cells,
-                *(
-                    [missed(_mean([a.non_logged for a in ada]), _mean([a.logged for a in ada])) if ada else "n/a"]
-                    if adaptive
-                    else []
-                ),
             ]
         )
     head = [
