@@ -52,6 +52,7 @@ from dial_trl.evaluation.adherence import console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
+from dial_trl.policy.model import KERNELS, KERNELS_HELP
 from dial_trl.precision import PRECISIONS
 from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
 from dial_trl.run_loop import TrainingRun
@@ -208,6 +209,7 @@ class GRPOConfig:
         "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)",
         choices=PRECISIONS,
     )
+    kernels: str = option("exact", KERNELS_HELP, choices=KERNELS)
     run: GRPORunConfig = group(GRPORunConfig)
     init: InitConfig = group(InitConfig)
     groups: GroupsConfig = group(GroupsConfig)
@@ -320,7 +322,7 @@ def main(argv: list[str] | None = None) -> Path:
         rank=dist.rank,
         world_size=dist.world_size,
     )
-    policy.to(dist.device).set_precision(cfg.precision)
+    policy.to(dist.device).set_precision(cfg.precision).set_kernels(cfg.kernels)
     sampler = cfg.sampler
     actor = IntentFlowActor(
         policy,

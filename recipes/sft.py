@@ -41,7 +41,7 @@ from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.intents import ambiguous_labels
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
 from dial_trl.policy.guidance import ADAPTIVE_SLOPE
-from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING
+from dial_trl.policy.model import CONDITIONINGS, KERNELS, KERNELS_HELP, RECIPE_CONDITIONING
 from dial_trl.precision import PRECISIONS
 from dial_trl.run_loop import TrainingRun
 from dial_trl.training import (
@@ -186,6 +186,7 @@ class SFTConfig:
         "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)",
         choices=PRECISIONS,
     )
+    kernels: str = option("exact", KERNELS_HELP, choices=KERNELS)
     run: RunConfig = group(RunConfig)
     data: DataConfig = group(DataConfig)
     model: ModelConfig = group(ModelConfig)
@@ -261,7 +262,7 @@ def main(argv: list[str] | None = None) -> Path:
     # Model, loss, optimizer (DIAL §3.1).
     model_config = {**dataclasses.asdict(cfg.model), "image_keys": list(cfg.data.image_keys)}
     policy = make_policy(model_config, fit_normalizer(train))  # the statistics of what it trains on
-    policy.set_precision(cfg.precision)
+    policy.set_precision(cfg.precision).set_kernels(cfg.kernels)
     loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))
     policy.to(dist.device)
     train_loss = loss_fn

@@ -4,7 +4,8 @@
 
 Prints trajectories/s for sampling K x B rollouts (prefix encoded once per scene), replay throughput, and the
 FLOP/s each achieves (counted with torch.utils.flop_counter) against a plain torch matmul of the flow head's
-shapes measured in the same run.
+shapes measured in the same run — for the flow head's default ``exact`` kernels and, on the same model and
+rollouts, its ``fused`` ones (``FlowPolicy.set_kernels``; the additive head has no such kernels).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from dial_trl import keys
 from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.policy.actor import IntentFlowActor
-from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING, FlowPolicy
+from dial_trl.policy.model import CONDITIONINGS, KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 
 
@@ -77,15 +78,18 @@ def main() -> None:
         with torch.no_grad():
             return actor(td.clone())
 
-    sampled = sample()
-
     def replay():
         lp = actor.get_dist(sampled).log_prob(sampled[keys.ACTION])
         lp.sum().backward()
         policy.zero_grad(set_to_none=True)
 
-    t_sample, t_replay = timed(sample, args.repeats), timed(replay, args.repeats)
-    f_sample, f_replay = flops(sample), flops(replay)
+    kernels = KERNELS if args.conditioning != "additive" else ("exact",)
+    figures = {}
+    for kernel in kernels:
+        policy.set_kernels(kernel)
+        sampled = sample()
+        t_sample, t_replay = timed(sample, args.repeats), timed(replay, args.repeats)
+        figures[kernel] = (t_sample, t_replay, flops(sample), flops(replay))
     # A plain matmul with the flow head's dominant shape: (tokens x dim) @ (dim x 4 dim).
     a, w = torch.randn(n * keys.FUTURE_STEPS, args.dim), torch.randn(args.dim, 4 * args.dim)
     t_mm = timed(lambda: a @ w, max(args.repeats, 10))
@@ -94,24 +98,36 @@ def main() -> None:
         f"flow actor benchmark: B={b} scenes x K={k} rollouts, {args.steps} CPS steps, dim {args.dim}, "
         f"{sum(q.numel() for q in policy.parameters()) / 1e6:.2f} M params, {torch.get_num_threads()} threads"
     )
-    print(
-        f"  sampling (with path log-prob): {t_sample * 1e3:8.1f} ms  {n / t_sample:9.0f} traj/s  "
-        f"{f_sample / t_sample / 1e9:6.1f} GFLOP/s  ({f_sample / t_sample / mm_flops:.2f}x matmul)"
-    )
-    print(
-        f"  replay forward + backward    : {t_replay * 1e3:8.1f} ms  {n / t_replay:9.0f} traj/s  "
-        f"{f_replay / t_replay / 1e9:6.1f} GFLOP/s  ({f_replay / t_replay / mm_flops:.2f}x matmul)"
-    )
+    for kernel, (t_sample, t_replay, f_sample, f_replay) in figures.items():
+        print(
+            f"  [{kernel}] sampling (with path log-prob): {t_sample * 1e3:8.1f} ms  {n / t_sample:9.0f} traj/s  "
+            f"{f_sample / t_sample / 1e9:6.1f} GFLOP/s  ({f_sample / t_sample / mm_flops:.2f}x matmul)"
+        )
+        print(
+            f"  [{kernel}] replay forward + backward    : {t_replay * 1e3:8.1f} ms  {n / t_replay:9.0f} traj/s  "
+            f"{f_replay / t_replay / 1e9:6.1f} GFLOP/s  ({f_replay / t_replay / mm_flops:.2f}x matmul)"
+        )
     print(f"  plain matmul {tuple(a.shape)} @ {tuple(w.shape)}: {mm_flops / 1e9:6.1f} GFLOP/s (reference)")
+    if "fused" in figures:
+        print(f"  replay time, fused / exact kernels: {figures['fused'][1] / figures['exact'][1]:.3f}x")
     if args.json:
         shape = f"{b} x K = {k}, {args.steps} CPS steps"
+        t_sample, t_replay, f_sample, f_replay = figures["exact"]
         results = [
             result(f"sampling with path log-prob, {shape}", n / t_sample, "traj/s"),
             result("sampling FLOP/s / matmul FLOP/s", f_sample / t_sample / mm_flops, "x"),
             result(f"replay forward + backward, {shape}", n / t_replay, "traj/s"),
             result("replay FLOP/s / matmul FLOP/s", f_replay / t_replay / mm_flops, "x"),
-            result("plain matmul of the head's shape", mm_flops / 1e9, "GFLOP/s"),
         ]
+        if "fused" in figures:
+            ft_sample, ft_replay, _, _ = figures["fused"]
+            results += [
+                result("sampling, fused kernels", n / ft_sample, "traj/s"),
+                result("replay forward + backward, fused kernels", n / ft_replay, "traj/s"),
+                result("replay FLOP/s / matmul FLOP/s, fused kernels", f_replay / ft_replay / mm_flops, "x"),
+                result("replay time, fused / exact kernels", ft_replay / t_replay, "x"),
+            ]
+        results.append(result("plain matmul of the head's shape", mm_flops / 1e9, "GFLOP/s"))
         write_record(args.json, make_record("actor", results, vars(args)))
 
 

@@ -22,6 +22,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from dial_trl import keys
@@ -101,14 +102,101 @@ class SceneEncoder(nn.Module):
         return self.norm(self.encoder(torch.cat(tokens, dim=1)))
 
 
+#: How the adaLN suffix blocks compute (:meth:`FlowPolicy.set_kernels`): ``exact`` gives PyTorch's
+#: ``nn.MultiheadAttention`` results bit for bit; ``fused`` lays the attention out batch-first and fuses the
+#: modulation into ``addcmul`` — faster where gradients flow, and equal to ``exact`` to float rounding only.
+KERNELS = ("exact", "fused")
+#: The recipes' ``--kernels`` help.
+KERNELS_HELP = (
+    "flow-head attention and adaLN modulation kernels: 'exact' (nn.MultiheadAttention's numbers bit for bit, so "
+    "committed runs and reports reproduce) or 'fused' (batch-first attention, addcmul modulation: faster training "
+    "and replay, equal to 'exact' to float rounding only; dial_trl/policy/model.py, reports/perf.md)"
+)
+
+
+def _module_decides(attn: nn.MultiheadAttention, query: torch.Tensor, kv: torch.Tensor) -> bool:
+    """Whether to call the module itself: its fused inference path might apply (self-attention in eval mode with
+    nothing requiring a gradient), or it is configured in a way :func:`multihead_attention` does not reproduce."""
+    if not attn.batch_first or not attn._qkv_same_embed_dim or attn.bias_k is not None or attn.add_zero_attn:
+        return True
+    if kv is not query or attn.training or torch.is_autocast_enabled():
+        return False
+    return not (torch.is_grad_enabled() and (query.requires_grad or any(p.requires_grad for p in attn.parameters())))
+
+
+def multihead_attention(
+    attn: nn.MultiheadAttention, query: torch.Tensor, kv: torch.Tensor, *, kernels: str = "exact"
+) -> torch.Tensor:
+    """``attn(query, kv, kv, need_weights=False)[0]`` of a batch-first module without masks, with less memory
+    traffic where gradients flow.
+
+    ``kernels="exact"``: bit for bit PyTorch's result, outputs and gradients. PyTorch's general path packs the
+    q/k/v projections into one ``.contiguous()`` copy and takes it apart with ``select``, whose backward
+    zero-fills a buffer the size of all three projections for each of q, k and v; here the same packed copy is
+    taken apart with ``unbind`` (one stack backward), and every matmul sees the same operands in the same
+    (token-major) row order, so every reduction rounds as before (``tests/policy/test_model.py``).
+
+    ``kernels="fused"``: the projections stay batch-first and are split as strided views — no transposes or
+    packed copies at all. The matmuls then reduce weight gradients over rows in another order: results agree with
+    ``exact`` to float rounding (~1e-6 relative), not bit for bit.
+
+    Where PyTorch would take its fused inference path (self-attention, eval mode, nothing requiring a gradient)
+    the module is called in both modes, so inference decodes are unchanged.
+    """
+    if kernels not in KERNELS:
+        raise ValueError(f"kernels must be one of {KERNELS}, got {kernels!r}")
+    if _module_decides(attn, query, kv):
+        return attn(query, kv, kv, need_weights=False)[0]
+    n, length, e = query.shape
+    heads = attn.num_heads
+    head_dim = e // heads
+    weight, bias = attn.in_proj_weight, attn.in_proj_bias
+    w_q, w_kv = weight.split([e, 2 * e])
+    b_q, b_kv = bias.split([e, 2 * e]) if bias is not None else (None, None)
+    dropout = attn.dropout if attn.training else 0.0
+    if kernels == "fused":
+        if kv is query:
+            q, k, v = F.linear(query, weight, bias).view(n, length, 3, heads, head_dim).unbind(2)
+        else:
+            q = F.linear(query, w_q, b_q).view(n, length, heads, head_dim)
+            k, v = F.linear(kv, w_kv, b_kv).view(n, kv.shape[1], 2, heads, head_dim).unbind(2)
+        out = F.scaled_dot_product_attention(*(z.transpose(1, 2) for z in (q, k, v)), None, dropout)
+        return F.linear(out.transpose(1, 2).reshape(n, length, e), attn.out_proj.weight, attn.out_proj.bias)
+
+    def per_head(z: torch.Tensor) -> torch.Tensor:  # [S, N, E] → [N, H, S, head_dim], PyTorch's view chain
+        s = z.shape[0]
+        return z.view(s, n * heads, head_dim).transpose(0, 1).view(n, heads, s, head_dim)
+
+    def split(proj: torch.Tensor, parts: int) -> tuple[torch.Tensor, ...]:
+        # [S, N, parts·E] → parts × [N, H, S, head_dim] through PyTorch's contiguous [parts, S, N, E] layout, so
+        # that the gradients land in the same memory order and reduce in the same order
+        s = proj.shape[0]
+        packed = proj.view(s, n, parts, e).permute(2, 0, 1, 3).contiguous()
+        return tuple(per_head(z) for z in packed.unbind(0))
+
+    q_in = query.transpose(1, 0)  # token-major, as PyTorch lays it out
+    if kv is query:
+        q, k, v = split(F.linear(q_in, weight, bias), 3)
+    else:
+        q = per_head(F.linear(q_in, w_q, b_q))
+        k, v = split(F.linear(kv.transpose(1, 0), w_kv, b_kv), 2)
+    out = F.scaled_dot_product_attention(q, k, v, None, dropout)
+    out = F.linear(out.permute(2, 0, 1, 3).contiguous().view(length * n, e), attn.out_proj.weight, attn.out_proj.bias)
+    return out.view(length, n, e).transpose(1, 0)
+
+
 class AdaLNBlock(nn.Module):
     """A suffix block modulated by the conditioning (DiT's adaLN-Zero, as in pi0.5's action expert): from
     c = time + intent embedding, per-block shift/scale/gate of the self-attention, cross-attention (to the prefix)
     and MLP sub-layers, ``h ← h + g · f(LN(h)·(1 + s) + b)``. Gates start at zero, so each block starts as the
-    identity and the intent acts on every layer rather than once at the input."""
+    identity and the intent acts on every layer rather than once at the input.
 
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+    ``kernels``: :data:`KERNELS` — ``fused`` also computes both multiply-adds with ``torch.addcmul`` (one rounding
+    instead of two)."""
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0, *, kernels: str = "exact"):
         super().__init__()
+        self.kernels = kernels
         self.norms = nn.ModuleList([nn.LayerNorm(dim, elementwise_affine=False) for _ in range(3)])
         self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
@@ -119,15 +207,19 @@ class AdaLNBlock(nn.Module):
 
     def forward(self, h: torch.Tensor, cond: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         mods = self.modulation(cond).unsqueeze(1).chunk(9, dim=-1)
+        kernels = self.kernels
         for i, f in enumerate(
             (
-                lambda z: self.self_attn(z, z, z, need_weights=False)[0],
-                lambda z: self.cross_attn(z, prefix, prefix, need_weights=False)[0],
+                lambda z: multihead_attention(self.self_attn, z, z, kernels=kernels),
+                lambda z: multihead_attention(self.cross_attn, z, prefix, kernels=kernels),
                 self.mlp,
             )
         ):
             shift, scale, gate = mods[3 * i : 3 * i + 3]
-            h = h + gate * f(self.norms[i](h) * (1 + scale) + shift)
+            if kernels == "fused":
+                h = torch.addcmul(h, gate, f(torch.addcmul(shift, self.norms[i](h), 1 + scale)))
+            else:
+                h = h + gate * f(self.norms[i](h) * (1 + scale) + shift)
         return h
 
 
@@ -246,6 +338,21 @@ class FlowPolicy(nn.Module):
         """``"fp32"`` (default) or ``"bf16"``: the network's matmuls under bf16 autocast, its outputs float32
         (:mod:`dial_trl.precision`). Not part of the state dict: a run's config sets it."""
         self.precision = check_precision(precision)
+        return self
+
+    @property
+    def kernels(self) -> str:
+        blocks = getattr(self.head, "blocks", None)
+        return blocks[0].kernels if blocks else "exact"
+
+    def set_kernels(self, kernels: str) -> FlowPolicy:
+        """How the adaLN flow-head blocks compute (:data:`KERNELS`): ``"exact"`` (default; PyTorch's attention
+        results bit for bit) or ``"fused"`` (faster training and replay, equal to float rounding only). Not part of
+        the state dict: a run's config sets it. The additive head has no such blocks and ignores it."""
+        if kernels not in KERNELS:
+            raise ValueError(f"kernels must be one of {KERNELS}, got {kernels!r}")
+        for block in getattr(self.head, "blocks", ()):
+            block.kernels = kernels
         return self
 
     def _run(self, module: nn.Module, *args: object) -> torch.Tensor:

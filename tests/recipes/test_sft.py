@@ -423,3 +423,41 @@ def test_checkpoints_load_with_weights_only(tmp_path, smoke_benchmark, load_reci
     signal.signal(signal.SIGINT, old)
     payload = torch.load(path, weights_only=True)
     assert {"model", "optimizer", "scheduler", "rng", "config", "step", "model_config"} <= set(payload)
+
+
+def test_fused_kernels_are_recorded_train_to_rounding_of_exact_and_cannot_be_mixed_on_resume(
+    tmp_path, smoke_benchmark, load_recipe
+):
+    """--kernels fused on the adaLN head: the run's config says so, its losses equal the exact kernels' to float
+    rounding but not bit for bit (the first is bit-equal: adaLN-Zero blocks start as the identity), and resuming
+    it under other kernels is refused."""
+    sft = load_recipe("sft")
+    common = [
+        "--data.dataset",
+        str(smoke_benchmark),
+        *TINY,
+        "--model.conditioning",
+        "adaln",
+        "--eval.every",
+        "1000",
+        "--eval.adherence_weights",
+        "[]",
+        "--eval.adherence_slopes",
+        "[]",
+        "--run.log_every",
+        "1",
+        "--optim.warmup_steps",
+        "1",
+        "--optim.steps",
+        "4",
+    ]
+    losses = {}
+    for kernels in ("exact", "fused"):
+        run_dir = tmp_path / kernels
+        sft.main([*common, "--kernels", kernels, "--run.dir", str(run_dir)])
+        assert json.loads((run_dir / "config.json").read_text())["kernels"] == kernels
+        losses[kernels] = [r["losses/flow"] for r in read_metrics(run_dir) if "losses/flow" in r]
+    assert losses["exact"][0] == losses["fused"][0] and losses["exact"][-1] != losses["fused"][-1]
+    assert losses["fused"] == pytest.approx(losses["exact"], rel=1e-5)
+    with pytest.raises(SystemExit):
+        sft.main([*common, "--kernels", "exact", "--run.dir", str(tmp_path / "fused"), "--run.resume", "true"])
