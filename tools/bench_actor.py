@@ -83,17 +83,27 @@ def main() -> None:
         lp.sum().backward()
         policy.zero_grad(set_to_none=True)
 
+    # A plain matmul with the flow head's dominant shape, (tokens x dim) @ (dim x 4 dim), timed before and after
+    # every workload: its rate moves by up to 2x between processes on a shared machine, so the ratios use the
+    # median of all those readings.
+    a, w = torch.randn(n * keys.FUTURE_STEPS, args.dim), torch.randn(args.dim, 4 * args.dim)
+    mm_rates = []
+
+    def reference() -> None:
+        mm_rates.append(2 * a.shape[0] * a.shape[1] * w.shape[1] / timed(lambda: a @ w, max(args.repeats, 10)))
+
     kernels = KERNELS if args.conditioning != "additive" else ("exact",)
     figures = {}
+    reference()
     for kernel in kernels:
         policy.set_kernels(kernel)
         sampled = sample()
-        t_sample, t_replay = timed(sample, args.repeats), timed(replay, args.repeats)
+        t_sample = timed(sample, args.repeats)
+        reference()
+        t_replay = timed(replay, args.repeats)
+        reference()
         figures[kernel] = (t_sample, t_replay, flops(sample), flops(replay))
-    # A plain matmul with the flow head's dominant shape: (tokens x dim) @ (dim x 4 dim).
-    a, w = torch.randn(n * keys.FUTURE_STEPS, args.dim), torch.randn(args.dim, 4 * args.dim)
-    t_mm = timed(lambda: a @ w, max(args.repeats, 10))
-    mm_flops = 2 * a.shape[0] * a.shape[1] * w.shape[1] / t_mm
+    mm_flops = sorted(mm_rates)[len(mm_rates) // 2]
     print(
         f"flow actor benchmark: B={b} scenes x K={k} rollouts, {args.steps} CPS steps, dim {args.dim}, "
         f"{sum(q.numel() for q in policy.parameters()) / 1e6:.2f} M params, {torch.get_num_threads()} threads"
@@ -107,7 +117,10 @@ def main() -> None:
             f"  [{kernel}] replay forward + backward    : {t_replay * 1e3:8.1f} ms  {n / t_replay:9.0f} traj/s  "
             f"{f_replay / t_replay / 1e9:6.1f} GFLOP/s  ({f_replay / t_replay / mm_flops:.2f}x matmul)"
         )
-    print(f"  plain matmul {tuple(a.shape)} @ {tuple(w.shape)}: {mm_flops / 1e9:6.1f} GFLOP/s (reference)")
+    print(
+        f"  plain matmul {tuple(a.shape)} @ {tuple(w.shape)}: {mm_flops / 1e9:6.1f} GFLOP/s (reference: median of "
+        f"{len(mm_rates)} readings, {min(mm_rates) / 1e9:.1f} to {max(mm_rates) / 1e9:.1f})"
+    )
     if "fused" in figures:
         print(f"  replay time, fused / exact kernels: {figures['fused'][1] / figures['exact'][1]:.3f}x")
     if args.json:
@@ -128,7 +141,8 @@ def main() -> None:
                 result("replay time, fused / exact kernels", ft_replay / t_replay, "x"),
             ]
         results.append(result("plain matmul of the head's shape", mm_flops / 1e9, "GFLOP/s"))
-        write_record(args.json, make_record("actor", results, vars(args)))
+        details = {"matmul_gflops_readings": [r / 1e9 for r in mm_rates]}
+        write_record(args.json, make_record("actor", results, vars(args), details))
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ from dial_trl.envs.synthetic import synthetic_scenes
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
-from dial_trl.policy.model import RECIPE_CONDITIONING, FlowPolicy
+from dial_trl.policy.model import KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.precision import PRECISIONS
 from dial_trl.training import describe_machine, machine_info
@@ -55,7 +55,7 @@ def timed(fn, device: torch.device, warmup: int, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def sft_rate(device: torch.device, precision: str, seconds: float) -> float:
+def sft_rate(device: torch.device, precision: str, seconds: float, *, kernels: str = "exact") -> float:
     b = 64
     frames = TensorDict(
         {
@@ -69,6 +69,7 @@ def sft_rate(device: torch.device, precision: str, seconds: float) -> float:
         batch_size=[b],
     ).to(device)
     policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device).set_precision(precision)
+    policy.set_kernels(kernels)
     loss_fn = FlowMatchingLoss(policy)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
 
@@ -81,9 +82,10 @@ def sft_rate(device: torch.device, precision: str, seconds: float) -> float:
     return timed(step, device, 3, seconds)
 
 
-def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float) -> float:
+def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float, *, kernels: str = "exact") -> float:
     pool = synthetic_scenes(max(2 * scenes, 8), speed_range=(4.0, 14.0), rater_scores=torch.tensor([9.0, 6.0, 3.0]))
     policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device).set_precision(precision)
+    policy.set_kernels(kernels)
     env = SceneBanditEnv(pool, scenes, 16, device=device)
     actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=10, share_prefix=True)
     collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=2, seed=0)
@@ -109,27 +111,28 @@ def main() -> None:
     p.add_argument("--scenes", type=int, nargs="+", default=[4, 32], help="GRPO scene groups per iteration")
     p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per figure (after warm-up)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--kernels", default="exact", choices=KERNELS, help="flow-head kernels (FlowPolicy.set_kernels)")
     p.add_argument("--json", default="")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     torch.manual_seed(0)
-    rows = [
-        {"what": "SFT steps/s (batch 64)", "value": sft_rate(device, args.precision, args.seconds), "unit": "steps/s"}
-    ]
+    sft = sft_rate(device, args.precision, args.seconds, kernels=args.kernels)
+    rows = [{"what": "SFT steps/s (batch 64)", "value": sft, "unit": "steps/s"}]
     for s in args.scenes:
-        rate = grpo_rate(device, args.precision, s, args.seconds)
+        rate = grpo_rate(device, args.precision, s, args.seconds, kernels=args.kernels)
         rows.append({"what": f"GRPO iterations/s (K = 16 x {s} scenes)", "value": rate, "unit": "it/s"})
         rows.append({"what": f"GRPO trajectories/s (K = 16 x {s} scenes)", "value": rate * 16 * s, "unit": "traj/s"})
     machine = machine_info()
-    print(f"{device.type}, {args.precision}; {describe_machine(machine)}")
+    print(f"{device.type}, {args.precision}, {args.kernels} kernels; {describe_machine(machine)}")
     for r in rows:
         print(f"  {r['what']:<44} {r['value']:>10.2f}")
     if args.json:
         results = [result(r["what"], r["value"], r["unit"]) for r in rows]
-        details = {"device": str(device), "precision": args.precision}
-        write_record(args.json, make_record(f"device-{device.type}-{args.precision}", results, vars(args), details))
+        details = {"device": str(device), "precision": args.precision, "kernels": args.kernels}
+        name = f"device-{device.type}-{args.precision}" + ("-fused" if args.kernels == "fused" else "")
+        write_record(args.json, make_record(name, results, vars(args), details))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 by phase, for the TorchRL pipeline (SceneBanditEnv + MultiIntentCollector + MultiIntentGRPOLoss) and for the
 same computation written as a minimal plain-PyTorch loop, in the same run. Prints the pipeline's overhead ratio.
 
-    python tools/bench_grpo.py [--iterations 10] [--scenes 4] [--dim 128]
+    python tools/bench_grpo.py [--iterations 10] [--scenes 4] [--dim 128] [--kernels exact|fused]
 
 Synthetic scenes (random observations and raters of the real shapes) are used, so no dataset is needed.
 """
@@ -26,7 +26,7 @@ from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.envs.synthetic import synthetic_scenes
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
-from dial_trl.policy.model import CONDITIONINGS, RECIPE_CONDITIONING, FlowPolicy
+from dial_trl.policy.model import CONDITIONINGS, KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.samplers import replay_step_log_prob, sample_chain
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
@@ -130,11 +130,12 @@ def main() -> None:
         choices=CONDITIONINGS,
         help="flow-head conditioning (default: the one recipes/sft.py trains)",
     )
+    p.add_argument("--kernels", default="exact", choices=KERNELS, help="flow-head kernels (FlowPolicy.set_kernels)")
     p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
     args = p.parse_args()
     torch.manual_seed(0)
     scenes = synthetic_scenes(64)
-    base = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning)
+    base = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning).set_kernels(args.kernels)
     # TorchRL pipeline
     policy_a = copy.deepcopy(base)
     actor = IntentFlowActor(policy_a, "cps", noise_level=0.5, num_steps=args.steps, share_prefix=True)
@@ -171,7 +172,7 @@ def main() -> None:
 
     print(
         f"GRPO iteration benchmark: {args.scenes} scenes x K={args.group}, CPS {args.steps} steps, dim {args.dim}, "
-        f"2 minibatches, {args.iterations} timed iterations, {torch.get_num_threads()} threads"
+        f"2 minibatches, {args.iterations} timed iterations, {torch.get_num_threads()} threads, {args.kernels} kernels"
     )
     print(f"  {'phase':10s} {'TorchRL (s)':>12s} {'plain (s)':>10s} {'ratio':>7s}")
     for key in ("policy", "reward", "update", "total"):
