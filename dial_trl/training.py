@@ -305,6 +305,24 @@ def sft_dataset(payload: dict[str, Any]) -> tuple[str, str]:
     )
 
 
+def checkpoint_dataset(payload: dict[str, Any]) -> str:
+    """Benchmark directory a recipe checkpoint's policy belongs to: an SFT checkpoint's own; a GRPO checkpoint's
+    ``--init.dataset`` when the run set one, else that of the SFT checkpoint it started from (GRPO checkpoints name
+    their SFT checkpoint, not a dataset)."""
+    if payload.get("kind") != "grpo":
+        return sft_dataset(payload)[0]
+    init = payload.get("config", {}).get("init", {})
+    if init.get("dataset"):
+        return str(init["dataset"])
+    sft = payload.get("sft_checkpoint")
+    if not sft or not Path(sft).is_file():
+        raise CheckpointError(
+            f"this GRPO checkpoint's SFT checkpoint {sft!r} is not there (a path relative to where the run started), "
+            "and the run set no --init.dataset: run from that directory"
+        )
+    return sft_dataset(load_checkpoint(sft))[0]
+
+
 def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | Path) -> None:
     """``load_state_dict`` with a one-line error when the checkpoint's model has another architecture."""
     try:

@@ -53,16 +53,14 @@ def main(argv: list[str] | None = None) -> None:
     from dial_trl.evaluation.plots import markdown_table
     from dial_trl.evaluation.rfs_eval import evaluate_on_pool
     from dial_trl.threads import configure_threads
-    from dial_trl.training import policy_from_checkpoint, pool_held_out, sft_dataset
+    from dial_trl.training import checkpoint_dataset, policy_from_checkpoint, pool_held_out
 
     configure_threads(args.threads)
     weights = sorted({*ADHERENCE_WEIGHTS, args.cfg_weight})
     results, rows, confusion = {}, [], {}
     for ckpt in args.checkpoints:
         policy, payload = policy_from_checkpoint(ckpt)
-        bench = load_benchmark(
-            sft_dataset(payload)[0] if payload.get("kind") == "sft" else payload["dataset"], tuple(policy.image_keys)
-        )
+        bench = load_benchmark(checkpoint_dataset(payload), tuple(policy.image_keys))
         pool, held = bench.pool.frames, pool_held_out(bench)
         unconditional = bool(payload.get("unconditional"))
 

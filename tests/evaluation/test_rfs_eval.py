@@ -78,3 +78,35 @@ def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_pa
     two = intent_adherence(policy, frames, cfg_weights=(1.5,), num_steps=3, cfg_slope=2.0)[1.5]
     assert record["adaptive"]["2.0"]["non_logged"] == pytest.approx(two.non_logged, nan_ok=True)
     assert record["adaptive"]["2.0"]["counts"] == two.counts
+
+
+def test_a_grpo_checkpoint_finds_its_benchmark_through_its_sft_checkpoint(smoke_benchmark, tmp_path):
+    """GRPO checkpoints name their SFT checkpoint (and --init.dataset when set), not a dataset: tools/adherence.py
+    used to fail on them with KeyError 'dataset'. The same weights give the same numbers as the SFT checkpoint."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from dial_trl.checkpoint import save_checkpoint
+    from dial_trl.training import CheckpointError, checkpoint_dataset
+
+    torch.manual_seed(0)
+    policy = make_policy(CFG, Normalizer.identity())
+    sft = tmp_path / "sft.pt"
+    save_checkpoint(
+        sft, {"kind": "sft", "model": policy.state_dict(), "model_config": CFG, "dataset": str(smoke_benchmark)}
+    )
+    grpo = tmp_path / "grpo.pt"
+    grpo_payload = {"kind": "grpo", "model": policy.state_dict(), "model_config": CFG, "sft_checkpoint": str(sft)}
+    save_checkpoint(grpo, {**grpo_payload, "config": {"init": {"dataset": ""}}})
+    assert checkpoint_dataset({**grpo_payload, "config": {"init": {"dataset": "elsewhere"}}}) == "elsewhere"
+    assert checkpoint_dataset(grpo_payload) == str(smoke_benchmark)
+    with pytest.raises(CheckpointError, match="SFT checkpoint"):
+        checkpoint_dataset({"kind": "grpo", "sft_checkpoint": str(tmp_path / "gone.pt")})
+    spec = importlib.util.spec_from_file_location("adherence_tool", Path(__file__).parents[2] / "tools/adherence.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = tmp_path / "out.json"
+    tool.main([str(sft), str(grpo), "--num-steps", "2", "--threads", "1", "--json", str(out)])
+    record = json.loads(out.read_text())
+    assert record[str(grpo)]["adherence"] == record[str(sft)]["adherence"]
