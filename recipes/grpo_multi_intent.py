@@ -138,9 +138,9 @@ class SamplerConfig:
         0.0,
         "slope a of the intent-adaptive rollout weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance; ours): "
         "intents the classifier finds unlikely on a scene are guided harder; each sample's weight is stored for "
-        "replay. 0: the fixed weight w (default). Measured with w = 1.5, a = 0.75, multi-intent, two seeds: D1 "
-        "5.69 vs 4.94 m and non-logged adherence 81% vs 76% after 200 iterations, RFS not resolved (reports/README.md, "
-        "session 11)",
+        "replay. 0: the fixed weight w (default). Measured with w = 1.5, a = 0.75, multi-intent, three seeds: D1 "
+        "5.51 vs 4.76 m and non-logged adherence 81% vs 77% after 200 iterations, but full-pool RFS at the selected "
+        "checkpoint 7.74 vs 7.90 (reports/README.md, session 11)",
         ge=0.0,
     )
 
