@@ -102,7 +102,9 @@ def main() -> None:
         reference()
         t_replay = timed(replay, args.repeats)
         reference()
-        figures[kernel] = (t_sample, t_replay, flops(sample), flops(replay))
+        # the kernels run the same matmuls: their FLOPs are counted once, on the first (exact) kernels
+        counted = figures["exact"][2:] if figures else (flops(sample), flops(replay))
+        figures[kernel] = (t_sample, t_replay, *counted)
     mm_flops = sorted(mm_rates)[len(mm_rates) // 2]
     print(
         f"flow actor benchmark: B={b} scenes x K={k} rollouts, {args.steps} CPS steps, dim {args.dim}, "
@@ -133,7 +135,7 @@ def main() -> None:
             result("replay FLOP/s / matmul FLOP/s", f_replay / t_replay / mm_flops, "x"),
         ]
         if "fused" in figures:
-            ft_sample, ft_replay, _, _ = figures["fused"]
+            ft_sample, ft_replay = figures["fused"][:2]
             results += [
                 result("sampling, fused kernels", n / ft_sample, "traj/s"),
                 result("replay forward + backward, fused kernels", n / ft_replay, "traj/s"),

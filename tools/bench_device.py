@@ -68,8 +68,8 @@ def sft_rate(device: torch.device, precision: str, seconds: float, *, kernels: s
         },
         batch_size=[b],
     ).to(device)
-    policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device).set_precision(precision)
-    policy.set_kernels(kernels)
+    policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device)
+    policy.set_precision(precision).set_kernels(kernels)
     loss_fn = FlowMatchingLoss(policy)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
 
@@ -84,8 +84,8 @@ def sft_rate(device: torch.device, precision: str, seconds: float, *, kernels: s
 
 def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float, *, kernels: str = "exact") -> float:
     pool = synthetic_scenes(max(2 * scenes, 8), speed_range=(4.0, 14.0), rater_scores=torch.tensor([9.0, 6.0, 3.0]))
-    policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device).set_precision(precision)
-    policy.set_kernels(kernels)
+    policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device)
+    policy.set_precision(precision).set_kernels(kernels)
     env = SceneBanditEnv(pool, scenes, 16, device=device)
     actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=10, share_prefix=True)
     collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=2, seed=0)

@@ -114,6 +114,12 @@ KERNELS_HELP = (
 )
 
 
+def check_kernels(kernels: str) -> str:
+    if kernels not in KERNELS:
+        raise ValueError(f"kernels must be one of {KERNELS}, got {kernels!r}")
+    return kernels
+
+
 def _module_decides(attn: nn.MultiheadAttention, query: torch.Tensor, kv: torch.Tensor) -> bool:
     """Whether to call the module itself: its fused inference path might apply (self-attention in eval mode with
     nothing requiring a gradient), or it is configured in a way :func:`multihead_attention` does not reproduce."""
@@ -134,7 +140,7 @@ def multihead_attention(
     q/k/v projections into one ``.contiguous()`` copy and takes it apart with ``select``, whose backward
     zero-fills a buffer the size of all three projections for each of q, k and v; here the same packed copy is
     taken apart with ``unbind`` (one stack backward), and every matmul sees the same operands in the same
-    (token-major) row order, so every reduction rounds as before (``tests/policy/test_model.py``).
+    (token-major) row order, so every reduction rounds as before (``tests/policy/test_attention.py``).
 
     ``kernels="fused"``: the projections stay batch-first and are split as strided views — no transposes or
     packed copies at all. The matmuls then reduce weight gradients over rows in another order: results agree with
@@ -143,8 +149,7 @@ def multihead_attention(
     Where PyTorch would take its fused inference path (self-attention, eval mode, nothing requiring a gradient)
     the module is called in both modes, so inference decodes are unchanged.
     """
-    if kernels not in KERNELS:
-        raise ValueError(f"kernels must be one of {KERNELS}, got {kernels!r}")
+    check_kernels(kernels)
     if _module_decides(attn, query, kv):
         return attn(query, kv, kv, need_weights=False)[0]
     n, length, e = query.shape
@@ -196,7 +201,7 @@ class AdaLNBlock(nn.Module):
 
     def __init__(self, dim: int, heads: int, dropout: float = 0.0, *, kernels: str = "exact"):
         super().__init__()
-        self.kernels = kernels
+        self.kernels = check_kernels(kernels)
         self.norms = nn.ModuleList([nn.LayerNorm(dim, elementwise_affine=False) for _ in range(3)])
         self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
@@ -349,8 +354,7 @@ class FlowPolicy(nn.Module):
         """How the adaLN flow-head blocks compute (:data:`KERNELS`): ``"exact"`` (default; PyTorch's attention
         results bit for bit) or ``"fused"`` (faster training and replay, equal to float rounding only). Not part of
         the state dict: a run's config sets it. The additive head has no such blocks and ignores it."""
-        if kernels not in KERNELS:
-            raise ValueError(f"kernels must be one of {KERNELS}, got {kernels!r}")
+        check_kernels(kernels)
         for block in getattr(self.head, "blocks", ()):
             block.kernels = kernels
         return self
