@@ -6,12 +6,14 @@ an older or different build are never mixed into a report. A finished run is reu
 for now (:func:`settings_check`; an unfinished one is checked by its recipe on resume): a report whose arguments
 changed never shows old runs under its new commands.
 
-:func:`run_recipes` runs independent trainings side by side (``jobs`` at a time). Each then gets
-``cpus // jobs`` torch threads (``--run.threads``, unless its arguments set it) so that the processes never
-oversubscribe the cores, and writes its output to a log file instead of the terminal. On the project's 2-core
-machines two 1-thread trainings side by side make about twice the progress of one 2-thread training
-(``reports/perf.md``); a 1-thread run is not bit-identical to a 2-thread one (other reduction order in the
-matmuls), so ``jobs`` is part of what a report records.
+:func:`run_recipes` runs trainings side by side (``jobs`` at a time). Each then gets ``cpus // jobs`` torch
+threads (``--run.threads``, unless its arguments set it) so that the processes never oversubscribe the cores, and
+writes its output to a log file instead of the terminal. A run may name the runs it needs finished first
+(``RecipeRun.after``: a GRPO run its SFT run); a free slot goes to the first run that is ready, so one driver
+call can queue both stages without a core idling at the stage boundary. On the project's 2-core machines two
+1-thread trainings side by side make about twice the progress of one 2-thread training (``reports/perf.md``); a
+1-thread run is not bit-identical to a 2-thread one (other reduction order in the matmuls), so ``jobs`` is part
+of what a report records.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -128,13 +129,15 @@ def run_recipe(
 class RecipeRun:
     """One training a driver needs: ``recipes/<script> <args> --run.dir <run_dir>``, finished once ``done`` holds
     for its last checkpoint's payload (e.g. ``lambda p: p["step"] >= 2000``); with ``differs``
-    (:func:`settings_check`), a finished run is reused only if it finds no difference."""
+    (:func:`settings_check`), a finished run is reused only if it finds no difference. ``after`` names the runs
+    (their :attr:`name`) that must have finished before this one starts, e.g. the SFT run a GRPO run starts from."""
 
     script: str
     run_dir: Path
     args: tuple[str, ...]
     done: Callable[[dict[str, Any]], bool]
     differs: Differs | None = None
+    after: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -161,9 +164,13 @@ def run_recipes(
     ``jobs = 1`` runs them one after another in this terminal, exactly as :func:`run_recipe` does. With
     ``jobs > 1`` they run side by side, each with :func:`threads_per_job` torch threads (unless its arguments
     set ``--run.threads``) and its output in ``<log_dir>/<group>-<run>.log``; a line is printed as each starts
-    and ends. When one fails, no further run is started, the ones in flight finish (they are resumable anyway),
-    and ``SystemExit`` lists every failure with the end of its log.
+    and ends. A run waits for the runs its ``after`` names; whenever a slot frees, the first run in list order
+    whose prerequisites have all finished starts (so a run that is ready never waits behind one that is not).
+    Prerequisites must be listed before the runs that need them (``ValueError`` otherwise). When one fails, no
+    further run is started, the ones in flight finish (they are resumable anyway), and ``SystemExit`` lists every
+    failure with the end of its log.
     """
+    check_order(runs)
     threads = threads_per_job(jobs)
     if jobs == 1:
         return {
@@ -174,11 +181,9 @@ def run_recipes(
         }
     if log_dir is None:
         raise ValueError("run_recipes with jobs > 1 needs a log_dir for the runs' output")
-    stop, failures, seconds = threading.Event(), {}, {}
+    failures, seconds = {}, {}
 
     def one(r: RecipeRun) -> None:
-        if stop.is_set():
-            return
         args = list(r.args) if THREADS_FLAG in r.args else [*r.args, THREADS_FLAG, str(threads)]
         log = log_dir / f"{r.name.replace('/', '-')}.log"
         try:
@@ -189,10 +194,35 @@ def run_recipes(
                 print(f"[report] finished {r.name} in {seconds[r.name]:.0f} s", flush=True)
         except (RuntimeError, SystemExit) as err:
             failures[r.name] = str(err)
-            stop.set()
 
+    pending, in_flight = list(runs), {}
     with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
-        list(pool.map(one, runs))
+        while pending or in_flight:
+            while not failures and len(in_flight) < jobs:
+                ready = next((r for r in pending if all(name in seconds for name in r.after)), None)
+                if ready is None:
+                    break
+                pending.remove(ready)
+                in_flight[pool.submit(one, ready)] = ready
+            if not in_flight:
+                break  # a failure stopped new starts (listed order guarantees progress otherwise)
+            finished, _ = concurrent.futures.wait(in_flight, return_when=concurrent.futures.FIRST_COMPLETED)
+            for future in finished:
+                del in_flight[future]
+                future.result()  # `one` catches a run's failure; anything else is a bug and surfaces here
     if failures:
         raise SystemExit("[report] trainings failed:\n" + "\n".join(f"- {k}: {v}" for k, v in failures.items()))
     return seconds
+
+
+def check_order(runs: Sequence[RecipeRun]) -> None:
+    """Raise ``ValueError`` unless every name in a run's ``after`` is a run listed before it (names are unique)."""
+    seen: set[str] = set()
+    for r in runs:
+        if r.name in seen:
+            raise ValueError(f"two runs are named {r.name!r}")
+        for need in r.after:
+            if need not in seen:
+                where = "listed after it" if any(o.name == need for o in runs) else "not among the runs"
+                raise ValueError(f"{r.name} runs after {need}, which is {where}")
+        seen.add(r.name)

@@ -235,20 +235,18 @@ def main(argv: list[str] | None = None) -> Path:
         data = Path(sft_cfg.data.dataset)
         sft_runs.append(run)
         commands.append(command(run))
-    logs = root / "logs"
-    spent = run_recipes(sft_runs, data=data, jobs=cfg.jobs, log_dir=logs)
-    timings.update({f"sft-{kind}": spent[r.name] for kind, r in zip(sft_dirs, sft_runs, strict=True)})
     sft_ckpt = sft_dirs["intent"] / CHECKPOINT_DIR / LAST
 
     # 2. GRPO variants, each from the intent SFT checkpoint (the 'none' control from the ordinary one).
     variants: dict[str, list[Path]] = {}
-    stage2_runs = {}  # the GRPO runs, then the SFT ablation's (one queue, side by side)
+    stage2_runs = {}  # the GRPO runs, then the SFT ablation's (queued after the two SFT runs)
     for name, seed, extra in grpo_jobs(cfg):
         d = root / "grpo" / f"{prefix}{name}-s{seed}"
-        start = sft_dirs["uncond"] / CHECKPOINT_DIR / LAST if name == "none" else sft_ckpt
+        origin = sft_runs[1] if name == "none" else sft_runs[0]
+        start = origin.run_dir / CHECKPOINT_DIR / LAST
         args = ["--init.sft_checkpoint", str(start), *extra, *threads, *cfg.grpo_args, "--run.wandb", "false"]
         run, _ = recipe_run("grpo_multi_intent.py", d, args)
-        stage2_runs[f"grpo-{name}-s{seed}"] = run
+        stage2_runs[f"grpo-{name}-s{seed}"] = dataclasses.replace(run, after=(origin.name,))
         commands.append(command(run))
         variants.setdefault(name, []).append(d)
     # The SFT ablation (issue #19): more seeds of the intent recipe and variants of it, queued after the GRPO runs
@@ -263,13 +261,16 @@ def main(argv: list[str] | None = None) -> Path:
                 d = sft_seed_dir(root, prefix, name, seed)
                 ablation.setdefault(name, []).append(d)
                 if d == sft_dirs["intent"]:
-                    continue  # the report's own SFT run, trained above
+                    continue  # the report's own SFT run, queued above
                 args = ["--preset", cfg.sft_preset, *threads, *cfg.sft_args, *row_args]
                 run, _ = recipe_run("sft.py", d, args + (["--seed", str(seed)] if seed else []))
                 stage2_runs[f"sft-{d.name}"] = run
                 commands.append(command(run))
-    spent = run_recipes(list(stage2_runs.values()), data=data, jobs=cfg.jobs, log_dir=logs)
-    timings.update({key: spent[r.name] for key, r in stage2_runs.items()})
+    # One queue for both stages: a GRPO run starts as soon as its SFT run has finished and a slot is free (the
+    # `none` control beside the longer intent SFT run, the ablation's SFT runs whenever nothing else is ready).
+    queue = {**{f"sft-{kind}": r for kind, r in zip(sft_dirs, sft_runs, strict=True)}, **stage2_runs}
+    spent = run_recipes(list(queue.values()), data=data, jobs=cfg.jobs, log_dir=root / "logs")
+    timings.update({key: spent[r.name] for key, r in queue.items()})
 
     # 3. Evaluation on the held-out split, then the report.
     results = evaluate_checkpoints(

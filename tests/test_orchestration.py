@@ -34,6 +34,16 @@ STUB = textwrap.dedent(
             time.sleep(0.05)
     if "--linger" in argv:  # stay in flight a while longer (after the run it waited for has come and gone)
         time.sleep(float(argv[argv.index("--linger") + 1]))
+    if "--during" in argv:  # fail unless the run NAME has started and not yet finished
+        other = marks / argv[argv.index("--during") + 1]
+        while not other.exists():
+            time.sleep(0.05)
+        if other.with_name(other.name + ".done").exists():
+            sys.exit(f"{other.name} had already finished")
+    if "--needs_done" in argv:  # fail unless the run NAME had already finished when this one started
+        if not (marks / (argv[argv.index("--needs_done") + 1] + ".done")).exists():
+            sys.exit("started before the run it needs had finished")
+    (marks / (run_dir.name + ".done")).touch()
     """
 )
 
@@ -46,8 +56,9 @@ def stub(tmp_path):
     marks = tmp_path / "marks"
     marks.mkdir()
 
-    def run(name, *extra):
-        return RecipeRun("stub.py", tmp_path / "runs" / "grp" / name, ("--marks", str(marks), *extra), lambda p: True)
+    def run(name, *extra, after=()):
+        args = ("--marks", str(marks), *extra)
+        return RecipeRun("stub.py", tmp_path / "runs" / "grp" / name, args, lambda p: True, after=after)
 
     return recipes, run, tmp_path
 
@@ -83,6 +94,44 @@ def test_a_failing_job_stops_new_starts_lets_the_others_finish_and_names_its_log
     assert str(tmp / "logs" / "grp-bad.log") in msg
     assert (runs[1].run_dir / "argv.json").exists()  # in flight beside the failure: finished
     assert not runs[2].run_dir.exists()  # never started after it
+
+
+def test_a_run_waits_for_its_prerequisite_while_a_ready_run_takes_the_free_slot(stub):
+    recipes, run, tmp = stub
+    # "second" is listed before "free" but needs "first": "free" takes the second slot at once (it checks that
+    # "first" is still in flight), and "second" starts only after "first" has finished
+    runs = [
+        run("first", "--linger", "3"),
+        run("second", "--needs_done", "first", after=("grp/first",)),
+        run("free", "--during", "first"),
+    ]
+    spent = run_recipes(runs, data=tmp, jobs=2, log_dir=tmp / "logs", recipes_dir=recipes)
+    assert set(spent) == {"grp/first", "grp/second", "grp/free"}
+    # the same queue one at a time keeps the listed order, which respects the prerequisite
+    for r in runs:
+        r.run_dir.rename(r.run_dir.with_name(r.run_dir.name + "-jobs2"))
+    (tmp / "marks" / "first.done").unlink()
+    solo = [runs[0], runs[1]]
+    assert set(run_recipes(solo, data=tmp, jobs=1, recipes_dir=recipes)) == {"grp/first", "grp/second"}
+
+
+def test_a_failed_prerequisite_keeps_its_dependents_from_starting(stub):
+    recipes, run, tmp = stub
+    runs = [run("bad", "--fail"), run("needs_bad", after=("grp/bad",)), run("other", "--linger", "1")]
+    with pytest.raises(SystemExit, match="grp/bad"):
+        run_recipes(runs, data=tmp, jobs=2, log_dir=tmp / "logs", recipes_dir=recipes)
+    assert not runs[1].run_dir.exists()
+
+
+def test_prerequisites_must_be_listed_runs_that_come_first(stub):
+    recipes, run, tmp = stub
+    with pytest.raises(ValueError, match="grp/b runs after grp/a, which is listed after it"):
+        run_recipes([run("b", after=("grp/a",)), run("a")], data=tmp, jobs=2, log_dir=tmp, recipes_dir=recipes)
+    with pytest.raises(ValueError, match="which is not among the runs"):
+        run_recipes([run("b", after=("grp/zz",))], data=tmp, recipes_dir=recipes)
+    with pytest.raises(ValueError, match="two runs are named 'grp/a'"):
+        run_recipes([run("a"), run("a")], data=tmp, recipes_dir=recipes)
+    assert not (tmp / "runs").exists()  # refused before anything started
 
 
 def test_one_job_runs_in_this_terminal_without_a_threads_flag(stub, capfd):
