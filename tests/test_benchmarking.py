@@ -106,3 +106,29 @@ def test_bench_all_runs_a_benchmark_and_rewrites_the_readme_block(tmp_path: Path
     text = readme.read_text()
     assert "stale" not in text and results_table([rec]) in text
     assert "ignoring" in done.stderr and "legacy.json" in done.stderr
+
+
+def test_bench_actor_records_both_references_for_each_batch_size(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "tools/bench_all.py", "--quick", "--only", "actor", "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    figures = {r["what"]: r["value"] for r in read_record(tmp_path / "actor.json")["results"]}
+    # the main shape (--scenes 2) under both kernels, and the extra one (--also-scenes 1) under the exact kernels
+    for what in (
+        "replay FLOP/s / its own matmuls' FLOP/s",
+        "replay FLOP/s / its own matmuls' FLOP/s, fused kernels",
+        "replay FLOP/s / its own matmuls' FLOP/s, 1 scenes",
+        "replay FLOP/s / matmul FLOP/s, 1 scenes",
+        "replay forward + backward, 1 x K = 8, 2 CPS steps",
+    ):
+        assert figures[what] > 0, what
+    # one replay of 2 x 8 rollouts takes its time at its rate: traj/s = 16 / seconds, so the replay time of the
+    # fused kernels over the exact ones is the inverse ratio of their rates
+    assert figures["replay time, fused / exact kernels"] == pytest.approx(
+        figures["replay forward + backward, 2 x K = 8, 2 CPS steps"]
+        / figures["replay forward + backward, fused kernels"]
+    )

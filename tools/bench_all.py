@@ -9,7 +9,7 @@ The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documen
 
 - ``rfs``: the vectorised RFS against a per-frame NumPy loop on the same data;
 - ``actor``: CPS sampling with path log-probs and replay forward + backward, as FLOP/s against a plain matmul of
-  the flow head's shapes;
+  the flow head's dominant shape and against the workload's own matrix products timed as plain matmuls;
 - ``grpo``: one GRPO iteration through env + collector + loss against the same computation as a plain PyTorch
   loop (the TorchRL overhead);
 - ``device``: SFT steps/s and GRPO iterations/s of the default model on this machine's CPU;
@@ -41,7 +41,10 @@ from dial_trl.benchmarking import read_record, replace_block, results_table  # n
 #: name -> (arguments of a full run, arguments of a --quick run)
 BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {
     "rfs": ([], ["--frames", "256", "--loop-frames", "16", "--repeats", "1"]),
-    "actor": ([], ["--scenes", "2", "--group", "8", "--steps", "2", "--dim", "32", "--repeats", "1"]),
+    "actor": (
+        [],
+        ["--scenes", "2", "--also-scenes", "1", "--group", "8", "--steps", "2", "--dim", "32", "--repeats", "1"],
+    ),
     "grpo": ([], ["--iterations", "1", "--scenes", "2", "--steps", "2", "--dim", "32"]),
     "device": (["--device", "cpu", "--seconds", "10"], ["--device", "cpu", "--seconds", "0.5", "--scenes", "1"]),
     "threads": (["--seconds", "8"], ["--seconds", "0.5", "--threads", "1"]),
