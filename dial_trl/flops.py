@@ -118,9 +118,12 @@ def _make(operand: Operand, dtype: torch.dtype) -> torch.Tensor:
     return torch.randn((*shape[:-2], shape[-1], shape[-2]), dtype=dtype).transpose(-1, -2)
 
 
-def matmul_seconds(calls: list[MatmulCall], *, repeats: int = 3, dtype: torch.dtype = torch.float32) -> float:
-    """Seconds the recorded ``calls`` take as plain matmuls: each distinct call is timed ``repeats`` times (after
-    one warm-up call) on fresh operands of its shapes and layouts, and its mean counts once per occurrence."""
+def matmul_seconds(
+    calls: list[MatmulCall], *, repeats: int = 1, min_seconds: float = 0.05, dtype: torch.dtype = torch.float32
+) -> float:
+    """Seconds the recorded ``calls`` take as plain matmuls: each distinct call is run once to warm up, then timed
+    over at least ``repeats`` calls and at least ``min_seconds`` (so that products of microseconds are not read
+    off one call), on fresh operands of its shapes and layouts; its mean counts once per occurrence."""
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     total = 0.0
@@ -133,8 +136,9 @@ def matmul_seconds(calls: list[MatmulCall], *, repeats: int = 3, dtype: torch.dt
                 op = torch.addmm if call.op == "mm" else torch.baddbmm
                 operands.insert(0, torch.randn(call.bias, dtype=dtype))
             op(*operands)
-            t0 = time.perf_counter()
-            for _ in range(repeats):
+            runs, t0 = 0, time.perf_counter()
+            while runs < repeats or time.perf_counter() - t0 < min_seconds:
                 op(*operands)
-            total += count * (time.perf_counter() - t0) / repeats
+                runs += 1
+            total += count * (time.perf_counter() - t0) / runs
     return total

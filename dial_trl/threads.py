@@ -13,6 +13,13 @@ and a run must not depend on what else the machine was doing.
 The knobs: every recipe's ``--threads N`` (default :data:`DEFAULT_THREADS`), and the ``OMP_WAIT_POLICY``
 environment variable, which OpenMP reads once, when torch is first imported: :func:`set_wait_policy` sets it
 (without overriding a value the user set) and must run before ``import torch``.
+
+The same call keeps freed memory in the process (:func:`keep_freed_memory`). glibc's malloc serves every block
+above its mmap threshold (at most 32 MB when it adapts the threshold itself) with a fresh ``mmap`` and unmaps it on
+``free``; torch frees and re-allocates its large activations on every forward and backward pass, so each pass
+page-faults its memory in again. Measured on a replay forward + backward of 64 scenes x K = 16 (activations of
+up to 420 MB; ``reports/perf.md``): 8.2 M page faults and 34 s of system time in a 39 s pass, against 25 k faults
+and 15 s with the thresholds raised. It changes where memory comes from, not what is computed.
 """
 
 from __future__ import annotations
@@ -28,13 +35,15 @@ DEFAULT_WAIT_POLICY = "PASSIVE"
 
 
 def set_wait_policy(policy: str = DEFAULT_WAIT_POLICY) -> str:
-    """Set ``OMP_WAIT_POLICY`` unless the user already did; returns the value in force.
+    """Set ``OMP_WAIT_POLICY`` unless the user already did, and keep freed memory (:func:`keep_freed_memory`);
+    returns the wait policy in force.
 
     Warns when torch is already imported and the variable was not set before: OpenMP has then read its settings
     and the call changes nothing for this process (it still reaches child processes through the environment).
     """
     if policy.upper() not in ("PASSIVE", "ACTIVE"):
         raise ValueError(f"OMP_WAIT_POLICY must be PASSIVE or ACTIVE, got {policy!r}")
+    keep_freed_memory()
     was_set = "OMP_WAIT_POLICY" in os.environ
     value = os.environ.setdefault("OMP_WAIT_POLICY", policy.upper())
     if "torch" in sys.modules and not was_set:
@@ -44,6 +53,33 @@ def set_wait_policy(policy: str = DEFAULT_WAIT_POLICY) -> str:
             stacklevel=2,
         )
     return value
+
+
+#: glibc ``mallopt`` parameters (malloc.h) and the value both get: blocks up to 1 GiB come from the heap, and up to
+#: 1 GiB of free memory at its top is kept rather than returned to the system.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+KEEP_FREED_BYTES = 1 << 30
+
+
+def keep_freed_memory(nbytes: int = KEEP_FREED_BYTES) -> bool:
+    """Raise glibc's mmap and trim thresholds to ``nbytes`` (see the module doc); returns whether they were set.
+
+    A no-op returning False where the C library has no ``mallopt`` (macOS, musl) or refuses the values, and where
+    the user chose their own through ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES``.
+    Takes effect for allocations made after the call, so call it before the large ones (recipes call it at start).
+    """
+    if isinstance(nbytes, bool) or not isinstance(nbytes, int) or not 0 < nbytes < 1 << 31:
+        raise ValueError(f"nbytes must be an integer in (0, 2**31), got {nbytes!r}")
+    if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")):
+        return False
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, nbytes)) and bool(mallopt(_M_TRIM_THRESHOLD, nbytes))
 
 
 def configure_threads(threads: int = DEFAULT_THREADS) -> int:

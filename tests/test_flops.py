@@ -66,9 +66,13 @@ def test_matmul_seconds_times_each_distinct_product_on_operands_of_its_shapes_an
     monkeypatch.setattr(torch, "addmm", addmm)
     plain = MatmulCall("mm", ((5, 3), False), ((3, 4), True))
     biased = MatmulCall("mm", ((5, 3), False), ((3, 4), False), (4,))
-    assert matmul_seconds([plain, biased, plain, plain], repeats=2) > 0
+    assert matmul_seconds([plain, biased, plain, plain], repeats=2, min_seconds=0) > 0
     # one warm-up + 2 timed calls per distinct product, however often it occurs
     assert seen == [("mm", (5, 3), (3, 1), (3, 4), (1, 3))] * 3 + [("addmm", (4,), (5, 3), (3, 4), (4, 1))] * 3
+    # a product of microseconds is timed over many calls until min_seconds have passed
+    seen.clear()
+    matmul_seconds([plain], repeats=1, min_seconds=0.01)
+    assert len(seen) > 10
     with pytest.raises(ValueError, match="repeats must be >= 1"):
         matmul_seconds([plain], repeats=0)
 

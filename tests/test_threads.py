@@ -69,3 +69,46 @@ def test_configure_threads_sets_torch():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+# Allocates a 64 MiB block with malloc, with or without keep_freed_memory() first, and prints how many bytes the
+# block added to glibc's mmapped regions (mallinfo2().hblkhd) and how many are free in its heap once it is freed.
+MALLOC_PROBE = """
+import ctypes, sys
+from dial_trl import threads
+kept = threads.keep_freed_memory() if sys.argv[1] == "keep" else None
+libc = ctypes.CDLL(None)
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in
+                "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost".split()]
+libc.mallinfo2.restype = Info
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
+libc.free.argtypes = (ctypes.c_void_p,)
+before = libc.mallinfo2().hblkhd
+block = libc.malloc(64 << 20)
+mapped = libc.mallinfo2().hblkhd - before
+libc.free(block)
+print(kept, mapped, libc.mallinfo2().fordblks)
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux" or os.confstr("CS_GNU_LIBC_VERSION") is None, reason="glibc only")
+def test_keep_freed_memory_serves_large_blocks_from_the_heap_and_keeps_them():
+    def probe(mode: str) -> list[str]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES"))}
+        done = subprocess.run(
+            [sys.executable, "-c", MALLOC_PROBE, mode], capture_output=True, text=True, env=env, check=True
+        )
+        return done.stdout.split()
+
+    kept, mapped, free_after = probe("keep")
+    assert kept == "True" and int(mapped) == 0 and int(free_after) >= 64 << 20  # heap block, kept when freed
+    kept, mapped, free_after = probe("default")
+    assert kept == "None" and int(mapped) >= 64 << 20 and int(free_after) < 64 << 20  # its own mmap, unmapped
+
+
+def test_keep_freed_memory_leaves_a_users_malloc_settings_alone(monkeypatch):
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "65536")
+    assert threads.keep_freed_memory() is False
+    with pytest.raises(ValueError, match="nbytes must be an integer"):
+        threads.keep_freed_memory(1 << 31)

@@ -84,12 +84,13 @@ def measure(policy: FlowPolicy, b: int, args: argparse.Namespace) -> tuple[dict,
         sampled = sample()
         # the kernels run the same products (FLOPs), in other memory layouts (their plain-matmul time)
         products = {name: record_matmuls(fn) for name, fn in (("sample", sample), ("replay", replay))}
-        own = {name: matmul_seconds(calls) for name, calls in products.items()}
         t_sample = timed(sample, args.repeats)
         reference()
         t_replay = timed(replay, args.repeats)
         reference()
-        own = {name: (t + matmul_seconds(products[name])) / 2 for name, t in own.items()}  # before and after
+        # each distinct product at least once and for at least 50 ms (after a warm-up call): a replay's ~160
+        # products are ~50 distinct ones, so at 64 scenes this pass takes about as long as its matmuls do
+        own = {name: matmul_seconds(calls) for name, calls in products.items()}
         counted = (total_flops(products["sample"]), total_flops(products["replay"]))
         figures[kernel] = (t_sample, t_replay, *counted, own["sample"] / t_sample, own["replay"] / t_replay)
     policy.set_kernels("exact")
