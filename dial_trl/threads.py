@@ -19,7 +19,8 @@ above its mmap threshold (at most 32 MB when it adapts the threshold itself) wit
 ``free``; torch frees and re-allocates its large activations on every forward and backward pass, so each pass
 page-faults its memory in again. Measured on a replay forward + backward of 64 scenes x K = 16 (activations of
 up to 420 MB; ``reports/perf.md``): 8.2 M page faults and 34 s of system time in a 39 s pass, against 25 k faults
-and 15 s with the thresholds raised. It changes where memory comes from, not what is computed.
+and 15 s with the thresholds raised. It changes where memory comes from, not what is computed; it raises peak
+memory (up to half as much again on that replay), and ``DIAL_KEEP_FREED_MEMORY=0`` turns it off.
 """
 
 from __future__ import annotations
@@ -64,12 +65,17 @@ KEEP_FREED_BYTES = 1 << 30
 def keep_freed_memory(nbytes: int = KEEP_FREED_BYTES) -> bool:
     """Raise glibc's mmap and trim thresholds to ``nbytes`` (see the module doc); returns whether they were set.
 
-    A no-op returning False where the C library has no ``mallopt`` (macOS, musl) or refuses the values, and where
-    the user chose their own through ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES``.
-    Takes effect for allocations made after the call, so call it before the large ones (recipes call it at start).
+    A no-op returning False where the C library has no ``mallopt`` (macOS, musl) or refuses the values, where the
+    user chose their own through ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES``, and
+    with ``DIAL_KEEP_FREED_MEMORY=0``. Takes effect for allocations made after the call, so call it before the
+    large ones (recipes call it at start). The price is a higher peak memory: freed blocks stay in the heap, where
+    fragmentation keeps some of them from being reused (measured: +8% peak RSS for the GRPO benchmark, +51% for a
+    64-scene replay, 10.4 → 15.6 GB).
     """
     if isinstance(nbytes, bool) or not isinstance(nbytes, int) or not 0 < nbytes < 1 << 31:
         raise ValueError(f"nbytes must be an integer in (0, 2**31), got {nbytes!r}")
+    if os.environ.get("DIAL_KEEP_FREED_MEMORY", "1") == "0":
+        return False
     if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")):
         return False
     import ctypes

@@ -94,8 +94,9 @@ print(kept, mapped, libc.mallinfo2().fordblks)
 
 @pytest.mark.skipif(sys.platform != "linux" or os.confstr("CS_GNU_LIBC_VERSION") is None, reason="glibc only")
 def test_keep_freed_memory_serves_large_blocks_from_the_heap_and_keeps_them():
-    def probe(mode: str) -> list[str]:
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES"))}
+    def probe(mode: str, **extra: str) -> list[str]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES", "DIAL_KEEP"))}
+        env.update(extra)
         done = subprocess.run(
             [sys.executable, "-c", MALLOC_PROBE, mode], capture_output=True, text=True, env=env, check=True
         )
@@ -105,9 +106,14 @@ def test_keep_freed_memory_serves_large_blocks_from_the_heap_and_keeps_them():
     assert kept == "True" and int(mapped) == 0 and int(free_after) >= 64 << 20  # heap block, kept when freed
     kept, mapped, free_after = probe("default")
     assert kept == "None" and int(mapped) >= 64 << 20 and int(free_after) < 64 << 20  # its own mmap, unmapped
+    kept, mapped, free_after = probe("keep", DIAL_KEEP_FREED_MEMORY="0")  # switched off: glibc's own behaviour
+    assert kept == "False" and int(mapped) >= 64 << 20
 
 
 def test_keep_freed_memory_leaves_a_users_malloc_settings_alone(monkeypatch):
+    monkeypatch.setenv("DIAL_KEEP_FREED_MEMORY", "0")
+    assert threads.keep_freed_memory() is False
+    monkeypatch.delenv("DIAL_KEEP_FREED_MEMORY")
     monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "65536")
     assert threads.keep_freed_memory() is False
     with pytest.raises(ValueError, match="nbytes must be an integer"):
