@@ -9,8 +9,9 @@ products inside each CPU flash-attention call: ``Q·Kᵀ`` and ``A·V`` forward,
 zero; here they count, with the same formula. A product of ``[b, m, k] × [b, k, n]`` is ``2·b·m·k·n`` FLOPs.
 Convolutions are not recorded (in the flow policy, its image tokenizer: about 0.1% of a replay's FLOPs).
 
-:func:`matmul_seconds` times each distinct product once as a plain call of the same op on fresh operands of the
-same shapes and layouts (a transposed operand stays transposed), and sums over the recorded calls. For a
+:func:`matmul_seconds` times each distinct product as a plain call of the same op on fresh operands of the same
+shapes and layouts (a transposed operand stays transposed; at least ``repeats`` calls and ``min_seconds``), and
+sums over the recorded calls. For a
 workload that took ``t`` seconds, ``matmul_seconds(calls) / t`` is the fraction of its time its matrix products
 would need alone — the same number as its FLOP/s over its shapes' plain-matmul FLOP/s; what is missing to 1 is
 everything else it does (element-wise work, softmax, copies, the attention kernels' overhead on short sequences).
