@@ -132,6 +132,12 @@ class LossConfig:
         le=1.0,
     )
     intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy", ge=0.0)
+    classifier_trains_encoder: bool = option(
+        True,
+        "whether the intent classifier's cross-entropy also trains the shared scene encoder; false trains the "
+        "classifier on a detached prefix, so no loss pushes the intent into the context the flow head reads "
+        "(ours, issue #19 ablation)",
+    )
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_min: float = option(0.001, "smallest sampled flow time (pi0: 0.001; keeps the target finite)", ge=0.0, le=1.0)

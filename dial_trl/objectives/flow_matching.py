@@ -13,7 +13,10 @@ like (independent condition dropout, as in multi-condition CFG). One uniform u p
 u < p_drop → NULL intent; p_drop ≤ u < p_drop + p_scene_drop → no scene. Frames marked ``keys.AMBIGUOUS_INTENT``
 (ours: a label near a rule boundary, :func:`dial_trl.intents.ambiguous_labels`) always take NULL and keep their
 scene, so an intent is only ever learnt from demonstrations that clearly show it. The intent classifier on the pooled
-prefix is trained jointly with cross-entropy, ``loss_intent = coef · CE(logits, c)``. With ``unconditional=True``
+prefix is trained jointly with cross-entropy, ``loss_intent = coef · CE(logits, c)``; with
+``classifier_trains_encoder=False`` (ours) it reads a detached prefix, so its gradient stops at the classifier head
+and does not teach the shared scene encoder to predict the intent — information that would make the intent token
+redundant for the flow head (issue #19). With ``unconditional=True``
 every sample uses NULL: the "ordinary SFT" mode-collapse baseline of DIAL §4.2, same network and data.
 
 Example:
@@ -52,6 +55,9 @@ class FlowMatchingLoss(LossModule):
         p_scene_drop: probability that a frame keeps its intent but the flow head gets a zero prefix (no scene);
             0 (default) trains exactly as without the option.
         intent_coef: weight of the classifier cross-entropy.
+        classifier_trains_encoder: whether the classifier's cross-entropy also trains the shared scene encoder
+            (default, as before); False trains the classifier head on a detached prefix, so only the flow loss
+            shapes what the prefix encodes.
         unconditional: train without intents (the ordinary-SFT baseline).
         time_alpha, time_beta, time_min: the Beta time distribution (pi0 defaults).
 
@@ -75,6 +81,7 @@ class FlowMatchingLoss(LossModule):
         p_drop: float = DEFAULT_P_DROP,
         p_scene_drop: float = 0.0,
         intent_coef: float = 0.5,
+        classifier_trains_encoder: bool = True,
         unconditional: bool = False,
         time_alpha: float = 1.5,
         time_beta: float = 1.0,
@@ -88,6 +95,7 @@ class FlowMatchingLoss(LossModule):
         self.p_scene_drop = p_scene_drop
         self.policy: nn.Module = policy
         self.p_drop, self.intent_coef, self.unconditional = p_drop, intent_coef, unconditional
+        self.classifier_trains_encoder = classifier_trains_encoder
         self.time_alpha, self.time_beta, self.time_min = time_alpha, time_beta, time_min
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -146,7 +154,7 @@ class FlowMatchingLoss(LossModule):
             head_prefix = torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix)
         v = self.policy.velocity(head_prefix, x_t, t, cond)
         loss_flow = ((v - flow_time.target_velocity(actions, noise)) ** 2).mean()
-        logits = self.policy.intent_logits(prefix)
+        logits = self.policy.intent_logits(prefix if self.classifier_trains_encoder else prefix.detach())
         # the classifier learns the logged driver's intent only (counterfactual frames share its observation)
         ce = nn.functional.cross_entropy(logits, labels, reduction="none")
         denominator = td.get(keys.FLOW_INTENT_DENOMINATOR, None)

@@ -132,6 +132,27 @@ def test_counterfactual_frames_keep_their_intent_and_do_not_train_the_classifier
     assert float(out["loss_intent"]) == pytest.approx(0.5 * float(ce), rel=1e-5)
 
 
+def test_a_detached_classifier_leaves_the_encoder_to_the_flow_loss():
+    """classifier_trains_encoder=False: the same losses, but the classifier's cross-entropy sends no gradient
+    into the scene encoder (the default sends some), while it still trains the classifier head."""
+    td = frames(8)
+    grads = {}
+    for flag in (True, False):
+        policy = tiny_policy()
+        torch.manual_seed(3)
+        out = FlowMatchingLoss(policy, classifier_trains_encoder=flag)(td)
+        out["loss_intent"].backward()
+        grads[flag] = (
+            max(p.grad.abs().max() if p.grad is not None else 0.0 for p in policy.encoder.parameters()),
+            max(p.grad.abs().max() for p in policy.classifier.parameters()),
+            out["loss_flow"].detach(),
+            out["loss_intent"].detach(),
+        )
+    assert grads[True][0] > 0 and grads[False][0] == 0
+    assert grads[False][1] > 0
+    assert torch.equal(grads[True][2], grads[False][2]) and torch.equal(grads[True][3], grads[False][3])
+
+
 def test_bad_p_drop_is_rejected():
     with pytest.raises(ValueError):
         FlowMatchingLoss(tiny_policy(), p_drop=1.5)
