@@ -164,6 +164,28 @@ def ambiguous_labels(positions: torch.Tensor, init_speed: torch.Tensor, margin: 
     return (_labels(f, v0, 1.0 - margin) != nominal) | (_labels(f, v0, 1.0 + margin) != nominal)
 
 
+#: The routing command each turning intent implies; the other intents imply none (a lane change, a speed change or
+#: cruising happens on whatever route the navigator gives).
+ROUTE_OF_INTENT: dict[int, int] = {
+    int(Intent.TURN_LEFT): int(Route.GO_LEFT),
+    int(Intent.U_TURN): int(Route.GO_LEFT),
+    int(Intent.TURN_RIGHT): int(Route.GO_RIGHT),
+}
+
+
+def implied_route(intents: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
+    """The routing command a decode of ``intents`` would be consistent with: :data:`ROUTE_OF_INTENT` for the turning
+    intents, ``route`` (same shape, or broadcastable) for every other intent and NULL.
+
+    On the embedded benchmark the command is derived from the logged ego's own next 8 s, so a counterfactual turn
+    usually contradicts it (GO_LEFT with a requested right turn); decoding with the implied command measures how
+    much of a turn request the routing command overrides (``tools/adherence.py --route-from-intent``)."""
+    out = torch.broadcast_to(route, intents.shape).clone()
+    for intent, command in ROUTE_OF_INTENT.items():
+        out = torch.where(intents == intent, torch.full_like(out, command), out)
+    return out
+
+
 def intent_histogram(labels: torch.Tensor) -> dict[str, float]:
     """Fraction of each intent name among ``labels`` (NULL excluded)."""
     labels = labels.reshape(-1)

@@ -137,3 +137,14 @@ def test_bad_input_raises():
 def test_histogram_fractions_sum_to_one():
     h = intent_histogram(torch.tensor([0, 0, 1, 7]))
     assert h["cruise"] == 0.5 and h["decelerate"] == 0.25 and sum(h.values()) == pytest.approx(1.0)
+
+
+def test_implied_route_of_each_intent_by_hand():
+    from dial_trl.intents import Route, implied_route
+
+    intents = torch.arange(9)  # the eight intents and NULL
+    got = implied_route(intents, torch.full((9,), int(Route.GO_STRAIGHT)))
+    s, left, right = int(Route.GO_STRAIGHT), int(Route.GO_LEFT), int(Route.GO_RIGHT)
+    assert got.tolist() == [s, s, s, left, right, left, s, s, s]
+    mixed = implied_route(torch.tensor([[0], [4]]), torch.tensor([[left], [left]]))  # keeps shape and its own route
+    assert mixed.tolist() == [[left], [right]]

@@ -8,7 +8,10 @@ the deployment weight), D1 (mean pairwise ADE of the eight intent decodes, CFG o
 ``--min-confidence 0.7 0.9`` adds the deployment RFS with the classifier abstaining (NULL, unguided) below each
 top-intent probability, and the fraction of frames it abstained on. ``--cfg-slope 0.5 0.75`` adds the adherence
 under the intent-adaptive CFG weight w + α·(max_j p_j − p_c) at the deployment weight, one column pair per α
-(:mod:`dial_trl.policy.guidance`; the deployment RFS does not change with α).
+(:mod:`dial_trl.policy.guidance`; the deployment RFS does not change with α). ``--route-from-intent`` adds the
+adherence at the deployment weight when every request is decoded with the routing command its intent implies
+(:func:`dial_trl.evaluation.adherence.route_from_intent_decoder`, a diagnostic: how much of a turn request a
+contradicting routing command overrides), with its per-intent fractions in the JSON.
 """
 
 from __future__ import annotations
@@ -42,13 +45,23 @@ def main(argv: list[str] | None = None) -> None:
         default=[],
         help="also the adherence under the intent-adaptive CFG weight with each of these slopes (alpha)",
     )
+    p.add_argument(
+        "--route-from-intent",
+        action="store_true",
+        help="also the adherence with each request decoded under the routing command its intent implies",
+    )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", type=Path, default=None, help="write every number here")
     p.add_argument("--figure", type=Path, default=None, help="confusion matrices at the deployment weight")
     args = p.parse_args(argv)
 
     from dial_trl.data import load_benchmark
-    from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, intent_adherence, plot_confusion
+    from dial_trl.evaluation.adherence import (
+        ADHERENCE_WEIGHTS,
+        intent_adherence,
+        plot_confusion,
+        route_from_intent_decoder,
+    )
     from dial_trl.evaluation.diversity import diversity_metrics
     from dial_trl.evaluation.plots import markdown_table
     from dial_trl.evaluation.rfs_eval import evaluate_on_pool
@@ -86,6 +99,17 @@ def main(argv: list[str] | None = None) -> None:
             )[args.cfg_weight]
             for a in ([] if unconditional else args.cfg_slope)
         }
+        routed = (
+            intent_adherence(
+                None,
+                pool[held],
+                cfg_weights=(args.cfg_weight,),
+                decode=route_from_intent_decoder(policy, num_steps=args.num_steps),
+                all_intents=False,
+            )[args.cfg_weight]
+            if args.route_from_intent and not unconditional
+            else None
+        )
         name = str(ckpt)
         results[name] = {
             "rfs": rfs,
@@ -105,6 +129,15 @@ def main(argv: list[str] | None = None) -> None:
             "adaptive": {
                 str(alpha): {"overall": a.overall, "logged": a.logged, "non_logged": a.non_logged, "counts": a.counts}
                 for alpha, a in adaptive.items()
+            },
+            "route_from_intent": None
+            if routed is None
+            else {
+                "overall": routed.overall,
+                "logged": routed.logged,
+                "non_logged": routed.non_logged,
+                "per_intent": routed.per_intent,
+                "counts": routed.counts,
             },
         }
         dep = adh.get(args.cfg_weight)
@@ -128,6 +161,11 @@ def main(argv: list[str] | None = None) -> None:
                     f"{100 * adaptive[a].non_logged:.1f} / {100 * adaptive[a].logged:.1f}" if a in adaptive else "--"
                     for a in args.cfg_slope
                 ],
+                *(
+                    [f"{100 * routed.non_logged:.1f} / {100 * routed.logged:.1f}" if routed else "--"]
+                    if args.route_from_intent
+                    else []
+                ),
             ]
         )
         if dep is not None:
@@ -144,6 +182,7 @@ def main(argv: list[str] | None = None) -> None:
                 "intent acc.",
                 *[f"held / full RFS, abstain below p={t:g} (abstained)" for t in args.min_confidence],
                 *[f"non-logged / logged %, adaptive a={a:g}" for a in args.cfg_slope],
+                *(["non-logged / logged %, route from intent"] if args.route_from_intent else []),
             ],
             rows,
         )

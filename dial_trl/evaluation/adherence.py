@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, label_intents, rater_intents
+from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, implied_route, label_intents, rater_intents
 from dial_trl.policy.deployment import intent_logits, ode_decode
 from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
@@ -187,6 +187,24 @@ def intent_adherence(
         realised[rows[valid], requested[valid]] = labels[valid]  # padded duplicates are not read
         out[float(w)] = adherence_from_labels(realised, feasible, logged, w, decoded, cfg_slope=cfg_slope)
     return out
+
+
+def route_from_intent_decoder(policy: FlowPolicy, *, num_steps: int = 10) -> Decoder:
+    """A :data:`Decoder` for :func:`intent_adherence` that decodes each request c with the routing command c implies
+    (:func:`dial_trl.intents.implied_route`: GO_LEFT for turn left and U-turn, GO_RIGHT for turn right, the
+    frame's own command otherwise; both CFG branches see it). A diagnostic, not the deployment decode: the gap to
+    the plain decode is how much a turn request loses to a routing command that contradicts it."""
+
+    def decode(pool: TensorDict, intents: torch.Tensor, cfg_weight: float | torch.Tensor) -> torch.Tensor:
+        f, k = intents.shape
+        obs = {name: pool[name].repeat_interleave(k, dim=0) for name in policy.observation_keys}
+        route = obs[keys.ROUTE]
+        obs[keys.ROUTE] = implied_route(intents.reshape(route.shape).to(route.dtype), route)
+        weight = cfg_weight.reshape(f * k, 1) if isinstance(cfg_weight, torch.Tensor) else cfg_weight
+        out = ode_decode(policy, obs, intents.reshape(f * k, 1), cfg_weight=weight, num_steps=num_steps)
+        return out.reshape(f, k, *out.shape[2:])
+
+    return decode
 
 
 def adherence_metrics(results: Mapping[float, Adherence], prefix: str = "adherence") -> dict[str, float]:

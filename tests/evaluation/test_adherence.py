@@ -175,3 +175,35 @@ def test_the_adaptive_weight_needs_logits_or_a_policy():
         intent_adherence(None, pool(), cfg_weights=(1.5,), decode=stub([]), cfg_slope=1.0)
     with pytest.raises(ValueError, match="slope"):
         intent_adherence(None, pool(), cfg_weights=(1.5,), decode=stub([]), cfg_slope=-1.0)
+
+
+def test_route_from_intent_decodes_turns_under_their_own_routing_command():
+    """Each request is decoded as a plain ODE decode of the same scene whose routing command is the one its intent
+    implies (by hand: GO_LEFT for turn left / U-turn, GO_RIGHT for turn right, the frame's own otherwise)."""
+    from dial_trl.evaluation.adherence import route_from_intent_decoder
+    from dial_trl.intents import Route
+    from dial_trl.policy.deployment import ode_decode
+    from dial_trl.policy.model import FlowPolicy
+    from dial_trl.policy.normalizer import Normalizer
+
+    torch.manual_seed(0)
+    policy = FlowPolicy(Normalizer.identity(), image_keys=(), dim=16, encoder_depth=1, head_depth=1, heads=2)
+    with torch.no_grad():
+        policy.encoder.route.weight.mul_(50.0)  # a routing command that moves the decode visibly
+    p = pool()
+    p[keys.STATE] = torch.randn(3, keys.PAST_STEPS, keys.STATE_DIM)
+    p[keys.ROUTE] = torch.tensor([[Route.GO_STRAIGHT], [Route.GO_LEFT], [Route.GO_RIGHT]])
+    requested = torch.tensor([[Intent.CRUISE, Intent.TURN_RIGHT, Intent.U_TURN]] * 3)
+    got = route_from_intent_decoder(policy, num_steps=2)(p, requested, 1.5)
+    assert got.shape == (3, 3, 20, 2)
+    routes = {int(Intent.CRUISE): None, int(Intent.TURN_RIGHT): Route.GO_RIGHT, int(Intent.U_TURN): Route.GO_LEFT}
+    for f in range(3):
+        for j, c in enumerate(requested[f].tolist()):
+            one = p[f : f + 1].clone()
+            if routes[c] is not None:
+                one[keys.ROUTE] = torch.tensor([[routes[c]]])
+            want = ode_decode(policy, one, torch.tensor([[c]]), cfg_weight=1.5, num_steps=2)[0, 0]
+            assert torch.allclose(got[f, j], want, atol=1e-5), (f, c)
+    # the command matters here, so the test can tell: frame 0's right turn under its own GO_STRAIGHT differs
+    plain = ode_decode(policy, p[:1], torch.tensor([[Intent.TURN_RIGHT]]), cfg_weight=1.5, num_steps=2)[0, 0]
+    assert not torch.allclose(got[0, 1], plain, atol=1e-3)
