@@ -14,3 +14,5 @@ sft_ablation:
   - "bal05=--data.intent_balance 0.5"
   - "token=--model.conditioning adaln_token"
   - "margin01@0,1,2=--data.label_margin 0.1"
+  - "detach@0,1,2=--loss.classifier_trains_encoder false"
+  - "detach_scene01@0,1,2=--loss.classifier_trains_encoder false --loss.p_scene_drop 0.1"
