@@ -135,8 +135,9 @@ class LossConfig:
     classifier_trains_encoder: bool = option(
         True,
         "whether the intent classifier's cross-entropy also trains the shared scene encoder; false trains the "
-        "classifier on a detached prefix, so no loss pushes the intent into the context the flow head reads "
-        "(ours, issue #19 ablation)",
+        "classifier on a detached prefix, so no loss pushes the intent into the context the flow head reads (ours: "
+        "over three seeds 80.5% vs 74.5% non-logged intent adherence at w = 1.5 and +0.19 held-out RFS; true "
+        "stays the default because the committed reports were trained with it; reports/README.md, session 13)",
     )
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
