@@ -136,7 +136,7 @@ class LossConfig:
         True,
         "whether the intent classifier's cross-entropy also trains the shared scene encoder; false trains the "
         "classifier on a detached prefix, so no loss pushes the intent into the context the flow head reads (ours: "
-        "over three seeds 80.5% vs 74.5% non-logged intent adherence at w = 1.5 and +0.19 held-out RFS; true "
+        "over five seeds 78.5% vs 72.6% non-logged intent adherence at w = 1.5 and +0.17 held-out RFS; true "
         "stays the default because the committed reports were trained with it; reports/README.md, session 13)",
     )
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
