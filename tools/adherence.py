@@ -26,6 +26,17 @@ import json
 from pathlib import Path
 
 
+def summary(result, *extra: str) -> dict:
+    """An :class:`~dial_trl.evaluation.adherence.Adherence` for the JSON: its fractions and counts, plus the
+    ``extra`` fields named (``per_intent``, ``confusion`` as nested lists)."""
+    out = {"overall": result.overall, "logged": result.logged, "non_logged": result.non_logged}
+    for field in extra:
+        value = getattr(result, field)
+        out[field] = value.tolist() if field == "confusion" else value
+    out["counts"] = result.counts
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", type=Path)
@@ -115,30 +126,9 @@ def main(argv: list[str] | None = None) -> None:
             "rfs": rfs,
             "abstain": {str(tau): m for tau, m in abstain.items()},
             "diversity": div,
-            "adherence": {
-                str(w): {
-                    "overall": a.overall,
-                    "logged": a.logged,
-                    "non_logged": a.non_logged,
-                    "per_intent": a.per_intent,
-                    "confusion": a.confusion.tolist(),
-                    "counts": a.counts,
-                }
-                for w, a in adh.items()
-            },
-            "adaptive": {
-                str(alpha): {"overall": a.overall, "logged": a.logged, "non_logged": a.non_logged, "counts": a.counts}
-                for alpha, a in adaptive.items()
-            },
-            "route_from_intent": None
-            if routed is None
-            else {
-                "overall": routed.overall,
-                "logged": routed.logged,
-                "non_logged": routed.non_logged,
-                "per_intent": routed.per_intent,
-                "counts": routed.counts,
-            },
+            "adherence": {str(w): summary(a, "per_intent", "confusion") for w, a in adh.items()},
+            "adaptive": {str(alpha): summary(a) for alpha, a in adaptive.items()},
+            "route_from_intent": None if routed is None else summary(routed, "per_intent"),
         }
         dep = adh.get(args.cfg_weight)
         rows.append(
