@@ -125,19 +125,22 @@ class LossConfig:
         le=1.0,
     )
     p_scene_drop: float = option(
-        0.0,
+        0.1,
         "share of frames that keep their intent but train the flow head on a zero prefix (no scene), so the intent "
-        "alone must carry the maneuver (ours, not DIAL's; issue #19 ablation); 0 = off",
+        "alone must carry the maneuver (ours, not DIAL's; 0 = off, the wave-2 recipe until session 14). With the "
+        "detached classifier below, five seeds: non-logged adherence at w = 1.5 80.0% vs 78.5% without it (paired "
+        "+1.5 ± 0.9 points, not resolved), D1 6.65 vs 5.39 m, RFS within noise; reports/README.md, session 14",
         ge=0.0,
         le=1.0,
     )
     intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy", ge=0.0)
     classifier_trains_encoder: bool = option(
-        True,
-        "whether the intent classifier's cross-entropy also trains the shared scene encoder; false trains the "
-        "classifier on a detached prefix, so no loss pushes the intent into the context the flow head reads (ours: "
-        "over five seeds 78.5% vs 72.6% non-logged intent adherence at w = 1.5 and +0.17 held-out RFS; true "
-        "stays the default because the committed reports were trained with it; reports/README.md, session 13)",
+        False,
+        "whether the intent classifier's cross-entropy also trains the shared scene encoder (true: DIAL's joint "
+        "training, the wave-2 recipe until session 14); false trains the classifier on a detached prefix, so no "
+        "loss pushes the intent into the context the flow head reads (ours: five seeds each, no scene dropout, "
+        "78.5% vs 72.6% non-logged intent adherence at w = 1.5, +0.17 held-out / +0.14 full RFS, both resolved; "
+        "reports/README.md, session 13)",
     )
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)

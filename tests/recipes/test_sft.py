@@ -459,6 +459,12 @@ def test_fused_kernels_are_recorded_train_to_rounding_of_exact_and_cannot_be_mix
         *TINY,
         "--model.conditioning",
         "adaln",
+        # the loss the test was written with (the joint classifier, no scene dropout): with the session-14 recipe
+        # defaults four smoke steps happen to end on the same float32 loss under both kernels
+        "--loss.classifier_trains_encoder",
+        "true",
+        "--loss.p_scene_drop",
+        "0",
         "--eval.every",
         "1000",
         "--eval.adherence_weights",
