@@ -1,4 +1,4 @@
-"""The README's main job on the embedded default, stage by stage (about 95 minutes on 2 CPU cores).
+"""The README's main job on the embedded default, stage by stage (about 75 minutes on 2 CPU cores).
 
     python recipes/main_job.py            # (via: bash tools/run.sh main)
 
