@@ -129,7 +129,8 @@ class LossConfig:
         "share of frames that keep their intent but train the flow head on a zero prefix (no scene), so the intent "
         "alone must carry the maneuver (ours, not DIAL's; 0 = off, the wave-2 recipe until session 14). With the "
         "detached classifier below, five seeds: non-logged adherence at w = 1.5 80.0% vs 78.5% without it (paired "
-        "+1.5 ± 0.9 points, not resolved), D1 6.65 vs 5.39 m, RFS within noise; reports/README.md, session 14",
+        "+1.5 ± 0.9 points, not resolved; seven seeds of it: 81.1%), D1 6.65 vs 5.39 m, RFS within noise; "
+        "reports/README.md, session 14",
         ge=0.0,
         le=1.0,
     )
