@@ -127,7 +127,7 @@ def ablation_row(entry: str) -> tuple[str, tuple[int, ...], list[str]]:
     m = ABLATION_ROW.match(entry.strip())
     if m is None:
         raise ValueError(
-            f"--sft_ablation {entry!r}: expected NAME[@SEEDS]=ARGS, e.g. 'scene01@0,1,2=--loss.p_scene_drop 0.1'"
+            f"--sft_ablation {entry!r}: expected NAME[@SEEDS]=ARGS, e.g. 'scene02@0,1,2=--loss.p_scene_drop 0.2'"
         )
     seeds = tuple(int(x) for x in m["seeds"].split(",")) if m["seeds"] else (0,)
     return m["name"], seeds, shlex.split(m["args"])

@@ -56,8 +56,9 @@ class FlowMatchingLoss(LossModule):
             0 (default) trains exactly as without the option.
         intent_coef: weight of the classifier cross-entropy.
         classifier_trains_encoder: whether the classifier's cross-entropy also trains the shared scene encoder
-            (default, as before); False trains the classifier head on a detached prefix, so only the flow loss
-            shapes what the prefix encodes.
+            (default: DIAL's joint training); False trains the classifier head on a detached prefix, so only the
+            flow loss shapes what the prefix encodes. ``recipes/sft.py`` uses False with ``p_scene_drop=0.1``
+            (measured: more intent adherence and deployment RFS; issue #19).
         unconditional: train without intents (the ordinary-SFT baseline).
         time_alpha, time_beta, time_min: the Beta time distribution (pi0 defaults).
 
