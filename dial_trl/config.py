@@ -17,6 +17,7 @@ Values given on the command line override the file. :func:`parse_config` then ch
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -148,9 +149,9 @@ def save_config(cfg: Any, path: str | Path) -> None:
 
 
 def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
-    """Decode a nested dict (a saved config, or a checkpoint's ``config``) into ``cls``; fields missing from
-    ``data`` take their defaults (fields added since it was written). Raises :class:`ConfigError` for a flat
-    config of an older dial_trl or a field ``cls`` does not have."""
+    """Decode a nested dict (a config file, a preset) into ``cls``; fields missing from ``data`` take today's
+    defaults (a run's saved config goes through :func:`saved_config`, which reads them as the run ran). Raises
+    :class:`ConfigError` for a flat config of an older dial_trl or a field ``cls`` does not have."""
     import draccus
 
     groups = [
@@ -170,6 +171,33 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
         return draccus.decode(cls, dict(data))
     except Exception as err:  # draccus raises its DecodingError (or a TypeError) with the field's path
         raise ConfigError(f"cannot read config: {err}") from err
+
+
+#: The class attribute of a recipe config naming, for fields whose recipe default changed after they were
+#: introduced, the value a saved config that lacks the field ran with (see :func:`saved_config`).
+LEGACY_DEFAULTS = "LEGACY_DEFAULTS"
+
+
+def saved_config(cls: type, data: Mapping[str, Any]) -> Any:
+    """Decode a config a run *saved* (its ``config.json``, a checkpoint's ``config``) into ``cls``.
+
+    A field the saved config lacks was added after the run was written, so the run ran without it. It reads as
+    the value that reproduces what the run did: ``cls.LEGACY_DEFAULTS[field]`` (dotted name → value) where the
+    recipe's default changed after the field was introduced, otherwise today's default (which, when the field was
+    added, reproduced the earlier behaviour). Without this, a run from before the field existed would read as if
+    it had trained with today's default: a resume would switch behaviour half way and a driver would reuse it for
+    settings it never had. A config a person writes (``--config_path``, a preset) is read by
+    :func:`config_from_dict` instead: a field left out there means today's default.
+    """
+    filled = copy.deepcopy(dict(data))
+    for dotted, value in getattr(cls, LEGACY_DEFAULTS, {}).items():
+        *groups, leaf = dotted.split(".")
+        node: Any = filled
+        for g in groups:
+            node = node.get(g) if isinstance(node, Mapping) else None
+        if isinstance(node, dict) and leaf not in node:  # only inside a group the saved config has
+            node[leaf] = value
+    return config_from_dict(cls, filled)
 
 
 def load_config(cls: type, path: str | Path) -> Any:

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from dial_trl.checkpoint import load_checkpoint
-from dial_trl.config import config_from_dict, flat_config
+from dial_trl.config import flat_config, saved_config
 from dial_trl.run_dir import config_differences
 from dial_trl.training import CHECKPOINT_DIR, LAST
 
@@ -57,13 +57,13 @@ Differs = Callable[[dict[str, Any]], dict[str, tuple[Any, Any]]]
 
 
 def settings_check(cls: type, requested: Any, may_differ: Sequence[str] = ()) -> Differs:
-    """A :data:`Differs` for runs of the recipe config ``cls``: the checkpoint's config (fields added since then
-    at their defaults, as a resume reads it) against ``requested``, except the dotted fields in ``may_differ``
+    """A :data:`Differs` for runs of the recipe config ``cls``: the checkpoint's config (read as a resume reads it:
+    :func:`~dial_trl.config.saved_config`) against ``requested``, except the dotted fields in ``may_differ``
     (e.g. a recipe's resume-overridable ones: the run length, which ``done`` judges, and the run options)."""
     wanted, skip = flat_config(requested), set(may_differ)
 
     def differs(payload: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
-        saved = flat_config(config_from_dict(cls, payload.get("config", {})))
+        saved = flat_config(saved_config(cls, payload.get("config", {})))
         return {k: v for k, v in config_differences(saved, wanted).items() if k not in skip}
 
     return differs

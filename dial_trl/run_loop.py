@@ -32,7 +32,7 @@ import torch
 from tqdm import tqdm
 
 from dial_trl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from dial_trl.config import ConfigError, config_dict, config_from_dict, flat_config, save_config
+from dial_trl.config import ConfigError, config_dict, flat_config, save_config, saved_config
 from dial_trl.data import DatasetError
 from dial_trl.distributed import Distributed
 from dial_trl.run_dir import RunDirError, RunDirLock, check_resume, record_changes
@@ -101,7 +101,7 @@ class TrainingRun:
         if cfg.run.resume:
             with run.validating():
                 run.payload = load_checkpoint(run.last_path)
-                saved = config_from_dict(type(cfg), run.payload["config"])  # fields added since: their defaults
+                saved = saved_config(type(cfg), run.payload["config"])  # fields added since: as the run ran
                 run.changes = check_resume(
                     flat_config(saved), flat_config(cfg), resume_overridable, cfg.run.resume_override
                 )

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
-from dial_trl.config import config_dict, config_from_dict, option, parse_config
+from dial_trl.config import config_dict, option, parse_config, saved_config
 from dial_trl.evaluation.cache import EvalCache
 from dial_trl.evaluation.closed_loop_report import drive
 from dial_trl.evaluation.report import ReportInputs, code_version, write_report
@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> Path:
     )
     closed = closed_loop_inputs(cfg, root / "closed_loop" / f"report-{cfg.name}", prefix, sft_dirs, variants, out)
     layouts = {
-        name: config_from_dict(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
+        name: saved_config(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
         for name, dirs in variants.items()
     }
     inputs = ReportInputs(

@@ -21,6 +21,7 @@ set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial
 
 import dataclasses
 from pathlib import Path
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict
@@ -204,6 +205,15 @@ class SFTConfig:
     loss: LossConfig = group(LossConfig)
     optim: OptimConfig = group(OptimConfig)
     eval: EvalConfig = group(EvalConfig)
+
+    #: What a saved config without these fields trained with (dial_trl.config.saved_config): each was added with
+    #: the earlier behaviour as its default, and the recipe default changed later (model.conditioning: adaLN since
+    #: issue #19's first measurement; the detached classifier and scene dropout 0.1 since wave 2, session 14).
+    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {
+        "model.conditioning": "additive",
+        "loss.classifier_trains_encoder": True,
+        "loss.p_scene_drop": 0.0,
+    }
 
 
 def global_slice(batch: TensorDict, loss_fn: FlowMatchingLoss, shard: slice, world_size: int) -> TensorDict:

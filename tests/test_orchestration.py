@@ -185,3 +185,24 @@ def test_a_finished_run_is_reused_only_with_the_settings_asked_for(stub):
     r = dataclasses_replace(r, differs=settings_check(SFTConfig, asked, may_differ))
     assert run_recipes([r], data=tmp, recipes_dir=recipes) == {"grp/old": 0.0}
     assert not (old / "argv.json").exists()
+
+
+def test_a_run_saved_before_a_field_existed_is_judged_by_what_it_trained_with(tmp_path):
+    """A checkpoint written before ``loss.classifier_trains_encoder`` existed trained the classifier jointly with the
+    encoder (the only behaviour then); today's recipe default is the detached classifier. Filling the missing field
+    with today's default would call that run a detached one and reuse it for a row that asks for detached."""
+    from dial_trl.checkpoint import load_checkpoint
+    from dial_trl.config import parse_config
+    from dial_trl.orchestration import settings_check
+    from recipes.sft import RESUME_OVERRIDABLE, SFTConfig
+
+    old = tmp_path / "old"
+    _finished_sft_run(old, loss={"classifier_trains_encoder": True, "p_scene_drop": 0.0})
+    payload = load_checkpoint(old / "checkpoints" / "last.pt")
+    for field in ("classifier_trains_encoder", "p_scene_drop"):  # as a session-12 checkpoint has it: no such fields
+        del payload["config"]["loss"][field]
+    today = settings_check(SFTConfig, parse_config(SFTConfig, []), RESUME_OVERRIDABLE)
+    assert SFTConfig().loss.classifier_trains_encoder is False and SFTConfig().loss.p_scene_drop == 0.1
+    assert today(payload) == {"loss.classifier_trains_encoder": (True, False), "loss.p_scene_drop": (0.0, 0.1)}
+    coupled = ["--loss.classifier_trains_encoder", "true", "--loss.p_scene_drop", "0"]
+    assert settings_check(SFTConfig, parse_config(SFTConfig, coupled), RESUME_OVERRIDABLE)(payload) == {}

@@ -16,6 +16,7 @@ from dial_trl.config import (
     parse_config,
     preset_files,
     save_config,
+    saved_config,
 )
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
@@ -107,6 +108,33 @@ def test_resume_overridable_names_are_real_fields():
     for mod, cls in RECIPES[:2]:
         names = {n for n, _, _ in leaves(cls())}
         assert set(mod.RESUME_OVERRIDABLE) <= names, set(mod.RESUME_OVERRIDABLE) - names
+
+
+def test_legacy_defaults_name_real_fields_whose_default_changed():
+    for _, cls in RECIPES[:2]:
+        flat = flat_config(cls())
+        legacy = getattr(cls, "LEGACY_DEFAULTS", {})
+        assert set(legacy) <= set(flat), set(legacy) - set(flat)
+        assert all(flat[k] != v for k, v in legacy.items())  # an entry equal to today's default would be dead
+
+
+def test_a_saved_config_reads_a_field_it_lacks_as_the_run_ran_and_a_written_one_as_today():
+    saved = config_dict(sft.SFTConfig())
+    del saved["loss"]["classifier_trains_encoder"], saved["loss"]["p_scene_drop"], saved["model"]["conditioning"]
+    old = saved_config(sft.SFTConfig, saved)
+    # the values these fields had when they were introduced (the behaviour before them), not today's defaults
+    assert (old.loss.classifier_trains_encoder, old.loss.p_scene_drop, old.model.conditioning) == (
+        True,
+        0.0,
+        "additive",
+    )
+    assert "classifier_trains_encoder" not in saved["loss"]  # the caller's dict is left as it was
+    assert dataclasses.replace(old, loss=sft.SFTConfig().loss, model=sft.SFTConfig().model) == sft.SFTConfig()
+    # a saved config that has the fields keeps them
+    assert saved_config(sft.SFTConfig, config_dict(sft.SFTConfig())) == sft.SFTConfig()
+    # a config a person writes: a field left out is today's default
+    assert config_from_dict(sft.SFTConfig, saved) == sft.SFTConfig()
+    assert saved_config(sft.SFTConfig, {}) == sft.SFTConfig()  # no groups at all: nothing to fill in
 
 
 def test_a_flat_config_of_an_older_version_is_refused_clearly():

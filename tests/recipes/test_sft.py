@@ -488,3 +488,40 @@ def test_fused_kernels_are_recorded_train_to_rounding_of_exact_and_cannot_be_mix
     assert losses["fused"] == pytest.approx(losses["exact"], rel=1e-5)
     with pytest.raises(SystemExit):
         sft.main([*common, "--kernels", "exact", "--run.dir", str(tmp_path / "fused"), "--run.resume", "true"])
+
+
+def test_resuming_a_checkpoint_from_before_a_field_existed_continues_the_training_it_began(
+    tmp_path, smoke_benchmark, load_recipe
+):
+    """A checkpoint whose config predates ``loss.classifier_trains_encoder`` and ``loss.p_scene_drop`` trained the
+    joint classifier without scene dropout. Resuming it under today's defaults (detached, 0.1) would switch the
+    loss half way through a run, so it is refused naming both fields; asking for the old settings resumes it."""
+    from dial_trl.checkpoint import save_checkpoint
+
+    sft = load_recipe("sft")
+    coupled = ["--loss.classifier_trains_encoder", "true", "--loss.p_scene_drop", "0"]
+    common = [
+        "--data.dataset",
+        str(smoke_benchmark),
+        *TINY,
+        "--eval.every",
+        "1000",
+        "--eval.adherence_weights",
+        "[]",
+        "--eval.adherence_slopes",
+        "[]",
+        "--run.dir",
+        str(tmp_path / "run"),
+    ]
+    sft.main([*common, *coupled, "--optim.steps", "2"])
+    last = tmp_path / "run" / "checkpoints" / "last.pt"
+    payload = load_checkpoint(last)
+    del payload["config"]["loss"]["classifier_trains_encoder"], payload["config"]["loss"]["p_scene_drop"]
+    save_checkpoint(last, payload)
+    resume = [*common, "--optim.steps", "3", "--run.resume", "true", "--run.resume_override", "optim.steps"]
+    with pytest.raises(SystemExit) as err:
+        sft.main(resume)
+    assert "loss.classifier_trains_encoder: True (checkpoint) -> False (now)" in str(err.value.code)
+    assert "loss.p_scene_drop: 0.0 (checkpoint) -> 0.1 (now)" in str(err.value.code)
+    sft.main([*resume, *coupled])
+    assert load_checkpoint(last)["step"] == 3
