@@ -9,6 +9,10 @@ false``, ``--run.wandb_tags '[a, b]'``), and:
   ``--help`` with a preset shows the preset's values as the defaults;
 - ``--config_path FILE`` starts from a YAML/JSON file instead, e.g. a run's saved ``config.json``, which holds the
   fully resolved config (with the preset it came from), so ``--config_path runs/x/config.json`` reproduces it.
+  A file is read as a person wrote it: a field it lacks takes today's default. So a ``config.json`` written
+  before a field existed reproduces its run only if that field's default has not changed since; the recipe
+  config's ``LEGACY_DEFAULTS`` lists the fields whose default did (name them on the command line). Resumes and the
+  report driver read a run's own config with :func:`saved_config`, which fills those in as the run ran.
 
 Values given on the command line override the file. :func:`parse_config` then checks every range
 (:func:`validate_config`) and exits with one line (status 2) before a recipe writes anything.
