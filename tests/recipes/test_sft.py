@@ -38,6 +38,8 @@ TINY = [
     "--run.wandb",
     "false",
 ]
+#: no evaluation until the end of a short run, and none of the adherence decodes then
+NO_EVAL = ["--eval.every", "1000", "--eval.adherence_weights", "[]", "--eval.adherence_slopes", "[]"]
 
 
 def frames(n=12, seed=0):
@@ -465,12 +467,7 @@ def test_fused_kernels_are_recorded_train_to_rounding_of_exact_and_cannot_be_mix
         "true",
         "--loss.p_scene_drop",
         "0",
-        "--eval.every",
-        "1000",
-        "--eval.adherence_weights",
-        "[]",
-        "--eval.adherence_slopes",
-        "[]",
+        *NO_EVAL,
         "--run.log_every",
         "1",
         "--optim.warmup_steps",
@@ -504,12 +501,7 @@ def test_resuming_a_checkpoint_from_before_a_field_existed_continues_the_trainin
         "--data.dataset",
         str(smoke_benchmark),
         *TINY,
-        "--eval.every",
-        "1000",
-        "--eval.adherence_weights",
-        "[]",
-        "--eval.adherence_slopes",
-        "[]",
+        *NO_EVAL,
         "--run.dir",
         str(tmp_path / "run"),
     ]
