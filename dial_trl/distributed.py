@@ -204,7 +204,10 @@ def shutdown(ctx: Distributed) -> None:
     Without the barrier a gloo rank could hang at exit (seen once in the SFT exactness test): its communication
     thread was still releasing the last collective's Python-owned tensors, which needs the GIL, while the main
     thread, holding the GIL, destroyed the process group and waited for that thread. After a barrier the last
-    work on the thread is the barrier's own, whose tensors Python never saw."""
+    work on the thread is the barrier's own, whose tensors Python never saw. Release every object that holds
+    the group first (a ``DistributedDataParallel`` wrapper's reducer does): otherwise the group is destroyed when
+    that object is freed, outside this barrier, and the same hang can happen there (seen in the SFT recipe until
+    it deleted its DDP wrapper before calling this)."""
     import torch
 
     if ctx.enabled and torch.distributed.is_initialized():

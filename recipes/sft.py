@@ -389,6 +389,10 @@ def main(argv: list[str] | None = None) -> Path:
                 run.bar.write(f"[sft] step {step}: " + console_summary(last_eval, cfg.eval.cfg_weight))
         run.step_done(step, every=cfg.run.checkpoint_every, total=optim.steps, checkpoint=checkpoint)
     run.finish(summary={f"final/{k}": v for k, v in last_eval.items()})
+    # DDP's reducer holds the process group: dropped only when main() returned, it destroyed the gloo group there,
+    # joining gloo threads that waited for the GIL (a rank hung at exit). Released first, the group is destroyed
+    # in shutdown, after its barrier (dial_trl.distributed.shutdown).
+    del train_loss
     shutdown(dist)
     if not dist.is_main:
         return run.last_path
