@@ -17,7 +17,7 @@ import dataclasses
 import multiprocessing as mp
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -125,7 +125,9 @@ def warm_cache(
         with tqdm(total=len(todo), desc=desc, unit="eval") as bar:
             pending = set(futures)
             while pending:
-                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                # FIRST_COMPLETED, not FIRST_EXCEPTION: the latter returns only when every task is done (or one
+                # failed), so the bar would sit at 0 until the end
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 bar.update(len(done))
                 failed = [f for f in done if f.exception() is not None]
                 if failed:

@@ -106,3 +106,45 @@ def test_the_adaptive_adherence_task_is_intent_adherence_under_its_slope(setup):
     assert got.cfg_slope == 0.75 and got.counts == want.counts
     assert got.metrics() == pytest.approx(want.metrics(), nan_ok=True)
     assert "adherence-a0.75/w1.5/non_logged" in got.metrics()
+
+
+def test_the_progress_bar_advances_as_each_evaluation_finishes(monkeypatch, tmp_path):
+    """The bar moves when a worker finishes a task, not once when the last one does (it sat at 0/93 for an hour)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dial_trl.evaluation import tasks as module
+
+    moved = threading.Event()
+    updates = []
+
+    class Bar:
+        def __init__(self, total, **_):
+            self.total = total
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *_):
+            return False
+
+        def update(self, n):
+            updates.append(n)
+            moved.set()
+
+    class Threads(ThreadPoolExecutor):  # the executor's interface, without processes
+        def __init__(self, workers, mp_context=None, initializer=None, initargs=()):
+            super().__init__(workers)
+
+    def run(task):
+        if task.what == "adherence" and not moved.wait(5):  # the slow task ends only once the bar has moved
+            raise TimeoutError("the bar had not moved while a finished task waited for the last one")
+
+    monkeypatch.setattr(module, "ProcessPoolExecutor", Threads)
+    monkeypatch.setattr(module, "_run_task", run)
+    monkeypatch.setattr(module, "tqdm", Bar)
+    (tmp_path / "a.pt").write_bytes(b"a")
+    (tmp_path / "b.pt").write_bytes(b"b")
+    tasks = [EvalTask("adherence", tmp_path / "a.pt", SETTINGS), EvalTask("diversity", tmp_path / "b.pt", SETTINGS)]
+    got = warm_cache(tasks, EvalCache(tmp_path / "cache"), None, jobs=2, threads=1)
+    assert updates == [1, 1] and sorted(got["computed"]) == ["adherence", "diversity"]
