@@ -253,6 +253,7 @@ def main(argv: list[str] | None = None) -> Path:
     # (nothing else starts from them).
     ablation: dict[str, list[Path]] = {}
     ablation_args: dict[str, str] = {}
+    ablation_jobs: dict[str, list[str]] = {}  # the wall-time table's name of each ablation run
     if cfg.sft_ablation or len(cfg.sft_seeds) > 1:
         rows = [("default", tuple(cfg.sft_seeds), []), *(ablation_row(e) for e in cfg.sft_ablation)]
         for name, seeds, row_args in rows:
@@ -260,6 +261,7 @@ def main(argv: list[str] | None = None) -> Path:
             for seed in seeds:
                 d = sft_seed_dir(root, prefix, name, seed)
                 ablation.setdefault(name, []).append(d)
+                ablation_jobs.setdefault(name, []).append("sft-intent" if d == sft_dirs["intent"] else f"sft-{d.name}")
                 if d == sft_dirs["intent"]:
                     continue  # the report's own SFT run, queued above
                 args = ["--preset", cfg.sft_preset, *threads, *cfg.sft_args, *row_args]
@@ -317,6 +319,7 @@ def main(argv: list[str] | None = None) -> Path:
         code_version=code_version(),
         sft_ablation={name: [read_metrics(d) for d in dirs] for name, dirs in ablation.items()},
         sft_ablation_args=ablation_args,
+        sft_ablation_jobs=ablation_jobs,
         sft_ablation_d1={name: ds["D1"] for name, ds in results.sft_diversity.items()},
         adaptive=results.adaptive,
         sft_adaptive=results.sft_adaptive,

@@ -76,6 +76,9 @@ class ReportInputs:
     sft_ablation: dict[str, list[Rows]] = dataclasses.field(default_factory=dict)
     sft_ablation_args: dict[str, str] = dataclasses.field(default_factory=dict)
     sft_ablation_d1: dict[str, list[float]] = dataclasses.field(default_factory=dict)
+    #: the wall-time table's job name of each row's seeds (e.g. ``sft-default-s1``; the report's own run is
+    #: ``sft-intent``), so every ablation run shows its logged training time
+    sft_ablation_jobs: dict[str, list[str]] = dataclasses.field(default_factory=dict)
     #: adherence under the intent-adaptive CFG weight (model id as ``adherence`` / SFT ablation row → per seed)
     adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
     sft_adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
@@ -558,6 +561,9 @@ def curves_and_gallery_section(inp: ReportInputs) -> list[str]:
 
 def commands_and_time_section(inp: ReportInputs) -> list[str]:
     recorded = {f"sft-{k}": training_seconds(rows) for k, rows in inp.sft_rows.items()}
+    for name, jobs in inp.sft_ablation_jobs.items():
+        for job, rows in zip(jobs, inp.sft_ablation.get(name, []), strict=True):
+            recorded.setdefault(job, training_seconds(rows))
     for name, rows_list in inp.runs.items():
         seeds = inp.seeds if name in inp.strategies else (0,)
         recorded.update(

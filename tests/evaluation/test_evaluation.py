@@ -233,6 +233,25 @@ def test_report_sums_the_logged_time_of_resumed_segments():
     ) == ([0], [1.5])
 
 
+def test_the_wall_time_table_gives_every_sft_ablation_run_its_logged_time():
+    import dataclasses
+
+    from dial_trl.evaluation.report import commands_and_time_section
+
+    segments = [{"step": 10, "time_s": 30.0}, {"step": 10, "time_s": 1.0}, {"step": 20, "time_s": 12.0}]  # 42 s
+    inp = dataclasses.replace(
+        _inputs({}, {}),
+        sft_rows={"intent": [{"step": 20, "time_s": 100.0}]},
+        sft_ablation={"default": [[{"step": 20, "time_s": 100.0}], [{"step": 20, "time_s": 90.0}]], "x": [segments]},
+        sft_ablation_jobs={"default": ["sft-intent", "sft-default-s1"], "x": ["sft-x"]},
+        timings={"sft-intent": 0.0, "sft-default-s1": 0.0, "sft-x": 41.5},
+    )
+    text = "\n".join(commands_and_time_section(inp))
+    assert "| sft-intent | reused | 100 |" in text
+    assert "| sft-default-s1 | reused | 90 |" in text  # before: '--' (only the report's own two SFT runs had times)
+    assert "| sft-x | 42 | 42 |" in text  # resumed segments summed, as for GRPO runs
+
+
 def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(tmp_path):
     from dial_trl.evaluation.cache import EvalCache
 
