@@ -7,15 +7,18 @@ Layout of a build directory ``DIR``::
     DIR/train/              LeRobotDataset: every frame of the training sequences (one episode per sequence)
     DIR/rfs_pool/           LeRobotDataset: one rater-labelled frame per pool sequence
 
-A build is deterministic for its config (the seed included), runs sequences in worker processes with a progress
-bar, writes into a temporary sibling directory and renames it into place only when complete, so an interrupted
-build leaves nothing that :func:`dial_trl.data.load_benchmark` would accept (and the next build removes what a
-killed one left). The content hash covers the config, :data:`BENCHMARK_VERSION` and the simulator version, and the
-content is the same for any number of workers; ``benchmark.json`` records the sha256 of every data file, so a
-damaged build is rebuilt rather than reused. An existing directory with another hash is never reused or
-overwritten silently, and ``overwrite`` never replaces anything that is not one of our builds. Processes that
-build one directory at the same time take turns on a lock file beside it (``.NAME.lock``): one builds, the rest
-reuse its build.
+A build is deterministic for its config (the seed included), runs sequences in worker processes with a progress bar,
+writes into a temporary sibling directory and renames it into place only when complete, so an interrupted build
+leaves nothing that :func:`dial_trl.data.load_benchmark` would accept (and the next build removes what a killed one
+left). The content hash covers the config, :data:`BENCHMARK_VERSION` and the simulator version, and the content is
+the same for any number of workers; ``benchmark.json`` records the sha256 of every data file, so a damaged build is
+rebuilt rather than reused. Deterministic means every table and statistic, not every byte: two builds of one config
+differ in the parquet files' metadata (HF ``datasets`` stores a random ``fingerprint`` there) and in the key order
+of ``meta/stats.json`` (LeRobot aggregates over a set of feature names), so the manifest checks a build's own
+integrity, not that two builds are the same — compare the tables for that. An existing directory with another hash
+is never reused or overwritten silently, and ``overwrite`` never replaces anything that is not one of our builds.
+Processes that build one directory at the same time take turns on a lock file beside it (``.NAME.lock``): one
+builds, the rest reuse its build.
 """
 
 from __future__ import annotations
