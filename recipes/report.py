@@ -260,13 +260,15 @@ def main(argv: list[str] | None = None) -> Path:
             ablation_args[name] = shlex.join(row_args) if row_args else "(recipes/sft.py defaults)"
             for seed in seeds:
                 d = sft_seed_dir(root, prefix, name, seed)
+                own = d == sft_dirs["intent"]  # the report's own SFT run, queued above
+                job = "sft-intent" if own else f"sft-{d.name}"
                 ablation.setdefault(name, []).append(d)
-                ablation_jobs.setdefault(name, []).append("sft-intent" if d == sft_dirs["intent"] else f"sft-{d.name}")
-                if d == sft_dirs["intent"]:
-                    continue  # the report's own SFT run, queued above
+                ablation_jobs.setdefault(name, []).append(job)
+                if own:
+                    continue
                 args = ["--preset", cfg.sft_preset, *threads, *cfg.sft_args, *row_args]
                 run, _ = recipe_run("sft.py", d, args + (["--seed", str(seed)] if seed else []))
-                stage2_runs[f"sft-{d.name}"] = run
+                stage2_runs[job] = run
                 commands.append(command(run))
     # One queue for both stages: a GRPO run starts as soon as its SFT run has finished and a slot is free (the
     # `none` control beside the longer intent SFT run, the ablation's SFT runs whenever nothing else is ready).
