@@ -389,3 +389,12 @@ def load_benchmark(root: str | Path, image_keys: tuple[str, ...] | None = None) 
     cf_dir = meta.get("counterfactual_dir")
     counterfactual = load_frames(root / cf_dir, image_keys) if cf_dir else None
     return Benchmark(root, meta, load_frames(train_dir, image_keys), pool, counterfactual)
+
+
+def intent_weights(intents: torch.Tensor, balance: float) -> torch.Tensor | None:
+    """Per-frame sampling weights ∝ (frequency of the frame's intent)^−balance (None for 0: uniform frames).
+    ``balance`` 1 makes every intent present equally likely per draw."""
+    if balance == 0:
+        return None
+    counts = torch.bincount(intents.long(), minlength=int(intents.max()) + 1).double()
+    return counts[intents.long()].pow(-balance)

@@ -1,4 +1,4 @@
-"""Numerical precision of the network: fp32, or bf16 matmuls with every probability in fp32 (issue #18).
+"""Numerical precision of the network: fp32, or bf16 matmuls with every probability in fp32 (not in DIAL).
 
 ``bf16`` runs the policy's encoder, flow head and intent classifier under ``torch.autocast(dtype=bfloat16)`` —
 the matmuls and convolutions, which are most of the compute on a GPU — and hands every output back as float32.
@@ -13,8 +13,8 @@ What remains is that sampling and replay evaluate the bf16 network on differentl
 time vs all steps at once), which may round differently; the replay check's tolerance under bf16 is measured in
 ``tests/policy/test_precision.py``.
 
-torch is imported where it is used: :mod:`dial_trl.config` reads :data:`PRECISIONS` before a recipe sets the
-OpenMP wait policy (:mod:`dial_trl.threads`).
+torch is imported where it is used: :mod:`dial_trl.runtime.config` reads :data:`PRECISIONS` before a recipe sets the
+OpenMP wait policy (:mod:`dial_trl.runtime.threads`).
 """
 
 from __future__ import annotations

@@ -11,6 +11,12 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import torch
+
+if TYPE_CHECKING:
+    from dial_trl.data import Benchmark
 
 SPLIT_SEED = 43  # DIAL §4.1
 NUM_HELD_OUT = 100  # DIAL §4.1: 338 RL-train / 100 held-out of 438
@@ -52,3 +58,11 @@ def held_out_mask(
     _, held = split_sequences(sequence_ids, num_held_out, split_seed)
     held_set = set(held)
     return [s in held_set for s in sequence_ids]
+
+
+def pool_held_out(bench: Benchmark) -> torch.Tensor:
+    """Held-out mask [N] of the pool frames: the DIAL §4.1 hash split, scaled to the pool size (100 of 438)."""
+    ids = bench.pool.frame_sequence_ids()
+    n_held = held_out_count(len(set(ids)))
+    mask = dict(zip(bench.pool.sequence_ids, held_out_mask(bench.pool.sequence_ids, n_held), strict=True))
+    return torch.tensor([mask[s] for s in ids])

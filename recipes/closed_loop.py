@@ -1,4 +1,4 @@
-"""Closed-loop driving in highway-env: does a better open-loop RFS drive better? (issue #16)
+"""Closed-loop driving in highway-env: does a better open-loop RFS drive better? (not in DIAL)
 
     python recipes/closed_loop.py --checkpoint runs/grpo/multi/checkpoints/best.pt
     python recipes/closed_loop.py --policy demonstrator          # or log_replay, constant_velocity, stand_still
@@ -10,22 +10,24 @@ the first 4 s, then every 0.5 s the policy sees the dataset's observation (same 
 and a pure-pursuit + PI controller follows the first 0.5 s while IDM/MOBIL traffic reacts. Outputs in
 runs/closed_loop/<name>/: episodes.jsonl (one line per episode, as they finish: a rerun continues), closed_loop.json
 and closed_loop.md (per scenario and overall, mean ± standard error over episodes), videos/ (GIF per recorded
-episode, the current plan in magenta). Metric definitions: dial_trl/closed_loop/metrics.py and docs/closed_loop.md.
+episode, the current plan in magenta). Metric definitions:
+dial_trl/reproduce/closed_loop/metrics.py and docs/closed_loop.md.
 """
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads (dial_trl/threads.py)
+set_wait_policy()  # before torch loads (dial_trl/runtime/threads.py)
 
 import dataclasses
 from pathlib import Path
 
-from dial_trl.closed_loop import POLICY_KINDS, PolicySpec, closed_loop_episodes
-from dial_trl.closed_loop.results import policy_settings, run_closed_loop
-from dial_trl.config import config_dict, option, parse_config
 from dial_trl.intents import INTENT_NAMES
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
+from dial_trl.reproduce.closed_loop import POLICY_KINDS, PolicySpec, closed_loop_episodes
+from dial_trl.reproduce.closed_loop.results import policy_settings, run_closed_loop
+from dial_trl.runtime.config import config_dict, option, parse_config
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "closed_loop"
 VIDEO_FORMATS = ("gif", "mp4")
@@ -37,7 +39,9 @@ class ClosedLoopConfig:
     checkpoint: str = option("", "an SFT or GRPO checkpoint to drive with (implies --policy checkpoint)")
     policy: str = option("", "what drives: a checkpoint, or a reference policy", choices=("", *POLICY_KINDS))
     intent: str = option("", "force one intent for every plan (name or index; default: the classifier's)")
-    cfg_weight: float = option(1.5, "deployment CFG weight (DIAL §4.1: w = 1.5; ordinary SFT decodes with 1)", ge=0.0)
+    cfg_weight: float = option(
+        DEPLOYMENT_WEIGHT, "deployment CFG weight (not in DIAL: it states none; ordinary SFT decodes with 1)", ge=0.0
+    )
     num_steps: int = option(10, "ODE steps of the deployment decode (DIAL §4.1: 10)", ge=1)
     episodes_per_scenario: int = option(17, "held-out episodes of each scenario (6 × 17 = 102 by default)", ge=1)
     scenarios: tuple[str, ...] = option((), "scenarios to drive (default: all six)")

@@ -16,15 +16,15 @@ Under torchrun each rank collects its share of the iteration's scene groups (a g
 ranks, so advantages stay local), replays its own chains and the frozen reference on them, and the ranks' loss
 gradients are summed with one all-reduce, each weighted by its share of the minibatch; every random number is
 drawn for the global batch on every rank, so the update is the single-process one at any world size and a
-checkpoint resumes at another (dial_trl/distributed.py). The evaluation is sharded over the ranks (each decodes
+checkpoint resumes at another (dial_trl/runtime/distributed.py). The evaluation is sharded over the ranks (each decodes
 its share of the pool frames); rank 0 writes the run directory.
 """
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
 import dataclasses
 import sys
@@ -36,34 +36,24 @@ from torchrl._utils import timeit
 from tqdm import tqdm
 
 from dial_trl import keys
-from dial_trl.checkpoint import CheckpointError, rng_state, set_rng_state
 from dial_trl.collectors.multi_intent import STRATEGIES, MultiIntentCollector, intent_layout
-from dial_trl.config import (
-    RUN_OPTION_FIELDS,
-    RunConfig,
-    config_dict,
-    group,
-    option,
-    parse_config,
-)
-from dial_trl.distributed import Distributed, init_distributed, shutdown
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import KERNELS, KERNELS_HELP
 from dial_trl.precision import PRECISIONS
 from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
-from dial_trl.run_loop import TrainingRun
-from dial_trl.training import (
-    CHECKPOINT_DIR,
-    ensure_benchmark,
-    load_policy_state,
-    policy_from_checkpoint,
-    pool_held_out,
-    sft_dataset,
-)
+from dial_trl.runtime.checkpoint import CheckpointError, rng_state, set_rng_state
+from dial_trl.runtime.config import RUN_OPTION_FIELDS, RunConfig, config_dict, group, option, parse_config
+from dial_trl.runtime.datasets import ensure_benchmark, sft_dataset
+from dial_trl.runtime.distributed import Distributed, init_distributed, shutdown
+from dial_trl.runtime.policy_io import load_policy_state, policy_from_checkpoint
+from dial_trl.runtime.run_dir import CHECKPOINT_DIR
+from dial_trl.runtime.run_loop import TrainingRun
+from dial_trl.splits import pool_held_out
 
 #: Settings a resume may change (with --run.resume_override NAME): none alters what an iteration computes (the LR
 #: is constant, so the total number of iterations only moves the end).
@@ -136,11 +126,10 @@ class SamplerConfig:
     )
     cfg_slope: float = option(
         0.0,
-        "slope a of the intent-adaptive rollout weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance; ours): "
-        "intents the classifier finds unlikely on a scene are guided harder; each sample's weight is stored for "
-        "replay. 0: the fixed weight w (default). Measured with w = 1.5, a = 0.75, multi-intent, three seeds: D1 "
-        "5.51 vs 4.76 m and non-logged adherence 81% vs 77% after 200 iterations, but full-pool RFS at the selected "
-        "checkpoint 7.74 vs 7.90 (reports/README.md, session 11)",
+        "slope a of the intent-adaptive rollout weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance): intents "
+        "the classifier finds unlikely on a scene are guided harder; each sample's weight is stored for replay. 0: "
+        "the fixed weight w (not in DIAL; a > 0 keeps diversity but costs RFS, "
+        "reports/notes/2026-12-17-intents-that-steer.md)",
         ge=0.0,
     )
 
@@ -166,7 +155,7 @@ class GRPOOptimConfig:
     iterations: int = option(200, "GRPO iterations (collect + update); ~5 min on 2 cores", ge=1)
     lr: float = option(
         1e-5,
-        "constant Adam learning rate; DIAL's 5e-7 is for a billion-parameter VLA, ours is "
+        "constant Adam learning rate; DIAL's 5e-7 is for a billion-parameter VLA, this one is "
         "sized for this 1.4 M-parameter head (clip fraction stays moderate)",
         gt=0.0,
     )
@@ -183,10 +172,12 @@ class GRPOEvalConfig:
     """Standard RFS of the deployment decode on the pool; the best held-out checkpoint is selected (DIAL §4.2)."""
 
     every: int = option(20, "evaluate every N iterations (and at 0 and the end)", ge=1)
-    cfg_weight: float = option(1.5, "CFG weight of the deployment decode at evaluation", ge=0.0)
+    cfg_weight: float = option(
+        DEPLOYMENT_WEIGHT, "CFG weight of the deployment decode at evaluation (not in DIAL)", ge=0.0
+    )
     num_steps: int = option(10, "ODE denoising steps of the deployment decode", ge=1)
     adherence_weights: tuple[float, ...] = option(
-        (1.5,),
+        (DEPLOYMENT_WEIGHT,),
         "CFG weights at which intent adherence is measured on the held-out frames at every evaluation (empty: "
         "off); default the deployment weight only: the sweep over 1, 1.5, 2, 3 cost more than the rest of an "
         "evaluation (reports/perf.md), and recipes/report.py measures it on every final checkpoint",

@@ -1,14 +1,14 @@
-"""The README's main job on the embedded default, stage by stage (about 75 minutes on 2 CPU cores).
+"""The README's main job on the embedded default, stage by stage (about 80 minutes on 2 CPU cores, setup included).
 
     python recipes/main_job.py            # (via: bash tools/run.sh main)
 
 1. build the default benchmark (datasets/highway_e2e; an intact build of the same version is reused, an older build
-   of ours there is replaced — never anything else) and render pool frames;
-2. ``recipes/report.py --preset quick``: SFT with intents and the ordinary-SFT baseline, multi-intent GRPO and the
+   of this project's there is replaced — never anything else) and render pool frames;
+2. recipes/report.py --preset quick: SFT with intents and the ordinary-SFT baseline, multi-intent GRPO and the
    four single-intent baselines (same budget), then best-of-K ceilings, diversity, training curves and a gallery,
    written to reports/quick/report.md;
-3. the speed benchmarks (RFS, flow actor, GRPO iteration) through ``tools/bench_all.py``: records in reports/bench/,
-   the table in the README's "Speed" section.
+3. the speed benchmarks (RFS, flow actor, GRPO iteration) through tools/bench_all.py: records in reports/bench/,
+   the table in docs/speed.md.
 
 Each stage is a separate process running a recipe or tool that can also be run on its own; finished trainings are
 reused, so rerunning the job after an interruption continues where it stopped. The job stops at the first failing
@@ -22,9 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-from dial_trl.threads import set_wait_policy
+from dial_trl.runtime.threads import set_wait_policy
 
-set_wait_policy()  # every stage inherits it: idle OpenMP threads sleep (dial_trl/threads.py)
+set_wait_policy()  # every stage inherits it: idle OpenMP threads sleep (dial_trl/runtime/threads.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = "datasets/highway_e2e"
@@ -58,8 +58,8 @@ STAGES: list[tuple[str, list[str], str]] = [
     ),
     (
         "speed benchmarks (RFS, flow actor, GRPO iteration)",
-        [sys.executable, "tools/bench_all.py", "--only", "rfs", "actor", "grpo", "--readme", "README.md"],
-        "reports/bench/{rfs,actor,grpo}.json, the README's speed table",
+        [sys.executable, "tools/bench_all.py", "--only", "rfs", "actor", "grpo", "--readme", "docs/speed.md"],
+        "reports/bench/{rfs,actor,grpo}.json, the table in docs/speed.md",
     ),
 ]
 

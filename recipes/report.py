@@ -10,14 +10,14 @@ interrupted one resumed, so rerunning the driver continues where it stopped. `--
 side by side (the two SFT runs, then the GRPO runs), each with cpus // N torch threads and its output in
 <runs_root>/logs/. Then the evaluation (best-of-K ceilings, diversity, adherence, training curves, gallery) is
 cached in <runs_root>/eval-cache (with --jobs N the missing entries are computed in N worker processes first), and the
-report is written with its figures (dial_trl.evaluation.report). Presets: recipes/configs/report/*.yaml.
+report is written with its figures (dial_trl.reproduce.report). Presets: recipes/configs/report/*.yaml.
 """
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
 import dataclasses
 import json
@@ -28,16 +28,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
-from dial_trl.config import config_dict, option, parse_config, saved_config
-from dial_trl.evaluation.cache import EvalCache
-from dial_trl.evaluation.closed_loop_report import drive
-from dial_trl.evaluation.report import ReportInputs, code_version, write_report
-from dial_trl.evaluation.run_metrics import training_machines
-from dial_trl.evaluation.suite import evaluate_checkpoints
 from dial_trl.intents import NUM_INTENTS
-from dial_trl.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
-from dial_trl.training import CHECKPOINT_DIR, LAST, MetricLogger, read_metrics
+from dial_trl.reproduce.cache import EvalCache
+from dial_trl.reproduce.closed_loop import PolicySpec, closed_loop_episodes
+from dial_trl.reproduce.closed_loop_report import drive
+from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
+from dial_trl.reproduce.report import ReportInputs, code_version, write_report
+from dial_trl.reproduce.run_metrics import training_machines
+from dial_trl.reproduce.suite import evaluate_checkpoints
+from dial_trl.runtime.config import config_dict, option, parse_config, saved_config
+from dial_trl.runtime.metric_log import MetricLogger, read_metrics
+from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
 from recipes.grpo_multi_intent import PRESETS_DIR as GRPO_PRESETS
 from recipes.grpo_multi_intent import RESUME_OVERRIDABLE as GRPO_OVERRIDABLE
 from recipes.grpo_multi_intent import GRPOConfig
@@ -65,7 +66,7 @@ class ReportConfig:
         "trainings run side by side, each with cpus // jobs torch threads and its output in <runs_root>/logs/, and "
         "the evaluations the cache lacks in as many worker processes (1: one after another in this process and "
         "terminal; 2 roughly doubles throughput on 2 cores, but 1-thread results are not bit-identical to "
-        "2-thread ones; see dial_trl/orchestration.py, dial_trl/evaluation/tasks.py)",
+        "2-thread ones; see dial_trl/reproduce/orchestration.py, dial_trl/reproduce/tasks.py)",
         ge=1,
     )
     run_prefix: str = option(
@@ -85,7 +86,7 @@ class ReportConfig:
     )
     sft_ablation: tuple[str, ...] = option(
         (),
-        "SFT ablation rows (issue #19), each 'NAME[@SEEDS]=ARGS': recipes/sft.py ARGS on top of the intent model's "
+        "SFT ablation rows, each 'NAME[@SEEDS]=ARGS': recipes/sft.py ARGS on top of the intent model's "
         "arguments, trained into runs/sft/<prefix>NAME (seed 0) and <prefix>NAME-s<seed> for each of SEEDS "
         "(comma-separated, default 0), tabled beside the default recipe: adherence, D1, RFS",
     )
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> Path:
         stage2_runs[f"grpo-{name}-s{seed}"] = dataclasses.replace(run, after=(origin.name,))
         commands.append(command(run))
         variants.setdefault(name, []).append(d)
-    # The SFT ablation (issue #19): more seeds of the intent recipe and variants of it, queued after the GRPO runs
+    # The SFT ablation: more seeds of the intent recipe and variants of it, queued after the GRPO runs
     # (nothing else starts from them).
     ablation: dict[str, list[Path]] = {}
     ablation_args: dict[str, str] = {}

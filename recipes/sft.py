@@ -15,9 +15,9 @@ checkpoints/last.pt, wandb/ (offline).
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
 import dataclasses
 from pathlib import Path
@@ -27,33 +27,23 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.checkpoint import rng_state, set_rng_state
-from dial_trl.config import (
-    RUN_OPTION_FIELDS,
-    RunConfig,
-    config_dict,
-    group,
-    option,
-    parse_config,
-)
-from dial_trl.distributed import init_distributed, shutdown
+from dial_trl.data import intent_weights
 from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.intents import ambiguous_labels
-from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
-from dial_trl.policy.guidance import ADAPTIVE_SLOPE
+from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, DEFAULT_P_SCENE_DROP, FlowMatchingLoss
+from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, KERNELS_HELP, RECIPE_CONDITIONING
+from dial_trl.policy.normalizer import fit_normalizer
 from dial_trl.precision import PRECISIONS
-from dial_trl.run_loop import TrainingRun
-from dial_trl.training import (
-    ensure_benchmark,
-    fit_normalizer,
-    intent_weights,
-    load_policy_state,
-    make_policy,
-    pool_held_out,
-    warmup_cosine,
-)
+from dial_trl.runtime.checkpoint import rng_state, set_rng_state
+from dial_trl.runtime.config import RUN_OPTION_FIELDS, RunConfig, config_dict, group, option, parse_config
+from dial_trl.runtime.datasets import ensure_benchmark
+from dial_trl.runtime.distributed import init_distributed, shutdown
+from dial_trl.runtime.policy_io import load_policy_state, make_policy
+from dial_trl.runtime.run_loop import TrainingRun
+from dial_trl.runtime.schedule import warmup_cosine
+from dial_trl.splits import pool_held_out
 
 #: Settings a resume may change (with --run.resume_override NAME): they do not alter what the steps compute, except
 #: ``optim.steps``, which moves the end of the cosine schedule (the LR from the resume point on follows the new
@@ -81,8 +71,7 @@ class DataConfig:
     label_margin: float = option(
         0.0,
         "train frames whose intent label lies within this relative margin of a labeller threshold on the NULL "
-        "branch only (dial_trl.intents.ambiguous_labels; 0.1 marks 8.4% of the default build's frames; 0 = off; "
-        "ours, not DIAL's; issue #19)",
+        "branch only (dial_trl.intents.ambiguous_labels; 0 = off; not in DIAL)",
         ge=0.0,
         le=0.9,
     )
@@ -101,10 +90,9 @@ class ModelConfig:
     heads: int = option(4, "attention heads", ge=1)
     conditioning: str = option(
         RECIPE_CONDITIONING,
-        "how the flow head takes time + intent: added to the action tokens once ('additive', the wave-1 model), or "
-        "also modulating every suffix block (adaLN-Zero, as DiT and pi0.5's action expert: 'adaln'; measured on "
-        "the default benchmark, 2000 steps: non-logged intent adherence at w = 1.5 46% -> 69%, D1 2.84 -> 5.70 m, "
-        "held-out RFS 7.79 -> 7.86; issue #19); 'adaln_token' adds a separate intent token to the suffix",
+        "how the flow head takes time + intent: 'adaln' modulates every suffix block (adaLN-Zero, as DiT and "
+        "pi0.5's action expert), 'additive' adds it to the action tokens once, 'adaln_token' adds a separate intent "
+        "token (not in DIAL; adaln steers best, reports/notes/2026-12-17-intents-that-steer.md)",
         choices=CONDITIONINGS,
     )
 
@@ -126,23 +114,19 @@ class LossConfig:
         le=1.0,
     )
     p_scene_drop: float = option(
-        0.1,
+        DEFAULT_P_SCENE_DROP,
         "share of frames that keep their intent but train the flow head on a zero prefix (no scene), so the intent "
-        "alone must carry the maneuver (ours, not DIAL's; 0 = off, the wave-2 recipe until session 14). With the "
-        "detached classifier below, five seeds: non-logged adherence at w = 1.5 80.0% vs 78.5% without it (paired "
-        "+1.5 ± 0.9 points, not resolved; seven seeds of it: 81.1%), D1 6.65 vs 5.39 m, RFS within noise; "
-        "reports/README.md, session 14",
+        "alone must carry the maneuver (0 = off; not in DIAL; more diversity at equal RFS, "
+        "reports/notes/2026-12-17-intents-that-steer.md)",
         ge=0.0,
         le=1.0,
     )
     intent_coef: float = option(0.5, "weight of the intent classifier's cross-entropy", ge=0.0)
     classifier_trains_encoder: bool = option(
         False,
-        "whether the intent classifier's cross-entropy also trains the shared scene encoder (true: DIAL's joint "
-        "training, the wave-2 recipe until session 14); false trains the classifier on a detached prefix, so no "
-        "loss pushes the intent into the context the flow head reads (ours: five seeds each, no scene dropout, "
-        "78.5% vs 72.6% non-logged intent adherence at w = 1.5, +0.17 held-out / +0.14 full RFS, both resolved; "
-        "reports/README.md, session 13)",
+        "whether the intent classifier's cross-entropy also trains the shared scene encoder (true: DIAL §3.1's "
+        "joint training); false reads a detached prefix (not in DIAL; more adherence and RFS, "
+        "reports/notes/2026-12-17-intents-that-steer.md)",
     )
     time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
     time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
@@ -153,8 +137,8 @@ class LossConfig:
 class OptimConfig:
     steps: int = option(
         2000,
-        "optimizer steps (2000: intent adherence falls with longer training, 69% of feasible non-logged intents at "
-        "w = 1.5 after 2000 steps, 51% after 4000, at the same held-out RFS; reports/README.md, issue #19)",
+        "optimizer steps (reduced for 2 cores; adherence falls with longer training, "
+        "reports/notes/2026-12-17-intents-that-steer.md)",
         ge=1,
     )
     batch_size: int = option(64, "frames per step", ge=1)
@@ -171,7 +155,9 @@ class EvalConfig:
     """Standard RFS of the deployment decode on the pool (DIAL §4.1)."""
 
     every: int = option(1000, "evaluate every N steps (and at the end)", ge=1)
-    cfg_weight: float = option(1.5, "CFG weight w of the deployment decode; DIAL does not state one", ge=0.0)
+    cfg_weight: float = option(
+        DEPLOYMENT_WEIGHT, "CFG weight w of the deployment decode (not in DIAL: it states none)", ge=0.0
+    )
     num_steps: int = option(10, "ODE denoising steps (DIAL / flow-sampling spec: 10)", ge=1)
     adherence_weights: tuple[float, ...] = option(
         ADHERENCE_WEIGHTS,
@@ -181,9 +167,8 @@ class EvalConfig:
     adherence_slopes: tuple[float, ...] = option(
         (ADAPTIVE_SLOPE,),
         "slopes a of the intent-adaptive CFG weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance) at which "
-        "adherence is also measured, at the deployment weight (empty: off); the default a = "
-        f"{ADAPTIVE_SLOPE:g} was chosen on the RL-train pool frames of three default SFT seeds (reports/README.md, "
-        "session 10)",
+        "adherence is also measured, at the deployment weight (empty: off; not in DIAL; "
+        "reports/notes/2026-12-17-intents-that-steer.md)",
         ge=0.0,
     )
 
@@ -206,9 +191,9 @@ class SFTConfig:
     optim: OptimConfig = group(OptimConfig)
     eval: EvalConfig = group(EvalConfig)
 
-    #: What a saved config without these fields trained with (dial_trl.config.saved_config): each was added with
-    #: the earlier behaviour as its default, and the recipe default changed later (model.conditioning: adaLN since
-    #: issue #19's first measurement; the detached classifier and scene dropout 0.1 since wave 2, session 14).
+    #: What a saved config without these fields trained with (dial_trl.runtime.config.saved_config): each was added with
+    #: the earlier behaviour as its default, and the recipe default changed later (model.conditioning: adaLN; the
+    #: detached classifier and scene dropout 0.1 — CHANGELOG.md, 2026-12-14 and 2026-12-18).
     LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {
         "model.conditioning": "additive",
         "loss.classifier_trains_encoder": True,
@@ -341,7 +326,9 @@ def main(argv: list[str] | None = None) -> Path:
         else:
             idx = torch.multinomial(weights, optim.batch_size, replacement=True, generator=batches)
         batch = train[idx]
-        if dist.enabled:  # every rank draws the global batch's randomness, keeps its slice (dial_trl.distributed)
+        if (
+            dist.enabled
+        ):  # every rank draws the global batch's randomness, keeps its slice (dial_trl.runtime.distributed)
             batch = global_slice(batch, loss_fn, shard, dist.world_size)
         out = train_loss(batch.to(dist.device))
         loss = out["loss_flow"] + out["loss_intent"]
@@ -391,7 +378,7 @@ def main(argv: list[str] | None = None) -> Path:
     run.finish(summary={f"final/{k}": v for k, v in last_eval.items()})
     # DDP's reducer holds the process group: dropped only when main() returned, it destroyed the gloo group there,
     # joining gloo threads that waited for the GIL (a rank hung at exit). Released first, the group is destroyed
-    # in shutdown, after its barrier (dial_trl.distributed.shutdown).
+    # in shutdown, after its barrier (dial_trl.runtime.distributed.shutdown).
     del train_loss
     shutdown(dist)
     if not dist.is_main:

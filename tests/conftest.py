@@ -6,7 +6,7 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
-# Idle OpenMP threads sleep (dial_trl/threads.py): set before torch loads, inherited by subprocess recipes.
+# Idle OpenMP threads sleep (dial_trl/runtime/threads.py): set before torch loads, inherited by subprocess recipes.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import json  # noqa: E402

@@ -1,4 +1,4 @@
-"""The project's layout and environment guarantees (issue #2)."""
+"""The project's layout and environment guarantees."""
 
 import subprocess
 import sys

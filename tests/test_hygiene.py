@@ -1,6 +1,10 @@
 """Code hygiene is part of the test command: `ruff format` (the formatting is the formatter's, never hand-kept)
-and `ruff check` (lint rules in pyproject.toml) over the whole repository."""
+and `ruff check` (lint rules in pyproject.toml) over the whole repository; and what a user reads speaks about the
+product, not about how it was made: code, help texts, docs, tests and reports cite the paper section or the dated
+report that measured a thing, a default that is not DIAL's says "not in DIAL", and the project's history lives in
+CHANGELOG.md alone. Every recipe's --help is plain text (no reStructuredText roles or literals)."""
 
+import re
 import shutil
 import subprocess
 import sys
@@ -48,10 +52,13 @@ def test_nothing_refers_outside_the_repository():
 
 
 def test_relative_links_in_the_docs_resolve():
-    import re
-
     broken = []
-    for doc in [ROOT / "README.md", ROOT / "reports" / "README.md", *(ROOT / "docs").rglob("*.md")]:
+    for doc in [
+        ROOT / "README.md",
+        ROOT / "CHANGELOG.md",
+        *(ROOT / "reports").rglob("*.md"),
+        *(ROOT / "docs").rglob("*.md"),
+    ]:
         for target in re.findall(r"\]\(([^)#\s]+)\)", doc.read_text()):
             if "://" not in target and not (doc.parent / target).exists():
                 broken.append(f"{doc.relative_to(ROOT)} -> {target}")
@@ -70,3 +77,71 @@ def test_library_settings_are_keyword_only():
                 if len(pos) > 5:
                     wide.append(f"{p.relative_to(ROOT)}:{node.lineno} {node.name}({', '.join(pos)})")
     assert wide == []
+
+
+#: Work-log vocabulary: work-period numbers, waves, issue numbers, the "ours" attribution. Each pattern is written
+#: so that its own source text does not match it.
+HISTORY = re.compile(
+    r"\bsess(?:ions?)[ -]\d+"
+    r"|\bwav(?:e)[ -]?\d"
+    r"|\biss(?:ue)s? ?#\d+"
+    r"|\((?:ours)\b"
+    r"|\bou(?:rs), not DIAL",
+    re.IGNORECASE,
+)
+#: reStructuredText that a terminal shows raw: ``literal`` and :role:`target`.
+MARKUP = re.compile(r"``|:[a-z]+:`")
+#: The one place history belongs, and the lock file (machine-written).
+HISTORY_EXEMPT = {"CHANGELOG.md"}
+RECIPES = ("sft", "grpo_multi_intent", "report", "closed_loop", "main_job")
+
+
+def history_hits(text: str) -> list[str]:
+    return [m.group(0) for m in HISTORY.finditer(text)]
+
+
+def test_the_history_patterns_fire_on_work_log_phrases_and_not_on_ordinary_words():
+    # built at run time, so this file's source holds none of them
+    for phrase in (
+        "sess" + "ion 14",
+        "Sess" + "ions 5-6",
+        "wav" + "e-2 recipe",
+        "wav" + "e 1",
+        "iss" + "ue #19",
+        "(our" + "s)",
+        "(our" + "s: a label)",
+        "our" + "s, not DIAL's",
+    ):
+        assert history_hits(f"a default from {phrase} here"), phrase
+    for fine in ("a training session", "the wave of traffic", "an issue with the lock", "not ours", "yours"):
+        assert not history_hits(fine), fine
+
+
+def test_no_tracked_file_carries_the_work_log():
+    hits = []
+    for f in _tracked(".py", ".md", ".yaml", ".yml", ".toml", ".sh", ".txt", ".json", ".cfg"):
+        if f.name in HISTORY_EXEMPT:
+            continue
+        text = f.read_text(errors="replace")
+        for n, line in enumerate(text.splitlines(), 1):
+            for h in history_hits(line):
+                hits.append(f"{f.relative_to(ROOT)}:{n}: {h!r}")
+    assert not hits, "history belongs in CHANGELOG.md; cite a dated report or 'not in DIAL' instead:\n" + "\n".join(
+        hits[:40]
+    )
+
+
+@pytest.mark.parametrize("recipe", RECIPES)
+def test_recipe_help_is_plain_text_without_history(recipe):
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    text = done.stdout
+    assert "usage" in text.lower()
+    assert not history_hits(text), history_hits(text)
+    assert not MARKUP.findall(text), [line for line in text.splitlines() if MARKUP.search(line)][:5]

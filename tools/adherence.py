@@ -1,4 +1,5 @@
-"""Intent adherence, diversity and deployment RFS of checkpoints on their benchmark's held-out frames (issue #19).
+"""Intent adherence, diversity and deployment RFS of checkpoints on their benchmark's held-out frames (adherence
+is not in DIAL).
 
     python tools/adherence.py runs/sft/default/checkpoints/last.pt [more checkpoints] --json out.json --figure c.png
 
@@ -16,7 +17,8 @@ contradicting routing command overrides), with its per-intent fractions in the J
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 
 set_wait_policy()
 
@@ -40,7 +42,7 @@ def summary(result, *extra: str) -> dict:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", type=Path)
-    p.add_argument("--cfg-weight", type=float, default=1.5, help="deployment CFG weight (default 1.5)")
+    p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
     p.add_argument("--num-steps", type=int, default=10)
     p.add_argument(
         "--min-confidence",
@@ -74,10 +76,12 @@ def main(argv: list[str] | None = None) -> None:
         route_from_intent_decoder,
     )
     from dial_trl.evaluation.diversity import diversity_metrics
-    from dial_trl.evaluation.plots import markdown_table
     from dial_trl.evaluation.rfs_eval import evaluate_on_pool
-    from dial_trl.threads import configure_threads
-    from dial_trl.training import checkpoint_dataset, policy_from_checkpoint, pool_held_out
+    from dial_trl.reproduce.plots import markdown_table
+    from dial_trl.runtime.datasets import checkpoint_dataset
+    from dial_trl.runtime.policy_io import policy_from_checkpoint
+    from dial_trl.runtime.threads import configure_threads
+    from dial_trl.splits import pool_held_out
 
     configure_threads(args.threads)
     weights = sorted({*ADHERENCE_WEIGHTS, args.cfg_weight})

@@ -6,17 +6,17 @@ Prints trajectories/s for sampling K x B rollouts (prefix encoded once per scene
 FLOP/s each achieves against two references measured in the same run: a plain torch matmul of the flow head's
 dominant shape (tokens x dim) @ (dim x 4 dim), and the workload's own matrix products — every mm / addmm / bmm it
 dispatches, forward and backward, and the products inside its attention calls — each timed as a plain matmul of
-the same shapes and layouts (``dial_trl.flops``; "x its matmuls" = the time those products need alone over the
-workload's time). FLOPs are counted by ``dial_trl.flops`` (PyTorch's flop counter, plus the CPU attention
+the same shapes and layouts (``dial_trl.reproduce.flops``; "x its matmuls" = the time those products need alone over the
+workload's time). FLOPs are counted by ``dial_trl.reproduce.flops`` (PyTorch's flop counter, plus the CPU attention
 kernels it counts as zero). Both for the flow head's default ``exact`` kernels and, on the same model and
 rollouts, its ``fused`` ones (``FlowPolicy.set_kernels``; the additive head has no such kernels).
 """
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
 import argparse
 import time
@@ -25,11 +25,11 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.benchmarking import make_record, result, write_record
-from dial_trl.flops import matmul_seconds, record_matmuls, total_flops
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
+from dial_trl.reproduce.benchmarking import make_record, result, write_record
+from dial_trl.reproduce.flops import matmul_seconds, record_matmuls, total_flops
 
 
 def timed(fn, repeats: int) -> float:
@@ -118,7 +118,9 @@ def main() -> None:
         help="flow-head conditioning (default: the one recipes/sft.py trains)",
     )
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
+    p.add_argument(
+        "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
+    )
     args = p.parse_args()
     torch.manual_seed(0)
     policy = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning)

@@ -2,7 +2,7 @@
 
     python tools/bench_all.py                                  # all of them -> reports/bench/<name>.json
     python tools/bench_all.py --only rfs actor grpo            # some of them
-    python tools/bench_all.py --readme README.md               # also rewrite the README's speed table
+    python tools/bench_all.py --readme docs/speed.md           # also rewrite the table in docs/speed.md
     python tools/bench_all.py --quick --out /tmp/bench         # seconds: tiny sizes, to check the wiring
 
 The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documents its figures):
@@ -21,7 +21,8 @@ The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documen
 
 Every figure that compares is a ratio against a baseline measured in the same process or run. Run it on an idle
 machine: a neighbour process changes every number (``tools/bench_threads.py`` shows by how much). Each record is
-written to ``<out>/<name>.json`` (:mod:`dial_trl.benchmarking`), the table to ``<out>/README.md``; ``--readme``
+written to ``<out>/<name>.json`` (:mod:`dial_trl.reproduce.benchmarking`), the table to ``<out>/README.md``;
+``--readme``
 replaces the table between the ``<!-- bench:begin -->`` / ``<!-- bench:end -->`` markers of that file.
 """
 
@@ -36,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dial_trl.benchmarking import read_record, replace_block, results_table  # noqa: E402
+from dial_trl.reproduce.benchmarking import read_record, replace_block, results_table  # noqa: E402
 
 #: name -> (arguments of a full run, arguments of a --quick run)
 BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {

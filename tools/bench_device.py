@@ -12,9 +12,9 @@ optionally writes JSON with the machine it ran on.
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
 import argparse
 import time
@@ -23,9 +23,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.collectors.multi_intent import MultiIntentCollector
-from dial_trl.distributed import resolve_device
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.envs.synthetic import synthetic_scenes
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
@@ -34,7 +32,9 @@ from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.precision import PRECISIONS
-from dial_trl.training import describe_machine, machine_info
+from dial_trl.reproduce.benchmarking import make_record, result, write_record
+from dial_trl.runtime.distributed import resolve_device
+from dial_trl.runtime.machine import describe_machine, machine_info
 
 
 def _sync(device: torch.device) -> None:

@@ -102,7 +102,7 @@ def main() -> None:
     args = p.parse_args()
     if not Path(args.sft_checkpoint).exists():
         raise SystemExit(f"[bench] no SFT checkpoint at {args.sft_checkpoint}: run the README main job first")
-    from dial_trl.training import describe_machine, machine_info
+    from dial_trl.runtime.machine import describe_machine, machine_info
 
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-distributed-") as tmp:
@@ -119,7 +119,7 @@ def main() -> None:
         r["ratio"] = r["iterations_per_s"] / base
         print(f"{r['config']:<46} {r['iterations_per_s']:>7.3f} {r['trajectories_per_s']:>8.1f} {r['ratio']:>6.2f}x")
     if args.json:
-        from dial_trl.benchmarking import make_record, result, write_record
+        from dial_trl.reproduce.benchmarking import make_record, result, write_record
 
         figures = [result(f"GRPO, {r['config']}", r["iterations_per_s"], "it/s") for r in results]
         figures += [result(f"GRPO, {r['config']} / {results[0]['config']}", r["ratio"], "x") for r in results[1:]]

@@ -1,5 +1,5 @@
 """Benchmark the report's evaluations: one process in turn (as ``recipes/report.py --jobs 1``) against worker
-processes side by side (``--jobs 2``: :func:`dial_trl.evaluation.tasks.warm_cache`), as a ratio in one run.
+processes side by side (``--jobs 2``: :func:`dial_trl.reproduce.tasks.warm_cache`), as a ratio in one run.
 
     python tools/bench_eval.py [--sft-checkpoint runs/sft/default/checkpoints/last.pt]
                                [--uncond-checkpoint runs/sft/default-uncond/checkpoints/last.pt]
@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dial_trl.threads import set_wait_policy  # noqa: E402
+from dial_trl.runtime.threads import set_wait_policy  # noqa: E402
 
 set_wait_policy()  # before torch loads, as recipes/report.py does: idle OpenMP threads sleep
 
@@ -59,10 +59,13 @@ def main() -> None:
             raise SystemExit(f"[bench] no checkpoint at {ckpt}: run the README main job first")
 
     from dial_trl.data import load_benchmark
-    from dial_trl.evaluation.cache import EvalCache
-    from dial_trl.evaluation.tasks import EvalTask, warm_cache
-    from dial_trl.threads import configure_threads
-    from dial_trl.training import describe_machine, machine_info, policy_from_checkpoint, pool_held_out, sft_dataset
+    from dial_trl.reproduce.cache import EvalCache
+    from dial_trl.reproduce.tasks import EvalTask, warm_cache
+    from dial_trl.runtime.datasets import sft_dataset
+    from dial_trl.runtime.machine import describe_machine, machine_info
+    from dial_trl.runtime.policy_io import policy_from_checkpoint
+    from dial_trl.runtime.threads import configure_threads
+    from dial_trl.splits import pool_held_out
 
     sft, uncond = Path(args.sft_checkpoint), Path(args.uncond_checkpoint)
     policy, payload = policy_from_checkpoint(sft)
@@ -101,7 +104,7 @@ def main() -> None:
     print(f"{one_name:<24} {t_one:>8.1f} s  1.00x")
     print(f"{side_name:<24} {t_side:>8.1f} s  {t_one / t_side:.2f}x (speed-up); max |difference| {diff:.2e}")
     if args.json:
-        from dial_trl.benchmarking import make_record, result, write_record
+        from dial_trl.reproduce.benchmarking import make_record, result, write_record
 
         figures = [
             result(f"report evaluations, {one_name}", t_one, "s"),

@@ -9,9 +9,9 @@ Synthetic scenes (random observations and raters of the real shapes) are used, s
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
 import argparse
 import copy
@@ -20,7 +20,6 @@ import time
 import torch
 
 from dial_trl import flow_time, keys
-from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.envs.synthetic import synthetic_scenes
@@ -29,6 +28,7 @@ from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.samplers import replay_step_log_prob, sample_chain
+from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
 
 
@@ -131,7 +131,9 @@ def main() -> None:
         help="flow-head conditioning (default: the one recipes/sft.py trains)",
     )
     p.add_argument("--kernels", default="exact", choices=KERNELS, help="flow-head kernels (FlowPolicy.set_kernels)")
-    p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
+    p.add_argument(
+        "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
+    )
     args = p.parse_args()
     torch.manual_seed(0)
     scenes = synthetic_scenes(64)

@@ -8,9 +8,9 @@ The loop's scores are checked against the vectorised ones on that subset before 
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/threads.py)
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
 import argparse
 import time
@@ -18,7 +18,7 @@ import time
 import numpy as np
 import torch
 
-from dial_trl.benchmarking import make_record, result, write_record
+from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import rater_feedback_score
 
 
@@ -57,7 +57,9 @@ def main() -> None:
     p.add_argument("--trajectories", type=int, default=16)
     p.add_argument("--loop-frames", type=int, default=256)
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", default="", help="also write the figures to this JSON file (dial_trl.benchmarking)")
+    p.add_argument(
+        "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
+    )
     args = p.parse_args()
     g = torch.Generator().manual_seed(0)
     b, i = args.frames, args.trajectories

@@ -7,7 +7,7 @@ SFT model and batch (dim 128, batch 64, synthetic frames of the real shapes) for
 alone, beside one and beside two neighbour processes that multiply matrices on one thread each for the whole
 measurement. Prints
 steps/s per configuration and each one's ratio to the idle speed of the same configuration, and the ratio of
-every configuration to the project default (:mod:`dial_trl.threads`) measured idle in the same run.
+every configuration to the project default (:mod:`dial_trl.runtime.threads`) measured idle in the same run.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def run_config(threads: int, policy: str | None, neighbours: int, seconds: float
 
 
 def main() -> None:
-    from dial_trl.threads import DEFAULT_THREADS, DEFAULT_WAIT_POLICY
+    from dial_trl.runtime.threads import DEFAULT_THREADS, DEFAULT_WAIT_POLICY
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=8.0, help="measured seconds per configuration")
@@ -131,7 +131,7 @@ def main() -> None:
             f"{r['neighbour_over_idle']:>13.2f} {vs_default}"
         )
     if args.json:
-        from dial_trl.benchmarking import make_record, result, write_record
+        from dial_trl.reproduce.benchmarking import make_record, result, write_record
 
         results = []
         for r in rows:

@@ -1,4 +1,4 @@
-"""Drive several checkpoints (and the reference policies) in the closed loop and compare them (issue #16).
+"""Drive several checkpoints (and the reference policies) in the closed loop and compare them (not in DIAL).
 
     python tools/closed_loop_compare.py sft=runs/sft/default/checkpoints/last.pt \
         multi=runs/grpo/multi-s0/checkpoints/last.pt --episodes 4 --out reports/closed_loop
@@ -11,7 +11,7 @@ recipes/closed_loop.py); a checkpoint whose file changed is driven again.
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()
 
@@ -29,8 +29,8 @@ def main(argv: list[str] | None = None) -> Path:
     p.add_argument("--out", type=Path, default=Path("reports/closed_loop"))
     args = p.parse_args(argv)
 
-    from dial_trl.closed_loop import PolicySpec, closed_loop_episodes
-    from dial_trl.evaluation.closed_loop_report import (
+    from dial_trl.reproduce.closed_loop import PolicySpec, closed_loop_episodes
+    from dial_trl.reproduce.closed_loop_report import (
         closed_loop_section,
         drive,
         plot_rfs_vs_driving,

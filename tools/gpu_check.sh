@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check (issue #18): one command on a machine with a CUDA GPU, about 8 minutes on one GPU.
+# The GPU check: one command on a machine with a CUDA GPU, about 8 minutes on one GPU.
 #
 #   bash tools/gpu_check.sh                  # needs a visible CUDA device; exits 2 (and checks nothing) without one
 #   DEVICE=cpu bash tools/gpu_check.sh       # the same steps on this machine's CPU (checks the script; slow figures)

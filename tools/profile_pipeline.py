@@ -21,7 +21,7 @@ Wall times depend on what else runs: profile on an idle machine.
 
 from __future__ import annotations
 
-from dial_trl.threads import set_wait_policy  # isort: skip
+from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()
 
@@ -34,7 +34,6 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from dial_trl import keys
-from dial_trl.benchmarking import make_record, result, write_record
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.data import load_benchmark
 from dial_trl.envs.scene_bandit import SceneBanditEnv
@@ -44,9 +43,12 @@ from dial_trl.objectives.flow_matching import FlowMatchingLoss
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.deployment import ode_decode
+from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import make_reward_fn
-from dial_trl.threads import configure_threads
-from dial_trl.training import policy_from_checkpoint, pool_held_out, sft_dataset
+from dial_trl.runtime.datasets import sft_dataset
+from dial_trl.runtime.policy_io import policy_from_checkpoint
+from dial_trl.runtime.threads import configure_threads
+from dial_trl.splits import pool_held_out
 
 
 class Phases:

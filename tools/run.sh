@@ -86,7 +86,7 @@ export HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}"
 export HF_DATASETS_OFFLINE="${HF_DATASETS_OFFLINE:-1}"
 export SDL_VIDEODRIVER="${SDL_VIDEODRIVER:-offscreen}"
 export PYGAME_HIDE_SUPPORT_PROMPT=1
-# Idle OpenMP threads sleep instead of spinning: no collapse on shared cores (dial_trl/threads.py).
+# Idle OpenMP threads sleep instead of spinning: no collapse on shared cores (dial_trl/runtime/threads.py).
 export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
 
 cmd="${1:-}"

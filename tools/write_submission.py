@@ -23,7 +23,8 @@ def main() -> None:
 
     from dial_trl.data import SEQUENCES_FILE, load_frames
     from dial_trl.policy.deployment import deploy
-    from dial_trl.training import policy_from_checkpoint
+    from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
+    from dial_trl.runtime.policy_io import policy_from_checkpoint
     from dial_trl.wod.submission import write_submission
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -47,7 +48,7 @@ def main() -> None:
         default="",
         help="parameter count as the proto asks (e.g. 200K); default: counted from the checkpoint",
     )
-    p.add_argument("--cfg-weight", type=float, default=1.5)
+    p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
     p.add_argument("--num-steps", type=int, default=10)
     args = p.parse_args()
     policy, _ = policy_from_checkpoint(args.checkpoint)

@@ -53,7 +53,7 @@ from dial_trl.data import (
     features,
     lerobot_writer,
 )
-from dial_trl.run_dir import is_disk_full
+from dial_trl.files import is_disk_full
 
 BENCHMARK_VERSION = 3  # bump when simulation, frames or rater rules change (3: episodes independent of process history)
 FPS = 2  # the default build: one frame every 0.5 s (a build's own rate is BuildConfig.fps)
@@ -71,7 +71,7 @@ class BuildConfig:
     scenario_weights: dict[str, float] = field(
         default_factory=lambda: {name: s.weight for name, s in SCENARIOS.items()}
     )
-    #: Counterfactual demonstrations (issue #19): for every training frame, the best rater candidate of each other
+    #: Counterfactual demonstrations (not in DIAL): for every training frame, the best rater candidate of each other
     #: feasible intent (scored by the rater rule, at least ``counterfactual_min_score``) becomes one more
     #: demonstration of that intent from the same state, written to the ``train_counterfactual`` split. Off by
     #: default: real WOD-E2E has one demonstration per scene, and both settings stay measurable.

@@ -60,7 +60,7 @@ def future_world(log: EpisodeLog, i0: int) -> np.ndarray:
 def make_observation(log: EpisodeLog, road_map: RoadMap, i0: int, route: int) -> dict[str, np.ndarray]:
     """What the policy sees at step ``i0`` — ego history, speed, routing command ``route`` and the BEV raster —
     from the steps up to ``i0`` only. The one observation builder: dataset frames (:func:`make_frame`) and the
-    closed-loop evaluation (:mod:`dial_trl.closed_loop`) both call it."""
+    closed-loop evaluation (:mod:`dial_trl.reproduce.closed_loop`) both call it."""
     if i0 < PAST_SPAN + 1 or i0 > log.num_steps - 1:
         raise ValueError(f"step {i0} has no full 3.75 s past in a {log.num_steps}-step episode")
     origin, heading = log.ego[i0, :2], float(log.ego[i0, 2])

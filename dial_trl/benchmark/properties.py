@@ -1,4 +1,5 @@
-"""Model-independent properties of a built benchmark (issue #3's targets), measured from the written datasets.
+"""Model-independent properties of a built benchmark, measured from the written datasets (the targets its dataset
+card, datasets/highway_e2e/README.md, states).
 
 They are read back through :func:`dial_trl.data.load_frames`, so measuring them also round-trips the data.
 

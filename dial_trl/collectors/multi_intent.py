@@ -20,7 +20,7 @@ once when it shares prefixes along the last dim (:class:`~dial_trl.policy.actor.
 Any env with batch size [G, K] whose observations are constant along K, and any policy that reads ``intent``,
 can be used; ``gt``/``top_rater`` need the env to expose those intents, ``predicted`` needs ``intent_predictor``.
 
-Multi-process (torchrun, issue #18): with ``world_size`` N each rank's env holds its G/N groups of the global
+Multi-process (torchrun): with ``world_size`` N each rank's env holds its G/N groups of the global
 batch (:class:`~dial_trl.envs.SceneBanditEnv` with ``rank``/``world_size``); the collector of rank r then draws
 every random number of the *global* batch — the random strategy's intents and the policy's sampling noise (a
 policy whose ``forward`` takes ``shard``, :class:`~dial_trl.policy.samplers.NoiseShard`) — and keeps its rows.

@@ -11,7 +11,7 @@ them; padding raters never count twice in the reward), the logged
 future's intent (``scene.gt_intent``), the top-rated rater trajectory's intent (``scene.top_rater_intent``),
 the dataset index of the scene (``scene.index``) and a unique ``group_id`` per drawn scene.
 
-Multi-process (torchrun, issue #18): with ``world_size`` N the env of rank r has batch [G / N, K] and holds
+Multi-process (torchrun): with ``world_size`` N the env of rank r has batch [G / N, K] and holds
 groups r·G/N … (r + 1)·G/N − 1 of the global draw of G scenes, which every rank makes from the same seeded scene
 order; so the ranks' groups together are the single-process batch, and its sampler state is the same on every
 rank and at every world size (a checkpoint resumes at another N).

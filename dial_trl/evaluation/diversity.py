@@ -17,6 +17,7 @@ from dial_trl import keys
 from dial_trl.evaluation.best_of_k import expected_best_of_k
 from dial_trl.intents import NULL_INTENT, NUM_INTENTS, logged_and_top_rater_intents
 from dial_trl.policy.deployment import intent_logits, ode_decode
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.rewards.rfs import rater_feedback_score
 
@@ -38,7 +39,7 @@ def strategy_proposals(
     strategy: str,
     n: int,
     *,
-    cfg_weight: float = 1.5,
+    cfg_weight: float = DEPLOYMENT_WEIGHT,
     num_steps: int = 10,
     seed: int = 0,
 ) -> torch.Tensor:

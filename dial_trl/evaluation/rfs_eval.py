@@ -14,16 +14,20 @@ the decode batches are cut at other frames). The scoring itself is cheap and run
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.distributed import Distributed
 from dial_trl.intents import NULL_INTENT, NUM_INTENTS
 from dial_trl.policy.deployment import abstains, deploy, ode_decode
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.rewards.rfs import rater_feedback_score
+
+if TYPE_CHECKING:  # a torchrun context is passed in; the library never starts one
+    from dial_trl.runtime.distributed import Distributed
 
 
 def _score(pool: TensorDict, traj: torch.Tensor):
@@ -46,7 +50,7 @@ def evaluate_on_pool(
     pool: TensorDict,
     held_out: torch.Tensor,
     *,
-    cfg_weight: float = 1.5,
+    cfg_weight: float = DEPLOYMENT_WEIGHT,
     num_steps: int = 10,
     unconditional: bool = False,
     best_of: bool = True,

@@ -7,16 +7,16 @@ With the logged future a (normalised), noise ε ~ N(0, I) and a flow time t from
 
 where the conditioning intent c̃ is the rule-derived label c, replaced by NULL with probability ``p_drop``
 (classifier-free-guidance dropout: "the same generator learns both conditional and unconditional action
-distributions"). Optionally (``p_scene_drop``, ours, not DIAL's) a further share of the frames keeps its intent but
+distributions"). Optionally (``p_scene_drop``, not in DIAL) a further share of the frames keeps its intent but
 loses its scene: the flow head sees a zero prefix, so it must learn from the intent alone what the maneuver looks
 like (independent condition dropout, as in multi-condition CFG). One uniform u per frame decides both, exclusively:
 u < p_drop → NULL intent; p_drop ≤ u < p_drop + p_scene_drop → no scene. Frames marked ``keys.AMBIGUOUS_INTENT``
-(ours: a label near a rule boundary, :func:`dial_trl.intents.ambiguous_labels`) always take NULL and keep their
+(not in DIAL: a label near a rule boundary, :func:`dial_trl.intents.ambiguous_labels`) always take NULL and keep their
 scene, so an intent is only ever learnt from demonstrations that clearly show it. The intent classifier on the pooled
 prefix is trained jointly with cross-entropy, ``loss_intent = coef · CE(logits, c)``; with
-``classifier_trains_encoder=False`` (ours) it reads a detached prefix, so its gradient stops at the classifier head
-and does not teach the shared scene encoder to predict the intent — information that would make the intent token
-redundant for the flow head (issue #19). With ``unconditional=True``
+``classifier_trains_encoder=False`` (not in DIAL) it reads a detached prefix, so its gradient stops at the classifier
+head and does not teach the shared scene encoder to predict the intent — information that would make the intent token
+redundant for the flow head (reports/notes/2026-12-17-intents-that-steer.md). With ``unconditional=True``
 every sample uses NULL: the "ordinary SFT" mode-collapse baseline of DIAL §4.2, same network and data.
 
 Example:
@@ -44,6 +44,9 @@ from dial_trl.policy.model import FlowPolicy
 #: Salimans 2022 found 0.1–0.2 best; conditional diffusion/flow policies such as pi0.5's discrete-condition
 #: training use ~0.1).
 DEFAULT_P_DROP = 0.1
+#: Share of frames that keep their intent but lose their scene (not in DIAL; the recipe default, measured with
+#: the detached classifier: reports/notes/2026-12-17-intents-that-steer.md).
+DEFAULT_P_SCENE_DROP = 0.1
 
 
 class FlowMatchingLoss(LossModule):
@@ -53,12 +56,12 @@ class FlowMatchingLoss(LossModule):
         policy: the :class:`FlowPolicy` (its normaliser maps logged actions to the flow space).
         p_drop: CFG dropout probability of the intent to NULL.
         p_scene_drop: probability that a frame keeps its intent but the flow head gets a zero prefix (no scene);
-            0 (default) trains exactly as without the option.
+            0 trains exactly as without the option. Default 0.1 (not in DIAL).
         intent_coef: weight of the classifier cross-entropy.
         classifier_trains_encoder: whether the classifier's cross-entropy also trains the shared scene encoder
-            (default: DIAL's joint training); False trains the classifier head on a detached prefix, so only the
-            flow loss shapes what the prefix encodes. ``recipes/sft.py`` uses False with ``p_scene_drop=0.1``
-            (measured: more intent adherence and deployment RFS; issue #19).
+            (True: DIAL's joint training); False (default, not in DIAL) trains the classifier head on a detached
+            prefix, so only the flow loss shapes what the prefix encodes — with ``p_scene_drop=0.1`` more intent
+            adherence and deployment RFS (reports/notes/2026-12-17-intents-that-steer.md).
         unconditional: train without intents (the ordinary-SFT baseline).
         time_alpha, time_beta, time_min: the Beta time distribution (pi0 defaults).
 
@@ -80,9 +83,9 @@ class FlowMatchingLoss(LossModule):
         policy: FlowPolicy,
         *,
         p_drop: float = DEFAULT_P_DROP,
-        p_scene_drop: float = 0.0,
+        p_scene_drop: float = DEFAULT_P_SCENE_DROP,
         intent_coef: float = 0.5,
-        classifier_trains_encoder: bool = True,
+        classifier_trains_encoder: bool = False,
         unconditional: bool = False,
         time_alpha: float = 1.5,
         time_beta: float = 1.0,

@@ -23,7 +23,7 @@ from tensordict.nn.probabilistic import interaction_type
 from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.deployment import check_min_confidence, deploy, eval_mode, intent_logits
-from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT, adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import SAMPLERS, NoiseShard, replay_step_log_prob, sample_chain, standard_normal
 
@@ -246,7 +246,7 @@ class DeploymentPolicy(TensorDictModuleBase):
         policy: FlowPolicy,
         *,
         num_steps: int = 10,
-        cfg_weight: float = 1.5,
+        cfg_weight: float = DEPLOYMENT_WEIGHT,
         use_given_intent: bool = False,
         unconditional: bool = False,
         min_confidence: float = 0.0,

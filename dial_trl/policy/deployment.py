@@ -25,7 +25,7 @@ from torch import nn
 
 from dial_trl import flow_time, keys
 from dial_trl.intents import NULL_INTENT
-from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT, adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.samplers import sample_chain
 
@@ -177,7 +177,7 @@ def deploy(
     policy: FlowPolicy,
     obs: Mapping[str, torch.Tensor],
     *,
-    cfg_weight: float = 1.5,
+    cfg_weight: float = DEPLOYMENT_WEIGHT,
     num_steps: int = 10,
     unconditional: bool = False,
     intent: torch.Tensor | None = None,

@@ -1,4 +1,4 @@
-"""Classifier-free guidance weights, fixed or intent-adaptive (DIAL §3.1; the adaptive rule is ours, issue #19).
+"""Classifier-free guidance weights, fixed or intent-adaptive (DIAL §3.1; the adaptive rule is not in DIAL).
 
 DIAL amplifies a driving intent c with classifier-free guidance (DIAL §3.1, "intent-conditioned CFG"):
 
@@ -8,8 +8,8 @@ with one weight w for every request. A request the scene already implies (the lo
 top intent) needs little amplification; a counterfactual one — "change lanes left" on a frame the model would
 cruise — needs more, and a single w trades the two against each other: on the embedded benchmark w = 1.5 realises
 ~74% of the feasible counterfactual intents and w = 2 ~84%, but w = 2 also costs ~0.12 deployment RFS (the
-classifier's own intent over-amplified; `reports/README.md`, issue #19). The **intent-adaptive weight** spends
-guidance where the request departs from what the scene context predicts:
+classifier's own intent over-amplified; reports/notes/2026-12-17-intents-that-steer.md). The
+**intent-adaptive weight** spends guidance where the request departs from what the scene context predicts:
 
     w(c | s) = w₀ + α · (max_j p(j | s) − p(c | s)),
 
@@ -25,9 +25,15 @@ import torch
 
 from dial_trl.intents import NUM_INTENTS
 
+#: The CFG weight w of the deployment decode and of every "at the deployment weight" measurement. DIAL states no
+#: weight; 1.5 realises most feasible counterfactual intents without costing deployment RFS on the embedded
+#: benchmark (reports/notes/2026-12-17-intents-that-steer.md). Not in DIAL.
+DEPLOYMENT_WEIGHT = 1.5
+
 #: The slope α the recipes measure adherence at (``--eval.adherence_slopes``) and the report tables: of
 #: α ∈ {0, 0.5, 0.75, 1, 1.25, 1.5}, the one with the most non-logged adherence on the RL-train pool frames of three
-#: default SFT seeds at w₀ = 1.5 (not the held-out frames the report scores; reports/README.md, session 10).
+#: default SFT seeds at w₀ = 1.5 (not the held-out frames the report scores;
+#: reports/notes/2026-12-17-intents-that-steer.md, set J). Not in DIAL.
 ADAPTIVE_SLOPE = 0.75
 
 

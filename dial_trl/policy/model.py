@@ -232,8 +232,9 @@ class AdaLNBlock(nn.Module):
 #: (``additive``), additionally modulating every block (``adaln``), or that plus a separate intent token in the
 #: suffix that every waypoint token attends to in every block (``adaln_token``).
 CONDITIONINGS = ("additive", "adaln", "adaln_token")
-#: What ``recipes/sft.py`` trains (its ``--model.conditioning`` default; issue #19's measurements) and the speed
-#: benchmarks therefore time. The classes' own default stays ``additive``, the wave-1 model.
+#: The recommended conditioning and the default of the classes and of ``recipes/sft.py`` (adaLN-Zero: the intent
+#: steers the flow head best; reports/notes/2026-12-17-intents-that-steer.md). Not in DIAL, whose VLA backbone is
+#: not published at this level.
 RECIPE_CONDITIONING = "adaln"
 
 
@@ -254,7 +255,7 @@ class FlowHead(nn.Module):
         horizon: int = keys.FUTURE_STEPS,
         dropout: float = 0.0,
         *,
-        conditioning: str = "additive",
+        conditioning: str = RECIPE_CONDITIONING,
     ):
         super().__init__()
         if conditioning not in CONDITIONINGS:
@@ -319,7 +320,7 @@ class FlowPolicy(nn.Module):
         heads: int = 4,
         dropout: float = 0.0,
         encoder: nn.Module | None = None,
-        conditioning: str = "additive",
+        conditioning: str = RECIPE_CONDITIONING,
     ):
         super().__init__()
         self.normalizer = normalizer

@@ -7,6 +7,8 @@ origin) keeps σ = 1, so it is centred but never blown up by a tiny divisor.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
@@ -84,3 +86,7 @@ class Normalizer(nn.Module):
 
     def normalize_speed(self, v: torch.Tensor) -> torch.Tensor:
         return (v - self.speed_mean) / self.speed_std
+
+
+def fit_normalizer(frames: Any) -> Normalizer:
+    return Normalizer.fit(frames[keys.ACTION], frames[keys.STATE], frames[keys.INIT_SPEED])

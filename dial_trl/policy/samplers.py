@@ -28,6 +28,7 @@ from typing import Literal
 import torch
 
 from dial_trl import flow_time
+from dial_trl.intents import NULL_INTENT
 
 SamplerName = Literal["ode", "sde", "cps"]
 SAMPLERS: tuple[str, ...] = ("ode", "sde", "cps")
@@ -40,7 +41,7 @@ class NoiseShard:
     """This process's ``rows`` of a batch of ``total`` samples whose Gaussian noise is drawn whole.
 
     Under torchrun every rank draws the noise of the *global* batch from the same seeded stream and keeps its own
-    rows, so each sample gets the noise one process would have drawn for it, at any world size (issue #18; the
+    rows, so each sample gets the noise one process would have drawn for it, at any world size (the
     draws are a few floats per sample, negligible beside the network). ``rows`` is contiguous in the flattened
     batch order.
     """
@@ -153,7 +154,7 @@ def sample_chain(
     sampler: str,
     noise_level: float,
     cfg_weight: float | torch.Tensor = 1.0,
-    null_intent: int = 8,
+    null_intent: int = NULL_INTENT,
     generator: torch.Generator | None = None,
     shard: NoiseShard | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -194,7 +195,7 @@ def replay_step_log_prob(
     sampler: str,
     noise_level: float,
     cfg_weight: float | torch.Tensor = 1.0,
-    null_intent: int = 8,
+    null_intent: int = NULL_INTENT,
 ) -> torch.Tensor:
     """Per-step log-probs [M, N] of a STORED chain [M, N+1, T, d] under the current velocity, in one batched
     network call over all steps; the Gaussians are evaluated at the stored x_{k+1} (never resampled).

@@ -30,6 +30,9 @@ from typing import Literal
 import numpy as np
 import torch
 
+from dial_trl.keys import FUTURE_STEPS as NUM_WAYPOINTS
+from dial_trl.keys import NUM_RATERS, WAYPOINT_HZ
+
 STANDARD_ANCHORS_S: tuple[float, ...] = (3.0, 5.0)  # WOD-E2E
 DENSE_ANCHORS_S: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)  # DIAL §3.3
 LATERAL_BASE_M = {3.0: 1.0, 5.0: 1.8}  # WOD-E2E thresholds at the two anchors
@@ -37,9 +40,6 @@ LONGITUDINAL_MULTIPLIER = 4.0
 LATERAL_MULTIPLIER = 1.0
 DECAY = 0.1
 FLOOR = 4.0
-WAYPOINT_HZ = 4.0
-NUM_WAYPOINTS = 20
-NUM_RATERS = 3
 MAX_SCORE = 10.0
 UNRATED_SCORE = -1.0  # WOD-E2E marks invalid / unrated trajectories with −1
 MAIN_TEMPERATURE = 0.3  # DIAL §3.3 / §4.5 main configuration

@@ -12,7 +12,7 @@ from dial_trl.benchmark.build import PRESETS, BuildConfig, BuildError, build_ben
 from dial_trl.benchmark.episodes import SequenceTask, make_sequence
 from dial_trl.data import DatasetError, load_benchmark, load_frames
 from dial_trl.intents import label_intents
-from dial_trl.training import ensure_benchmark
+from dial_trl.runtime.datasets import ensure_benchmark
 
 
 def test_lerobot_items_have_the_public_schema(smoke_benchmark):

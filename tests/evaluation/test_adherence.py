@@ -118,7 +118,9 @@ def test_a_real_policy_decodes_every_intent_and_the_figure_renders(tmp_path):
     from dial_trl.policy.normalizer import Normalizer
 
     torch.manual_seed(0)
-    policy = FlowPolicy(Normalizer.identity(), image_keys=(), dim=16, encoder_depth=1, head_depth=1, heads=2)
+    policy = FlowPolicy(
+        Normalizer.identity(), image_keys=(), dim=16, encoder_depth=1, head_depth=1, heads=2, conditioning="additive"
+    )
     p = pool()
     p[keys.STATE] = torch.zeros(3, keys.PAST_STEPS, keys.STATE_DIM)
     p[keys.ROUTE] = torch.ones(3, 1, dtype=torch.long)
@@ -187,7 +189,9 @@ def test_route_from_intent_decodes_turns_under_their_own_routing_command():
     from dial_trl.policy.normalizer import Normalizer
 
     torch.manual_seed(0)
-    policy = FlowPolicy(Normalizer.identity(), image_keys=(), dim=16, encoder_depth=1, head_depth=1, heads=2)
+    policy = FlowPolicy(
+        Normalizer.identity(), image_keys=(), dim=16, encoder_depth=1, head_depth=1, heads=2, conditioning="additive"
+    )
     with torch.no_grad():
         policy.encoder.route.weight.mul_(50.0)  # a routing command that moves the decode visibly
     p = pool()

@@ -1,4 +1,4 @@
-"""Evaluation metrics: unbiased best-of-K estimators against brute force, proposals and diversity (issue #8)."""
+"""Evaluation metrics: unbiased best-of-K estimators against brute force, proposals and diversity."""
 
 import itertools
 import math
@@ -65,7 +65,7 @@ def test_paired_margin_is_the_mean_difference_and_its_standard_error():
 
 
 def _inputs(runs, per_scene, strategies=("multi", "gt", "random")):
-    from dial_trl.evaluation.report import ReportInputs
+    from dial_trl.reproduce.report import ReportInputs
 
     return ReportInputs(
         name="t",
@@ -88,7 +88,7 @@ def _inputs(runs, per_scene, strategies=("multi", "gt", "random")):
 
 
 def test_report_claims_are_checked_against_the_numbers():
-    from dial_trl.evaluation.report import claims_section
+    from dial_trl.reproduce.report import claims_section
 
     def run(peak_value):  # a GRPO metrics log: init eval, then one peak
         return [
@@ -148,7 +148,7 @@ def test_report_claims_are_checked_against_the_numbers():
 def test_sft_ablation_table_by_hand():
     import dataclasses
 
-    from dial_trl.evaluation.report import sft_ablation_section
+    from dial_trl.reproduce.report import sft_ablation_section
 
     def log(nl15, logged, held, full, nl2=0.9):  # an SFT metrics log: a training row, then the final evaluation
         return [
@@ -214,7 +214,7 @@ def test_sft_ablation_table_by_hand():
 
 
 def test_report_sums_the_logged_time_of_resumed_segments():
-    from dial_trl.evaluation.run_metrics import seed_mean_curve, training_seconds
+    from dial_trl.reproduce.run_metrics import seed_mean_curve, training_seconds
 
     rows = [
         {"step": 0, "time_s": 1.0},
@@ -236,7 +236,7 @@ def test_report_sums_the_logged_time_of_resumed_segments():
 def test_the_wall_time_table_gives_every_sft_ablation_run_its_logged_time():
     import dataclasses
 
-    from dial_trl.evaluation.report import commands_and_time_section
+    from dial_trl.reproduce.report import commands_and_time_section
 
     segments = [{"step": 10, "time_s": 30.0}, {"step": 10, "time_s": 1.0}, {"step": 20, "time_s": 12.0}]  # 42 s
     inp = dataclasses.replace(
@@ -253,7 +253,7 @@ def test_the_wall_time_table_gives_every_sft_ablation_run_its_logged_time():
 
 
 def test_eval_cache_reuses_only_the_same_checkpoint_bytes_and_settings(tmp_path):
-    from dial_trl.evaluation.cache import EvalCache
+    from dial_trl.reproduce.cache import EvalCache
 
     ckpt = tmp_path / "a.pt"
     ckpt.write_bytes(b"weights-1")
@@ -337,8 +337,8 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
         assert section in text
     assert "| reward-A | max | -- | standard (3, 5) s |" in text
     # 2 SFT + multi, random, none, reward-A, S1 + the SFT ablation row: eight runs, one segment each, here.
-    from dial_trl.orchestration import threads_per_job
-    from dial_trl.training import describe_machine, machine_info
+    from dial_trl.reproduce.orchestration import threads_per_job
+    from dial_trl.runtime.machine import describe_machine, machine_info
 
     here = describe_machine({**machine_info(), "threads": threads_per_job(2)})  # --jobs 2: the cores shared out
     assert f"the trainings ran on {here} (8 run segments)." in text
@@ -384,7 +384,7 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
 
 
 def test_intents_help_claim_against_the_seed_noise():
-    from dial_trl.evaluation.claims import intents_help_claim
+    from dial_trl.reproduce.claims import intents_help_claim
 
     # multi 8.29 (sample var 2e-4), none 8.01 (2e-4): d = 0.28, SE = sqrt(1e-4 + 1e-4) = 0.0141 -> holds
     assert "**holds** (margin +0.280 ± 0.014" in intents_help_claim([8.30, 8.28], [8.00, 8.02])

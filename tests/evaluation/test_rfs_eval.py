@@ -8,7 +8,7 @@ from dial_trl.data import load_benchmark
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.policy.deployment import intent_logits
 from dial_trl.policy.normalizer import Normalizer
-from dial_trl.training import make_policy
+from dial_trl.runtime.policy_io import make_policy
 
 CFG = {"dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2, "image_keys": [keys.BEV]}
 
@@ -40,8 +40,8 @@ def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_pa
     import json
     from pathlib import Path
 
-    from dial_trl.checkpoint import save_checkpoint
-    from dial_trl.training import pool_held_out
+    from dial_trl.runtime.checkpoint import save_checkpoint
+    from dial_trl.splits import pool_held_out
 
     torch.manual_seed(0)
     policy = make_policy(CFG, Normalizer.identity())
@@ -87,8 +87,8 @@ def test_a_grpo_checkpoint_finds_its_benchmark_through_its_sft_checkpoint(smoke_
     import json
     from pathlib import Path
 
-    from dial_trl.checkpoint import save_checkpoint
-    from dial_trl.training import CheckpointError, checkpoint_dataset
+    from dial_trl.runtime.checkpoint import CheckpointError, save_checkpoint
+    from dial_trl.runtime.datasets import checkpoint_dataset
 
     torch.manual_seed(0)
     policy = make_policy(CFG, Normalizer.identity())

@@ -1,4 +1,4 @@
-"""dial_trl composed into a separate small TorchRL project (issue #15): only public imports, plain TorchRL
+"""dial_trl composed into a separate small TorchRL project: only public imports, plain TorchRL
 actors, collectors and replay buffers, and our env and GRPO loss. Each former trap is checked to be either handled
 or a clear error, never a silent zero."""
 
@@ -121,7 +121,7 @@ def test_group_dim_other_than_last():
 
 def test_intent_flow_actor_with_scene_env_under_a_plain_collector():
     torch.manual_seed(0)
-    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2)
+    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive")
     renamed = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3, action_key="plan")
     assert renamed.log_prob_key == "plan_log_prob" and "plan_log_prob" in renamed.out_keys
     named = MultiIntentGRPOLoss(renamed)  # keys follow the actor
@@ -146,7 +146,7 @@ def test_intent_flow_actor_with_scene_env_under_a_plain_collector():
 
 
 def test_refresh_reference_copies_the_current_weights():
-    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2)
+    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive")
     loss_fn = MultiIntentGRPOLoss(IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3))
     with torch.no_grad():
         for p in policy.parameters():

@@ -1,33 +1,22 @@
-"""Stage 2: scene env, grouped collector, GRPO loss, and the recipe end to end (issue #7)."""
+"""Stage 2's loss: group advantages, the clipped path ratio and the k3 path-KL (DIAL §3.4)."""
 
 import math
-import os
-import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule, set_interaction_type
 from torch import nn
-from torchrl.envs.utils import check_env_specs
 from torchrl.modules import NormalParamExtractor, ProbabilisticActor, TanhNormal
 
 from dial_trl import keys
-from dial_trl.checkpoint import load_checkpoint
-from dial_trl.collectors.multi_intent import MultiIntentCollector, assign_intents
+from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.data import load_frames
-from dial_trl.envs.scene_bandit import GT_INTENT, TOP_RATER_INTENT, SceneBanditEnv
+from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss, group_advantages, grouped_by_id
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
-from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
-from dial_trl.training import read_metrics
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +35,10 @@ def tiny_actor(**kw):
         speed_std=torch.tensor([5.0]),
     )
     return IntentFlowActor(
-        FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2), num_steps=4, share_prefix=True, **kw
+        FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive"),
+        num_steps=4,
+        share_prefix=True,
+        **kw,
     )
 
 
@@ -183,239 +175,3 @@ def test_loss_works_with_a_plain_gaussian_actor_and_remapped_keys():
     assert float(out["ratio_mean"]) == pytest.approx(1.0, abs=1e-5)
     out["loss_objective"].backward()
     assert net[0].weight.grad is not None
-
-
-# ---------------------------------------------------------------- env and collector
-def test_env_specs_and_rewards(pool):
-    env = SceneBanditEnv(pool, num_scenes=3, group_size=4)
-    check_env_specs(env)
-    td = env.reset()
-    assert td.batch_size == (3, 4) and (td[keys.GROUP_ID] == td[keys.GROUP_ID][:, :1]).all()
-    td["action"] = td[keys.RATER_TRAJECTORIES][:, :, 1]
-    out = env.step(td)["next"]
-    r, y, v = td[keys.RATER_TRAJECTORIES][:, 0], td[keys.RATER_SCORES][:, 0], td[keys.INIT_SPEED][:, 0, 0]
-    want = shaped_rfs(td["action"], r, y, v).score
-    assert torch.allclose(out[keys.REWARD].squeeze(-1), want)
-    assert torch.allclose(out["rfs"].squeeze(-1), rater_feedback_score(td["action"], r, y, v).score)
-
-
-def test_env_draws_every_scene_once_per_epoch(pool):
-    n = pool.batch_size[0]
-    env = SceneBanditEnv(pool, num_scenes=2, group_size=1, seed=3)
-    seen = torch.cat([env.reset()["scene.index"][:, 0, 0] for _ in range(n // 2)])
-    assert sorted(seen.tolist()) == list(range(n))
-
-
-@pytest.mark.parametrize("strategy", ["multi", "gt", "top_rater", "random", "predicted"])
-def test_collector_group_layout_and_intents(pool, strategy):
-    actor = tiny_actor()
-    s = 2 if strategy == "multi" else 16
-    env = SceneBanditEnv(pool, num_scenes=3, group_size=16)
-    coll = MultiIntentCollector(env, actor, strategy, samples_per_intent=s, intent_predictor=actor.predict_intent)
-    b = coll.next()
-    assert b.batch_size == (3, 16)
-    for k in (
-        keys.ACTION,
-        keys.CHAIN,
-        keys.ACTION_LOG_PROB,
-        keys.INTENT,
-        keys.SAMPLE_INDEX,
-        keys.GROUP_ID,
-        ("next", keys.REWARD),
-        "scene.index",
-    ):
-        assert k in b.keys(True)
-    intents = b[keys.INTENT][..., 0]
-    if strategy == "multi":
-        assert intents[0].tolist() == [i for i in range(8) for _ in range(2)]
-        assert b[keys.SAMPLE_INDEX][0].tolist() == [0, 1] * 8
-    else:
-        assert (intents == intents[:, :1]).all()  # C = 1 per group
-        assert b[keys.SAMPLE_INDEX][0].tolist() == list(range(16))
-        if strategy == "gt":
-            assert torch.equal(intents[:, 0], b[GT_INTENT][:, 0, 0])
-        if strategy == "top_rater":
-            assert torch.equal(intents[:, 0], b[TOP_RATER_INTENT][:, 0, 0])
-        if strategy == "predicted":
-            assert torch.equal(intents[:, 0], actor.predict_intent(b[:, 0]))
-    # the K proposals of a group differ (noise) and share one group id
-    assert (b[keys.GROUP_ID] == b[keys.GROUP_ID][:, :1]).all()
-    assert not torch.allclose(b[keys.ACTION][:, 0], b[keys.ACTION][:, 1])
-
-
-def test_collector_rejects_a_mismatched_group_size(pool):
-    env = SceneBanditEnv(pool, num_scenes=2, group_size=8)
-    with pytest.raises(ValueError, match="K=16"):
-        MultiIntentCollector(env, tiny_actor(), "multi", samples_per_intent=2)
-
-
-def test_assign_intents_random_is_one_uniform_draw_per_group():
-    intents, _ = assign_intents("random", 2000, 8, 4, generator=torch.Generator().manual_seed(0))
-    assert (intents == intents[:, :1]).all()
-    counts = torch.bincount(intents[:, 0], minlength=8).float() / 2000
-    assert (counts - 0.125).abs().max() < 0.03
-
-
-def test_collector_with_another_env_and_policy():
-    """A toy [G, K] env and a non-flow policy: the collector only needs the batch layout and ``intent``."""
-    from torchrl.data import Composite, Unbounded
-    from torchrl.envs import EnvBase
-
-    class LineEnv(EnvBase):
-        def __init__(self):
-            super().__init__(batch_size=torch.Size([2, 8]))
-            self.observation_spec = Composite(x=Unbounded(shape=(2, 8, 1)), shape=(2, 8))
-            self.action_spec = Unbounded(shape=(2, 8, 1))
-            self.reward_spec = Unbounded(shape=(2, 8, 1))
-
-        def _reset(self, td=None, **kw):
-            return TensorDict({"x": torch.ones(2, 8, 1)}, batch_size=self.batch_size)
-
-        def _step(self, td):
-            d = torch.ones(2, 8, 1, dtype=torch.bool)
-            return TensorDict(
-                {"x": td["x"], "reward": -(td["action"] - 3.0).abs(), "done": d, "terminated": d},
-                batch_size=self.batch_size,
-            )
-
-        def _set_seed(self, seed):
-            pass
-
-    def policy(td):
-        td["action"] = td["intent"].float()
-        td[keys.ACTION_LOG_PROB] = torch.zeros(td.batch_size)
-        return td
-
-    b = MultiIntentCollector(LineEnv(), policy, "multi", num_intents=4, samples_per_intent=2).next()
-    assert b["action"][0, :, 0].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
-    assert b["next", "reward"][0, :, 0].tolist() == [-3, -3, -2, -2, -1, -1, 0, 0]
-
-
-# ---------------------------------------------------------------- the recipe
-
-
-@pytest.fixture(scope="module")
-def sft_checkpoint(smoke_benchmark, tmp_path_factory, load_recipe):
-    run = tmp_path_factory.mktemp("sft") / "run"
-    sft = load_recipe("sft")
-    old = signal.getsignal(signal.SIGINT)
-    path = sft.main(
-        [
-            "--preset",
-            "smoke",
-            "--data.dataset",
-            str(smoke_benchmark),
-            "--run.dir",
-            str(run),
-            "--run.wandb",
-            "false",
-            "--optim.steps",
-            "10",
-            "--eval.every",
-            "100",
-        ]
-    )
-    signal.signal(signal.SIGINT, old)
-    return path
-
-
-@pytest.mark.slow
-def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
-    run = tmp_path / "grpo"
-    done = subprocess.run(
-        [
-            sys.executable,
-            "recipes/grpo_multi_intent.py",
-            "--preset",
-            "smoke",
-            "--init.sft_checkpoint",
-            str(sft_checkpoint),
-            "--run.dir",
-            str(run),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        env={**os.environ, "WANDB_MODE": "offline"},
-        timeout=300,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "replay check passed" in done.stdout + done.stderr
-    rows = read_metrics(run)
-    assert [r["step"] for r in rows if "eval/rfs/held_out" in r] == [0, 2, 4]
-    train = [r for r in rows if "losses/loss_objective" in r]
-    assert len(train) == 4 and all(r["time/update_s"] > 0 for r in train)
-    assert (run / "checkpoints" / "best.pt").exists() and list((run / "wandb").glob("offline-run-*"))
-    # the smoke run learns: graded rewards give non-zero advantages, and the weights move away from the SFT ones
-    assert all(r["train/zero_spread_fraction"] < 1.0 and r["train/advantage_abs_mean"] > 0.1 for r in train)
-    sft_w, grpo_w = load_checkpoint(sft_checkpoint)["model"], load_checkpoint(run / "checkpoints" / "last.pt")["model"]
-    moved = max(float((grpo_w[k].float() - sft_w[k].float()).abs().max()) for k in sft_w)
-    assert moved > 1e-5
-
-
-def test_missing_sft_checkpoint_is_a_clear_error(tmp_path):
-    done = subprocess.run(
-        [
-            sys.executable,
-            "recipes/grpo_multi_intent.py",
-            "--init.sft_checkpoint",
-            str(tmp_path / "none.pt"),
-            "--run.dir",
-            str(tmp_path / "r"),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode != 0 and "recipes/sft.py" in done.stderr
-
-
-def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
-    grpo = load_recipe("grpo_multi_intent")
-    common = [
-        "--preset",
-        "smoke",
-        "--init.sft_checkpoint",
-        str(sft_checkpoint),
-        "--run.wandb",
-        "false",
-        "--optim.iterations",
-        "4",
-        "--eval.every",
-        "100",
-    ]
-    old = signal.getsignal(signal.SIGINT)
-    grpo.main([*common, "--run.dir", str(tmp_path / "full"), "--run.checkpoint_every", "4"])
-    split = tmp_path / "split"
-    grpo.main([*common, "--optim.iterations", "2", "--run.dir", str(split), "--run.checkpoint_every", "2"])
-    grpo.main(
-        [
-            *common,
-            "--run.dir",
-            str(split),
-            "--run.checkpoint_every",
-            "4",
-            "--run.resume",
-            "true",
-            "--run.resume_override",
-            "optim.iterations",
-            "run.checkpoint_every",
-        ]
-    )
-    signal.signal(signal.SIGINT, old)
-    a = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")["model"]
-    b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    la = [r["losses/loss_objective"] for r in read_metrics(tmp_path / "full") if "losses/loss_objective" in r]
-    lb = [r["losses/loss_objective"] for r in read_metrics(split) if "losses/loss_objective" in r]
-    assert la == lb and len(la) == 4
-
-
-def test_none_strategy_conditions_every_sample_on_null():
-    from dial_trl.collectors.multi_intent import assign_intents, intent_layout
-    from dial_trl.intents import NULL_INTENT
-
-    intents, sample = assign_intents("none", 3, 8, 16)
-    assert intents.shape == (3, 16) and bool((intents == NULL_INTENT).all())
-    assert sample[0].tolist() == list(range(16)) and intent_layout("none", 8, 16) == (1, 16)

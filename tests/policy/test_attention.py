@@ -1,4 +1,4 @@
-"""The flow head's attention and modulation kernels (dial_trl.policy.model.multihead_attention, issue #13).
+"""The flow head's attention and modulation kernels (dial_trl.policy.model.multihead_attention).
 
 ``exact`` must reproduce PyTorch's ``nn.MultiheadAttention`` — outputs and every gradient — bit for bit, because
 committed runs, the evaluation cache and the resume tests are defined on those numbers; ``fused`` must agree with

@@ -1,4 +1,4 @@
-"""Flow samplers, path log-probs, replay and the TensorDict actor modules (issue #5)."""
+"""Flow samplers, path log-probs, replay and the TensorDict actor modules."""
 
 import math
 
@@ -33,7 +33,7 @@ def tiny_policy(seed=0):
         speed_mean=torch.tensor([10.0]),
         speed_std=torch.tensor([5.0]),
     )
-    return FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2)
+    return FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive")
 
 
 def obs_td(batch, seed=0):
@@ -332,7 +332,9 @@ def test_normalizer_guards_constant_dimensions_and_round_trips():
     norm = Normalizer.fit(actions, states, torch.rand(100) * 10)
     assert (norm.state_std[-1, :2] == 1.0).all() and torch.isfinite(norm.normalize_state(states)).all()
     assert torch.allclose(norm.denormalize_action(norm.normalize_action(actions)), actions, atol=1e-5)
-    assert "normalizer.action_mean" in dict(FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1).state_dict())
+    assert "normalizer.action_mean" in dict(
+        FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, conditioning="additive").state_dict()
+    )
 
 
 def test_unguided_rollouts_are_bit_identical_to_a_plain_cps_loop():
@@ -384,7 +386,7 @@ def test_adaln_conditioning_learns_and_its_intent_changes_the_velocity(condition
     )
     td = obs_td((16,))
     td[keys.ACTION] = torch.randn(16, 20, 2)
-    loss_fn = FlowMatchingLoss(policy, p_drop=0.0)
+    loss_fn = FlowMatchingLoss(policy, p_drop=0.0, p_scene_drop=0.0, classifier_trains_encoder=True)
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     first = None
     for _ in range(60):

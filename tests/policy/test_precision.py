@@ -1,4 +1,4 @@
-"""bf16 autocast of the network with every probability in fp32 (dial_trl/precision.py, issue #18), on CPU."""
+"""bf16 autocast of the network with every probability in fp32 (dial_trl/precision.py), on CPU."""
 
 import pytest
 import torch

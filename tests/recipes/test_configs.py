@@ -7,7 +7,9 @@ import json
 import pytest
 import torch
 
-from dial_trl.config import (
+from dial_trl.objectives.flow_matching import FlowMatchingLoss
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.runtime.config import (
     ConfigError,
     config_dict,
     config_from_dict,
@@ -18,8 +20,6 @@ from dial_trl.config import (
     save_config,
     saved_config,
 )
-from dial_trl.objectives.flow_matching import FlowMatchingLoss
-from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from recipes import grpo_multi_intent, report, sft
 
 RECIPES = [(sft, sft.SFTConfig), (grpo_multi_intent, grpo_multi_intent.GRPOConfig), (report, report.ReportConfig)]

@@ -1,4 +1,4 @@
-"""Stage 1: the flow-matching loss with CFG dropout, and the SFT recipe end to end (issue #6)."""
+"""The SFT recipe end to end: runs, resumes, stops and refuses as documented."""
 
 import json
 import os
@@ -9,15 +9,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
 
-from dial_trl import flow_time, keys
-from dial_trl.checkpoint import CheckpointError, load_checkpoint
-from dial_trl.intents import NULL_INTENT
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
-from dial_trl.policy.model import FlowPolicy
-from dial_trl.policy.normalizer import Normalizer
-from dial_trl.training import policy_from_checkpoint, read_metrics
+from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
+from dial_trl.runtime.metric_log import read_metrics
+from dial_trl.runtime.policy_io import policy_from_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = [
@@ -40,221 +36,6 @@ TINY = [
 ]
 #: no evaluation until the end of a short run, and none of the adherence decodes then
 NO_EVAL = ["--eval.every", "1000", "--eval.adherence_weights", "[]", "--eval.adherence_slopes", "[]"]
-
-
-def frames(n=12, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return TensorDict(
-        {
-            keys.STATE: torch.randn(n, 16, 6, generator=g),
-            keys.INIT_SPEED: torch.rand(n, 1, generator=g) * 10,
-            keys.ROUTE: torch.randint(0, 4, (n, 1), generator=g),
-            keys.BEV: torch.randint(0, 256, (n, 3, 64, 64), generator=g, dtype=torch.uint8),
-            keys.ACTION: torch.randn(n, 20, 2, generator=g) * 5,
-            keys.INTENT: torch.randint(0, 8, (n, 1), generator=g),
-        },
-        batch_size=[n],
-    )
-
-
-def tiny_policy():
-    torch.manual_seed(0)
-    return FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2)
-
-
-# ---------------------------------------------------------------- the loss
-def test_output_keys_and_backward_reaches_every_parameter():
-    policy = tiny_policy()
-    out = FlowMatchingLoss(policy)(frames())
-    assert set(out.keys()) == {
-        "loss_flow",
-        "loss_intent",
-        "intent_accuracy",
-        "cfg_drop_fraction",
-        "scene_drop_fraction",
-    }
-    (out["loss_flow"] + out["loss_intent"]).backward()
-    missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
-    assert missing == []
-
-
-def test_flow_loss_equals_hand_computation():
-    policy = tiny_policy()
-    td = frames(6)
-    loss_fn = FlowMatchingLoss(policy, p_drop=0.0)
-    torch.manual_seed(11)
-    got = loss_fn(td)["loss_flow"]
-    torch.manual_seed(11)
-    t = flow_time.sample_training_time((6,))
-    eps = torch.randn(6, 20, 2)
-    torch.rand(6)  # the dropout draw
-    a = td[keys.ACTION]
-    x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
-    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
-    v = policy.velocity(prefix, x_t, t, td[keys.INTENT].reshape(-1))
-    assert torch.allclose(got, ((v - (eps - a)) ** 2).mean(), atol=1e-6)
-
-
-def test_cfg_dropout_rate_is_respected_and_uses_null():
-    policy = tiny_policy()
-    seen = []
-    real = policy.head.forward
-    policy.head.forward = lambda x, t, intent, prefix: (seen.append(intent.clone()), real(x, t, intent, prefix))[1]
-    loss_fn = FlowMatchingLoss(policy, p_drop=0.3)
-    torch.manual_seed(0)
-    big = frames(2000)
-    big[keys.BEV] = torch.zeros(2000, 3, 8, 8, dtype=torch.uint8)  # cheap images
-    out = loss_fn(big)
-    dropped = (seen[-1] == NULL_INTENT).float().mean()
-    assert abs(float(dropped) - 0.3) < 0.04 and float(out["cfg_drop_fraction"]) == pytest.approx(float(dropped))
-    kept = seen[-1] != NULL_INTENT
-    assert torch.equal(seen[-1][kept], big[keys.INTENT].reshape(-1)[kept])
-    FlowMatchingLoss(policy, unconditional=True)(frames())
-    assert (seen[-1] == NULL_INTENT).all()
-
-
-def test_counterfactual_frames_keep_their_intent_and_do_not_train_the_classifier():
-    policy = tiny_policy()
-    seen = []
-    real = policy.head.forward
-    policy.head.forward = lambda x, t, intent, prefix: (seen.append(intent.clone()), real(x, t, intent, prefix))[1]
-    torch.manual_seed(0)
-    batch = frames(400)
-    batch[keys.BEV] = torch.zeros(400, 3, 8, 8, dtype=torch.uint8)
-    cf = torch.arange(400) % 2 == 1  # every other frame is a counterfactual demonstration
-    batch[keys.COUNTERFACTUAL] = cf
-    out = FlowMatchingLoss(policy, p_drop=0.5)(batch)
-    dropped = seen[-1] == NULL_INTENT
-    assert not dropped[cf].any() and 0.35 < float(dropped[~cf].float().mean()) < 0.65
-    # the classifier's loss is the cross-entropy over the logged frames only (by hand from the same logits)
-    with torch.no_grad():
-        policy.eval()
-        logits = policy.intent_logits(policy.encode({k: batch[k] for k in policy.observation_keys}))
-    ce = torch.nn.functional.cross_entropy(logits[~cf], batch[keys.INTENT].reshape(-1)[~cf])
-    assert float(out["loss_intent"]) == pytest.approx(0.5 * float(ce), rel=1e-5)
-
-
-def test_a_detached_classifier_leaves_the_encoder_to_the_flow_loss():
-    """classifier_trains_encoder=False: the same losses, but the classifier's cross-entropy sends no gradient
-    into the scene encoder (the default sends some), while it still trains the classifier head."""
-    td = frames(8)
-    grads = {}
-    for flag in (True, False):
-        policy = tiny_policy()
-        torch.manual_seed(3)
-        out = FlowMatchingLoss(policy, classifier_trains_encoder=flag)(td)
-        out["loss_intent"].backward()
-        grads[flag] = (
-            max(p.grad.abs().max() if p.grad is not None else 0.0 for p in policy.encoder.parameters()),
-            max(p.grad.abs().max() for p in policy.classifier.parameters()),
-            out["loss_flow"].detach(),
-            out["loss_intent"].detach(),
-        )
-    assert grads[True][0] > 0 and grads[False][0] == 0
-    assert grads[False][1] > 0
-    assert torch.equal(grads[True][2], grads[False][2]) and torch.equal(grads[True][3], grads[False][3])
-
-
-def test_bad_p_drop_is_rejected():
-    with pytest.raises(ValueError):
-        FlowMatchingLoss(tiny_policy(), p_drop=1.5)
-    for bad in (-0.1, 0.95):  # negative, or p_drop + p_scene_drop > 1
-        with pytest.raises(ValueError, match="p_scene_drop"):
-            FlowMatchingLoss(tiny_policy(), p_drop=0.1, p_scene_drop=bad)
-
-
-def test_scene_dropout_gives_the_head_a_zero_prefix_and_keeps_the_intent():
-    """u < p_drop: NULL intent with the scene; p_drop <= u < p_drop + p_scene_drop: the intent without the scene;
-    the loss equals the hand computation from the same randomness, and the classifier still sees the scene."""
-    policy = tiny_policy()
-    td = frames(6)
-    u = torch.tensor([0.05, 0.15, 0.25, 0.35, 0.5, 0.9])  # NULL, no scene, no scene, with both, with both, both
-    t = torch.full((6,), 0.4)
-    eps = torch.randn(6, 20, 2, generator=torch.Generator().manual_seed(3))
-    td.update({keys.FLOW_TIME: t, keys.FLOW_NOISE: eps, keys.FLOW_DROP_UNIFORM: u})
-    out = FlowMatchingLoss(policy, p_drop=0.1, p_scene_drop=0.2)(td)
-    a = td[keys.ACTION]
-    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
-    cond = td[keys.INTENT].reshape(-1).clone()
-    cond[0] = NULL_INTENT
-    no_scene = torch.tensor([False, True, True, False, False, False])
-    head_prefix = torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix)
-    x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
-    v = policy.velocity(head_prefix, x_t, t, cond)
-    assert float(out["loss_flow"]) == pytest.approx(float(((v - (eps - a)) ** 2).mean()), rel=1e-6)
-    assert float(out["scene_drop_fraction"]) == pytest.approx(2 / 6)
-    assert float(out["cfg_drop_fraction"]) == pytest.approx(1 / 6)
-    # off by default: the same randomness gives the plain loss (the zero prefix is never used)
-    plain = FlowMatchingLoss(policy, p_drop=0.1)(td)
-    v_plain = policy.velocity(prefix, x_t, t, cond)
-    assert float(plain["loss_flow"]) == pytest.approx(float(((v_plain - (eps - a)) ** 2).mean()), rel=1e-6)
-    assert float(plain["scene_drop_fraction"]) == 0.0
-
-
-def test_ambiguous_frames_train_the_null_branch_with_their_scene():
-    """keys.AMBIGUOUS_INTENT: NULL intent whatever u says, the scene kept even where u asks for scene dropout;
-    a counterfactual demonstration keeps its intent (as with CFG dropout); the loss is the hand computation."""
-    policy = tiny_policy()
-    td = frames(6)
-    u = torch.tensor([0.05, 0.15, 0.15, 0.5, 0.5, 0.9])  # NULL, no scene, no scene, both, both, both
-    ambiguous = torch.tensor([False, True, False, True, False, True])
-    counterfactual = torch.tensor([False, False, False, False, False, True])
-    t = torch.full((6,), 0.7)
-    eps = torch.randn(6, 20, 2, generator=torch.Generator().manual_seed(4))
-    td.update(
-        {
-            keys.FLOW_TIME: t,
-            keys.FLOW_NOISE: eps,
-            keys.FLOW_DROP_UNIFORM: u,
-            keys.AMBIGUOUS_INTENT: ambiguous,
-            keys.COUNTERFACTUAL: counterfactual,
-        }
-    )
-    out = FlowMatchingLoss(policy, p_drop=0.1, p_scene_drop=0.2)(td)
-    a = td[keys.ACTION]
-    prefix = policy.encode({k: td[k] for k in policy.observation_keys})
-    cond = td[keys.INTENT].reshape(-1).clone()
-    cond[[0, 1, 3]] = NULL_INTENT  # frame 0 by u; frames 1 and 3 ambiguous; frame 5 ambiguous but counterfactual
-    no_scene = torch.tensor([False, False, True, False, False, False])  # frame 1 asked for it but is ambiguous
-    head_prefix = torch.where(no_scene[:, None, None], torch.zeros_like(prefix), prefix)
-    x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
-    with torch.no_grad():
-        v = policy.velocity(head_prefix, x_t, t, cond)
-    assert float(out["loss_flow"].detach()) == pytest.approx(float(((v - (eps - a)) ** 2).mean()), rel=1e-6)
-    assert float(out["cfg_drop_fraction"]) == pytest.approx(3 / 6)
-    assert float(out["scene_drop_fraction"]) == pytest.approx(1 / 6)
-
-
-def test_ambiguous_labels_are_those_near_a_rule_threshold():
-    """Hand-built 5 s trajectories at 4 Hz: constant deceleration from 10 m/s, so Δv = v_end − v0 = −a·4.75 s
-    exactly (v_end is the mean speed over the last 0.5 s); the speed threshold at 10 m/s is max(2, 0.1·10) = 2."""
-    from dial_trl.intents import Intent, ambiguous_labels, label_intents
-
-    t = torch.arange(1, 21, dtype=torch.float64) * 0.25
-
-    def braking(dv, lateral=0.0):
-        a = -dv / 4.75
-        x = 10 * t - a * t**2 / 2
-        y = lateral * (t / 5) ** 2 * (3 - 2 * t / 5)  # a smooth shift to `lateral` metres, level at the end
-        return torch.stack([x, y], -1)
-
-    trajs = torch.stack([braking(0.0), braking(-2.1), braking(-3.0), braking(-1.9), braking(-2.1, lateral=3.5)])
-    v0 = torch.full((5,), 10.0, dtype=torch.float64)
-    assert label_intents(trajs, v0).tolist() == [
-        Intent.CRUISE,
-        Intent.DECELERATE,
-        Intent.DECELERATE,
-        Intent.CRUISE,
-        Intent.LANE_CHANGE_LEFT,
-    ]
-    # within 10% of the 2 m/s threshold: −2.1 and −1.9; −3.0 and 0 are clear. The lane change with −2.1 m/s is
-    # not ambiguous: lane changes outrank speed changes, so the speed threshold cannot change its label.
-    assert ambiguous_labels(trajs, v0, 0.1).tolist() == [False, True, False, True, False]
-    assert ambiguous_labels(trajs, v0, 0.04).tolist() == [False, False, False, False, False]  # 2.1 ∉ [1.92, 2.08)
-    assert not ambiguous_labels(trajs, v0, 0.0).any()
-    for bad in (-0.1, 1.0):
-        with pytest.raises(ValueError, match="margin"):
-            ambiguous_labels(trajs, v0, bad)
 
 
 # ---------------------------------------------------------------- the recipe
@@ -451,9 +232,10 @@ def test_checkpoints_load_with_weights_only(tmp_path, smoke_benchmark, load_reci
 def test_fused_kernels_are_recorded_train_to_rounding_of_exact_and_cannot_be_mixed_on_resume(
     tmp_path, smoke_benchmark, load_recipe
 ):
-    """--kernels fused on the adaLN head: the run's config says so, its losses equal the exact kernels' to float
-    rounding but not bit for bit (the first is bit-equal: adaLN-Zero blocks start as the identity), and resuming
-    it under other kernels is refused."""
+    """--kernels fused on the adaLN head: the run's config says so, its losses agree with the exact kernels' within
+    float rounding (the first bit for bit: adaLN-Zero blocks start as the identity, so the attention's layout cannot
+    reach the output), and resuming it under other kernels is refused. Whether later steps differ in their last
+    bits depends on the CPU's kernels, so nothing here asks them to."""
     sft = load_recipe("sft")
     common = [
         "--data.dataset",
@@ -461,12 +243,6 @@ def test_fused_kernels_are_recorded_train_to_rounding_of_exact_and_cannot_be_mix
         *TINY,
         "--model.conditioning",
         "adaln",
-        # the loss the test was written with (the joint classifier, no scene dropout): with the session-14 recipe
-        # defaults four smoke steps happen to end on the same float32 loss under both kernels
-        "--loss.classifier_trains_encoder",
-        "true",
-        "--loss.p_scene_drop",
-        "0",
         *NO_EVAL,
         "--run.log_every",
         "1",
@@ -481,7 +257,8 @@ def test_fused_kernels_are_recorded_train_to_rounding_of_exact_and_cannot_be_mix
         sft.main([*common, "--kernels", kernels, "--run.dir", str(run_dir)])
         assert json.loads((run_dir / "config.json").read_text())["kernels"] == kernels
         losses[kernels] = [r["losses/flow"] for r in read_metrics(run_dir) if "losses/flow" in r]
-    assert losses["exact"][0] == losses["fused"][0] and losses["exact"][-1] != losses["fused"][-1]
+    assert len(losses["exact"]) == len(losses["fused"]) == 4
+    assert losses["exact"][0] == losses["fused"][0]
     assert losses["fused"] == pytest.approx(losses["exact"], rel=1e-5)
     with pytest.raises(SystemExit):
         sft.main([*common, "--kernels", "exact", "--run.dir", str(tmp_path / "fused"), "--run.resume", "true"])
@@ -493,7 +270,7 @@ def test_resuming_a_checkpoint_from_before_a_field_existed_continues_the_trainin
     """A checkpoint whose config predates ``loss.classifier_trains_encoder`` and ``loss.p_scene_drop`` trained the
     joint classifier without scene dropout. Resuming it under today's defaults (detached, 0.1) would switch the
     loss half way through a run, so it is refused naming both fields; asking for the old settings resumes it."""
-    from dial_trl.checkpoint import save_checkpoint
+    from dial_trl.runtime.checkpoint import save_checkpoint
 
     sft = load_recipe("sft")
     coupled = ["--loss.classifier_trains_encoder", "true", "--loss.p_scene_drop", "0"]

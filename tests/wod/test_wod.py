@@ -1,5 +1,5 @@
 """WOD-E2E path: TFRecord framing, our proto subset, conversion to LeRobot, recipes on converted data,
-submissions (issue #9). All records are synthetic, made here with our proto."""
+submissions. All records are synthetic, made here with our proto."""
 
 import json
 import random

@@ -1,0 +1,33 @@
+"""File writes that never leave a half-written file, and telling a full disk from other I/O errors."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same directory and ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def is_disk_full(err: BaseException) -> bool:
+    """Whether ``err`` (or anything in its cause chain) is a full disk, however the library worded it."""
+    import errno
+
+    while err is not None:
+        if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        text = str(err)
+        if "No space left" in text or "basic_ios::clear" in text or "ENOSPC" in text:
+            return True
+        err = err.__cause__ or err.__context__
+    return False

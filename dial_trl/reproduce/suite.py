@@ -1,0 +1,191 @@
+"""The report's evaluations of a set of trained checkpoints on the held-out pool: the proposal ceiling (DIAL
+Figure 3), diversity at a common iteration (Table 3) and the galleries — cached (:class:`EvalCache`), timed, and
+returned as plain data for :class:`dial_trl.reproduce.report.ReportInputs`."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from dial_trl import keys
+from dial_trl.data import load_benchmark
+from dial_trl.evaluation.adherence import Adherence, plot_confusion
+from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
+from dial_trl.reproduce.cache import EvalCache
+from dial_trl.reproduce.ceiling import PerScene, ceiling_tasks, k_values, proposal_ceiling, write_ceiling_outputs
+from dial_trl.reproduce.plots import plot_gallery
+from dial_trl.reproduce.tasks import EvalTask, warm_cache
+from dial_trl.rewards.rfs import rater_feedback_score
+from dial_trl.runtime.checkpoint import load_checkpoint
+from dial_trl.runtime.datasets import sft_dataset
+from dial_trl.runtime.policy_io import policy_from_checkpoint
+from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
+from dial_trl.splits import pool_held_out
+
+
+@dataclasses.dataclass
+class SuiteResults:
+    per_scene: PerScene
+    logged_scenes: torch.Tensor
+    ks: list[int]
+    diversity: dict[str, dict[str, list[float]]]
+    adherence: dict[str, list[dict[float, Adherence]]]  # model id → one result per seed (weight → adherence)
+    timings: dict[str, float | str]  # what this process spent ("cached" when it read everything back)
+    eval_seconds: dict[str, float]  # what the evaluations cost when they ran
+    #: SFT ablation row → diversity metric → one value per seed (``sft_variants``; CFG off, like every row)
+    sft_diversity: dict[str, dict[str, list[float]]] = dataclasses.field(default_factory=dict)
+    #: model id (as ``adherence``) and SFT ablation row → one result per seed: adherence under the intent-adaptive
+    #: weight at the deployment weight (:data:`~dial_trl.policy.guidance.ADAPTIVE_SLOPE`)
+    adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
+    sft_adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
+
+
+def evaluate_checkpoints(
+    *,
+    sft_ckpt: Path,
+    uncond_ckpt: Path,
+    variants: Mapping[str, Sequence[Path]],
+    best_of_k_samples: int,
+    num_steps: int,
+    gallery_frames: int,
+    cache: EvalCache,
+    out: Path,
+    jobs: int = 1,
+    sft_variants: Mapping[str, Sequence[Path]] | None = None,
+) -> SuiteResults:
+    """Evaluate the intent SFT model, ordinary SFT and every GRPO run directory of ``variants`` (name → one run
+    per seed) on the held-out pool of the SFT model's benchmark; writes the ceiling's and galleries' figures into
+    ``out``. ``jobs`` > 1 first computes the evaluations the cache lacks in that many worker processes
+    (:func:`dial_trl.reproduce.tasks.warm_cache`; equal to the sequential results to float round-off); their wall
+    time is the ``eval-workers`` timing, and the stages they served read ``workers``. ``sft_variants`` (SFT
+    ablation row → one run directory per seed) adds the diversity of those final checkpoints (their adherence and
+    RFS are in their own evaluation logs)."""
+    policy, sft_payload = policy_from_checkpoint(sft_ckpt)
+    uncond, _ = policy_from_checkpoint(uncond_ckpt)
+    bench = load_benchmark(sft_dataset(sft_payload)[0], tuple(policy.image_keys))
+    pool, held = bench.pool.frames, pool_held_out(bench)
+    hpool = pool[held]
+    logged_scenes = rater_feedback_score(
+        hpool[keys.ACTION], hpool[keys.RATER_TRAJECTORIES], hpool[keys.RATER_SCORES], hpool[keys.INIT_SPEED].reshape(-1)
+    ).score.double()
+    n = best_of_k_samples
+    ks = k_values(n)
+    # What an evaluation depends on besides the checkpoints: the scenes it decodes and the decode itself.
+    settings = {
+        "benchmark": [bench.meta.get("benchmark_version"), bench.meta.get("content_hash")],
+        "scenes": int(held.sum()),
+        "num_steps": num_steps,
+    }
+    last = {name: [d / CHECKPOINT_DIR / LAST for d in dirs] for name, dirs in variants.items()}
+    # the plain Flow-GRPO control's proposals, NULL intent (its seed-0 last checkpoint)
+    none_ckpt = last["none"][0] if "none" in last else None
+
+    def diversity_task(ckpt: Path) -> EvalTask:  # no intents: diversity from noise alone (a separate entry)
+        return EvalTask("diversity-null" if load_checkpoint(ckpt).get("unconditional") else "diversity", ckpt, settings)
+
+    ceiling = ceiling_tasks(sft_ckpt, uncond_ckpt, n, settings, none_ckpt) if n else {}
+    div_tasks = {"sft_init": [diversity_task(sft_ckpt)]}
+    if none_ckpt is not None:  # its starting point, for the control's row
+        div_tasks["sft_uncond"] = [diversity_task(uncond_ckpt)]
+    div_tasks.update({name: [diversity_task(c) for c in ckpts] for name, ckpts in last.items()})
+    sft_div_tasks = {
+        name: [diversity_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
+    }
+    adh_tasks = {"sft_init": [EvalTask("adherence", sft_ckpt, settings)]}
+    adh_tasks.update({k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in last.items() if k != "none"})
+    adaptive_settings = {**settings, "cfg_weight": DEPLOYMENT_WEIGHT, "cfg_slope": ADAPTIVE_SLOPE}
+
+    def adaptive_task(ckpt: Path) -> EvalTask:
+        return EvalTask("adherence-adaptive", ckpt, adaptive_settings)
+
+    ada_tasks = {"sft_init": [adaptive_task(sft_ckpt)]}
+    ada_tasks.update({k: [adaptive_task(c) for c in cs] for k, cs in last.items() if k != "none"})
+    sft_ada_tasks = {
+        name: [adaptive_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
+    }
+    everything = [
+        *ceiling.values(),
+        *(
+            t
+            for ts in (*div_tasks.values(), *adh_tasks.values(), *sft_div_tasks.values(), *ada_tasks.values())
+            for t in ts
+        ),
+        *(t for ts in sft_ada_tasks.values() for t in ts),
+    ]
+    warmed = warm_cache(everything, cache, hpool, jobs=jobs)  # the long proposal scorings first
+    timings: dict[str, float | str] = {}
+    if warmed["computed"]:
+        timings["eval-workers"] = warmed["seconds"]
+
+    def stage_timing(t0: float, before: int, prefix: str) -> float | str:
+        if any(what.startswith(prefix) for what in warmed["computed"]):
+            return "workers"
+        return (time.perf_counter() - t0) if cache.computed > before else "cached"
+
+    t0 = time.perf_counter()
+    per_scene: PerScene = {}
+    if n:
+        none_run = (policy_from_checkpoint(none_ckpt)[0], none_ckpt) if none_ckpt is not None else None
+        per_scene = proposal_ceiling(
+            policy=policy,
+            uncond=uncond,
+            policy_ckpt=sft_ckpt,
+            uncond_ckpt=uncond_ckpt,
+            pool=hpool,
+            n=n,
+            num_steps=num_steps,
+            cache=cache,
+            settings=settings,
+            none_run=none_run,
+        )
+        write_ceiling_outputs(per_scene, logged_scenes, ks, out)
+    timings["eval-best-of-k"] = stage_timing(t0, 0, "proposals-")
+    eval_seconds = {"eval-best-of-k": cache.seconds}
+
+    t0, before = time.perf_counter(), cache.computed
+
+    def metrics_per_seed(tasks: dict[str, list[EvalTask]], desc: str) -> dict[str, dict[str, list[float]]]:
+        out = {}
+        for name, ts in tqdm(list(tasks.items()), desc=desc, unit="row"):
+            ds = [t.get(cache, None, hpool) for t in ts]
+            out[name] = {k: [x[k] for x in ds] for k in ds[0]}
+        return out
+
+    diversity = metrics_per_seed(div_tasks, "diversity")
+    sft_diversity = metrics_per_seed(sft_div_tasks, "diversity (SFT ablation)")
+    timings["eval-diversity"] = stage_timing(t0, before, "diversity")
+    eval_seconds["eval-diversity"] = cache.seconds - eval_seconds["eval-best-of-k"]
+
+    t0, before = time.perf_counter(), cache.computed
+    adherence = {
+        name: [{w: Adherence.from_state(a) for w, a in t.get(cache, None, hpool).items()} for t in tasks]
+        for name, tasks in tqdm(list(adh_tasks.items()), desc="adherence", unit="recipe")
+    }
+    adaptive, sft_adaptive = (
+        {name: [Adherence.from_state(t.get(cache, None, hpool)) for t in tasks] for name, tasks in group.items()}
+        for group in (ada_tasks, sft_ada_tasks)
+    )
+    timings["eval-adherence"] = stage_timing(t0, before, "adherence")
+    eval_seconds["eval-adherence"] = cache.seconds - eval_seconds["eval-best-of-k"] - eval_seconds["eval-diversity"]
+    if "multi" in adherence:
+        plot_confusion(
+            {
+                "SFT init": adherence["sft_init"][0][DEPLOYMENT_WEIGHT],
+                "multi (last)": adherence["multi"][0][DEPLOYMENT_WEIGHT],
+            },
+            str(out / "adherence_confusion.png"),
+        )
+
+    frames = torch.nonzero(held).reshape(-1)[:gallery_frames].tolist()
+    plot_gallery(policy, pool, frames, out / "gallery_sft.png", num_steps=num_steps)
+    if "multi" in variants:
+        best_multi = policy_from_checkpoint(variants["multi"][0] / CHECKPOINT_DIR / "best.pt")[0]
+        plot_gallery(best_multi, pool, frames, out / "gallery_multi_peak.png", num_steps=num_steps)
+    return SuiteResults(
+        per_scene, logged_scenes, ks, diversity, adherence, timings, eval_seconds, sft_diversity, adaptive, sft_adaptive
+    )

@@ -1,0 +1,98 @@
+"""Checkpoints that cannot forget a piece of state, written atomically and loaded with ``weights_only=True``.
+
+A payload is a plain dict of tensors, numbers, strings, lists and dicts (no pickled objects), so
+``torch.load(..., weights_only=True)`` reads it. :func:`rng_state` captures every generator a run uses (torch CPU,
+Python ``random``, NumPy's legacy global state as plain lists, and any named ``torch.Generator``), so a resumed
+run continues exactly where the interrupted one stopped.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing or unreadable."""
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
+    """Write ``payload`` to ``path`` atomically (temporary file in the same directory, then ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except Exception as err:
+        from dial_trl.files import is_disk_full
+
+        if is_disk_full(err):
+            raise CheckpointError(
+                f"disk full while writing {path}; the previous checkpoint there is intact. Free "
+                f"space on {path.parent} and rerun with --run.resume true"
+            ) from err
+        raise
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for truncated or foreign files
+        raise CheckpointError(f"could not read checkpoint {path}: {err}") from err
+
+
+def rng_state(generators: dict[str, torch.Generator] | None = None) -> dict[str, Any]:
+    """Every RNG's state as weights-only-loadable data; ``generators`` are named ``torch.Generator`` s."""
+    version, internal, gauss = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "python": [version, list(internal), gauss],
+        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)],
+        "generators": {k: g.get_state() for k, g in (generators or {}).items()},
+    }
+
+
+def set_rng_state(state: dict[str, Any], generators: dict[str, torch.Generator] | None = None) -> None:
+    """Restore what :func:`rng_state` captured."""
+    torch.set_rng_state(state["torch"])
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    for k, g in (generators or {}).items():
+        if k not in state["generators"]:
+            raise CheckpointError(f"checkpoint has no state for generator {k!r}")
+        g.set_state(state["generators"][k])
+
+
+def nonfinite_tensors(state: dict[str, Any]) -> list[str]:
+    """Names of floating tensors with NaN or inf in a (nested) state dict."""
+    bad = []
+
+    def walk(prefix: str, v: Any) -> None:
+        if torch.is_tensor(v):
+            if v.is_floating_point() and not torch.isfinite(v).all():
+                bad.append(prefix)
+        elif isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), x)
+        elif isinstance(v, list | tuple):
+            for i, x in enumerate(v):
+                walk(f"{prefix}[{i}]", x)
+
+    walk("", state)
+    return bad

@@ -1,0 +1,399 @@
+"""Typed recipe configs on draccus (LeRobot's convention): nested dataclasses, YAML/JSON config files, presets.
+
+A recipe config is a dataclass of *groups* (``run``, ``data``, ``model``, ``loss``, ``optim``, ``eval``, ...), each
+a dataclass of :func:`option` fields that carry a one-line help (citing the paper where a default comes from) and
+their valid range. On the command line every leaf is ``--group.field VALUE`` (values are YAML: ``--run.wandb
+false``, ``--run.wandb_tags '[a, b]'``), and:
+
+- ``--preset NAME`` starts from ``<presets_dir>/NAME.yaml`` (a partial config: only what the preset changes);
+  ``--help`` with a preset shows the preset's values as the defaults;
+- ``--config_path FILE`` starts from a YAML/JSON file instead, e.g. a run's saved ``config.json``, which holds the
+  fully resolved config (with the preset it came from), so ``--config_path runs/x/config.json`` reproduces it.
+  A file is read as a person wrote it: a field it lacks takes today's default. So a ``config.json`` written
+  before a field existed reproduces its run only if that field's default has not changed since; the recipe
+  config's ``LEGACY_DEFAULTS`` lists the fields whose default did (name them on the command line). Resumes and the
+  report driver read a run's own config with :func:`saved_config`, which fills those in as the run ran.
+
+Values given on the command line override the file. :func:`parse_config` then checks every range
+(:func:`validate_config`) and exits with one line (status 2) before a recipe writes anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import math
+import sys
+import typing
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from dial_trl.runtime.distributed import DEFAULT_TIMEOUT_S, DEVICES
+from dial_trl.runtime.threads import DEFAULT_THREADS
+
+#: The top-level field that records which preset a config came from (a label: never compared on resume).
+PRESET_FIELD = "preset"
+
+
+def option(
+    default: Any,
+    help: str,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,  # noqa: A002
+    le: float | None = None,
+    choices: Sequence[Any] | None = None,
+) -> Any:
+    """A config field with a default, a one-line help and its valid range: ``ge`` / ``gt`` / ``le`` bounds for
+    numbers, ``choices`` for an enumeration. Float fields must also be finite. :func:`validate_config` checks
+    them; the help reaches ``--help`` through draccus's ``custom_args``."""
+    shown = f"{help} (choices: {', '.join(map(str, choices))})" if choices is not None else help
+    meta = {
+        "help": help,
+        "ge": ge,
+        "gt": gt,
+        "le": le,
+        "choices": tuple(choices) if choices is not None else None,
+        "custom_args": {"help": shown.replace("%", "%%")},
+    }
+    if isinstance(default, list | dict | set):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def group(cls: type, help: str = "") -> Any:  # noqa: A002
+    """A nested config group (a dataclass field built from ``cls``'s defaults)."""
+    return dataclasses.field(default_factory=cls, metadata={"help": help})
+
+
+class ConfigError(ValueError):
+    """A config has a value outside its documented range or choices, or cannot be read."""
+
+
+def leaves(cfg: Any, prefix: str = "") -> Iterator[tuple[str, Any, Mapping[str, Any]]]:
+    """``(dotted name, value, field metadata)`` of every leaf field of a (nested) config dataclass."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            yield from leaves(value, name + ".")
+        else:
+            yield name, value, f.metadata
+
+
+def field_problem(name: str, value: Any, meta: Mapping[str, Any]) -> str | None:
+    """Why ``value`` is not valid for the field ``name`` (dotted; None when it is valid)."""
+    flag = "--" + name
+    values = value if isinstance(value, tuple | list) else (value,)
+    for v in values:
+        if isinstance(v, float) and not math.isfinite(v):
+            return f"{flag} {v}: must be a finite number"
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            if meta.get("ge") is not None and v < meta["ge"]:
+                return f"{flag} {v}: must be >= {meta['ge']}"
+            if meta.get("gt") is not None and v <= meta["gt"]:
+                return f"{flag} {v}: must be > {meta['gt']}"
+            if meta.get("le") is not None and v > meta["le"]:
+                return f"{flag} {v}: must be <= {meta['le']}"
+        if meta.get("choices") is not None and v not in meta["choices"]:
+            return f"{flag} {v!r}: must be one of {', '.join(map(str, meta['choices']))}"
+    return None
+
+
+def validate_config(cfg: Any) -> Any:
+    """Check every leaf against its :func:`option` range/choices, then each dataclass's own cross-field
+    ``check()`` (returning a list of problems) if it has one. Raises :class:`ConfigError` listing all of them."""
+    problems = [p for name, v, meta in leaves(cfg) if (p := field_problem(name, v, meta))]
+    if not problems:
+        problems += _checks(cfg)
+    if problems:
+        raise ConfigError("invalid config: " + "; ".join(problems))
+    return cfg
+
+
+def _checks(cfg: Any) -> list[str]:
+    out = [
+        p for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(v := getattr(cfg, f.name)) for p in _checks(v)
+    ]
+    return out + (list(cfg.check()) if hasattr(cfg, "check") else [])
+
+
+def config_dict(cfg: Any) -> dict[str, Any]:
+    """The config as nested plain JSON types (tuples become lists), as saved in ``config.json``."""
+    import draccus
+
+    return json.loads(json.dumps(draccus.encode(cfg), default=str))
+
+
+def flat_config(cfg_or_dict: Any) -> dict[str, Any]:
+    """``{dotted name: value}`` of a config or of its :func:`config_dict` (what a resume compares)."""
+    d = config_dict(cfg_or_dict) if dataclasses.is_dataclass(cfg_or_dict) else cfg_or_dict
+    out: dict[str, Any] = {}
+
+    def walk(node: Mapping[str, Any], prefix: str) -> None:
+        for k, v in node.items():
+            if isinstance(v, Mapping):
+                walk(v, f"{prefix}{k}.")
+            else:
+                out[f"{prefix}{k}"] = v
+
+    walk(d, "")
+    return out
+
+
+def save_config(cfg: Any, path: str | Path) -> None:
+    """Write the resolved config as JSON, atomically (a kill mid-write leaves the previous file intact).
+    JSON is YAML, so the file is a valid ``--config_path``."""
+    from dial_trl.files import atomic_write_text
+
+    atomic_write_text(path, json.dumps(config_dict(cfg), indent=1))
+
+
+def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    """Decode a nested dict (a config file, a preset) into ``cls``; fields missing from ``data`` take today's
+    defaults (a run's saved config goes through :func:`saved_config`, which reads them as the run ran). Raises
+    :class:`ConfigError` for a flat config of an older dial_trl or a field ``cls`` does not have."""
+    import draccus
+
+    groups = [
+        f.name
+        for f in dataclasses.fields(cls)
+        if dataclasses.is_dataclass(f.default_factory)
+        if f.default_factory is not dataclasses.MISSING
+    ]
+    top_level = {f.name for f in dataclasses.fields(cls)}
+    strays = [k for k in data if k not in top_level]  # an old flat config's leaves (steps, lr, ...) at the top
+    if groups and strays and not any(isinstance(data.get(g), Mapping) for g in groups):
+        raise ConfigError(
+            "this config is flat (written by dial_trl before configs had groups such as "
+            f"{', '.join(groups[:3])}): it cannot be resumed or reloaded by this version"
+        )
+    try:
+        return draccus.decode(cls, dict(data))
+    except Exception as err:  # draccus raises its DecodingError (or a TypeError) with the field's path
+        raise ConfigError(f"cannot read config: {err}") from err
+
+
+#: The class attribute of a recipe config naming, for fields whose recipe default changed after they were
+#: introduced, the value a saved config that lacks the field ran with (see :func:`saved_config`).
+LEGACY_DEFAULTS = "LEGACY_DEFAULTS"
+
+
+def saved_config(cls: type, data: Mapping[str, Any]) -> Any:
+    """Decode a config a run *saved* (its ``config.json``, a checkpoint's ``config``) into ``cls``.
+
+    A field the saved config lacks was added after the run was written, so the run ran without it. It reads as
+    the value that reproduces what the run did: ``cls.LEGACY_DEFAULTS[field]`` (dotted name → value) where the
+    recipe's default changed after the field was introduced, otherwise today's default (which, when the field was
+    added, reproduced the earlier behaviour). Without this, a run from before the field existed would read as if
+    it had trained with today's default: a resume would switch behaviour half way and a driver would reuse it for
+    settings it never had. A config a person writes (``--config_path``, a preset) is read by
+    :func:`config_from_dict` instead: a field left out there means today's default.
+    """
+    filled = copy.deepcopy(dict(data))
+    for dotted, value in getattr(cls, LEGACY_DEFAULTS, {}).items():
+        *groups, leaf = dotted.split(".")
+        node: Any = filled
+        for g in groups:
+            node = node.get(g) if isinstance(node, Mapping) else None
+        if isinstance(node, dict) and leaf not in node:  # only inside a group the saved config has
+            node[leaf] = value
+    return config_from_dict(cls, filled)
+
+
+def load_config(cls: type, path: str | Path) -> Any:
+    """Read a YAML/JSON config file into ``cls`` (see :func:`config_from_dict`)."""
+    import yaml
+
+    return config_from_dict(cls, yaml.safe_load(Path(path).read_text()) or {})
+
+
+def preset_files(presets_dir: str | Path) -> dict[str, Path]:
+    """``{preset name: file}`` of the ``*.yaml`` presets in ``presets_dir``."""
+    return {p.stem: p for p in sorted(Path(presets_dir).glob("*.yaml"))}
+
+
+def parse_config(
+    cls: type,
+    argv: Sequence[str] | None = None,
+    *,
+    presets_dir: str | Path | None = None,
+    description: str = "",
+    epilog: str = "",
+) -> Any:
+    """Build ``cls`` from ``--preset NAME`` (default: the ``default`` preset when there is one) or ``--config_path
+    FILE``, then the command line's overrides.
+
+    Unknown fields, values of the wrong type and values outside a field's range exit with one line (status 2);
+    ``--help`` prints every field with its help and the default the chosen preset (or file) gives it, then exits.
+    """
+    from draccus.argparsing import ArgumentParser
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    presets = preset_files(presets_dir) if presets_dir is not None else {}
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument(f"--{PRESET_FIELD}", default=None)
+    pre.add_argument("--config_path", default=None)
+    known = pre.parse_known_args(argv)[0]
+    prog = Path(sys.argv[0]).name
+
+    def fail(msg: str) -> None:
+        argparse.ArgumentParser(prog=prog).error(msg)  # usage line, one-line message, exit status 2
+
+    if known.preset is not None and known.config_path is not None:
+        fail("give either --preset or --config_path, not both (a saved config already records its preset)")
+    if known.preset is not None and known.preset not in presets:
+        fail(f"--preset {known.preset}: unknown; the presets are {', '.join(presets) or '(none)'}")
+    has_preset_field = PRESET_FIELD in {f.name for f in dataclasses.fields(cls)}
+    start = None  # the file the command line's values are laid over (draccus reads --config_path itself)
+    if known.config_path is None:
+        name = known.preset if known.preset is not None else "default"
+        start = presets.get(name)
+        if known.preset is None and has_preset_field and start is not None:
+            argv = [*argv, f"--{PRESET_FIELD}", name]
+    shown_from = start if start is not None else known.config_path
+    if "-h" in argv or "--help" in argv:
+        try:
+            shown = load_config(cls, shown_from) if shown_from is not None else cls()
+            if known.config_path is None and has_preset_field:
+                setattr(shown, PRESET_FIELD, known.preset or "default")
+        except (OSError, ConfigError) as err:
+            fail(f"{shown_from}: {err}")
+        parser = ArgumentParser(
+            config_class=cls, description=description, prog=prog, epilog=epilog + _presets_epilog(presets)
+        ).parser
+        values = {name: value for name, value, _ in leaves(shown)}
+        groups = {f.name for f in dataclasses.fields(cls) if f.name not in values}
+        actions = [*parser._actions, *(a for g in parser._action_groups for a in g._group_actions)]
+        for action in actions:  # draccus shows the class defaults: show the preset's instead
+            if action.dest in values:
+                action.default = values[action.dest]
+            elif action.dest in groups:
+                action.help = argparse.SUPPRESS  # draccus's per-group "--run FILE" entries: not used here
+        parser.print_help()
+        raise SystemExit(0)
+    argv = _sequence_values(cls, argv)
+    if known.config_path is not None and not Path(known.config_path).is_file():
+        fail(f"--config_path {known.config_path}: no such file")
+    try:
+        cfg = ArgumentParser(config_class=cls, config_path=start, exit_on_error=False, prog=prog).parse_args(argv)
+    except SystemExit:
+        raise
+    except Exception as err:  # draccus's DecodingError / DraccusException, argparse.ArgumentError, YAML errors
+        fail(" ".join(str(err).split()) or type(err).__name__)
+    try:
+        validate_config(cfg)
+    except ConfigError as err:
+        fail(str(err))
+    return cfg
+
+
+def _sequence_fields(cls: type, prefix: str = "") -> set[str]:
+    """Dotted names of the tuple/list-typed leaves of a config class."""
+    out: set[str] = set()
+    for f in dataclasses.fields(cls):
+        tp = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp):
+            out |= _sequence_fields(tp, f"{prefix}{f.name}.")
+        elif typing.get_origin(tp) in (tuple, list):
+            out.add(prefix + f.name)
+    return out
+
+
+def _sequence_values(cls: type, argv: Sequence[str]) -> list[str]:
+    """Let a sequence field take several words (``--data.image_keys a b``) besides a YAML list (``'[a, b]'``):
+    the words become one YAML list. Without this a single word would be read as a sequence of characters."""
+    import yaml
+
+    seq = _sequence_fields(cls)
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        name, eq, inline = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
+        if name not in seq:
+            out.append(arg)
+            i += 1
+            continue
+        words = [inline] if eq else []
+        i += 1
+        while not eq and i < len(argv) and not argv[i].startswith("--"):
+            words.append(argv[i])
+            i += 1
+        if len(words) == 1 and words[0].lstrip().startswith("["):
+            out += [f"--{name}", words[0]]
+        else:
+            out += [f"--{name}", json.dumps([yaml.safe_load(w) for w in words])]
+    return out
+
+
+def _presets_epilog(presets: Mapping[str, Path]) -> str:
+    if not presets:
+        return ""
+    return (
+        "\n\npresets (--preset NAME; each file lists what it changes): "
+        + ", ".join(presets)
+        + f" (files in {_shown_path(next(iter(presets.values())).parent)})"
+    )
+
+
+def _shown_path(p: Path) -> str:
+    try:
+        return p.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return p.as_posix()
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """Where a run writes, how it logs and resumes: nothing here changes what a run computes, except that
+    --run.resume continues one (every --run option may change on a resume)."""
+
+    exp_name: str = option("default", "run name; outputs go to runs/<recipe>/<exp_name> unless --run.dir is given")
+    dir: str = option("", "explicit run directory")
+    resume: bool = option(False, "continue the run in the run directory from checkpoints/last.pt")
+    resume_override: tuple[str, ...] = option(
+        (),
+        "on --run.resume, the settings allowed to differ from the "
+        "checkpoint's (dotted names; logged in config_changes.jsonl; "
+        "the recipe's --help lists them)",
+    )
+    threads: int = option(
+        DEFAULT_THREADS,
+        "torch intra-op CPU threads; idle OpenMP threads sleep (OMP_WAIT_POLICY=PASSIVE; dial_trl/runtime/threads.py)",
+        ge=1,
+    )
+    device: str = option(
+        "auto", "where the model runs: auto = CUDA when available; one GPU per torchrun process", choices=DEVICES
+    )
+    collective_timeout_s: float = option(
+        DEFAULT_TIMEOUT_S, "under torchrun: seconds a collective waits for a dead or stuck rank before failing", gt=0
+    )
+    log_every: int = option(50, "log training metrics every N steps", ge=1)
+    checkpoint_every: int = option(500, "checkpoint every N steps (and at the end, and on Ctrl-C)", ge=1)
+    wandb: bool = option(True, "log to W&B: offline unless WANDB_MODE=online (WANDB_MODE=disabled turns it off)")
+    wandb_project: str = option("dial_trl", "W&B project")
+    wandb_entity: str = option("", "W&B entity (team or user; empty: your account's default)")
+    wandb_group: str = option("", "W&B group (e.g. one per sweep)")
+    wandb_tags: tuple[str, ...] = option((), "W&B tags")
+
+    def logger_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :class:`dial_trl.runtime.MetricLogger` from these options."""
+        return {
+            "use_wandb": self.wandb,
+            "project": self.wandb_project,
+            "entity": self.wandb_entity,
+            "group": self.wandb_group,
+            "tags": self.wandb_tags,
+        }
+
+
+#: The :class:`RunConfig` fields that may differ on a resume when named in ``--run.resume_override`` (dotted).
+RUN_OPTION_FIELDS: tuple[str, ...] = tuple(
+    f"run.{f.name}"
+    for f in dataclasses.fields(RunConfig)
+    if f.name not in ("exp_name", "dir", "resume", "resume_override")
+)

@@ -1,0 +1,87 @@
+"""The benchmark a run trains or evaluates on: found, built on first use, checked against a checkpoint's data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from dial_trl.data import Benchmark, DatasetError, load_benchmark
+from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
+
+
+def ensure_benchmark(
+    path: str | Path,
+    preset: str = "default",
+    image_keys: tuple[str, ...] | None = None,
+    *,
+    expect_hash: str | None = None,
+    build_missing: bool = True,
+) -> Benchmark:
+    """Load the benchmark at ``path``; build it with ``preset`` first when it does not exist and
+    ``build_missing`` (a new SFT run's first use of the default data).
+
+    With ``expect_hash`` (a resumed run, or GRPO reading its SFT run's data) the data must be the very data the
+    checkpoint was trained on: a different content hash is a :class:`~dial_trl.data.DatasetError`. Nothing is
+    ever built then, nor when ``build_missing`` is False: a missing directory is an error that says how to get
+    the same data back.
+    """
+    path = Path(path)
+    if not path.exists() and (expect_hash is not None or not build_missing):
+        same = (
+            f" (a build with the same preset and options has the same content hash {expect_hash})"
+            if expect_hash
+            else ""
+        )
+        raise DatasetError(
+            f"the dataset {path} this run depends on is gone. Rebuild the same data there{same}: "
+            f"python tools/build_dataset.py --preset {preset} --out {path}; or pass --dataset"
+        )
+    if not path.exists():
+        from dial_trl.benchmark.build import PRESETS, build_benchmark
+
+        print(f"[data] {path} not found: building the '{preset}' benchmark there (first use)")
+        build_benchmark(path, PRESETS[preset])
+    bench = load_benchmark(path, image_keys)
+    if bench.meta.get("kind", "highway_env") == "highway_env":  # our simulator builds: their content version too
+        from dial_trl.benchmark.build import BENCHMARK_VERSION
+
+        if bench.meta.get("benchmark_version") != BENCHMARK_VERSION:
+            raise DatasetError(
+                f"{path} was built by benchmark version {bench.meta.get('benchmark_version')}, this code builds "
+                f"version {BENCHMARK_VERSION} (other episodes or raters); rebuild it into a new directory"
+            )
+    found = bench.meta.get("content_hash")
+    if expect_hash is not None and found != expect_hash:
+        raise DatasetError(
+            f"{path} holds other data than this run was trained on (content hash {found}, the "
+            f"checkpoint's is {expect_hash}); point --data.dataset (SFT) or --init.dataset (GRPO) at the original data"
+        )
+    return bench
+
+
+def sft_dataset(payload: dict[str, Any]) -> tuple[str, str]:
+    """(dataset directory, benchmark preset) an SFT checkpoint was trained on."""
+    cfg = payload.get("config", {})
+    data = cfg.get("data", cfg)  # grouped configs; a flat (older) one holds the fields at its top level
+    return (
+        str(payload.get("dataset", data.get("dataset"))),
+        str(payload.get("dataset_preset", data.get("dataset_preset", "default"))),
+    )
+
+
+def checkpoint_dataset(payload: dict[str, Any]) -> str:
+    """Benchmark directory a recipe checkpoint's policy belongs to: an SFT checkpoint's own; a GRPO checkpoint's
+    ``--init.dataset`` when the run set one, else that of the SFT checkpoint it started from (GRPO checkpoints name
+    their SFT checkpoint, not a dataset)."""
+    if payload.get("kind") != "grpo":
+        return sft_dataset(payload)[0]
+    init = payload.get("config", {}).get("init", {})
+    if init.get("dataset"):
+        return str(init["dataset"])
+    sft = payload.get("sft_checkpoint")
+    if not sft or not Path(sft).is_file():
+        raise CheckpointError(
+            f"this GRPO checkpoint's SFT checkpoint {sft!r} is not there (a path relative to where the run started), "
+            "and the run set no --init.dataset: run from that directory"
+        )
+    return sft_dataset(load_checkpoint(sft))[0]

@@ -1,0 +1,122 @@
+"""Scalars to ``metrics.jsonl`` (always), W&B offline through TorchRL's ``WandbLogger``, and the console."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dial_trl.files import atomic_write_text
+
+
+def _scalar(v: Any) -> float:
+    return float(v.detach()) if torch.is_tensor(v) else float(v)
+
+
+class MetricLogger:
+    """Scalars to ``metrics.jsonl`` (always), W&B and the console.
+
+    W&B runs offline unless ``WANDB_MODE`` says otherwise (``online`` is honoured; ``disabled`` or
+    ``use_wandb=False`` turns it off). All metrics of one :meth:`log` call go to W&B in one committed row, so the
+    synced history has every step (torchrl's ``log_scalar`` does not commit, which left one row per run). The run
+    id is kept in ``<run_dir>/wandb_id``, so a resumed run continues the same W&B run; :meth:`close` writes a
+    final summary.
+    """
+
+    def __init__(
+        self,
+        run_dir: Path,
+        exp_name: str,
+        config: dict[str, Any],
+        *,
+        use_wandb: bool = True,
+        project: str = "dial_trl",
+        entity: str = "",
+        group: str = "",
+        tags: tuple[str, ...] = (),
+    ):
+        self.path = run_dir / "metrics.jsonl"
+        self.wandb = None
+        self.mode = "disabled"
+        mode = os.environ.get("WANDB_MODE", "")
+        if use_wandb and mode != "disabled":
+            from torchrl.record.loggers import WandbLogger
+
+            offline = mode in ("", "offline", "dryrun")
+            self.mode = "offline" if offline else mode
+            os.environ["WANDB_MODE"] = self.mode
+            os.environ.setdefault("WANDB_SILENT", "true")
+            id_file = run_dir / "wandb_id"
+            if not id_file.exists():
+                import uuid
+
+                atomic_write_text(id_file, uuid.uuid4().hex[:12])
+            extra = {k: v for k, v in (("entity", entity), ("group", group), ("tags", list(tags))) if v}
+            self.wandb = WandbLogger(
+                exp_name=exp_name,
+                offline=offline,
+                save_dir=str(run_dir),
+                project=project,
+                config=config,
+                log_env_packages=False,
+                id=id_file.read_text().strip(),
+                **extra,
+            )
+        self.t0 = time.time()
+
+    def log(self, step: int, metrics: dict[str, float]) -> None:
+        values = {k: _scalar(v) for k, v in metrics.items()}
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, "time_s": round(time.time() - self.t0, 2), **values}) + "\n")
+        if self.wandb is not None:
+            self.wandb.log_metrics(values, step=step)  # one row, committed
+
+    def log_images(self, step: int, images: dict[str, str | Path], captions: dict[str, str] | None = None) -> None:
+        """Log image files (figures, galleries) to W&B in one committed row; ``metrics.jsonl`` gets a row naming
+        them. Nothing happens on W&B when it is off."""
+        with self.path.open("a") as f:
+            f.write(
+                json.dumps(
+                    {
+                        "step": step,
+                        "time_s": round(time.time() - self.t0, 2),
+                        "images": {k: str(v) for k, v in images.items()},
+                    }
+                )
+                + "\n"
+            )
+        if self.wandb is not None and images:
+            import wandb
+
+            captions = captions or {}
+            self.wandb.experiment.log(
+                {k: wandb.Image(str(v), caption=captions.get(k)) for k, v in images.items()}, step=step, commit=True
+            )
+
+    def close(self, summary: dict[str, Any] | None = None) -> None:
+        if self.wandb is not None:
+            import wandb
+
+            if summary:
+                self.wandb.experiment.summary.update({k: _scalar(v) for k, v in summary.items()})
+            wandb.finish()
+            self.wandb = None
+
+    @property
+    def wandb_dir(self) -> str | None:
+        return str(self.path.parent / "wandb") if self.wandb is not None else None
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
+    path = Path(run_dir) / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def truncate_metrics(run_dir: Path, after_step: int) -> None:
+    """On resume, drop rows logged after the checkpoint's step (they will be logged again); atomic."""
+    rows = [r for r in read_metrics(run_dir) if r["step"] <= after_step]
+    atomic_write_text(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in rows))

@@ -1,0 +1,45 @@
+"""A :class:`~dial_trl.policy.model.FlowPolicy` built from a recipe's model config or checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.normalizer import Normalizer
+from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
+
+
+def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPolicy:
+    return FlowPolicy(
+        normalizer,
+        image_keys=tuple(model_config["image_keys"]),
+        dim=model_config["dim"],
+        encoder_depth=model_config["encoder_depth"],
+        head_depth=model_config["head_depth"],
+        heads=model_config["heads"],
+        conditioning=model_config.get("conditioning", "additive"),  # checkpoints from before the option: additive
+    )
+
+
+def policy_from_checkpoint(path: str | Path) -> tuple[FlowPolicy, dict[str, Any]]:
+    """Rebuild the policy (weights and normalisation statistics) from a recipe checkpoint."""
+    payload = load_checkpoint(path)
+    if "model" not in payload or "model_config" not in payload:
+        raise CheckpointError(f"{path} is not a dial_trl policy checkpoint")
+    policy = make_policy(payload["model_config"], Normalizer.identity())
+    load_policy_state(policy, payload["model"], path)
+    return policy, payload
+
+
+def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | Path) -> None:
+    """``load_state_dict`` with a one-line error when the checkpoint's model has another architecture."""
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as err:
+        first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
+        raise CheckpointError(
+            f"{source} holds a model of another architecture than this config builds "
+            f"(--model.dim/encoder_depth/head_depth/heads and --data.image_keys must match it): "
+            f"{first}"
+        ) from err

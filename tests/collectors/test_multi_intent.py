@@ -1,0 +1,121 @@
+"""The grouped collector: intent layouts per strategy (DIAL §3.2, §4.4)."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dial_trl import keys
+from dial_trl.collectors.multi_intent import MultiIntentCollector, assign_intents
+from dial_trl.data import load_frames
+from dial_trl.envs.scene_bandit import GT_INTENT, TOP_RATER_INTENT, SceneBanditEnv
+from dial_trl.policy.actor import IntentFlowActor
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.policy.normalizer import Normalizer
+
+
+@pytest.fixture(scope="module")
+def pool(smoke_benchmark):
+    return load_frames(smoke_benchmark / "rfs_pool").frames
+
+
+def tiny_actor(**kw):
+    torch.manual_seed(0)
+    norm = Normalizer(
+        action_mean=torch.zeros(20, 2),
+        action_std=torch.full((20, 2), 5.0),
+        state_mean=torch.zeros(16, 6),
+        state_std=torch.ones(16, 6),
+        speed_mean=torch.tensor([10.0]),
+        speed_std=torch.tensor([5.0]),
+    )
+    return IntentFlowActor(
+        FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive"),
+        num_steps=4,
+        share_prefix=True,
+        **kw,
+    )
+
+
+@pytest.mark.parametrize("strategy", ["multi", "gt", "top_rater", "random", "predicted"])
+def test_collector_group_layout_and_intents(pool, strategy):
+    actor = tiny_actor()
+    s = 2 if strategy == "multi" else 16
+    env = SceneBanditEnv(pool, num_scenes=3, group_size=16)
+    coll = MultiIntentCollector(env, actor, strategy, samples_per_intent=s, intent_predictor=actor.predict_intent)
+    b = coll.next()
+    assert b.batch_size == (3, 16)
+    for k in (
+        keys.ACTION,
+        keys.CHAIN,
+        keys.ACTION_LOG_PROB,
+        keys.INTENT,
+        keys.SAMPLE_INDEX,
+        keys.GROUP_ID,
+        ("next", keys.REWARD),
+        "scene.index",
+    ):
+        assert k in b.keys(True)
+    intents = b[keys.INTENT][..., 0]
+    if strategy == "multi":
+        assert intents[0].tolist() == [i for i in range(8) for _ in range(2)]
+        assert b[keys.SAMPLE_INDEX][0].tolist() == [0, 1] * 8
+    else:
+        assert (intents == intents[:, :1]).all()  # C = 1 per group
+        assert b[keys.SAMPLE_INDEX][0].tolist() == list(range(16))
+        if strategy == "gt":
+            assert torch.equal(intents[:, 0], b[GT_INTENT][:, 0, 0])
+        if strategy == "top_rater":
+            assert torch.equal(intents[:, 0], b[TOP_RATER_INTENT][:, 0, 0])
+        if strategy == "predicted":
+            assert torch.equal(intents[:, 0], actor.predict_intent(b[:, 0]))
+    # the K proposals of a group differ (noise) and share one group id
+    assert (b[keys.GROUP_ID] == b[keys.GROUP_ID][:, :1]).all()
+    assert not torch.allclose(b[keys.ACTION][:, 0], b[keys.ACTION][:, 1])
+
+
+def test_collector_rejects_a_mismatched_group_size(pool):
+    env = SceneBanditEnv(pool, num_scenes=2, group_size=8)
+    with pytest.raises(ValueError, match="K=16"):
+        MultiIntentCollector(env, tiny_actor(), "multi", samples_per_intent=2)
+
+
+def test_assign_intents_random_is_one_uniform_draw_per_group():
+    intents, _ = assign_intents("random", 2000, 8, 4, generator=torch.Generator().manual_seed(0))
+    assert (intents == intents[:, :1]).all()
+    counts = torch.bincount(intents[:, 0], minlength=8).float() / 2000
+    assert (counts - 0.125).abs().max() < 0.03
+
+
+def test_collector_with_another_env_and_policy():
+    """A toy [G, K] env and a non-flow policy: the collector only needs the batch layout and ``intent``."""
+    from torchrl.data import Composite, Unbounded
+    from torchrl.envs import EnvBase
+
+    class LineEnv(EnvBase):
+        def __init__(self):
+            super().__init__(batch_size=torch.Size([2, 8]))
+            self.observation_spec = Composite(x=Unbounded(shape=(2, 8, 1)), shape=(2, 8))
+            self.action_spec = Unbounded(shape=(2, 8, 1))
+            self.reward_spec = Unbounded(shape=(2, 8, 1))
+
+        def _reset(self, td=None, **kw):
+            return TensorDict({"x": torch.ones(2, 8, 1)}, batch_size=self.batch_size)
+
+        def _step(self, td):
+            d = torch.ones(2, 8, 1, dtype=torch.bool)
+            return TensorDict(
+                {"x": td["x"], "reward": -(td["action"] - 3.0).abs(), "done": d, "terminated": d},
+                batch_size=self.batch_size,
+            )
+
+        def _set_seed(self, seed):
+            pass
+
+    def policy(td):
+        td["action"] = td["intent"].float()
+        td[keys.ACTION_LOG_PROB] = torch.zeros(td.batch_size)
+        return td
+
+    b = MultiIntentCollector(LineEnv(), policy, "multi", num_intents=4, samples_per_intent=2).next()
+    assert b["action"][0, :, 0].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert b["next", "reward"][0, :, 0].tolist() == [-3, -3, -2, -2, -1, -1, 0, 0]

@@ -1,0 +1,146 @@
+"""The GRPO recipe end to end: runs, resumes and refuses as documented."""
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from dial_trl.collectors.multi_intent import assign_intents
+from dial_trl.runtime.checkpoint import load_checkpoint
+from dial_trl.runtime.metric_log import read_metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+# ---------------------------------------------------------------- the recipe
+
+
+@pytest.fixture(scope="module")
+def sft_checkpoint(smoke_benchmark, tmp_path_factory, load_recipe):
+    run = tmp_path_factory.mktemp("sft") / "run"
+    sft = load_recipe("sft")
+    old = signal.getsignal(signal.SIGINT)
+    path = sft.main(
+        [
+            "--preset",
+            "smoke",
+            "--data.dataset",
+            str(smoke_benchmark),
+            "--run.dir",
+            str(run),
+            "--run.wandb",
+            "false",
+            "--optim.steps",
+            "10",
+            "--eval.every",
+            "100",
+        ]
+    )
+    signal.signal(signal.SIGINT, old)
+    return path
+
+
+@pytest.mark.slow
+def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, sft_checkpoint):
+    run = tmp_path / "grpo"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "recipes/grpo_multi_intent.py",
+            "--preset",
+            "smoke",
+            "--init.sft_checkpoint",
+            str(sft_checkpoint),
+            "--run.dir",
+            str(run),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "WANDB_MODE": "offline"},
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "replay check passed" in done.stdout + done.stderr
+    rows = read_metrics(run)
+    assert [r["step"] for r in rows if "eval/rfs/held_out" in r] == [0, 2, 4]
+    train = [r for r in rows if "losses/loss_objective" in r]
+    assert len(train) == 4 and all(r["time/update_s"] > 0 for r in train)
+    assert (run / "checkpoints" / "best.pt").exists() and list((run / "wandb").glob("offline-run-*"))
+    # the smoke run learns: graded rewards give non-zero advantages, and the weights move away from the SFT ones
+    assert all(r["train/zero_spread_fraction"] < 1.0 and r["train/advantage_abs_mean"] > 0.1 for r in train)
+    sft_w, grpo_w = load_checkpoint(sft_checkpoint)["model"], load_checkpoint(run / "checkpoints" / "last.pt")["model"]
+    moved = max(float((grpo_w[k].float() - sft_w[k].float()).abs().max()) for k in sft_w)
+    assert moved > 1e-5
+
+
+def test_missing_sft_checkpoint_is_a_clear_error(tmp_path):
+    done = subprocess.run(
+        [
+            sys.executable,
+            "recipes/grpo_multi_intent.py",
+            "--init.sft_checkpoint",
+            str(tmp_path / "none.pt"),
+            "--run.dir",
+            str(tmp_path / "r"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode != 0 and "recipes/sft.py" in done.stderr
+
+
+def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
+    grpo = load_recipe("grpo_multi_intent")
+    common = [
+        "--preset",
+        "smoke",
+        "--init.sft_checkpoint",
+        str(sft_checkpoint),
+        "--run.wandb",
+        "false",
+        "--optim.iterations",
+        "4",
+        "--eval.every",
+        "100",
+    ]
+    old = signal.getsignal(signal.SIGINT)
+    grpo.main([*common, "--run.dir", str(tmp_path / "full"), "--run.checkpoint_every", "4"])
+    split = tmp_path / "split"
+    grpo.main([*common, "--optim.iterations", "2", "--run.dir", str(split), "--run.checkpoint_every", "2"])
+    grpo.main(
+        [
+            *common,
+            "--run.dir",
+            str(split),
+            "--run.checkpoint_every",
+            "4",
+            "--run.resume",
+            "true",
+            "--run.resume_override",
+            "optim.iterations",
+            "run.checkpoint_every",
+        ]
+    )
+    signal.signal(signal.SIGINT, old)
+    a = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    la = [r["losses/loss_objective"] for r in read_metrics(tmp_path / "full") if "losses/loss_objective" in r]
+    lb = [r["losses/loss_objective"] for r in read_metrics(split) if "losses/loss_objective" in r]
+    assert la == lb and len(la) == 4
+
+
+def test_none_strategy_conditions_every_sample_on_null():
+    from dial_trl.collectors.multi_intent import intent_layout
+    from dial_trl.intents import NULL_INTENT
+
+    intents, sample = assign_intents("none", 3, 8, 16)
+    assert intents.shape == (3, 16) and bool((intents == NULL_INTENT).all())
+    assert sample[0].tolist() == list(range(16)) and intent_layout("none", 8, 16) == (1, 16)

@@ -1,0 +1,309 @@
+"""Closed-loop evaluation: the shared observation builder, the controller, sanity by construction,
+reproducibility and failure reporting."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dial_trl import keys
+from dial_trl.benchmark.build import PRESETS, make_tasks
+from dial_trl.benchmark.scenarios import SCENARIOS
+from dial_trl.data import frames_to_tensordict, load_frames
+from dial_trl.reproduce.closed_loop import (
+    EVAL_SEED_BASE,
+    ConstantVelocity,
+    Demonstrator,
+    EpisodeSpec,
+    Plan,
+    PolicySpec,
+    StandStill,
+    TrackingController,
+    aggregate,
+    closed_loop_episodes,
+    iter_episodes,
+    run_episode,
+)
+from dial_trl.reproduce.closed_loop.runner import HANDOVER_S
+
+OBS_KEYS = (keys.STATE, keys.INIT_SPEED, keys.ROUTE, keys.BEV)
+
+
+class Recorder(Demonstrator):
+    """The demonstrator, keeping every observation it is shown."""
+
+    def __init__(self):
+        self.seen = {}
+
+    def plan(self, observation):
+        return None
+
+
+@pytest.mark.slow
+def test_closed_loop_observation_is_the_dataset_frame(smoke_benchmark):
+    """The demonstrator driving a training episode in the loop is shown, at each dataset frame time, exactly the
+    frame the builder wrote for it (read back from LeRobot)."""
+    table = load_frames(Path(smoke_benchmark) / "train")
+    train_tasks, _ = make_tasks(PRESETS["smoke"])
+    checked = 0
+    for e, task in enumerate(train_tasks[:3]):
+        seen = {}
+        run_episode(
+            Recorder(),
+            EpisodeSpec(task.scenario, task.seed),
+            rate_plans_every=0,
+            on_observation=lambda step, obs, seen=seen: seen.__setitem__(step, obs),
+        )
+        rows = (table.frames[keys.EPISODE_INDEX] == e).nonzero().flatten()
+        steps = [80 + 20 * k for k in range(len(rows))]  # smoke frames every 1 s from 4 s
+        for row, step in zip(rows.tolist(), steps, strict=True):
+            assert step in seen, (task.sequence_id, step)
+            got = frames_to_tensordict([seen[step]])
+            for key in OBS_KEYS:
+                want = table.frames[key][row : row + 1]
+                assert got[key].dtype == want.dtype and torch.equal(got[key], want), (task.sequence_id, step, key)
+            checked += 1
+    assert checked >= 10
+
+
+def _drive(controller, plan_fn, v0, seconds, heading=0.0):
+    """A highway-env kinematic vehicle on an empty straight road, driven by ``controller`` along plans from
+    ``plan_fn(position, heading, speed)`` (world frame, re-planned every 0.5 s); returns its states."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+
+    road = Road(RoadNetwork.straight_road_network(1, length=5000.0))
+    v = Vehicle(road, np.array([0.0, 0.0]), -heading, v0)  # highway-env's frame is y-down: heading and y flip
+    road.vehicles.append(v)
+    states = []
+    for step in range(int(seconds * 20)):
+        xy, h, s = np.array([v.position[0], -v.position[1]]), -float(v.heading), float(v.speed)
+        if step % 10 == 0:
+            controller.set_plan(plan_fn(xy, h, s), xy)
+            t0 = step
+        a = controller.action((step - t0) / 20, xy, h, s, v.LENGTH)
+        v.act({"steering": -a["steering"], "acceleration": a["acceleration"]})
+        road.step(0.05)
+        states.append((*xy, h, s))
+    return np.array(states)
+
+
+def test_controller_tracks_a_straight_plan_and_a_circle():
+    t = np.arange(1, 21)[:, None] * 0.25
+    ctl = TrackingController()
+    # straight at 15 m/s starting at 10 m/s, 1 m to the right of the line y = 1: converges onto it at speed
+    states = _drive(ctl, lambda xy, h, s: np.concatenate([xy[0] + 15.0 * t, np.ones_like(t)], axis=1), 10.0, 8.0)
+    assert abs(states[-1, 1] - 1.0) < 0.1 and abs(states[-1, 3] - 15.0) < 0.2
+    # a circle of radius 40 m (left turn) at 10 m/s: the ego's distance from the centre stays close to 40 m
+    ctl.reset()
+    centre = np.array([0.0, 40.0])
+
+    def arc(xy, h, s):
+        phi0 = np.arctan2(xy[1] - centre[1], xy[0] - centre[0])
+        phi = phi0 + 10.0 * t[:, 0] / 40.0
+        return centre + 40.0 * np.stack([np.cos(phi), np.sin(phi)], axis=1)
+
+    states = _drive(ctl, arc, 10.0, 10.0)
+    radius = np.linalg.norm(states[40:, :2] - centre, axis=1)  # after 2 s of settling
+    assert np.abs(radius - 40.0).max() < 0.5
+    # a stop: braking at the controller's limit, speed never negative
+    ctl.reset()
+    states = _drive(ctl, lambda xy, h, s: np.repeat(xy[None], 20, axis=0), 20.0, 5.0)
+    assert states[-1, 3] == pytest.approx(0.0, abs=1e-6) and (states[:, 3] >= 0).all()
+    assert np.abs(np.diff(states[:, 3])).max() <= 8.0 * 0.05 + 1e-9
+
+
+@pytest.mark.slow
+def test_stand_still_makes_no_progress_beyond_braking():
+    """Stand-still brakes to a halt: it travels its braking distance and no more; the demonstrator drives on."""
+    spec = EpisodeSpec("highway", EVAL_SEED_BASE + 3)
+    still = run_episode(StandStill(), spec, rate_plans_every=0)
+    demo = run_episode(Demonstrator(), spec, rate_plans_every=0)
+    from dial_trl.benchmark.simulate import simulate_episode
+
+    v0 = simulate_episode(SCENARIOS["highway"], spec.seed).ego[int(HANDOVER_S * 20), 3]
+
+    # highway-env moves with the speed before the step's acceleration. The hardest stop (a = -8 throughout) is the
+    # lower bound; the controller's proportional term alone (a = max(-8, -1.5 v); its integral only brakes harder)
+    # the upper one.
+    def braking(rule):
+        v, d = v0, 0.0
+        for _ in range(400):
+            d, v = d + v * 0.05, max(v + rule(v) * 0.05, 0.0)
+        return d
+
+    hardest, proportional = braking(lambda v: -8.0), braking(lambda v: max(-8.0, -1.5 * v))
+    assert hardest - 1e-6 <= still["distance_m"] <= proportional + 1e-6
+    assert still["progress_m"] <= still["distance_m"] + 0.5  # along the route: no more than it drove
+    assert demo["progress_m"] > 10 * still["progress_m"]
+    assert demo["route_completion"] == pytest.approx(1.0)
+
+
+@pytest.mark.slow
+def test_constant_velocity_collides_more_than_the_demonstrator_at_intersections():
+    """Crossing traffic: constant velocity ignores it; the demonstrator yields. Reported rates, by construction."""
+    eps = [EpisodeSpec("intersection", EVAL_SEED_BASE + i) for i in range(6)]
+    cv = aggregate(list(iter_episodes(ConstantVelocity(), eps, rate_plans_every=0)))
+    demo = aggregate(list(iter_episodes(Demonstrator(), eps, rate_plans_every=0)))
+    assert cv["collision"]["mean"] > demo["collision"]["mean"]
+    assert demo["collision"]["mean"] <= 1 / 6
+
+
+def test_episode_is_reproducible_and_video_does_not_change_it(tmp_path):
+    spec = EpisodeSpec("merge", EVAL_SEED_BASE + 5)
+    a = run_episode(ConstantVelocity(), spec)
+    b = run_episode(ConstantVelocity(), spec, video_path=tmp_path / "m.gif")
+    assert (tmp_path / "m.gif").stat().st_size > 1000
+    b.pop("video")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k] == b[k] or (isinstance(a[k], float) and math.isnan(a[k]) and math.isnan(b[k])), k
+
+
+class Raises(ConstantVelocity):
+    name = "raises"
+
+    def __init__(self, at_plan):
+        self.at_plan, self.calls = at_plan, 0
+
+    def plan(self, observation):
+        self.calls += 1
+        if self.calls == self.at_plan:
+            raise RuntimeError("boom")
+        return super().plan(observation)
+
+
+def test_a_raising_policy_is_reported_and_the_rest_continue():
+    eps = [EpisodeSpec("merge", EVAL_SEED_BASE), EpisodeSpec("merge", EVAL_SEED_BASE + 1)]
+    out = list(iter_episodes(Raises(at_plan=3), eps, rate_plans_every=0))
+    assert "error" in out[0] and "boom" in out[0]["error"]
+    assert "step 100" in out[0]["error"] and f"seed {EVAL_SEED_BASE}" in out[0]["error"]  # third plan: 4 s + 1 s
+    assert "error" not in out[1] and out[1]["plans"] > 3
+
+
+def test_bad_plans_and_specs_are_refused():
+    class Wrong(ConstantVelocity):
+        def plan(self, observation):
+            return Plan(np.zeros((10, 2)))
+
+    out = list(iter_episodes(Wrong(), [EpisodeSpec("merge", EVAL_SEED_BASE)], rate_plans_every=0))
+    assert "shape (10, 2)" in out[0]["error"]
+    with pytest.raises(ValueError, match="no intents"):
+        PolicySpec("stand_still", intent=2)
+    with pytest.raises(ValueError, match="checkpoint path"):
+        PolicySpec("checkpoint")
+    with pytest.raises(ValueError, match="unknown scenario"):
+        closed_loop_episodes(2, ["motorway"])
+
+
+def test_evaluation_seeds_are_never_build_seeds():
+    used = set()
+    for name in ("default", "default-cf", "smoke"):
+        train, pool = make_tasks(PRESETS[name])
+        used |= {t.seed for t in train + pool}
+    eps = closed_loop_episodes(200)
+    assert len({e.seed for e in eps}) == len(eps) and not used & {e.seed for e in eps}
+
+
+def test_aggregate_mean_and_standard_error_by_hand():
+    eps = [
+        {"scenario": "a", "collision": 1.0, "progress_m": 10.0, "time_to_collision_s": 2.0},
+        {"scenario": "a", "collision": 0.0, "progress_m": 30.0, "time_to_collision_s": math.nan},
+        {"scenario": "a", "collision": 0.0, "progress_m": 20.0, "time_to_collision_s": math.nan},
+    ]
+    m = aggregate(eps)
+    assert m["collision"]["mean"] == pytest.approx(1 / 3)
+    assert m["collision"]["se"] == pytest.approx(math.sqrt(((2 / 3) ** 2 + 2 * (1 / 3) ** 2) / 2) / math.sqrt(3))
+    assert m["progress_m"]["mean"] == pytest.approx(20.0) and m["progress_m"]["se"] == pytest.approx(10 / math.sqrt(3))
+    assert m["time_to_collision_s"]["n"] == 1 and math.isnan(m["time_to_collision_s"]["se"])
+
+
+@pytest.mark.slow
+def test_recipe_smoke_writes_results_resumes_and_refuses_other_settings(tmp_path, load_recipe):
+    recipe = load_recipe("closed_loop")
+    out = tmp_path / "cl"
+    args = ["--preset", "smoke", "--policy", "stand_still", "--out", str(out), "--reference_cache", str(tmp_path / "r")]
+    summary = recipe.main(args)
+    assert summary["episodes"] == 2 and summary["failed"] == 0
+    assert {p.name for p in out.iterdir()} >= {"episodes.jsonl", "settings.json", "closed_loop.json", "closed_loop.md"}
+    assert len(list((out / "videos").glob("*.gif"))) == 2 and len(summary["videos"]) == 2
+    assert "| **overall** | 2 |" in (out / "closed_loop.md").read_text()
+    assert len(list((tmp_path / "r").glob("*.npy"))) == 2  # reference tracks cached
+    # a second call finds both episodes done and runs none (the file keeps one line per episode)
+    again = recipe.main(args)
+    assert again["metrics"]["overall"]["progress_m"] == summary["metrics"]["overall"]["progress_m"]
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 2
+    from dial_trl.reproduce.closed_loop.results import ClosedLoopRunError
+
+    with pytest.raises(ClosedLoopRunError, match="other settings"):
+        recipe.main([*args, "--cfg_weight", "2.0"])
+    with pytest.raises(SystemExit):
+        recipe.main(["--preset", "smoke", "--policy", "stand_still", "--intent", "turn_left", "--out", str(out)])
+
+
+def test_report_rows_pool_seeds_and_correlation_by_hand(tmp_path):
+    from dial_trl.reproduce.closed_loop_report import (
+        ClosedLoopEntry,
+        pearson,
+        plot_rfs_vs_driving,
+        rfs_driving_correlations,
+        table_rows,
+    )
+
+    def eps(collisions, progress):
+        return [{"scenario": "a", "collision": c, "progress_m": p} for c, p in zip(collisions, progress, strict=True)]
+
+    a = ClosedLoopEntry("multi s0", eps([1.0, 0.0], [10.0, 20.0]), 7.0)
+    b = ClosedLoopEntry("multi s1", eps([0.0, 0.0], [30.0, 40.0]), 8.0)
+    c = ClosedLoopEntry("sft", eps([1.0, 1.0], [5.0, 5.0]), 6.0, failed=1)
+    rows = table_rows({"multi": [a, b], "sft": [c]})
+    assert rows[0][:3] == ["multi", "4", "25.0 ± 25.0"]  # pooled over seeds: 1 of 4 collided, se = 0.5/sqrt(4)
+    assert rows[1][:2] == ["sft", "2 (+1 failed)"]
+    # x = 7, 8, 6; collision % = 50, 0, 100 -> exactly anti-correlated; progress 15, 35, 5 -> r by hand
+    r = rfs_driving_correlations([a, b, c])
+    assert r["collision"] == pytest.approx(-1.0)
+    x, y = np.array([7.0, 8.0, 6.0]), np.array([15.0, 35.0, 5.0])
+    by_hand = ((x - x.mean()) * (y - y.mean())).sum() / np.sqrt(
+        ((x - x.mean()) ** 2).sum() * ((y - y.mean()) ** 2).sum()
+    )
+    assert r["progress_m"] == pytest.approx(by_hand) and math.isnan(pearson([1.0, 2.0], [3.0, 4.0]))
+    assert plot_rfs_vs_driving([a, b, c], tmp_path / "s.png") == r and (tmp_path / "s.png").stat().st_size > 1000
+
+
+def test_log_replay_tracks_the_demonstrator_on_the_highway():
+    """The controller alone: replaying the demonstrator's own future as plans stays on the road, does not collide
+    and makes the demonstrator's progress to within 2%."""
+    from dial_trl.reproduce.closed_loop import LogReplay
+
+    r = run_episode(LogReplay(), EpisodeSpec("highway", EVAL_SEED_BASE + 1), rate_plans_every=0)
+    assert r["collision"] == 0.0 and r["off_road"] == 0.0
+    assert r["progress_m"] == pytest.approx(r["reference_progress_m"], rel=0.02)
+
+
+def test_a_process_that_rendered_still_dies_on_sigterm():
+    """SDL catches SIGTERM by default, so a worker that had rendered a video frame survived the SIGTERM of its pool's
+    shutdown and the evaluation waited for it forever (seen as a hung CI run); the simulator now turns SDL's
+    signal handlers off."""
+    script = (
+        "import time\n"
+        "from dial_trl.benchmark.scenarios import SCENARIOS\n"
+        "from dial_trl.benchmark.simulate import Simulation\n"
+        "from dial_trl.reproduce.closed_loop.video import render_frame\n"
+        "render_frame(Simulation(SCENARIOS['merge'], 9_000_001, render=True), None)\n"
+        "print('ready', flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == -signal.SIGTERM
+    finally:
+        proc.kill()

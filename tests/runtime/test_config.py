@@ -1,0 +1,40 @@
+"""Fault injection and bad input for recipe configs: every field is validated at parse time."""
+
+import pytest
+
+from dial_trl.runtime.config import parse_config
+
+
+@pytest.mark.parametrize(
+    "recipe,cls,argv,what",
+    [
+        ("sft", "SFTConfig", ["--optim.batch_size", "0"], "--optim.batch_size 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--run.log_every", "0"], "--run.log_every 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--run.threads", "0"], "--run.threads 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--eval.cfg_weight", "nan"], "--eval.cfg_weight nan: must be a finite number"),
+        ("sft", "SFTConfig", ["--eval.num_steps", "0"], "--eval.num_steps 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--optim.steps", "0"], "--optim.steps 0: must be >= 1"),
+        ("sft", "SFTConfig", ["--optim.betas", "0.9", "1.5"], "--optim.betas 1.5: must be <= 1.0"),
+        ("sft", "SFTConfig", ["--model.dim", "30"], "must be divisible by --model.heads"),
+        ("sft", "SFTConfig", ["--optim.stepz", "3"], "unrecognized arguments: --optim.stepz"),
+        ("sft", "SFTConfig", ["--optim.steps", "many"], "optim.steps"),
+        ("sft", "SFTConfig", ["--preset", "nope"], "--preset nope: unknown; the presets are"),
+        ("sft", "SFTConfig", ["--preset", "smoke", "--config_path", "x.yaml"], "either --preset or --config_path"),
+        ("grpo_multi_intent", "GRPOConfig", ["--groups.num_intents", "9"], "--groups.num_intents 9: must be <= 8"),
+        (
+            "grpo_multi_intent",
+            "GRPOConfig",
+            ["--groups.group_size", "12"],
+            "must be a multiple of --groups.num_intents",
+        ),
+        ("grpo_multi_intent", "GRPOConfig", ["--loss.kl_coef", "nan"], "--loss.kl_coef nan: must be a finite number"),
+        ("grpo_multi_intent", "GRPOConfig", ["--optim.iterations", "0"], "--optim.iterations 0: must be >= 1"),
+        ("grpo_multi_intent", "GRPOConfig", ["--groups.strategy", "best"], "--groups.strategy 'best': must be one of"),
+    ],
+)
+def test_config_fields_are_validated_at_parse_time(load_recipe, capsys, recipe, cls, argv, what):
+    mod = load_recipe(recipe)
+    with pytest.raises(SystemExit) as err:
+        parse_config(getattr(mod, cls), argv, presets_dir=mod.PRESETS_DIR)
+    assert err.value.code == 2
+    assert what in capsys.readouterr().err

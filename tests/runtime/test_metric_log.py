@@ -1,0 +1,93 @@
+"""W&B logging: every step reaches the offline run's history, WANDB_MODE is honoured, the run id
+survives a resume. The offline ``.wandb`` file is read back with a small reader of its LevelDB-style log format,
+in tests/conftest.py (records are ``wandb_internal_pb2.Record`` protobufs)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from dial_trl.runtime.metric_log import MetricLogger
+
+
+def test_offline_history_has_every_logged_step(tmp_path, wandb_history, wandb_records):
+    # The logger runs in a fresh interpreter, as in a recipe process. In the pytest process, after the default
+    # tier's other tests, it twice (of three fresh-clone runs, both under load) left a complete offline file
+    # (header … history × 8 … exit) from which no history row with these keys was read back; not reproduced alone,
+    # under load, or in ten other full runs, and not explained.
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from dial_trl.runtime.metric_log import MetricLogger\n"
+        "log = MetricLogger(Path(sys.argv[1]), 't', {'lr': 1e-3}, use_wandb=True)\n"
+        "assert log.mode == 'offline', log.mode\n"
+        "for step in range(1, 8):\n"
+        "    log.log(step, {'losses/flow': 1.0 / step, 'charts/lr': 0.1 * step})\n"
+        "log.log(7, {'eval/rfs': 8.5})\n"
+        "log.close(summary={'final/rfs': 8.5})\n"
+    )
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = wandb_history(tmp_path)
+    flow = [r for r in rows if "losses/flow" in r]
+    files = {str(f.relative_to(tmp_path)): f.stat().st_size for f in sorted(tmp_path.rglob("*")) if f.is_file()}
+    kinds = [
+        r.WhichOneof("record_type") for f in tmp_path.glob("wandb/offline-run-*/run-*.wandb") for r in wandb_records(f)
+    ]
+    assert flow, f"no history rows with losses/flow; rows {rows}; files {files}; records {kinds}"
+    assert [r["losses/flow"] for r in flow] == pytest.approx([1.0 / s for s in range(1, 8)])
+    assert [r["losses/step"] for r in flow] == list(range(1, 8))
+    assert any(r.get("eval/rfs") == 8.5 for r in rows)
+    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 8
+
+
+def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch):
+    import torchrl.record.loggers as loggers
+
+    made = []
+
+    class Recorder:
+        def __init__(self, **kwargs):
+            made.append(kwargs)
+
+    monkeypatch.setattr(loggers, "WandbLogger", Recorder)
+    monkeypatch.setenv("WANDB_MODE", "online")
+    log = MetricLogger(tmp_path, "t", {}, project="p", entity="team", group="g", tags=("a", "b"))
+    assert log.mode == "online" and made[-1]["offline"] is False
+    assert (made[-1]["project"], made[-1]["entity"], made[-1]["group"], made[-1]["tags"]) == (
+        "p",
+        "team",
+        "g",
+        ["a", "b"],
+    )
+    monkeypatch.delenv("WANDB_MODE")
+    MetricLogger(tmp_path, "t", {})
+    assert made[-1]["offline"] is True and made[-1]["id"] == made[0]["id"]  # a resume continues the same run
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    assert MetricLogger(tmp_path, "t", {}).wandb is None
+
+
+def test_figures_are_logged_as_images(tmp_path, monkeypatch, wandb_history):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.plot([0, 1], [1, 0])
+    fig.savefig(tmp_path / "curve.png")
+    plt.close(fig)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    (tmp_path / "run").mkdir()
+    log = MetricLogger(tmp_path / "run", "t", {}, use_wandb=True)
+    log.log_images(3, {"report/curve": tmp_path / "curve.png"}, captions={"report/curve": "a line"})
+    log.close()
+    rows = [r for r in wandb_history(tmp_path / "run") if "report/curve/_type" in r]  # nested: <key>/<field>
+    assert len(rows) == 1 and rows[0]["report/curve/_type"] == "image-file"
+    assert rows[0]["report/curve/caption"] == "a line" and rows[0]["_step"] == 3
+    assert json.loads((tmp_path / "run" / "metrics.jsonl").read_text())["images"] == {
+        "report/curve": str(tmp_path / "curve.png")
+    }

@@ -1,0 +1,150 @@
+"""Fault injection and bad input for run directories: strict resume and one writer per run."""
+
+import json
+import math
+import os
+import socket
+import subprocess
+
+import pytest
+
+from dial_trl.runtime.checkpoint import load_checkpoint
+from dial_trl.runtime.run_dir import LOCK_FILE, RunDirError, RunDirLock, check_resume
+
+
+def dead_pid() -> int:
+    p = subprocess.Popen(["true"])
+    p.wait()
+    return p.pid
+
+
+def test_check_resume_lists_every_difference_and_allows_only_named_safe_fields():
+    saved = {"lr": 5e-4, "batch_size": 64, "steps": 100, "resume": False, "cfg_weight": math.nan}
+    new = {"lr": 0.05, "batch_size": 32, "steps": 200, "resume": True, "cfg_weight": math.nan}
+    with pytest.raises(RunDirError) as err:
+        check_resume(saved, new, overridable=("steps",), overrides=())
+    msg = str(err.value)
+    assert "lr: 0.0005 (checkpoint) -> 0.05 (now)" in msg and "batch_size: 64" in msg and "steps" in msg
+    assert "--run.resume_override steps" in msg and "resume:" not in msg and "cfg_weight" not in msg
+    same_but_steps = {**saved, "steps": 200}
+    assert check_resume(saved, same_but_steps, ("steps",), ("steps",)) == {"steps": (100, 200)}
+    with pytest.raises(RunDirError, match="not overridable"):
+        check_resume(saved, saved, ("steps",), ("lr",))
+
+
+def test_lock_refuses_a_live_writer_and_takes_over_a_dead_one(tmp_path):
+    holder = subprocess.Popen(["sleep", "30"])
+    try:
+        from dial_trl.runtime.run_dir import _process_start
+
+        (tmp_path / LOCK_FILE).write_text(
+            json.dumps(
+                {"pid": holder.pid, "host": socket.gethostname(), "start": _process_start(holder.pid), "time": "t"}
+            )
+        )
+        with pytest.raises(RunDirError, match=f"in use by pid {holder.pid}"):
+            RunDirLock(tmp_path).acquire()
+    finally:
+        holder.kill()
+        holder.wait()
+    (tmp_path / LOCK_FILE).write_text(json.dumps({"pid": dead_pid(), "host": socket.gethostname(), "start": "1"}))
+    (tmp_path / "checkpoints").mkdir()
+    litter = tmp_path / "checkpoints" / ".last.pt.tmp-99999"
+    litter.write_bytes(b"")
+    lock = RunDirLock(tmp_path).acquire()  # stale: taken over, and the dead writer's temp file removed
+    assert json.loads((tmp_path / LOCK_FILE).read_text())["pid"] == os.getpid()
+    assert not litter.exists()
+    lock.release()
+    assert not (tmp_path / LOCK_FILE).exists()
+    (tmp_path / LOCK_FILE).write_text(json.dumps({"pid": 1, "host": "elsewhere", "start": "1"}))
+    with pytest.raises(RunDirError, match="elsewhere"):  # another host's lock is never broken automatically
+        RunDirLock(tmp_path).acquire()
+
+
+@pytest.fixture(scope="module")
+def sft_run(tmp_path_factory, smoke_benchmark, load_recipe):
+    """One in-process smoke SFT run (40 steps) to resume, lock and break."""
+    sft = load_recipe("sft")
+    run = tmp_path_factory.mktemp("faults") / "sft"
+    sft.main(
+        [
+            "--preset",
+            "smoke",
+            "--data.dataset",
+            str(smoke_benchmark),
+            "--run.dir",
+            str(run),
+            "--run.wandb",
+            "false",
+            "--run.checkpoint_every",
+            "10",
+        ]
+    )
+    return sft, run, smoke_benchmark
+
+
+def test_resume_with_changed_settings_is_refused_before_anything_is_written(sft_run, capsys):
+    sft, run, bench = sft_run
+    before = {f: (run / f).read_bytes() for f in ("config.json", "metrics.jsonl", "machines.jsonl")}
+    args = [
+        "--preset",
+        "smoke",
+        "--data.dataset",
+        str(bench),
+        "--run.dir",
+        str(run),
+        "--run.wandb",
+        "false",
+        "--run.resume",
+        "true",
+    ]
+    with pytest.raises(SystemExit) as err:
+        sft.main([*args, "--run.checkpoint_every", "10", "--optim.lr", "0.05", "--optim.batch_size", "8"])
+    assert "optim.lr: 0.0005 (checkpoint) -> 0.05 (now)" in str(err.value.code)
+    assert "optim.batch_size: 16 (checkpoint) -> 8 (now)" in str(err.value.code)
+    assert {f: (run / f).read_bytes() for f in before} == before  # config.json was not rewritten
+    # a safe field, named explicitly, is accepted and logged
+    sft.main([*args, "--run.checkpoint_every", "10", "--optim.steps", "42", "--run.resume_override", "optim.steps"])
+    change = json.loads((run / "config_changes.jsonl").read_text().splitlines()[-1])
+    assert change["step"] == 40 and change["changes"] == {"optim.steps": {"from": 40, "to": 42}}
+    assert json.loads((run / "config.json").read_text())["optim"]["steps"] == 42
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 42
+
+
+def test_a_second_writer_is_refused_naming_the_holder(sft_run):
+    sft, run, bench = sft_run
+    holder = subprocess.Popen(["sleep", "30"])
+    try:
+        from dial_trl.runtime.run_dir import _process_start
+
+        (run / LOCK_FILE).write_text(
+            json.dumps(
+                {"pid": holder.pid, "host": socket.gethostname(), "start": _process_start(holder.pid), "time": "t"}
+            )
+        )
+        rows = (run / "metrics.jsonl").read_text()
+        with pytest.raises(SystemExit) as err:
+            sft.main(
+                [
+                    "--preset",
+                    "smoke",
+                    "--data.dataset",
+                    str(bench),
+                    "--run.dir",
+                    str(run),
+                    "--run.wandb",
+                    "false",
+                    "--run.resume",
+                    "true",
+                    "--run.checkpoint_every",
+                    "10",
+                    "--optim.steps",
+                    "42",
+                ]
+            )
+        assert f"in use by pid {holder.pid}" in str(err.value.code)
+        assert (run / "metrics.jsonl").read_text() == rows  # nothing logged twice
+    finally:
+        holder.kill()
+        holder.wait()
+        (run / LOCK_FILE).unlink(missing_ok=True)

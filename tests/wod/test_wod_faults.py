@@ -1,0 +1,92 @@
+"""Fault injection and bad input for WOD-E2E conversion and submissions."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dial_trl import keys
+from dial_trl.data import load_frames
+from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e
+from dial_trl.wod.submission import build_submission, format_num_parameters, validate_submission
+from dial_trl.wod.synthetic import make_record, straight
+from dial_trl.wod.tfrecord import TFRecordError, iter_records, masked_crc, write_records
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_mixed_episode_lengths_convert(tmp_path):
+    rated = [(straight(8), 9.0), (straight(8, y=3.5), 4.0)]
+    recs = [make_record("one", 0, rated)] + [make_record("three", i, rated) for i in range(3)]
+    write_records(tmp_path / "val.tfrecord", recs)
+    stats = convert_wod_e2e(
+        [tmp_path / "val.tfrecord"], tmp_path / "val", ConvertOptions(split="val", cameras=("FRONT",))
+    )
+    table = load_frames(tmp_path / "val")
+    assert stats.frames_written == 4 and table.frames.batch_size[0] == 4
+    assert table.frames[keys.RATER_MASK].tolist() == [[True, True, False]] * 4
+    st = json.loads((tmp_path / "val" / "meta" / "stats.json").read_text())
+    assert np.asarray(st[keys.STATE]["mean"]).shape == (6,)
+
+
+def test_stale_index_is_never_reused_for_other_inputs(tmp_path):
+    bad = tmp_path / "bad.tfrecord"
+    write_records(bad, [make_record("x", 0, [])])  # val frame without raters: nothing survives
+    with pytest.raises(ValueError, match="no frame survived"):
+        convert_wod_e2e([bad], tmp_path / "val", ConvertOptions(split="val", cameras=("FRONT",)))
+    assert (tmp_path / "val.parts" / "index.json").exists()
+    good = [tmp_path / "a.tfrecord", tmp_path / "b.tfrecord"]
+    rated = [(straight(8), 9.0)]
+    write_records(good[0], [make_record("s1", i, rated) for i in range(6)])
+    write_records(good[1], [make_record("s2", i, rated) for i in range(6)])
+    stats = convert_wod_e2e(good, tmp_path / "val", ConvertOptions(split="val", cameras=("FRONT",)))
+    assert stats.records == 12 and stats.frames_written == 12
+
+
+def test_length_field_is_checked_against_the_file_and_garbage_payloads_are_located(tmp_path):
+    import struct
+
+    length = struct.pack("<Q", 2**40)
+    (tmp_path / "huge.tfrecord").write_bytes(length + struct.pack("<I", masked_crc(length)) + b"abc")
+    with pytest.raises(TFRecordError, match="truncated record at byte offset 0"):
+        list(iter_records(tmp_path / "huge.tfrecord"))
+    write_records(tmp_path / "g.tfrecord", [make_record("s", 0, []), b"\xff\xff\xff\xff garbage"])
+    second = [o for o, _ in iter_records(tmp_path / "g.tfrecord")][1]
+    with pytest.raises(TFRecordError, match=f"g.tfrecord: the record at byte offset {second} is not an E2EDFrame"):
+        convert_wod_e2e([tmp_path / "g.tfrecord"], tmp_path / "out", ConvertOptions(cameras=("FRONT",)))
+
+
+def test_submission_parameter_count_and_optional_fields():
+    assert format_num_parameters(77994) == "78K"
+    assert format_num_parameters(1_370_000) == "1370K"
+    assert format_num_parameters(3_200_000_000) == "3200M" and format_num_parameters(25_000_000) == "25M"
+    assert format_num_parameters(512) == "512"
+    traj = torch.zeros(1, 20, 2)
+    data = build_submission(
+        ["f-000"],
+        traj,
+        account_name="me@x.org",
+        method_name="dial",
+        num_model_parameters=77994,
+        method_link="https://example.org/dial",
+        uses_public_model_pretraining=True,
+        public_model_names=["pi0"],
+    )
+    sub = validate_submission(data, ["f-000"])
+    assert (
+        sub.num_model_parameters,
+        sub.method_link,
+        sub.uses_public_model_pretraining,
+        list(sub.public_model_names),
+    ) == ("78K", "https://example.org/dial", True, ["pi0"])
+    with pytest.raises(ValueError, match="multiplier suffix"):
+        build_submission(["f-000"], traj, account_name="me@x.org", method_name="dial", num_model_parameters="77,994")
+    helptext = subprocess.run(
+        [sys.executable, "tools/write_submission.py", "--help"], cwd=ROOT, capture_output=True, text=True
+    ).stdout
+    for flag in ("--method-link", "--uses-public-model-pretraining", "--public-model-names", "--num-model-parameters"):
+        assert flag in helptext
