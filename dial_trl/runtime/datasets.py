@@ -34,7 +34,8 @@ def ensure_benchmark(
         )
         raise DatasetError(
             f"the dataset {path} this run depends on is gone. Rebuild the same data there{same}: "
-            f"python tools/build_dataset.py --preset {preset} --out {path}; or pass --dataset"
+            f"python tools/build_dataset.py --preset {preset} --out {path}; or point --data.dataset (SFT) or "
+            "--init.dataset (GRPO) at a copy of it"
         )
     if not path.exists():
         from dial_trl.benchmark.build import PRESETS, build_benchmark

@@ -1,11 +1,14 @@
 """Fault injection and bad input for the data a run trains on: verified by hash, never rebuilt silently."""
 
 import json
+import re
 
 import pytest
 
 from dial_trl.data import META_FILE, DatasetError
+from dial_trl.runtime.config import leaves
 from dial_trl.runtime.datasets import ensure_benchmark
+from recipes import grpo_multi_intent, sft
 
 
 def test_checkpoint_dataset_is_verified_by_hash_never_rebuilt(tmp_path, smoke_benchmark):
@@ -17,3 +20,12 @@ def test_checkpoint_dataset_is_verified_by_hash_never_rebuilt(tmp_path, smoke_be
         ensure_benchmark(smoke_benchmark, expect_hash="abc")
     found = json.loads((smoke_benchmark / META_FILE).read_text())["content_hash"]
     assert ensure_benchmark(smoke_benchmark, expect_hash=found).meta["content_hash"] == found
+
+
+def test_a_missing_dataset_names_flags_the_recipes_have(tmp_path):
+    """The hint names only options that exist: --data.dataset (SFT) and --init.dataset (GRPO)."""
+    with pytest.raises(DatasetError) as err:
+        ensure_benchmark(tmp_path / "gone", "smoke", expect_hash="abc")
+    flags = set(re.findall(r"--[a-z_.]+", str(err.value))) - {"--preset", "--out"}  # the build tool's
+    options = {f"--{name}" for cls in (sft.SFTConfig, grpo_multi_intent.GRPOConfig) for name, _, _ in leaves(cls())}
+    assert flags and flags <= options, flags - options
