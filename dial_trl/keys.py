@@ -103,6 +103,8 @@ SCENE_TOP_RATER_INTENT = "scene.top_rater_intent"
 SCENE_INDEX = "scene.index"
 SAMPLE_INDEX = "sample_index"
 ADVANTAGE = "advantage"
+#: Per sample: its group's rewards are all equal (written with the advantage; such samples are left out of the update).
+ZERO_SPREAD = "zero_spread"
 
 # Shapes of the WOD-E2E frame (DIAL §3: 20 waypoints at 4 Hz over 5 s).
 PAST_STEPS = 16

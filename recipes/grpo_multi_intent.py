@@ -421,14 +421,20 @@ def main(argv: list[str] | None = None) -> Path:
                     if not torch.isfinite(out["loss_objective"] + out["loss_kl_ref"]):
                         detail = f" ({out['loss_objective'].item()} + {out['loss_kl_ref'].item()})"
                         run.nan_stop("non-finite loss", it + 1, detail)
+                    # A minibatch of only zero-spread groups carries no signal (DAPO-style filtering, not in DIAL):
+                    # no step, so neither its zero gradient nor Adam's momentum moves the weights.
+                    skip = float(out["zero_spread_fraction"]) >= 1.0
                     optimizer.zero_grad(set_to_none=True)
-                    if loss is not None:
+                    if loss is not None and not skip:
                         loss.backward()
                     dist.sum_gradients(policy.parameters())
                     grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), optim.grad_clip)
                     run.check_finite(it + 1, **{"gradient norm": grad_norm})
-                    optimizer.step()
-                    stats.append({**{k: float(v) for k, v in out.items()}, "grad_norm": float(grad_norm)})
+                    if not skip:
+                        optimizer.step()
+                    stats.append(
+                        {**{k: float(v) for k, v in out.items()}, "grad_norm": float(grad_norm), "skipped": float(skip)}
+                    )
         it += 1
         run.bar.update(1)
         mean = {k: sum(d[k] for d in stats) / len(stats) for k in stats[0]}

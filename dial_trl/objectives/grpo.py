@@ -5,6 +5,9 @@ DIAL §3.2 eq. (3), advantages normalised within the K proposals of a scene:
     A_i = (R_i − mean_j R_j) / (std_j R_j + ε)
 
 (population std; a group whose rewards are all equal gets A = 0, and the fraction of such groups is reported).
+Such a group carries no signal, so it is left out of the update altogether, as DAPO's dynamic sampling filters
+it (not in DIAL): its samples add nothing to the k3 term either, and a batch of only such groups moves no
+parameter (the recipe then skips the optimizer step, so Adam's momentum does not move them either).
 
 DIAL §3.4 eqs. (5)–(6), with the stored SDE path log-prob log p_old(τ_i | x, c_i) and its replay under θ:
 
@@ -13,8 +16,10 @@ DIAL §3.4 eqs. (5)–(6), with the stored SDE path log-prob log p_old(τ_i | x,
     R_ref = exp(Δ_i) − Δ_i − 1,   Δ_i = log p_θ0(τ_i) − log p_θ(τ_i)                 (k3, on the path log-prob)
     loss = L_GRPO + β · mean R_ref                                                    β = 0.002
 
-θ0 is the frozen SFT policy: a copy of the actor's parameters held as buffers (no optimizer state) and swapped in
-under ``torch.no_grad()`` to replay the reference log-prob.
+θ0 is the frozen SFT policy: a copy of the actor's parameters held as buffers (no optimizer state), swapped in to
+replay the reference log-prob with the same computation as the replay under θ — autograd on, its output detached —
+so that at θ = θ0 the two agree bit for bit (replayed without autograd, kernels differ by ~1e-5 and the k3 term
+becomes noise that Adam scales to full steps).
 
 Works with any actor exposing ``get_dist(td)`` whose ``log_prob(action)`` is the sample's log-prob (a trailing
 event dimension is summed), e.g. :class:`~dial_trl.policy.actor.IntentFlowActor` or a TorchRL Gaussian actor.
@@ -106,6 +111,17 @@ def grouped_advantages(
     return adv.movedim(-1, group_dim), zero
 
 
+def sample_zero_spread(
+    td: TensorDictBase, zero: torch.Tensor, group_dim: int = -1, group_key: NestedKey = keys.GROUP_ID
+) -> torch.Tensor:
+    """Per sample [td.batch_size]: whether its group has zero spread, from :func:`grouped_advantages`' per-group
+    ``zero``."""
+    if td.batch_dims == 1:
+        ids = td.get(group_key).reshape(-1)
+        return zero[torch.unique(ids, sorted=True, return_inverse=True)[1]].reshape(td.batch_size)
+    return zero.unsqueeze(group_dim).expand(td.batch_size)
+
+
 class GroupAdvantage(Transform):
     """Computes group-relative advantages (DIAL eq. (3)) when data is *written* to a replay buffer, like
     torchrl's ``MCAdvantage`` for LLM GRPO, so that flat minibatches sampled later carry them.
@@ -130,8 +146,9 @@ class GroupAdvantage(Transform):
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         td = squeeze_time(tensordict)
-        adv, _ = grouped_advantages(td, self.reward_key, self.group_dim, self.group_key, self.eps)
+        adv, zero = grouped_advantages(td, self.reward_key, self.group_dim, self.group_key, self.eps)
         td.set(self.advantage_key, adv.detach())
+        td.set(keys.ZERO_SPREAD, sample_zero_spread(td, zero, self.group_dim, self.group_key))
         return td.reshape(-1)  # stored as samples: minibatches then mix groups freely
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -170,6 +187,7 @@ class MultiIntentGRPOLoss(LossModule):
         reward: tuple = ("next", keys.REWARD)
         advantage: str = keys.ADVANTAGE
         group_id: str = keys.GROUP_ID
+        zero_spread: str = keys.ZERO_SPREAD
 
     default_keys = _AcceptedKeys
     out_keys = [
@@ -231,6 +249,7 @@ class MultiIntentGRPOLoss(LossModule):
             k.reward,
             k.advantage,
             k.group_id,
+            k.zero_spread,
             *getattr(self.actor_network, "in_keys", []),
         ]
 
@@ -240,8 +259,12 @@ class MultiIntentGRPOLoss(LossModule):
         self.reference_params.data.update_(TensorDict.from_module(self.actor_network).data)
 
     def reference_log_prob(self, td: TensorDictBase) -> torch.Tensor:
-        with torch.no_grad(), self.reference_params.to_module(self.actor_network, preserve_module_state=False):
-            return self._log_prob(td)
+        """log p_θ0 of the stored samples, computed as :meth:`forward` computes log p_θ (module doc), detached."""
+        # Views of the frozen tensors that ask for gradients (no copy): autograd then takes the kernels the replay
+        # under θ takes. Nothing backpropagates into them, the result is detached.
+        params = self.reference_params.data.apply(lambda x: x.detach().requires_grad_(x.is_floating_point()))
+        with params.to_module(self.actor_network, preserve_module_state=False):
+            return self._log_prob(td).detach()
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator: advantages are group-relative (or given)
@@ -262,25 +285,28 @@ class MultiIntentGRPOLoss(LossModule):
             old = old.sum(-1)
         if self.tensor_keys.advantage in td.keys(True):
             adv = td.get(self.tensor_keys.advantage)
-            zero = torch.zeros((), dtype=torch.bool, device=adv.device)
+            zero = td.get(self.tensor_keys.zero_spread, None)  # written beside it by GroupAdvantage
+            zero = torch.zeros(td.batch_size, dtype=torch.bool, device=adv.device) if zero is None else zero
         else:
             adv, zero = grouped_advantages(
                 td, self.tensor_keys.reward, self.group_dim, self.tensor_keys.group_id, self.advantage_eps
             )
+            zero = sample_zero_spread(td, zero, self.group_dim, self.tensor_keys.group_id)
         adv = adv.reshape(td.batch_size).detach()
+        active = ~zero.reshape(td.batch_size).to(adv.device)
         logp = self._log_prob(td)
         log_ratio = logp - old
         ratio = torch.exp(log_ratio)
         clipped = torch.clamp(ratio, 1 - self.clip_low, 1 + self.clip_high)
-        surrogate = torch.minimum(ratio * adv, clipped * adv)
+        surrogate = torch.where(active, torch.minimum(ratio * adv, clipped * adv), 0.0)
         loss_objective = -surrogate.mean()
         out = {"loss_objective": loss_objective}
         if self.kl_coef > 0:
             ref = self.reference_log_prob(td)
             delta = torch.clamp(ref - logp, -self.kl_delta_clamp, self.kl_delta_clamp)
             k3 = torch.exp(delta) - delta - 1
-            out["loss_kl_ref"] = self.kl_coef * k3.mean()
-            out["kl_ref"] = k3.mean().detach()
+            out["loss_kl_ref"] = self.kl_coef * torch.where(active, k3, 0.0).mean()
+            out["kl_ref"] = k3.mean().detach()  # over every sample: how far θ has moved from θ0
         else:
             out["loss_kl_ref"] = torch.zeros((), device=logp.device)
             out["kl_ref"] = torch.zeros((), device=logp.device)
@@ -293,7 +319,7 @@ class MultiIntentGRPOLoss(LossModule):
                 "ratio_std": r.std(unbiased=False) if n > 1 else torch.zeros(()),
                 "ess": (r.sum() ** 2 / (r.pow(2).sum() * n)).clamp(max=1.0),
                 "approx_kl_old": (-log_ratio.detach()).mean(),
-                "zero_spread_fraction": zero.float().mean(),
+                "zero_spread_fraction": (~active).float().mean(),
                 "advantage_abs_mean": adv.abs().mean(),
             }
         )

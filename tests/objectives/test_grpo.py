@@ -17,6 +17,7 @@ from dial_trl.objectives.grpo import MultiIntentGRPOLoss, group_advantages, grou
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
+from dial_trl.rewards.rfs import make_reward_fn
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +149,8 @@ def test_reference_is_frozen_and_costs_no_optimizer_state():
 @pytest.mark.parametrize("guidance", [{}, {"cfg_weight": 1.5, "cfg_slope": 0.75}], ids=["unguided", "adaptive"])
 def test_loss_with_the_flow_actor_ratio_is_one_before_the_update(pool, guidance):
     actor = tiny_actor(**guidance)
-    env = SceneBanditEnv(pool, num_scenes=2, group_size=16, image_keys=(keys.BEV,))
+    reward = make_reward_fn("main", floor=False)  # graded everywhere, so the groups have spread and a gradient
+    env = SceneBanditEnv(pool, num_scenes=2, group_size=16, reward_fn=reward, image_keys=(keys.BEV,))
     batch = MultiIntentCollector(env, actor, "multi", samples_per_intent=2).next()
     out = MultiIntentGRPOLoss(actor)(batch)
     assert float(out["ratio_mean"]) == pytest.approx(1.0, abs=1e-4) and float(out["clip_fraction"]) == 0.0
@@ -175,3 +177,67 @@ def test_loss_works_with_a_plain_gaussian_actor_and_remapped_keys():
     assert float(out["ratio_mean"]) == pytest.approx(1.0, abs=1e-5)
     out["loss_objective"].backward()
     assert net[0].weight.grad is not None
+
+
+# ---------------------------------------------------------------- groups whose rewards are all equal
+def constant_reward(pred, raters, scores, init_speed, rater_mask=None):
+    return torch.full(pred.shape[:2], 4.0)  # every sample on the floor: every group has zero spread
+
+
+def half_constant_reward(pred, raters, scores, init_speed, rater_mask=None):
+    """Scene 0 of each batch on the floor (zero spread); the others graded by the endpoint's distance."""
+    r = -pred[..., -1, :].norm(dim=-1)
+    r[0] = 4.0
+    return r
+
+
+def test_the_reference_replay_is_the_same_computation_as_the_current_one(pool):
+    """At identical weights the k3 reference and the replay under θ give the same log-probs, bit for bit (the
+    reference was replayed without autograd, which picks other kernels: ~1e-5 apart on the additive head)."""
+    actor = tiny_actor()
+    batch = MultiIntentCollector(SceneBanditEnv(pool, 2, 16, image_keys=(keys.BEV,)), actor, "multi").next()
+    loss_fn = MultiIntentGRPOLoss(actor)
+    current = loss_fn._log_prob(batch).detach()
+    assert torch.equal(loss_fn.reference_log_prob(batch), current)
+    assert float(loss_fn(batch)["kl_ref"]) == 0.0
+
+
+def test_no_parameter_moves_when_every_group_has_zero_spread(pool):
+    actor = tiny_actor()
+    env = SceneBanditEnv(pool, 2, 16, constant_reward, image_keys=(keys.BEV,))
+    collector = MultiIntentCollector(env, actor, "multi")
+    loss_fn = MultiIntentGRPOLoss(actor)
+    start = {k: v.detach().clone() for k, v in actor.named_parameters()}
+    optimizer = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    for _ in range(3):
+        out = loss_fn(collector.next())
+        assert float(out["zero_spread_fraction"]) == 1.0
+        optimizer.zero_grad()
+        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        optimizer.step()
+    moved = [k for k, v in actor.named_parameters() if not torch.equal(v, start[k])]
+    assert moved == []
+
+
+def test_a_zero_spread_group_adds_nothing_to_the_gradient(pool):
+    """Group 0 has equal rewards: the batch's gradient is half the gradient of group 1 alone (the loss is a mean
+    over all samples), even with the weights far from the reference, where its k3 term is large."""
+    actor = tiny_actor()
+    batch = MultiIntentCollector(
+        SceneBanditEnv(pool, 2, 16, half_constant_reward, image_keys=(keys.BEV,)), actor, "multi"
+    ).next()
+    loss_fn = MultiIntentGRPOLoss(actor)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.05 * torch.randn_like(p))  # away from the frozen reference
+
+    def grads(td):
+        actor.zero_grad()
+        out = loss_fn(td)
+        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        return torch.cat([p.grad.flatten() for p in actor.parameters() if p.grad is not None]), out
+
+    both, out = grads(batch)
+    assert float(out["zero_spread_fraction"]) == 0.5 and float(out["kl_ref"]) > 1e-3
+    alone, _ = grads(batch[1:2])
+    assert float((2 * both - alone).norm()) <= 1e-4 * float(alone.norm())

@@ -144,3 +144,38 @@ def test_none_strategy_conditions_every_sample_on_null():
     intents, sample = assign_intents("none", 3, 8, 16)
     assert intents.shape == (3, 16) and bool((intents == NULL_INTENT).all())
     assert sample[0].tolist() == list(range(16)) and intent_layout("none", 8, 16) == (1, 16)
+
+
+def test_iterations_whose_groups_all_have_zero_spread_leave_the_weights_unchanged(
+    tmp_path, sft_checkpoint, load_recipe
+):
+    """With the reward floor the smoke model scores 4.0 everywhere: no group has spread, no update may happen
+    (once the k3 noise between two replays of the same weights moved them: kl_ref 0.001 → 0.83 in 40 iterations)."""
+    grpo = load_recipe("grpo_multi_intent")
+    run = tmp_path / "floor"
+    argv = [
+        "--preset",
+        "smoke",
+        "--init.sft_checkpoint",
+        str(sft_checkpoint),
+        "--reward.floor",
+        "true",
+        "--optim.iterations",
+        "3",
+        "--eval.every",
+        "100",
+        "--run.dir",
+        str(run),
+        "--run.wandb",
+        "false",
+    ]
+    old = signal.getsignal(signal.SIGINT)
+    grpo.main(argv)
+    signal.signal(signal.SIGINT, old)
+    train = [r for r in read_metrics(run) if "train/zero_spread_fraction" in r]
+    assert len(train) == 3 and all(r["train/zero_spread_fraction"] == 1.0 for r in train)  # the premise
+    assert all(r["train/skipped"] == 1.0 and r["train/kl_ref"] == 0.0 for r in train)
+    start = load_checkpoint(sft_checkpoint)["model"]
+    end = load_checkpoint(run / "checkpoints" / "last.pt")["model"]
+    assert start.keys() == end.keys()
+    assert [k for k in start if not torch.equal(start[k], end[k])] == []
