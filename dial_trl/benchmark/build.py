@@ -42,7 +42,7 @@ from dial_trl.benchmark.bev import BEV_SIZE
 from dial_trl.benchmark.card import write_card
 from dial_trl.benchmark.episodes import SequenceData, SequenceTask, make_sequence
 from dial_trl.benchmark.properties import measure_properties
-from dial_trl.benchmark.scenarios import SCENARIOS
+from dial_trl.benchmark.scenarios import ROUTINE_WEIGHTS, SCENARIOS
 from dial_trl.data import (
     COUNTERFACTUAL_DIR,
     LAYOUT_VERSION,
@@ -68,9 +68,10 @@ class BuildConfig:
     num_pool_sequences: int = 438  # DIAL §4.1: the RFS-labelled validation pool has 438 sequences
     frame_every_s: float = 0.5
     seed: int = 0
-    scenario_weights: dict[str, float] = field(
-        default_factory=lambda: {name: s.weight for name, s in SCENARIOS.items()}
-    )
+    scenario_weights: dict[str, float] = field(default_factory=lambda: dict(ROUTINE_WEIGHTS))
+    #: The RFS pool's own scenario mix (None: the same as training). The long-tail presets draw the pool mostly
+    #: from rare events, as DIAL's RL pool is WOD-E2E's hard validation set, and train on mostly routine driving.
+    pool_scenario_weights: dict[str, float] | None = None
     #: Counterfactual demonstrations (not in DIAL): for every training frame, the best rater candidate of each other
     #: feasible intent (scored by the rater rule, at least ``counterfactual_min_score``) becomes one more
     #: demonstration of that intent from the same state, written to the ``train_counterfactual`` split. Off by
@@ -95,11 +96,27 @@ class BuildConfig:
         fields = asdict(self)
         if not self.counterfactuals:  # builds without them hash as before the option existed
             del fields["counterfactuals"], fields["counterfactual_min_score"]
+        if self.pool_scenario_weights is None:  # likewise
+            del fields["pool_scenario_weights"]
         blob = json.dumps(
             {"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **fields}, sort_keys=True
         )
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
+
+def _mix(routine_share: float) -> dict[str, float]:
+    """Scenario weights with ``routine_share`` of the mass on the routine scenarios (in their default proportions)
+    and the rest split equally over the rare events."""
+    total = sum(ROUTINE_WEIGHTS.values())
+    events = [n for n, s in SCENARIOS.items() if s.event is not None]
+    return {
+        **{n: routine_share * w / total for n, w in ROUTINE_WEIGHTS.items()},
+        **{n: (1.0 - routine_share) / len(events) for n in events},
+    }
+
+
+LONGTAIL_TRAIN_WEIGHTS = _mix(0.85)
+LONGTAIL_POOL_WEIGHTS = _mix(0.20)
 
 PRESETS: dict[str, BuildConfig] = {
     "default": BuildConfig(),
@@ -107,19 +124,31 @@ PRESETS: dict[str, BuildConfig] = {
     # the same scenes (same pool, same training sequences) with counterfactual demonstrations added
     "default-cf": BuildConfig(counterfactuals=True),
     "smoke-cf": BuildConfig(num_train_sequences=6, num_pool_sequences=12, frame_every_s=1.0, counterfactuals=True),
+    # Long tail (not in DIAL; dial_trl.benchmark.events): training mostly routine with 15% rare events, the pool
+    # 80% rare events.
+    "longtail": BuildConfig(scenario_weights=LONGTAIL_TRAIN_WEIGHTS, pool_scenario_weights=LONGTAIL_POOL_WEIGHTS),
+    "smoke-longtail": BuildConfig(
+        num_train_sequences=6,
+        num_pool_sequences=12,
+        frame_every_s=1.0,
+        scenario_weights=LONGTAIL_TRAIN_WEIGHTS,
+        pool_scenario_weights=LONGTAIL_POOL_WEIGHTS,
+    ),
 }
 
 
 def make_tasks(config: BuildConfig) -> tuple[list[SequenceTask], list[SequenceTask]]:
     """Deterministic scenario and seed per sequence; train and pool seeds never collide."""
-    names = sorted(config.scenario_weights)
-    w = np.array([config.scenario_weights[n] for n in names], dtype=float)
     rng = np.random.default_rng(config.seed)
     out = []
     for split, count, tag, offset in (
         ("train", config.num_train_sequences, "t", 0),
         ("pool", config.num_pool_sequences, "v", 5_000_000),
     ):
+        weights = config.pool_scenario_weights if split == "pool" and config.pool_scenario_weights else None
+        weights = weights or config.scenario_weights
+        names = sorted(weights)
+        w = np.array([weights[n] for n in names], dtype=float)
         picks = rng.choice(len(names), size=count, p=w / w.sum())
         tasks = []
         for i, k in enumerate(picks):

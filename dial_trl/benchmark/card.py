@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from dial_trl import keys
-from dial_trl.benchmark import bev, raters
+from dial_trl.benchmark import bev, events, raters
 from dial_trl.data import features
 
 
@@ -32,6 +32,8 @@ def _features_table(labelled: bool) -> str:
 def write_card(root: Path, meta: dict) -> None:
     props = meta["properties"]
     cfg = meta["config"]
+    p1 = _pct(props.get("another_maneuver_preferred"))
+    p1_held = _pct(props.get("another_maneuver_preferred_held_out"))
     common = (
         "All positions are in the ego frame at t = 0 (+x forward, +y left), metres and seconds, as in WOD-E2E. "
         "Each LeRobot episode is one ~20 s highway-env sequence driven by a randomised IDM/MOBIL demonstrator; "
@@ -67,10 +69,50 @@ The pool adds `rater.trajectories` [3, 20, 2] and `rater.scores` [3].
 | pool frames whose raters span >= 2 intents | {100 * props["rater_intent_span_2plus"]:.1f}% | >= 40% |
 | top-rated intent differs from logged | {100 * props["top_rater_intent_differs"]:.1f}% | >= 15% |
 | mean rater score by rank | {props["rater_score_mean_by_rank"]} | |
+| raters prefer another maneuver (premise P1) | {p1} (held-out {p1_held}) | long tail: >= 40% |
 
 Training intent histogram: {props["train_intent_histogram"]} (target: every intent >= 2%).
 Pool intent histogram: {props["pool_intent_histogram"]}.
 """
+    body += _events_section(meta)
     (root / "README.md").write_text(body)
     for sub in ("train", "rfs_pool"):
         (root / sub / "README.md").write_text(body)
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def _events_section(meta: dict) -> str:
+    """The rare-event generators of a long-tail build, with their counts and premise per scenario."""
+    props = meta["properties"]
+    rows = {}
+    for split in ("train", "rfs_pool"):
+        for r in meta["sequences"].get(split, []):
+            kind = r.get("style", {}).get("event")
+            if kind is None:
+                continue
+            row = rows.setdefault(r["scenario"], {"train": 0, "rfs_pool": 0, "happened": 0})
+            row[split] += 1
+            row["happened"] += int(split == "rfs_pool" and kind != "none")
+    if not rows:
+        return ""
+    p1, p2 = props.get("another_maneuver_preferred_by_scenario", {}), props.get("logged_rfs_by_scenario", {})
+    lines = [
+        "\n## Rare events\n",
+        events.__doc__,
+        "| scenario | train sequences | pool sequences | pool events that happened | P1 (pool) | P2 (pool) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in sorted(rows.items()):
+        lines.append(
+            f"| {name} | {r['train']} | {r['rfs_pool']} | {r['happened']} | {_pct(p1.get(name))} | "
+            f"{p2.get(name, float('nan')):.3f} |"
+        )
+    routine = sorted(s for s in p1 if s not in rows)
+    lines.append("")
+    lines.append(
+        "Routine scenarios in the pool: " + ", ".join(f"{s} P1 {_pct(p1[s])}, P2 {p2[s]:.3f}" for s in routine)
+    )
+    return "\n".join(lines) + "\n"

@@ -76,9 +76,13 @@ def make_sequence(task: SequenceTask) -> SequenceData:
     if not steps:
         raise RuntimeError(f"{task.sequence_id}: episode too short for a frame")
     rng = np.random.default_rng(task.seed + 7919)
+    style = dict(log.style)
+    if log.event is not None:
+        style["event"] = log.event.kind if log.event.step >= 0 else "none"
+        style["event_step"] = log.event.step
     if not task.labelled:
         frames = [make_frame(log, road_map, i) for i in steps]
-        data = SequenceData(task, frames, [i / 20.0 for i in steps], style=dict(log.style))
+        data = SequenceData(task, frames, [i / 20.0 for i in steps], style=style)
         if task.counterfactual_min_score is not None:
             for k, (i, fr) in enumerate(zip(steps, frames, strict=True)):
                 for demo, info in counterfactual_demonstrations(
@@ -92,7 +96,12 @@ def make_sequence(task: SequenceTask) -> SequenceData:
                     data.counterfactual_frames.append(demo)
                     data.counterfactual_info.append({"frame": k, **info})
         return data
-    i0 = int(steps[rng.integers(len(steps))])
+    choices = steps
+    if log.event is not None:  # a long-tail scene: the labelled frame is the moment of the event
+        from dial_trl.benchmark.events import event_steps
+
+        choices = event_steps(log.event.kind, log.event.step, list(steps)) or steps
+    i0 = int(choices[rng.integers(len(choices))])
     frame = make_frame(log, road_map, i0)
     speed_limit = scenario.speed_range[1]
     cands = build_candidates(log, road_map, i0, speed_limit)
@@ -107,4 +116,4 @@ def make_sequence(task: SequenceTask) -> SequenceData:
         {"candidate": c.name, "score": c.score, "intent": int(k), "penalties": c.penalties}
         for c, k in zip(shown, intents, strict=True)
     ]
-    return SequenceData(task, [frame], [i0 / 20.0], raters=raters, style=dict(log.style))
+    return SequenceData(task, [frame], [i0 / 20.0], raters=raters, style=style)

@@ -7,7 +7,11 @@ They are read back through :func:`dial_trl.data.load_frames`, so measuring them 
 - ``logged_trust_region_rate``: % of pool frames whose logged future is inside a rater's trust region;
 - ``rater_intent_span_2plus``: fraction of pool frames whose three rater trajectories span >= 2 intents;
 - ``top_rater_intent_differs``: fraction whose top-rated trajectory's intent differs from the logged one's;
-- ``train_intent_histogram``: fraction of training frames per intent (NULL excluded).
+- ``train_intent_histogram``: fraction of training frames per intent (NULL excluded);
+- ``another_maneuver_preferred`` (DIAL's premise P1, :mod:`dial_trl.evaluation.premise`): fraction of pool
+  frames (all, held-out, and per scenario) where raters score another maneuver ≥ 2 m away ≥ 2 points above
+  the logged one; ``logged_rfs_by_scenario`` is P2 per scenario;
+- ``events``: for long-tail builds, per rare-event scenario the pool sequences whose event happened.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import torch
 
 from dial_trl import keys
 from dial_trl.data import load_frames
+from dial_trl.evaluation.premise import another_maneuver_preferred
 from dial_trl.intents import intent_histogram, rater_intents
 from dial_trl.rewards.rfs import rater_feedback_score, summarize_rfs
 from dial_trl.splits import held_out_count, split_sequences
@@ -42,6 +47,14 @@ def measure_properties(root: str | Path) -> dict:
     differs = (top_intent != p[keys.INTENT].reshape(-1)).double()
     rl, held = split_sequences(pool.sequence_ids, num_held_out=held_out_count(n))
     scores = p[keys.RATER_SCORES].sort(dim=-1, descending=True).values
+    p1 = another_maneuver_preferred(
+        p[keys.RATER_TRAJECTORIES], p[keys.RATER_SCORES], p[keys.ACTION], res.score, p[keys.INTENT], v0
+    ).double()
+    held_ids = set(held)
+    held_mask = torch.tensor([s in held_ids for s in pool.sequence_ids])
+    by_scenario: dict[str, list[int]] = {}
+    for i, s in enumerate(pool.scenarios):
+        by_scenario.setdefault(s, []).append(i)
     return {
         "num_train_sequences": len(train.sequence_ids),
         "num_train_frames": int(train.frames.batch_size[0]),
@@ -56,4 +69,10 @@ def measure_properties(root: str | Path) -> dict:
         "pool_intent_histogram": {k: round(v, 4) for k, v in intent_histogram(p[keys.INTENT]).items()},
         "train_scenarios": dict(Counter(train.scenarios)),
         "pool_scenarios": dict(Counter(pool.scenarios)),
+        "another_maneuver_preferred": round(float(p1.mean()), 4),
+        "another_maneuver_preferred_held_out": round(float(p1[held_mask].mean()), 4) if held_mask.any() else None,
+        "another_maneuver_preferred_by_scenario": {
+            s: round(float(p1[idx].mean()), 4) for s, idx in sorted(by_scenario.items())
+        },
+        "logged_rfs_by_scenario": {s: round(float(res.score[idx].mean()), 4) for s, idx in sorted(by_scenario.items())},
     }

@@ -24,6 +24,8 @@ class Scenario:
     destinations: tuple[str, ...] | None = None
     weight: float = 1.0
     id_prefix: str = field(default="")
+    #: A rare event injected into the episode (dial_trl.benchmark.events; long-tail presets only), or None.
+    event: str | None = None
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -62,8 +64,24 @@ SCENARIOS: dict[str, Scenario] = {
             id_prefix="rb",
         ),
         Scenario("u_turn", "u-turn-v0", {}, 18.0, (8.0, 14.0), weight=1.0, id_prefix="ut"),
+        # Rare events on a three-lane highway (dial_trl.benchmark.events): never in the default mix (weight 0).
+        *(
+            Scenario(
+                f"lt_{kind}",
+                "highway-fast-v0",
+                {"lanes_count": 3, "vehicles_count": 10, "vehicles_density": 1.0},
+                14.0,
+                (22.0, 30.0),
+                weight=0.0,
+                id_prefix=f"lt{kind[:2]}",
+                event=kind,
+            )
+            for kind in ("stalled", "lead_brake", "cut_in")
+        ),
     ]
 }
+#: The routine scenarios (no injected event) and their default weights: the default benchmark's mix.
+ROUTINE_WEIGHTS: dict[str, float] = {n: s.weight for n, s in SCENARIOS.items() if s.event is None}
 
 #: Ranges of the IDM/MOBIL parameters drawn per episode (class defaults in brackets).
 STYLE_RANGES: dict[str, tuple[float, float]] = {

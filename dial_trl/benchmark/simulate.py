@@ -67,6 +67,7 @@ class EpisodeLog:
     ego_size: tuple[float, float]
     style: dict[str, float]
     road: object  # the highway-env Road (network + final vehicles), for maps and rater candidates
+    event: object | None = None  # dial_trl.benchmark.events.EventState of a long-tail scenario
 
     @property
     def num_steps(self) -> int:
@@ -145,7 +146,19 @@ class Simulation:
         self._ego_rows: list[list[float]] = []
         self._frames: list[list[tuple[int, float, float, float]]] = []
         self._next_redraw = self.rng.exponential(SPEED_REDRAW_MEAN_S)
+        self.event = None
+        if scenario.event is not None:
+            from dial_trl.benchmark.events import Event
+
+            self.event = Event(scenario.event, seed)
+            self.event.setup(self)
         self._record()
+
+    def vehicle_index(self, vehicle: object) -> int:
+        """The recording index of ``vehicle`` (its column in :attr:`EpisodeLog.others_xy`); -1 for the ego."""
+        if vehicle is self.ego:
+            return -1
+        return self._ids.get(id(vehicle), -1)
 
     def _record(self) -> None:
         ego = self.ego
@@ -190,6 +203,8 @@ class Simulation:
         elif self.step * (1.0 / SIM_HZ) >= self._next_redraw:  # t = step · dt, computed as the build always did
             self.ego.target_speed = float(self.rng.uniform(*self.scenario.speed_range))
             self._next_redraw = self.step * (1.0 / SIM_HZ) + self.rng.exponential(SPEED_REDRAW_MEAN_S)
+        if self.event is not None:
+            self.event.before_step(self)
         self.road.act()
         if self.taken_over:
             self.ego.act({"steering": -float(action["steering"]), "acceleration": float(action["acceleration"])})
@@ -228,6 +243,7 @@ class Simulation:
             (float(self.ego.LENGTH), float(self.ego.WIDTH)),
             dict(self.style),
             self.road,
+            None if self.event is None else self.event.state,
         )
 
 
