@@ -98,6 +98,11 @@ class BuildConfig:
             del fields["counterfactuals"], fields["counterfactual_min_score"]
         if self.pool_scenario_weights is None:  # likewise
             del fields["pool_scenario_weights"]
+        weights = {**self.scenario_weights, **(self.pool_scenario_weights or {})}
+        if any(w > 0 and SCENARIOS[n].event is not None for n, w in weights.items()):  # the rare-event code too
+            from dial_trl.benchmark.events import EVENTS_VERSION
+
+            fields["events_version"] = EVENTS_VERSION
         blob = json.dumps(
             {"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **fields}, sort_keys=True
         )

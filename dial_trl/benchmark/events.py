@@ -36,6 +36,8 @@ if TYPE_CHECKING:
     from dial_trl.benchmark.simulate import Simulation
 
 EVENTS = ("stalled", "lead_brake", "cut_in")
+#: Bump when an event generator changes what it simulates; part of the content hash of builds that use events.
+EVENTS_VERSION = 1
 #: Share of event episodes whose driver keeps its lane throughout (module doc).
 KEEPS_LANE_SHARE = 0.5
 EVENT_STREAM = 424242
