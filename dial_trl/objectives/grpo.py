@@ -73,9 +73,18 @@ def grouped_by_id(x: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
 
 
 def squeeze_time(td: TensorDictBase) -> TensorDictBase:
-    """Drop trailing batch dims of size 1 (a collector's time dim for one-step episodes): ``[G, K, 1] → [G, K]``."""
+    """Drop trailing batch dims of size 1 (a collector's time dim for one-step episodes): ``[G, K, 1] → [G, K]``.
+
+    A batch with more than two dims left is refused: ``[G, K, T]`` with T > 1 (a collector asked for T env steps
+    per batch) would otherwise be normalised over the T steps instead of over the K samples of each group."""
     while td.batch_dims > 1 and td.batch_size[-1] == 1:
         td = td.squeeze(-1)
+    if td.batch_dims > 2:
+        raise ValueError(
+            f"batch {tuple(td.batch_size)}: GRPO groups are [G, K] (or [G, K, 1]), but the last dim holds "
+            f"{td.batch_size[-1]} time steps; collect one step per scene (frames_per_batch = the env's batch "
+            "numel) or reshape to [G, K] yourself"
+        )
     return td
 
 

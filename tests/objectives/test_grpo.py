@@ -241,3 +241,23 @@ def test_a_zero_spread_group_adds_nothing_to_the_gradient(pool):
     assert float(out["zero_spread_fraction"]) == 0.5 and float(out["kl_ref"]) > 1e-3
     alone, _ = grads(batch[1:2])
     assert float((2 * both - alone).norm()) <= 1e-4 * float(alone.norm())
+
+
+def test_a_time_dimension_is_never_taken_for_the_groups():
+    """A Collector with frames_per_batch = 2x the env batch returns [G, K, 2]: normalising over the 2 time steps
+    (advantages ±1) instead of over K was silent; such a batch is refused, by the loss and by GroupAdvantage."""
+    from dial_trl.objectives.grpo import GroupAdvantage
+
+    actor = FixedLogProbActor(torch.zeros(2, 8, 2))
+    batch = TensorDict(
+        {
+            "action": torch.zeros(2, 8, 2, 3),
+            "action_log_prob": torch.zeros(2, 8, 2),
+            ("next", "reward"): torch.randn(2, 8, 2, 1),
+        },
+        [2, 8, 2],
+    )
+    with pytest.raises(ValueError, match="time steps"):
+        MultiIntentGRPOLoss(actor)(batch)
+    with pytest.raises(ValueError, match="time steps"):
+        GroupAdvantage().inv(batch)
