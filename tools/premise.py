@@ -72,7 +72,7 @@ def main() -> None:
     logged = rater_feedback_score(h[keys.ACTION], h[keys.RATER_TRAJECTORIES], h[keys.RATER_SCORES], v0).score.double()
     logged_intent = h[keys.INTENT].reshape(-1)
     p1 = another_maneuver_preferred(
-        h[keys.RATER_TRAJECTORIES], h[keys.RATER_SCORES], h[keys.ACTION], logged, logged_intent, v0
+        h[keys.RATER_TRAJECTORIES], h[keys.RATER_SCORES], h[keys.ACTION], logged, logged_intent, init_speed=v0
     )
     feasible = torch.zeros(len(logged), NUM_INTENTS, dtype=torch.bool)
     ri = rater_intents(h[keys.RATER_TRAJECTORIES], v0)

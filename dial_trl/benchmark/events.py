@@ -28,12 +28,12 @@ moments where a driver has to decide.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from dial_trl.benchmark.simulate import Simulation
+#: A running dial_trl.benchmark.simulate.Simulation (not imported: simulate imports this module).
+Simulation = Any
 
 EVENTS = ("stalled", "lead_brake", "cut_in")
 #: Bump when an event generator changes what it simulates; part of the content hash of builds that use events.

@@ -48,7 +48,7 @@ def measure_properties(root: str | Path) -> dict:
     rl, held = split_sequences(pool.sequence_ids, num_held_out=held_out_count(n))
     scores = p[keys.RATER_SCORES].sort(dim=-1, descending=True).values
     p1 = another_maneuver_preferred(
-        p[keys.RATER_TRAJECTORIES], p[keys.RATER_SCORES], p[keys.ACTION], res.score, p[keys.INTENT], v0
+        p[keys.RATER_TRAJECTORIES], p[keys.RATER_SCORES], p[keys.ACTION], res.score, p[keys.INTENT], init_speed=v0
     ).double()
     held_ids = set(held)
     held_mask = torch.tensor([s in held_ids for s in pool.sequence_ids])

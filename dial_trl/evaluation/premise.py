@@ -31,8 +31,8 @@ def another_maneuver_preferred(
     logged: torch.Tensor,
     logged_score: torch.Tensor,
     logged_intent: torch.Tensor,
-    init_speed: torch.Tensor,
     *,
+    init_speed: torch.Tensor,
     min_distance_m: float = MIN_DISTANCE_M,
     min_margin: float = MIN_MARGIN,
 ) -> torch.Tensor:

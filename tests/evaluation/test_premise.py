@@ -41,7 +41,7 @@ def test_another_maneuver_preferred_by_hand():
 
     speed = torch.full((4, 1), v)
     logged_intent = label_intents(logged, speed)
-    got = another_maneuver_preferred(raters, scores, logged, logged_score, logged_intent, speed)
+    got = another_maneuver_preferred(raters, scores, logged, logged_score, logged_intent, init_speed=speed)
     assert got.tolist() == [True, False, False, True]
 
 
@@ -57,11 +57,11 @@ def test_a_nearby_better_rater_of_another_intent_does_not_count_and_padding_rate
     li = label_intents(cruise[None], speed)
     # the far lane change scores 9 but is padding (-1 score): only the near rater could count, and it is < 2 m away
     scores = torch.tensor([[5.0, 9.0, -1.0]])
-    assert not another_maneuver_preferred(raters, scores, cruise[None], torch.tensor([5.0]), li, speed).any()
+    assert not another_maneuver_preferred(raters, scores, cruise[None], torch.tensor([5.0]), li, init_speed=speed).any()
     # the lane change beats the logged cruise and the near rater by >= 2 (the near one is of the logged maneuver, or
     # too near to count either way)
     scores = torch.tensor([[5.0, 6.0, 9.0]])
-    assert another_maneuver_preferred(raters, scores, cruise[None], torch.tensor([5.0]), li, speed).all()
+    assert another_maneuver_preferred(raters, scores, cruise[None], torch.tensor([5.0]), li, init_speed=speed).all()
 
 
 def test_within_group_spread_and_the_multi_intent_group_by_hand():

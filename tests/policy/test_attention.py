@@ -84,12 +84,24 @@ def test_exact_attention_alone_matches_the_module_for_self_and_cross_attention()
         assert torch.equal(a, b) and a.stride() == b.stride()
 
 
-def test_fused_kernels_agree_to_rounding_and_are_not_the_exact_numbers():
+def test_fused_kernels_agree_to_rounding_and_take_the_fused_path(monkeypatch):
+    """Fused and exact agree to float rounding. Whether they differ at all depends on the CPU (with FMA units
+    addcmul rounds once where mul + add round twice; under ATEN_CPU_CAPABILITY=default they can be bit-equal),
+    so the fused path is checked by what it calls, not by a difference."""
     block, inputs = _block_and_inputs()
+    calls = []
+    addcmul = torch.addcmul
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return addcmul(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "addcmul", counted)
     ref = _run(block, inputs, reference_block, grad=True)
+    assert calls == []
     block.kernels = "fused"
     got = _run(block, inputs, AdaLNBlock.forward, grad=True)
-    assert not torch.equal(ref[0], got[0])  # addcmul rounds once where mul + add round twice
+    assert len(calls) >= 2  # both multiply-adds of every block go through addcmul
     torch.testing.assert_close(got[0], ref[0], rtol=1e-5, atol=1e-5)
     for a, b in zip(ref[1] + ref[2], got[1] + got[2], strict=True):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
