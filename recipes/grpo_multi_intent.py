@@ -415,7 +415,11 @@ def main(argv: list[str] | None = None) -> Path:
         stats = []
         with timeit("update"):
             for _ in range(optim.update_epochs):
-                groups = cfg.groups.scenes_per_batch  # all ranks': the minibatches are drawn over the global batch
+                # Minibatches are whole scene groups drawn over the *global* batch (every rank draws the same
+                # permutation), so under torchrun each rank weights its share and one all-reduce gives the
+                # one-process gradient. A TorchRL ReplayBuffer with GroupAdvantage (docs/api.md) samples samples,
+                # not groups, per process: right for one process, not for group-atomic sharded minibatches.
+                groups = cfg.groups.scenes_per_batch
                 for mb in torch.randperm(groups, generator=collector.generator).chunk(optim.minibatches):
                     out, loss = minibatch_loss(loss_fn, batch, mb, dist)
                     if not torch.isfinite(out["loss_objective"] + out["loss_kl_ref"]):
