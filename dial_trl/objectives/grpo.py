@@ -102,6 +102,12 @@ def grouped_advantages(
     """
     reward = td.get(reward_key)
     reward = reward.reshape(td.batch_size) if reward.numel() == td.batch_size.numel() else reward
+    if not torch.isfinite(reward).all():
+        bad = (~torch.isfinite(reward)).nonzero().tolist()[:5]
+        raise ValueError(
+            f"non-finite rewards at batch index {bad} (group = all but the last index of a [G, K] batch): the "
+            "group's advantages would all be NaN; fix the reward function or drop those samples"
+        )
     if td.batch_dims == 1:
         ids = td.get(group_key, None)
         if ids is None:
@@ -236,6 +242,8 @@ class MultiIntentGRPOLoss(LossModule):
         if isinstance(action_key, str | tuple) and action_key:
             self.set_keys(action=action_key)
         eps = (clip_epsilon, clip_epsilon) if isinstance(clip_epsilon, float | int) else tuple(clip_epsilon)
+        if len(eps) != 2 or not all(0.0 < float(e) < 1.0 for e in eps):
+            raise ValueError(f"clip_epsilon is one number or (low, high), each in (0, 1), got {clip_epsilon!r}")
         self.clip_low, self.clip_high = float(eps[0]), float(eps[1])
         self.kl_coef, self.advantage_eps, self.kl_delta_clamp = kl_coef, advantage_eps, kl_delta_clamp
         # The frozen reference: a detached copy, stored as buffers so no optimizer ever sees it.

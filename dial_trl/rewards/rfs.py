@@ -41,6 +41,7 @@ LATERAL_MULTIPLIER = 1.0
 DECAY = 0.1
 FLOOR = 4.0
 MAX_SCORE = 10.0
+MAX_SPEED_MPS = 70.0  # a plausibility bound on init_speed (252 km/h): larger values are not m/s
 UNRATED_SCORE = -1.0  # WOD-E2E marks invalid / unrated trajectories with −1
 MAIN_TEMPERATURE = 0.3  # DIAL §3.3 / §4.5 main configuration
 
@@ -104,6 +105,11 @@ def _validate(
     single = predictions.dim() == 3
     preds = predictions.unsqueeze(1) if single else predictions
     b, _, t, _ = preds.shape
+    if t != NUM_WAYPOINTS:
+        raise ValueError(
+            f"the RFS is defined on {NUM_WAYPOINTS} waypoints at {WAYPOINT_HZ:g} Hz (0.25 … 5 s), got T = {t}: "
+            "resample the trajectories to 4 Hz"
+        )
     if rater_trajectories.dim() != 4 or rater_trajectories.shape[0] != b or rater_trajectories.shape[-1] != 2:
         raise ValueError(f"rater_trajectories must be [B={b}, R, T, 2], got {tuple(rater_trajectories.shape)}")
     if rater_trajectories.shape[2] != t:
@@ -125,6 +131,11 @@ def _validate(
     ):
         if not torch.isfinite(x).all():
             raise ValueError(f"{name} contains NaN or inf")
+    if (init_speed.abs() > MAX_SPEED_MPS).any():
+        raise ValueError(
+            f"init_speed up to {float(init_speed.abs().max()):.1f}: speeds are in m/s (over {MAX_SPEED_MPS:g} m/s "
+            "is no car's; km/h divided by 3.6 gives m/s)"
+        )
     if (rater_scores == UNRATED_SCORE).any():
         raise ValueError(
             "rater_scores contain -1 (unrated rater trajectories): filter them with "

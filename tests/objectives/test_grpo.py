@@ -261,3 +261,24 @@ def test_a_time_dimension_is_never_taken_for_the_groups():
         MultiIntentGRPOLoss(actor)(batch)
     with pytest.raises(ValueError, match="time steps"):
         GroupAdvantage().inv(batch)
+
+
+def test_non_finite_rewards_are_refused_naming_the_groups():
+    from dial_trl.objectives.grpo import GroupAdvantage
+
+    actor = FixedLogProbActor(torch.zeros(2, 4))
+    reward = torch.tensor([[1.0, 2.0, 3.0, 4.0], [1.0, float("nan"), 3.0, 4.0]])
+    batch = TensorDict(
+        {"action": torch.zeros(2, 4, 3), "action_log_prob": torch.zeros(2, 4), ("next", "reward"): reward[..., None]},
+        [2, 4],
+    )
+    with pytest.raises(ValueError, match="non-finite reward.*group"):
+        MultiIntentGRPOLoss(actor)(batch)
+    with pytest.raises(ValueError, match="non-finite reward"):
+        GroupAdvantage().inv(batch)
+
+
+@pytest.mark.parametrize("bad", [-0.2, 1.5, (0.1, 0.2, 0.3), float("nan")])
+def test_an_impossible_clip_epsilon_is_refused(bad):
+    with pytest.raises(ValueError, match="clip_epsilon"):
+        MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(2, 4)), clip_epsilon=bad)

@@ -353,3 +353,23 @@ def test_summary_frame_mean_trust_region_and_cluster_mean():
     assert out["rfs"] == pytest.approx(7.0)
     assert out["trust_region_rate"] == pytest.approx(50.0)
     assert out["rfs_cluster_mean"] == pytest.approx((20 / 3 + 8) / 2)
+
+
+def test_inputs_off_the_wod_e2e_layout_are_refused_not_scored():
+    """The RFS is defined on 20 waypoints at 4 Hz with speeds in m/s: a 10 Hz trajectory (T = 50) once scored a 3 m
+    swerve 10.0, T = 10 failed with an index error, and km/h speeds were scored silently."""
+    import pytest
+
+    from dial_trl.rewards.rfs import rater_feedback_score
+
+    def case(t: int, speed: float):
+        pred = torch.zeros(1, t, 2)
+        raters = torch.zeros(1, 3, t, 2)
+        return pred, raters, torch.tensor([[9.0, 5.0, 1.0]]), torch.tensor([speed])
+
+    for t in (10, 50):
+        with pytest.raises(ValueError, match="20 waypoints"):
+            rater_feedback_score(*case(t, 10.0))
+    with pytest.raises(ValueError, match="m/s"):
+        rater_feedback_score(*case(20, 90.0))  # 90 km/h given as the speed
+    assert float(rater_feedback_score(*case(20, 25.0)).score) == 9.0  # on the layout: scored
