@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from dial_trl.runtime.distributed import DEFAULT_TIMEOUT_S, DEVICES
-from dial_trl.runtime.threads import DEFAULT_THREADS
+from dial_trl.runtime.threads import env_threads
 
 #: The top-level field that records which preset a config came from (a label: never compared on resume).
 PRESET_FIELD = "preset"
@@ -362,8 +362,9 @@ class RunConfig:
         "the recipe's --help lists them)",
     )
     threads: int = option(
-        DEFAULT_THREADS,
-        "torch intra-op CPU threads; idle OpenMP threads sleep (OMP_WAIT_POLICY=PASSIVE; dial_trl/runtime/threads.py)",
+        env_threads(),
+        "torch intra-op CPU threads (default: OMP_NUM_THREADS when set, else 2); idle OpenMP threads sleep "
+        "(OMP_WAIT_POLICY=PASSIVE; dial_trl/runtime/threads.py)",
         ge=1,
     )
     device: str = option(

@@ -88,6 +88,13 @@ def keep_freed_memory(nbytes: int = KEEP_FREED_BYTES) -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, nbytes)) and bool(mallopt(_M_TRIM_THRESHOLD, nbytes))
 
 
+def env_threads(default: int = DEFAULT_THREADS) -> int:
+    """The user's ``OMP_NUM_THREADS`` when it is a whole number ≥ 1, else ``default``: the recipes' default
+    ``--run.threads``."""
+    value = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return int(value) if value.isdigit() and int(value) >= 1 else default
+
+
 def configure_threads(threads: int = DEFAULT_THREADS) -> int:
     """Use ``threads`` intra-op threads in this process (and one inter-op thread); returns ``threads``."""
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:

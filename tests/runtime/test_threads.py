@@ -119,3 +119,28 @@ def test_keep_freed_memory_leaves_a_users_malloc_settings_alone(monkeypatch):
     assert threads.keep_freed_memory() is False
     with pytest.raises(ValueError, match="nbytes must be an integer"):
         threads.keep_freed_memory(1 << 31)
+
+
+def test_omp_num_threads_is_the_default_when_run_threads_is_not_given():
+    """A user's OMP_NUM_THREADS is honoured (a run once recorded 2 threads under OMP_NUM_THREADS=1); --run.threads
+    still wins, and without either the default is 2."""
+    code = (
+        "import sys\n"
+        "from dial_trl.runtime.config import parse_config\n"
+        "from recipes.sft import SFTConfig, PRESETS_DIR\n"
+        "print(parse_config(SFTConfig, sys.argv[1:], presets_dir=PRESETS_DIR).run.threads)\n"
+    )
+    import os
+
+    def threads(env_value, *argv):
+        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+        if env_value is not None:
+            env["OMP_NUM_THREADS"] = env_value
+        out = subprocess.run([sys.executable, "-c", code, *argv], env=env, cwd=ROOT, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return int(out.stdout.strip().splitlines()[-1])
+
+    assert threads(None) == 2
+    assert threads("1") == 1
+    assert threads("1", "--run.threads", "3") == 3
+    assert threads("not-a-number") == 2
