@@ -143,9 +143,10 @@ def test_counterfactual_demonstrations_are_other_maneuvers_from_the_same_states(
 
     from dial_trl.benchmark.build import BENCHMARK_VERSION
 
-    # the option leaves every build without it hashing exactly as before it existed
+    # the options leave every build without them hashing exactly as before they existed (counterfactuals, the
+    # long tail's pool mix)
     plain = dataclasses.asdict(PRESETS["smoke"])
-    del plain["counterfactuals"], plain["counterfactual_min_score"]
+    del plain["counterfactuals"], plain["counterfactual_min_score"], plain["pool_scenario_weights"]
     blob = json.dumps({"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **plain}, sort_keys=True)
     assert PRESETS["smoke"].content_hash() == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert PRESETS["smoke-cf"].content_hash() != PRESETS["smoke"].content_hash()
