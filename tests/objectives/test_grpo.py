@@ -282,3 +282,26 @@ def test_non_finite_rewards_are_refused_naming_the_groups():
 def test_an_impossible_clip_epsilon_is_refused(bad):
     with pytest.raises(ValueError, match="clip_epsilon"):
         MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(2, 4)), clip_epsilon=bad)
+
+
+def test_zero_spread_fraction_is_the_same_from_a_replay_buffer_as_from_the_grouped_batch():
+    """Advantages computed by GroupAdvantage at write time: the loss once read zero_spread_fraction 0.0 from the
+    buffer's minibatches (0.25 on the same batch grouped directly)."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
+
+    from dial_trl.objectives.grpo import GroupAdvantage
+
+    reward = torch.tensor([[4.0] * 4, [1.0, 2.0, 3.0, 4.0], [0.0, 1.0, 0.0, 1.0], [2.0, 5.0, 2.0, 2.0]])
+    batch = TensorDict(
+        {"action": torch.zeros(4, 4, 3), "action_log_prob": torch.zeros(4, 4), ("next", "reward"): reward[..., None]},
+        [4, 4],
+    )
+    direct = MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(4, 4)))(batch)
+    assert float(direct["zero_spread_fraction"]) == 0.25
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(16), sampler=SamplerWithoutReplacement(), batch_size=16, transform=GroupAdvantage()
+    )
+    rb.extend(batch)
+    mini = rb.sample()
+    out = MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(16)))(mini)
+    assert float(out["zero_spread_fraction"]) == 0.25
