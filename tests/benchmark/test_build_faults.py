@@ -175,3 +175,20 @@ def test_lerobot_writer_cleans_up_completely_on_disk_full(tmp_path):
         raise OSError(errno.ENOSPC, "No space left on device")
     gc.collect()
     assert not root.exists()
+
+
+@pytest.mark.slow
+def test_long_tail_sequences_are_the_same_for_any_number_of_workers():
+    """The rare events draw from their own seeded stream and run after the class-default reset: a sequence of
+    each event is the same frame for frame, with the same raters and event record, in one or two workers."""
+    from dial_trl.benchmark.build import _run_tasks
+    from dial_trl.benchmark.episodes import SequenceTask
+
+    tasks = [SequenceTask(f"x-{k}", f"lt_{k}", 7, labelled=True) for k in ("stalled", "lead_brake", "cut_in")]
+    tasks.insert(1, SequenceTask("x-ix", "intersection", 3, labelled=False, frame_every_s=1.0))  # leaks if unreset
+    one = list(_run_tasks(tasks, 1, "1 worker"))
+    two = list(_run_tasks(tasks, 2, "2 workers"))
+    for a, b in zip(one, two, strict=True):
+        assert a.style == b.style and a.raters == b.raters
+        for fa, fb in zip(a.frames, b.frames, strict=True):
+            assert all(np.array_equal(fa[k], fb[k]) for k in fa)
