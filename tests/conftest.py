@@ -89,3 +89,11 @@ def wandb_history():
 def wandb_records():
     """``read_wandb_records(path)``: every record of one offline ``run-*.wandb`` file."""
     return read_wandb_records
+
+
+@pytest.fixture(scope="module")
+def pool(smoke_benchmark):
+    """The smoke benchmark's RFS pool frames (one read per test module)."""
+    from dial_trl.data import load_frames
+
+    return load_frames(smoke_benchmark / "rfs_pool").frames

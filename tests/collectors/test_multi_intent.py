@@ -6,34 +6,9 @@ from tensordict import TensorDict
 
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector, assign_intents
-from dial_trl.data import load_frames
 from dial_trl.envs.scene_bandit import GT_INTENT, TOP_RATER_INTENT, SceneBanditEnv
-from dial_trl.policy.actor import IntentFlowActor
-from dial_trl.policy.model import FlowPolicy
-from dial_trl.policy.normalizer import Normalizer
 
-
-@pytest.fixture(scope="module")
-def pool(smoke_benchmark):
-    return load_frames(smoke_benchmark / "rfs_pool").frames
-
-
-def tiny_actor(**kw):
-    torch.manual_seed(0)
-    norm = Normalizer(
-        action_mean=torch.zeros(20, 2),
-        action_std=torch.full((20, 2), 5.0),
-        state_mean=torch.zeros(16, 6),
-        state_std=torch.ones(16, 6),
-        speed_mean=torch.tensor([10.0]),
-        speed_std=torch.tensor([5.0]),
-    )
-    return IntentFlowActor(
-        FlowPolicy(norm, dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive"),
-        num_steps=4,
-        share_prefix=True,
-        **kw,
-    )
+from ..objectives.test_grpo import tiny_actor
 
 
 @pytest.mark.parametrize("strategy", ["multi", "gt", "top_rater", "random", "predicted"])

@@ -1,18 +1,11 @@
 """The scene env: specs, rewards and the scene order (DIAL §3.2)."""
 
-import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
 from dial_trl import keys
-from dial_trl.data import load_frames
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
-
-
-@pytest.fixture(scope="module")
-def pool(smoke_benchmark):
-    return load_frames(smoke_benchmark / "rfs_pool").frames
 
 
 # ---------------------------------------------------------------- env and collector

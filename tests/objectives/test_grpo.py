@@ -11,18 +11,12 @@ from torchrl.modules import NormalParamExtractor, ProbabilisticActor, TanhNormal
 
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
-from dial_trl.data import load_frames
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss, group_advantages, grouped_by_id
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.rewards.rfs import make_reward_fn
-
-
-@pytest.fixture(scope="module")
-def pool(smoke_benchmark):
-    return load_frames(smoke_benchmark / "rfs_pool").frames
 
 
 def tiny_actor(**kw):

@@ -13,6 +13,8 @@ from dial_trl.collectors.multi_intent import assign_intents
 from dial_trl.runtime.checkpoint import load_checkpoint
 from dial_trl.runtime.metric_log import read_metrics
 
+from .test_sft import smoke_sft_argv
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -26,14 +28,7 @@ def sft_checkpoint(smoke_benchmark, tmp_path_factory, load_recipe):
     old = signal.getsignal(signal.SIGINT)
     path = sft.main(
         [
-            "--preset",
-            "smoke",
-            "--data.dataset",
-            str(smoke_benchmark),
-            "--run.dir",
-            str(run),
-            "--run.wandb",
-            "false",
+            *smoke_sft_argv(smoke_benchmark, run),
             "--optim.steps",
             "10",
             "--eval.every",

@@ -38,6 +38,11 @@ TINY = [
 NO_EVAL = ["--eval.every", "1000", "--eval.adherence_weights", "[]", "--eval.adherence_slopes", "[]"]
 
 
+def smoke_sft_argv(dataset, run, *extra: str) -> list[str]:
+    """Arguments of a smoke SFT run on ``dataset`` into ``run`` with W&B off, then ``extra``."""
+    return ["--preset", "smoke", "--data.dataset", str(dataset), "--run.dir", str(run), "--run.wandb", "false", *extra]
+
+
 # ---------------------------------------------------------------- the recipe
 @pytest.mark.slow
 def test_smoke_recipe_runs_end_to_end_as_a_subprocess(tmp_path, smoke_benchmark):

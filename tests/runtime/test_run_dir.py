@@ -11,6 +11,8 @@ import pytest
 from dial_trl.runtime.checkpoint import load_checkpoint
 from dial_trl.runtime.run_dir import LOCK_FILE, RunDirError, RunDirLock, check_resume
 
+from ..recipes.test_sft import smoke_sft_argv
+
 
 def dead_pid() -> int:
     p = subprocess.Popen(["true"])
@@ -68,14 +70,7 @@ def sft_run(tmp_path_factory, smoke_benchmark, load_recipe):
     run = tmp_path_factory.mktemp("faults") / "sft"
     sft.main(
         [
-            "--preset",
-            "smoke",
-            "--data.dataset",
-            str(smoke_benchmark),
-            "--run.dir",
-            str(run),
-            "--run.wandb",
-            "false",
+            *smoke_sft_argv(smoke_benchmark, run),
             "--run.checkpoint_every",
             "10",
         ]

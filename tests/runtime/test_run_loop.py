@@ -5,6 +5,8 @@ import torch
 
 from dial_trl.runtime.checkpoint import load_checkpoint, nonfinite_tensors
 
+from ..recipes.test_sft import smoke_sft_argv
+
 
 def test_nan_stop_keeps_the_last_finite_checkpoint_and_names_it(tmp_path, smoke_benchmark, load_recipe, monkeypatch):
     sft = load_recipe("sft")
@@ -24,14 +26,7 @@ def test_nan_stop_keeps_the_last_finite_checkpoint_and_names_it(tmp_path, smoke_
     with pytest.raises(SystemExit) as err:
         sft.main(
             [
-                "--preset",
-                "smoke",
-                "--data.dataset",
-                str(smoke_benchmark),
-                "--run.dir",
-                str(run),
-                "--run.wandb",
-                "false",
+                *smoke_sft_argv(smoke_benchmark, run),
                 "--run.checkpoint_every",
                 "10",
                 "--eval.every",
@@ -49,8 +44,6 @@ def test_nan_before_any_checkpoint_says_none_was_written(tmp_path, smoke_benchma
     monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda *a, **k: torch.tensor(float("inf")))
     run = tmp_path / "nan0"
     with pytest.raises(SystemExit) as err:
-        sft.main(
-            ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.dir", str(run), "--run.wandb", "false"]
-        )
+        sft.main(smoke_sft_argv(smoke_benchmark, run))
     assert "non-finite gradient norm" in str(err.value.code) and "No checkpoint was written" in str(err.value.code)
     assert not (run / "checkpoints" / "last.pt").exists()
