@@ -73,6 +73,13 @@ class ReportConfig:
         "auto", "run-directory prefix; 'auto': none for 'quick' (the README's runs), else '<name>-'"
     )
     seeds: tuple[int, ...] = option((0,), "GRPO seeds for the multi- vs single-intent comparison")
+    paired: bool = option(
+        False,
+        "paired over SFT seeds: GRPO seed i starts from SFT seed i of both the intent and the ordinary SFT model "
+        "(runs/sft/<prefix>default[-s<i>] and <prefix>default-uncond[-s<i>], trained with --seed i), so a better "
+        "start cannot pass for a better recipe, and the premise section covers every seed; false: every GRPO seed "
+        "starts from SFT seed 0",
+    )
     strategies: tuple[str, ...] = option(
         ("multi", *SINGLE, "none"),
         "GRPO strategies to compare; 'none' (the plain Flow-GRPO control) starts from the ordinary-SFT run",
@@ -157,6 +164,11 @@ def recipe_run(script: str, run_dir: Path, args: list[str]) -> tuple[RecipeRun, 
     return RecipeRun(script, run_dir, tuple(args), done, same), cfg
 
 
+def sft_job(seed: int, kind: str) -> str:
+    """The wall-time table's name of the report's SFT run of ``kind`` ('intent' or 'uncond') and ``seed``."""
+    return f"sft-{kind}" if seed == 0 else f"sft-{kind}-s{seed}"
+
+
 def command(run: RecipeRun) -> str:
     return f"python recipes/{run.script} {' '.join(run.args)} --run.dir {run.run_dir}"
 
@@ -226,24 +238,29 @@ def main(argv: list[str] | None = None) -> Path:
     # side by side, every training gets its share of the cores (the flag is then in the recorded commands too)
     threads = [] if cfg.jobs == 1 else ["--run.threads", str(threads_per_job(cfg.jobs))]
 
-    # 1. SFT: intent-conditioned and ordinary (no intents).
+    # 1. SFT: intent-conditioned and ordinary (no intents); one pair per GRPO seed when paired.
     prefix = cfg.run_prefix if cfg.run_prefix != "auto" else ("" if cfg.name == "quick" else f"{cfg.name}-")
-    sft_dirs = {"intent": root / "sft" / f"{prefix}default", "uncond": root / "sft" / f"{prefix}default-uncond"}
-    sft_runs = []
-    for kind, d in sft_dirs.items():
-        uncond = ["--loss.unconditional", "true"] if kind == "uncond" else []
-        run, sft_cfg = recipe_run("sft.py", d, ["--preset", cfg.sft_preset, *uncond, *threads, *cfg.sft_args])
-        data = Path(sft_cfg.data.dataset)
-        sft_runs.append(run)
-        commands.append(command(run))
+    sft_seeds = sorted({0, *cfg.seeds}) if cfg.paired else [0]
+    pairs: dict[int, dict[str, RecipeRun]] = {}  # SFT seed -> kind -> run
+    for seed in sft_seeds:
+        for kind, name in (("intent", "default"), ("uncond", "default-uncond")):
+            uncond = ["--loss.unconditional", "true"] if kind == "uncond" else []
+            seeded = ["--seed", str(seed)] if seed else []
+            args = ["--preset", cfg.sft_preset, *uncond, *threads, *cfg.sft_args, *seeded]
+            run, sft_cfg = recipe_run("sft.py", sft_seed_dir(root, prefix, name, seed), args)
+            data = Path(sft_cfg.data.dataset)
+            pairs.setdefault(seed, {})[kind] = run
+            commands.append(command(run))
+    sft_dirs = {kind: run.run_dir for kind, run in pairs[0].items()}
     sft_ckpt = sft_dirs["intent"] / CHECKPOINT_DIR / LAST
 
-    # 2. GRPO variants, each from the intent SFT checkpoint (the 'none' control from the ordinary one).
+    # 2. GRPO variants, each from the intent SFT checkpoint (the 'none' control from the ordinary one) of seed 0,
+    # or of their own seed when paired.
     variants: dict[str, list[Path]] = {}
     stage2_runs = {}  # the GRPO runs, then the SFT ablation's (queued after the two SFT runs)
     for name, seed, extra in grpo_jobs(cfg):
         d = root / "grpo" / f"{prefix}{name}-s{seed}"
-        origin = sft_runs[1] if name == "none" else sft_runs[0]
+        origin = pairs[seed if cfg.paired else 0]["uncond" if name == "none" else "intent"]
         start = origin.run_dir / CHECKPOINT_DIR / LAST
         args = ["--init.sft_checkpoint", str(start), *extra, *threads, *cfg.grpo_args, "--run.wandb", "false"]
         run, _ = recipe_run("grpo_multi_intent.py", d, args)
@@ -261,8 +278,8 @@ def main(argv: list[str] | None = None) -> Path:
             ablation_args[name] = shlex.join(row_args) if row_args else "(recipes/sft.py defaults)"
             for seed in seeds:
                 d = sft_seed_dir(root, prefix, name, seed)
-                own = d == sft_dirs["intent"]  # the report's own SFT run, queued above
-                job = "sft-intent" if own else f"sft-{d.name}"
+                own = name == "default" and seed in pairs  # one of the report's own SFT runs, queued above
+                job = sft_job(seed, "intent") if own else f"sft-{d.name}"
                 ablation.setdefault(name, []).append(d)
                 ablation_jobs.setdefault(name, []).append(job)
                 if own:
@@ -273,7 +290,7 @@ def main(argv: list[str] | None = None) -> Path:
                 commands.append(command(run))
     # One queue for both stages: a GRPO run starts as soon as its SFT run has finished and a slot is free (the
     # `none` control beside the longer intent SFT run, the ablation's SFT runs whenever nothing else is ready).
-    queue = {**{f"sft-{kind}": r for kind, r in zip(sft_dirs, sft_runs, strict=True)}, **stage2_runs}
+    queue = {**{sft_job(seed, kind): r for seed, runs in pairs.items() for kind, r in runs.items()}, **stage2_runs}
     spent = run_recipes(list(queue.values()), data=data, jobs=cfg.jobs, log_dir=root / "logs")
     timings.update({key: spent[r.name] for key, r in queue.items()})
 
@@ -313,11 +330,15 @@ def main(argv: list[str] | None = None) -> Path:
         timings={**timings, **results.timings},
         eval_seconds=results.eval_seconds,
         machines=training_machines(
-            [
-                *sft_dirs.values(),
-                *(d for dirs in variants.values() for d in dirs),
-                *(d for dirs in ablation.values() for d in dirs if d != sft_dirs["intent"]),
-            ]
+            list(
+                dict.fromkeys(  # every run once, in queue order
+                    [
+                        *(r.run_dir for runs in pairs.values() for r in runs.values()),
+                        *(d for dirs in variants.values() for d in dirs),
+                        *(d for dirs in ablation.values() for d in dirs),
+                    ]
+                )
+            )
         ),
         code_version=code_version(),
         sft_ablation={name: [read_metrics(d) for d in dirs] for name, dirs in ablation.items()},

@@ -142,6 +142,12 @@ PRESETS: dict[str, BuildConfig] = {
 }
 
 
+#: Benchmark designs frozen before the first GRPO run on them (preset -> content hash): DIAL's comparisons are read
+#: on these builds, so a design is never changed after a GRPO result on it was seen — a new design is a new preset.
+#: ``longtail``: frozen 2026-12-22 with the premise measured in reports/notes/2026-12-20-longtail-premise.md.
+FROZEN_DESIGNS: dict[str, str] = {"longtail": "cd1351a48ab0fc5c"}
+
+
 def make_tasks(config: BuildConfig) -> tuple[list[SequenceTask], list[SequenceTask]]:
     """Deterministic scenario and seed per sequence; train and pool seeds never collide."""
     rng = np.random.default_rng(config.seed)

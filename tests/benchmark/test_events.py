@@ -92,3 +92,13 @@ def test_the_long_tail_preset_trains_on_mostly_routine_driving_and_pools_mostly_
     train, pool = make_tasks(PRESETS["longtail"])
     share = lambda tasks: np.mean([SCENARIOS[t.scenario].event is not None for t in tasks])  # noqa: E731
     assert 0.05 <= share(train) <= 0.25 and share(pool) >= 0.7
+
+
+def test_frozen_benchmark_designs_still_hash_as_when_they_were_frozen():
+    """A frozen design (the long-tail preset, frozen before any GRPO run on it) keeps its content hash: any change to
+    its config, the rare-event code version, the benchmark version or the simulator version fails here."""
+    from dial_trl.benchmark.build import FROZEN_DESIGNS, PRESETS
+
+    assert FROZEN_DESIGNS == {"longtail": "cd1351a48ab0fc5c"}  # the hash recorded when the premise was measured
+    for name, digest in FROZEN_DESIGNS.items():
+        assert PRESETS[name].content_hash() == digest, name

@@ -37,7 +37,7 @@ from dial_trl.benchmark.bev import to_ego
 from dial_trl.benchmark.frames import FUTURE_SPAN, make_observation
 from dial_trl.benchmark.raters import build_candidates, route_roads, score_candidates, select_raters
 from dial_trl.benchmark.road_map import RoadMap
-from dial_trl.benchmark.scenarios import SCENARIOS
+from dial_trl.benchmark.scenarios import ROUTINE_WEIGHTS, SCENARIOS
 from dial_trl.benchmark.simulate import SIM_HZ, EpisodeLog, Simulation, simulate_episode
 from dial_trl.reproduce.closed_loop.controller import TrackingController
 from dial_trl.reproduce.closed_loop.metrics import kinematics, min_time_to_collision, off_road
@@ -66,9 +66,10 @@ class EpisodeError(RuntimeError):
 def closed_loop_episodes(
     episodes_per_scenario: int, scenarios: Sequence[str] | None = None, *, videos_per_scenario: int = 0
 ) -> list[EpisodeSpec]:
-    """``episodes_per_scenario`` held-out episodes of each scenario (all six by default), scenario-major; the first
+    """``episodes_per_scenario`` held-out episodes of each scenario (by default the default benchmark's six routine
+    scenarios; the long-tail benchmark's rare events are driven when named), scenario-major; the first
     ``videos_per_scenario`` of each scenario are recorded."""
-    names = list(scenarios) if scenarios else list(SCENARIOS)
+    names = list(scenarios) if scenarios else list(ROUTINE_WEIGHTS)
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
         raise ValueError(f"unknown scenario(s) {unknown}; the benchmark has {list(SCENARIOS)}")

@@ -307,3 +307,12 @@ def test_a_process_that_rendered_still_dies_on_sigterm():
         assert proc.wait(timeout=30) == -signal.SIGTERM
     finally:
         proc.kill()
+
+
+def test_default_closed_loop_episodes_drive_the_six_routine_scenarios_not_the_rare_events():
+    """With no scenarios named, the closed loop drives the default benchmark's six scenarios (the rare-event
+    generators of the long-tail benchmark are asked for by name)."""
+    names = {e.scenario for e in closed_loop_episodes(1)}
+    assert names == {"highway", "merge", "two_way", "intersection", "roundabout", "u_turn"}
+    events = {e.scenario for e in closed_loop_episodes(1, ["lt_stalled", "lt_cut_in"])}
+    assert events == {"lt_stalled", "lt_cut_in"}
