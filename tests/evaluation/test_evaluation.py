@@ -4,6 +4,7 @@ import itertools
 import math
 import re
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -390,3 +391,57 @@ def test_intents_help_claim_against_the_seed_noise():
     assert "**holds** (margin +0.280 ± 0.014" in intents_help_claim([8.30, 8.28], [8.00, 8.02])
     assert "**not shown here** (margin +0.010" in intents_help_claim([8.30, 8.28], [8.31, 8.25])
     assert "**nominally holds** (margin +0.100)" in intents_help_claim([8.1], [8.0])
+
+
+def test_paired_report_starts_grpo_seed_i_from_sft_seed_i_of_both_models(tmp_path, monkeypatch):
+    """--paired: every seed has its own intent and ordinary SFT run (--seed i), and GRPO seed i starts from them
+    (the 'none' control from the ordinary one); unpaired, every GRPO seed starts from SFT seed 0."""
+    import recipes.report as report_recipe
+
+    queued = {}
+
+    class Planned(Exception):
+        pass
+
+    def capture(runs, **_):
+        queued["runs"] = runs
+        raise Planned
+
+    monkeypatch.setattr(report_recipe, "run_recipes", capture)
+    root = tmp_path / "runs"
+    argv = ["--preset", "smoke", "--runs_root", str(root), "--reports_root", str(tmp_path / "reports")]
+    argv += ["--strategies", "[multi, none]", "--seeds", "[0, 2]", "--reward_variants", "[]"]
+    argv += ["--samples_per_intent", "[]", "--sft_ablation", "[]"]
+
+    def plan(*extra):
+        with pytest.raises(Planned):
+            report_recipe.main([*argv, *extra])
+        return {r.run_dir.relative_to(root).as_posix(): r for r in queued["runs"]}
+
+    def start(run):
+        args = list(run.args)
+        return Path(args[args.index("--init.sft_checkpoint") + 1]).parents[1].relative_to(root).as_posix()
+
+    def seed(run):
+        args = list(run.args)
+        return int(args[args.index("--seed") + 1]) if "--seed" in args else 0
+
+    runs = plan("--paired", "true")
+    sft = {k: seed(r) for k, r in runs.items() if k.startswith("sft/")}
+    assert sft == {
+        "sft/smoke-default": 0,
+        "sft/smoke-default-uncond": 0,
+        "sft/smoke-default-s2": 2,
+        "sft/smoke-default-uncond-s2": 2,
+    }
+    assert runs["sft/smoke-default-uncond-s2"].args.count("--loss.unconditional") == 1
+    assert start(runs["grpo/smoke-multi-s2"]) == "sft/smoke-default-s2"
+    assert start(runs["grpo/smoke-none-s2"]) == "sft/smoke-default-uncond-s2"
+    assert start(runs["grpo/smoke-multi-s0"]) == "sft/smoke-default"
+    assert runs["grpo/smoke-none-s2"].after == ("sft/smoke-default-uncond-s2",)
+    assert seed(runs["grpo/smoke-multi-s2"]) == 2
+
+    runs = plan()  # unpaired: one SFT pair, every GRPO seed from it
+    assert sorted(k for k in runs if k.startswith("sft/")) == ["sft/smoke-default", "sft/smoke-default-uncond"]
+    assert start(runs["grpo/smoke-multi-s2"]) == "sft/smoke-default"
+    assert start(runs["grpo/smoke-none-s2"]) == "sft/smoke-default-uncond"
