@@ -33,6 +33,7 @@ from dial_trl.reproduce.cache import EvalCache
 from dial_trl.reproduce.closed_loop import PolicySpec, closed_loop_episodes
 from dial_trl.reproduce.closed_loop_report import drive
 from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
+from dial_trl.reproduce.premise import measure_premise
 from dial_trl.reproduce.report import ReportInputs, code_version, write_report
 from dial_trl.reproduce.run_metrics import training_machines
 from dial_trl.reproduce.suite import evaluate_checkpoints
@@ -307,6 +308,17 @@ def main(argv: list[str] | None = None) -> Path:
         jobs=cfg.jobs,
         sft_variants=ablation,
     )
+    premise = None  # DIAL's premise before any RL, on every SFT seed pair (dial_trl/reproduce/premise.py)
+    if cfg.best_of_k_samples >= 16 and cfg.best_of_k_samples % NUM_INTENTS == 0:
+        premise = measure_premise(
+            [runs["intent"].run_dir / CHECKPOINT_DIR / LAST for runs in pairs.values()],
+            [runs["uncond"].run_dir / CHECKPOINT_DIR / LAST for runs in pairs.values()],
+            EvalCache(root / "eval-cache"),
+            n=cfg.best_of_k_samples,
+            num_steps=cfg.num_steps,
+            jobs=cfg.jobs,
+        )
+        (out / "premise.json").write_text(json.dumps(premise, indent=1))
     closed = closed_loop_inputs(cfg, root / "closed_loop" / f"report-{cfg.name}", prefix, sft_dirs, variants, out)
     layouts = {
         name: saved_config(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
@@ -347,6 +359,7 @@ def main(argv: list[str] | None = None) -> Path:
         sft_ablation_d1={name: ds["D1"] for name, ds in results.sft_diversity.items()},
         adaptive=results.adaptive,
         sft_adaptive=results.sft_adaptive,
+        premise=premise,
         **closed,
     )
     report = write_report(inputs, out)

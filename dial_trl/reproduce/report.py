@@ -16,6 +16,7 @@ import subprocess
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -29,6 +30,7 @@ from dial_trl.reproduce.closed_loop_report import (
     rfs_driving_correlations,
 )
 from dial_trl.reproduce.plots import markdown_table, mean_spread, plot_curves
+from dial_trl.reproduce.premise import premise_markdown
 from dial_trl.reproduce.run_metrics import HELD_OUT, Rows, last_eval, peak, seed_mean_curve, training_seconds
 from dial_trl.rewards.rfs import REWARD_VARIANTS
 from dial_trl.runtime.machine import describe_machine, machine_info
@@ -82,6 +84,8 @@ class ReportInputs:
     #: adherence under the intent-adaptive CFG weight (model id as ``adherence`` / SFT ablation row → per seed)
     adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
     sft_adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
+    #: DIAL's premise before any RL (:func:`dial_trl.reproduce.premise.measure_premise`), None when not measured
+    premise: dict[str, Any] | None = None
 
     @property
     def logged(self) -> float:
@@ -613,9 +617,25 @@ def closed_loop_report_section(inp: ReportInputs) -> list[str]:
     )
 
 
+def premise_section(inp: ReportInputs) -> list[str]:
+    if inp.premise is None:
+        return []
+    return [
+        "## Premise, before any RL (DIAL §1, §4.2, Figures 1 and 3)",
+        "",
+        "Whether this benchmark has what DIAL's argument needs: raters that prefer another maneuver than the "
+        "demonstrated one, ordinary sampling that stays below the logged trajectory, and intent-pooled sampling "
+        "that reaches higher. Definitions: `dial_trl/reproduce/premise.py`.",
+        "",
+        *premise_markdown(inp.premise).splitlines(),
+        "",
+    ]
+
+
 #: The report's sections, in order.
 SECTIONS: tuple[Callable[[ReportInputs], list[str]], ...] = (
     header_section,
+    premise_section,
     sft_section,
     adherence_section,
     sft_ablation_section,

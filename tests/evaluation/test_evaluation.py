@@ -344,6 +344,10 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     here = describe_machine({**machine_info(), "threads": threads_per_job(2)})  # --jobs 2: the cores shared out
     assert f"the trainings ran on {here} (8 run segments)." in text
     assert "## SFT ablation: what makes the intent steer" in text
+    # the premise section: P1-P6 on the one SFT pair, with the same P2 as the logged trajectory's mean RFS
+    assert "## Premise, before any RL" in text and "| P6 a non-logged feasible intent" in text
+    premise = json.loads((out / "premise.json").read_text())
+    assert len(premise["seeds"]) == 1 and 0.0 <= premise["P1"] <= 1.0
     assert (
         "| drop | `--loss.p_scene_drop 0.5` | 1 |" in text and "| default | `(recipes/sft.py defaults)` | 1 |" in text
     )
@@ -445,3 +449,30 @@ def test_paired_report_starts_grpo_seed_i_from_sft_seed_i_of_both_models(tmp_pat
     assert sorted(k for k in runs if k.startswith("sft/")) == ["sft/smoke-default", "sft/smoke-default-uncond"]
     assert start(runs["grpo/smoke-multi-s2"]) == "sft/smoke-default"
     assert start(runs["grpo/smoke-none-s2"]) == "sft/smoke-default-uncond"
+
+
+def test_premise_verdicts_and_table_read_each_target():
+    from dial_trl.reproduce.premise import premise_markdown, premise_verdicts
+
+    def margin(mean, se):
+        return {"mean": mean, "stderr": se}
+
+    seed = {
+        "P3": {1: margin(-1.0, 0.2), 2: margin(0.3, 0.1)},  # K = 2: +0.3 > 2 * 0.1 -> above 0 beyond 2 SE
+        "P4": {2: margin(0.5, 0.2)},  # +0.5 > 0.4 -> above 0
+        "P5_ordinary": 0.8,
+        "P5_multi": 1.7,
+        "P6": 0.35,
+    }
+    weak = {**seed, "P3": {1: seed["P3"][1], 2: margin(0.3, 0.2)}, "P4": {2: margin(0.3, 0.2)}, "P6": 0.15}
+    r = {"benchmark": [3, "abc"], "held_out_scenes": 100, "n": 2, "P1": 0.4, "P2": 8.6, "seeds": [seed, weak]}
+    v = premise_verdicts(r)
+    assert v["P1"] == "met"  # 40% is the target itself
+    assert v["P2"] == "missed"  # 8.6 is outside 7.5-8.5
+    assert v["P3"] == "missed (1 of 2 seeds above 0 beyond 2 SE)"  # the weak seed's +0.3 ± 0.4 is not
+    assert v["P4"] == "missed (1 of 2 seeds not above 0)"
+    assert v["P6"] == "missed"  # mean of 35% and 15% = 25% < 30%
+    text = premise_markdown(r)
+    assert "| P6 a non-logged feasible intent's best sample beats the best of 16 ordinary | 25.000 ± 14.142 %" in text
+    assert "| 2 | +0.300 ± 0.200; +0.300 ± 0.400 | +0.500 ± 0.400; +0.300 ± 0.400 |" in text
+    assert "| 1 | -1.000 ± 0.400; -1.000 ± 0.400 | – |" in text
