@@ -36,6 +36,7 @@ Where the groups are (the traps of composing with plain TorchRL, each an error r
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -63,10 +64,18 @@ def group_advantages(reward: torch.Tensor, eps: float = ADVANTAGE_EPS) -> tuple[
     return adv, zero.squeeze(-1)
 
 
-def grouped_by_id(x: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
-    """Regroup a flat [M] tensor into [G, K] by ``group_id`` (equal-size groups), for flat replay batches."""
+def grouped_by_id(x: torch.Tensor, group_id: torch.Tensor, group_size: int | None = None) -> torch.Tensor:
+    """Regroup a flat [M] tensor into [G, K] by ``group_id`` (equal-size groups), for flat replay batches;
+    ``group_size`` given, every group must hold exactly that many samples (whole groups)."""
     order = torch.argsort(group_id, stable=True)
     ids, counts = torch.unique_consecutive(group_id[order], return_counts=True)
+    if group_size is not None and not torch.all(counts == group_size):
+        partial = ids[counts != group_size].tolist()[:5]
+        raise ValueError(
+            f"a flat batch regrouped by id must hold whole groups of {group_size} samples; groups {partial} hold "
+            f"{counts[counts != group_size].tolist()[:5]}: a part of a group would be normalised on its own. Sample "
+            "whole groups, or compute advantages before the replay buffer (GroupAdvantage as its transform)"
+        )
     if not torch.all(counts == counts[0]):
         raise ValueError("groups must all have the same size")
     return x[order].reshape(ids.numel(), int(counts[0]))
@@ -94,11 +103,14 @@ def grouped_advantages(
     group_dim: int = -1,
     group_key: NestedKey = keys.GROUP_ID,
     eps: float = ADVANTAGE_EPS,
+    group_size: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """DIAL eq. (3) for a batch: ``(advantages [td.batch_size], zero_spread [groups])``.
 
     ``td`` is ``[G, K]`` (groups along ``group_dim``; trailing size-1 dims squeezed by the caller) or flat ``[M]``
-    with ``group_key`` ids. A flat batch without ids cannot be grouped: :class:`ValueError`.
+    with ``group_key`` ids (each group exactly ``group_size`` samples when given). A flat batch without ids cannot
+    be grouped, and a ``[G, K]`` batch whose ids vary within a group has its groups along another dim: both
+    :class:`ValueError`.
     """
     reward = td.get(reward_key)
     reward = reward.reshape(td.batch_size) if reward.numel() == td.batch_size.numel() else reward
@@ -118,10 +130,19 @@ def grouped_advantages(
             )
         ids = ids.reshape(-1)
         order = torch.argsort(ids, stable=True)
-        adv, zero = group_advantages(grouped_by_id(reward, ids), eps)
+        adv, zero = group_advantages(grouped_by_id(reward, ids, group_size), eps)
         out = torch.empty_like(reward)
         out[order] = adv.reshape(-1)
         return out, zero
+    ids = td.get(group_key, None)
+    if ids is not None:
+        along = ids.reshape(td.batch_size).movedim(group_dim, -1)
+        if not torch.all(along == along[..., :1]):
+            raise ValueError(
+                f"the {group_key!r} ids of a batch {tuple(td.batch_size)} vary along group_dim={group_dim}: its "
+                "groups lie along another dim (a [K, G] layout?); pass group_dim for where the K samples are, or "
+                "transpose the batch to [G, K]"
+            )
     adv, zero = group_advantages(reward.movedim(group_dim, -1), eps)
     return adv.movedim(-1, group_dim), zero
 
@@ -143,7 +164,9 @@ class GroupAdvantage(Transform):
 
     Use as ``ReplayBuffer(storage=..., transform=GroupAdvantage())`` and ``rb.extend(batch)`` with grouped batches
     (``[G, K]``, ``[G, K, 1]`` from a ``Collector``, or flat with ``group_id``); they are stored flat, one entry
-    per sample, with their ``advantage``. Reading from the buffer passes data through unchanged.
+    per sample, with their ``advantage`` shaped ``[..., 1]`` as TorchRL's advantage estimators write it (so
+    ``ClipPPOLoss`` reads it per sample; :class:`MultiIntentGRPOLoss` takes either shape). Reading from the buffer
+    passes data through unchanged.
     """
 
     def __init__(
@@ -162,7 +185,7 @@ class GroupAdvantage(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         td = squeeze_time(tensordict)
         adv, zero = grouped_advantages(td, self.reward_key, self.group_dim, self.group_key, self.eps)
-        td.set(self.advantage_key, adv.detach())
+        td.set(self.advantage_key, adv.detach().unsqueeze(-1))
         td.set(keys.ZERO_SPREAD, sample_zero_spread(td, zero, self.group_dim, self.group_key))
         return td.reshape(-1)  # stored as samples: minibatches then mix groups freely
 
@@ -171,6 +194,11 @@ class GroupAdvantage(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict)
+
+
+def _reference_loaded(module: MultiIntentGRPOLoss, incompatible: object) -> None:
+    """After ``load_state_dict`` the reference is a saved one (a resume): the actor may legitimately differ."""
+    module._reference_checked = True
 
 
 class MultiIntentGRPOLoss(LossModule):
@@ -183,12 +211,16 @@ class MultiIntentGRPOLoss(LossModule):
         advantage_eps: ε in the advantage denominator.
         kl_delta_clamp: |Δ| is clamped to this before exp(Δ) so a drifting path log-prob cannot overflow.
         group_dim: the batch dim that holds the K samples of a group (default −1).
+        group_size: K, needed only to regroup a flat batch by ``group_id`` here (a minibatch must then hold whole
+            groups); flat batches with advantages from :class:`GroupAdvantage` need none.
 
     Input: a TensorDict ``[G, K]`` (or ``[G, K, 1]``, or flat ``[M]`` with an ``advantage`` entry or
     ``group_id`` s; see module doc) with the stored log-prob, the action, and either an ``advantage`` entry or the
     reward under ``("next", "reward")``. Keys are remappable with :meth:`set_keys`; the stored log-prob key
     defaults to the actor's ``log_prob_key`` when it has one. :attr:`in_keys` lists what is read.
-    :meth:`refresh_reference` makes the current weights the new frozen reference.
+    :meth:`refresh_reference` makes the current weights the new frozen reference. The reference is the actor's
+    weights when the loss is built: the first call warns if the actor's weights differ from it by then (weights
+    loaded after the loss was built) unless the reference itself was loaded from a state dict (a resume).
 
     Output keys: ``loss_objective``, ``loss_kl_ref`` and detached diagnostics ``clip_fraction``,
     ``ratio_mean``, ``ratio_std``, ``ess`` (effective sample size of ρ as a fraction of the batch), ``kl_ref``
@@ -227,15 +259,21 @@ class MultiIntentGRPOLoss(LossModule):
         advantage_eps: float = ADVANTAGE_EPS,
         kl_delta_clamp: float = 20.0,
         group_dim: int = -1,
+        group_size: int | None = None,
     ):
         super().__init__()
         if not hasattr(actor_network, "get_dist"):
             raise TypeError("the actor must expose get_dist(td) (TorchRL convention)")
         if not (kl_coef >= 0 and kl_coef < float("inf")):
             raise ValueError(f"kl_coef must be a finite number >= 0, got {kl_coef}")
+        if group_size is not None and group_size < 2:
+            raise ValueError(f"group_size must be at least 2 samples, got {group_size}")
         self.actor_network = actor_network
-        self.group_dim = group_dim
+        self.group_dim, self.group_size = group_dim, group_size
         log_prob_key = getattr(actor_network, "log_prob_key", None)
+        if not (isinstance(log_prob_key, str | tuple) and log_prob_key):  # TorchRL's ProbabilisticActor
+            names = getattr(actor_network, "log_prob_keys", None)
+            log_prob_key = names[0] if isinstance(names, list | tuple) and len(names) == 1 else None
         if isinstance(log_prob_key, str | tuple) and log_prob_key:
             self.set_keys(sample_log_prob=log_prob_key)
         action_key = getattr(actor_network, "action_key", None)
@@ -249,6 +287,8 @@ class MultiIntentGRPOLoss(LossModule):
         # The frozen reference: a detached copy, stored as buffers so no optimizer ever sees it.
         params = TensorDict.from_module(actor_network)
         self.reference_params = TensorDictParams(params.data.clone(), no_convert=True)
+        self._reference_checked = False  # the first forward compares the actor's weights with the reference
+        self.register_load_state_dict_post_hook(_reference_loaded)
 
     def _log_prob(self, td: TensorDictBase) -> torch.Tensor:
         lp = self.actor_network.get_dist(td).log_prob(td.get(self.tensor_keys.action))
@@ -274,6 +314,27 @@ class MultiIntentGRPOLoss(LossModule):
     def refresh_reference(self) -> None:
         """Make the actor's current weights the frozen reference of the k3 penalty (e.g. per GRPO stage)."""
         self.reference_params.data.update_(TensorDict.from_module(self.actor_network).data)
+        self._reference_checked = True
+
+    @torch.no_grad()
+    def _check_reference(self) -> None:
+        self._reference_checked = True
+        if self.kl_coef == 0:
+            return
+        current = TensorDict.from_module(self.actor_network).data
+        same = all(
+            torch.equal(a, b)
+            for a, b in zip(current.values(True, True), self.reference_params.data.values(True, True), strict=True)
+        )
+        if not same:
+            warnings.warn(
+                "the actor's weights differ from the loss's frozen reference at its first call: weights loaded "
+                "after the loss was built stay out of the reference (kl_ref then measures the distance to the "
+                "weights at build time). Call loss.refresh_reference() after loading the starting weights, or "
+                "build the loss after loading them",
+                UserWarning,
+                stacklevel=3,
+            )
 
     def reference_log_prob(self, td: TensorDictBase) -> torch.Tensor:
         """log p_θ0 of the stored samples, computed as :meth:`forward` computes log p_θ (module doc), detached."""
@@ -287,6 +348,8 @@ class MultiIntentGRPOLoss(LossModule):
         pass  # no value estimator: advantages are group-relative (or given)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        if not self._reference_checked:
+            self._check_reference()
         td = squeeze_time(tensordict)
         if td.batch_dims < 1:
             raise ValueError("GRPO needs a batch [G, K] of grouped samples (or a flat batch with advantages)")
@@ -305,8 +368,19 @@ class MultiIntentGRPOLoss(LossModule):
             zero = td.get(self.tensor_keys.zero_spread, None)  # written beside it by GroupAdvantage
             zero = torch.zeros(td.batch_size, dtype=torch.bool, device=adv.device) if zero is None else zero
         else:
+            if td.batch_dims == 1 and self.group_size is None and self.tensor_keys.group_id in td.keys(True):
+                raise ValueError(
+                    f"a flat batch {tuple(td.batch_size)} regrouped by {self.tensor_keys.group_id!r} here: give the "
+                    "loss group_size=K so that a minibatch holding part of a group is refused (it would be "
+                    "normalised on its own), or compute advantages before the replay buffer (GroupAdvantage)"
+                )
             adv, zero = grouped_advantages(
-                td, self.tensor_keys.reward, self.group_dim, self.tensor_keys.group_id, self.advantage_eps
+                td,
+                self.tensor_keys.reward,
+                self.group_dim,
+                self.tensor_keys.group_id,
+                self.advantage_eps,
+                self.group_size,
             )
             zero = sample_zero_spread(td, zero, self.group_dim, self.tensor_keys.group_id)
         adv = adv.reshape(td.batch_size).detach()

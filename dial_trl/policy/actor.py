@@ -66,6 +66,14 @@ def _flat_obs(td: TensorDictBase, obs_keys: Sequence[str], share_prefix: bool) -
         k = batch[-1]
         src = td[..., 0]
         g = m // k
+        for key in obs_keys:  # one scene per group, or index 0 would stand in for other scenes' observations
+            full, first = td.get(key), src.get(key)
+            if not torch.equal(full, first.unsqueeze(len(batch) - 1).expand_as(full)):
+                raise ValueError(
+                    f"share_prefix=True encodes the observation at index 0 of the last batch dim for the whole "
+                    f"group, but {key!r} differs along that dim of the batch {tuple(batch)}: the batch is not "
+                    "[scenes, K] (a [K, scenes] layout?). Transpose it, or build the actor with share_prefix=False"
+                )
         obs = {key: src.get(key).reshape(g, *src.get(key).shape[len(batch) - 1 :]) for key in obs_keys}
         group = torch.arange(g, device=td.device).repeat_interleave(k)
     else:
@@ -136,7 +144,14 @@ class IntentFlowActor(TensorDictModuleBase):
                 "sample, or write one first (e.g. the scene's logged intent 'scene.gt_intent', or NULL = 8 for "
                 "unconditional sampling)"
             )
-        return intent.reshape(m).long()
+        intent = intent.reshape(m).long()
+        bad = (intent < 0) | (intent > NULL_INTENT)
+        if bad.any():
+            raise ValueError(
+                f"intent {int(intent[bad][0])} is outside the vocabulary: 0–{NULL_INTENT - 1} are the eight driving "
+                f"intents (dial_trl.intents.INTENTS) and {NULL_INTENT} is NULL (unconditional)"
+            )
+        return intent
 
     def _stochastic(self) -> bool:
         mode = interaction_type() or self.default_interaction

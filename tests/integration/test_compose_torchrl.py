@@ -102,13 +102,14 @@ def test_group_advantage_matches_per_scene_normalisation():
     out = GroupAdvantage().inv(td.clone())
     r = torch.tensor([[1.0, 2.0, 3.0], [5.0, 5.0, 8.0]])
     ref = (r - r.mean(1, keepdim=True)) / (r.std(1, unbiased=False, keepdim=True) + 1e-6)
-    assert torch.allclose(out[keys.ADVANTAGE], ref.reshape(-1))
+    assert out[keys.ADVANTAGE].shape == (6, 1)  # [..., 1] as TorchRL's advantage estimators write it
+    assert torch.allclose(out[keys.ADVANTAGE], ref.reshape(-1, 1))
     # flat with group ids, shuffled: the same numbers
     flat = TensorDict(
         {("next", keys.REWARD): r.reshape(-1), keys.GROUP_ID: torch.tensor([0, 0, 0, 1, 1, 1])}, batch_size=[6]
     )[torch.tensor([4, 0, 5, 2, 1, 3])]
     got = GroupAdvantage().inv(flat)[keys.ADVANTAGE]
-    assert torch.allclose(got, ref.reshape(-1)[torch.tensor([4, 0, 5, 2, 1, 3])])
+    assert torch.allclose(got, ref.reshape(-1, 1)[torch.tensor([4, 0, 5, 2, 1, 3])])
 
 
 def test_group_dim_other_than_last():
@@ -116,7 +117,7 @@ def test_group_dim_other_than_last():
     td = TensorDict({("next", keys.REWARD): r}, batch_size=[3, 2])
     out = GroupAdvantage(group_dim=0).inv(td)[keys.ADVANTAGE]
     ref = (r - r.mean(0)) / (r.std(0, unbiased=False) + 1e-6)
-    assert torch.allclose(out, ref.reshape(-1))
+    assert torch.allclose(out, ref.reshape(-1, 1))
 
 
 def test_intent_flow_actor_with_scene_env_under_a_plain_collector():

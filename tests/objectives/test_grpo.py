@@ -299,3 +299,127 @@ def test_zero_spread_fraction_is_the_same_from_a_replay_buffer_as_from_the_group
     mini = rb.sample()
     out = MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(16)))(mini)
     assert float(out["zero_spread_fraction"]) == 0.25
+
+
+# ---------------------------------------------------------------- composing with plain TorchRL
+def gaussian_actor(**kw):
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 4), NormalParamExtractor())
+    module = TensorDictModule(net, in_keys=["obs"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module, in_keys=["loc", "scale"], distribution_class=TanhNormal, return_log_prob=True, **kw
+    )
+
+
+def test_group_advantage_feeds_torchrl_clip_ppo_loss_the_clipped_objective_it_should():
+    """GroupAdvantage writes advantages as TorchRL's estimators do, [..., 1] like the reward, so ClipPPOLoss reads
+    the per-sample objective (an [M] advantage broadcast against its [M, 1] ratio: 0.0215 instead of 0.0834)."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.objectives import ClipPPOLoss
+
+    from dial_trl.objectives.grpo import GroupAdvantage
+
+    actor = gaussian_actor()
+    td = TensorDict({"obs": torch.randn(2, 4, 3)}, batch_size=[2, 4])
+    with set_interaction_type(InteractionType.RANDOM), torch.no_grad():
+        td = actor(td)
+    td["action_log_prob"] = td["action_log_prob"] + torch.linspace(-0.3, 0.3, 8).reshape(2, 4)  # ratio != 1
+    td[("next", "reward")] = torch.tensor([[1.0, 2.0, 4.0, 0.0], [3.0, 3.5, 0.5, 1.0]])[..., None]
+    rb = ReplayBuffer(storage=LazyTensorStorage(8), batch_size=8, transform=GroupAdvantage())
+    rb.extend(td)
+    stored = rb[:]
+    assert stored["advantage"].shape == (8, 1)
+    out = ClipPPOLoss(actor, critic_network=None, entropy_bonus=False, clip_epsilon=0.2)(stored)
+    # by hand, per sample: A from eq. (3) per group, ratio from the replayed log-prob, the clipped minimum
+    with torch.no_grad():
+        lp = actor.get_dist(stored).log_prob(stored["action"])
+    ratio = (lp - stored["action_log_prob"]).exp()
+    reward = td[("next", "reward")].squeeze(-1)
+    adv = ((reward - reward.mean(-1, keepdim=True)) / (reward.std(-1, unbiased=False, keepdim=True) + 1e-6)).reshape(-1)
+    hand = -torch.minimum(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
+    assert float(out["loss_objective"]) == pytest.approx(float(hand), rel=1e-5)
+    assert float(MultiIntentGRPOLoss(actor, kl_coef=0.0)(stored)["loss_objective"]) == pytest.approx(
+        float(hand), rel=1e-5
+    )
+
+
+def test_a_flat_minibatch_regrouped_by_id_must_hold_whole_groups():
+    """With group ids and no advantages, a flat minibatch is regrouped only when the loss knows the group size and
+    every group in it is whole: half a group would be normalised on its own."""
+    reward = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0])
+    gid = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+    batch = TensorDict(
+        {"action": torch.zeros(8, 3), "action_log_prob": torch.zeros(8), ("next", "reward"): reward, "group_id": gid},
+        [8],
+    )
+    half = batch[torch.tensor([0, 1, 4, 5])]  # two samples of each group
+    with pytest.raises(ValueError, match="group_size"):
+        MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(4)))(half)
+    with pytest.raises(ValueError, match="whole groups"):
+        MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(4)), group_size=4)(half)
+    out = MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(8)), group_size=4)(batch)
+    assert float(out["advantage_abs_mean"]) == pytest.approx((1.5 + 0.5) / 2 / math.sqrt(1.25), rel=1e-5)
+
+
+def test_a_samples_first_layout_is_refused_when_the_group_ids_say_so():
+    """[K, G] (samples along dim 0) with the default group_dim −1: the ids show the groups run along dim 0."""
+    reward = torch.randn(4, 2)
+    gid = torch.tensor([[0, 1]] * 4)  # group g is column g
+    batch = TensorDict(
+        {
+            "action": torch.zeros(4, 2, 3),
+            "action_log_prob": torch.zeros(4, 2),
+            ("next", "reward"): reward,
+            "group_id": gid,
+        },
+        [4, 2],
+    )
+    with pytest.raises(ValueError, match="group_dim"):
+        MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(4, 2)))(batch)
+    MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(4, 2)), group_dim=0)(batch)  # told where the groups are
+
+
+def test_a_shared_prefix_actor_refuses_a_batch_whose_groups_do_not_share_the_scene(pool):
+    """share_prefix encodes index 0 of the last dim for the whole group: a [K, scenes] batch would give every
+    sample the wrong scene (ratio 1.06 on a fresh batch)."""
+    actor = tiny_actor()
+    env = SceneBanditEnv(pool, num_scenes=2, group_size=4, reward_fn=constant_reward, image_keys=(keys.BEV,))
+    td = env.reset()  # [2 scenes, 4]
+    td["intent"] = torch.zeros(2, 4, dtype=torch.long)
+    with torch.no_grad():
+        actor(td.clone())  # the grouped layout is fine
+        with pytest.raises(ValueError, match="share_prefix"):
+            actor(td.transpose(0, 1).contiguous())
+
+
+def test_weights_loaded_after_the_loss_was_built_are_named_at_the_first_update():
+    actor = FixedLogProbActor(torch.zeros(2, 4))
+    batch = hand_batch(torch.zeros(2, 4), torch.tensor([[1.0, 2.0, 3.0, 4.0], [0.0, 1.0, 0.0, 2.0]]))
+    loss = MultiIntentGRPOLoss(actor)
+    with torch.no_grad():
+        actor.logp.add_(0.5)  # e.g. load_state_dict of an SFT checkpoint after building the loss
+    with pytest.warns(UserWarning, match="refresh_reference"):
+        loss(batch)
+    fresh = MultiIntentGRPOLoss(FixedLogProbActor(torch.zeros(2, 4)))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fresh(batch)  # no warning when the weights are the reference's
+        resumed = MultiIntentGRPOLoss(actor)
+        resumed.load_state_dict(loss.state_dict())  # a resume restores the reference: the weights may differ
+        resumed(batch)
+
+
+def test_the_log_prob_key_follows_a_probabilistic_actor():
+    actor = gaussian_actor(log_prob_key="my_lp")
+    assert MultiIntentGRPOLoss(actor).tensor_keys.sample_log_prob == "my_lp"
+
+
+def test_an_intent_outside_the_vocabulary_is_refused_naming_it(pool):
+    actor = tiny_actor()
+    env = SceneBanditEnv(pool, num_scenes=1, group_size=2, reward_fn=constant_reward, image_keys=(keys.BEV,))
+    td = env.reset()
+    td["intent"] = torch.tensor([[0, 9]])
+    with torch.no_grad(), pytest.raises(ValueError, match="intent 9"):
+        actor(td)
