@@ -86,6 +86,9 @@ TIMES = "flow.times"
 STEP_LOG_PROB = "flow.step_log_prob"
 ACTION_LOG_PROB = "action_log_prob"
 NOISE_LEVEL = "flow.noise_level"
+#: [*, N] bool: the steps of the path that drew noise (the stochastic-step window, dial_trl.policy.samplers);
+#: absent when every step did
+STOCHASTIC_STEPS = "flow.stochastic_steps"
 CFG_WEIGHT = "flow.cfg_weight"
 INTENT_LOGITS = "intent_logits"
 

@@ -44,6 +44,7 @@ from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, Multi
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import KERNELS, KERNELS_HELP
+from dial_trl.policy.samplers import noise_window
 from dial_trl.precision import PRECISIONS
 from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
 from dial_trl.runtime.checkpoint import CheckpointError, rng_state, set_rng_state
@@ -132,6 +133,26 @@ class SamplerConfig:
         "reports/notes/2026-12-17-intents-that-steer.md)",
         ge=0.0,
     )
+    window: int = option(
+        0,
+        "W: denoising steps that draw noise; the others are ODE steps and the path log-prob, the ratio, the k3 KL "
+        "and the replay cover the window only (about W/N of the replay cost; dial_trl.policy.samplers). 0: every "
+        "step (DIAL §3.4)",
+        ge=0,
+    )
+    window_start: int = option(0, "the window's first step (0: from t = 1, the noisiest)", ge=0)
+    window_random: bool = option(
+        False, "draw the window's position anew for every batch instead of window_start (a sliding window)"
+    )
+
+    def check(self) -> list[str]:
+        if not self.window:
+            return []
+        try:
+            noise_window(self.kind, self.num_steps, self.window, 0 if self.window_random else self.window_start)
+        except ValueError as err:
+            return [f"--sampler.window {self.window}: {err}"]
+        return []
 
 
 @dataclasses.dataclass
@@ -325,6 +346,8 @@ def main(argv: list[str] | None = None) -> Path:
         cfg_weight=sampler.cfg_weight,
         cfg_slope=sampler.cfg_slope,
         share_prefix=True,
+        noise_window=sampler.window or None,
+        noise_window_start="random" if sampler.window_random else sampler.window_start,
     )
     loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))
     collector = MultiIntentCollector(

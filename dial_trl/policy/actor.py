@@ -25,7 +25,15 @@ from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.deployment import check_min_confidence, deploy, eval_mode, intent_logits
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT, adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
-from dial_trl.policy.samplers import SAMPLERS, NoiseShard, replay_step_log_prob, sample_chain, standard_normal
+from dial_trl.policy.samplers import (
+    SAMPLERS,
+    NoiseShard,
+    replay_step_log_prob,
+    sample_chain,
+    standard_normal,
+    stochastic_step_count,
+)
+from dial_trl.policy.samplers import noise_window as window_mask
 
 FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.NOISE_LEVEL, keys.CFG_WEIGHT)
 
@@ -97,6 +105,13 @@ class IntentFlowActor(TensorDictModuleBase):
             ratio.
         share_prefix: encode the scene once per group along the last batch dim.
         default_interaction: what to do when no exploration type is set (RANDOM: this is the RL actor).
+        noise_window: W, how many steps draw noise (:func:`~dial_trl.policy.samplers.noise_window`); the others
+            are ODE steps and the path log-prob, its replay, the ratio and the k3 KL cover the window only. None:
+            every step (DIAL §3.4, the default).
+        noise_window_start: the window's first step (0: from t = 1, the noisiest steps), or ``"random"``: drawn
+            anew for every batch from the sampling generator, uniformly over the positions that fit (MixGRPO's
+            sliding window, drawn rather than scheduled). The window of each sample is stored
+            (``flow.stochastic_steps``) and replay uses it.
 
     Example (``td`` holds the observation keys and ``intent``)::
 
@@ -118,10 +133,20 @@ class IntentFlowActor(TensorDictModuleBase):
         action_key: str = keys.ACTION,
         share_prefix: bool = False,
         default_interaction: InteractionType = InteractionType.RANDOM,
+        noise_window: int | None = None,
+        noise_window_start: int | str = 0,
     ):
         super().__init__()
         if sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+        if noise_window is not None:
+            if sampler == "ode":
+                raise ValueError("a noise window needs a stochastic sampler (cps or sde), not 'ode'")
+            if noise_window_start != "random" and not isinstance(noise_window_start, int):
+                raise ValueError(f"noise_window_start is a step index or 'random', got {noise_window_start!r}")
+            start = 0 if noise_window_start == "random" else noise_window_start
+            window_mask(sampler, num_steps, noise_window, start)  # validates size and start
+        self.noise_window, self.noise_window_start = noise_window, noise_window_start
         if sampler != "ode" and noise_level <= 0:
             raise ValueError("a stochastic sampler needs noise_level > 0 (use sampler='ode' for none)")
         self.policy = policy
@@ -134,6 +159,8 @@ class IntentFlowActor(TensorDictModuleBase):
         self.default_interaction = default_interaction
         self.in_keys = [*policy.observation_keys, intent_key]
         self.out_keys = [action_key, self.log_prob_key, *FLOW_OUT_KEYS]
+        if noise_window is not None:
+            self.out_keys.append(keys.STOCHASTIC_STEPS)
 
     def _intent(self, td: TensorDictBase, m: int) -> torch.Tensor:
         intent = td.get(self.intent_key, None)
@@ -157,6 +184,17 @@ class IntentFlowActor(TensorDictModuleBase):
         mode = interaction_type() or self.default_interaction
         return mode == InteractionType.RANDOM and self.sampler != "ode"
 
+    def _window(self, sampler: str, generator: torch.Generator | None, device: torch.device) -> torch.Tensor | None:
+        """This batch's stochastic-step mask [N] (None: every step)."""
+        if self.noise_window is None:
+            return None
+        start = self.noise_window_start
+        if start == "random":  # every rank draws the same start from the same seeded stream (NoiseShard)
+            fits = stochastic_step_count(sampler, self.num_steps) - self.noise_window + 1
+            where = generator.device if generator is not None else "cpu"
+            start = int(torch.randint(fits, (), generator=generator, device=where))
+        return window_mask(sampler, self.num_steps, self.noise_window, start, device=device)
+
     def _velocity_fn(self, prefix: torch.Tensor):
         return lambda x, t, intent, group: self.policy.velocity(prefix[group], x, t, intent)
 
@@ -177,6 +215,7 @@ class IntentFlowActor(TensorDictModuleBase):
             if self.cfg_slope > 0:  # one weight per sample, from the classifier on its scene's prefix
                 logits = self.policy.intent_logits(prefix)[group]
                 weight = adaptive_cfg_weight(logits, intent[:, None], self.cfg_weight, self.cfg_slope)[:, 0].detach()
+            window = self._window(sampler, generator, td.device) if stochastic else None
             shape = (m, keys.FUTURE_STEPS, keys.WAYPOINT_DIM)
             noise = standard_normal(shape, generator=generator, device=td.device, shard=shard)
             chain, step_lp = sample_chain(
@@ -191,8 +230,11 @@ class IntentFlowActor(TensorDictModuleBase):
                 null_intent=NULL_INTENT,
                 generator=generator,
                 shard=shard,
+                stochastic_steps=window,
             )
         batch = td.batch_size
+        if window is not None:
+            td.set(keys.STOCHASTIC_STEPS, window.expand(*batch, -1).clone())
         chain = chain.detach()
         td.set(self.action_key, self.policy.normalizer.denormalize_action(chain[:, -1]).reshape(*batch, -1, 2))
         td.set(keys.CHAIN, chain.reshape(*batch, *chain.shape[1:]))
@@ -222,6 +264,8 @@ class IntentFlowActor(TensorDictModuleBase):
         if float(noise[0]) <= 0:
             raise ValueError("these chains were sampled deterministically (ODE): they have no path log-prob")
         intent = self._intent(td, m)
+        window = td.get(keys.STOCHASTIC_STEPS, None)
+        window = None if window is None else window.reshape(m, -1)
         with eval_mode(self.policy):  # same mode as sampling: no dropout
             prefix = self.policy.encode(obs)
             lp = replay_step_log_prob(
@@ -234,6 +278,7 @@ class IntentFlowActor(TensorDictModuleBase):
                 noise_level=float(noise[0]),
                 cfg_weight=weight,
                 null_intent=NULL_INTENT,
+                stochastic_steps=window,
             )
         return lp.reshape(*batch, -1)
 

@@ -14,6 +14,12 @@ A stochastic step draws x' = μ + s·ξ. Its log-density, in float32,
 log-prob (DIAL §3.4: "its cumulative path log-probability is stored for policy-ratio replay"). Deterministic steps
 are excluded (their density is a delta), and so is the θ-independent initial-noise term log N(x_0; 0, I).
 
+Stochastic-step window (not in DIAL, which makes every step stochastic; Flow-GRPO's fast variant and MixGRPO
+inject noise on a short window): with a window of W of the N steps, the steps outside it are Euler (ODE) steps,
+so the path log-prob — and the ratio and the k3 KL built on it — is the sum over the W window steps only, and the
+replay evaluates the network on the window's stored states only (about W/N of the full replay; no gradient ever
+flows through the ODE prefix, whose states are stored). :func:`noise_window` builds the step mask.
+
 Classifier-free guidance: v̂ = v_∅ + w·(v_c − v_∅), the conditional and NULL branches in one batched forward; w
 is one number or one per row (the intent-adaptive weight of :mod:`dial_trl.policy.guidance`).
 """
@@ -144,6 +150,40 @@ def guided_velocity(
     return v_null + cfg_weight * (v_c - v_null)
 
 
+def stochastic_step_count(sampler: str, num_steps: int) -> int:
+    """How many of ``num_steps`` steps can draw noise: all of them for the SDE, all but the last for CPS (its last
+    step, t' = 0, is deterministic), none for the ODE."""
+    return {"ode": 0, "sde": num_steps, "cps": num_steps - 1}[sampler]
+
+
+def noise_window(
+    sampler: str,
+    num_steps: int,
+    size: int | None,
+    start: int = 0,
+    *,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor | None:
+    """The stochastic-step mask [N] (bool) of a window of ``size`` steps starting at step ``start``, or None for the
+    whole path (``size`` None, or every step that can be stochastic). Steps are counted from t = 1 (noise); ``start
+    + size`` may not pass the last step that can draw noise (:func:`stochastic_step_count`)."""
+    if size is None:
+        return None
+    limit = stochastic_step_count(sampler, num_steps)
+    if not 1 <= size <= limit:
+        raise ValueError(
+            f"a noise window of {size} steps: the {sampler} sampler with {num_steps} steps has {limit} steps that can "
+            "draw noise (1 to that many; None for the whole path)"
+        )
+    if not 0 <= start <= limit - size:
+        raise ValueError(f"a noise window of {size} steps cannot start at step {start} (0 to {limit - size})")
+    if size == limit:
+        return None
+    mask = torch.zeros(num_steps, dtype=torch.bool, device=device)
+    mask[start : start + size] = True
+    return mask
+
+
 def sample_chain(
     velocity_fn: VelocityFn,
     noise: torch.Tensor,
@@ -157,12 +197,14 @@ def sample_chain(
     null_intent: int = NULL_INTENT,
     generator: torch.Generator | None = None,
     shard: NoiseShard | None = None,
+    stochastic_steps: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Run the sampler from ``noise`` [M, T, d] over ``times`` [N+1].
 
     Returns the chain [M, N+1, T, d] (x_0 = noise … x_N = sample) and per-step log-probs [M, N] (0 at
     deterministic steps). ``cfg_weight``: one weight, or one per row [M]. All maths in float32. ``shard``: these
     M rows are part of a larger batch whose step noise is drawn whole (:class:`NoiseShard`).
+    ``stochastic_steps``: the noise window's mask [N] (:func:`noise_window`); steps outside it are ODE steps.
     """
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
@@ -173,7 +215,8 @@ def sample_chain(
         t = times[k].expand(m)
         t_next = times[k + 1].expand(m)
         v = guided_velocity(velocity_fn, x, t, intent, group, cfg_weight=cfg_weight, null_intent=null_intent)
-        mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level=noise_level, t_first=times[1].expand(m))
+        kind = sampler if stochastic_steps is None or bool(stochastic_steps[k]) else "ode"
+        mean, std = step_mean_std(kind, x, t, t_next, v.float(), noise_level=noise_level, t_first=times[1].expand(m))
         if bool((std == 0).all()):  # ODE steps and the last CPS step: no noise is drawn
             x_next = mean
         else:
@@ -196,12 +239,28 @@ def replay_step_log_prob(
     noise_level: float,
     cfg_weight: float | torch.Tensor = 1.0,
     null_intent: int = NULL_INTENT,
+    stochastic_steps: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Per-step log-probs [M, N] of a STORED chain [M, N+1, T, d] under the current velocity, in one batched
     network call over all steps; the Gaussians are evaluated at the stored x_{k+1} (never resampled).
-    ``cfg_weight``: one weight, or the rollout's per-row weights [M]."""
+    ``cfg_weight``: one weight, or the rollout's per-row weights [M]. ``stochastic_steps``: the noise window the
+    chain was sampled with, [N] or one per row [M, N]; only those steps are evaluated (the others are ODE steps:
+    log-prob 0), from their stored states."""
     m, n1 = chain.shape[:2]
     n = n1 - 1
+    if stochastic_steps is not None and not bool(stochastic_steps.all()):
+        return _replay_window(
+            velocity_fn,
+            chain,
+            intent,
+            group,
+            stochastic_steps.expand(m, n),
+            times=times,
+            sampler=sampler,
+            noise_level=noise_level,
+            cfg_weight=cfg_weight,
+            null_intent=null_intent,
+        )
     x = chain[:, :-1].reshape(m * n, *chain.shape[2:])
     t = times[:-1].repeat(m)
     t_next = times[1:].repeat(m)
@@ -211,6 +270,33 @@ def replay_step_log_prob(
     mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level=noise_level, t_first=times[1].expand(m * n))
     lp = gaussian_log_prob(chain[:, 1:].reshape(m * n, *chain.shape[2:]), mean, std)
     return lp.reshape(m, n)
+
+
+def _replay_window(
+    velocity_fn: VelocityFn,
+    chain: torch.Tensor,
+    intent: torch.Tensor,
+    group: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    times: torch.Tensor,
+    sampler: str,
+    noise_level: float,
+    cfg_weight: float | torch.Tensor,
+    null_intent: int,
+) -> torch.Tensor:
+    """:func:`replay_step_log_prob` on the (row, step) pairs of ``mask`` [M, N] only, one batched network call."""
+    m, n = mask.shape
+    rows, steps = mask.nonzero(as_tuple=True)  # row-major, as the full replay orders its rows
+    x = chain[rows, steps]
+    t, t_next = times[steps], times[steps + 1]
+    w = cfg_weight[rows] if isinstance(cfg_weight, torch.Tensor) else cfg_weight
+    v = guided_velocity(velocity_fn, x, t, intent[rows], group[rows], cfg_weight=w, null_intent=null_intent)
+    t_first = times[1].expand(rows.numel())
+    mean, std = step_mean_std(sampler, x, t, t_next, v.float(), noise_level=noise_level, t_first=t_first)
+    out = torch.zeros(m, n, dtype=mean.dtype, device=mean.device)
+    out[rows, steps] = gaussian_log_prob(chain[rows, steps + 1], mean, std)
+    return out
 
 
 def stable_log_ratio(

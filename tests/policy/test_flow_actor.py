@@ -469,3 +469,102 @@ def test_ode_decode_chunks_by_trajectories_and_gives_the_same_decodes():
     rows.clear()
     ode_decode(policy, obs, intents, cfg_weight=1.5, noise=noise, num_steps=3, max_rows=5)
     assert set(rows) == {2 * 16}  # fewer rows than one scene's K: one scene at a time
+
+
+# ---------------------------------------------------------------- the stochastic-step window (not in DIAL)
+def test_a_window_over_the_whole_path_is_todays_sampler_and_replay_bit_for_bit():
+    """W = N (every step that can draw noise: N − 1 for CPS) is the default path: same chain, log-probs, replay."""
+    from dial_trl.policy.samplers import noise_window, stochastic_step_count
+
+    policy = tiny_policy()
+    assert noise_window("cps", 10, stochastic_step_count("cps", 10)) is None
+    whole = IntentFlowActor(policy, sampler="cps", num_steps=10)
+    windowed = IntentFlowActor(policy, sampler="cps", num_steps=10, noise_window=9)
+    a = whole(obs_td((2, 3)), generator=torch.Generator().manual_seed(3))
+    b = windowed(obs_td((2, 3)), generator=torch.Generator().manual_seed(3))
+    for key in (keys.CHAIN, keys.STEP_LOG_PROB, keys.ACTION_LOG_PROB):
+        assert torch.equal(a[key], b[key]), key
+    assert keys.STOCHASTIC_STEPS not in b.keys()
+    with torch.no_grad():
+        assert torch.equal(whole.replay_step_log_prob(a), windowed.replay_step_log_prob(b))
+    # an explicit all-steps mask replays exactly as no mask
+    chain, intent, group = a[keys.CHAIN].reshape(6, 11, 20, 2), torch.zeros(6, dtype=torch.long), torch.arange(6)
+    times = flow_time.time_grid(10)
+    full = replay_step_log_prob(linear_velocity, chain, intent, group, times=times, sampler="cps", noise_level=0.5)
+    masked = replay_step_log_prob(
+        linear_velocity,
+        chain,
+        intent,
+        group,
+        times=times,
+        sampler="cps",
+        noise_level=0.5,
+        stochastic_steps=torch.ones(10, dtype=torch.bool),
+    )
+    assert torch.equal(full, masked)
+
+
+@pytest.mark.parametrize("sampler,size,start", [("cps", 2, 0), ("cps", 1, 5), ("sde", 3, 7), ("cps", 2, "random")])
+def test_a_window_replays_to_its_stored_log_probs_and_covers_only_its_steps(sampler, size, start):
+    actor = IntentFlowActor(
+        tiny_policy(), sampler=sampler, noise_level=0.5, num_steps=10, noise_window=size, noise_window_start=start
+    )
+    td = actor(obs_td((2, 4)), generator=torch.Generator().manual_seed(1))
+    window = td[keys.STOCHASTIC_STEPS]
+    assert window.shape == (2, 4, 10) and (window.sum(-1) == size).all()
+    step_lp = td[keys.STEP_LOG_PROB]
+    assert (step_lp[~window] == 0).all() and (step_lp[window] != 0).all()
+    if start != "random":
+        assert window[0, 0, start : start + size].all()
+    with torch.no_grad():
+        replayed = actor.get_dist(td).log_prob(td[keys.ACTION])
+    assert torch.allclose(replayed, td[keys.ACTION_LOG_PROB], atol=1e-4)
+    assert torch.allclose(actor.replay_step_log_prob(td), step_lp, atol=1e-3)
+
+
+def test_a_random_window_is_drawn_from_the_sampling_generator():
+    actor = IntentFlowActor(tiny_policy(), num_steps=10, noise_window=1, noise_window_start="random")
+
+    def starts(seed):
+        g = torch.Generator().manual_seed(seed)
+        return [int(actor(obs_td((2,)), generator=g)[keys.STOCHASTIC_STEPS][0].nonzero()) for _ in range(12)]
+
+    assert starts(0) == starts(0)  # reproducible from the seed
+    assert len(set(starts(0))) > 1 and all(0 <= s <= 8 for s in starts(0))  # slides; CPS's last step never
+
+
+def test_a_window_by_a_slow_reference_written_here():
+    """One window (steps 2-3 of 6, CPS η = 0.5) written from the flow spec: Euler steps outside it, CPS Gaussians
+    inside it, the path log-prob the float64 sum of the two window densities."""
+    policy = tiny_policy()
+    actor = IntentFlowActor(policy, sampler="cps", noise_level=0.5, num_steps=6, noise_window=2, noise_window_start=2)
+    td = actor(obs_td((2,)), generator=torch.Generator().manual_seed(5))
+    chain = td[keys.CHAIN]
+    obs = obs_td((2,))
+    times = flow_time.time_grid(6)
+    angle = 0.5 * math.pi / 2
+    total = torch.zeros(2, dtype=torch.float64)
+    with torch.no_grad():
+        policy.eval()
+        prefix = policy.encode({k: obs[k] for k in policy.observation_keys})
+        intent = obs[keys.INTENT].reshape(-1)
+        for k in range(6):
+            x, t, t2 = chain[:, k], float(times[k]), float(times[k + 1])
+            v = policy.velocity(prefix, x, times[k].expand(2), intent)
+            if k in (2, 3):
+                x0, x1 = x - t * v, x + (1 - t) * v
+                mean, std = (1 - t2) * x0 + t2 * math.cos(angle) * x1, t2 * math.sin(angle)
+                z = (chain[:, k + 1].double() - mean.double()) / std
+                total += (-0.5 * z**2).sum((-1, -2)) - 40 * math.log(std) - 20 * math.log(2 * math.pi)
+            else:
+                assert torch.allclose(chain[:, k + 1], x - (t - t2) * v, atol=1e-5), k  # an Euler step
+    assert torch.allclose(td[keys.ACTION_LOG_PROB].double(), total, atol=1e-3)
+
+
+def test_a_window_that_does_not_fit_is_refused():
+    with pytest.raises(ValueError, match="9 steps that can draw noise"):
+        IntentFlowActor(tiny_policy(), num_steps=10, noise_window=10)  # CPS: the last step is deterministic
+    with pytest.raises(ValueError, match="cannot start at step 8"):
+        IntentFlowActor(tiny_policy(), num_steps=10, noise_window=2, noise_window_start=8)
+    with pytest.raises(ValueError, match="stochastic sampler"):
+        IntentFlowActor(tiny_policy(), sampler="ode", noise_level=0.0, noise_window=2)

@@ -174,3 +174,28 @@ def test_iterations_whose_groups_all_have_zero_spread_leave_the_weights_unchange
     end = load_checkpoint(run / "checkpoints" / "last.pt")["model"]
     assert start.keys() == end.keys()
     assert [k for k in start if not torch.equal(start[k], end[k])] == []
+
+
+def test_a_sliding_one_step_window_trains_and_resumes_exactly(tmp_path, sft_checkpoint, load_recipe, capsys):
+    """--sampler.window 1 --sampler.window_random true: the window's position is drawn from the collector's
+    generator, so a resumed run draws the same windows (same weights as one uninterrupted run), and before the
+    first update the replay of the stored window gives the stored log-probs (the recipe's replay check)."""
+    grpo = load_recipe("grpo_multi_intent")
+    common = ["--preset", "smoke", "--init.sft_checkpoint", str(sft_checkpoint), "--run.wandb", "false"]
+    common += ["--eval.every", "100", "--sampler.window", "1", "--sampler.window_random", "true"]
+    common += ["--reward.floor", "false"]  # graded rewards: groups with spread, so the weights move
+    old = signal.getsignal(signal.SIGINT)
+    full = tmp_path / "full"
+    grpo.main([*common, "--optim.iterations", "4", "--run.dir", str(full), "--run.checkpoint_every", "4"])
+    split = tmp_path / "split"
+    grpo.main([*common, "--optim.iterations", "2", "--run.dir", str(split), "--run.checkpoint_every", "2"])
+    resume = ["--run.resume", "true", "--run.resume_override", "optim.iterations", "run.checkpoint_every"]
+    grpo.main([*common, "--optim.iterations", "4", "--run.dir", str(split), "--run.checkpoint_every", "4", *resume])
+    signal.signal(signal.SIGINT, old)
+    a = load_checkpoint(full / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(split / "checkpoints" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    start = load_checkpoint(sft_checkpoint)["model"]
+    assert any(not torch.equal(a[k], start[k]) for k in a)  # it trained
+    assert len([r for r in read_metrics(full) if "train/ratio_mean" in r]) == 4
+    assert "replay check passed" in capsys.readouterr().out
