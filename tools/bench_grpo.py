@@ -3,6 +3,7 @@ by phase, for the TorchRL pipeline (SceneBanditEnv + MultiIntentCollector + Mult
 same computation written as a minimal plain-PyTorch loop, in the same run. Prints the pipeline's overhead ratio.
 
     python tools/bench_grpo.py [--iterations 10] [--scenes 4] [--dim 128] [--kernels exact|fused]
+    python tools/bench_grpo.py --windows 0 2 1   # the stochastic-step window: W = N (0), 2, 1, interleaved
 
 Synthetic scenes (random observations and raters of the real shapes) are used, so no dataset is needed.
 """
@@ -117,6 +118,45 @@ def plain_iteration(
     return {"collect": t2 - t0, "policy": t1 - t0, "reward": t2 - t1, "update": t3 - t2, "total": t3 - t0}
 
 
+def window_benchmark(args: argparse.Namespace, base: FlowPolicy, scenes: dict) -> None:
+    """Seconds per TorchRL GRPO iteration for each noise window of ``args.windows`` (0: every step), the settings
+    interleaved iteration by iteration so that machine noise falls on all of them alike; ratios against the first."""
+    setups = []
+    for w in args.windows:
+        policy = copy.deepcopy(base)
+        actor = IntentFlowActor(
+            policy, "cps", noise_level=0.5, num_steps=args.steps, share_prefix=True, noise_window=w or None
+        )
+        env = SceneBanditEnv(scenes, args.scenes, args.group)
+        collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=args.group // 8)
+        optimizer = torch.optim.Adam(policy.parameters(), lr=1e-5)
+        setups.append((w, collector, MultiIntentGRPOLoss(actor), optimizer, []))
+    for i in range(args.iterations + 1):  # the first iteration of each is a warm-up
+        for _, collector, loss_fn, optimizer, rows in setups:
+            row = torchrl_iteration(collector, loss_fn, optimizer, 2)
+            if i:
+                rows.append(row)
+
+    def mean(rows: list[dict[str, float]], key: str) -> float:
+        return sum(r[key] for r in rows) / len(rows)
+
+    print(
+        f"GRPO iteration by noise window: {args.scenes} scenes x K={args.group}, CPS {args.steps} steps, dim "
+        f"{args.dim}, 2 minibatches, {args.iterations} timed iterations each, {torch.get_num_threads()} threads"
+    )
+    print(f"  {'window W':10s} {'sample (s)':>11s} {'update (s)':>11s} {'total (s)':>10s} {'vs first':>9s}")
+    first = mean(setups[0][4], "total")
+    results = []
+    for w, *_, rows in setups:
+        label = f"W = {w}" if w else f"W = N ({args.steps - 1})"
+        total = mean(rows, "total")
+        sample, update = mean(rows, "policy"), mean(rows, "update")
+        print(f"  {label:10s} {sample:11.3f} {update:11.3f} {total:10.3f} {total / first:9.2f}")
+        results += [result(f"iteration, {label}", total, "s"), result(f"update phase, {label}", update, "s")]
+    if args.json:
+        write_record(args.json, make_record("grpo-window", results, vars(args), {str(s[0]): s[4] for s in setups}))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--iterations", type=int, default=10)
@@ -134,10 +174,20 @@ def main() -> None:
     p.add_argument(
         "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
     )
+    p.add_argument(
+        "--windows",
+        type=int,
+        nargs="+",
+        default=None,
+        help="time the iteration for each stochastic-step window W (0: every step) instead of TorchRL vs plain",
+    )
     args = p.parse_args()
     torch.manual_seed(0)
     scenes = synthetic_scenes(64)
     base = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning).set_kernels(args.kernels)
+    if args.windows:
+        window_benchmark(args, base, scenes)
+        return
     # TorchRL pipeline
     policy_a = copy.deepcopy(base)
     actor = IntentFlowActor(policy_a, "cps", noise_level=0.5, num_steps=args.steps, share_prefix=True)
