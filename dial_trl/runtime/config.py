@@ -25,6 +25,7 @@ import copy
 import dataclasses
 import json
 import math
+import re
 import sys
 import typing
 from collections.abc import Iterator, Mapping, Sequence
@@ -204,11 +205,30 @@ def saved_config(cls: type, data: Mapping[str, Any]) -> Any:
     return config_from_dict(cls, filled)
 
 
-def load_config(cls: type, path: str | Path) -> Any:
-    """Read a YAML/JSON config file into ``cls`` (see :func:`config_from_dict`)."""
+def read_config_file(path: str | Path) -> Any:
+    """A YAML/JSON config file's contents; a key given twice in one mapping (YAML keeps the last silently, dropping
+    what the first held) raises :class:`ConfigError`."""
     import yaml
 
-    return config_from_dict(cls, yaml.safe_load(Path(path).read_text()) or {})
+    class StrictLoader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict:
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=True)
+            if key in seen:
+                raise ConfigError(f"{path}: duplicate key {key!r} (line {key_node.start_mark.line + 1})")
+            seen.add(key)
+        return loader.construct_mapping(node, deep=True)
+
+    StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    return yaml.load(Path(path).read_text(), Loader=StrictLoader)  # noqa: S506 (a SafeLoader subclass)
+
+
+def load_config(cls: type, path: str | Path) -> Any:
+    """Read a YAML/JSON config file into ``cls`` (see :func:`config_from_dict`)."""
+    return config_from_dict(cls, read_config_file(path) or {})
 
 
 def preset_files(presets_dir: str | Path) -> dict[str, Path]:
@@ -275,9 +295,19 @@ def parse_config(
                 action.help = argparse.SUPPRESS  # draccus's per-group "--run FILE" entries: not used here
         parser.print_help()
         raise SystemExit(0)
+    if (problem := _command_line_problem(cls, argv)) is not None:
+        fail(problem)
     argv = _sequence_values(cls, argv)
     if known.config_path is not None and not Path(known.config_path).is_file():
         fail(f"--config_path {known.config_path}: no such file")
+    for path in (start, known.config_path):
+        if path is not None:
+            try:
+                read_config_file(path)
+            except ConfigError as err:
+                fail(str(err))
+            except Exception as err:  # YAML syntax
+                fail(f"{path}: " + " ".join(str(err).split()))
     try:
         cfg = ArgumentParser(config_class=cls, config_path=start, exit_on_error=False, prog=prog).parse_args(argv)
     except SystemExit:
@@ -288,7 +318,57 @@ def parse_config(
         validate_config(cfg)
     except ConfigError as err:
         fail(str(err))
+    run = getattr(cfg, "run", None)
+    names = {name for name, _, _ in leaves(cfg)}
+    unknown = [n for n in getattr(run, "resume_override", ()) if n not in names]
+    if unknown:
+        fail(f"--run.resume_override {' '.join(unknown)}: not a field of this config (fields are group.field)")
     return cfg
+
+
+def _leaf_types(cls: type, prefix: str = "") -> dict[str, Any]:
+    """Dotted name → type of every leaf of a config class."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        tp = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp):
+            out.update(_leaf_types(tp, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = tp
+    return out
+
+
+_INTEGER = re.compile(r"^[+-]?\d+$")
+
+
+def _command_line_problem(cls: type, argv: Sequence[str]) -> str | None:
+    """``--preset`` or ``--config_path`` given twice (the last would silently replace the first's whole starting
+    point; a field given twice follows argparse, the last wins), or an integer / number field given a value that
+    is not a decimal integer / a number (YAML would read ``true`` as 1 and ``0x10`` as 16); None when there is
+    none."""
+    types = _leaf_types(cls)
+    seen: set[str] = set()
+    for i, arg in enumerate(argv):
+        if not arg.startswith("--"):
+            continue
+        name, eq, inline = arg[2:].partition("=")
+        if name in seen and name in (PRESET_FIELD, "config_path"):
+            return f"--{name} is given twice (one starting point: give it once)"
+        seen.add(name)
+        tp = types.get(name)
+        if tp not in (int, float):
+            continue
+        value = inline if eq else (argv[i + 1] if i + 1 < len(argv) else None)
+        if value is None:
+            continue
+        if tp is int and not _INTEGER.match(value.strip()):
+            return f"--{name} {value}: must be an integer (decimal digits)"
+        if tp is float:
+            try:
+                float(value)
+            except ValueError:
+                return f"--{name} {value}: must be a number"
+    return None
 
 
 def _sequence_fields(cls: type, prefix: str = "") -> set[str]:

@@ -29,7 +29,7 @@ CASES = [(mod, cls, name) for mod, cls in RECIPES for name in preset_files(mod.P
 def test_every_recipe_has_its_presets_as_files():
     assert set(preset_files(sft.PRESETS_DIR)) == {"default", "baseline", "smoke", "smoke-baseline"}
     assert set(preset_files(grpo_multi_intent.PRESETS_DIR)) == {"default", "smoke"}
-    assert set(preset_files(report.PRESETS_DIR)) == {"default", "quick", "full", "smoke"}
+    assert set(preset_files(report.PRESETS_DIR)) == {"default", "quick", "full", "smoke", "longtail"}
 
 
 @pytest.mark.parametrize("mod,cls,name", CASES, ids=[f"{m.__name__}:{n}" for m, _, n in CASES])
@@ -160,8 +160,10 @@ def test_every_loss_and_optimizer_hyperparameter_is_a_config_field():
     sft_loss = {f.name for f in dataclasses.fields(sft.LossConfig)}
     assert _hyperparameters(FlowMatchingLoss.__init__, {"self", "policy"}) <= sft_loss
     grpo_loss = {f.name for f in dataclasses.fields(grpo_multi_intent.GRPOLossConfig)}
-    # group_dim is a layout argument (where a collector puts the group), not a hyperparameter
-    assert _hyperparameters(MultiIntentGRPOLoss.__init__, {"self", "actor_network", "group_dim"}) <= grpo_loss
+    # group_dim and group_size are layout arguments (where a collector puts the group, how many samples a flat
+    # batch's group holds; the recipe passes [G, K] batches), not hyperparameters
+    layout = {"self", "actor_network", "group_dim", "group_size"}
+    assert _hyperparameters(MultiIntentGRPOLoss.__init__, layout) <= grpo_loss
     adam = {"lr", "betas", "eps", "weight_decay"}
     assert adam <= {f.name for f in dataclasses.fields(sft.OptimConfig)}
     assert adam <= {f.name for f in dataclasses.fields(grpo_multi_intent.GRPOOptimConfig)}

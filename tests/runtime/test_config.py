@@ -38,3 +38,38 @@ def test_config_fields_are_validated_at_parse_time(load_recipe, capsys, recipe, 
         parse_config(getattr(mod, cls), argv, presets_dir=mod.PRESETS_DIR)
     assert err.value.code == 2
     assert what in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv,what",
+    [
+        (["--preset", "smoke", "--preset", "default"], "--preset is given twice"),
+        (["--config_path", "a.yaml", "--config_path=b.yaml"], "--config_path is given twice"),
+        (["--optim.steps", "true"], "--optim.steps true: must be an integer"),
+        (["--optim.steps", "0x10"], "--optim.steps 0x10: must be an integer"),
+        (["--optim.steps", "1e3"], "--optim.steps 1e3: must be an integer"),
+        (["--seed", "1e23"], "--seed 1e23: must be an integer"),
+        (["--optim.lr", "true"], "--optim.lr true: must be a number"),
+        (["--run.resume_override", "optim.stepz"], "--run.resume_override optim.stepz: not a field"),
+    ],
+)
+def test_ambiguous_or_non_literal_command_lines_are_refused(load_recipe, capsys, argv, what):
+    """The last of two presets used to win, YAML read `true` as 1 and `0x10` as 16, and an override name with a
+    typo was ignored: each is now refused in one line."""
+    mod = load_recipe("sft")
+    with pytest.raises(SystemExit) as err:
+        parse_config(mod.SFTConfig, argv, presets_dir=mod.PRESETS_DIR)
+    assert err.value.code == 2
+    assert what in capsys.readouterr().err
+
+
+def test_a_config_file_with_a_duplicate_key_is_refused(load_recipe, capsys, tmp_path):
+    mod = load_recipe("sft")
+    path = tmp_path / "c.yaml"
+    path.write_text("optim:\n  steps: 10\nseed: 1\noptim:\n  lr: 0.001\n")  # the second optim: dropped steps: 10
+    with pytest.raises(SystemExit) as err:
+        parse_config(mod.SFTConfig, ["--config_path", str(path)], presets_dir=mod.PRESETS_DIR)
+    assert err.value.code == 2
+    assert "duplicate key 'optim'" in capsys.readouterr().err
+    path.write_text("optim:\n  steps: 10\n  lr: 0.001\n")
+    assert parse_config(mod.SFTConfig, ["--config_path", str(path)], presets_dir=mod.PRESETS_DIR).optim.steps == 10
