@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import random
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -45,9 +46,24 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint` (weights only: no code in the file is run). Every
+    member's CRC is checked first — ``torch.load`` does not, so flipped bytes would load as other numbers — and a
+    file that is no checkpoint, or a damaged one, is a one-line :class:`CheckpointError`."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as err:
+        raise CheckpointError(f"{path} is not a checkpoint (not a readable torch zip file: {err})") from None
+    except Exception as err:  # zlib errors of a damaged compressed member
+        raise CheckpointError(f"{path} is damaged: {' '.join(str(err).split())}") from None
+    if damaged is not None:
+        raise CheckpointError(
+            f"{path} is damaged: its member {damaged} fails its CRC check (a disk or copy error); use another "
+            "checkpoint (e.g. best.pt) or retrain"
+        )
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises several types for truncated or foreign files

@@ -112,8 +112,23 @@ class MetricLogger:
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
+    """The rows of ``<run_dir>/metrics.jsonl``. A half-written last line (a kill or a full disk while logging) is
+    dropped — :func:`truncate_metrics` then rewrites the file whole on resume; a damaged line before the last is a
+    :class:`ValueError` naming it."""
     path = Path(run_dir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    if not path.exists():
+        return []
+    text = path.read_text()
+    lines = [(i, line) for i, line in enumerate(text.splitlines(), 1) if line.strip()]
+    rows = []
+    for n, (i, line) in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            if n == len(lines) - 1 and not text.endswith("\n"):
+                break  # the last line was being written
+            raise ValueError(f"{path}: line {i} is not a JSON row ({err.msg}); the file was damaged") from None
+    return rows
 
 
 def truncate_metrics(run_dir: Path, after_step: int) -> None:

@@ -91,3 +91,18 @@ def test_figures_are_logged_as_images(tmp_path, monkeypatch, wandb_history):
     assert json.loads((tmp_path / "run" / "metrics.jsonl").read_text())["images"] == {
         "report/curve": str(tmp_path / "curve.png")
     }
+
+
+def test_a_half_written_last_metrics_line_is_dropped_and_a_damaged_middle_line_named(tmp_path):
+    """A full disk (or a kill) while logging left half a JSON line; reading the metrics then raised JSONDecodeError
+    on every resume."""
+    from dial_trl.runtime.metric_log import read_metrics, truncate_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 1, "a": 1.0}\n{"step": 2, "a": 2.0}\n{"step": 3, "a"')
+    assert read_metrics(tmp_path) == [{"step": 1, "a": 1.0}, {"step": 2, "a": 2.0}]
+    truncate_metrics(tmp_path, 2)
+    assert path.read_text() == '{"step": 1, "a": 1.0}\n{"step": 2, "a": 2.0}\n'
+    path.write_text('{"step": 1, "a": 1.0}\n{"step": 2, "a\n{"step": 3, "a": 3.0}\n')
+    with pytest.raises(ValueError, match="line 2"):
+        read_metrics(tmp_path)

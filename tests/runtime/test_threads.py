@@ -33,10 +33,11 @@ mod = importlib.import_module("recipes.{recipe}")
 threads = mod.{cls}().run.threads
 print(os.environ["OMP_WAIT_POLICY"], threads)
 """
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    # without OMP_NUM_THREADS either, so that --run.threads takes its default (not the caller's setting)
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["PASSIVE", "2"]
+    assert out.stdout.split() == ["PASSIVE", str(threads.DEFAULT_THREADS)]
 
 
 def test_a_user_setting_wins(monkeypatch):
