@@ -37,6 +37,7 @@ from tqdm import tqdm
 
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import STRATEGIES, MultiIntentCollector, intent_layout
+from dial_trl.data import DatasetError
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
@@ -308,11 +309,18 @@ def main(argv: list[str] | None = None) -> Path:
             )
         else:  # the SFT run's own data, verified by content hash, never rebuilt silently
             dataset, dataset_preset = sft_dataset(sft)
+            own = payload.get("dataset_hash") if payload else None  # a resume continues on its own data
+            if own is not None and sft.get("dataset_hash") not in (None, own):
+                raise DatasetError(
+                    f"this run trained on data {own}, but its SFT checkpoint {cfg.init.sft_checkpoint} now records "
+                    f"data {sft['dataset_hash']} (retrained since?): resume from the SFT checkpoint the run started "
+                    "from, or start a new run"
+                )
             bench = ensure_benchmark(
                 dataset,
                 dataset_preset,
                 tuple(policy.image_keys),
-                expect_hash=sft.get("dataset_hash"),
+                expect_hash=own or sft.get("dataset_hash"),
                 build_missing=False,
             )
     unconditional = bool(sft.get("unconditional"))

@@ -199,3 +199,38 @@ def test_a_sliding_one_step_window_trains_and_resumes_exactly(tmp_path, sft_chec
     assert any(not torch.equal(a[k], start[k]) for k in a)  # it trained
     assert len([r for r in read_metrics(full) if "train/ratio_mean" in r]) == 4
     assert "replay check passed" in capsys.readouterr().out
+
+
+def test_a_resume_refuses_data_other_than_its_own_checkpoints(tmp_path, sft_checkpoint, smoke_benchmark, load_recipe):
+    """The SFT checkpoint retrained on other data since the GRPO run started: the resume compared the data only with
+    the SFT checkpoint's hash, so it continued on the other data (rc 0, the GRPO checkpoint's hash changed)."""
+    import json
+    import shutil
+
+    from dial_trl.runtime.checkpoint import save_checkpoint
+
+    grpo = load_recipe("grpo_multi_intent")
+    sft = tmp_path / "sft" / "last.pt"
+    sft.parent.mkdir()
+    shutil.copy(sft_checkpoint, sft)
+    common = ["--preset", "smoke", "--init.sft_checkpoint", str(sft), "--run.wandb", "false"]
+    common += ["--eval.every", "100", "--run.dir", str(tmp_path / "grpo"), "--run.checkpoint_every", "2"]
+    old = signal.getsignal(signal.SIGINT)
+    grpo.main([*common, "--optim.iterations", "2"])
+    ran_on = load_checkpoint(tmp_path / "grpo" / "checkpoints" / "last.pt")["dataset_hash"]
+    # "other data": a copy of the build under another content hash; the SFT checkpoint now names it
+    other = tmp_path / "other-data"
+    shutil.copytree(smoke_benchmark, other)
+    meta = json.loads((other / "benchmark.json").read_text())
+    meta["content_hash"] = "0123456789abcdef"
+    (other / "benchmark.json").write_text(json.dumps(meta))
+    payload = load_checkpoint(sft)
+    payload["config"]["data"]["dataset"] = payload["dataset"] = str(other)
+    payload["dataset_hash"] = "0123456789abcdef"
+    save_checkpoint(sft, payload)
+    resume = ["--run.resume", "true", "--run.resume_override", "optim.iterations"]
+    with pytest.raises(SystemExit) as err:
+        grpo.main([*common, "--optim.iterations", "4", *resume])
+    signal.signal(signal.SIGINT, old)
+    assert ran_on in str(err.value) and "0123456789abcdef" in str(err.value)
+    assert load_checkpoint(tmp_path / "grpo" / "checkpoints" / "last.pt")["dataset_hash"] == ran_on
