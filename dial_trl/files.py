@@ -19,6 +19,20 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return path
 
 
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same directory and ``os.replace``: the path holds
+    the old contents or the new ones, never a part (a full disk leaves nothing behind)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
 def is_disk_full(err: BaseException) -> bool:
     """Whether ``err`` (or anything in its cause chain) is a full disk, however the library worded it."""
     import errno

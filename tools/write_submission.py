@@ -50,7 +50,15 @@ def main() -> None:
     )
     p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
     p.add_argument("--num-steps", type=int, default=10)
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = p.parse_args()
+    out = Path(args.out)
+    if out.is_dir():
+        raise SystemExit(f"--out {out} is a directory; give a file name, e.g. {out / 'submission.binproto'}")
+    if out.exists() and not args.overwrite:
+        raise SystemExit(f"--out {out} exists; pass --overwrite to replace it")
+    if not out.parent.is_dir():
+        raise SystemExit(f"--out {out}: the directory {out.parent} does not exist")
     policy, _ = policy_from_checkpoint(args.checkpoint)
     table = load_frames(args.dataset, tuple(policy.image_keys))
     seqs = json.loads((Path(args.dataset) / "meta" / SEQUENCES_FILE).read_text())
@@ -73,6 +81,7 @@ def main() -> None:
         uses_public_model_pretraining=args.uses_public_model_pretraining,
         public_model_names=args.public_model_names,
         num_model_parameters=n_params,
+        overwrite=args.overwrite,
     )
     print(f"wrote and validated {path} ({len(names)} frames)")
 

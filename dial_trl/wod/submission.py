@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from dial_trl import keys
+from dial_trl.files import atomic_write_bytes
 from dial_trl.wod.proto import E2ED_SUBMISSION, E2EDChallengeSubmission
 
 _PARAMS = re.compile(r"^[1-9][0-9]*[KMB]?$|^0$")
@@ -93,9 +94,21 @@ def validate_submission(data: bytes, frame_names: Sequence[str] | None = None) -
     return sub
 
 
-def write_submission(path: str | Path, frame_names: Sequence[str], trajectories: torch.Tensor, **meta: object) -> Path:
+def write_submission(
+    path: str | Path,
+    frame_names: Sequence[str],
+    trajectories: torch.Tensor,
+    *,
+    overwrite: bool = False,
+    **meta: object,
+) -> Path:
+    """Build, validate and write a submission to ``path`` atomically (the old file or the new one, never a part).
+    An existing file is replaced only with ``overwrite``: :class:`FileExistsError` otherwise."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass --overwrite (overwrite=True) to replace it")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a directory; give a file name, e.g. {path / 'submission.binproto'}")
     data = build_submission(frame_names, trajectories, **meta)  # type: ignore[arg-type]
     validate_submission(data, frame_names)
-    path = Path(path)
-    path.write_bytes(data)
-    return path
+    return atomic_write_bytes(path, data)

@@ -212,3 +212,28 @@ def test_interrupted_conversion_resumes_from_the_index_and_finished_parts(shards
     assert ids == ["seqA", "seqB", "seqC"]
     with pytest.raises(FileExistsError):
         convert_wod_e2e(shards, out, opts)
+
+
+def test_a_submission_never_replaces_a_file_unasked_nor_leaves_a_partial_one(tmp_path, monkeypatch):
+    """It overwrote an existing file without asking and left a 0-byte file on a full disk."""
+    import errno
+    import os
+
+    names, traj = ["seqA-000"], torch.randn(1, 20, 2)
+    meta = {"account_name": "me@x", "method_name": "dial_trl"}
+    path = tmp_path / "sub.binproto"
+    path.write_bytes(b"the user's earlier submission")
+    with pytest.raises(FileExistsError, match="overwrite"):
+        write_submission(path, names, traj, **meta)
+    assert path.read_bytes() == b"the user's earlier submission"
+    write_submission(path, names, traj, overwrite=True, **meta)
+    validate_submission(path.read_bytes(), names)
+    fresh = tmp_path / "new.binproto"
+
+    def full_disk(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    with pytest.raises(OSError):
+        write_submission(fresh, names, traj, **meta)
+    assert not fresh.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["sub.binproto"]
