@@ -229,6 +229,50 @@ CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
 
 
+#: What a run writes at its top level (W&B's offline files under ``wandb/``); a fresh run starts over only these.
+RUN_FILES = frozenset(
+    {
+        CONFIG_FILE,
+        CONFIG_CHANGES_FILE,
+        "metrics.jsonl",
+        "machines.jsonl",
+        "wandb_id",
+        "wandb",
+        LOCK_FILE,
+        CHECKPOINT_DIR,
+    }
+)
+
+
+def _refuse_foreign(run_dir: Path) -> None:
+    """A fresh run's directory must be new, empty, or a run of this project killed before its first checkpoint:
+    never the working directory or a checkout, never one holding checkpoints or files no run wrote."""
+    where = run_dir.resolve()
+    cwd = Path.cwd().resolve()
+    if where == cwd or where in cwd.parents or (where / ".git").exists() or (where / "pyproject.toml").exists():
+        raise RunDirError(
+            f"--run.dir {run_dir} is the working directory, one of its parents or a checkout: give the run a "
+            "directory of its own, e.g. runs/<name>"
+        )
+    if not run_dir.is_dir():
+        return
+    names = {p.name for p in run_dir.iterdir() if not (p.name.startswith(".") and ".tmp-" in p.name)}
+    checkpoints = (
+        sorted(p.name for p in (run_dir / CHECKPOINT_DIR).iterdir()) if (run_dir / CHECKPOINT_DIR).is_dir() else []
+    )
+    foreign = sorted(names - RUN_FILES)
+    if checkpoints:
+        foreign = [f"{CHECKPOINT_DIR}/{n}" for n in checkpoints] + foreign
+    elif names & {CONFIG_FILE, "metrics.jsonl"} and "machines.jsonl" not in names:
+        foreign = sorted(names & {CONFIG_FILE, "metrics.jsonl"}) + foreign  # no run of ours wrote them
+    if foreign:
+        raise RunDirError(
+            f"{run_dir} holds files this new run did not write ({', '.join(foreign[:6])}"
+            f"{', …' if len(foreign) > 6 else ''}); a fresh run never writes over them: choose a new --run.dir "
+            "(or --run.exp_name), or --run.resume true to continue the run that is there"
+        )
+
+
 def prepare_run_dir(run_dir: str | Path, resume: bool) -> tuple[Path, RunDirLock]:
     """Check ``run_dir`` against ``resume`` and take its lock; nothing else is written yet.
 
@@ -245,6 +289,8 @@ def prepare_run_dir(run_dir: str | Path, resume: bool) -> tuple[Path, RunDirLock
             f"{run_dir} already holds a run ({last}); pass --run.resume true to continue it, or choose "
             "another --run.exp_name / --run.dir"
         )
+    if not resume:
+        _refuse_foreign(run_dir)
     lock = RunDirLock(run_dir).acquire()
     if not resume and last.exists():  # another process finished a first checkpoint while we waited for nothing
         lock.release()

@@ -143,3 +143,41 @@ def test_a_second_writer_is_refused_naming_the_holder(sft_run):
         holder.kill()
         holder.wait()
         (run / LOCK_FILE).unlink(missing_ok=True)
+
+
+def test_a_fresh_run_never_writes_into_a_directory_holding_what_it_did_not_write(tmp_path, monkeypatch):
+    """A fresh run replaced a best.pt (no last.pt) and truncated its metrics.jsonl, overwrote a user's own
+    config.json and metrics.jsonl, and `--run.dir .` wrote run files into the checkout."""
+    from dial_trl.runtime.run_dir import RunDirError, prepare_run_dir
+
+    results = tmp_path / "results"
+    (results / "checkpoints").mkdir(parents=True)
+    (results / "checkpoints" / "best.pt").write_bytes(b"a run's best checkpoint")
+    (results / "metrics.jsonl").write_text('{"step": 1}\n' * 64)
+    (results / "machines.jsonl").write_text("{}\n")
+    with pytest.raises(RunDirError, match="best.pt"):
+        prepare_run_dir(results, resume=False)
+    assert (results / "metrics.jsonl").read_text().count("\n") == 64
+    users = tmp_path / "mine"
+    users.mkdir()
+    (users / "config.json").write_text('{"my": "settings"}')
+    (users / "metrics.jsonl").write_text('{"mine": 1}\n')
+    with pytest.raises(RunDirError, match="config.json"):
+        prepare_run_dir(users, resume=False)
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "todo.txt").write_text("x")
+    with pytest.raises(RunDirError, match="todo.txt"):
+        prepare_run_dir(notes, resume=False)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(RunDirError, match="working directory"):
+        prepare_run_dir(".", resume=False)
+    # what a fresh run may start over: nothing, an empty directory, or a run of its own killed before a checkpoint
+    killed = tmp_path / "killed"
+    (killed / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "metrics.jsonl", "machines.jsonl", "wandb_id"):
+        (killed / name).write_text("{}\n")
+    (killed / "wandb").mkdir()
+    for d in (tmp_path / "new", killed):
+        _, lock = prepare_run_dir(d, resume=False)
+        lock.release()
