@@ -33,3 +33,31 @@ def test_every_subpackage_exports_its_api_and_imports_alone():
     out = subprocess.run([sys.executable, "-c", CODE.format(packages=PACKAGES)], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.split() == ["ok", str(len(PACKAGES))]
+
+
+def test_the_package_root_exports_the_public_api_lazily():
+    code = (
+        "import sys, dial_trl\n"
+        "assert 'torch' not in sys.modules, 'import dial_trl loaded torch'\n"
+        "from dial_trl import MultiIntentGRPOLoss, IntentFlowActor, INTENT_NAMES\n"
+        "import dial_trl.objectives, dial_trl.policy\n"
+        "assert MultiIntentGRPOLoss is dial_trl.objectives.MultiIntentGRPOLoss\n"
+        "assert IntentFlowActor is dial_trl.policy.IntentFlowActor and len(INTENT_NAMES) == 8\n"
+        "assert all(hasattr(dial_trl, n) for n in dial_trl.__all__)\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["ok"]
+
+
+def test_the_distribution_declares_ranges_and_ships_its_type_marker():
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())
+    deps = project["project"]["dependencies"]
+    assert not [d for d in deps if "==" in d], "exact pins belong in requirements.lock"
+    assert (root / "dial_trl" / "py.typed").exists()
+    assert "py.typed" in project["tool"]["setuptools"]["package-data"]["dial_trl"]

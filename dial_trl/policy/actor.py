@@ -176,7 +176,7 @@ class IntentFlowActor(TensorDictModuleBase):
         if bad.any():
             raise ValueError(
                 f"intent {int(intent[bad][0])} is outside the vocabulary: 0–{NULL_INTENT - 1} are the eight driving "
-                f"intents (dial_trl.intents.INTENTS) and {NULL_INTENT} is NULL (unconditional)"
+                f"intents (dial_trl.intents.INTENT_NAMES) and {NULL_INTENT} is NULL (unconditional)"
             )
         return intent
 

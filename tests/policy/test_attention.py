@@ -117,7 +117,8 @@ def test_fused_rollouts_replay_to_their_stored_log_probs():
     assert policy.kernels == "fused"
     for w in (1.0, 1.5):
         actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=6, cfg_weight=w, share_prefix=True)
-        td = obs_td((3, 4), seed=2)
+        td = obs_td((3, 1), seed=2).expand(3, 4).clone()  # [scenes, K]: each group shares its scene
+        td[keys.INTENT] = torch.randint(0, 8, (3, 4, 1), generator=torch.Generator().manual_seed(2))
         with set_interaction_type(InteractionType.RANDOM):
             td = actor(td, generator=torch.Generator().manual_seed(0))
         replayed = actor.get_dist(td).log_prob(td.get(keys.ACTION))

@@ -48,8 +48,7 @@ def test_bf16_log_probs_are_float32_and_replay_holds(cfg_weight):
     path log-prob of ~|70|), so the GRPO ratio starts at 1 and the loss and k3 term are float32."""
     policy = tiny_policy().set_precision("bf16")
     actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=6, cfg_weight=cfg_weight, share_prefix=True)
-    td = obs_td((3, 4), seed=1)
-    td.set(keys.INTENT, td.get(keys.INTENT)[:, :1].expand(3, 4, 1).clone())
+    td = obs_td((3, 1), seed=1).expand(3, 4).clone()  # [scenes, K]: each group shares its scene (share_prefix)
     td.set(keys.GROUP_ID, torch.arange(3)[:, None].expand(3, 4).clone())
     with set_interaction_type(InteractionType.RANDOM):
         td = actor(td, generator=torch.Generator().manual_seed(0))
