@@ -32,6 +32,7 @@ from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.intents import ambiguous_labels
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, DEFAULT_P_SCENE_DROP, FlowMatchingLoss
+from dial_trl.policy.encoders import ENCODER_MODES, ImageEncoderSpec
 from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, KERNELS_HELP, RECIPE_CONDITIONING
 from dial_trl.policy.normalizer import fit_normalizer
@@ -81,6 +82,35 @@ class DataConfig:
 
 
 @dataclasses.dataclass
+class EncoderConfig:
+    """Every camera's image encoder (dial_trl/policy/encoders.py); DIAL's backbone is a pretrained VLA (DIAL §4.1)."""
+
+    backend: str = option(
+        "tiny_cnn",
+        "'tiny_cnn' (a small CNN trained from scratch: the embedded benchmark's) or 'torchvision:<name>' (a "
+        "torchvision backbone such as torchvision:resnet18 or torchvision:efficientnet_b0, its last feature map "
+        "as tokens)",
+    )
+    weights: str = option(
+        "", "a local state-dict file of the torchvision backbone (nothing is downloaded); empty: random init"
+    )
+    mode: str = option(
+        "trainable",
+        "'trainable', 'frozen' (backbone fixed, in eval mode; projection and positions learn) or 'last_k'",
+        choices=ENCODER_MODES,
+    )
+    last_k: int = option(1, "backbone stages left trainable under --model.encoder.mode last_k", ge=1)
+    grid: int = option(4, "tokens per image: grid x grid", ge=1)
+
+    def check(self) -> list[str]:
+        try:
+            ImageEncoderSpec(**dataclasses.asdict(self))
+        except ValueError as err:
+            return [f"--model.encoder: {err}"]
+        return []
+
+
+@dataclasses.dataclass
 class ModelConfig:
     """Sized for 2 CPU cores; DIAL's backbone is a multi-billion-parameter VLA (DIAL §4.1)."""
 
@@ -95,6 +125,7 @@ class ModelConfig:
         "token (not in DIAL; adaln steers best, reports/notes/2026-12-17-intents-that-steer.md)",
         choices=CONDITIONINGS,
     )
+    encoder: EncoderConfig = group(EncoderConfig, "the image encoder of every camera")
 
     def check(self) -> list[str]:
         return (
@@ -267,6 +298,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     # Model, loss, optimizer (DIAL §3.1).
     model_config = {**dataclasses.asdict(cfg.model), "image_keys": list(cfg.data.image_keys)}
+    model_config["image_encoder"] = model_config.pop("encoder")  # dial_trl.policy.encoders.ImageEncoderSpec
     policy = make_policy(model_config, fit_normalizer(train))  # the statistics of what it trains on
     policy.set_precision(cfg.precision).set_kernels(cfg.kernels)
     loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))

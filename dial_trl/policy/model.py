@@ -27,6 +27,7 @@ from torch import nn
 
 from dial_trl import keys
 from dial_trl.intents import NUM_INTENTS
+from dial_trl.policy.encoders import ImageEncoderSpec, make_image_encoder
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.precision import autocast, check_precision
 
@@ -41,33 +42,9 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -
     return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
 
 
-class ImageTokenizer(nn.Module):
-    """Patchify (4 × 4, stride 4) then two strided convs → a 4 × 4 grid of tokens; any input size works (adaptive
-    pooling). Cheap on purpose: ~3 M multiply-adds per 64 × 64 image, so 2 CPU cores can train it."""
-
-    def __init__(self, dim: int, channels: Sequence[int] = (32, 64), grid: int = 4):
-        super().__init__()
-        c1, c2 = channels
-        self.net = nn.Sequential(
-            nn.Conv2d(3, c1, 4, stride=4),
-            nn.GroupNorm(8, c1),
-            nn.SiLU(),
-            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
-            nn.GroupNorm(8, c2),
-            nn.SiLU(),
-            nn.Conv2d(c2, dim, 3, stride=2, padding=1),
-            nn.AdaptiveAvgPool2d(grid),
-        )
-        self.pos = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
-
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        if image.dtype == torch.uint8:
-            image = image.float() / 255.0
-        return self.net(image).flatten(2).transpose(1, 2) + self.pos
-
-
 class SceneEncoder(nn.Module):
-    """Observation → prefix tokens [B, P, D] (P = 16 per image key + 2)."""
+    """Observation → prefix tokens [B, P, D] (P = grid² per image key + 2; grid 4 by default). Every camera gets its
+    own image encoder of ``image_encoder``'s kind (:mod:`dial_trl.policy.encoders`; default the small CNN)."""
 
     def __init__(
         self,
@@ -78,11 +55,13 @@ class SceneEncoder(nn.Module):
         depth: int = 2,
         heads: int = 4,
         dropout: float = 0.0,
+        image_encoder: ImageEncoderSpec | None = None,
     ):
         super().__init__()
         self.normalizer = normalizer
         self.image_keys = tuple(image_keys)
-        self.images = nn.ModuleDict({k.replace(".", "_"): ImageTokenizer(dim) for k in self.image_keys})
+        spec = image_encoder or ImageEncoderSpec()
+        self.images = nn.ModuleDict({k.replace(".", "_"): make_image_encoder(spec, dim) for k in self.image_keys})
         self.camera_embedding = nn.Parameter(torch.randn(max(len(self.image_keys), 1), dim) * 0.02)
         self.ego = nn.Sequential(nn.Linear(keys.PAST_STEPS * keys.STATE_DIM + 1, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.route = nn.Embedding(4, dim)
@@ -321,6 +300,7 @@ class FlowPolicy(nn.Module):
         dropout: float = 0.0,
         encoder: nn.Module | None = None,
         conditioning: str = RECIPE_CONDITIONING,
+        image_encoder: ImageEncoderSpec | None = None,
     ):
         super().__init__()
         self.normalizer = normalizer
@@ -329,7 +309,13 @@ class FlowPolicy(nn.Module):
             encoder
             if encoder is not None
             else SceneEncoder(
-                normalizer, image_keys=image_keys, dim=dim, depth=encoder_depth, heads=heads, dropout=dropout
+                normalizer,
+                image_keys=image_keys,
+                dim=dim,
+                depth=encoder_depth,
+                heads=heads,
+                dropout=dropout,
+                image_encoder=image_encoder,
             )
         )
         self.head = FlowHead(dim, head_depth, heads, dropout=dropout, conditioning=conditioning)

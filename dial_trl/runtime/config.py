@@ -286,7 +286,7 @@ def parse_config(
             config_class=cls, description=description, prog=prog, epilog=epilog + _presets_epilog(presets)
         ).parser
         values = {name: value for name, value, _ in leaves(shown)}
-        groups = {f.name for f in dataclasses.fields(cls) if f.name not in values}
+        groups = {name.rsplit(".", i)[0] for name in values for i in range(1, name.count(".") + 1)}
         actions = [*parser._actions, *(a for g in parser._action_groups for a in g._group_actions)]
         for action in actions:  # draccus shows the class defaults: show the preset's instead
             if action.dest in values:

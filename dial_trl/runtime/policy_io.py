@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from dial_trl.policy.encoders import ImageEncoderSpec
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
@@ -19,6 +20,7 @@ def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPol
         head_depth=model_config["head_depth"],
         heads=model_config["heads"],
         conditioning=model_config.get("conditioning", "additive"),  # checkpoints from before the option: additive
+        image_encoder=ImageEncoderSpec.from_dict(model_config.get("image_encoder")),  # before it: the small CNN
     )
 
 
