@@ -103,6 +103,7 @@ def grouped_advantages(
     group_dim: int = -1,
     group_key: NestedKey = keys.GROUP_ID,
     eps: float = ADVANTAGE_EPS,
+    *,
     group_size: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """DIAL eq. (3) for a batch: ``(advantages [td.batch_size], zero_spread [groups])``.
@@ -380,7 +381,7 @@ class MultiIntentGRPOLoss(LossModule):
                 self.group_dim,
                 self.tensor_keys.group_id,
                 self.advantage_eps,
-                self.group_size,
+                group_size=self.group_size,
             )
             zero = sample_zero_spread(td, zero, self.group_dim, self.tensor_keys.group_id)
         adv = adv.reshape(td.batch_size).detach()

@@ -110,7 +110,7 @@ def _trunk(model: nn.Module, name: str) -> nn.Sequential:
 class BackboneTokenizer(nn.Module):
     """A pretrained backbone's last feature map → ``grid × grid`` tokens of width ``dim`` (module doc)."""
 
-    def __init__(self, trunk: nn.Sequential, channels: int, dim: int, grid: int, mode: str, last_k: int):
+    def __init__(self, trunk: nn.Sequential, channels: int, dim: int, *, grid: int, mode: str, last_k: int):
         super().__init__()
         self.trunk = trunk
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -175,4 +175,4 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
     with torch.no_grad():
         channels = trunk.eval()(torch.zeros(1, 3, 64, 64)).shape[1]
     trunk.train()
-    return BackboneTokenizer(trunk, channels, dim, spec.grid, spec.mode, spec.last_k)
+    return BackboneTokenizer(trunk, channels, dim, grid=spec.grid, mode=spec.mode, last_k=spec.last_k)

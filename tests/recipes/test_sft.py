@@ -129,7 +129,7 @@ def test_resume_is_exact(tmp_path, smoke_benchmark, load_recipe):
     assert [s["resume"] for s in segments] == [False, True]
     assert all(
         s["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
-        and s["threads"] == 2
+        and s["threads"] == sft.SFTConfig().run.threads  # the default: OMP_NUM_THREADS or 2
         and s["torch"] == torch.__version__
         for s in segments
     )
