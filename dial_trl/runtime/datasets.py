@@ -43,6 +43,12 @@ def ensure_benchmark(
         print(f"[data] {path} not found: building the '{preset}' benchmark there (first use)")
         build_benchmark(path, PRESETS[preset])
     bench = load_benchmark(path, image_keys)
+    if damaged := damaged_files(path, bench.meta):
+        raise DatasetError(
+            f"{path}: {', '.join(damaged[:3])}{' …' if len(damaged) > 3 else ''} differ from what the build wrote "
+            "(edited, damaged or missing since; benchmark.json keeps every file's sha256): rebuild the data into a "
+            "new directory, or restore the files"
+        )
     if bench.meta.get("kind", "highway_env") == "highway_env":  # our simulator builds: their content version too
         from dial_trl.benchmark.build import BENCHMARK_VERSION
 
@@ -58,6 +64,31 @@ def ensure_benchmark(
             f"checkpoint's is {expect_hash}); point --data.dataset (SFT) or --init.dataset (GRPO) at the original data"
         )
     return bench
+
+
+_VERIFIED: dict[tuple[str, tuple], list[str]] = {}  # (build, every file's size and mtime) -> damaged files
+
+
+def damaged_files(path: str | Path, meta: dict[str, Any]) -> list[str]:
+    """The data files of the build at ``path`` whose sha256 differs from the one its ``benchmark.json`` recorded
+    (missing and extra files included); [] for an intact build or one from before the manifest. Each build is
+    hashed once per process while its files keep their size and modification time."""
+    files = meta.get("files")
+    if files is None:
+        return []
+    from dial_trl.benchmark.build import file_manifest
+
+    root = Path(path).resolve()
+    stamp = tuple(
+        (str(f.relative_to(root)), f.stat().st_size, f.stat().st_mtime_ns)
+        for f in sorted(root.rglob("*"))
+        if f.is_file() and f.name != "benchmark.json"
+    )
+    key = (str(root), stamp)
+    if key not in _VERIFIED:
+        found = file_manifest(root)
+        _VERIFIED[key] = sorted(n for n in {*files, *found} if files.get(n) != found.get(n))
+    return _VERIFIED[key]
 
 
 def sft_dataset(payload: dict[str, Any]) -> tuple[str, str]:

@@ -29,3 +29,19 @@ def test_a_missing_dataset_names_flags_the_recipes_have(tmp_path):
     flags = set(re.findall(r"--[a-z_.]+", str(err.value))) - {"--preset", "--out"}  # the build tool's
     options = {f"--{name}" for cls in (sft.SFTConfig, grpo_multi_intent.GRPOConfig) for name, _, _ in leaves(cls())}
     assert flags and flags <= options, flags - options
+
+
+def test_a_data_file_edited_after_the_build_is_named_at_load(tmp_path, smoke_benchmark):
+    """Loading checked only the config content hash: a pool parquet file edited after SFT trained GRPO on other
+    rewards (the per-file sha256 list in benchmark.json was never read at load)."""
+    import shutil
+
+    copy = tmp_path / "bench"
+    shutil.copytree(smoke_benchmark, copy)
+    ensure_benchmark(copy, build_missing=False)  # intact: loads
+    target = sorted((copy / "rfs_pool").rglob("*.parquet"))[0]
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    target.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=re.escape(str(target.relative_to(copy)))):
+        ensure_benchmark(copy, build_missing=False)
