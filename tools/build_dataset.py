@@ -39,7 +39,16 @@ def main() -> None:
     )
     p.add_argument("--properties", metavar="DIR", help="only measure and print the properties of a build")
     args = p.parse_args()
+    for flag, value, least in (
+        ("--train-sequences", args.train_sequences, 1),
+        ("--pool-sequences", args.pool_sequences, 2),  # a held-out split and an RL split
+        ("--workers", args.workers, 1),
+    ):
+        if value is not None and value < least:
+            p.error(f"{flag} {value}: must be at least {least}")
     if args.properties:
+        if not os.path.isfile(os.path.join(args.properties, "benchmark.json")):
+            p.error(f"--properties {args.properties} is not a benchmark build (no benchmark.json)")
         print(json.dumps(measure_properties(os.path.abspath(args.properties)), indent=1))
         return
     cfg = PRESETS[args.preset]

@@ -192,3 +192,34 @@ def test_long_tail_sequences_are_the_same_for_any_number_of_workers():
         assert a.style == b.style and a.raters == b.raters
         for fa, fb in zip(a.frames, b.frames, strict=True):
             assert all(np.array_equal(fa[k], fb[k]) for k in fa)
+
+
+@pytest.mark.parametrize(
+    "argv,what",
+    [
+        (["--train-sequences", "0"], "--train-sequences 0: must be at least 1"),
+        (["--train-sequences", "-5"], "--train-sequences -5: must be at least 1"),
+        (["--pool-sequences", "1"], "--pool-sequences 1: must be at least 2"),
+        (["--workers", "0"], "--workers 0: must be at least 1"),
+        (["--workers", "-1"], "--workers -1: must be at least 1"),
+        (["--properties", "."], "is not a benchmark build"),
+    ],
+)
+def test_build_tool_refuses_impossible_sizes_in_one_line(tmp_path, argv, what):
+    """`--train-sequences 0` went on to LeRobot, which tried the hub; `--workers 0`, `-1` and `--properties` on a
+    non-build ended in tracebacks."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, "tools/build_dataset.py", "--preset", "smoke", "--out", str(tmp_path / "b"), *argv],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert what in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "b").exists()
