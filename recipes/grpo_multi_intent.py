@@ -59,7 +59,9 @@ from dial_trl.splits import pool_held_out
 
 #: Settings a resume may change (with --run.resume_override NAME): none alters what an iteration computes (the LR
 #: is constant, so the total number of iterations only moves the end).
-RESUME_OVERRIDABLE = ("optim.iterations", "eval.every", *RUN_OPTION_FIELDS)
+#: init.*: a moved SFT checkpoint or dataset (the data's content hash is verified against the run's own on resume;
+#: the weights and the frozen reference come from the run's checkpoint)
+RESUME_OVERRIDABLE = ("optim.iterations", "eval.every", "init.sft_checkpoint", "init.dataset", *RUN_OPTION_FIELDS)
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "grpo"
 
 

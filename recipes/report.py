@@ -51,6 +51,8 @@ SINGLE = ("gt", "predicted", "top_rater", "random")
 #: Run fields a reused finished run may differ in besides its recipe's resume-overridable ones: they only name
 #: its directory (the report passes --run.dir itself).
 NAMING_FIELDS = ("run.dir", "run.exp_name")
+#: Resume-overridable fields a reused run may not differ in: where its data and starting checkpoint are.
+PATH_FIELDS = ("data.dataset", "init.sft_checkpoint", "init.dataset")
 
 
 @dataclasses.dataclass
@@ -161,7 +163,9 @@ def recipe_run(script: str, run_dir: Path, args: list[str]) -> tuple[RecipeRun, 
     cfg = parse_config(cls, args, presets_dir=presets)
     length = cfg.optim.steps if progress == "step" else cfg.optim.iterations
     done = lambda p: p[progress] >= length  # noqa: E731
-    same = settings_check(cls, cfg, (*overridable, *NAMING_FIELDS))
+    # a reused run must have trained on the data (and from the SFT checkpoint) asked for now, although a resume may
+    # follow them to a new place
+    same = settings_check(cls, cfg, (*(f for f in overridable if f not in PATH_FIELDS), *NAMING_FIELDS))
     return RecipeRun(script, run_dir, tuple(args), done, same), cfg
 
 

@@ -49,7 +49,8 @@ from dial_trl.splits import pool_held_out
 #: Settings a resume may change (with --run.resume_override NAME): they do not alter what the steps compute, except
 #: ``optim.steps``, which moves the end of the cosine schedule (the LR from the resume point on follows the new
 #: horizon).
-RESUME_OVERRIDABLE = ("optim.steps", "eval.every", *RUN_OPTION_FIELDS)
+#: data.dataset: a moved dataset (its content hash is verified against the checkpoint's on every resume)
+RESUME_OVERRIDABLE = ("optim.steps", "eval.every", "data.dataset", *RUN_OPTION_FIELDS)
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "sft"
 
 

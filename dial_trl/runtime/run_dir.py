@@ -32,7 +32,7 @@ CONFIG_FILE = "config.json"
 CONFIG_CHANGES_FILE = "config_changes.jsonl"
 #: Fields that never affect what a run computes: how it resumes, and the preset label (its values are compared).
 #: A dotted name (``run.resume``) matches by its last part.
-NEVER_COMPARED = frozenset({"resume", "resume_override", "preset"})
+NEVER_COMPARED = frozenset({"resume", "resume_override", "preset", "run.dir"})  # the directory resumed is the run
 
 
 class RunDirError(RuntimeError):

@@ -181,3 +181,19 @@ def test_a_fresh_run_never_writes_into_a_directory_holding_what_it_did_not_write
     for d in (tmp_path / "new", killed):
         _, lock = prepare_run_dir(d, resume=False)
         lock.release()
+
+
+def test_a_moved_run_directory_and_moved_data_resume(sft_run, tmp_path):
+    """A copied or moved run directory could not be resumed ("run.dir differs", not overridable), nor a run whose
+    dataset moved: the directory is the run, and the data is verified by its content hash."""
+    import shutil
+
+    sft, run, bench = sft_run
+    moved, data = tmp_path / "elsewhere" / "sft", tmp_path / "data-moved"
+    shutil.copytree(run, moved)
+    shutil.copytree(bench, data)
+    before = load_checkpoint(moved / "checkpoints" / "last.pt")["step"]
+    argv = smoke_sft_argv(data, moved, "--run.resume", "true", "--run.checkpoint_every", "10")
+    sft.main([*argv, "--optim.steps", str(before + 2), "--run.resume_override", "optim.steps", "data.dataset"])
+    assert load_checkpoint(moved / "checkpoints" / "last.pt")["step"] == before + 2
+    assert json.loads((moved / "config.json").read_text())["run"]["dir"] == str(moved)
