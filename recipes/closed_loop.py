@@ -23,11 +23,13 @@ set_wait_policy()  # before torch loads (dial_trl/runtime/threads.py)
 import dataclasses
 from pathlib import Path
 
+from dial_trl import keys
 from dial_trl.intents import INTENT_NAMES
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.closed_loop import POLICY_KINDS, PolicySpec, closed_loop_episodes
 from dial_trl.reproduce.closed_loop.results import policy_settings, run_closed_loop
 from dial_trl.runtime.config import config_dict, option, parse_config
+from dial_trl.runtime.policy_io import policy_from_checkpoint
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "closed_loop"
 VIDEO_FORMATS = ("gif", "mp4")
@@ -91,6 +93,14 @@ def default_name(cfg: ClosedLoopConfig) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     cfg: ClosedLoopConfig = parse_config(ClosedLoopConfig, argv, presets_dir=PRESETS_DIR, description=__doc__)
+    if cfg.checkpoint:  # a file that is no policy checkpoint, or one that reads cameras, fails here, not per episode
+        policy, _ = policy_from_checkpoint(cfg.checkpoint)
+        if tuple(policy.image_keys) != (keys.BEV,):
+            raise SystemExit(
+                f"[closed_loop] error: {cfg.checkpoint} reads {', '.join(policy.image_keys)}; the closed loop renders "
+                f"the bird's-eye view ({keys.BEV}) only, so it drives checkpoints trained on the embedded benchmark"
+            )
+        del policy
     spec = PolicySpec(
         "checkpoint" if cfg.checkpoint else cfg.policy,
         checkpoint=cfg.checkpoint,
@@ -117,6 +127,8 @@ def main(argv: list[str] | None = None) -> dict:
         reference_dir=cfg.reference_cache or None,
     )
     print((out / "closed_loop.md").read_text())
+    if summary["failed"] and summary["failed"] == summary["episodes"]:
+        raise SystemExit(f"[closed_loop] error: every episode failed (listed above and in {out}/closed_loop.json)")
     if summary["failed"]:
         print(f"{summary['failed']} of {summary['episodes']} episodes failed (listed above and in closed_loop.json)")
     print(f"written to {out}/")
@@ -124,4 +136,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from dial_trl.runtime.cli import run_cli
+
+    run_cli(main, "closed_loop")

@@ -517,4 +517,6 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    from dial_trl.runtime.cli import run_cli
+
+    run_cli(main, "grpo_multi_intent")

@@ -84,4 +84,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from dial_trl.runtime.cli import run_cli
+
+    run_cli(main, "main_job")

@@ -18,7 +18,6 @@ contradicting routing command overrides), with its per-intent fractions in the J
 from __future__ import annotations
 
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
-from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 
 set_wait_policy()
 
@@ -26,6 +25,8 @@ import argparse
 import functools
 import json
 from pathlib import Path
+
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT  # noqa: E402  (loads torch: after the wait policy)
 
 
 def summary(result, *extra: str) -> dict:
@@ -188,4 +189,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from dial_trl.runtime.cli import run_cli
+
+    run_cli(main, "adherence")

@@ -69,4 +69,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from dial_trl.runtime.cli import run_cli
+
+    run_cli(main, "build_dataset")

@@ -51,4 +51,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from dial_trl.runtime.cli import run_cli
+
+    run_cli(main, "premise")

@@ -70,6 +70,7 @@ class TrainingRun:
         self.bar: tqdm | None = None
         self.saved_at: int | None = None
         self._stop = False
+        self.created = False  # this segment made the run directory (a failure before start() removes it again)
 
     @classmethod
     def open(
@@ -90,6 +91,7 @@ class TrainingRun:
         configure_threads(cfg.run.threads)
         torch.manual_seed(cfg.seed)
         run_dir, lock, error = Path(cfg.run.dir or default_dir), None, None
+        created = not run_dir.exists()
         if dist.is_main:
             try:
                 run_dir, lock = prepare_run_dir(cfg.run.dir or default_dir, cfg.run.resume)
@@ -99,6 +101,7 @@ class TrainingRun:
         if error is not None:
             sys.exit(f"[{name}] error: {error}")
         run = cls(name, cfg, run_dir, lock, unit, dist=dist)
+        run.created = created and dist.is_main
         if cfg.run.resume:
             with run.validating():
                 run.payload = load_checkpoint(run.last_path)
@@ -110,7 +113,22 @@ class TrainingRun:
 
     def fail(self, err: BaseException | str) -> NoReturn:
         self.close()
+        self.remove_if_untouched()
         sys.exit(f"[{self.name}] error: {err}")
+
+    def remove_if_untouched(self) -> None:
+        """Remove the run directory this segment created when nothing was written into it yet (a failure during
+        validation leaves no empty run behind)."""
+        if not self.created or self.logger is not None:
+            return
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+        for d in (self.run_dir / CHECKPOINT_DIR, self.run_dir):
+            try:
+                d.rmdir()  # only ever an empty directory
+            except OSError:
+                return
 
     @contextlib.contextmanager
     def validating(self) -> Iterator[None]:

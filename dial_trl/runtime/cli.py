@@ -1,0 +1,67 @@
+"""One entry point for the errors a person can act on: every recipe and tool runs its ``main`` through
+:func:`run_cli`.
+
+An expected failure — bad input (a missing, empty or foreign file, a value out of range), a full disk, a read-only
+path, a failure the code already words as one line (``sys.exit("…")``) — ends with that one line on stderr and exit
+status 2; Ctrl-C before a training loop has its own handler ends with status 130. The traceback is shown with
+``--debug`` on the command line or ``DIAL_DEBUG=1`` in the environment. Anything else (a programming error) keeps
+its traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+#: Exit status of an expected failure (argparse's for bad usage) and of an interrupt (128 + SIGINT).
+EXIT_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+def debug_requested(argv: list[str] | None = None) -> bool:
+    """``--debug`` among the arguments (removed from ``sys.argv``) or ``DIAL_DEBUG`` set to a true value."""
+    argv = sys.argv if argv is None else argv
+    flag = "--debug" in argv
+    while "--debug" in argv:
+        argv.remove("--debug")
+    return flag or os.environ.get("DIAL_DEBUG", "").strip().lower() in ("1", "true", "yes")
+
+
+def one_line(err: BaseException) -> str:
+    """The error as one line: its message with whitespace folded, or its type when it has none."""
+    text = " ".join(str(err).split())
+    if isinstance(err, OSError) and err.filename is not None and str(err.filename) not in text:
+        text = f"{text}: {err.filename}"
+    return text or type(err).__name__
+
+
+def run_cli(main: Callable[[], Any], name: str) -> NoReturn:
+    """Run ``main`` and exit: 0 on success (or ``main``'s own status), 2 with one line on an expected failure, 130
+    on Ctrl-C (module doc)."""
+    debug = debug_requested()
+    from dial_trl.data import DatasetError
+    from dial_trl.runtime.checkpoint import CheckpointError
+    from dial_trl.runtime.config import ConfigError
+    from dial_trl.runtime.run_dir import RunDirError
+
+    expected = (DatasetError, CheckpointError, ConfigError, RunDirError, OSError, ValueError)
+    try:
+        status = main()
+    except SystemExit as done:
+        if isinstance(done.code, str):  # a failure the code worded itself
+            print(done.code, file=sys.stderr)
+            sys.exit(EXIT_ERROR)
+        raise
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"[{name}] interrupted", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+    except expected as err:
+        if debug:
+            raise
+        print(f"[{name}] error: {one_line(err)} (the traceback: --debug or DIAL_DEBUG=1)", file=sys.stderr)
+        sys.exit(EXIT_ERROR)
+    sys.exit(status if isinstance(status, int) else 0)

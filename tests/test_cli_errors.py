@@ -1,0 +1,65 @@
+"""Every recipe and tool ends an expected failure with one line on stderr and exit status 2, leaves nothing behind,
+and shows the traceback only with --debug or DIAL_DEBUG=1 (dial_trl/runtime/cli.py)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # a fresh interpreter per case (~10 s each on 2 idle cores)
+
+# {tmp}: the test's directory, holding one.pt (a 1-byte file), foreign/ (a folder of notes) and empty/
+CASES = [
+    (
+        "recipes/grpo_multi_intent.py --preset smoke --init.sft_checkpoint {tmp}/one.pt --run.dir {tmp}/run",
+        "one.pt is not a checkpoint",
+    ),
+    (
+        "recipes/grpo_multi_intent.py --preset smoke --init.sft_checkpoint {tmp}/missing.pt --run.dir {tmp}/run",
+        "missing.pt",
+    ),
+    ("recipes/sft.py --preset smoke --data.dataset {tmp}/foreign --run.dir {tmp}/run", "no benchmark at"),
+    (
+        "tools/write_submission.py --checkpoint {tmp}/one.pt --dataset {tmp}/foreign --out {tmp}/run.binproto "
+        "--account-name a --method-name b",
+        "one.pt is not a checkpoint",
+    ),
+    ("tools/adherence.py {tmp}/one.pt", "one.pt is not a checkpoint"),
+    ("recipes/closed_loop.py --checkpoint {tmp}/one.pt", "one.pt"),
+    ("tools/premise.py --intent {tmp}/one.pt --ordinary {tmp}/one.pt --cache {tmp}/run", "one.pt is not a checkpoint"),
+]
+
+
+@pytest.fixture
+def places(tmp_path):
+    (tmp_path / "one.pt").write_bytes(b"x")
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    return tmp_path
+
+
+def run(command: str, tmp: Path, **env: str) -> subprocess.CompletedProcess:
+    args = command.format(tmp=tmp).split()
+    environ = {k: v for k, v in os.environ.items() if k != "DIAL_DEBUG"} | {"WANDB_MODE": "disabled", **env}
+    return subprocess.run([sys.executable, *args], cwd=ROOT, env=environ, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize(
+    "command,what", CASES, ids=[c.split()[0].split("/")[-1] + f"-{i}" for i, (c, _) in enumerate(CASES)]
+)
+def test_an_expected_failure_is_one_line_exit_2_and_leaves_nothing(places, command, what):
+    before = sorted(p.relative_to(places) for p in places.rglob("*"))
+    done = run(command, places)
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr and len(lines) == 1 and what in lines[0], done.stderr[-2000:]
+    assert sorted(p.relative_to(places) for p in places.rglob("*")) == before  # nothing written, nothing left
+
+
+def test_the_traceback_is_behind_debug(places):
+    command = "tools/adherence.py {tmp}/one.pt"
+    assert "Traceback" in run(command + " --debug", places).stderr
+    assert "Traceback" in run(command, places, DIAL_DEBUG="1").stderr
