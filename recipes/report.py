@@ -364,6 +364,7 @@ def main(argv: list[str] | None = None) -> Path:
         adaptive=results.adaptive,
         sft_adaptive=results.sft_adaptive,
         premise=premise,
+        paired=cfg.paired,
         **closed,
     )
     report = write_report(inputs, out)

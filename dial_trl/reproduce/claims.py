@@ -17,9 +17,17 @@ from dial_trl.reproduce.ceiling import CURVE_LABELS, PerScene
 from dial_trl.reproduce.plots import mean_spread
 
 
-def seed_margin(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+def seed_margin(a: Sequence[float], b: Sequence[float], *, paired: bool = False) -> tuple[float, float]:
     """Difference of seed means ``mean(a) - mean(b)`` and its standard error ``sqrt(s_a²/n_a + s_b²/n_b)``
-    (sample variances; NaN with fewer than two seeds on either side)."""
+    (sample variances; NaN with fewer than two seeds on either side). ``paired``: seed i of ``a`` and of ``b``
+    started from the same SFT seed, so the standard error is that of the per-seed differences, ``s_d/√n``."""
+    if paired:
+        if len(a) != len(b):
+            raise ValueError(f"paired margins need as many seeds on both sides, got {len(a)} and {len(b)}")
+        d = [x - y for x, y in zip(a, b, strict=True)]
+        mu = sum(d) / len(d)
+        var = sum((x - mu) ** 2 for x in d) / (len(d) - 1) if len(d) > 1 else float("nan")
+        return mu, (var / len(d)) ** 0.5
 
     def mean_var(v: Sequence[float]) -> tuple[float, float]:
         mu = sum(v) / len(v)
@@ -29,7 +37,7 @@ def seed_margin(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
     return ma - mb, (va / len(a) + vb / len(b)) ** 0.5
 
 
-def multi_intent_claim(multi: Sequence[float], others: Mapping[str, Sequence[float]]) -> str:
+def multi_intent_claim(multi: Sequence[float], others: Mapping[str, Sequence[float]], *, paired: bool = False) -> str:
     """DIAL's Table 2 claim (multi-intent GRPO beats every single-intent recipe) checked with the seed noise.
 
     With one seed there is no spread to compare against, so the verdict is nominal and says so.
@@ -39,7 +47,7 @@ def multi_intent_claim(multi: Sequence[float], others: Mapping[str, Sequence[flo
         f"- *Multi-intent GRPO beats every single-intent recipe* (held-out peak, {len(multi)} seed"
         f"{'s' if len(multi) > 1 else ''}): multi {mean_spread(multi)} — "
     )
-    margins = {name: seed_margin(multi, v) for name, v in others.items()}
+    margins = {name: seed_margin(multi, v, paired=paired) for name, v in others.items()}
     if n < 2:
         closest = min(margins, key=lambda k: margins[k][0])
         d = margins[closest][0]
@@ -63,7 +71,8 @@ def multi_intent_claim(multi: Sequence[float], others: Mapping[str, Sequence[flo
         head
         + f"**{verdict}**: "
         + "; ".join(parts)
-        + " (margin ± its standard error over seeds; a margin counts beyond two standard errors)."
+        + f" (margin ± its standard error over {'paired ' if paired else ''}seeds; a margin counts beyond two "
+        "standard errors)."
     )
 
 
@@ -71,10 +80,11 @@ def multi_intent_claim(multi: Sequence[float], others: Mapping[str, Sequence[flo
 NO_INTENT_CURVES = ("uncond", "grpo_none")
 
 
-def intents_help_claim(multi: Sequence[float], none: Sequence[float]) -> str:
+def intents_help_claim(multi: Sequence[float], none: Sequence[float], *, paired: bool = False) -> str:
     """Does the intent help at all? Multi-intent GRPO (from the intent SFT model) against the plain Flow-GRPO
-    control (``none``: the same GRPO from ordinary SFT, NULL intent), held-out peaks over seeds."""
-    d, se = seed_margin(multi, none)
+    control (``none``: the same GRPO from ordinary SFT, NULL intent), held-out peaks over seeds (``paired``: seed i
+    of each started from SFT seed i of its model; the margin's standard error is the per-seed differences')."""
+    d, se = seed_margin(multi, none, paired=paired)
     head = (
         f"- *The intent helps* (multi-intent GRPO vs plain Flow-GRPO on ordinary SFT, held-out peak): multi "
         f"{mean_spread(multi)}, none {mean_spread(none)} — "
@@ -85,7 +95,8 @@ def intents_help_claim(multi: Sequence[float], none: Sequence[float]) -> str:
             "judge a margin by, so this is not a finding."
         )
     verdict = "holds" if d > 2 * se else "does not hold here" if d < -2 * se else "not shown here"
-    return head + f"**{verdict}** (margin {d:+.3f} ± {se:.3f} over seeds; it counts beyond two standard errors)."
+    over = "paired seeds" if paired else "seeds"
+    return head + f"**{verdict}** (margin {d:+.3f} ± {se:.3f} over {over}; it counts beyond two standard errors)."
 
 
 def _short(curve: str) -> str:

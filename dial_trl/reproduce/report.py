@@ -86,6 +86,8 @@ class ReportInputs:
     sft_adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
     #: DIAL's premise before any RL (:func:`dial_trl.reproduce.premise.measure_premise`), None when not measured
     premise: dict[str, Any] | None = None
+    #: GRPO seed i started from SFT seed i (of the intent and the ordinary model): claims use paired margins
+    paired: bool = False
 
     @property
     def logged(self) -> float:
@@ -492,13 +494,14 @@ def claims_section(inp: ReportInputs) -> list[str]:
         }
         if others:
             out.append(
-                multi_intent_claim(multi, others)
+                multi_intent_claim(multi, others, paired=inp.paired)
                 + " At the last iteration: "
                 + ", ".join(f"{k} {v}" for k, v in end.items())
                 + "."
             )
         if "none" in inp.runs:
-            out.append(intents_help_claim(multi, [peak(r)["peak"][HELD_OUT] for r in inp.runs["none"]]))
+            none = [peak(r)["peak"][HELD_OUT] for r in inp.runs["none"]]
+            out.append(intents_help_claim(multi, none, paired=inp.paired))
     return ["## The paper's claims, as measured here", "", *out, ""] if out else []
 
 

@@ -476,3 +476,16 @@ def test_premise_verdicts_and_table_read_each_target():
     assert "| P6 a non-logged feasible intent's best sample beats the best of 16 ordinary | 25.000 ± 14.142 %" in text
     assert "| 2 | +0.300 ± 0.200; +0.300 ± 0.400 | +0.500 ± 0.400; +0.300 ± 0.400 |" in text
     assert "| 1 | -1.000 ± 0.400; -1.000 ± 0.400 | – |" in text
+
+
+def test_paired_seed_margins_use_the_per_seed_differences():
+    from dial_trl.reproduce.claims import intents_help_claim, seed_margin
+
+    a, b = [8.30, 8.10, 8.50], [8.20, 8.00, 8.42]  # differences 0.10, 0.10, 0.08: mean 0.0933, sd 0.01155
+    d, se = seed_margin(a, b, paired=True)
+    assert d == pytest.approx(0.09333, abs=1e-4) and se == pytest.approx(0.011547 / 3**0.5, rel=1e-3)
+    assert seed_margin(a, b)[1] > 0.1  # unpaired: the seed-to-seed spread of the starts swamps the margin
+    assert "**holds** (margin +0.093 ± 0.007 over paired seeds" in intents_help_claim(a, b, paired=True)
+    assert "**not shown here**" in intents_help_claim(a, b)
+    with pytest.raises(ValueError, match="as many seeds"):
+        seed_margin(a, b[:2], paired=True)
