@@ -228,6 +228,33 @@ def _write_part(
     return table
 
 
+def _ours(path: Path, names: set[str]) -> list[str]:
+    """The entries of ``path`` the converter did not write (``names`` and ``part-*`` folders are its own)."""
+    if not path.exists():
+        return []
+    if not path.is_dir():
+        return [path.name]
+    return sorted(p.name for p in path.iterdir() if p.name not in names and not p.name.startswith("part-"))
+
+
+def _refuse_foreign_paths(out: Path, parts: Path) -> None:
+    """Refuse, before any work, an ``--out`` or ``<out>.tmp`` / ``<out>.parts`` holding what the converter did not
+    write (it removes and replaces those paths as it goes)."""
+    tmp = out.with_name(out.name + ".tmp")
+    checks = [
+        (out, set()),  # a finished dataset was refused above: anything here is someone else's
+        (parts, {"index.json"}),
+        (tmp, {"data", "meta", "videos", "images"}),  # a merge an interruption left
+    ]
+    for path, own in checks:
+        foreign = [n for n in _ours(path, own) if not (n.startswith(".") and ".tmp-" in n)]
+        if foreign:
+            raise FileExistsError(
+                f"{path} holds files the converter did not write ({', '.join(foreign[:5])}); it never removes or "
+                "writes over them: choose another --out, or move them away"
+            )
+
+
 def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertOptions) -> ConvertStats:
     """Convert shards into a LeRobot dataset at ``out`` (see module doc). Returns the counts."""
     from tqdm import tqdm
@@ -242,6 +269,7 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     if (out / "meta" / "info.json").exists():
         raise FileExistsError(f"{out} already holds a dataset; remove it or choose another --out")
     parts = out.with_name(out.name + ".parts")
+    _refuse_foreign_paths(out, parts)
     parts.mkdir(parents=True, exist_ok=True)
     index_file = parts / "index.json"
     stats = ConvertStats()
@@ -254,10 +282,10 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
             saved = None
         if isinstance(saved, dict) and saved.get("inputs") == key:
             index = saved["records"]
-        else:  # made from other inputs or options (or an older layout): its parts are not ours either
+        else:  # made from other inputs or options (or an older layout): start over, removing only our entries
             print(f"[convert] {parts} was made from other inputs or options; starting over")
-            shutil.rmtree(parts)
-            parts.mkdir(parents=True)
+            for p in parts.iterdir():
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
     if index is None:
         index = build_index(paths, options.verify_crc)
         tmp_index = index_file.with_name(f".index.json.tmp-{os.getpid()}")

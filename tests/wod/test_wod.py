@@ -237,3 +237,23 @@ def test_a_submission_never_replaces_a_file_unasked_nor_leaves_a_partial_one(tmp
     with pytest.raises(OSError):
         write_submission(fresh, names, traj, **meta)
     assert not fresh.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["sub.binproto"]
+
+
+def test_the_converter_never_touches_paths_it_did_not_create(shards, tmp_path):
+    """It deleted sibling folders <out>.tmp / <out>.parts holding a user's files, and with a non-empty foreign
+    --out it converted first, then failed with a traceback, leaving .tmp/.parts behind."""
+    opts = ConvertOptions("train", ("FRONT",), (24, 32), sequences_per_part=2)
+    for sibling in ("train.tmp", "train.parts"):
+        root = tmp_path / sibling.replace(".", "-")
+        (root / sibling).mkdir(parents=True)
+        (root / sibling / "notes.txt").write_text("mine")
+        with pytest.raises(FileExistsError, match="notes.txt"):
+            convert_wod_e2e(shards, root / "train", opts)
+        assert (root / sibling / "notes.txt").read_text() == "mine"
+        assert sorted(p.name for p in root.iterdir()) == [sibling]
+    foreign = tmp_path / "foreign"
+    (foreign / "train").mkdir(parents=True)
+    (foreign / "train" / "data.csv").write_text("1,2")
+    with pytest.raises(FileExistsError, match="data.csv"):
+        convert_wod_e2e(shards, foreign / "train", opts)
+    assert sorted(p.name for p in foreign.iterdir()) == ["train"]  # nothing converted, no .tmp / .parts left
