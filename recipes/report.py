@@ -51,6 +51,12 @@ SINGLE = ("gt", "predicted", "top_rater", "random")
 #: Run fields a reused finished run may differ in besides its recipe's resume-overridable ones: they only name
 #: its directory (the report passes --run.dir itself).
 NAMING_FIELDS = ("run.dir", "run.exp_name")
+#: Report titles by the benchmark preset the SFT runs trained on.
+BENCHMARK_NAMES = {
+    "default": "the embedded benchmark",
+    "smoke": "the smoke benchmark",
+    "longtail": "the long-tail benchmark",
+}
 #: Resume-overridable fields a reused run may not differ in: where its data and starting checkpoint are.
 PATH_FIELDS = ("data.dataset", "init.sft_checkpoint", "init.dataset")
 
@@ -365,6 +371,7 @@ def main(argv: list[str] | None = None) -> Path:
         sft_adaptive=results.sft_adaptive,
         premise=premise,
         paired=cfg.paired,
+        benchmark=BENCHMARK_NAMES.get(sft_cfg.data.dataset_preset, f"the {sft_cfg.data.dataset_preset} benchmark"),
         **closed,
     )
     report = write_report(inputs, out)

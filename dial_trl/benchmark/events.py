@@ -148,7 +148,9 @@ class Event:
                 self._fire(sim, self.vehicle)
         elif self.kind == "lead_brake" and self.vehicle is not None:
             if t < self._trigger_s:
-                self.vehicle.target_speed = float(ego.target_speed)  # at the ego's desired speed until it brakes
+                # at the ego's desired speed until it brakes (a policy-driven ego in the closed loop has no IDM
+                # target: its current speed)
+                self.vehicle.target_speed = float(getattr(ego, "target_speed", ego.speed))
                 return
             # whichever vehicle leads the ego now (the placed one, unless the ego changed lanes) brakes
             front, _ = ego.road.neighbour_vehicles(ego, ego.lane_index)

@@ -88,6 +88,8 @@ class ReportInputs:
     premise: dict[str, Any] | None = None
     #: GRPO seed i started from SFT seed i (of the intent and the ordinary model): claims use paired margins
     paired: bool = False
+    #: what the report ran on, for its title
+    benchmark: str = "the embedded benchmark"
 
     @property
     def logged(self) -> float:
@@ -115,7 +117,7 @@ def code_version(root: str | Path = ".") -> str:
 def header_section(inp: ReportInputs) -> list[str]:
     generated = inp.generated or time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     return [
-        f"# DIAL on the embedded benchmark — report `{inp.name}`",
+        f"# DIAL on {inp.benchmark} — report `{inp.name}`",
         "",
         f"Generated {generated} by `{inp.invocation}` at commit "
         f"`{inp.code_version}`. Held-out = the 100-sequence hash split (split_seed 43) of the RFS pool. "

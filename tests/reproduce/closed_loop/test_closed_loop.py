@@ -316,3 +316,11 @@ def test_default_closed_loop_episodes_drive_the_six_routine_scenarios_not_the_ra
     assert names == {"highway", "merge", "two_way", "intersection", "roundabout", "u_turn"}
     events = {e.scenario for e in closed_loop_episodes(1, ["lt_stalled", "lt_cut_in"])}
     assert events == {"lt_stalled", "lt_cut_in"}
+
+
+@pytest.mark.parametrize("scenario", ["lt_lead_brake", "lt_stalled", "lt_cut_in"])
+def test_a_policy_drives_each_rare_event_in_the_closed_loop(scenario):
+    """Once the policy took over (4 s), the lead-brake event read the ego's IDM target speed, which a tracked ego
+    has not: every lt_lead_brake episode failed with an AttributeError."""
+    out = run_episode(ConstantVelocity(), EpisodeSpec(scenario, EVAL_SEED_BASE + 1000))  # raised before
+    assert "error" not in out
