@@ -35,7 +35,7 @@ from dial_trl.reproduce.closed_loop_report import drive
 from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
 from dial_trl.reproduce.premise import measure_premise
 from dial_trl.reproduce.report import ReportInputs, code_version, write_report
-from dial_trl.reproduce.run_metrics import training_machines
+from dial_trl.reproduce.run_metrics import training_machines, training_seconds
 from dial_trl.reproduce.suite import evaluate_checkpoints
 from dial_trl.runtime.config import config_dict, option, parse_config, saved_config
 from dial_trl.runtime.metric_log import MetricLogger, read_metrics
@@ -371,6 +371,12 @@ def main(argv: list[str] | None = None) -> Path:
         sft_adaptive=results.sft_adaptive,
         premise=premise,
         paired=cfg.paired,
+        other_training_seconds={
+            sft_job(seed, kind): training_seconds(read_metrics(run.run_dir))
+            for seed, runs in pairs.items()
+            if seed
+            for kind, run in runs.items()
+        },
         benchmark=BENCHMARK_NAMES.get(sft_cfg.data.dataset_preset, f"the {sft_cfg.data.dataset_preset} benchmark"),
         **closed,
     )

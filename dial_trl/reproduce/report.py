@@ -90,6 +90,8 @@ class ReportInputs:
     paired: bool = False
     #: what the report ran on, for its title
     benchmark: str = "the embedded benchmark"
+    #: logged training seconds of runs shown nowhere else (a paired report's SFT seeds > 0), by wall-time job name
+    other_training_seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def logged(self) -> float:
@@ -571,6 +573,7 @@ def curves_and_gallery_section(inp: ReportInputs) -> list[str]:
 
 def commands_and_time_section(inp: ReportInputs) -> list[str]:
     recorded = {f"sft-{k}": training_seconds(rows) for k, rows in inp.sft_rows.items()}
+    recorded.update(inp.other_training_seconds)
     for name, jobs in inp.sft_ablation_jobs.items():
         for job, rows in zip(jobs, inp.sft_ablation.get(name, []), strict=True):
             recorded.setdefault(job, training_seconds(rows))
