@@ -176,6 +176,7 @@ def test_iterations_whose_groups_all_have_zero_spread_leave_the_weights_unchange
     assert [k for k in start if not torch.equal(start[k], end[k])] == []
 
 
+@pytest.mark.slow  # three / two in-process GRPO runs
 def test_a_sliding_one_step_window_trains_and_resumes_exactly(tmp_path, sft_checkpoint, load_recipe, capsys):
     """--sampler.window 1 --sampler.window_random true: the window's position is drawn from the collector's
     generator, so a resumed run draws the same windows (same weights as one uninterrupted run), and before the
@@ -201,6 +202,7 @@ def test_a_sliding_one_step_window_trains_and_resumes_exactly(tmp_path, sft_chec
     assert "replay check passed" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # three / two in-process GRPO runs
 def test_a_resume_refuses_data_other_than_its_own_checkpoints(tmp_path, sft_checkpoint, smoke_benchmark, load_recipe):
     """The SFT checkpoint retrained on other data since the GRPO run started: the resume compared the data only with
     the SFT checkpoint's hash, so it continued on the other data (rc 0, the GRPO checkpoint's hash changed)."""
