@@ -25,6 +25,21 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
+def protected_path(out: Path) -> str | None:
+    """Why ``out`` (resolved) must never be replaced or written into as a build or run directory (None when it
+    may): the working directory or one of its parents, a directory holding this package, the home directory, the
+    filesystem root."""
+    here = Path.cwd().resolve()
+    package = Path(__file__).resolve().parents[1]
+    if out == here or out in here.parents:
+        return "it is the working directory or one of its parents"
+    if out == package or out in package.parents:
+        return "it holds the dial_trl source tree"
+    if out == Path.home().resolve() or out == Path(out.anchor):
+        return "it is the home directory or the filesystem root"
+    return None
+
+
 def is_disk_full(err: BaseException) -> bool:
     """Whether ``err`` (or anything in its cause chain) is a full disk, however the library worded it."""
     import errno

@@ -53,7 +53,7 @@ from dial_trl.data import (
     features,
     lerobot_writer,
 )
-from dial_trl.files import is_disk_full
+from dial_trl.files import is_disk_full, protected_path
 
 BENCHMARK_VERSION = 3  # bump when simulation, frames or rater rules change (3: episodes independent of process history)
 FPS = 2  # the default build: one frame every 0.5 s (a build's own rate is BuildConfig.fps)
@@ -228,14 +228,16 @@ class BuildError(RuntimeError):
     """A build directory cannot be written safely (not ours, a protected place, or a full disk)."""
 
 
+def manifest_files(root: Path) -> list[Path]:
+    """The data files a build's manifest covers: every file under its datasets."""
+    return [
+        f for sub in (TRAIN_DIR, POOL_DIR, COUNTERFACTUAL_DIR) for f in sorted((root / sub).rglob("*")) if f.is_file()
+    ]
+
+
 def file_manifest(root: Path) -> dict[str, str]:
-    """sha256 of every file under the build's two datasets (relative path → digest)."""
-    out = {}
-    for sub in (TRAIN_DIR, POOL_DIR, COUNTERFACTUAL_DIR):
-        for f in sorted((root / sub).rglob("*")):
-            if f.is_file():
-                out[str(f.relative_to(root))] = hashlib.sha256(f.read_bytes()).hexdigest()
-    return out
+    """sha256 of every file under the build's datasets (relative path → digest)."""
+    return {str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest() for f in manifest_files(root)}
 
 
 def read_build_meta(out: Path) -> dict | None:
@@ -255,20 +257,6 @@ def build_is_intact(out: Path, meta: dict) -> bool:
     """Every file the build recorded is there with the same content (builds before the manifest: untested)."""
     files = meta.get("files")
     return files is None or file_manifest(out) == files
-
-
-def protected_path(out: Path) -> str | None:
-    """Why ``out`` must never be replaced (None when it may): the working directory or one of its parents, a
-    directory holding this package, the home directory, the filesystem root."""
-    here = Path.cwd().resolve()
-    package = Path(__file__).resolve().parents[2]
-    if out == here or out in here.parents:
-        return "it is the working directory or one of its parents"
-    if out == package or out in package.parents:
-        return "it holds the dial_trl source tree"
-    if out == Path.home().resolve() or out == Path(out.anchor):
-        return "it is the home directory or the filesystem root"
-    return None
 
 
 def remove_stale_build_dirs(out: Path) -> None:

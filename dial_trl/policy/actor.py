@@ -145,7 +145,8 @@ class IntentFlowActor(TensorDictModuleBase):
             if noise_window_start != "random" and not isinstance(noise_window_start, int):
                 raise ValueError(f"noise_window_start is a step index or 'random', got {noise_window_start!r}")
             start = 0 if noise_window_start == "random" else noise_window_start
-            window_mask(sampler, num_steps, noise_window, start)  # validates size and start
+            if window_mask(sampler, num_steps, noise_window, start) is None:  # validates; None: the whole path
+                noise_window, noise_window_start = None, 0  # so nothing is drawn for its position either
         self.noise_window, self.noise_window_start = noise_window, noise_window_start
         if sampler != "ode" and noise_level <= 0:
             raise ValueError("a stochastic sampler needs noise_level > 0 (use sampler='ode' for none)")

@@ -76,14 +76,10 @@ def damaged_files(path: str | Path, meta: dict[str, Any]) -> list[str]:
     files = meta.get("files")
     if files is None:
         return []
-    from dial_trl.benchmark.build import file_manifest
+    from dial_trl.benchmark.build import file_manifest, manifest_files
 
     root = Path(path).resolve()
-    stamp = tuple(
-        (str(f.relative_to(root)), f.stat().st_size, f.stat().st_mtime_ns)
-        for f in sorted(root.rglob("*"))
-        if f.is_file() and f.name != "benchmark.json"
-    )
+    stamp = tuple((str(f.relative_to(root)), (st := f.stat()).st_size, st.st_mtime_ns) for f in manifest_files(root))
     key = (str(root), stamp)
     if key not in _VERIFIED:
         found = file_manifest(root)

@@ -27,6 +27,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from dial_trl.files import protected_path
+
 LOCK_FILE = "run.lock"
 CONFIG_FILE = "config.json"
 CONFIG_CHANGES_FILE = "config_changes.jsonl"
@@ -248,12 +250,11 @@ def _refuse_foreign(run_dir: Path) -> None:
     """A fresh run's directory must be new, empty, or a run of this project killed before its first checkpoint:
     never the working directory or a checkout, never one holding checkpoints or files no run wrote."""
     where = run_dir.resolve()
-    cwd = Path.cwd().resolve()
-    if where == cwd or where in cwd.parents or (where / ".git").exists() or (where / "pyproject.toml").exists():
-        raise RunDirError(
-            f"--run.dir {run_dir} is the working directory, one of its parents or a checkout: give the run a "
-            "directory of its own, e.g. runs/<name>"
-        )
+    why = protected_path(where) or (
+        "it is a checkout" if (where / ".git").exists() or (where / "pyproject.toml").exists() else None
+    )
+    if why:
+        raise RunDirError(f"--run.dir {run_dir}: {why}; give the run a directory of its own, e.g. runs/<name>")
     if not run_dir.is_dir():
         return
     names = {p.name for p in run_dir.iterdir() if not (p.name.startswith(".") and ".tmp-" in p.name)}
