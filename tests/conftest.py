@@ -71,8 +71,10 @@ def read_wandb_records(path: Path) -> list:
 
 
 def history_rows(run_dir: Path) -> list[dict]:
+    """History rows of every offline run under ``run_dir/wandb`` (in folder order), or of one ``.wandb`` file."""
     rows = []
-    for f in sorted(run_dir.glob("wandb/offline-run-*/run-*.wandb")):
+    files = [run_dir] if run_dir.is_file() else sorted(run_dir.glob("wandb/offline-run-*/run-*.wandb"))
+    for f in files:
         for rec in read_wandb_records(f):
             if rec.WhichOneof("record_type") == "history":
                 rows.append({(i.key or "/".join(i.nested_key)): json.loads(i.value_json) for i in rec.history.item})
@@ -81,7 +83,8 @@ def history_rows(run_dir: Path) -> list[dict]:
 
 @pytest.fixture(scope="session")
 def wandb_history():
-    """``history_rows(run_dir)``: the history rows of every offline W&B run under ``run_dir/wandb``."""
+    """``history_rows(run_dir)``: the history rows of every offline W&B run under ``run_dir/wandb`` (or of one
+    ``run-*.wandb`` file)."""
     return history_rows
 
 

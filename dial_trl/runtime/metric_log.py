@@ -22,9 +22,16 @@ class MetricLogger:
 
     W&B runs offline unless ``WANDB_MODE`` says otherwise (``online`` is honoured; ``disabled`` or
     ``use_wandb=False`` turns it off). All metrics of one :meth:`log` call go to W&B in one committed row, so the
-    synced history has every step (torchrl's ``log_scalar`` does not commit, which left one row per run). The run
-    id is kept in ``<run_dir>/wandb_id``, so a resumed run continues the same W&B run; :meth:`close` writes a
-    final summary.
+    synced history has every step (torchrl's ``log_scalar`` does not commit, which left one row per run), and
+    W&B's own step axis ``_step`` is the run's step, not a per-process counter.
+
+    Resuming: the run id is kept in ``<run_dir>/wandb_id``, so every segment of a resumed run writes the same W&B
+    run, its ``_step`` continuing from the checkpoint (``resumed_at``, recorded in the run's config as
+    ``resumed_at_step``). Offline, W&B writes each segment to its own ``wandb/offline-run-<time>-<id>`` folder
+    and marks none of them resumed (that flag is the server's answer); ``wandb sync <run_dir>/wandb/offline-run-*``
+    uploads them in order into one run (``resume="allow"``). Rows a killed segment logged after its last
+    checkpoint are logged again by the resumed one with the same values (resumes are bit-exact); W&B keeps the
+    first. :meth:`close` writes a final summary.
     """
 
     def __init__(
@@ -38,6 +45,7 @@ class MetricLogger:
         entity: str = "",
         group: str = "",
         tags: tuple[str, ...] = (),
+        resumed_at: int | None = None,
     ):
         self.path = run_dir / "metrics.jsonl"
         self.wandb = None
@@ -66,6 +74,8 @@ class MetricLogger:
                 id=id_file.read_text().strip(),
                 **extra,
             )
+            if resumed_at is not None:
+                self.wandb.experiment.config.update({"resumed_at_step": int(resumed_at)}, allow_val_change=True)
         self.t0 = time.time()
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
@@ -73,7 +83,8 @@ class MetricLogger:
         with self.path.open("a") as f:
             f.write(json.dumps({"step": step, "time_s": round(time.time() - self.t0, 2), **values}) + "\n")
         if self.wandb is not None:
-            self.wandb.log_metrics(values, step=step)  # one row, committed
+            # W&B's step is ours (override_global_step), so a resumed segment continues the run's _step axis
+            self.wandb.log_metrics(values, step=step, override_global_step=True)
 
     def log_images(self, step: int, images: dict[str, str | Path], captions: dict[str, str] | None = None) -> None:
         """Log image files (figures, galleries) to W&B in one committed row; ``metrics.jsonl`` gets a row naming

@@ -154,7 +154,13 @@ class TrainingRun:
         truncate_metrics(self.run_dir, at if self.payload is not None else -1)  # a fresh start drops killed rows
         if self.payload is not None:
             print(f"[{self.name}] resumed {self.last_path} at {self.unit} {at}")
-        self.logger = MetricLogger(self.run_dir, cfg.run.exp_name, config_dict(cfg), **cfg.run.logger_kwargs())
+        self.logger = MetricLogger(
+            self.run_dir,
+            cfg.run.exp_name,
+            config_dict(cfg),
+            resumed_at=at if self.payload is not None else None,
+            **cfg.run.logger_kwargs(),
+        )
         signal.signal(signal.SIGINT, self._request_stop)  # finish the step, then checkpoint and exit
         self.bar = tqdm(total=total, initial=at, desc=desc, unit=self.unit, dynamic_ncols=True, mininterval=2.0)
         return self.logger

@@ -39,9 +39,45 @@ def test_offline_history_has_every_logged_step(tmp_path, wandb_history, wandb_re
     ]
     assert flow, f"no history rows with losses/flow; rows {rows}; files {files}; records {kinds}"
     assert [r["losses/flow"] for r in flow] == pytest.approx([1.0 / s for s in range(1, 8)])
-    assert [r["losses/step"] for r in flow] == list(range(1, 8))
-    assert any(r.get("eval/rfs") == 8.5 for r in rows)
+    assert [r["_step"] for r in flow] == list(range(1, 8))  # W&B's step axis is the run's step
+    assert [r.get("eval/rfs") for r in flow] == [None] * 6 + [8.5]  # a second log at step 7 joins its row
     assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 8
+
+
+def test_a_resumed_run_continues_the_same_wandb_run_and_its_step_axis(tmp_path, wandb_history, wandb_records):
+    """Each resume was a new W&B run history whose ``_step`` restarted at 0. Two segments in fresh interpreters,
+    as a killed and a resumed recipe: the second resumes at step 3 (the first had logged to 5 before the kill)."""
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from dial_trl.runtime.metric_log import MetricLogger\n"
+        "first, last = int(sys.argv[2]), int(sys.argv[3])\n"
+        "log = MetricLogger(Path(sys.argv[1]), 't', {'lr': 1e-3}, use_wandb=True,\n"
+        "                   resumed_at=None if first == 1 else first - 1)\n"
+        "for step in range(first, last + 1):\n"
+        "    log.log(step, {'losses/flow': 10.0 * step})\n"
+        "log.close()\n"
+    )
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    for first, last in ((1, 5), (4, 6)):
+        argv = [sys.executable, "-c", script, str(tmp_path), str(first), str(last)]
+        done = subprocess.run(argv, capture_output=True, text=True, env=env)
+        assert done.returncode == 0, done.stderr[-2000:]
+    segments = sorted(tmp_path.glob("wandb/offline-run-*/run-*.wandb"))
+    assert len(segments) == 2
+    runs = [[r.run for r in wandb_records(f) if r.WhichOneof("record_type") == "run"] for f in segments]
+    ids = {run.run_id for segment in runs for run in segment}
+    assert ids == {(tmp_path / "wandb_id").read_text().strip()}  # one W&B run
+    rows = [[r for r in wandb_history(f) if "losses/flow" in r] for f in segments]  # per segment, in file order
+    assert [[r["_step"] for r in segment] for segment in rows] == [[1, 2, 3, 4, 5], [4, 5, 6]]
+    assert {r["_step"]: r["losses/flow"] for segment in rows for r in segment} == {s: 10.0 * s for s in range(1, 7)}
+
+    def config_updates(path):
+        records = [r for r in wandb_records(path) if r.WhichOneof("record_type") == "config"]
+        return {item.key: json.loads(item.value_json) for r in records for item in r.config.update}
+
+    assert config_updates(segments[1]).get("resumed_at_step") == 3
+    assert "resumed_at_step" not in config_updates(segments[0])
 
 
 def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch):
