@@ -40,6 +40,10 @@ from dial_trl.reproduce.suite import evaluate_checkpoints
 from dial_trl.runtime.config import config_dict, option, parse_config, saved_config
 from dial_trl.runtime.metric_log import MetricLogger, read_metrics
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
+
+# The recipes run from a checkout and are not installed with dial_trl: the checkout's root makes the other
+# recipes' configs importable as `recipes.<name>` when this file runs as a script.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from recipes.grpo_multi_intent import PRESETS_DIR as GRPO_PRESETS
 from recipes.grpo_multi_intent import RESUME_OVERRIDABLE as GRPO_OVERRIDABLE
 from recipes.grpo_multi_intent import GRPOConfig
