@@ -133,6 +133,7 @@ def test_every_imported_package_is_declared_and_extras_load_only_when_used(wheel
     assert unused == {"pandas"}, unused
 
 
+@pytest.mark.slow
 def test_the_wheel_installs_into_a_fresh_environment_beside_the_stack_and_imports(wheel, tmp_path):
     env = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(env)], check=True)

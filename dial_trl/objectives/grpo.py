@@ -32,6 +32,15 @@ Where the groups are (the traps of composing with plain TorchRL, each an error r
 * a flat batch ``[M]`` (a replay-buffer minibatch) must carry an ``advantage`` entry — computed before the data
   entered the buffer, e.g. by :class:`GroupAdvantage` as the buffer's transform — or ``group_id`` s to regroup
   by; otherwise advantages would be normalised across unrelated scenes, and the loss refuses it.
+
+Why not the maintained pieces. torchrl's ``ClipPPOLoss`` computes the clipped term of eq. (5) from the same
+``sample_log_prob`` and ``advantage`` entries, and works with :class:`GroupAdvantage` (tested), but it has no
+penalty against a *frozen* reference on the replayed path log-prob (its KL options are to the previous policy or
+an entropy bonus, and a flow path has no closed-form entropy), no zero-spread filtering, and it would replay the
+path once more for the reference. torchrl's ``MCAdvantage`` (LLM GRPO) groups by a string prompt, normalises with
+the sample std (eq. (3) uses the population std over the K proposals) and keeps incomplete groups in memory
+queues that a checkpoint does not hold, so an interrupted run would lose or mix them; :class:`GroupAdvantage`
+takes whole groups only.
 """
 
 from __future__ import annotations

@@ -10,6 +10,12 @@ Ratios are results too (unit ``"x"``), always against a baseline measured in the
 to be compared with one taken on another machine or day. ``tools/bench_all.py`` runs every benchmark in a fresh
 process, writes the records and prints :func:`results_table`; :func:`replace_block` puts that table into the
 README between ``<!-- bench:begin -->`` and ``<!-- bench:end -->``.
+
+Timing: the benchmarks time whole pipeline steps (a GRPO iteration, a rollout of K scenes: 0.1–10 s) a few times,
+after a warm-up, interleaving the variants compared so that noise from shared cores falls on all of them alike.
+``torch.utils.benchmark.Timer`` is built for microbenchmarks repeated many times and runs them at its own
+``num_threads`` (1 by default), not at the thread count the recipes use; ``tools/bench_device.py`` synchronises
+the device before and after each timed stretch of calls itself.
 """
 
 from __future__ import annotations

@@ -71,7 +71,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def rng_state(generators: dict[str, torch.Generator] | None = None) -> dict[str, Any]:
-    """Every RNG's state as weights-only-loadable data; ``generators`` are named ``torch.Generator`` s."""
+    """Every RNG's state as weights-only-loadable data; ``generators`` are named ``torch.Generator`` s.
+
+    LeRobot's ``lerobot.utils.random_utils.serialize_rng_state`` covers the same global states (Python, NumPy,
+    torch, CUDA) as a flat dict for a safetensors file; the recipes also restore named generators (the sampler's
+    and the minibatch order's), in the one weights-only checkpoint file, so this keeps its own layout."""
     version, internal, gauss = random.getstate()
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     return {

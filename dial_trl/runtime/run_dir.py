@@ -13,6 +13,12 @@ A run directory holds ``config.json`` (the resolved config of the latest segment
   ``config.json`` is written (atomically) only after that.
 * **Nothing half-written.** :func:`atomic_write_text` (temporary file + ``os.replace``) for config and metrics;
   temporary files left by a killed writer (``.NAME.tmp-PID``) are removed when the next writer takes the lock.
+
+Why not ``filelock``: its ``FileLock`` (``flock``) is released when the holder dies, but says nothing about who
+holds it, and its ``SoftFileLock`` leaves a killed holder's lock for ever. A run directory needs both a message
+naming the holder (pid, host, start time) and a stale lock taken over after SIGKILL, and refuses to break a lock
+held from another host on a shared file system; a dataset build, where no holder needs naming, uses ``flock``
+directly (:func:`dial_trl.benchmark.build.build_lock`).
 """
 
 from __future__ import annotations

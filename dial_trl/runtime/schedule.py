@@ -1,4 +1,8 @@
-"""Learning-rate schedules of the recipes."""
+"""Learning-rate schedules of the recipes.
+
+LeRobot's schedulers (``lerobot.optim.schedulers``) are built from its own training configs and saved beside a
+checkpoint directory; the recipes need one multiplier function of the step for ``torch.optim.lr_scheduler.LambdaLR``,
+whose state is then part of the one checkpoint file."""
 
 from __future__ import annotations
 
