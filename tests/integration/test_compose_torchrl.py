@@ -157,3 +157,169 @@ def test_refresh_reference_copies_the_current_weights():
     now = TensorDict.from_module(loss_fn.actor_network).data
     assert (loss_fn.reference_params.data == now).all()
     assert not (before.data == now).all()
+
+
+# --- Each trap a TorchRL user met when composing the pieces: now the right result or a one-line error ------------
+
+
+def floor_reward(pred, raters, scores, init_speed, rater_mask=None):
+    return torch.full(pred.shape[:2], 4.0)  # every sample on the RFS floor: every group has zero spread
+
+
+def first_scene_on_the_floor(pred, raters, scores, init_speed, rater_mask=None):
+    r = -pred[..., -1, :].norm(dim=-1)  # graded by the endpoint's distance
+    r[0] = 4.0
+    return r
+
+
+def one_nan_reward(pred, raters, scores, init_speed, rater_mask=None):
+    r = -pred[..., -1, :].norm(dim=-1)
+    r[1, 2] = float("nan")
+    return r
+
+
+def collect(reward_fn, actor, frames: int = G * K) -> TensorDict:
+    env = SceneBanditEnv(scenes(), G, K, reward_fn)
+    collector = Collector(
+        env, actor, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    return batch
+
+
+def test_trap_a_collector_time_dimension_is_refused_not_taken_for_the_groups():
+    torch.manual_seed(0)
+    batch = collect(make_reward_fn("main", floor=False), gaussian_actor("independent"), frames=2 * G * K)
+    assert batch.batch_size == torch.Size([G, K, 2])  # two env steps of G scenes x K
+    with pytest.raises(ValueError, match="time steps"):
+        MultiIntentGRPOLoss(gaussian_actor("independent"))(batch)
+    rb = ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage())
+    with pytest.raises(ValueError, match="time steps"):
+        rb.extend(batch)
+
+
+def test_trap_equal_rewards_move_no_parameter_through_adam():
+    torch.manual_seed(0)
+    actor = gaussian_actor("independent")
+    loss_fn = MultiIntentGRPOLoss(actor)
+    optim = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    start = {k: v.detach().clone() for k, v in actor.named_parameters()}
+    for _ in range(2):
+        out = loss_fn(collect(floor_reward, actor))
+        assert float(out["zero_spread_fraction"]) == 1.0
+        optim.zero_grad()
+        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        optim.step()
+    assert [k for k, v in actor.named_parameters() if not torch.equal(v, start[k])] == []
+
+
+def whole_trajectory_normal(loc: torch.Tensor, scale: torch.Tensor) -> torch.distributions.Distribution:
+    """One log-prob per trajectory (20 waypoints x 2 coordinates as one event), as ClipPPOLoss reads it."""
+    return torch.distributions.Independent(Normal(loc, scale), 2)
+
+
+def test_trap_clip_ppo_loss_reads_group_advantages_per_sample():
+    """GroupAdvantage once wrote [M] advantages that ClipPPOLoss broadcast against its [M, 1] log-prob ratio."""
+    from torchrl.objectives import ClipPPOLoss
+
+    torch.manual_seed(0)
+    module = TensorDictModule(GaussianTrajectory(), in_keys=[keys.STATE, keys.INIT_SPEED], out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(
+        module, in_keys=["loc", "scale"], distribution_class=whole_trajectory_normal, return_log_prob=True
+    )
+    batch = collect(make_reward_fn("main", floor=False), actor)
+    rb = ReplayBuffer(storage=LazyTensorStorage(64), batch_size=G * K, transform=GroupAdvantage())
+    rb.extend(batch)
+    mb = rb[:]  # every stored sample, flat
+    assert mb[keys.ADVANTAGE].shape == (G * K, 1)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.003 * torch.randn_like(p))  # ratios away from 1
+    log_prob_key = actor.log_prob_keys[0]
+    ppo = ClipPPOLoss(actor, critic_network=None, entropy_bonus=False, clip_epsilon=0.2, normalize_advantage=False)
+    ppo.set_keys(sample_log_prob=log_prob_key)
+    # by hand: -mean(min(rho A, clip(rho) A)) over the samples, with A from eq. (3) within each scene
+    with torch.no_grad():
+        rho = (actor.get_dist(mb).log_prob(mb[keys.ACTION]) - mb[log_prob_key]).exp()
+    r, gid = mb["next", keys.REWARD].reshape(-1), mb[keys.GROUP_ID].reshape(-1)
+    adv = torch.stack(
+        [(r[i] - r[gid == gid[i]].mean()) / (r[gid == gid[i]].std(unbiased=False) + 1e-6) for i in range(len(r))]
+    )
+    assert rho.std() > 1e-3  # the ratios do differ
+    expected = -torch.minimum(rho * adv, rho.clamp(0.8, 1.2) * adv).mean()
+    assert float(ppo(mb.clone())["loss_objective"]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
+    ours = MultiIntentGRPOLoss(actor, kl_coef=0.0)
+    assert float(ours(mb.clone())["loss_objective"]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
+
+
+def test_trap_a_10_hz_trajectory_is_refused_by_the_reward():
+    pred = torch.zeros(2, 4, 50, 2)  # 5 s at 10 Hz instead of WOD-E2E's 4 Hz
+    raters = torch.zeros(2, 3, 50, 2)
+    with pytest.raises(ValueError, match="20 waypoints"):
+        make_reward_fn("main", floor=False)(pred, raters, torch.tensor([[9.0, 5.0, 1.0]] * 2), torch.ones(2))
+
+
+def test_trap_a_nan_reward_is_refused_naming_its_group():
+    torch.manual_seed(0)
+    batch = collect(one_nan_reward, gaussian_actor("independent"))
+    with pytest.raises(ValueError, match="non-finite reward.*group"):
+        MultiIntentGRPOLoss(gaussian_actor("independent"))(batch)
+    with pytest.raises(ValueError, match="non-finite reward"):
+        ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage()).extend(batch)
+
+
+def test_trap_half_a_group_from_a_plain_buffer_is_refused():
+    torch.manual_seed(0)
+    batch = collect(make_reward_fn("main", floor=False), gaussian_actor("independent"))
+    rb = ReplayBuffer(storage=LazyTensorStorage(64), sampler=SamplerWithoutReplacement(), batch_size=K // 2)
+    rb.extend(batch.reshape(-1))  # flat, with group ids, no advantages
+    mb = rb.sample()
+    with pytest.raises(ValueError, match="group_size"):
+        MultiIntentGRPOLoss(gaussian_actor("independent"))(mb)
+    with pytest.raises(ValueError, match="whole groups"):
+        MultiIntentGRPOLoss(gaussian_actor("independent"), group_size=K)(mb)
+
+
+def test_trap_zero_spread_fraction_reads_the_same_from_the_buffer():
+    torch.manual_seed(0)
+    actor = gaussian_actor("independent")
+    batch = collect(first_scene_on_the_floor, actor)
+    loss_fn = MultiIntentGRPOLoss(actor)
+    assert float(loss_fn(batch)["zero_spread_fraction"]) == pytest.approx(1 / G)
+    rb = ReplayBuffer(storage=LazyTensorStorage(64), batch_size=G * K, transform=GroupAdvantage())
+    rb.extend(batch)
+    assert float(loss_fn(rb[:])["zero_spread_fraction"]) == pytest.approx(1 / G)  # the stored samples, flat
+
+
+def test_trap_weights_loaded_after_the_loss_was_built_are_named():
+    torch.manual_seed(0)
+    actor = gaussian_actor("independent")
+    loss_fn = MultiIntentGRPOLoss(actor)
+    trained = gaussian_actor("independent")  # e.g. an SFT checkpoint loaded after building the loss
+    actor.load_state_dict(trained.state_dict())
+    with pytest.warns(UserWarning, match="refresh_reference"):
+        loss_fn(collect(make_reward_fn("main", floor=False), actor))
+    loss_fn.refresh_reference()
+    assert float(loss_fn(collect(make_reward_fn("main", floor=False), actor))["kl_ref"]) == 0.0
+
+
+def test_trap_keys_and_hyperparameters_are_checked_where_they_are_given():
+    module = TensorDictModule(GaussianTrajectory(), in_keys=[keys.STATE, keys.INIT_SPEED], out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        distribution_class=IndependentNormal,
+        return_log_prob=True,
+        log_prob_key="plan_log_prob",
+    )
+    assert MultiIntentGRPOLoss(actor).tensor_keys.sample_log_prob == "plan_log_prob"
+    for bad in (-0.2, 1.5, (0.1, 0.2, 0.3)):
+        with pytest.raises(ValueError, match="clip_epsilon"):
+            MultiIntentGRPOLoss(actor, clip_epsilon=bad)
+    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive")
+    flow = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3)
+    td = SceneBanditEnv(scenes(), 1, 2, floor_reward).reset()
+    td[keys.INTENT] = torch.tensor([[0, 9]])
+    with torch.no_grad(), pytest.raises(ValueError, match="intent 9"):
+        flow(td)
