@@ -41,6 +41,27 @@ SEQUENCES_FILE = "dial_sequences.json"
 BUILD_HINT = "build it with: python tools/build_dataset.py --preset default --out {path}"
 
 
+def read_sequences(path: Path) -> list[dict]:
+    """The rows of ``meta/dial_sequences.json``: ``[{"episode_index": int, "sequence_id": str}, ...]``; a file that
+    is not such a list is a :class:`DatasetError` naming it."""
+    try:
+        rows = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{path} is not readable JSON ({' '.join(str(err).split())}); rebuild the dataset") from None
+    ok = isinstance(rows, list) and all(
+        isinstance(r, dict)
+        and isinstance(r.get("episode_index"), int)
+        and not isinstance(r.get("episode_index"), bool)
+        and isinstance(r.get("sequence_id"), str)
+        for r in rows
+    )
+    if not ok:
+        raise DatasetError(
+            f'{path} must be a list of {{"episode_index": <int>, "sequence_id": <str>}} rows; rebuild the dataset'
+        )
+    return rows
+
+
 def episode_stats_any_length(episode_data: dict, features: dict, quantile_list: list[float] | None = None) -> dict:
     """LeRobot's ``compute_episode_stats``, with 1-frame episodes of multi-dimensional features reduced like
     longer ones.
@@ -332,7 +353,7 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
             else torch.ones_like(out[keys.RATER_SCORES], dtype=torch.bool)
         )
     if seq_file.exists():
-        seqs = json.loads(seq_file.read_text())
+        seqs = read_sequences(seq_file)
     else:  # a plain LeRobot dataset with our features: one sequence per episode, named after it
         seqs = [
             {"episode_index": e, "sequence_id": f"episode_{e:06d}"}

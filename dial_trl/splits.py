@@ -66,3 +66,18 @@ def pool_held_out(bench: Benchmark) -> torch.Tensor:
     n_held = held_out_count(len(set(ids)))
     mask = dict(zip(bench.pool.sequence_ids, held_out_mask(bench.pool.sequence_ids, n_held), strict=True))
     return torch.tensor([mask[s] for s in ids])
+
+
+def rl_split(bench: Benchmark) -> torch.Tensor:
+    """:func:`pool_held_out` for GRPO, which needs scenes on both sides: a pool of one sequence (all held out) is a
+    :class:`~dial_trl.data.DatasetError` naming the build, not an environment over no scenes."""
+    held = pool_held_out(bench)
+    if bool(held.all()) or not bool(held.any()):
+        from dial_trl.data import DatasetError
+
+        n = len(bench.pool.sequence_ids)
+        raise DatasetError(
+            f"the RFS pool of {bench.root} holds {n} sequence(s): GRPO needs at least 2, one held out and one to "
+            "train on (build or convert a larger pool)"
+        )
+    return held

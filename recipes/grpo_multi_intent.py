@@ -55,7 +55,7 @@ from dial_trl.runtime.distributed import Distributed, init_distributed, shutdown
 from dial_trl.runtime.policy_io import load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
-from dial_trl.splits import pool_held_out
+from dial_trl.splits import rl_split
 
 #: Settings a resume may change (with --run.resume_override NAME): none alters what an iteration computes (the LR
 #: is constant, so the total number of iterations only moves the end).
@@ -331,7 +331,8 @@ def main(argv: list[str] | None = None) -> Path:
             "[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline); the plain "
             "Flow-GRPO control on it is --groups.strategy none"
         )
-    pool, held = bench.pool.frames, pool_held_out(bench)
+    with run.validating():
+        pool, held = bench.pool.frames, rl_split(bench)  # scenes on both sides of the split
 
     # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer.
     c, s = cfg.groups.layout()

@@ -300,7 +300,8 @@ def main(argv: list[str] | None = None) -> Path:
     # Model, loss, optimizer (DIAL §3.1).
     model_config = {**dataclasses.asdict(cfg.model), "image_keys": list(cfg.data.image_keys)}
     model_config["image_encoder"] = model_config.pop("encoder")  # dial_trl.policy.encoders.ImageEncoderSpec
-    policy = make_policy(model_config, fit_normalizer(train))  # the statistics of what it trains on
+    with run.validating():  # a model too large for this machine is one line, before anything is written
+        policy = make_policy(model_config, fit_normalizer(train))  # the statistics of what it trains on
     policy.set_precision(cfg.precision).set_kernels(cfg.kernels)
     loss_fn = FlowMatchingLoss(policy, **dataclasses.asdict(cfg.loss))
     policy.to(dist.device)

@@ -30,6 +30,10 @@ CASES = [
     ("tools/adherence.py {tmp}/one.pt", "one.pt is not a checkpoint"),
     ("recipes/closed_loop.py --checkpoint {tmp}/one.pt", "one.pt"),
     ("tools/premise.py --intent {tmp}/one.pt --ordinary {tmp}/one.pt --cache {tmp}/run", "one.pt is not a checkpoint"),
+    # memory a size option asks for: refused when the model is built, before the run directory holds anything
+    ("recipes/sft.py --preset smoke --data.dataset {bench} --model.dim 1048576 --run.dir {tmp}/run", "out of memory"),
+    # a W&B mode W&B does not know: refused before anything is written (W&B itself failed after the records)
+    ("WANDB_MODE=weird recipes/sft.py --preset smoke --data.dataset {bench} --run.dir {tmp}/run", "WANDB_MODE='weird'"),
 ]
 
 
@@ -41,18 +45,24 @@ def places(tmp_path):
     return tmp_path
 
 
-def run(command: str, tmp: Path, **env: str) -> subprocess.CompletedProcess:
-    args = command.format(tmp=tmp).split()
+def run(command: str, tmp: Path, bench: Path | None = None, **env: str) -> subprocess.CompletedProcess:
+    """``command`` from the checkout, with ``NAME=value`` words before the script as its environment."""
+    args = command.format(tmp=tmp, bench=bench).split()
+    while "=" in args[0]:
+        name, value = args.pop(0).split("=", 1)
+        env[name] = value
     environ = {k: v for k, v in os.environ.items() if k != "DIAL_DEBUG"} | {"WANDB_MODE": "disabled", **env}
     return subprocess.run([sys.executable, *args], cwd=ROOT, env=environ, capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.parametrize(
-    "command,what", CASES, ids=[c.split()[0].split("/")[-1] + f"-{i}" for i, (c, _) in enumerate(CASES)]
+    "command,what",
+    CASES,
+    ids=[next(w for w in c.split() if "=" not in w).split("/")[-1] + f"-{i}" for i, (c, _) in enumerate(CASES)],
 )
-def test_an_expected_failure_is_one_line_exit_2_and_leaves_nothing(places, command, what):
+def test_an_expected_failure_is_one_line_exit_2_and_leaves_nothing(places, smoke_benchmark, command, what):
     before = sorted(p.relative_to(places) for p in places.rglob("*"))
-    done = run(command, places)
+    done = run(command, places, smoke_benchmark)
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert done.returncode == 2, done.stderr[-2000:]
     assert "Traceback" not in done.stderr and len(lines) == 1 and what in lines[0], done.stderr[-2000:]

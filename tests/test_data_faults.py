@@ -84,3 +84,21 @@ def test_empty_corrupt_foreign_version_and_unknown_image_keys_are_one_line_error
     )
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.stdout.startswith("DatasetError") and "'v2.1'" in out.stdout, out.stdout + out.stderr
+
+
+@pytest.mark.parametrize(
+    "text,what",
+    [
+        ("{not json", "is not readable JSON"),
+        ('[{"episode": 0, "sequence_id": "s-0"}]', "must be a list of"),  # no episode_index key
+        ('{"episode_index": 0, "sequence_id": "s-0"}', "must be a list of"),  # one row, not a list
+        ('[{"episode_index": "0", "sequence_id": "s-0"}]', "must be a list of"),
+    ],
+)
+def test_a_corrupt_or_keyless_sequences_file_is_named(tmp_path, text, what):
+    """A damaged or key-less meta/dial_sequences.json gave a JSONDecodeError or KeyError traceback."""
+    root = write_frames(tmp_path / "ds", [good_frame()])
+    (root / "meta" / SEQUENCES_FILE).write_text(text)
+    with pytest.raises(DatasetError, match=what) as err:
+        load_frames(root)
+    assert SEQUENCES_FILE in str(err.value)

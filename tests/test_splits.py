@@ -41,3 +41,23 @@ def test_bad_input():
         split_sequences(["a", "a"], num_held_out=1)
     with pytest.raises(ValueError):
         split_sequences(["a"], num_held_out=2)
+
+
+def test_grpo_refuses_a_pool_with_scenes_on_one_side_of_the_split_only():
+    """A pool of one sequence is all held out: GRPO once built its environment over no scenes."""
+    from types import SimpleNamespace
+
+    import pytest
+
+    from dial_trl.data import DatasetError
+    from dial_trl.splits import rl_split
+
+    def bench(ids):
+        frames = [s for s in ids for _ in range(3)]  # three frames per sequence
+        pool = SimpleNamespace(sequence_ids=list(ids), frame_sequence_ids=lambda: frames)
+        return SimpleNamespace(root="/data/b", pool=pool)
+
+    with pytest.raises(DatasetError, match="holds 1 sequence.*at least 2"):
+        rl_split(bench(["only"]))
+    held = rl_split(bench(["a", "b"]))  # one held out, one to train on
+    assert held.tolist().count(True) == 3 and held.tolist().count(False) == 3

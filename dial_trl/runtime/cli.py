@@ -2,10 +2,10 @@
 :func:`run_cli`.
 
 An expected failure — bad input (a missing, empty or foreign file, a value out of range), a full disk, a read-only
-path, a failure the code already words as one line (``sys.exit("…")``) — ends with that one line on stderr and exit
-status 2; Ctrl-C before a training loop has its own handler ends with status 130. The traceback is shown with
-``--debug`` on the command line or ``DIAL_DEBUG=1`` in the environment. Anything else (a programming error) keeps
-its traceback.
+path, a failure the code already words as one line (``sys.exit("…")``), memory a size option asks for that the
+machine does not have — ends with that one line on stderr and exit status 2; Ctrl-C before a training loop has
+its own handler ends with status 130. The traceback is shown with ``--debug`` on the command line or
+``DIAL_DEBUG=1`` in the environment. Anything else (a programming error) keeps its traceback.
 """
 
 from __future__ import annotations
@@ -37,6 +37,32 @@ def one_line(err: BaseException) -> str:
     return text or type(err).__name__
 
 
+def out_of_memory(err: BaseException) -> bool:
+    """Whether ``err`` is an allocation the machine could not serve: ``MemoryError``, CUDA's
+    ``torch.OutOfMemoryError``, or the CPU allocator's ``RuntimeError`` ("can't allocate memory")."""
+    if isinstance(err, MemoryError):
+        return True
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(err, getattr(torch, "OutOfMemoryError", ())):
+        return True
+    return isinstance(err, RuntimeError) and "can't allocate memory" in str(err)
+
+
+def memory_line(err: BaseException) -> str:
+    """One line for :func:`out_of_memory` errors: how much was asked for, and what to reduce."""
+    import re
+
+    asked = re.search(r"allocate (\d+) bytes", str(err)) or re.search(r"allocate ([\d.]+ [KMGT]iB)", str(err))
+    size = asked.group(1) if asked else ""
+    if size.isdigit():
+        size = f"{int(size) / 2**30:,.1f} GiB"
+    what = f" ({size} asked for at once)" if size else ""
+    return (
+        f"out of memory{what}: a size option is larger than this machine holds; reduce the batch size "
+        "(--optim.batch_size, --groups.group_size) or the model (--model.dim)"
+    )
+
+
 def run_cli(main: Callable[[], Any], name: str) -> NoReturn:
     """Run ``main`` and exit: 0 on success (or ``main``'s own status), 2 with one line on an expected failure, 130
     on Ctrl-C (module doc)."""
@@ -63,5 +89,10 @@ def run_cli(main: Callable[[], Any], name: str) -> NoReturn:
         if debug:
             raise
         print(f"[{name}] error: {one_line(err)} (the traceback: --debug or DIAL_DEBUG=1)", file=sys.stderr)
+        sys.exit(EXIT_ERROR)
+    except (MemoryError, RuntimeError) as err:
+        if debug or not out_of_memory(err):
+            raise
+        print(f"[{name}] error: {memory_line(err)} (the traceback: --debug or DIAL_DEBUG=1)", file=sys.stderr)
         sys.exit(EXIT_ERROR)
     sys.exit(status if isinstance(status, int) else 0)

@@ -12,6 +12,21 @@ import torch
 
 from dial_trl.files import atomic_write_text
 
+#: The values of ``WANDB_MODE`` W&B accepts ("" is unset: offline here).
+WANDB_MODES = ("online", "offline", "dryrun", "disabled", "shared", "run")
+
+
+def check_wandb_mode() -> str:
+    """``WANDB_MODE`` if W&B accepts it; a one-line ``ValueError`` otherwise, raised before a run writes anything
+    (W&B itself fails only when it starts, after the run's records were written)."""
+    mode = os.environ.get("WANDB_MODE", "")
+    if mode and mode not in WANDB_MODES:
+        raise ValueError(
+            f"WANDB_MODE={mode!r} is not a W&B mode: use offline (the default), online or disabled "
+            "(or --run.wandb false)"
+        )
+    return mode
+
 
 def _scalar(v: Any) -> float:
     return float(v.detach()) if torch.is_tensor(v) else float(v)
@@ -50,7 +65,7 @@ class MetricLogger:
         self.path = run_dir / "metrics.jsonl"
         self.wandb = None
         self.mode = "disabled"
-        mode = os.environ.get("WANDB_MODE", "")
+        mode = check_wandb_mode() if use_wandb else ""
         if use_wandb and mode != "disabled":
             from torchrl.record.loggers import WandbLogger
 

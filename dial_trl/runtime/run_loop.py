@@ -33,10 +33,11 @@ from tqdm import tqdm
 
 from dial_trl.data import DatasetError
 from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint, nonfinite_tensors, save_checkpoint
+from dial_trl.runtime.cli import memory_line, out_of_memory
 from dial_trl.runtime.config import ConfigError, config_dict, flat_config, save_config, saved_config
 from dial_trl.runtime.distributed import Distributed
 from dial_trl.runtime.machine import record_machine
-from dial_trl.runtime.metric_log import MetricLogger, truncate_metrics
+from dial_trl.runtime.metric_log import MetricLogger, check_wandb_mode, truncate_metrics
 from dial_trl.runtime.run_dir import (
     CHECKPOINT_DIR,
     LAST,
@@ -88,6 +89,8 @@ class TrainingRun:
         ``cfg.run.resume_override`` may differ). Under torchrun (``dist``) rank 0 prepares the directory and the
         others learn whether it could."""
         dist = dist or Distributed()
+        if cfg.run.wandb:
+            check_wandb_mode()  # before anything is written: W&B itself fails only once the run's records exist
         configure_threads(cfg.run.threads)
         torch.manual_seed(cfg.seed)
         run_dir, lock, error = Path(cfg.run.dir or default_dir), None, None
@@ -132,11 +135,16 @@ class TrainingRun:
 
     @contextlib.contextmanager
     def validating(self) -> Iterator[None]:
-        """Inside: a :data:`RECIPE_ERRORS` error ends the recipe with one line."""
+        """Inside: a :data:`RECIPE_ERRORS` error, or memory a size option asks for that the machine does not have
+        (e.g. ``--model.dim`` when the model is built), ends the recipe with one line."""
         try:
             yield
         except RECIPE_ERRORS as err:
             self.fail(err)
+        except (MemoryError, RuntimeError) as err:
+            if not out_of_memory(err):
+                raise
+            self.fail(memory_line(err))
 
     def start(self, at: int, *, total: int, desc: str, saved_at: int | None = None) -> MetricLogger:
         """Write the config and run records, open logger and progress bar at step ``at``, catch Ctrl-C (rank 0;
