@@ -249,8 +249,8 @@ def test_trap_clip_ppo_loss_reads_group_advantages_per_sample():
     assert rho.std() > 1e-3  # the ratios do differ
     expected = -torch.minimum(rho * adv, rho.clamp(0.8, 1.2) * adv).mean()
     assert float(ppo(mb.clone())["loss_objective"]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
-    ours = MultiIntentGRPOLoss(actor, kl_coef=0.0)
-    assert float(ours(mb.clone())["loss_objective"]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
+    grpo = MultiIntentGRPOLoss(actor, kl_coef=0.0)
+    assert float(grpo(mb.clone())["loss_objective"]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
 
 
 def test_trap_a_10_hz_trajectory_is_refused_by_the_reward():
