@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import os
+import sys
 from collections.abc import Iterable, Mapping
 from typing import TYPE_CHECKING
 
@@ -174,6 +175,31 @@ class Distributed:
         return box[0]
 
 
+def die_with_launcher() -> bool:
+    """Ask the kernel to send this process SIGTERM when its parent (torchrun's agent) dies (Linux
+    ``prctl(PR_SET_PDEATHSIG)``; elsewhere nothing happens and False is returned).
+
+    torchrun starts its ranks in their own sessions, so killing the launcher's process group (a scheduler
+    cancelling the job, ``kill -9 -PGID``) once left them running as orphans that held the run directory's lock and
+    finished the run. With this a rank ends as it would on SIGTERM: its last checkpoint stays intact and the next
+    resume takes over its stale lock. A launcher already gone when this is called ends the rank at once."""
+    import ctypes
+    import signal
+
+    if not sys.platform.startswith("linux"):
+        return False
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, int(signal.SIGTERM), 0, 0, 0) != 0:  # 1 = PR_SET_PDEATHSIG
+            return False
+    except (OSError, AttributeError):
+        return False
+    if os.getppid() != parent:  # the launcher died between the two calls
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
+
+
 def init_distributed(device: str = "auto", *, timeout_s: float = DEFAULT_TIMEOUT_S) -> Distributed:
     """Join torchrun's process group (gloo on CPU, NCCL on CUDA; one GPU per local rank), or the single-process
     context when not launched by torchrun."""
@@ -184,6 +210,7 @@ def init_distributed(device: str = "auto", *, timeout_s: float = DEFAULT_TIMEOUT
     if world <= 1:
         return Distributed(device=dev)
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    die_with_launcher()
     if dev.type == "cuda":
         if local >= torch.cuda.device_count():
             raise RuntimeError(

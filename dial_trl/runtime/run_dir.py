@@ -56,6 +56,15 @@ def _process_start(pid: int) -> str | None:
     return stat.rsplit(")", 1)[1].split()[19]  # field 22 of proc(5), counted after the command name
 
 
+def _zombie(pid: int) -> bool:
+    """Whether ``pid`` has exited but was not reaped yet (state Z, Linux): it holds nothing any more. A killed
+    process whose parent is gone stays so where the container's PID 1 does not reap orphans."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return False
+
+
 def _alive(pid: int, start: str | None) -> bool:
     try:
         os.kill(pid, 0)
@@ -63,6 +72,8 @@ def _alive(pid: int, start: str | None) -> bool:
         return False
     except PermissionError:
         return True
+    if _zombie(pid):
+        return False
     now = _process_start(pid)
     return start is None or now is None or now == start
 

@@ -226,3 +226,59 @@ def test_grpo_scene_groups_must_divide_over_the_processes(tmp_path, smoke_sft):
     args = ["--preset", "smoke", "--init.sft_checkpoint", str(smoke_sft), "--groups.scenes_per_batch", "3"]
     err = _refused_by_two_processes("recipes/grpo_multi_intent.py", args, tmp_path / "r")
     assert "not divisible by the 2 processes" in err and "--groups.scenes_per_batch" in err
+
+
+def _children(pid: int) -> list[int]:
+    """The live processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal: Linux")
+def test_ranks_die_with_their_launcher(tmp_path, smoke_benchmark):
+    """Killing torchrun's process group left its ranks (in their own sessions) running as orphans that held the
+    run directory's lock and finished the run."""
+    import os
+    import signal
+    import time
+
+    from dial_trl.runtime.run_dir import RunDirLock
+
+    run_dir = tmp_path / "run"
+    args = ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--optim.steps", "100000"]
+    args += ["--run.dir", str(run_dir), "--run.threads", "1", "--run.wandb", "false", "--run.checkpoint_every", "5"]
+    launcher = subprocess.Popen(
+        _torchrun(2, "recipes/sft.py", args),
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.time() + 600
+        while not (run_dir / "checkpoints" / "last.pt").exists():  # the ranks are training
+            assert launcher.poll() is None and time.time() < deadline, launcher.stderr.read()[-3000:]
+            time.sleep(1)
+        ranks = _children(launcher.pid)
+        assert len(ranks) == 2, ranks
+        os.killpg(launcher.pid, signal.SIGKILL)
+        launcher.wait(30)
+        deadline = time.time() + 60
+        while any(
+            Path(f"/proc/{r}").exists() and (Path(f"/proc/{r}/stat").read_text().split()[2] != "Z") for r in ranks
+        ):
+            assert time.time() < deadline, f"ranks {ranks} outlived their launcher"
+            time.sleep(0.5)
+        lock = RunDirLock(run_dir)
+        assert lock._stale(lock._holder())  # the next resume takes the lock over
+    finally:
+        if launcher.poll() is None:
+            os.killpg(launcher.pid, signal.SIGKILL)

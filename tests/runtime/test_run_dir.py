@@ -20,6 +20,28 @@ def dead_pid() -> int:
     return p.pid
 
 
+@pytest.mark.skipif(not hasattr(os, "waitid"), reason="os.waitid: POSIX")
+def test_a_killed_holder_not_yet_reaped_does_not_hold_the_lock(tmp_path):
+    """A killed rank whose launcher died stays a zombie where the container's PID 1 does not reap orphans; its
+    pid answers kill(0), so its lock once looked held for ever."""
+    from dial_trl.runtime.run_dir import _process_start
+
+    holder = subprocess.Popen(["sleep", "30"])
+    try:
+        start = _process_start(holder.pid)
+        holder.kill()
+        os.waitid(os.P_PID, holder.pid, os.WEXITED | os.WNOWAIT)  # exited, left unreaped: a zombie
+        os.kill(holder.pid, 0)  # the pid still answers
+        (tmp_path / LOCK_FILE).write_text(
+            json.dumps({"pid": holder.pid, "host": socket.gethostname(), "start": start, "time": "t"})
+        )
+        lock = RunDirLock(tmp_path).acquire()
+        assert json.loads((tmp_path / LOCK_FILE).read_text())["pid"] == os.getpid()
+        lock.release()
+    finally:
+        holder.wait()
+
+
 def test_check_resume_lists_every_difference_and_allows_only_named_safe_fields():
     saved = {"lr": 5e-4, "batch_size": 64, "steps": 100, "resume": False, "cfg_weight": math.nan}
     new = {"lr": 0.05, "batch_size": 32, "steps": 200, "resume": True, "cfg_weight": math.nan}
