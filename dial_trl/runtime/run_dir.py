@@ -24,6 +24,7 @@ directly (:func:`dial_trl.benchmark.build.build_lock`).
 from __future__ import annotations
 
 import atexit
+import errno
 import json
 import math
 import os
@@ -117,8 +118,16 @@ class RunDirLock:
             "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
         tmp = self.run_dir / f".{LOCK_FILE}.tmp-{os.getpid()}"
-        tmp.write_text(json.dumps(me))
         try:
+            try:
+                tmp.write_text(json.dumps(me))
+            except OSError as err:
+                if err.errno != errno.ENOSPC:
+                    raise
+                raise RunDirError(
+                    f"the disk holding {self.run_dir} is full: not even its lock could be written. Free some space "
+                    "and rerun (nothing of the run was changed)"
+                ) from None
             for _ in range(3):
                 try:
                     os.link(tmp, self.path)  # atomic, fails if the lock exists; the content is complete

@@ -42,6 +42,26 @@ def test_a_killed_holder_not_yet_reaped_does_not_hold_the_lock(tmp_path):
         holder.wait()
 
 
+def test_a_full_disk_at_the_lock_is_one_error_and_leaves_no_temporary_file(tmp_path, monkeypatch):
+    """A full disk when a resume took the lock: an OSError traceback, and a half-written .run.lock.tmp-PID left."""
+    import errno
+    from pathlib import Path
+
+    real = Path.write_text
+
+    def full(self, text, *a, **k):
+        if self.name.startswith(f".{LOCK_FILE}.tmp-"):
+            real(self, text[:3])  # part of it reached the disk
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, text, *a, **k)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    (tmp_path / "notes").write_text("the run's files")
+    with pytest.raises(RunDirError, match="disk holding .* is full"):
+        RunDirLock(tmp_path).acquire()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes"]
+
+
 def test_check_resume_lists_every_difference_and_allows_only_named_safe_fields():
     saved = {"lr": 5e-4, "batch_size": 64, "steps": 100, "resume": False, "cfg_weight": math.nan}
     new = {"lr": 0.05, "batch_size": 32, "steps": 200, "resume": True, "cfg_weight": math.nan}
