@@ -100,6 +100,18 @@ def inputs_key(paths: list[Path], options: ConvertOptions) -> dict:
     return {"files": files, "options": json.loads(json.dumps(asdict(options)))}
 
 
+def check_unchanged(paths: list[Path], key: dict, options: ConvertOptions) -> None:
+    """Refuse inputs that changed since ``key`` was taken (a shard still being downloaded or written): what was
+    read of them is not what they hold now, so nothing of it is kept."""
+    now = inputs_key(paths, options)
+    for was, new in zip(key["files"], now["files"], strict=True):
+        if was != new:
+            raise ValueError(
+                f"{was['path']} changed while it was read (size {was['size']} -> {new['size']} bytes): convert it "
+                "once it is complete"
+            )
+
+
 def build_index(paths: list[Path], verify: bool = True) -> list[dict]:
     from tqdm import tqdm
 
@@ -287,7 +299,12 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
             for p in parts.iterdir():
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
     if index is None:
-        index = build_index(paths, options.verify_crc)
+        try:
+            index = build_index(paths, options.verify_crc)
+        except TFRecordError:
+            check_unchanged(paths, key, options)  # a record cut off because the shard is still growing
+            raise
+        check_unchanged(paths, key, options)
         tmp_index = index_file.with_name(f".index.json.tmp-{os.getpid()}")
         tmp_index.write_text(json.dumps({"inputs": key, "records": index}))
         os.replace(tmp_index, index_file)
@@ -336,6 +353,7 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     (tmp / "meta" / CAMERAS_FILE).write_text(json.dumps(cameras, indent=1))
     stats.frames_written = sum(len(r["frame_names"]) for r in seqs)
     write_card(tmp, options, stats)
+    check_unchanged(paths, key, options)  # the frames were read by offset after indexing
     tmp.rename(out)
     shutil.rmtree(parts)
     return stats

@@ -90,3 +90,33 @@ def test_submission_parameter_count_and_optional_fields():
     ).stdout
     for flag in ("--method-link", "--uses-public-model-pretraining", "--public-model-names", "--num-model-parameters"):
         assert flag in helptext
+
+
+def test_a_shard_that_grows_while_it_is_read_is_refused_and_converts_once_complete(tmp_path, monkeypatch):
+    """A shard still being written: 1 of 7 records was converted, exit 0, and a rerun then found the output
+    'already holds a dataset'."""
+    import dial_trl.wod.convert as convert_mod
+
+    rated = [(straight(8), 9.0)]
+    whole = tmp_path / "whole.tfrecord"
+    write_records(whole, [make_record("s1", i, rated) for i in range(7)])
+    data = whole.read_bytes()
+    first_end = next(o for i, (o, _) in enumerate(iter_records(whole)) if i == 1)  # where record 2 starts
+    shard = tmp_path / "val.tfrecord"
+    shard.write_bytes(data[:first_end])  # the writer has flushed one record so far
+    decode = convert_mod.decode_frame
+
+    def decode_while_the_writer_goes_on(raw, path, offset):
+        if shard.stat().st_size < len(data):
+            with shard.open("ab") as f:
+                f.write(data[first_end:])  # the other six records arrive while the converter reads
+        return decode(raw, path, offset)
+
+    monkeypatch.setattr(convert_mod, "decode_frame", decode_while_the_writer_goes_on)
+    out = tmp_path / "val"
+    with pytest.raises(ValueError, match="changed while it was read"):
+        convert_wod_e2e([shard], out, ConvertOptions(split="val", cameras=("FRONT",)))
+    assert not out.exists() and not (tmp_path / "val.parts" / "index.json").exists()
+    monkeypatch.setattr(convert_mod, "decode_frame", decode)
+    stats = convert_wod_e2e([shard], out, ConvertOptions(split="val", cameras=("FRONT",)))  # now complete
+    assert stats.records == 7 and stats.frames_written == 7
