@@ -32,7 +32,7 @@ from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.intents import ambiguous_labels
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, DEFAULT_P_SCENE_DROP, FlowMatchingLoss
-from dial_trl.policy.encoders import ENCODER_MODES, ImageEncoderSpec
+from dial_trl.policy.encoders import ENCODER_MODES, LORA_TARGETS, ImageEncoderSpec
 from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, KERNELS_HELP, RECIPE_CONDITIONING
 from dial_trl.policy.normalizer import fit_normalizer
@@ -88,20 +88,27 @@ class EncoderConfig:
 
     backend: str = option(
         "tiny_cnn",
-        "'tiny_cnn' (a small CNN trained from scratch: the embedded benchmark's) or 'torchvision:<name>' (a "
-        "torchvision backbone such as torchvision:resnet18 or torchvision:efficientnet_b0, its last feature map "
-        "as tokens)",
+        "'tiny_cnn' (a small CNN trained from scratch: the embedded benchmark's), 'torchvision:<name>' (e.g. "
+        "torchvision:resnet18), 'timm:<name>' or 'hf:<model type>' (e.g. hf:dinov2, hf:siglip_vision_model; the "
+        "last two need the [vision] extra): a backbone's feature map or patch tokens as tokens",
     )
     weights: str = option(
-        "", "a local state-dict file of the torchvision backbone (nothing is downloaded); empty: random init"
+        "",
+        "local backbone weights, nothing is downloaded: a state-dict file (torchvision, timm) or a save_pretrained "
+        "directory (hf); empty: random init",
     )
     mode: str = option(
         "trainable",
-        "'trainable', 'frozen' (backbone fixed, in eval mode; projection and positions learn) or 'last_k'",
+        "'trainable', 'frozen' (backbone fixed, in eval mode; projection and positions learn), 'last_k' or "
+        "'lora' (timm, hf: low-rank adapters only)",
         choices=ENCODER_MODES,
     )
-    last_k: int = option(1, "backbone stages left trainable under --model.encoder.mode last_k", ge=1)
+    last_k: int = option(1, "backbone stages or blocks left trainable under --model.encoder.mode last_k", ge=1)
     grid: int = option(4, "tokens per image: grid x grid", ge=1)
+    config: str = option("", "backbone config overrides as a JSON object (timm: create_model arguments; hf: config)")
+    lora_rank: int = option(8, "LoRA rank under --model.encoder.mode lora", ge=1)
+    lora_targets: str = option(LORA_TARGETS, "comma-separated names of the linear layers LoRA adapts")
+    grad_checkpointing: bool = option(False, "recompute a trainable timm or hf backbone's activations in backward")
 
     def check(self) -> list[str]:
         try:

@@ -9,28 +9,51 @@ network access:
 - ``torchvision:<name>``: a torchvision classification backbone (``resnet18``, ``resnet50``, ``efficientnet_b0``,
   ``regnet_y_400mf``, ``convnext_tiny``, … any ``torchvision.models.get_model`` name of the ResNet, RegNet or
   ``.features`` families) with its classifier removed: its last feature map, pooled to a ``grid × grid`` token grid
-  and projected to the head's width by a 1 × 1 convolution, after ImageNet input normalisation.
+  and projected to the head's width by a 1 × 1 convolution, after ImageNet input normalisation;
+- ``timm:<name>`` (the ``[vision]`` extra): any ``timm.create_model`` name, its ``forward_features`` output — a
+  feature map (CNNs) or a token sequence (ViTs, prefix tokens dropped, the patch grid restored) — pooled to the
+  grid and projected likewise, after the model's own input normalisation; ViTs get images resized to their
+  ``img_size``;
+- ``hf:<model type>`` (the ``[vision]`` extra): a Hugging Face transformers vision model, e.g. ``hf:dinov2`` or
+  ``hf:siglip_vision_model`` (any ``AutoConfig.for_model`` type whose ``AutoModel`` returns
+  ``last_hidden_state``); with ``weights`` a local ``save_pretrained`` directory, otherwise built from its config.
+  Images are resized to the config's ``image_size``; SigLIP's own pooling head is left out (its patch tokens are
+  used).
 
-Weights are **local files only** (``weights``: a path to a state dict saved with ``torch.save(model.state_dict())``;
-empty: random initialisation). A hub or torchvision weights name is refused with how to download it first: nothing
-is fetched at run time. ``mode``: ``trainable`` (everything learns), ``frozen`` (the backbone's parameters never
-change and it stays in eval mode — BatchNorm statistics frozen too; the projection and positions still learn), or
-``last_k`` (frozen but for the backbone's last ``last_k`` stages). Not in DIAL: the paper does not describe its
-encoder's training mode.
+``config`` holds backbone overrides as a JSON object (timm: ``create_model`` keyword arguments; hf: config fields),
+e.g. ``'{"depth": 2, "embed_dim": 32}'``; ``image_mean`` / ``image_std`` in it replace the input normalisation.
+
+Weights are **local files only** (``weights``: a state dict saved with ``torch.save(model.state_dict())`` for
+torchvision and timm, a ``save_pretrained`` directory for hf; empty: random initialisation). A hub or torchvision
+weights name is refused with how to download it first: nothing is fetched at run time. ``mode``: ``trainable``
+(everything learns), ``frozen`` (the backbone's parameters never change and it stays in eval mode — BatchNorm
+statistics frozen too; the projection and positions still learn), ``last_k`` (frozen but for the backbone's last
+``last_k`` stages or transformer blocks), or ``lora`` (timm and hf: the backbone frozen, low-rank adapters of rank
+``lora_rank`` (peft) on its linear layers named in ``lora_targets``). ``grad_checkpointing`` recomputes a
+trainable timm or hf backbone's activations in the backward pass instead of storing them. Not in DIAL: the paper
+does not describe its encoder's training mode.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+import json
+import math
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+#: Encoder backends: the name, or its prefix before the model name (module doc).
+ENCODER_BACKENDS = ("tiny_cnn", "torchvision:", "timm:", "hf:")
 #: Encoder training modes (module doc).
-ENCODER_MODES = ("trainable", "frozen", "last_k")
+ENCODER_MODES = ("trainable", "frozen", "last_k", "lora")
+#: Linear layers LoRA adapts by default: the attention projections of timm ViTs and transformers models.
+LORA_TARGETS = "qkv,query,key,value,q_proj,k_proj,v_proj"
+#: The optional extra the timm and hf backends need.
+VISION_EXTRA = "pip install 'dial-trl[vision]' (timm, transformers, peft)"
 #: ImageNet statistics torchvision backbones were trained with.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -45,19 +68,46 @@ class ImageEncoderSpec:
     mode: str = "trainable"
     last_k: int = 1
     grid: int = 4
+    config: str = ""
+    lora_rank: int = 8
+    lora_targets: str = LORA_TARGETS
+    grad_checkpointing: bool = False
 
     def __post_init__(self) -> None:
-        if self.backend != "tiny_cnn" and not self.backend.startswith("torchvision:"):
+        name = self.backend.split(":", 1)[1] if ":" in self.backend else ""
+        if self.backend != "tiny_cnn" and (not self.backend.startswith(ENCODER_BACKENDS[1:]) or not name):
             raise ValueError(
-                f"image encoder backend {self.backend!r}: one of 'tiny_cnn' or 'torchvision:<model name>' "
-                "(e.g. torchvision:resnet18)"
+                f"image encoder backend {self.backend!r}: one of 'tiny_cnn', 'torchvision:<model name>' (e.g. "
+                "torchvision:resnet18), 'timm:<model name>' or 'hf:<model type>' (e.g. hf:dinov2)"
             )
         if self.mode not in ENCODER_MODES:
             raise ValueError(f"image encoder mode {self.mode!r}: one of {ENCODER_MODES}")
-        if self.grid < 1 or self.last_k < 1:
-            raise ValueError(f"image encoder grid and last_k must be >= 1, got {self.grid} and {self.last_k}")
-        if self.backend == "tiny_cnn" and self.weights:
-            raise ValueError("the tiny_cnn encoder trains from scratch: it takes no weights file")
+        if self.grid < 1 or self.last_k < 1 or self.lora_rank < 1:
+            raise ValueError(
+                f"image encoder grid, last_k and lora_rank must be >= 1, got {self.grid}, {self.last_k} and "
+                f"{self.lora_rank}"
+            )
+        if self.backend == "tiny_cnn" and (self.weights or self.config or self.mode in ("lora", "last_k")):
+            raise ValueError(
+                "the tiny_cnn encoder trains from scratch: no weights file, config overrides, lora or last_k"
+            )
+        if self.mode == "lora" and not self.backend.startswith(("timm:", "hf:")):
+            raise ValueError("mode 'lora' adapts timm and hf backbones (peft); use frozen or last_k here")
+        if self.grad_checkpointing and not self.backend.startswith(("timm:", "hf:")):
+            raise ValueError("grad_checkpointing applies to timm and hf backbones")
+        self.overrides()  # a config that is no JSON object is refused here
+
+    def overrides(self) -> dict[str, Any]:
+        """``config`` as a dict (module doc)."""
+        if not self.config.strip():
+            return {}
+        try:
+            data = json.loads(self.config)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"image encoder config {self.config!r} is not JSON: {err.msg}") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"image encoder config {self.config!r} must be a JSON object of overrides")
+        return data
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -137,20 +187,22 @@ class BackboneTokenizer(nn.Module):
         return self.proj(self.pool(self.trunk(x))).flatten(2).transpose(1, 2) + self.pos
 
 
-def _load_local_weights(model: nn.Module, weights: str, name: str) -> None:
+def _load_local_weights(model: nn.Module, weights: str, name: str, *, hint: str = "") -> None:
+    """Load a local state-dict file into ``model`` (``name``: ``torchvision:<name>`` or ``timm:<name>``); a name
+    that is no file is refused with how to save the weights first."""
     path = Path(weights).expanduser()
     if not path.is_file():
+        hint = hint or f"torchvision.models.get_model({name.split(':', 1)[1]!r}, weights='DEFAULT')"
         raise ValueError(
-            f"torchvision:{name} weights {weights!r} is not a local file; nothing is downloaded at run time. Save "
-            f"them once where there is a network, e.g. torch.save(torchvision.models.get_model({name!r}, "
-            "weights='DEFAULT').state_dict(), 'weights.pth'), and pass that path"
+            f"{name} weights {weights!r} is not a local file; nothing is downloaded at run time. Save them once "
+            f"where there is a network, e.g. torch.save({hint}.state_dict(), 'weights.pth'), and pass that path"
         )
     state = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(state, Mapping) and "state_dict" in state:
         state = state["state_dict"]
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing:
-        raise ValueError(f"{path}: not a torchvision:{name} state dict (missing {list(missing)[:3]} …)")
+        raise ValueError(f"{path}: not a {name} state dict (missing {list(missing)[:3]} …)")
     del unexpected  # a classifier head of another class count is never used
 
 
@@ -162,6 +214,8 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
         if spec.mode != "trainable":
             encoder.net.requires_grad_(False)  # positions stay trainable, as a backbone's projection does
         return encoder
+    if spec.backend.startswith(("timm:", "hf:")):
+        return _external_encoder(spec, dim)
     import torchvision
 
     name = spec.backend.removeprefix("torchvision:")
@@ -170,9 +224,209 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
     except ValueError as err:
         raise ValueError(f"torchvision:{name}: {err}") from None
     if spec.weights:
-        _load_local_weights(model, spec.weights, name)
+        _load_local_weights(model, spec.weights, f"torchvision:{name}")
     trunk = _trunk(model, name)
     with torch.no_grad():
         channels = trunk.eval()(torch.zeros(1, 3, 64, 64)).shape[1]
     trunk.train()
     return BackboneTokenizer(trunk, channels, dim, grid=spec.grid, mode=spec.mode, last_k=spec.last_k)
+
+
+# --- timm and Hugging Face transformers backbones (the [vision] extra) -------------------------------------------
+
+
+class TokenBackbone(nn.Module):
+    """A timm or transformers backbone → ``grid × grid`` tokens of width ``dim`` (module doc).
+
+    ``features`` maps the normalised image to the backbone's output: a feature map ``[B, C, h, w]`` or a token
+    sequence ``[B, prefix + s², C]`` (its first ``prefix`` tokens — CLS, registers — are dropped and the ``s × s``
+    patch grid restored). Either is pooled to the grid and projected by a 1 × 1 convolution."""
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        features: Callable[[nn.Module, torch.Tensor], torch.Tensor],
+        dim: int,
+        *,
+        grid: int,
+        mean: tuple[float, ...],
+        std: tuple[float, ...],
+        image_size: tuple[int, int] | None,
+        prefix_tokens: int,
+    ):
+        super().__init__()
+        self.backbone = backbone
+        self._features = features
+        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        self.image_size = image_size
+        self.prefix_tokens = prefix_tokens
+        with torch.no_grad():
+            probe = self._grid(torch.zeros(1, 3, *(image_size or (64, 64))))
+        self.pool = nn.AdaptiveAvgPool2d(grid)
+        self.proj = nn.Conv2d(probe.shape[1], dim, 1)
+        self.pos = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
+        self._freeze_unused(image_size or (64, 64))
+
+    def _freeze_unused(self, size: tuple[int, int]) -> None:
+        """Freeze trainable backbone parameters an image never reaches (e.g. DINOv2's mask token): DDP needs a
+        gradient for every trainable parameter."""
+        trainable = [(n, p) for n, p in self.backbone.named_parameters() if p.requires_grad]
+        if not trainable:
+            return
+        out = self._grid(torch.zeros(1, 3, *size)).sum()
+        grads = torch.autograd.grad(out, [p for _, p in trainable], allow_unused=True)
+        for (_, p), g in zip(trainable, grads, strict=True):
+            if g is None:
+                p.requires_grad_(False)
+
+    def _grid(self, x: torch.Tensor) -> torch.Tensor:
+        f = self._features(self.backbone, x)
+        if f.dim() == 4:
+            return f
+        tokens = f[:, self.prefix_tokens :]
+        side = math.isqrt(tokens.shape[1])
+        if side * side != tokens.shape[1]:
+            raise ValueError(f"the backbone returned {tokens.shape[1]} patch tokens: not a square grid")
+        return tokens.transpose(1, 2).reshape(f.shape[0], f.shape[-1], side, side)
+
+    def train(self, mode: bool = True) -> TokenBackbone:
+        super().train(mode)
+        if mode:
+            _eval_frozen(self.backbone)  # frozen parts keep BatchNorm statistics and run without dropout
+        return self
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        if self.image_size is not None and tuple(x.shape[-2:]) != tuple(self.image_size):
+            x = nn.functional.interpolate(x, size=self.image_size, mode="bilinear", align_corners=False)
+        x = (x - self.mean) / self.std
+        return self.proj(self.pool(self._grid(x))).flatten(2).transpose(1, 2) + self.pos
+
+
+def _eval_frozen(module: nn.Module) -> None:
+    """Eval mode for every submodule that holds parameters and none trainable (itself and below)."""
+    for m in module.modules():
+        params = list(m.parameters())
+        if params and not any(p.requires_grad for p in params):
+            m.eval()
+
+
+def _blocks(model: nn.Module) -> list[nn.Module]:
+    """The backbone's stages or transformer blocks, in order (for ``last_k``)."""
+    for path in ("encoder.layer", "encoder.layers", "vision_model.encoder.layers", "blocks", "stages", "layers"):
+        m: Any = model
+        for part in path.split("."):
+            m = getattr(m, part, None)
+        if isinstance(m, nn.Module) and len(list(m.children())) > 0:
+            return list(m.children())
+    stages = [m for n, m in model.named_children() if n.startswith("layer") and n[5:].isdigit()]  # ResNets
+    if stages:
+        return stages
+    raise ValueError("mode last_k needs a backbone with a list of blocks or stages; use frozen, lora or trainable")
+
+
+def _set_mode(backbone: nn.Module, spec: ImageEncoderSpec) -> nn.Module:
+    """Freeze what ``spec.mode`` freezes; under lora, add the adapters (peft) and train only them."""
+    if spec.mode == "trainable":
+        return backbone
+    backbone.requires_grad_(False)
+    if spec.mode == "last_k":
+        blocks = _blocks(backbone)
+        if spec.last_k > len(blocks):
+            raise ValueError(f"last_k {spec.last_k}: this backbone has {len(blocks)} blocks")
+        for block in blocks[-spec.last_k :]:
+            block.requires_grad_(True)
+    elif spec.mode == "lora":
+        peft = _vision_import("peft", spec)
+        wanted = [t.strip() for t in spec.lora_targets.split(",") if t.strip()]
+        linear = {n.rsplit(".", 1)[-1] for n, m in backbone.named_modules() if isinstance(m, nn.Linear)}
+        targets = [t for t in wanted if t in linear]
+        if not targets:
+            raise ValueError(
+                f"lora_targets {spec.lora_targets!r} name no linear layer of {spec.backend}; it has {sorted(linear)}"
+            )
+        config = peft.LoraConfig(r=spec.lora_rank, lora_alpha=spec.lora_rank, target_modules=targets, lora_dropout=0.0)
+        backbone = peft.inject_adapter_in_model(config, backbone)
+        for name, p in backbone.named_parameters():
+            p.requires_grad_("lora_" in name)
+    return backbone
+
+
+def _vision_import(name: str, spec: ImageEncoderSpec) -> Any:
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        raise ValueError(f"image encoder {spec.backend} (mode {spec.mode}) needs {name}: {VISION_EXTRA}") from None
+
+
+def _external_encoder(spec: ImageEncoderSpec, dim: int) -> TokenBackbone:
+    overrides = spec.overrides()
+    mean = tuple(overrides.pop("image_mean", ())) or None
+    std = tuple(overrides.pop("image_std", ())) or None
+    kind, name = spec.backend.split(":", 1)
+    if kind == "timm":
+        timm = _vision_import("timm", spec)
+        try:
+            model = timm.create_model(name, pretrained=False, num_classes=0, **overrides)
+        except (RuntimeError, TypeError, ValueError) as err:  # timm: unknown model or argument
+            raise ValueError(f"timm:{name}: {' '.join(str(err).split())}") from None
+        if spec.weights:
+            _load_local_weights(
+                model, spec.weights, f"timm:{name}", hint=f"timm.create_model({name!r}, pretrained=True)"
+            )
+        if spec.grad_checkpointing:
+            model.set_grad_checkpointing(True)
+        cfg = getattr(model, "pretrained_cfg", {}) or {}
+        img = getattr(getattr(model, "patch_embed", None), "img_size", None)
+        model = _set_mode(model, spec)
+        return TokenBackbone(
+            model,
+            lambda m, x: m.forward_features(x),
+            dim,
+            grid=spec.grid,
+            mean=mean or tuple(cfg.get("mean", IMAGENET_MEAN)),
+            std=std or tuple(cfg.get("std", IMAGENET_STD)),
+            image_size=tuple(img) if img is not None else None,
+            prefix_tokens=int(getattr(model, "num_prefix_tokens", 0)),
+        )
+    transformers = _vision_import("transformers", spec)
+    if name.startswith("siglip"):
+        overrides.setdefault("vision_use_head", False)  # its pooling head: the patch tokens are used instead
+    if spec.weights:
+        path = Path(spec.weights).expanduser()
+        if not (path / "config.json").is_file():
+            raise ValueError(
+                f"hf:{name} weights {spec.weights!r} is not a local save_pretrained directory; nothing is downloaded "
+                "at run time. Save it once where there is a network, e.g. "
+                "transformers.AutoModel.from_pretrained('<hub name>').save_pretrained('<dir>'), and pass that directory"
+            )
+        model = transformers.AutoModel.from_pretrained(str(path), local_files_only=True, **overrides)
+    else:
+        try:
+            config = transformers.AutoConfig.for_model(name, **overrides)
+        except ValueError as err:
+            raise ValueError(f"hf:{name}: {' '.join(str(err).split())}") from None
+        model = transformers.AutoModel.from_config(config)
+    if hasattr(model, "vision_model") and hasattr(model, "text_model"):  # a vision-language pair: its image tower
+        model = model.vision_model
+    if spec.grad_checkpointing:
+        model.gradient_checkpointing_enable()
+    vision = getattr(model.config, "vision_config", model.config)
+    size = int(vision.image_size)
+    patches = (size // int(vision.patch_size)) ** 2
+    model = _set_mode(model, spec)
+    with torch.no_grad():
+        tokens = model(pixel_values=torch.zeros(1, 3, size, size)).last_hidden_state.shape[1]
+    return TokenBackbone(
+        model,
+        lambda m, x: m(pixel_values=x).last_hidden_state,
+        dim,
+        grid=spec.grid,
+        mean=mean or ((0.5, 0.5, 0.5) if name.startswith("siglip") else IMAGENET_MEAN),
+        std=std or ((0.5, 0.5, 0.5) if name.startswith("siglip") else IMAGENET_STD),
+        image_size=(size, size),
+        prefix_tokens=tokens - patches,
+    )

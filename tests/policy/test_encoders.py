@@ -70,9 +70,13 @@ def test_weights_are_local_files_only(tmp_path):
 @pytest.mark.parametrize(
     "spec,what",
     [
-        (dict(backend="timm:vit_small"), "one of 'tiny_cnn' or 'torchvision:"),
-        (dict(mode="lora"), "mode 'lora'"),
-        (dict(backend="tiny_cnn", weights="x.pth"), "takes no weights file"),
+        (dict(backend="timm"), "one of 'tiny_cnn', 'torchvision:<model name>'"),
+        (dict(backend="keras:resnet"), "one of 'tiny_cnn', 'torchvision:<model name>'"),
+        (dict(mode="lora"), "no weights file, config overrides, lora"),
+        (dict(backend="tiny_cnn", weights="x.pth"), "no weights file"),
+        (dict(backend="torchvision:resnet18", mode="lora"), "mode 'lora' adapts timm and hf"),
+        (dict(backend="hf:dinov2", config="[1, 2]"), "must be a JSON object"),
+        (dict(backend="hf:dinov2", config="{depth: 2"), "is not JSON"),
         (dict(backend="torchvision:no_such_net"), "torchvision:no_such_net"),
     ],
 )
@@ -94,3 +98,124 @@ def test_a_checkpoint_rebuilds_its_backbone_from_the_model_config(tmp_path):
     sa, sb = policy.state_dict(), again.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not any(p.requires_grad for p in again.encoder.images[keys.BEV.replace(".", "_")].trunk.parameters())
+
+
+# --- timm and transformers backbones (the [vision] extra; skipped without it) -----------------------------------
+
+TINY_VIT = '{"img_size": 64, "embed_dim": 32, "depth": 2, "num_heads": 2}'  # timm create_model kwargs
+TINY_HF = (
+    '{"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64, '
+    '"image_size": 64, "patch_size": 16}'
+)
+VISION = {
+    "timm-vit": ("timm", ImageEncoderSpec("timm:vit_tiny_patch16_224", config=TINY_VIT, grid=2)),
+    "timm-resnet18": ("timm", ImageEncoderSpec("timm:resnet18", grid=2)),
+    "hf-dinov2": ("transformers", ImageEncoderSpec("hf:dinov2", config=TINY_HF, grid=2)),
+    "hf-siglip": ("transformers", ImageEncoderSpec("hf:siglip_vision_model", config=TINY_HF, grid=2)),
+}
+
+
+def vision_spec(name: str, **changes) -> ImageEncoderSpec:
+    import dataclasses
+
+    package, spec = VISION[name]
+    pytest.importorskip(package)
+    if changes.get("mode") == "lora":
+        pytest.importorskip("peft")
+    return dataclasses.replace(spec, **changes)
+
+
+def backbone_grads(enc) -> dict[str, bool]:
+    enc.zero_grad()
+    enc.train()(IMAGES).square().mean().backward()
+    return {n: p.grad is not None for n, p in enc.backbone.named_parameters()}
+
+
+@pytest.mark.parametrize("name", sorted(VISION))
+def test_a_vision_backbone_gives_a_token_grid_and_trains_as_its_mode_says(name):
+    enc = make_image_encoder(vision_spec(name), dim=16)
+    assert enc(IMAGES).shape == (2, 4, 16)
+    assert torch.allclose(enc.eval()(IMAGES), enc(IMAGES.float() / 255.0), atol=1e-5)  # uint8 == [0, 1] floats
+    trainable = backbone_grads(enc)
+    used = [n for n, p in enc.backbone.named_parameters() if p.requires_grad]
+    assert used and all(trainable[n] for n in used)  # every trainable parameter gets a gradient (DDP needs it)
+    frozen = make_image_encoder(vision_spec(name, mode="frozen"), dim=16)
+    before = {k: v.clone() for k, v in frozen.backbone.state_dict().items()}
+    assert not any(backbone_grads(frozen).values()) and frozen.proj.weight.grad is not None
+    opt = torch.optim.SGD([p for p in frozen.parameters() if p.requires_grad], lr=0.1)
+    frozen.train()(IMAGES).square().mean().backward()
+    opt.step()
+    assert all(torch.equal(v, before[k]) for k, v in frozen.backbone.state_dict().items())  # BatchNorm too
+
+
+@pytest.mark.parametrize("name", ["timm-vit", "hf-dinov2", "hf-siglip"])
+def test_lora_trains_only_the_adapters_and_starts_as_the_backbone(name):
+    plain = vision_spec(name, mode="frozen")
+    torch.manual_seed(0)
+    base = make_image_encoder(plain, dim=16).eval()
+    torch.manual_seed(0)
+    lora = make_image_encoder(vision_spec(name, mode="lora", lora_rank=4), dim=16).eval()
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():  # the same backbone weights, and LoRA's B starts at zero: the same features
+        assert torch.allclose(base._grid(x), lora._grid(x), atol=1e-6)
+    grads = backbone_grads(lora)
+    adapters = [n for n in grads if "lora_" in n]
+    assert adapters and all(grads[n] for n in adapters)
+    assert not any(g for n, g in grads.items() if "lora_" not in n)
+    with pytest.raises(ValueError, match="name no linear layer"):
+        make_image_encoder(vision_spec(name, mode="lora", lora_targets="no_such_layer"), dim=16)
+
+
+def test_last_k_unfreezes_the_last_transformer_blocks():
+    enc = make_image_encoder(vision_spec("hf-dinov2", mode="last_k", last_k=1), dim=16)
+    grads = backbone_grads(enc)
+    assert any(grads[n] for n in grads if n.startswith("encoder.layer.1."))
+    assert not any(grads[n] for n in grads if not n.startswith("encoder.layer.1."))
+
+
+def test_vision_weights_are_local_and_reload_equal(tmp_path):
+    transformers = pytest.importorskip("transformers")
+    spec = vision_spec("hf-dinov2")
+    torch.manual_seed(3)
+    source = transformers.AutoModel.from_config(transformers.AutoConfig.for_model("dinov2", **spec.overrides()))
+    source.save_pretrained(tmp_path / "dinov2")
+    enc = make_image_encoder(vision_spec("hf-dinov2", weights=str(tmp_path / "dinov2"), config=""), dim=16)
+    theirs, ours = source.state_dict(), enc.backbone.state_dict()
+    assert theirs.keys() == ours.keys() and all(torch.equal(theirs[k], ours[k]) for k in theirs)
+    with pytest.raises(ValueError, match="not a local save_pretrained directory; nothing is downloaded"):
+        make_image_encoder(vision_spec("hf-dinov2", weights="facebook/dinov2-small"), dim=16)
+    timm = pytest.importorskip("timm")
+    torch.manual_seed(4)
+    net = timm.create_model("resnet18", pretrained=False, num_classes=0)
+    torch.save(net.state_dict(), tmp_path / "r18.pth")
+    enc = make_image_encoder(vision_spec("timm-resnet18", weights=str(tmp_path / "r18.pth")), dim=16)
+    assert torch.equal(enc.backbone.conv1.weight, net.conv1.weight)
+    with pytest.raises(ValueError, match="not a local file; nothing is downloaded"):
+        make_image_encoder(vision_spec("timm-resnet18", weights="resnet18.a1_in1k"), dim=16)
+
+
+@pytest.mark.parametrize("name,mode", [("hf-siglip", "lora"), ("timm-vit", "frozen")])
+def test_a_checkpoint_rebuilds_a_vision_backbone_and_its_replay_matches_the_stored_log_prob(tmp_path, name, mode):
+    from dial_trl.envs.synthetic import synthetic_scenes
+    from dial_trl.policy.actor import IntentFlowActor
+    from dial_trl.runtime.checkpoint import save_checkpoint
+    from dial_trl.runtime.policy_io import make_policy, policy_from_checkpoint
+
+    config = {"image_keys": [keys.BEV], "dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2}
+    config["conditioning"] = "adaln"
+    config["image_encoder"] = vision_spec(name, mode=mode).to_dict()
+    torch.manual_seed(0)
+    policy = make_policy(config, Normalizer.identity())
+    save_checkpoint(tmp_path / "c.pt", {"model": policy.state_dict(), "model_config": config})
+    again, _ = policy_from_checkpoint(tmp_path / "c.pt")
+    sa, sb = policy.state_dict(), again.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    # the stored path log-prob is what a replay under the same weights computes
+    scenes = synthetic_scenes(2)
+    td = scenes[:2].unsqueeze(1).expand(2, 4).clone()
+    td[keys.INTENT] = torch.arange(4).expand(2, 4).clone()
+    actor = IntentFlowActor(again, "cps", noise_level=0.5, num_steps=3)
+    with torch.no_grad():
+        out = actor(td)
+        replayed = actor.get_dist(out).log_prob(out[keys.ACTION])
+    assert torch.allclose(replayed, out[keys.ACTION_LOG_PROB], atol=1e-4)
