@@ -105,7 +105,9 @@ class EncoderConfig:
     )
     last_k: int = option(1, "backbone stages or blocks left trainable under --model.encoder.mode last_k", ge=1)
     grid: int = option(4, "tokens per image: grid x grid", ge=1)
-    config: str = option("", "backbone config overrides as a JSON object (timm: create_model arguments; hf: config)")
+    config: dict[str, Any] = option(
+        {}, "backbone config overrides, a mapping (timm: create_model arguments; hf: config fields), e.g. '{depth: 2}'"
+    )
     lora_rank: int = option(8, "LoRA rank under --model.encoder.mode lora", ge=1)
     lora_targets: str = option(LORA_TARGETS, "comma-separated names of the linear layers LoRA adapts")
     grad_checkpointing: bool = option(False, "recompute a trainable timm or hf backbone's activations in backward")

@@ -348,9 +348,11 @@ class MultiIntentGRPOLoss(LossModule):
 
     def reference_log_prob(self, td: TensorDictBase) -> torch.Tensor:
         """log p_θ0 of the stored samples, computed as :meth:`forward` computes log p_θ (module doc), detached."""
-        # Views of the frozen tensors that ask for gradients (no copy): autograd then takes the kernels the replay
-        # under θ takes. Nothing backpropagates into them, the result is detached.
-        params = self.reference_params.data.apply(lambda x: x.detach().requires_grad_(x.is_floating_point()))
+        # Views of the frozen tensors that ask for gradients exactly where the actor's own tensors do (no copy):
+        # autograd then takes the kernels the replay under θ takes — a frozen backbone stays frozen, a BatchNorm
+        # buffer never asks. Nothing backpropagates into them, the result is detached.
+        current = TensorDict.from_module(self.actor_network)
+        params = self.reference_params.data.apply(lambda r, c: r.detach().requires_grad_(c.requires_grad), current)
         with params.to_module(self.actor_network, preserve_module_state=False):
             return self._log_prob(td).detach()
 

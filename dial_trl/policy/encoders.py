@@ -20,8 +20,9 @@ network access:
   Images are resized to the config's ``image_size``; SigLIP's own pooling head is left out (its patch tokens are
   used).
 
-``config`` holds backbone overrides as a JSON object (timm: ``create_model`` keyword arguments; hf: config fields),
-e.g. ``'{"depth": 2, "embed_dim": 32}'``; ``image_mean`` / ``image_std`` in it replace the input normalisation.
+``config`` holds backbone overrides as a JSON object or a mapping (timm: ``create_model`` keyword arguments; hf:
+config fields), e.g. ``'{"depth": 2, "embed_dim": 32}'``; ``image_mean`` / ``image_std`` in it replace the input
+normalisation.
 
 Weights are **local files only** (``weights``: a state dict saved with ``torch.save(model.state_dict())`` for
 torchvision and timm, a ``save_pretrained`` directory for hf; empty: random initialisation). A hub or torchvision
@@ -74,6 +75,8 @@ class ImageEncoderSpec:
     grad_checkpointing: bool = False
 
     def __post_init__(self) -> None:
+        if isinstance(self.config, Mapping):  # given as a mapping (a recipe's config): kept as canonical JSON
+            object.__setattr__(self, "config", json.dumps(dict(self.config), sort_keys=True) if self.config else "")
         name = self.backend.split(":", 1)[1] if ":" in self.backend else ""
         if self.backend != "tiny_cnn" and (not self.backend.startswith(ENCODER_BACKENDS[1:]) or not name):
             raise ValueError(

@@ -219,3 +219,26 @@ def test_a_checkpoint_rebuilds_a_vision_backbone_and_its_replay_matches_the_stor
         out = actor(td)
         replayed = actor.get_dist(out).log_prob(out[keys.ACTION])
     assert torch.allclose(replayed, out[keys.ACTION_LOG_PROB], atol=1e-4)
+
+
+@pytest.mark.parametrize("mode", ["frozen", "last_k"])
+def test_grpo_replays_the_reference_through_a_batchnorm_backbone(mode):
+    """The reference replay asked every floating tensor for a gradient, BatchNorm's running statistics included:
+    'native_batch_norm is not differentiable with respect to running_mean' at the first GRPO iteration."""
+    from dial_trl.envs.synthetic import synthetic_scenes
+    from dial_trl.objectives import MultiIntentGRPOLoss
+    from dial_trl.policy.actor import IntentFlowActor
+
+    torch.manual_seed(0)
+    spec = ImageEncoderSpec("torchvision:resnet18", mode=mode, grid=2)
+    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2, image_encoder=spec)
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3)
+    td = synthetic_scenes(2)[:2].unsqueeze(1).expand(2, 4).clone()
+    td[keys.INTENT] = torch.arange(4).expand(2, 4).clone()
+    with torch.no_grad():
+        td = actor(td)
+    td["next", keys.REWARD] = torch.arange(8.0).reshape(2, 4, 1)
+    out = MultiIntentGRPOLoss(actor)(td)
+    assert float(out["kl_ref"]) == 0.0  # at the reference weights, the same computation bit for bit
+    (out["loss_objective"] + out["loss_kl_ref"]).backward()
+    assert policy.encoder.images[keys.BEV.replace(".", "_")].proj.weight.grad is not None

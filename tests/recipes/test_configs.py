@@ -27,7 +27,15 @@ CASES = [(mod, cls, name) for mod, cls in RECIPES for name in preset_files(mod.P
 
 
 def test_every_recipe_has_its_presets_as_files():
-    assert set(preset_files(sft.PRESETS_DIR)) == {"default", "baseline", "smoke", "smoke-baseline"}
+    assert set(preset_files(sft.PRESETS_DIR)) == {
+        "default",
+        "baseline",
+        "smoke",
+        "smoke-baseline",
+        "wod-resnet",
+        "wod-siglip-frozen",
+        "wod-dinov2-lora",
+    }
     assert set(preset_files(grpo_multi_intent.PRESETS_DIR)) == {"default", "smoke"}
     assert set(preset_files(report.PRESETS_DIR)) == {"default", "quick", "full", "smoke", "longtail"}
 
