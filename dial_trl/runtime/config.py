@@ -130,18 +130,22 @@ def config_dict(cfg: Any) -> dict[str, Any]:
 
 
 def flat_config(cfg_or_dict: Any) -> dict[str, Any]:
-    """``{dotted name: value}`` of a config or of its :func:`config_dict` (what a resume compares)."""
-    d = config_dict(cfg_or_dict) if dataclasses.is_dataclass(cfg_or_dict) else cfg_or_dict
+    """``{dotted name: value}`` of a config or of its :func:`config_dict` (what a resume compares). Of a config,
+    the groups are its nested dataclasses: a field whose value is a mapping (e.g. backbone overrides) is one leaf."""
+    is_config = dataclasses.is_dataclass(cfg_or_dict)
+    d = config_dict(cfg_or_dict) if is_config else cfg_or_dict
     out: dict[str, Any] = {}
 
-    def walk(node: Mapping[str, Any], prefix: str) -> None:
+    def walk(node: Mapping[str, Any], obj: Any, prefix: str) -> None:
         for k, v in node.items():
-            if isinstance(v, Mapping):
-                walk(v, f"{prefix}{k}.")
+            sub = getattr(obj, k, None) if obj is not None else None
+            group = dataclasses.is_dataclass(sub) if is_config else isinstance(v, Mapping)
+            if group and isinstance(v, Mapping):
+                walk(v, sub, f"{prefix}{k}.")
             else:
                 out[f"{prefix}{k}"] = v
 
-    walk(d, "")
+    walk(d, cfg_or_dict if is_config else None, "")
     return out
 
 

@@ -106,7 +106,9 @@ def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch)
     assert MetricLogger(tmp_path, "t", {}).wandb is None
 
 
-def test_figures_are_logged_as_images(tmp_path, monkeypatch, wandb_history):
+def test_figures_are_logged_as_images(tmp_path, wandb_history):
+    # In a fresh interpreter, as a recipe logs (see the first test: in the pytest process, after other W&B tests,
+    # an offline run once held no history row it had logged).
     import matplotlib
 
     matplotlib.use("Agg")
@@ -116,11 +118,18 @@ def test_figures_are_logged_as_images(tmp_path, monkeypatch, wandb_history):
     ax.plot([0, 1], [1, 0])
     fig.savefig(tmp_path / "curve.png")
     plt.close(fig)
-    monkeypatch.setenv("WANDB_MODE", "offline")
     (tmp_path / "run").mkdir()
-    log = MetricLogger(tmp_path / "run", "t", {}, use_wandb=True)
-    log.log_images(3, {"report/curve": tmp_path / "curve.png"}, captions={"report/curve": "a line"})
-    log.close()
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from dial_trl.runtime.metric_log import MetricLogger\n"
+        "log = MetricLogger(Path(sys.argv[1]) / 'run', 't', {}, use_wandb=True)\n"
+        "log.log_images(3, {'report/curve': Path(sys.argv[1]) / 'curve.png'}, captions={'report/curve': 'a line'})\n"
+        "log.close()\n"
+    )
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
     rows = [r for r in wandb_history(tmp_path / "run") if "report/curve/_type" in r]  # nested: <key>/<field>
     assert len(rows) == 1 and rows[0]["report/curve/_type"] == "image-file"
     assert rows[0]["report/curve/caption"] == "a line" and rows[0]["_step"] == 3
