@@ -12,6 +12,13 @@ import pytest
 from dial_trl.runtime.metric_log import MetricLogger
 
 
+def offline_process(script: str, *args) -> None:
+    """Run ``script`` (python -c) with ``args`` in a fresh interpreter with W&B offline; it must succeed."""
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    done = subprocess.run([sys.executable, "-c", script, *map(str, args)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
 def test_offline_history_has_every_logged_step(tmp_path, wandb_history, wandb_records):
     # The logger runs in a fresh interpreter, as in a recipe process. In the pytest process, after the default
     # tier's other tests, it twice (of three fresh-clone runs, both under load) left a complete offline file
@@ -28,9 +35,7 @@ def test_offline_history_has_every_logged_step(tmp_path, wandb_history, wandb_re
         "log.log(7, {'eval/rfs': 8.5})\n"
         "log.close(summary={'final/rfs': 8.5})\n"
     )
-    env = {**os.environ, "WANDB_MODE": "offline"}
-    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, env=env)
-    assert done.returncode == 0, done.stderr[-2000:]
+    offline_process(script, tmp_path)
     rows = wandb_history(tmp_path)
     flow = [r for r in rows if "losses/flow" in r]
     files = {str(f.relative_to(tmp_path)): f.stat().st_size for f in sorted(tmp_path.rglob("*")) if f.is_file()}
@@ -58,11 +63,8 @@ def test_a_resumed_run_continues_the_same_wandb_run_and_its_step_axis(tmp_path, 
         "    log.log(step, {'losses/flow': 10.0 * step})\n"
         "log.close()\n"
     )
-    env = {**os.environ, "WANDB_MODE": "offline"}
     for first, last in ((1, 5), (4, 6)):
-        argv = [sys.executable, "-c", script, str(tmp_path), str(first), str(last)]
-        done = subprocess.run(argv, capture_output=True, text=True, env=env)
-        assert done.returncode == 0, done.stderr[-2000:]
+        offline_process(script, tmp_path, first, last)
     segments = sorted(tmp_path.glob("wandb/offline-run-*/run-*.wandb"))
     assert len(segments) == 2
     runs = [[r.run for r in wandb_records(f) if r.WhichOneof("record_type") == "run"] for f in segments]
@@ -127,9 +129,7 @@ def test_figures_are_logged_as_images(tmp_path, wandb_history):
         "log.log_images(3, {'report/curve': Path(sys.argv[1]) / 'curve.png'}, captions={'report/curve': 'a line'})\n"
         "log.close()\n"
     )
-    env = {**os.environ, "WANDB_MODE": "offline"}
-    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, env=env)
-    assert done.returncode == 0, done.stderr[-2000:]
+    offline_process(script, tmp_path)
     rows = [r for r in wandb_history(tmp_path / "run") if "report/curve/_type" in r]  # nested: <key>/<field>
     assert len(rows) == 1 and rows[0]["report/curve/_type"] == "image-file"
     assert rows[0]["report/curve/caption"] == "a line" and rows[0]["_step"] == 3
