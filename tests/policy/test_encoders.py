@@ -242,3 +242,28 @@ def test_grpo_replays_the_reference_through_a_batchnorm_backbone(mode):
     assert float(out["kl_ref"]) == 0.0  # at the reference weights, the same computation bit for bit
     (out["loss_objective"] + out["loss_kl_ref"]).backward()
     assert policy.encoder.images[keys.BEV.replace(".", "_")].proj.weight.grad is not None
+
+
+@pytest.mark.parametrize("name", ["timm-vit", "hf-dinov2"])
+def test_bf16_runs_a_vision_backbone_in_bf16_and_keeps_log_probs_in_fp32(name):
+    """Flow-policy RL users report NaN log-probs under bf16: the backbone runs under autocast, every probability
+    stays fp32 (dial_trl/precision.py)."""
+    from dial_trl.envs.synthetic import synthetic_scenes
+    from dial_trl.policy.actor import IntentFlowActor
+
+    torch.manual_seed(0)
+    spec = vision_spec(name, mode="frozen")
+    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2, image_encoder=spec)
+    td = synthetic_scenes(2)[:2].unsqueeze(1).expand(2, 4).clone()
+    td[keys.INTENT] = torch.arange(4).expand(2, 4).clone()
+    obs = {k: td[:, 0].get(k) for k in policy.observation_keys}
+    p32 = policy.encode(obs)
+    policy.set_precision("bf16")
+    p16 = policy.encode(obs)
+    assert p16.dtype == torch.float32 and not torch.equal(p32, p16)  # it ran in bf16, handed back fp32
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3)
+    with torch.no_grad():
+        out = actor(td)
+        replayed = actor.get_dist(out).log_prob(out[keys.ACTION])
+    assert out[keys.ACTION_LOG_PROB].dtype == torch.float32 and torch.isfinite(out[keys.ACTION_LOG_PROB]).all()
+    assert torch.allclose(replayed, out[keys.ACTION_LOG_PROB], atol=1e-3)
