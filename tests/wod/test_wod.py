@@ -257,3 +257,40 @@ def test_the_converter_never_touches_paths_it_did_not_create(shards, tmp_path):
     with pytest.raises(FileExistsError, match="data.csv"):
         convert_wod_e2e(shards, foreign / "train", opts)
     assert sorted(p.name for p in foreign.iterdir()) == ["train"]  # nothing converted, no .tmp / .parts left
+
+
+TINY_DINOV2 = (
+    "{hidden_size: 32, num_hidden_layers: 2, num_attention_heads: 2, intermediate_size: 64, image_size: 32, "
+    "patch_size: 16}"
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "encoder",
+    [
+        ["--model.encoder.backend", "torchvision:resnet18", "--model.encoder.mode", "frozen"],
+        ["--model.encoder.backend", "hf:dinov2", "--model.encoder.mode", "lora", "--model.encoder.config", TINY_DINOV2],
+    ],
+    ids=["torchvision-frozen", "hf-lora"],
+)
+def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(converted, tmp_path, load_recipe, encoder):
+    """Camera backbones end to end on converted WOD-E2E (two cameras, 24 x 32): SFT, then GRPO from its
+    checkpoint, which rebuilds the backbone from the checkpoint alone."""
+    pytest.importorskip("transformers" if "hf:dinov2" in encoder else "torchvision")
+    root, _, _ = converted
+    old = signal.getsignal(signal.SIGINT)
+    cams = ["observation.images.front", "observation.images.front_left"]
+    common = ["--run.wandb", "false", "--run.threads", "1"]
+    ckpt = load_recipe("sft").main(
+        ["--preset", "smoke", "--data.dataset", str(root), "--data.image_keys", *cams, *encoder]
+        + ["--run.dir", str(tmp_path / "sft"), "--optim.steps", "2", "--eval.every", "2", "--optim.batch_size", "4"]
+        + common
+    )
+    best = load_recipe("grpo_multi_intent").main(
+        ["--preset", "smoke", "--init.sft_checkpoint", str(ckpt), "--run.dir", str(tmp_path / "grpo")]
+        + ["--optim.iterations", "1", "--groups.scenes_per_batch", "1"]
+        + common
+    )
+    signal.signal(signal.SIGINT, old)
+    assert best.exists()
