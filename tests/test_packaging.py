@@ -6,6 +6,7 @@ is declared (as a dependency or in an extra), a package only an extra provides i
 loads (outside the subpackage that needs that extra), and every file under ``dial_trl/`` is in the wheel."""
 
 import ast
+import functools
 import importlib.metadata as metadata
 import re
 import shutil
@@ -62,6 +63,7 @@ def normalise(name: str) -> str:
     return re.sub(r"[-_.]+", "-", name).lower()
 
 
+@functools.cache
 def third_party_imports() -> dict[str, dict[str, bool]]:
     """Imported module (dotted, as written) -> {source file: imported at module level}, over dial_trl/."""
     found: dict[str, dict[str, bool]] = {}
@@ -85,16 +87,23 @@ def third_party_imports() -> dict[str, dict[str, bool]]:
     return found
 
 
-def providers(module: str) -> set[str]:
+@functools.cache
+def distributions_of() -> dict[str, list[str]]:
+    """Top-level import name -> the installed distributions providing it (one scan of the environment)."""
+    return metadata.packages_distributions()
+
+
+@functools.cache
+def providers(module: str) -> frozenset[str]:
     """The installed distributions that provide ``module`` (a namespace such as ``google`` has several: the
     one that holds the submodule is chosen)."""
-    dists = metadata.packages_distributions().get(module.split(".")[0], [])
+    dists = distributions_of().get(module.split(".")[0], [])
     if len(dists) > 1 and "." in module:
         sub = module.split(".")[1]
         dists = [
             d for d in dists if any(str(f).startswith(f"{module.split('.')[0]}/{sub}") for f in metadata.files(d) or [])
         ]
-    return {normalise(d) for d in dists}
+    return frozenset(normalise(d) for d in dists)
 
 
 def test_the_wheel_holds_the_library_only_with_every_source_and_data_file(wheel):
