@@ -85,6 +85,11 @@ class ReportConfig:
     run_prefix: str = option(
         "auto", "run-directory prefix; 'auto': none for 'quick' (the README's runs), else '<name>-'"
     )
+    sft_prefix: str = option(
+        "auto",
+        "run-directory prefix of the SFT runs; 'auto': the run prefix. Reports that differ only in --grpo_args "
+        "name one SFT prefix to share their SFT models",
+    )
     seeds: tuple[int, ...] = option((0,), "GRPO seeds for the multi- vs single-intent comparison")
     paired: bool = option(
         False,
@@ -255,6 +260,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     # 1. SFT: intent-conditioned and ordinary (no intents); one pair per GRPO seed when paired.
     prefix = cfg.run_prefix if cfg.run_prefix != "auto" else ("" if cfg.name == "quick" else f"{cfg.name}-")
+    sft_prefix = prefix if cfg.sft_prefix == "auto" else cfg.sft_prefix
     sft_seeds = sorted({0, *cfg.seeds}) if cfg.paired else [0]
     pairs: dict[int, dict[str, RecipeRun]] = {}  # SFT seed -> kind -> run
     for seed in sft_seeds:
@@ -262,7 +268,7 @@ def main(argv: list[str] | None = None) -> Path:
             uncond = ["--loss.unconditional", "true"] if kind == "uncond" else []
             seeded = ["--seed", str(seed)] if seed else []
             args = ["--preset", cfg.sft_preset, *uncond, *threads, *cfg.sft_args, *seeded]
-            run, sft_cfg = recipe_run("sft.py", sft_seed_dir(root, prefix, name, seed), args)
+            run, sft_cfg = recipe_run("sft.py", sft_seed_dir(root, sft_prefix, name, seed), args)
             data = Path(sft_cfg.data.dataset)
             pairs.setdefault(seed, {})[kind] = run
             commands.append(command(run))
@@ -292,7 +298,7 @@ def main(argv: list[str] | None = None) -> Path:
         for name, seeds, row_args in rows:
             ablation_args[name] = shlex.join(row_args) if row_args else "(recipes/sft.py defaults)"
             for seed in seeds:
-                d = sft_seed_dir(root, prefix, name, seed)
+                d = sft_seed_dir(root, sft_prefix, name, seed)
                 own = name == "default" and seed in pairs  # one of the report's own SFT runs, queued above
                 job = sft_job(seed, "intent") if own else f"sft-{d.name}"
                 ablation.setdefault(name, []).append(d)

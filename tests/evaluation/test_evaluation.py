@@ -450,6 +450,14 @@ def test_paired_report_starts_grpo_seed_i_from_sft_seed_i_of_both_models(tmp_pat
     assert start(runs["grpo/smoke-multi-s2"]) == "sft/smoke-default"
     assert start(runs["grpo/smoke-none-s2"]) == "sft/smoke-default-uncond"
 
+    # a report that differs only in its GRPO settings names another report's SFT prefix: it plans that report's
+    # SFT runs (reused once finished) and starts its own GRPO runs from them
+    runs = plan("--name", "w2", "--sft_prefix", "smoke-", "--grpo_args", "[--sampler.window, 2]")
+    assert sorted(k for k in runs if k.startswith("sft/")) == ["sft/smoke-default", "sft/smoke-default-uncond"]
+    assert start(runs["grpo/w2-multi-s2"]) == "sft/smoke-default"
+    assert start(runs["grpo/w2-none-s0"]) == "sft/smoke-default-uncond"
+    assert runs["grpo/w2-multi-s0"].args[-4:-2] == ("--sampler.window", "2")
+
 
 def test_premise_verdicts_and_table_read_each_target():
     from dial_trl.reproduce.premise import premise_markdown, premise_verdicts
