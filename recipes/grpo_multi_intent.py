@@ -31,241 +31,32 @@ import sys
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
 from torchrl._utils import timeit
 from tqdm import tqdm
 
 from dial_trl import keys
-from dial_trl.collectors.multi_intent import STRATEGIES, MultiIntentCollector, intent_layout
-from dial_trl.data import DatasetError
+from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
-from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, MultiIntentGRPOLoss
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor, check_replay
-from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
-from dial_trl.policy.model import KERNELS, KERNELS_HELP
-from dial_trl.policy.samplers import noise_window
-from dial_trl.precision import PRECISIONS
-from dial_trl.rewards.rfs import REWARD_VARIANTS, make_reward_fn
-from dial_trl.runtime.checkpoint import CheckpointError, rng_state, set_rng_state
-from dial_trl.runtime.config import RUN_OPTION_FIELDS, RunConfig, config_dict, group, option, parse_config
-from dial_trl.runtime.datasets import ensure_benchmark, sft_dataset
-from dial_trl.runtime.distributed import Distributed, init_distributed, shutdown
+from dial_trl.rewards.rfs import make_reward_fn
+from dial_trl.runtime.checkpoint import rng_state, set_rng_state
+from dial_trl.runtime.config import config_dict, parse_config
+from dial_trl.runtime.datasets import grpo_benchmark
+from dial_trl.runtime.distributed import init_distributed, shutdown
 from dial_trl.runtime.policy_io import load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
+from dial_trl.runtime.sharding import minibatch_loss
 from dial_trl.splits import rl_split
 
-#: Settings a resume may change (with --run.resume_override NAME): none alters what an iteration computes (the LR
-#: is constant, so the total number of iterations only moves the end).
-#: init.*: a moved SFT checkpoint or dataset (the data's content hash is verified against the run's own on resume;
-#: the weights and the frozen reference come from the run's checkpoint)
-RESUME_OVERRIDABLE = ("optim.iterations", "eval.every", "init.sft_checkpoint", "init.dataset", *RUN_OPTION_FIELDS)
-PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "grpo"
+# The recipes run from a checkout (not installed with dial_trl): its root makes `recipes.<name>` importable.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from recipes.configuration_grpo import PRESETS_DIR, RESUME_OVERRIDABLE, GRPOConfig  # noqa: E402
 
-
-@dataclasses.dataclass
-class GRPORunConfig(RunConfig):
-    log_every: int = option(1, "log training metrics every N iterations", ge=1)
-    checkpoint_every: int = option(20, "checkpoint every N iterations (and at the end, and on Ctrl-C)", ge=1)
-
-
-@dataclasses.dataclass
-class InitConfig:
-    sft_checkpoint: str = option(
-        "runs/sft/default/checkpoints/last.pt", "SFT checkpoint to start from (and the frozen reference)"
-    )
-    dataset: str = option("", "benchmark directory (default: the one the SFT run trained on)")
-
-
-@dataclasses.dataclass
-class GroupsConfig:
-    """How the K samples of a scene group are assigned intents (DIAL §3.2, §4.4)."""
-
-    strategy: str = option(
-        "multi",
-        "intent assignment per group (DIAL §4.4); 'none': every sample NULL, the plain Flow-GRPO control",
-        choices=STRATEGIES,
-    )
-    num_intents: int = option(
-        8, "C, intents per group for 'multi' (DIAL §3.2: 8); single-intent strategies draw from the first C", ge=1, le=8
-    )
-    group_size: int = option(
-        16,
-        "K samples per scene group: S = K / C for 'multi' (DIAL main: C = 8, S = 2), "
-        "S = K for single-intent strategies (DIAL §4.4, same K)",
-        ge=1,
-    )
-    scenes_per_batch: int = option(4, "scene groups per iteration (DIAL §4.1: batch size 4)", ge=1)
-
-    def layout(self) -> tuple[int, int]:
-        """(C, S) of this strategy."""
-        c = self.num_intents if self.strategy == "multi" else 1
-        return intent_layout(self.strategy, self.num_intents, self.group_size // c)
-
-    def check(self) -> list[str]:
-        if self.strategy == "multi" and self.group_size % self.num_intents:
-            return [
-                f"--groups.group_size {self.group_size} must be a multiple of --groups.num_intents "
-                f"{self.num_intents} for 'multi' (S = K / C samples per intent)"
-            ]
-        return []
-
-
-@dataclasses.dataclass
-class SamplerConfig:
-    """The stochastic rollout sampler whose path log-probability GRPO optimises (DIAL §3.3)."""
-
-    kind: str = option("cps", "stochastic sampler for rollouts (DIAL §4.1: CPS)", choices=("cps", "sde"))
-    noise_level: float = option(0.5, "CPS eta (DIAL §4.1: 0.5)", gt=0.0)
-    num_steps: int = option(10, "denoising steps", ge=1)
-    cfg_weight: float = option(
-        1.0,
-        "CFG weight w of the rollouts: guided velocity v_null + w (v_c - v_null); the stored and replayed path "
-        "log-probs are those of the guided chain (DIAL §4.1 'multi-intent CFG GRPO'); 1: no guidance. Default 1 "
-        "from a measured sweep: w = 1 / 1.5 / 2 reached held-out RFS 8.140 / 8.087 / 8.122 after 60 iterations "
-        "(one seed, within noise; reports/README.md)",
-        ge=0.0,
-    )
-    cfg_slope: float = option(
-        0.0,
-        "slope a of the intent-adaptive rollout weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance): intents "
-        "the classifier finds unlikely on a scene are guided harder; each sample's weight is stored for replay. 0: "
-        "the fixed weight w (not in DIAL; a > 0 keeps diversity but costs RFS, "
-        "reports/notes/2026-12-17-intents-that-steer.md)",
-        ge=0.0,
-    )
-    window: int = option(
-        0,
-        "W: denoising steps that draw noise; the others are ODE steps and the path log-prob, the ratio, the k3 KL "
-        "and the replay cover the window only (about W/N of the replay cost; dial_trl.policy.samplers). 0: every "
-        "step (DIAL §3.4)",
-        ge=0,
-    )
-    window_start: int = option(0, "the window's first step (0: from t = 1, the noisiest)", ge=0)
-    window_random: bool = option(
-        False, "draw the window's position anew for every batch instead of window_start (a sliding window)"
-    )
-
-    def check(self) -> list[str]:
-        if not self.window:
-            return []
-        try:
-            noise_window(self.kind, self.num_steps, self.window, 0 if self.window_random else self.window_start)
-        except ValueError as err:
-            return [f"--sampler.window {self.window}: {err}"]
-        return []
-
-
-@dataclasses.dataclass
-class RewardConfig:
-    variant: str = option("main", "training reward (DIAL Table 4)", choices=tuple(REWARD_VARIANTS))
-    floor: bool = option(True, "apply the floor of 4 outside every trust region to the shaped reward")
-
-
-@dataclasses.dataclass
-class GRPOLossConfig:
-    """The clipped path-ratio objective with a k3 KL to the frozen SFT reference (DIAL §3.4)."""
-
-    clip_epsilon: float = option(CLIP_EPSILON, "PPO clip on the path ratio (DIAL §4.1: 0.2)", gt=0.0)
-    kl_coef: float = option(KL_COEF, "beta of the k3 path-KL to the SFT reference (DIAL §4.1: 0.002)", ge=0.0)
-    advantage_eps: float = option(ADVANTAGE_EPS, "added to the group's reward std before dividing (DIAL §3.4)", gt=0.0)
-    kl_delta_clamp: float = option(20.0, "clamp of log(pi_ref / pi) inside the k3 term (numerical guard)", gt=0.0)
-
-
-@dataclasses.dataclass
-class GRPOOptimConfig:
-    iterations: int = option(200, "GRPO iterations (collect + update); ~5 min on 2 cores", ge=1)
-    lr: float = option(
-        1e-5,
-        "constant Adam learning rate; DIAL's 5e-7 is for a billion-parameter VLA, this one is "
-        "sized for this 1.4 M-parameter head (clip fraction stays moderate)",
-        gt=0.0,
-    )
-    betas: tuple[float, float] = option((0.9, 0.999), "Adam betas (torch defaults)", ge=0.0, le=1.0)
-    eps: float = option(1e-8, "Adam epsilon (torch default)", gt=0.0)
-    weight_decay: float = option(0.0, "Adam (L2) weight decay", ge=0.0)
-    update_epochs: int = option(1, "passes over each collected batch", ge=1)
-    minibatches: int = option(2, "minibatches per pass (groups are never split: at most one per scene group)", ge=1)
-    grad_clip: float = option(1.0, "gradient-norm clip", gt=0.0)
-
-
-@dataclasses.dataclass
-class GRPOEvalConfig:
-    """Standard RFS of the deployment decode on the pool; the best held-out checkpoint is selected (DIAL §4.2)."""
-
-    every: int = option(20, "evaluate every N iterations (and at 0 and the end)", ge=1)
-    cfg_weight: float = option(
-        DEPLOYMENT_WEIGHT, "CFG weight of the deployment decode at evaluation (not in DIAL)", ge=0.0
-    )
-    num_steps: int = option(10, "ODE denoising steps of the deployment decode", ge=1)
-    adherence_weights: tuple[float, ...] = option(
-        (DEPLOYMENT_WEIGHT,),
-        "CFG weights at which intent adherence is measured on the held-out frames at every evaluation (empty: "
-        "off); default the deployment weight only: the sweep over 1, 1.5, 2, 3 cost more than the rest of an "
-        "evaluation (reports/perf.md), and recipes/report.py measures it on every final checkpoint",
-        ge=0.0,
-    )
-    adherence_slopes: tuple[float, ...] = option(
-        (),
-        "slopes a of the intent-adaptive CFG weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance) at which "
-        "adherence is also measured at every evaluation, at the deployment weight (default: off; recipes/report.py "
-        "measures it on every final checkpoint)",
-        ge=0.0,
-    )
-
-
-@dataclasses.dataclass
-class GRPOConfig:
-    preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
-    seed: int = option(0, "seed of scene order, sampling noise and the random strategy")
-    precision: str = option(
-        "fp32",
-        "network matmuls: fp32, or bf16 under autocast with every log-prob, ratio, loss and the RFS in fp32 "
-        "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)",
-        choices=PRECISIONS,
-    )
-    kernels: str = option("exact", KERNELS_HELP, choices=KERNELS)
-    run: GRPORunConfig = group(GRPORunConfig)
-    init: InitConfig = group(InitConfig)
-    groups: GroupsConfig = group(GroupsConfig)
-    sampler: SamplerConfig = group(SamplerConfig)
-    reward: RewardConfig = group(RewardConfig)
-    loss: GRPOLossConfig = group(GRPOLossConfig)
-    optim: GRPOOptimConfig = group(GRPOOptimConfig)
-    eval: GRPOEvalConfig = group(GRPOEvalConfig)
-
-
-def minibatch_loss(
-    loss_fn: MultiIntentGRPOLoss, batch: TensorDictBase, groups: torch.Tensor, dist: Distributed
-) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
-    """The GRPO loss of the minibatch of scene groups ``groups`` (indices into the global batch) → (its outputs,
-    the loss to backpropagate, or None when this rank holds none of its groups).
-
-    One process: ``loss_fn(batch[groups])``. Under torchrun this rank holds groups r·g … (r + 1)·g − 1 of the
-    global batch (``g`` its own count); it computes the loss on those in the minibatch and weights it by their
-    share of the minibatch, so that summing the ranks' gradients (:meth:`Distributed.sum_gradients`) gives the
-    one-process gradient of the mean over all its samples. The outputs are the same weighted sums; ``ratio_std``
-    and ``ess`` are rebuilt from the global first and second moments of the ratio (population std, as the loss).
-    """
-    if not dist.enabled:
-        out = loss_fn(batch[groups])
-        return {k: v.detach() for k, v in out.items()}, out["loss_objective"] + out["loss_kl_ref"]
-    g = batch.batch_size[0]
-    mine = groups[(groups >= dist.rank * g) & (groups < (dist.rank + 1) * g)] - dist.rank * g
-    share = mine.numel() / groups.numel()
-    loss, local = None, dict.fromkeys([*loss_fn.out_keys, "ratio_sq_mean"], 0.0)
-    if mine.numel():
-        out = loss_fn(batch[mine.to(batch.device)])
-        loss = (out["loss_objective"] + out["loss_kl_ref"]) * share
-        local = {k: float(out[k].detach()) * share for k in loss_fn.out_keys}
-        local["ratio_sq_mean"] = (float(out["ratio_std"]) ** 2 + float(out["ratio_mean"]) ** 2) * share  # E[r^2]
-    total = dist.sum(local)
-    mean, sq = total["ratio_mean"], total.pop("ratio_sq_mean")
-    total["ratio_std"] = max(sq - mean**2, 0.0) ** 0.5
-    total["ess"] = min(mean**2 / sq, 1.0) if sq > 0 else 0.0  # (sum r)^2 / (n sum r^2)
-    return {k: torch.tensor(v) for k, v in total.items()}, loss
+__all__ = ["PRESETS_DIR", "RESUME_OVERRIDABLE", "GRPOConfig", "main"]
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -296,50 +87,22 @@ def main(argv: list[str] | None = None) -> Path:
     )
     payload, best_path = run.payload, run.run_dir / CHECKPOINT_DIR / "best.pt"
     with run.validating():  # everything is validated before anything in the run directory is rewritten
-        policy, sft = policy_from_checkpoint(cfg.init.sft_checkpoint)
-        if sft.get("kind") != "sft":
-            raise CheckpointError(
-                f"{cfg.init.sft_checkpoint} is a {sft.get('kind', 'unknown')!r} checkpoint, not an "
-                "SFT one: pass the runs/sft/<name>/checkpoints/last.pt of a recipes/sft.py run"
-            )
-        if cfg.init.dataset:
-            bench = ensure_benchmark(
-                cfg.init.dataset,
-                image_keys=tuple(policy.image_keys),
-                build_missing=False,
-                expect_hash=payload.get("dataset_hash") if payload else None,
-            )
-        else:  # the SFT run's own data, verified by content hash, never rebuilt silently
-            dataset, dataset_preset = sft_dataset(sft)
-            own = payload.get("dataset_hash") if payload else None  # a resume continues on its own data
-            if own is not None and sft.get("dataset_hash") not in (None, own):
-                raise DatasetError(
-                    f"this run trained on data {own}, but its SFT checkpoint {cfg.init.sft_checkpoint} now records "
-                    f"data {sft['dataset_hash']} (retrained since?): resume from the SFT checkpoint the run started "
-                    "from, or start a new run"
-                )
-            bench = ensure_benchmark(
-                dataset,
-                dataset_preset,
-                tuple(policy.image_keys),
-                expect_hash=own or sft.get("dataset_hash"),
-                build_missing=False,
-            )
+        policy, sft = policy_from_checkpoint(cfg.init.sft_checkpoint, kind="sft")
+        own = payload.get("dataset_hash") if payload else None  # a resume continues on its own data
+        bench = grpo_benchmark(sft, cfg.init.sft_checkpoint, tuple(policy.image_keys), cfg.init.dataset, own)
+        pool, held = bench.pool.frames, rl_split(bench)  # scenes on both sides of the split
     unconditional = bool(sft.get("unconditional"))
     if unconditional and cfg.groups.strategy != "none" and dist.is_main:
         print(
             "[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline); the plain "
             "Flow-GRPO control on it is --groups.strategy none"
         )
-    with run.validating():
-        pool, held = bench.pool.frames, rl_split(bench)  # scenes on both sides of the split
 
     # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer.
-    c, s = cfg.groups.layout()
-    env = SceneBanditEnv(
+    env = SceneBanditEnv(  # [G, K]: scene groups x samples; the collector derives S = K / C (DIAL §3.2)
         pool[~held],
         cfg.groups.scenes_per_batch,
-        c * s,
+        cfg.groups.group_size,
         make_reward_fn(cfg.reward.variant, cfg.reward.floor),
         image_keys=tuple(policy.image_keys),
         seed=cfg.seed,
@@ -366,7 +129,6 @@ def main(argv: list[str] | None = None) -> Path:
         actor,
         cfg.groups.strategy,
         num_intents=cfg.groups.num_intents,
-        samples_per_intent=s,
         intent_predictor=actor.predict_intent,
         seed=cfg.seed,
         rank=dist.rank,

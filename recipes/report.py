@@ -21,37 +21,36 @@ set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial
 
 import dataclasses
 import json
-import re
 import shlex
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.reproduce.cache import EvalCache
-from dial_trl.reproduce.closed_loop import PolicySpec, closed_loop_episodes
-from dial_trl.reproduce.closed_loop_report import drive
+from dial_trl.reproduce.closed_loop_report import drive_report_policies
 from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
 from dial_trl.reproduce.premise import measure_premise
 from dial_trl.reproduce.report import ReportInputs, code_version, write_report
 from dial_trl.reproduce.run_metrics import training_machines, training_seconds
 from dial_trl.reproduce.suite import evaluate_checkpoints
-from dial_trl.runtime.config import config_dict, option, parse_config, saved_config
+from dial_trl.runtime.config import config_dict, parse_config, saved_config
 from dial_trl.runtime.metric_log import MetricLogger, read_metrics
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
 
 # The recipes run from a checkout and are not installed with dial_trl: the checkout's root makes the other
 # recipes' configs importable as `recipes.<name>` when this file runs as a script.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from recipes.grpo_multi_intent import PRESETS_DIR as GRPO_PRESETS
-from recipes.grpo_multi_intent import RESUME_OVERRIDABLE as GRPO_OVERRIDABLE
-from recipes.grpo_multi_intent import GRPOConfig
-from recipes.sft import PRESETS_DIR as SFT_PRESETS
-from recipes.sft import RESUME_OVERRIDABLE as SFT_OVERRIDABLE
-from recipes.sft import SFTConfig
+from recipes.configuration_grpo import PRESETS_DIR as GRPO_PRESETS  # noqa: E402
+from recipes.configuration_grpo import RESUME_OVERRIDABLE as GRPO_OVERRIDABLE  # noqa: E402
+from recipes.configuration_grpo import GRPOConfig  # noqa: E402
+from recipes.configuration_report import PRESETS_DIR, ReportConfig, ablation_row  # noqa: E402
+from recipes.configuration_sft import PRESETS_DIR as SFT_PRESETS  # noqa: E402
+from recipes.configuration_sft import RESUME_OVERRIDABLE as SFT_OVERRIDABLE  # noqa: E402
+from recipes.configuration_sft import SFTConfig  # noqa: E402
 
-SINGLE = ("gt", "predicted", "top_rater", "random")
+__all__ = ["ReportConfig", "main"]
+
 #: Run fields a reused finished run may differ in besides its recipe's resume-overridable ones: they only name
 #: its directory (the report passes --run.dir itself).
 NAMING_FIELDS = ("run.dir", "run.exp_name")
@@ -63,100 +62,6 @@ BENCHMARK_NAMES = {
 }
 #: Resume-overridable fields a reused run may not differ in: where its data and starting checkpoint are.
 PATH_FIELDS = ("data.dataset", "init.sft_checkpoint", "init.dataset")
-
-
-@dataclasses.dataclass
-class ReportConfig:
-    preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
-    name: str = option("quick", "report name: <reports-root>/<name>/report.md")
-    reports_root: str = option("reports", "where reports are written")
-    sft_args: tuple[str, ...] = option((), "extra arguments for both SFT runs, e.g. '[--optim.steps, 2000]'")
-    grpo_args: tuple[str, ...] = option((), "extra arguments for every GRPO run")
-    sft_preset: str = option("default", "recipes/sft.py preset of the intent model ('baseline' variant is derived)")
-    runs_root: str = option("runs", "where trainings write their run directories")
-    jobs: int = option(
-        1,
-        "trainings run side by side, each with cpus // jobs torch threads and its output in <runs_root>/logs/, and "
-        "the evaluations the cache lacks in as many worker processes (1: one after another in this process and "
-        "terminal; 2 roughly doubles throughput on 2 cores, but 1-thread results are not bit-identical to "
-        "2-thread ones; see dial_trl/reproduce/orchestration.py, dial_trl/reproduce/tasks.py)",
-        ge=1,
-    )
-    run_prefix: str = option(
-        "auto", "run-directory prefix; 'auto': none for 'quick' (the README's runs), else '<name>-'"
-    )
-    sft_prefix: str = option(
-        "auto",
-        "run-directory prefix of the SFT runs; 'auto': the run prefix. Reports that differ only in --grpo_args "
-        "name one SFT prefix to share their SFT models",
-    )
-    seeds: tuple[int, ...] = option((0,), "GRPO seeds for the multi- vs single-intent comparison")
-    paired: bool = option(
-        False,
-        "paired over SFT seeds: GRPO seed i starts from SFT seed i of both the intent and the ordinary SFT model "
-        "(runs/sft/<prefix>default[-s<i>] and <prefix>default-uncond[-s<i>], trained with --seed i), so a better "
-        "start cannot pass for a better recipe, and the premise section covers every seed; false: every GRPO seed "
-        "starts from SFT seed 0",
-    )
-    strategies: tuple[str, ...] = option(
-        ("multi", *SINGLE, "none"),
-        "GRPO strategies to compare; 'none' (the plain Flow-GRPO control) starts from the ordinary-SFT run",
-    )
-    reward_variants: tuple[str, ...] = option((), "DIAL Table 4 rows to train (multi, seed 0); main is 'multi'")
-    sft_seeds: tuple[int, ...] = option(
-        (0,),
-        "seeds of the intent SFT recipe in the SFT ablation table (0 is the model every GRPO run starts from; seed "
-        "s > 0 trains into runs/sft/<prefix>default-s<s>); the table appears with more than one seed or any "
-        "--sft_ablation row",
-    )
-    sft_ablation: tuple[str, ...] = option(
-        (),
-        "SFT ablation rows, each 'NAME[@SEEDS]=ARGS': recipes/sft.py ARGS on top of the intent model's "
-        "arguments, trained into runs/sft/<prefix>NAME (seed 0) and <prefix>NAME-s<seed> for each of SEEDS "
-        "(comma-separated, default 0), tabled beside the default recipe: adherence, D1, RFS",
-    )
-    samples_per_intent: tuple[int, ...] = option((), "S sweep at C = 8 (DIAL Figure 4); S = 2 is the main run")
-    best_of_k_samples: int = option(64, "N samples per held-out scene for the best-of-K curves (K <= N)")
-    gallery_frames: int = option(4, "held-out frames in the gallery")
-    num_steps: int = option(10, "ODE steps of every evaluation decode")
-    closed_loop_episodes: int = option(
-        4, "closed-loop episodes per scenario for every compared policy (0: no closed-loop section)", ge=0
-    )
-    closed_loop_scenarios: tuple[str, ...] = option((), "closed-loop scenarios (default: all six)")
-    closed_loop_workers: int = option(2, "closed-loop episode worker processes (1 torch thread each)", ge=1)
-    wandb: bool = option(
-        True,
-        "log the report's figures and galleries to W&B as images (offline unless WANDB_MODE "
-        "is set; files under <runs_root>/report-wandb/<name>)",
-    )
-
-    def check(self) -> list[str]:
-        out, names = [], []
-        for entry in self.sft_ablation:
-            try:
-                names.append(name := ablation_row(entry)[0])
-            except ValueError as err:
-                out.append(str(err))
-                continue
-            if name == "default" or name.endswith("-uncond"):
-                out.append(f"--sft_ablation {entry!r}: the name {name!r} is the report's own SFT run's")
-        twice = sorted({n for n in names if names.count(n) > 1})
-        return out + [f"--sft_ablation: the name {n!r} is used twice" for n in twice]
-
-
-PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "report"
-ABLATION_ROW = re.compile(r"^(?P<name>[A-Za-z0-9][A-Za-z0-9_.-]*)(@(?P<seeds>\d+(,\d+)*))?=(?P<args>.*\S.*)$")
-
-
-def ablation_row(entry: str) -> tuple[str, tuple[int, ...], list[str]]:
-    """``'NAME[@SEEDS]=ARGS'`` → (name, seeds, recipes/sft.py arguments); ValueError naming the form otherwise."""
-    m = ABLATION_ROW.match(entry.strip())
-    if m is None:
-        raise ValueError(
-            f"--sft_ablation {entry!r}: expected NAME[@SEEDS]=ARGS, e.g. 'scene02@0,1,2=--loss.p_scene_drop 0.2'"
-        )
-    seeds = tuple(int(x) for x in m["seeds"].split(",")) if m["seeds"] else (0,)
-    return m["name"], seeds, shlex.split(m["args"])
 
 
 def sft_seed_dir(root: Path, prefix: str, name: str, seed: int) -> Path:
@@ -199,54 +104,6 @@ def grpo_jobs(cfg: ReportConfig) -> list[tuple[str, int, list[str]]]:
     jobs += [(f"reward-{rv}", 0, ["--reward.variant", rv]) for rv in cfg.reward_variants]
     jobs += [(f"S{s}", 0, ["--groups.group_size", str(NUM_INTENTS * s)]) for s in cfg.samples_per_intent]  # K = 8·S
     return jobs
-
-
-def closed_loop_inputs(
-    cfg: ReportConfig, root: Path, prefix: str, sft_dirs: dict[str, Path], variants: dict[str, list[Path]], out: Path
-) -> dict:
-    """Drive every compared policy in the closed loop (resumable run directories under ``root``, the reference
-    tracks cached beside it; a changed checkpoint is driven again) → the closed-loop fields of
-    :class:`ReportInputs`. The multi-intent seed-0 run's first episode per scenario is recorded; its videos are
-    copied next to the report."""
-    if not cfg.closed_loop_episodes:
-        return {}
-    episodes = closed_loop_episodes(cfg.closed_loop_episodes, cfg.closed_loop_scenarios or None)
-    recorded = closed_loop_episodes(cfg.closed_loop_episodes, cfg.closed_loop_scenarios or None, videos_per_scenario=1)
-    policies = [(k, [(k, PolicySpec(k), None)]) for k in ("demonstrator", "constant_velocity", "stand_still")]
-    for label, kind in (("SFT", "intent"), ("ordinary SFT", "uncond")):
-        d = sft_dirs[kind]
-        policies.append((label, [(f"sft-{kind}", PolicySpec("checkpoint", str(d / CHECKPOINT_DIR / LAST)), d)]))
-    for name, dirs in variants.items():
-        if name in cfg.strategies:
-            runs = [(f"grpo-{d.name}", PolicySpec("checkpoint", str(d / CHECKPOINT_DIR / LAST)), d) for d in dirs]
-            policies.append((name, runs))
-    rows, points, videos = {}, [], []
-    for label, runs in policies:
-        for slug, spec, run_dir in runs:
-            video = label == "multi" and slug.endswith("-s0")
-            entry, summary = drive(
-                label if len(runs) == 1 else f"{label} {slug[-2:]}",
-                spec,
-                root / f"{prefix}{slug}",
-                recorded if video else episodes,
-                run_dir=run_dir,
-                workers=cfg.closed_loop_workers,
-                reference_dir=root.parent / "reference-cache",
-            )
-            rows.setdefault(label, []).append(entry)
-            if run_dir is not None:
-                points.append(entry)
-            if video:
-                (out / "closed_loop").mkdir(exist_ok=True)
-                for v in summary["videos"]:
-                    shutil.copy2(v, out / "closed_loop" / Path(v).name)
-                    videos.append(f"closed_loop/{Path(v).name}")
-    return {
-        "closed_loop_rows": rows,
-        "closed_loop_points": points,
-        "closed_loop_episodes": cfg.closed_loop_episodes,
-        "closed_loop_videos": videos,
-    }
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -339,7 +196,17 @@ def main(argv: list[str] | None = None) -> Path:
             jobs=cfg.jobs,
         )
         (out / "premise.json").write_text(json.dumps(premise, indent=1))
-    closed = closed_loop_inputs(cfg, root / "closed_loop" / f"report-{cfg.name}", prefix, sft_dirs, variants, out)
+    closed = drive_report_policies(
+        root / "closed_loop" / f"report-{cfg.name}",
+        prefix,
+        sft_dirs,
+        variants,
+        out,
+        episodes_per_scenario=cfg.closed_loop_episodes,
+        scenarios=cfg.closed_loop_scenarios,
+        strategies=cfg.strategies,
+        workers=cfg.closed_loop_workers,
+    )
     layouts = {
         name: saved_config(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
         for name, dirs in variants.items()

@@ -55,6 +55,18 @@ def intent_layout(strategy: str, num_intents: int, samples_per_intent: int) -> t
     return (num_intents, samples_per_intent) if strategy == "multi" else (1, samples_per_intent)
 
 
+def group_layout(strategy: str, num_intents: int, group_size: int) -> tuple[int, int]:
+    """(C, S) of a scene group of K = ``group_size`` samples: ``multi`` spreads them over C = ``num_intents``
+    intents, S = K / C each (DIAL §3.2: C = 8, S = 2); a single-intent strategy is C = 1, S = K (DIAL §4.4, the
+    same K). The one place S is derived from K and C."""
+    c = num_intents if strategy == "multi" else 1
+    if group_size % c:
+        raise ValueError(
+            f"a group of K = {group_size} samples cannot be split over C = {c} intents for {strategy!r} (S = K / C)"
+        )
+    return intent_layout(strategy, num_intents, group_size // c)
+
+
 def assign_intents(
     strategy: str,
     num_groups: int,
@@ -94,7 +106,8 @@ class MultiIntentCollector(BaseCollector):
         policy: reads the observation and ``intent``; writes ``action`` and ``action_log_prob``.
         strategy: one of :data:`STRATEGIES`.
         num_intents: C of the multi strategy (DIAL: 8).
-        samples_per_intent: S (DIAL main: 2 for multi; 16 for the single-intent baselines).
+        samples_per_intent: S; None (the default) derives it from the env's group size K (:func:`group_layout`:
+            K / C for multi, K for the single-intent strategies); given, it must agree with K.
         intent_predictor: td [G] → intents [G], for ``"predicted"``.
         total_batches: stop after this many batches (−1: never).
         seed: seed of the policy's sampling noise and of the random strategy.
@@ -108,7 +121,7 @@ class MultiIntentCollector(BaseCollector):
         strategy: str = "multi",
         *,
         num_intents: int = NUM_INTENTS,
-        samples_per_intent: int = 2,
+        samples_per_intent: int | None = None,
         intent_predictor: Callable[[TensorDictBase], torch.Tensor] | None = None,
         total_batches: int = -1,
         seed: int = 0,
@@ -116,8 +129,12 @@ class MultiIntentCollector(BaseCollector):
         world_size: int = 1,
     ):
         super().__init__()
+        if env.batch_dims != 2:
+            raise ValueError(f"env batch size must be [G, K] (scene groups, samples); got {tuple(env.batch_size)}")
+        if samples_per_intent is None:
+            c, samples_per_intent = group_layout(strategy, num_intents, env.batch_size[-1])
         c, s = intent_layout(strategy, num_intents, samples_per_intent)
-        if env.batch_dims != 2 or env.batch_size[-1] != c * s:
+        if env.batch_size[-1] != c * s:
             raise ValueError(
                 f"env batch size must be [G, K={c * s}] for strategy {strategy!r} with C={c}, S={s}; "
                 f"got {tuple(env.batch_size)}"

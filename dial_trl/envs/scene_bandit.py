@@ -60,15 +60,16 @@ def default_reward(
 
 class SceneBanditEnv(EnvBase):
     """One-step env over scenes; see the module doc. ``scenes`` is a TensorDict [N] with the frame schema and
-    rater keys (e.g. :attr:`dial_trl.data.FrameTable.frames` of the RFS pool, or its RL-train subset)."""
+    rater keys (e.g. :attr:`dial_trl.data.FrameTable.frames` of the RFS pool, or its RL-train subset).
+    ``num_scenes`` G scene groups per step (DIAL §4.1: 4) of ``group_size`` K samples each (DIAL §3.2: 16)."""
 
     batch_locked = True
 
     def __init__(
         self,
         scenes: TensorDictBase,
-        num_scenes: int,
-        group_size: int,
+        num_scenes: int = 4,
+        group_size: int = 16,
         reward_fn: RewardFn = default_reward,
         *,
         image_keys: Sequence[str] = (keys.BEV,),

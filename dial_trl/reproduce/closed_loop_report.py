@@ -11,17 +11,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dial_trl.reproduce.closed_loop import closed_loop_episodes
 from dial_trl.reproduce.closed_loop.metrics import aggregate
 from dial_trl.reproduce.closed_loop.policies import PolicySpec
 from dial_trl.reproduce.closed_loop.results import TABLE_COLUMNS, cell, policy_settings, read_episodes, run_closed_loop
 from dial_trl.reproduce.closed_loop.runner import EpisodeSpec
 from dial_trl.reproduce.plots import markdown_table
+from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
 
 
 @dataclasses.dataclass
@@ -175,3 +178,62 @@ def closed_loop_section(
         lines += [f"![{Path(v).stem}]({v})" for v in videos]
         lines.append("")
     return lines
+
+
+def drive_report_policies(
+    root: Path,
+    prefix: str,
+    sft_dirs: Mapping[str, Path],
+    variants: Mapping[str, Sequence[Path]],
+    out: Path,
+    *,
+    episodes_per_scenario: int,
+    scenarios: Sequence[str] | None = None,
+    strategies: Sequence[str] = (),
+    workers: int = 2,
+) -> dict[str, Any]:
+    """Drive every policy a report compares in the closed loop: the three reference drivers, the intent and the
+    ordinary SFT models (``sft_dirs`` 'intent' and 'uncond') and the GRPO runs of ``variants`` named in
+    ``strategies`` (resumable run directories ``root/<prefix><slug>``, the reference tracks cached beside ``root``;
+    a changed checkpoint is driven again) → the closed-loop fields of
+    :class:`dial_trl.reproduce.report.ReportInputs` (none when ``episodes_per_scenario`` is 0). The multi-intent
+    seed-0 run's first episode per scenario is recorded; its videos are copied to ``out/closed_loop/``."""
+    if not episodes_per_scenario:
+        return {}
+    episodes = closed_loop_episodes(episodes_per_scenario, scenarios or None)
+    recorded = closed_loop_episodes(episodes_per_scenario, scenarios or None, videos_per_scenario=1)
+    policies = [(k, [(k, PolicySpec(k), None)]) for k in ("demonstrator", "constant_velocity", "stand_still")]
+    for label, kind in (("SFT", "intent"), ("ordinary SFT", "uncond")):
+        d = sft_dirs[kind]
+        policies.append((label, [(f"sft-{kind}", PolicySpec("checkpoint", str(d / CHECKPOINT_DIR / LAST)), d)]))
+    for name, dirs in variants.items():
+        if name in strategies:
+            runs = [(f"grpo-{d.name}", PolicySpec("checkpoint", str(d / CHECKPOINT_DIR / LAST)), d) for d in dirs]
+            policies.append((name, runs))
+    rows, points, videos = {}, [], []
+    for label, runs in policies:
+        for slug, spec, run_dir in runs:
+            video = label == "multi" and slug.endswith("-s0")
+            entry, summary = drive(
+                label if len(runs) == 1 else f"{label} {slug[-2:]}",
+                spec,
+                root / f"{prefix}{slug}",
+                recorded if video else episodes,
+                run_dir=run_dir,
+                workers=workers,
+                reference_dir=root.parent / "reference-cache",
+            )
+            rows.setdefault(label, []).append(entry)
+            if run_dir is not None:
+                points.append(entry)
+            if video:
+                (out / "closed_loop").mkdir(exist_ok=True)
+                for v in summary["videos"]:
+                    shutil.copy2(v, out / "closed_loop" / Path(v).name)
+                    videos.append(f"closed_loop/{Path(v).name}")
+    return {
+        "closed_loop_rows": rows,
+        "closed_loop_points": points,
+        "closed_loop_episodes": episodes_per_scenario,
+        "closed_loop_videos": videos,
+    }

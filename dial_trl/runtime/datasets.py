@@ -113,3 +113,28 @@ def checkpoint_dataset(payload: dict[str, Any]) -> str:
             "and the run set no --init.dataset: run from that directory"
         )
     return sft_dataset(load_checkpoint(sft))[0]
+
+
+def grpo_benchmark(
+    sft: dict[str, Any],
+    sft_path: str | Path,
+    image_keys: tuple[str, ...],
+    dataset: str = "",
+    own_hash: str | None = None,
+) -> Benchmark:
+    """The benchmark a GRPO run trains on, never rebuilt silently: ``dataset`` when given, else the one its SFT
+    checkpoint ``sft`` (loaded from ``sft_path``) trained on, verified by content hash. ``own_hash`` is a resumed
+    run's own data hash: a resume continues on its own data, and an SFT checkpoint retrained on other data since is
+    refused."""
+    if dataset:
+        return ensure_benchmark(dataset, image_keys=image_keys, build_missing=False, expect_hash=own_hash)
+    name, preset = sft_dataset(sft)
+    if own_hash is not None and sft.get("dataset_hash") not in (None, own_hash):
+        raise DatasetError(
+            f"this run trained on data {own_hash}, but its SFT checkpoint {sft_path} now records data "
+            f"{sft['dataset_hash']} (retrained since?): resume from the SFT checkpoint the run started from, or start "
+            "a new run"
+        )
+    return ensure_benchmark(
+        name, preset, image_keys, expect_hash=own_hash or sft.get("dataset_hash"), build_missing=False
+    )

@@ -24,11 +24,19 @@ def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPol
     )
 
 
-def policy_from_checkpoint(path: str | Path) -> tuple[FlowPolicy, dict[str, Any]]:
-    """Rebuild the policy (weights and normalisation statistics) from a recipe checkpoint."""
+def policy_from_checkpoint(path: str | Path, kind: str | None = None) -> tuple[FlowPolicy, dict[str, Any]]:
+    """Rebuild the policy (weights and normalisation statistics) from a recipe checkpoint → (policy, payload).
+    ``kind``: the recipe checkpoint it must be ('sft' or 'grpo'); any other is refused naming the one to pass."""
     payload = load_checkpoint(path)
     if "model" not in payload or "model_config" not in payload:
         raise CheckpointError(f"{path} is not a dial_trl policy checkpoint")
+    if kind is not None and payload.get("kind") != kind:
+        recipe = {"sft": "recipes/sft.py", "grpo": "recipes/grpo_multi_intent.py"}.get(kind, kind)
+        raise CheckpointError(
+            f"{path} is a {payload.get('kind', 'unknown')!r} checkpoint, not {'an' if kind == 'sft' else 'a'} "
+            f"{kind.upper()} one: pass the "
+            f"runs/{kind}/<name>/checkpoints/last.pt of a {recipe} run"
+        )
     policy = make_policy(payload["model_config"], Normalizer.identity())
     load_policy_state(policy, payload["model"], path)
     return policy, payload

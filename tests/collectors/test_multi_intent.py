@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.collectors.multi_intent import MultiIntentCollector, assign_intents
+from dial_trl.collectors.multi_intent import MultiIntentCollector, assign_intents, group_layout
 from dial_trl.envs.scene_bandit import GT_INTENT, TOP_RATER_INTENT, SceneBanditEnv
 
 from ..objectives.test_grpo import tiny_actor
@@ -52,6 +52,25 @@ def test_collector_rejects_a_mismatched_group_size(pool):
     env = SceneBanditEnv(pool, num_scenes=2, group_size=8)
     with pytest.raises(ValueError, match="K=16"):
         MultiIntentCollector(env, tiny_actor(), "multi", samples_per_intent=2)
+
+
+@pytest.mark.parametrize(
+    ("strategy", "k", "expected"), [("multi", 16, (8, 2)), ("multi", 8, (8, 1)), ("gt", 16, (1, 16))]
+)
+def test_the_collector_derives_s_from_the_envs_group_size(pool, strategy, k, expected):
+    """K is given once (the env's group size) and C once (num_intents): S = K / C for multi, K for a single intent
+    (DIAL §3.2, §4.4). The old default S = 2 made a single-intent collector on a K = 16 env an error."""
+    assert group_layout(strategy, 8, k) == expected
+    env = SceneBanditEnv(pool, num_scenes=2, group_size=k)
+    coll = MultiIntentCollector(env, tiny_actor(), strategy)
+    assert (coll.num_intents if strategy == "multi" else 1, coll.samples_per_intent) == expected
+    assert (
+        torch.bincount(coll.next()[keys.SAMPLE_INDEX][0], minlength=expected[1]).tolist() == [expected[0]] * expected[1]
+    )
+    with pytest.raises(ValueError, match="cannot be split over C = 8"):
+        group_layout("multi", 8, 12)
+    with pytest.raises(ValueError, match="cannot be split over C = 8"):
+        MultiIntentCollector(SceneBanditEnv(pool, num_scenes=2, group_size=12), tiny_actor(), "multi")
 
 
 def test_assign_intents_random_is_one_uniform_draw_per_group():

@@ -20,7 +20,7 @@ from dial_trl.runtime.config import (
     save_config,
     saved_config,
 )
-from recipes import grpo_multi_intent, report, sft
+from recipes import configuration_grpo, configuration_sft, grpo_multi_intent, report, sft
 
 RECIPES = [(sft, sft.SFTConfig), (grpo_multi_intent, grpo_multi_intent.GRPOConfig), (report, report.ReportConfig)]
 CASES = [(mod, cls, name) for mod, cls in RECIPES for name in preset_files(mod.PRESETS_DIR)]
@@ -37,7 +37,10 @@ def test_every_recipe_has_its_presets_as_files():
         "wod-dinov2-lora",
     }
     assert set(preset_files(grpo_multi_intent.PRESETS_DIR)) == {"default", "smoke"}
-    assert set(preset_files(report.PRESETS_DIR)) == {"default", "quick", "full", "smoke", "longtail"}
+    assert set(preset_files(report.PRESETS_DIR)) == {
+        *("default", "quick", "full", "smoke", "longtail"),
+        *("window-whole", "window-w2", "window-w1"),
+    }
 
 
 @pytest.mark.parametrize("mod,cls,name", CASES, ids=[f"{m.__name__}:{n}" for m, _, n in CASES])
@@ -74,7 +77,7 @@ def test_config_path_then_overrides(tmp_path):
     assert out.reward.floor is False  # from the file
     (tmp_path / "partial.yaml").write_text("optim:\n  lr: 3.0e-6\n")
     part = parse_config(grpo_multi_intent.GRPOConfig, ["--config_path", str(tmp_path / "partial.yaml")])
-    assert part.optim.lr == 3e-6 and part.optim.iterations == grpo_multi_intent.GRPOOptimConfig().iterations
+    assert part.optim.lr == 3e-6 and part.optim.iterations == configuration_grpo.GRPOOptimConfig().iterations
 
 
 def test_sequence_fields_take_words_or_a_yaml_list():
@@ -165,21 +168,21 @@ def _hyperparameters(fn, skip):
 
 
 def test_every_loss_and_optimizer_hyperparameter_is_a_config_field():
-    sft_loss = {f.name for f in dataclasses.fields(sft.LossConfig)}
+    sft_loss = {f.name for f in dataclasses.fields(configuration_sft.LossConfig)}
     assert _hyperparameters(FlowMatchingLoss.__init__, {"self", "policy"}) <= sft_loss
-    grpo_loss = {f.name for f in dataclasses.fields(grpo_multi_intent.GRPOLossConfig)}
+    grpo_loss = {f.name for f in dataclasses.fields(configuration_grpo.GRPOLossConfig)}
     # group_dim and group_size are layout arguments (where a collector puts the group, how many samples a flat
     # batch's group holds; the recipe passes [G, K] batches), not hyperparameters
     layout = {"self", "actor_network", "group_dim", "group_size"}
     assert _hyperparameters(MultiIntentGRPOLoss.__init__, layout) <= grpo_loss
     adam = {"lr", "betas", "eps", "weight_decay"}
-    assert adam <= {f.name for f in dataclasses.fields(sft.OptimConfig)}
-    assert adam <= {f.name for f in dataclasses.fields(grpo_multi_intent.GRPOOptimConfig)}
+    assert adam <= {f.name for f in dataclasses.fields(configuration_sft.OptimConfig)}
+    assert adam <= {f.name for f in dataclasses.fields(configuration_grpo.GRPOOptimConfig)}
     assert adam <= set(inspect.signature(torch.optim.AdamW).parameters)
 
 
 def test_group_size_sets_samples_per_intent_without_sentinels():
-    g = grpo_multi_intent.GroupsConfig
+    g = configuration_grpo.GroupsConfig
     assert g().layout() == (8, 2)  # DIAL main: C = 8, S = 2, K = 16
     assert g(strategy="random").layout() == (1, 16)  # single-intent: same K
     assert g(group_size=24).layout() == (8, 3)

@@ -1,0 +1,66 @@
+"""How the recipes cut one global batch over torchrun ranks so that the update is the single-process one
+(dial_trl/runtime/distributed.py says what is sharded and what replicated).
+
+- SFT (:func:`global_slice`): every rank draws the global batch's flow randomness and keeps its contiguous slice;
+  DDP averages the equal per-rank gradients.
+- GRPO (:func:`minibatch_loss`): a minibatch is a set of whole scene groups of the global batch; each rank weights
+  the loss of the groups it holds by their share of the minibatch, and one all-reduce sums the gradients.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from dial_trl import keys
+from dial_trl.objectives.flow_matching import FlowMatchingLoss
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.runtime.distributed import Distributed
+
+
+def global_slice(batch: TensorDict, loss_fn: FlowMatchingLoss, shard: slice, world_size: int) -> TensorDict:
+    """This rank's slice of the global ``batch``, with the global batch's flow randomness (drawn here exactly as
+    one process would draw it) and the intent loss's denominator (logged frames over all ranks / world size),
+    so that averaging the ranks' gradients gives the single-process gradient."""
+    n = batch.batch_size[0]
+    t, noise, drop_u = loss_fn.draw_randomness(n)
+    logged = ~batch[keys.COUNTERFACTUAL].reshape(n).bool()
+    part = batch[shard].clone(False)
+    part.set(keys.FLOW_TIME, t[shard])
+    part.set(keys.FLOW_NOISE, noise[shard])
+    if drop_u is not None:
+        part.set(keys.FLOW_DROP_UNIFORM, drop_u[shard])
+    denominator = logged.sum().clamp(min=1).float() / world_size
+    part.set(keys.FLOW_INTENT_DENOMINATOR, denominator.expand(part.batch_size[0]).clone())
+    return part
+
+
+def minibatch_loss(
+    loss_fn: MultiIntentGRPOLoss, batch: TensorDictBase, groups: torch.Tensor, dist: Distributed
+) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+    """The GRPO loss of the minibatch of scene groups ``groups`` (indices into the global batch) → (its outputs,
+    the loss to backpropagate, or None when this rank holds none of its groups).
+
+    One process: ``loss_fn(batch[groups])``. Under torchrun this rank holds groups r·g … (r + 1)·g − 1 of the
+    global batch (``g`` its own count); it computes the loss on those in the minibatch and weights it by their
+    share of the minibatch, so that summing the ranks' gradients (:meth:`Distributed.sum_gradients`) gives the
+    one-process gradient of the mean over all its samples. The outputs are the same weighted sums; ``ratio_std``
+    and ``ess`` are rebuilt from the global first and second moments of the ratio (population std, as the loss).
+    """
+    if not dist.enabled:
+        out = loss_fn(batch[groups])
+        return {k: v.detach() for k, v in out.items()}, out["loss_objective"] + out["loss_kl_ref"]
+    g = batch.batch_size[0]
+    mine = groups[(groups >= dist.rank * g) & (groups < (dist.rank + 1) * g)] - dist.rank * g
+    share = mine.numel() / groups.numel()
+    loss, local = None, dict.fromkeys([*loss_fn.out_keys, "ratio_sq_mean"], 0.0)
+    if mine.numel():
+        out = loss_fn(batch[mine.to(batch.device)])
+        loss = (out["loss_objective"] + out["loss_kl_ref"]) * share
+        local = {k: float(out[k].detach()) * share for k in loss_fn.out_keys}
+        local["ratio_sq_mean"] = (float(out["ratio_std"]) ** 2 + float(out["ratio_mean"]) ** 2) * share  # E[r^2]
+    total = dist.sum(local)
+    mean, sq = total["ratio_mean"], total.pop("ratio_sq_mean")
+    total["ratio_std"] = max(sq - mean**2, 0.0) ** 0.5
+    total["ess"] = min(mean**2 / sq, 1.0) if sq > 0 else 0.0  # (sum r)^2 / (n sum r^2)
+    return {k: torch.tensor(v) for k, v in total.items()}, loss

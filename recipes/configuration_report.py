@@ -1,0 +1,108 @@
+"""The configuration of recipes/report.py: which trainings a report runs and how it evaluates them. Presets are
+the YAML files in recipes/configs/report/ (quick: the README's main job; full; longtail; smoke: the tests')."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import shlex
+from pathlib import Path
+
+from dial_trl.runtime.config import option
+
+#: The single-intent GRPO recipes of DIAL §4.4 (Table 2), beside 'multi' and the plain Flow-GRPO control 'none'.
+SINGLE = ("gt", "predicted", "top_rater", "random")
+
+
+@dataclasses.dataclass
+class ReportConfig:
+    preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
+    name: str = option("quick", "report name: <reports-root>/<name>/report.md")
+    reports_root: str = option("reports", "where reports are written")
+    sft_args: tuple[str, ...] = option((), "extra arguments for both SFT runs, e.g. '[--optim.steps, 2000]'")
+    grpo_args: tuple[str, ...] = option((), "extra arguments for every GRPO run")
+    sft_preset: str = option("default", "recipes/sft.py preset of the intent model ('baseline' variant is derived)")
+    runs_root: str = option("runs", "where trainings write their run directories")
+    jobs: int = option(
+        1,
+        "trainings run side by side, each with cpus // jobs torch threads and its output in <runs_root>/logs/, and "
+        "the evaluations the cache lacks in as many worker processes (1: one after another in this process and "
+        "terminal; 2 roughly doubles throughput on 2 cores, but 1-thread results are not bit-identical to "
+        "2-thread ones; see dial_trl/reproduce/orchestration.py, dial_trl/reproduce/tasks.py)",
+        ge=1,
+    )
+    run_prefix: str = option(
+        "auto", "run-directory prefix; 'auto': none for 'quick' (the README's runs), else '<name>-'"
+    )
+    sft_prefix: str = option(
+        "auto",
+        "run-directory prefix of the SFT runs; 'auto': the run prefix. Reports that differ only in --grpo_args "
+        "name one SFT prefix to share their SFT models",
+    )
+    seeds: tuple[int, ...] = option((0,), "GRPO seeds for the multi- vs single-intent comparison")
+    paired: bool = option(
+        False,
+        "paired over SFT seeds: GRPO seed i starts from SFT seed i of both the intent and the ordinary SFT model "
+        "(runs/sft/<prefix>default[-s<i>] and <prefix>default-uncond[-s<i>], trained with --seed i), so a better "
+        "start cannot pass for a better recipe, and the premise section covers every seed; false: every GRPO seed "
+        "starts from SFT seed 0",
+    )
+    strategies: tuple[str, ...] = option(
+        ("multi", *SINGLE, "none"),
+        "GRPO strategies to compare; 'none' (the plain Flow-GRPO control) starts from the ordinary-SFT run",
+    )
+    reward_variants: tuple[str, ...] = option((), "DIAL Table 4 rows to train (multi, seed 0); main is 'multi'")
+    sft_seeds: tuple[int, ...] = option(
+        (0,),
+        "seeds of the intent SFT recipe in the SFT ablation table (0 is the model every GRPO run starts from; seed "
+        "s > 0 trains into runs/sft/<prefix>default-s<s>); the table appears with more than one seed or any "
+        "--sft_ablation row",
+    )
+    sft_ablation: tuple[str, ...] = option(
+        (),
+        "SFT ablation rows, each 'NAME[@SEEDS]=ARGS': recipes/sft.py ARGS on top of the intent model's "
+        "arguments, trained into runs/sft/<prefix>NAME (seed 0) and <prefix>NAME-s<seed> for each of SEEDS "
+        "(comma-separated, default 0), tabled beside the default recipe: adherence, D1, RFS",
+    )
+    samples_per_intent: tuple[int, ...] = option((), "S sweep at C = 8 (DIAL Figure 4); S = 2 is the main run")
+    best_of_k_samples: int = option(64, "N samples per held-out scene for the best-of-K curves (K <= N)")
+    gallery_frames: int = option(4, "held-out frames in the gallery")
+    num_steps: int = option(10, "ODE steps of every evaluation decode")
+    closed_loop_episodes: int = option(
+        4, "closed-loop episodes per scenario for every compared policy (0: no closed-loop section)", ge=0
+    )
+    closed_loop_scenarios: tuple[str, ...] = option((), "closed-loop scenarios (default: all six)")
+    closed_loop_workers: int = option(2, "closed-loop episode worker processes (1 torch thread each)", ge=1)
+    wandb: bool = option(
+        True,
+        "log the report's figures and galleries to W&B as images (offline unless WANDB_MODE "
+        "is set; files under <runs_root>/report-wandb/<name>)",
+    )
+
+    def check(self) -> list[str]:
+        out, names = [], []
+        for entry in self.sft_ablation:
+            try:
+                names.append(name := ablation_row(entry)[0])
+            except ValueError as err:
+                out.append(str(err))
+                continue
+            if name == "default" or name.endswith("-uncond"):
+                out.append(f"--sft_ablation {entry!r}: the name {name!r} is the report's own SFT run's")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        return out + [f"--sft_ablation: the name {n!r} is used twice" for n in twice]
+
+
+PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "report"
+ABLATION_ROW = re.compile(r"^(?P<name>[A-Za-z0-9][A-Za-z0-9_.-]*)(@(?P<seeds>\d+(,\d+)*))?=(?P<args>.*\S.*)$")
+
+
+def ablation_row(entry: str) -> tuple[str, tuple[int, ...], list[str]]:
+    """``'NAME[@SEEDS]=ARGS'`` → (name, seeds, recipes/sft.py arguments); ValueError naming the form otherwise."""
+    m = ABLATION_ROW.match(entry.strip())
+    if m is None:
+        raise ValueError(
+            f"--sft_ablation {entry!r}: expected NAME[@SEEDS]=ARGS, e.g. 'scene02@0,1,2=--loss.p_scene_drop 0.2'"
+        )
+    seeds = tuple(int(x) for x in m["seeds"].split(",")) if m["seeds"] else (0,)
+    return m["name"], seeds, shlex.split(m["args"])
