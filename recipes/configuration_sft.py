@@ -82,6 +82,12 @@ class EncoderConfig:
     lora_rank: int = option(8, "LoRA rank under --model.encoder.mode lora", ge=1)
     lora_targets: str = option(LORA_TARGETS, "comma-separated names of the linear layers LoRA adapts")
     grad_checkpointing: bool = option(False, "recompute a trainable timm or hf backbone's activations in backward")
+    cache_dir: str = option(
+        "",
+        "under --model.encoder.mode frozen: a directory keeping each frame's backbone features, keyed by the weights "
+        "and the image bytes, reused by GRPO and evaluation from this checkpoint (dial_trl/policy/feature_cache.py; "
+        "not in DIAL); empty: none",
+    )
 
     def check(self) -> list[str]:
         try:

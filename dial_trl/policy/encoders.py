@@ -31,8 +31,10 @@ weights name is refused with how to download it first: nothing is fetched at run
 statistics frozen too; the projection and positions still learn), ``last_k`` (frozen but for the backbone's last
 ``last_k`` stages or transformer blocks), or ``lora`` (timm and hf: the backbone frozen, low-rank adapters of rank
 ``lora_rank`` (peft) on its linear layers named in ``lora_targets``). ``grad_checkpointing`` recomputes a
-trainable timm or hf backbone's activations in the backward pass instead of storing them. Not in DIAL: the paper
-does not describe its encoder's training mode.
+trainable timm or hf backbone's activations in the backward pass instead of storing them. ``cache_dir`` (frozen
+backbones only) keeps each frame's pooled backbone features on disk, keyed by the weights and the image bytes, so
+SFT, GRPO rollouts, replays and evaluation encode a frame once (:mod:`dial_trl.policy.feature_cache`). Not in DIAL:
+the paper does not describe its encoder's training mode.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ from typing import Any
 
 import torch
 from torch import nn
+
+from dial_trl.policy.feature_cache import FrozenFeatureCache, weights_key
 
 #: Encoder backends: the name, or its prefix before the model name (module doc).
 ENCODER_BACKENDS = ("tiny_cnn", "torchvision:", "timm:", "hf:")
@@ -73,6 +77,7 @@ class ImageEncoderSpec:
     lora_rank: int = 8
     lora_targets: str = LORA_TARGETS
     grad_checkpointing: bool = False
+    cache_dir: str = ""
 
     def __post_init__(self) -> None:
         if isinstance(self.config, Mapping):  # given as a mapping (a recipe's config): kept as canonical JSON
@@ -98,6 +103,11 @@ class ImageEncoderSpec:
             raise ValueError("mode 'lora' adapts timm and hf backbones (peft); use frozen or last_k here")
         if self.grad_checkpointing and not self.backend.startswith(("timm:", "hf:")):
             raise ValueError("grad_checkpointing applies to timm and hf backbones")
+        if self.cache_dir and (self.backend == "tiny_cnn" or self.mode != "frozen"):
+            raise ValueError(
+                "a feature cache (cache_dir) holds a frozen backbone's features: it needs a torchvision, timm or hf "
+                f"backend in mode 'frozen' (got {self.backend!r} in mode {self.mode!r})"
+            )
         self.overrides()  # a config that is no JSON object is refused here
 
     def overrides(self) -> dict[str, Any]:
@@ -160,7 +170,36 @@ def _trunk(model: nn.Module, name: str) -> nn.Sequential:
     )
 
 
-class BackboneTokenizer(nn.Module):
+class _CachedFeatures:
+    """The frozen part of a backbone tokenizer (normalise, backbone, pool: :meth:`pooled`) served from a
+    :class:`FrozenFeatureCache` when one is set (:meth:`use_cache`); the projection and positions run after it."""
+
+    cache: FrozenFeatureCache | None = None
+    _namespace: str | None = None
+
+    def use_cache(self, root: str | Path | None) -> None:
+        self.cache = FrozenFeatureCache(root) if root else None
+        self._namespace = None
+
+    def cache_namespace(self) -> str:
+        """The hash of the frozen weights and the settings that shape the features (recomputed after a load)."""
+        if self._namespace is None:
+            net = self.feature_net()
+            named = [*net.named_parameters(), *net.named_buffers()]
+            self._namespace = weights_key(named, type(net).__name__, *self.feature_settings())
+        return self._namespace
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        if self.cache is None:
+            return self.pooled(image)
+        return self.cache.features(image, self.pooled, self.cache_namespace())
+
+
+def _forget_namespace(module: nn.Module, _incompatible: Any) -> None:
+    module._namespace = None  # new weights: a new cache namespace
+
+
+class BackboneTokenizer(_CachedFeatures, nn.Module):
     """A pretrained backbone's last feature map → ``grid × grid`` tokens of width ``dim`` (module doc)."""
 
     def __init__(self, trunk: nn.Sequential, channels: int, dim: int, *, grid: int, mode: str, last_k: int):
@@ -177,6 +216,14 @@ class BackboneTokenizer(nn.Module):
             raise ValueError(f"last_k {last_k}: this backbone has {len(trunk)} stages")
         for stage in list(trunk.children())[: self.frozen_stages]:
             stage.requires_grad_(False)
+        self.register_load_state_dict_post_hook(_forget_namespace)
+        self.train()  # frozen stages in eval mode from the start, not from the first train() call
+
+    def feature_net(self) -> nn.Module:
+        return self.trunk
+
+    def feature_settings(self) -> tuple[Any, ...]:
+        return (self.mean.tolist(), self.std.tolist(), self.pool.output_size)
 
     def train(self, mode: bool = True) -> BackboneTokenizer:
         super().train(mode)
@@ -184,10 +231,13 @@ class BackboneTokenizer(nn.Module):
             stage.eval()  # frozen stages keep their BatchNorm statistics
         return self
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
+    def pooled(self, image: torch.Tensor) -> torch.Tensor:
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
         x = (x - self.mean) / self.std
-        return self.proj(self.pool(self.trunk(x))).flatten(2).transpose(1, 2) + self.pos
+        return self.pool(self.trunk(x))
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.features(image)).flatten(2).transpose(1, 2) + self.pos
 
 
 def _load_local_weights(model: nn.Module, weights: str, name: str, *, hint: str = "") -> None:
@@ -218,7 +268,9 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
             encoder.net.requires_grad_(False)  # positions stay trainable, as a backbone's projection does
         return encoder
     if spec.backend.startswith(("timm:", "hf:")):
-        return _external_encoder(spec, dim)
+        encoder = _external_encoder(spec, dim)
+        encoder.use_cache(spec.cache_dir or None)
+        return encoder
     import torchvision
 
     name = spec.backend.removeprefix("torchvision:")
@@ -232,13 +284,15 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
     with torch.no_grad():
         channels = trunk.eval()(torch.zeros(1, 3, 64, 64)).shape[1]
     trunk.train()
-    return BackboneTokenizer(trunk, channels, dim, grid=spec.grid, mode=spec.mode, last_k=spec.last_k)
+    encoder = BackboneTokenizer(trunk, channels, dim, grid=spec.grid, mode=spec.mode, last_k=spec.last_k)
+    encoder.use_cache(spec.cache_dir or None)
+    return encoder
 
 
 # --- timm and Hugging Face transformers backbones (the [vision] extra) -------------------------------------------
 
 
-class TokenBackbone(nn.Module):
+class TokenBackbone(_CachedFeatures, nn.Module):
     """A timm or transformers backbone → ``grid × grid`` tokens of width ``dim`` (module doc).
 
     ``features`` maps the normalised image to the backbone's output: a feature map ``[B, C, h, w]`` or a token
@@ -264,12 +318,21 @@ class TokenBackbone(nn.Module):
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.image_size = image_size
         self.prefix_tokens = prefix_tokens
+        backbone.eval()  # the shape probes below must not move BatchNorm statistics (train() at the end restores)
         with torch.no_grad():
             probe = self._grid(torch.zeros(1, 3, *(image_size or (64, 64))))
         self.pool = nn.AdaptiveAvgPool2d(grid)
         self.proj = nn.Conv2d(probe.shape[1], dim, 1)
         self.pos = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
         self._freeze_unused(image_size or (64, 64))
+        self.register_load_state_dict_post_hook(_forget_namespace)
+        self.train()  # frozen parts in eval mode from the start, not from the first train() call
+
+    def feature_net(self) -> nn.Module:
+        return self.backbone
+
+    def feature_settings(self) -> tuple[Any, ...]:
+        return (self.mean.tolist(), self.std.tolist(), self.image_size, self.prefix_tokens, self.pool.output_size)
 
     def _freeze_unused(self, size: tuple[int, int]) -> None:
         """Freeze trainable backbone parameters an image never reaches (e.g. DINOv2's mask token): DDP needs a
@@ -299,12 +362,15 @@ class TokenBackbone(nn.Module):
             _eval_frozen(self.backbone)  # frozen parts keep BatchNorm statistics and run without dropout
         return self
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
+    def pooled(self, image: torch.Tensor) -> torch.Tensor:
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
         if self.image_size is not None and tuple(x.shape[-2:]) != tuple(self.image_size):
             x = nn.functional.interpolate(x, size=self.image_size, mode="bilinear", align_corners=False)
         x = (x - self.mean) / self.std
-        return self.proj(self.pool(self._grid(x))).flatten(2).transpose(1, 2) + self.pos
+        return self.pool(self._grid(x))
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.features(image)).flatten(2).transpose(1, 2) + self.pos
 
 
 def _eval_frozen(module: nn.Module) -> None:
@@ -421,8 +487,8 @@ def _external_encoder(spec: ImageEncoderSpec, dim: int) -> TokenBackbone:
     size = int(vision.image_size)
     patches = (size // int(vision.patch_size)) ** 2
     model = _set_mode(model, spec)
-    with torch.no_grad():
-        tokens = model(pixel_values=torch.zeros(1, 3, size, size)).last_hidden_state.shape[1]
+    with torch.no_grad():  # in eval mode: the probe moves no statistics (TokenBackbone sets the training mode)
+        tokens = model.eval()(pixel_values=torch.zeros(1, 3, size, size)).last_hidden_state.shape[1]
     return TokenBackbone(
         model,
         lambda m, x: m(pixel_values=x).last_hidden_state,

@@ -1,6 +1,8 @@
 """Image encoders of the scene prefix: the default small CNN, torchvision backbones, training modes, local
 weights only, and checkpoints that rebuild them."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -44,6 +46,23 @@ def test_a_frozen_backbone_never_changes_not_even_its_batchnorm_statistics():
     assert enc.proj.weight.grad is not None and not any(p.requires_grad for p in enc.trunk.parameters())
 
 
+@pytest.mark.parametrize("name", ["torchvision", "timm-resnet18"])
+def test_a_frozen_backbone_is_frozen_from_construction_before_any_train_call(name):
+    """The SFT recipe builds the policy and trains; the first explicit train() comes with the first evaluation.
+    A frozen backbone built in training mode updated its BatchNorm statistics in every step before that (and a
+    batch of one image failed)."""
+    if name == "torchvision":
+        spec = ImageEncoderSpec("torchvision:resnet18", mode="frozen")
+    else:
+        spec = vision_spec(name, mode="frozen")
+    enc = make_image_encoder(spec, dim=16)
+    net = enc.trunk if name == "torchvision" else enc.backbone
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    enc(IMAGES)  # as built, no train() / eval() call
+    enc(IMAGES[:1])
+    assert all(torch.equal(v, before[k]) for k, v in net.state_dict().items())
+
+
 def test_last_k_leaves_only_the_last_stages_trainable():
     enc = make_image_encoder(ImageEncoderSpec("torchvision:resnet18", mode="last_k", last_k=1), dim=16)
     stages = list(enc.trunk.children())
@@ -78,6 +97,11 @@ def test_weights_are_local_files_only(tmp_path):
         (dict(backend="hf:dinov2", config="[1, 2]"), "must be a JSON object"),
         (dict(backend="hf:dinov2", config="{depth: 2"), "is not JSON"),
         (dict(backend="torchvision:no_such_net"), "torchvision:no_such_net"),
+        (
+            dict(backend="torchvision:resnet18", cache_dir="c"),
+            "needs a torchvision, timm or hf backend in mode 'frozen'",
+        ),
+        (dict(mode="frozen", cache_dir="c"), "needs a torchvision, timm or hf backend in mode 'frozen'"),
     ],
 )
 def test_bad_specs_are_refused_in_one_line(spec, what):
@@ -98,6 +122,46 @@ def test_a_checkpoint_rebuilds_its_backbone_from_the_model_config(tmp_path):
     sa, sb = policy.state_dict(), again.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not any(p.requires_grad for p in again.encoder.images[keys.BEV.replace(".", "_")].trunk.parameters())
+
+
+def test_a_frozen_backbones_cached_features_equal_recomputed_ones_and_follow_its_weights(tmp_path):
+    """Each image's features are computed once and then read back bit for bit; the tokens equal those of the same
+    encoder without a cache; other weights (a loaded state dict) get another namespace, never stale features."""
+    from dial_trl.policy.feature_cache import image_key
+
+    spec = ImageEncoderSpec("torchvision:resnet18", mode="frozen", grid=2)
+    torch.manual_seed(0)
+    plain = make_image_encoder(spec, dim=16).eval()
+    cached = make_image_encoder(dataclasses.replace(spec, cache_dir=str(tmp_path / "cache")), dim=16).eval()
+    cached.load_state_dict(plain.state_dict())
+    batch = torch.cat([IMAGES, IMAGES[:1]])  # one image twice: computed once
+    with torch.no_grad():
+        first = cached(batch)
+        assert (cached.cache.misses, cached.cache.hits) == (IMAGES.shape[0], 1)
+        files = sorted((tmp_path / "cache").rglob("*.npy"))
+        assert len(files) == IMAGES.shape[0] and files[0].stem in {image_key(i) for i in IMAGES}
+        again = cached(batch)
+        assert cached.cache.misses == IMAGES.shape[0]  # nothing recomputed
+        assert torch.equal(first, again)
+        torch.testing.assert_close(first, plain(batch), rtol=1e-4, atol=1e-5)
+        # a damaged entry is computed again and rewritten
+        files[0].write_bytes(b"not an array")
+        torch.testing.assert_close(cached(batch), first, rtol=1e-4, atol=1e-5)  # recomputed in a batch of one
+        assert cached.cache.misses == IMAGES.shape[0] + 1
+        # new backbone weights: a new namespace, features of the new weights
+        namespace = cached.cache_namespace()
+        other = make_image_encoder(spec, dim=16).eval()
+        other.trunk[0][0].weight.add_(1.0)
+        state = {**cached.state_dict(), **{k: v for k, v in other.state_dict().items() if k.startswith("trunk.")}}
+        cached.load_state_dict(state)
+        assert cached.cache_namespace() != namespace
+        plain.load_state_dict(state)
+        torch.testing.assert_close(cached(IMAGES), plain(IMAGES), rtol=1e-4, atol=1e-5)
+    # gradients still reach the projection and positions, never the backbone
+    cached.train()
+    cached(IMAGES).square().mean().backward()
+    assert cached.proj.weight.grad is not None and cached.pos.grad is not None
+    assert all(p.grad is None for p in cached.trunk.parameters())
 
 
 # --- timm and transformers backbones (the [vision] extra; skipped without it) -----------------------------------
@@ -188,8 +252,12 @@ def test_vision_weights_are_local_and_reload_equal(tmp_path):
     torch.manual_seed(4)
     net = timm.create_model("resnet18", pretrained=False, num_classes=0)
     torch.save(net.state_dict(), tmp_path / "r18.pth")
-    enc = make_image_encoder(vision_spec("timm-resnet18", weights=str(tmp_path / "r18.pth")), dim=16)
-    assert torch.equal(enc.backbone.conv1.weight, net.conv1.weight)
+    theirs = net.state_dict()
+    for mode in ("trainable", "frozen"):
+        enc = make_image_encoder(vision_spec("timm-resnet18", weights=str(tmp_path / "r18.pth"), mode=mode), dim=16)
+        # every tensor, BatchNorm statistics too: building the encoder (its shape probe) must not move them
+        ours = enc.backbone.state_dict()
+        assert theirs.keys() == ours.keys() and all(torch.equal(theirs[k], ours[k]) for k in theirs), mode
     with pytest.raises(ValueError, match="not a local file; nothing is downloaded"):
         make_image_encoder(vision_spec("timm-resnet18", weights="resnet18.a1_in1k"), dim=16)
 

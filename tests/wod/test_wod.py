@@ -167,6 +167,16 @@ def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_
     )
     signal.signal(signal.SIGINT, old)
     assert best.exists()
+    if "--model.encoder.cache_dir" in encoder:
+        # every camera frame the SFT run's evaluation encoded is on disk once, and GRPO (rollouts, replays under the
+        # weights and the frozen reference, evaluation) encoded nothing new: its pool frames are the same frames
+        assert cached and len({p.stem for p in cached}) == len(cached)
+        assert sorted(features.rglob("*.npy")) == cached
+        from dial_trl.runtime.policy_io import policy_from_checkpoint
+
+        policy, payload = policy_from_checkpoint(best)  # GRPO's policy reads the same cache
+        assert payload["model_config"]["image_encoder"]["cache_dir"] == str(features)
+        assert all(e.cache is not None and e.cache.root == features for e in policy.encoder.images.values())
 
 
 def test_submission_round_trip(tmp_path):
@@ -271,14 +281,18 @@ TINY_DINOV2 = (
     [
         ["--model.encoder.backend", "torchvision:resnet18", "--model.encoder.mode", "frozen"],
         ["--model.encoder.backend", "hf:dinov2", "--model.encoder.mode", "lora", "--model.encoder.config", TINY_DINOV2],
+        ["--model.encoder.backend", "torchvision:resnet18", "--model.encoder.mode", "frozen"]
+        + ["--model.encoder.cache_dir", "{features}"],
     ],
-    ids=["torchvision-frozen", "hf-lora"],
+    ids=["torchvision-frozen", "hf-lora", "torchvision-frozen-cached"],
 )
 def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(converted, tmp_path, load_recipe, encoder):
     """Camera backbones end to end on converted WOD-E2E (two cameras, 24 x 32): SFT, then GRPO from its
     checkpoint, which rebuilds the backbone from the checkpoint alone."""
     pytest.importorskip("transformers" if "hf:dinov2" in encoder else "torchvision")
     root, _, _ = converted
+    features = tmp_path / "features"
+    encoder = [a.replace("{features}", str(features)) for a in encoder]
     old = signal.getsignal(signal.SIGINT)
     cams = ["observation.images.front", "observation.images.front_left"]
     common = ["--run.wandb", "false", "--run.threads", "1"]
@@ -287,6 +301,7 @@ def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(convert
         + ["--run.dir", str(tmp_path / "sft"), "--optim.steps", "2", "--eval.every", "2", "--optim.batch_size", "4"]
         + common
     )
+    cached = sorted(features.rglob("*.npy")) if features.exists() else []  # what the SFT run encoded
     best = load_recipe("grpo_multi_intent").main(
         ["--preset", "smoke", "--init.sft_checkpoint", str(ckpt), "--run.dir", str(tmp_path / "grpo")]
         + ["--optim.iterations", "1", "--groups.scenes_per_batch", "1"]
@@ -294,3 +309,8 @@ def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(convert
     )
     signal.signal(signal.SIGINT, old)
     assert best.exists()
+    if "--model.encoder.cache_dir" in encoder:
+        # every camera frame the SFT run's evaluation encoded is on disk once, and GRPO (rollouts, replays under the
+        # weights and the frozen reference, evaluation) encoded nothing new: its pool frames are the same frames
+        assert cached and len({p.stem for p in cached}) == len(cached)
+        assert sorted(features.rglob("*.npy")) == cached

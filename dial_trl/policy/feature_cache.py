@@ -1,0 +1,111 @@
+"""A disk cache of a frozen image backbone's features, so that each camera frame is encoded once.
+
+With a frozen backbone (``ImageEncoderSpec(mode="frozen")``) the pooled feature map of an image is a fixed function
+of its bytes: the SFT epochs, every GRPO rollout and replay (under θ and under the frozen reference) and every
+evaluation decode of the same frame would recompute it. :class:`FrozenFeatureCache` stores it once per frame under
+
+    <root>/<namespace>/<ab>/<image hash>.npy
+
+where ``namespace`` is a hash of the backbone's weights and of everything else that shapes the features (its class,
+input normalisation, resize, token grid), and the image hash is a BLAKE2b digest of the image tensor's bytes, dtype
+and shape. A cached feature is therefore reused only for the same pixels through the same frozen weights; new
+weights (another checkpoint, another weights file) get a new namespace. Features are computed in float32 with
+autocast off, so a bf16 run and an fp32 run share them. Files are written to a temporary name and renamed, so an
+interrupted write leaves no partial entry; an unreadable entry is computed again and rewritten.
+
+Not in DIAL (the paper does not say how its VLA's encoder is run); the projection to the flow head's width and the
+token positions stay trainable and are applied after the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _bytes(t: torch.Tensor) -> bytes:
+    flat = t.detach().cpu().contiguous().reshape(-1)
+    if flat.dtype == torch.bfloat16:  # numpy has no bfloat16: the same bits as int16
+        flat = flat.view(torch.int16)
+    return flat.numpy().tobytes()
+
+
+def image_key(image: torch.Tensor) -> str:
+    """The BLAKE2b digest (32 hex digits) of one image tensor's bytes, dtype and shape."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{image.dtype}{tuple(image.shape)}".encode())
+    h.update(_bytes(image))
+    return h.hexdigest()
+
+
+def weights_key(tensors: Iterable[tuple[str, torch.Tensor]], *extra: object) -> str:
+    """A SHA-256 digest (16 hex digits) of named tensors (a backbone's parameters and buffers) and ``extra``
+    settings (their ``repr``)."""
+    h = hashlib.sha256()
+    for name, t in tensors:
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(_bytes(t))
+    for e in extra:
+        h.update(repr(e).encode())
+    return h.hexdigest()[:16]
+
+
+class FrozenFeatureCache:
+    """Per-image features of a frozen backbone on disk (module doc).
+
+    Args:
+        root: the cache directory (created on first write).
+
+    ``hits`` and ``misses`` count the images served from disk and computed since construction.
+    """
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root).expanduser()
+        self.hits = 0
+        self.misses = 0
+
+    def path(self, namespace: str, key: str) -> Path:
+        return self.root / namespace / key[:2] / f"{key}.npy"
+
+    def _read(self, path: Path) -> np.ndarray | None:
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError):  # absent, or damaged: computed again
+            return None
+
+    def _write(self, path: Path, value: np.ndarray) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.save(f, value, allow_pickle=False)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    def features(
+        self, images: torch.Tensor, compute: Callable[[torch.Tensor], torch.Tensor], namespace: str
+    ) -> torch.Tensor:
+        """``compute(images)`` [B, ...] (float32), served from the cache where an image of the batch is there;
+        the missing images are computed in one batch and stored."""
+        keys = [image_key(img) for img in images]
+        known: dict[str, np.ndarray | None] = {k: None for k in keys}  # one read per distinct image
+        for k in known:
+            known[k] = self._read(self.path(namespace, k))
+        todo = {k: keys.index(k) for k, v in known.items() if v is None}  # first row of each missing image
+        if todo:
+            with torch.no_grad(), torch.autocast(images.device.type, enabled=False):
+                fresh = compute(images[list(todo.values())]).float().cpu().numpy()
+            for j, k in enumerate(todo):
+                known[k] = fresh[j]
+                self._write(self.path(namespace, k), fresh[j])
+        self.misses += len(todo)
+        self.hits += len(keys) - len(todo)
+        return torch.from_numpy(np.stack([known[k] for k in keys])).to(images.device)
