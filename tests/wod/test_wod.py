@@ -167,17 +167,6 @@ def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_
     )
     signal.signal(signal.SIGINT, old)
     assert best.exists()
-    if "--model.encoder.cache_dir" in encoder:
-        # every camera frame the SFT run's evaluation encoded is on disk once, and GRPO (rollouts, replays under the
-        # weights and the frozen reference, evaluation) encoded nothing new: its pool frames are the same frames
-        assert cached and len({p.stem for p in cached}) == len(cached)
-        assert sorted(features.rglob("*.npy")) == cached
-        from dial_trl.runtime.policy_io import policy_from_checkpoint
-
-        policy, payload = policy_from_checkpoint(best)  # GRPO's policy reads the same cache
-        assert payload["model_config"]["image_encoder"]["cache_dir"] == str(features)
-        assert all(e.cache is not None and e.cache.root == features for e in policy.encoder.images.values())
-
 
 def test_submission_round_trip(tmp_path):
     names = ["seqA-000", "seqA-001"]
@@ -314,3 +303,8 @@ def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(convert
         # weights and the frozen reference, evaluation) encoded nothing new: its pool frames are the same frames
         assert cached and len({p.stem for p in cached}) == len(cached)
         assert sorted(features.rglob("*.npy")) == cached
+        from dial_trl.runtime.policy_io import policy_from_checkpoint
+
+        policy, payload = policy_from_checkpoint(best)  # GRPO's policy reads the same cache
+        assert payload["model_config"]["image_encoder"]["cache_dir"] == str(features)
+        assert all(e.cache is not None and e.cache.root == features for e in policy.encoder.images.values())
