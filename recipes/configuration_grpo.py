@@ -147,6 +147,13 @@ class GRPOOptimConfig:
     weight_decay: float = option(0.0, "Adam (L2) weight decay", ge=0.0)
     update_epochs: int = option(1, "passes over each collected batch", ge=1)
     minibatches: int = option(2, "minibatches per pass (groups are never split: at most one per scene group)", ge=1)
+    microbatch: int = option(
+        0,
+        "samples per backward pass within a minibatch (gradient accumulation; advantages are computed on whole "
+        "groups first), so a group of K samples need not fit on the device at once (not in DIAL); 0: the whole "
+        "minibatch in one pass",
+        ge=0,
+    )
     grad_clip: float = option(1.0, "gradient-norm clip", gt=0.0)
 
 

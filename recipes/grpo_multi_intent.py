@@ -49,7 +49,7 @@ from dial_trl.runtime.distributed import init_distributed, shutdown
 from dial_trl.runtime.policy_io import load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
-from dial_trl.runtime.sharding import minibatch_loss
+from dial_trl.runtime.sharding import accumulate_minibatch, minibatch_loss
 from dial_trl.splits import rl_split
 
 # The recipes run from a checkout (not installed with dial_trl): its root makes `recipes.<name>` importable.
@@ -217,14 +217,17 @@ def main(argv: list[str] | None = None) -> Path:
                 # not groups, per process: right for one process, not for group-atomic sharded minibatches.
                 groups = cfg.groups.scenes_per_batch
                 for mb in torch.randperm(groups, generator=collector.generator).chunk(optim.minibatches):
-                    out, loss = minibatch_loss(loss_fn, batch, mb, dist)
+                    optimizer.zero_grad(set_to_none=True)
+                    if optim.microbatch:  # backward in chunks of samples (dial_trl/runtime/sharding.py)
+                        out, loss = accumulate_minibatch(loss_fn, batch, mb, dist, optim.microbatch), None
+                    else:
+                        out, loss = minibatch_loss(loss_fn, batch, mb, dist)
                     if not torch.isfinite(out["loss_objective"] + out["loss_kl_ref"]):
                         detail = f" ({out['loss_objective'].item()} + {out['loss_kl_ref'].item()})"
                         run.nan_stop("non-finite loss", it + 1, detail)
                     # A minibatch of only zero-spread groups carries no signal (DAPO-style filtering, not in DIAL):
                     # no step, so neither its zero gradient nor Adam's momentum moves the weights.
                     skip = float(out["zero_spread_fraction"]) >= 1.0
-                    optimizer.zero_grad(set_to_none=True)
                     if loss is not None and not skip:
                         loss.backward()
                     dist.sum_gradients(policy.parameters())

@@ -168,6 +168,7 @@ def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_
     signal.signal(signal.SIGINT, old)
     assert best.exists()
 
+
 def test_submission_round_trip(tmp_path):
     names = ["seqA-000", "seqA-001"]
     traj = torch.randn(2, 20, 2)
