@@ -17,7 +17,9 @@ The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documen
 - ``distributed``: GRPO iterations/s with 1 and 2 processes under ``torchrun`` (needs an SFT checkpoint:
   ``--sft-checkpoint``; skipped, and said so, when there is none);
 - ``eval``: the report's evaluations of the two SFT checkpoints in one process against worker processes side by
-  side (needs ``--sft-checkpoint`` and ``--uncond-checkpoint``; skipped, and said so, without them).
+  side (needs ``--sft-checkpoint`` and ``--uncond-checkpoint``; skipped, and said so, without them);
+- ``encoders``: one training step per camera backbone and training mode at WOD-E2E image sizes, seconds and peak
+  memory, against the small CNN.
 
 Every figure that compares is a ratio against a baseline measured in the same process or run. Run it on an idle
 machine: a neighbour process changes every number (``tools/bench_threads.py`` shows by how much). Each record is
@@ -51,6 +53,10 @@ BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {
     "threads": (["--seconds", "8"], ["--seconds", "0.5", "--threads", "1"]),
     "distributed": (["--iterations", "12"], ["--iterations", "3", "--scenes", "2"]),
     "eval": ([], ["--frames", "4", "--n", "8", "--num-steps", "2"]),
+    "encoders": (
+        [],
+        ["--image", "64", "--images", "2", "--steps", "1", "--only", "tiny_cnn", "resnet18-frozen-cached"],
+    ),
 }
 #: benchmarks that measure trained checkpoints: name -> the options that pass them
 NEEDS_CHECKPOINTS = {"distributed": ("sft_checkpoint",), "eval": ("sft_checkpoint", "uncond_checkpoint")}

@@ -132,3 +132,25 @@ def test_bench_actor_records_both_references_for_each_batch_size(tmp_path: Path)
         figures["replay forward + backward, 2 x K = 8, 2 CPS steps"]
         / figures["replay forward + backward, fused kernels"]
     )
+
+
+def test_bench_encoders_records_each_backbone_against_the_small_cnn(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "tools/bench_all.py", "--quick", "--only", "encoders", "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    rec = read_record(tmp_path / "encoders.json")
+    figures = {r["what"]: r["value"] for r in rec["results"]}
+    rows = {r["name"]: r for r in rec["details"]}
+    assert set(rows) == {"tiny_cnn", "resnet18-frozen-cached"}
+    # each ratio is the quotient of the two step times it was measured from
+    assert figures["resnet18-frozen-cached vs tiny_cnn"] == pytest.approx(
+        figures["resnet18-frozen-cached s/step"] / figures["tiny_cnn s/step"]
+    )
+    assert figures["tiny_cnn vs tiny_cnn"] == pytest.approx(1.0)
+    frozen = rows["resnet18-frozen-cached"]
+    assert frozen["params_m"] > 11 and frozen["trainable_m"] < 0.1  # ResNet-18's 11.2 M frozen; projection trains
+    assert frozen["tokens"] == [16, 128]  # grid 4 x 4 at the recipe's width
