@@ -1,0 +1,44 @@
+"""tools/compare_runs.py: runs of reports that differ in one setting, paired by seed (figures by hand)."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def write_run(path: Path, held: list[float], full: list[float], update_s: float) -> None:
+    path.mkdir(parents=True)
+    rows = [{"step": 20 * i, "eval/rfs/held_out": h, "eval/rfs/full": f} for i, (h, f) in enumerate(zip(held, full))]
+    rows += [{"step": i, "time/collect_s": 1.0, "time/update_s": update_s} for i in range(1, 4)]
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_paired_margins_and_table_three_d1(tmp_path):
+    runs = tmp_path / "runs"
+    # baseline peaks 8.0, 8.2, 8.4 at evaluation 1; the variant's 8.1, 8.4, 8.4 -> per-seed margins .1, .2, 0
+    for seed, (a, b) in enumerate([(8.0, 8.1), (8.2, 8.4), (8.4, 8.4)]):
+        write_run(runs / "grpo" / f"base-multi-s{seed}", [7.0, a, 7.5], [6.0, 6.5, 6.0], 3.0)
+        write_run(runs / "grpo" / f"w2-multi-s{seed}", [7.0, b, 7.0], [6.0, 7.0, 6.0], 1.0)
+    for name, d1 in (("base", "8.000 ± 0.500"), ("w2", "9.000 ± 0.100")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "report.md").write_text(
+            "| multi | 8 | 2 | 16 | 5.7 ± 0.1 |\n"  # a Table 2 row: C in the second cell, not D1
+            f"| multi | {d1} | 1.5 ± 0.1 |\n"
+        )
+    out = subprocess.run(
+        [sys.executable, "tools/compare_runs.py", "--variants", f"base={tmp_path / 'base'}", f"w2={tmp_path / 'w2'}"]
+        + ["--strategies", "multi", "--runs-root", str(runs)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    se = math.sqrt(((0.1 - 0.1) ** 2 + (0.2 - 0.1) ** 2 + (0.0 - 0.1) ** 2) / 2) / math.sqrt(3)  # 0.0577
+    assert f"| held peak, margin over base | -- | +0.100 ± {se:.3f} |" in out  # 0.1 < 2 SE: no star
+    assert "| full RFS at peak, margin over base | -- | +0.500 ± 0.000 * |" in out
+    assert "| held peak | 8.200 ± 0.200 | 8.300 ± 0.173 |" in out
+    assert "| update s/it | 3.000 ± 0.000 | 1.000 ± 0.000 |" in out
+    assert "| D1 at end (m) | 8.000 ± 0.500 | 9.000 ± 0.100 |" in out

@@ -1,0 +1,119 @@
+"""GRPO runs of reports that differ in one setting, side by side and paired by seed.
+
+    python tools/compare_runs.py --variants whole=reports/window/whole w2=reports/window/w2 w1=reports/window/w1 \
+        --strategies multi none --seeds 0 1 2 --out reports/window/README.md
+
+Each variant is ``LABEL=REPORT_DIR``: a report written by ``recipes/report.py`` whose GRPO runs are
+``<runs_root>/grpo/<prefix><strategy>-s<seed>`` (``--runs-root``; the prefix is the report's name and a dash unless
+``--prefix LABEL=PREFIX`` says otherwise). Per run, from its ``metrics.jsonl``: the held-out peak (the best of its
+held-out evaluations, the checkpoint selection rule), the full-pool RFS at that evaluation, the held-out RFS at the
+last iteration, the held-out adherence of non-logged intents at the deployment weight at the last iteration, and
+the median seconds per iteration spent collecting and updating; from the report: D1 at the last iteration (its
+Table 3 row, mean ± std over seeds). Margins are against the first variant, per seed (same SFT model, same seed),
+as mean ± standard error over seeds; a margin counts beyond two standard errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import statistics
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+HELD, FULL = "eval/rfs/held_out", "eval/rfs/full"
+ADHERENCE = "eval/adherence/w1.5/non_logged"
+
+
+def run_figures(run: Path) -> dict[str, float]:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    evals = [r for r in rows if HELD in r]
+    if not evals:
+        raise SystemExit(f"[compare_runs] {run}: no held-out evaluation in metrics.jsonl")
+    peak = max(evals, key=lambda r: r[HELD])
+    train = [r for r in rows if "time/update_s" in r]
+    return {
+        "held peak": peak[HELD],
+        "full RFS at peak": peak[FULL],
+        "held at end": evals[-1][HELD],
+        "non-logged adherence at end": evals[-1].get(ADHERENCE, math.nan),
+        "collect s/it": statistics.median(r["time/collect_s"] for r in train),
+        "update s/it": statistics.median(r["time/update_s"] for r in train),
+    }
+
+
+def report_d1(report: Path, strategy: str) -> str:
+    """The D1 cell of a strategy's Table 3 row in ``report/report.md`` ('' if absent)."""
+    text = (report / "report.md").read_text()
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 2 and re.fullmatch(rf"{re.escape(strategy)}( \(.*\))?", cells[0]):
+            if re.fullmatch(r"[0-9.]+ ± [0-9.]+", cells[1]):
+                return cells[1]
+    return ""
+
+
+def mean_std(xs: list[float]) -> str:
+    xs = [x for x in xs if not math.isnan(x)]
+    if not xs:
+        return "--"
+    return f"{statistics.mean(xs):.3f} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:.3f}"
+
+
+def margin(xs: list[float], ys: list[float]) -> str:
+    d = [x - y for x, y in zip(xs, ys, strict=True) if not (math.isnan(x) or math.isnan(y))]
+    if len(d) < 2:
+        return "--"
+    se = statistics.stdev(d) / math.sqrt(len(d))
+    m = statistics.mean(d)
+    return f"{m:+.3f} ± {se:.3f}{' *' if abs(m) > 2 * se else ''}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--variants", nargs="+", required=True, help="LABEL=REPORT_DIR, the first is the baseline")
+    p.add_argument("--prefix", nargs="*", default=[], help="LABEL=PREFIX of a variant's GRPO run directories")
+    p.add_argument("--strategies", nargs="+", default=["multi", "none"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--runs-root", type=Path, default=Path("runs"))
+    p.add_argument("--out", type=Path, help="also write the tables here (markdown)")
+    args = p.parse_args(argv)
+    variants = dict(v.split("=", 1) for v in args.variants)
+    prefixes = dict(v.split("=", 1) for v in args.prefix)
+    figures: dict[tuple[str, str], list[dict[str, float]]] = {}
+    for label, report in variants.items():
+        prefix = prefixes.get(label, Path(report).name + "-")
+        for strategy in args.strategies:
+            runs = [args.runs_root / "grpo" / f"{prefix}{strategy}-s{seed}" for seed in args.seeds]
+            figures[label, strategy] = [run_figures(r) for r in runs]
+    base = next(iter(variants))
+    names = list(next(iter(figures.values()))[0])
+    lines = [
+        f"GRPO seeds {', '.join(map(str, args.seeds))}; mean ± std over seeds, and each variant's margin over "
+        f"{base} paired by seed (± standard error; * beyond two standard errors).",
+        "",
+    ]
+    for strategy in args.strategies:
+        lines += [f"**{strategy}**", "", "| | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+        for name in names:
+            cells = [mean_std([f[name] for f in figures[label, strategy]]) for label in variants]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            if name in ("held peak", "full RFS at peak", "held at end", "non-logged adherence at end"):
+                ref = [f[name] for f in figures[base, strategy]]
+                cells = ["--"] + [margin([f[name] for f in figures[v, strategy]], ref) for v in list(variants)[1:]]
+                lines.append(f"| {name}, margin over {base} | " + " | ".join(cells) + " |")
+        d1 = [report_d1(Path(variants[label]), strategy) or "--" for label in variants]
+        lines += [f"| D1 at end (m) | " + " | ".join(d1) + " |", ""]
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
