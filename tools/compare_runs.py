@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> None:
                 cells = ["--"] + [margin([f[name] for f in figures[v, strategy]], ref) for v in list(variants)[1:]]
                 lines.append(f"| {name}, margin over {base} | " + " | ".join(cells) + " |")
         d1 = [report_d1(Path(variants[label]), strategy) or "--" for label in variants]
-        lines += [f"| D1 at end (m) | " + " | ".join(d1) + " |", ""]
+        lines += ["| D1 at end (m) | " + " | ".join(d1) + " |", ""]
     text = "\n".join(lines)
     print(text)
     if args.out:

@@ -11,7 +11,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def write_run(path: Path, held: list[float], full: list[float], update_s: float) -> None:
     path.mkdir(parents=True)
-    rows = [{"step": 20 * i, "eval/rfs/held_out": h, "eval/rfs/full": f} for i, (h, f) in enumerate(zip(held, full))]
+    rows = [
+        {"step": 20 * i, "eval/rfs/held_out": h, "eval/rfs/full": f}
+        for i, (h, f) in enumerate(zip(held, full, strict=True))
+    ]
     rows += [{"step": i, "time/collect_s": 1.0, "time/update_s": update_s} for i in range(1, 4)]
     (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
