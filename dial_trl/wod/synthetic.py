@@ -35,12 +35,15 @@ def make_record(
     raters: Sequence[tuple[np.ndarray, float | None]] | None = None,
     speed: float = 8.0,
     with_future: bool = True,
+    cameras: Sequence[int] = (1, 2),
 ) -> bytes:
-    """One serialised ``E2EDFrame`` named ``<seq>-<idx:03d>``; ``raters`` = (trajectory [n, 2], score or None)."""
+    """One serialised ``E2EDFrame`` named ``<seq>-<idx:03d>``; ``raters`` = (trajectory [n, 2], score or None);
+    ``cameras``: the camera ids (1 FRONT, 2 FRONT_LEFT, … 8 REAR_RIGHT) with a solid-colour image each."""
     rec = E2EDFrame()
     rec.frame.context.name = f"{seq}-{idx:03d}"
     rec.frame.timestamp_micros = 1_000_000 + 100_000 * idx
-    for cam, color in ((1, (200, 10, 10)), (2, (10, 200, 10))):
+    for cam in cameras:
+        color = {1: (200, 10, 10), 2: (10, 200, 10)}.get(cam, (10, 10, 25 * cam))
         cal = rec.frame.context.camera_calibrations.add(name=cam, width=32, height=24)
         cal.intrinsic.extend([100.0, 100.0, 16.0, 12.0, 0, 0, 0, 0, 0])
         cal.extrinsic.transform.extend(np.eye(4).reshape(-1).tolist())

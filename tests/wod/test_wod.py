@@ -13,8 +13,8 @@ import torch
 from dial_trl import keys
 from dial_trl.data import load_benchmark, load_frames
 from dial_trl.intents import label_intents
-from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e, write_benchmark_meta
-from dial_trl.wod.proto import MESSAGES, PROTO_FILE, parse_proto
+from dial_trl.wod.convert import ConvertOptions, camera_key, convert_wod_e2e, write_benchmark_meta
+from dial_trl.wod.proto import CAMERA_NAMES, MESSAGES, PROTO_FILE, parse_proto
 from dial_trl.wod.submission import build_submission, validate_submission, write_submission
 from dial_trl.wod.synthetic import FUTURE_T, make_record, straight
 from dial_trl.wod.tfrecord import TFRecordError, crc32c, crc32c_python, iter_records, write_records
@@ -74,6 +74,20 @@ def test_records_round_trip_and_corruption_is_located(shards, tmp_path):
     cut.write_bytes(shards[0].read_bytes()[: offsets[3] + 30])
     with pytest.raises(TFRecordError, match=f"cut.tfrecord: truncated record at byte offset {offsets[3]}"):
         list(iter_records(cut))
+
+
+@pytest.fixture(scope="module")
+def converted8(tmp_path_factory):
+    """The three sequences of ``shards`` (4 frames each, rated) with all eight WOD-E2E cameras, at 24 x 32."""
+    d = tmp_path_factory.mktemp("wod8")
+    raters = [(straight(8), 8.0), (straight(8, y=3.5), 4.0)]
+    recs = [make_record(seq, i, raters, cameras=range(1, 9)) for seq in ("seqA", "seqB", "seqC") for i in range(4)]
+    write_records(d / "val.tfrecord-00000", recs)
+    root, cams = d / "out", tuple(CAMERA_NAMES)
+    for split in ("train", "val"):
+        convert_wod_e2e([d / "val.tfrecord-00000"], root / split, ConvertOptions(split, cams, (24, 32)))
+    write_benchmark_meta(root)
+    return root
 
 
 @pytest.fixture(scope="module")
@@ -276,15 +290,16 @@ TINY_DINOV2 = (
     ],
     ids=["torchvision-frozen", "hf-lora", "torchvision-frozen-cached"],
 )
-def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(converted, tmp_path, load_recipe, encoder):
-    """Camera backbones end to end on converted WOD-E2E (two cameras, 24 x 32): SFT, then GRPO from its
+def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(converted8, tmp_path, load_recipe, encoder):
+    """Camera backbones end to end on converted WOD-E2E (all eight cameras, 24 x 32): SFT, then GRPO from its
     checkpoint, which rebuilds the backbone from the checkpoint alone."""
     pytest.importorskip("transformers" if "hf:dinov2" in encoder else "torchvision")
-    root, _, _ = converted
+    root = converted8
     features = tmp_path / "features"
     encoder = [a.replace("{features}", str(features)) for a in encoder]
     old = signal.getsignal(signal.SIGINT)
-    cams = ["observation.images.front", "observation.images.front_left"]
+    cams = [camera_key(c) for c in CAMERA_NAMES]
+    assert len(cams) == 8
     common = ["--run.wandb", "false", "--run.threads", "1"]
     ckpt = load_recipe("sft").main(
         ["--preset", "smoke", "--data.dataset", str(root), "--data.image_keys", *cams, *encoder]
