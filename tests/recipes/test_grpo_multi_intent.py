@@ -236,3 +236,51 @@ def test_a_resume_refuses_data_other_than_its_own_checkpoints(tmp_path, sft_chec
     signal.signal(signal.SIGINT, old)
     assert ran_on in str(err.value) and "0123456789abcdef" in str(err.value)
     assert load_checkpoint(tmp_path / "grpo" / "checkpoints" / "last.pt")["dataset_hash"] == ran_on
+
+
+TINY_VIT = '{"img_size": 64, "embed_dim": 32, "depth": 2, "num_heads": 2}'
+TINY_HF = (
+    '{"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64, '
+    '"image_size": 64, "patch_size": 16}'
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "package,encoder",
+    [
+        ("torchvision", ["--model.encoder.backend", "torchvision:resnet18", "--model.encoder.mode", "frozen"]),
+        ("torchvision", ["--model.encoder.backend", "torchvision:resnet18", "--model.encoder.mode", "last_k"]),
+        ("timm", ["--model.encoder.backend", "timm:vit_tiny_patch16_224", "--model.encoder.config", TINY_VIT]),
+        (
+            "transformers",
+            ["--model.encoder.backend", "hf:siglip_vision_model", "--model.encoder.mode", "frozen"]
+            + ["--model.encoder.config", TINY_HF],
+        ),
+        (
+            "peft",
+            ["--model.encoder.backend", "hf:dinov2", "--model.encoder.mode", "lora"]
+            + ["--model.encoder.config", TINY_HF],
+        ),
+    ],
+    ids=["resnet18-frozen", "resnet18-last_k", "timm-vit-trainable", "hf-siglip-frozen", "hf-dinov2-lora"],
+)
+def test_one_sft_step_and_one_grpo_iteration_per_backbone_on_the_smoke_benchmark(
+    smoke_benchmark, tmp_path, load_recipe, package, encoder
+):
+    """Every backend and mode through both recipes on the smoke benchmark's BEV images: SFT, then GRPO from its
+    checkpoint (which rebuilds the backbone alone and passes the replay check before its first update)."""
+    pytest.importorskip(package)
+    old = signal.getsignal(signal.SIGINT)
+    common = ["--run.threads", "1"]
+    ckpt = load_recipe("sft").main(
+        [*smoke_sft_argv(smoke_benchmark, tmp_path / "sft"), *encoder, *common]
+        + ["--optim.steps", "1", "--eval.every", "1", "--optim.batch_size", "4", "--eval.adherence_weights", "[]"]
+    )
+    best = load_recipe("grpo_multi_intent").main(
+        ["--preset", "smoke", "--init.sft_checkpoint", str(ckpt), "--run.dir", str(tmp_path / "grpo")]
+        + ["--run.wandb", "false", "--optim.iterations", "1", "--groups.scenes_per_batch", "1", *common]
+    )
+    signal.signal(signal.SIGINT, old)
+    payload = load_checkpoint(best)
+    assert payload["kind"] == "grpo" and payload["model_config"]["image_encoder"]["backend"] == encoder[1]
