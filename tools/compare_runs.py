@@ -26,6 +26,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dial_trl.reproduce.claims import seed_margin  # noqa: E402
+
 HELD, FULL = "eval/rfs/held_out", "eval/rfs/full"
 ADHERENCE = "eval/adherence/w1.5/non_logged"
 
@@ -48,29 +50,27 @@ def run_figures(run: Path) -> dict[str, float]:
 
 
 def report_d1(report: Path, strategy: str) -> str:
-    """The D1 cell of a strategy's Table 3 row in ``report/report.md`` ('' if absent)."""
+    """The D1 cell of a strategy's row in the Table 3 section of ``report/report.md`` ('' if absent)."""
     text = (report / "report.md").read_text()
-    for line in text.splitlines():
+    section = text.split("## Diversity", 1)[1].split("\n## ", 1)[0] if "## Diversity" in text else ""
+    for line in section.splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) > 2 and re.fullmatch(rf"{re.escape(strategy)}( \(.*\))?", cells[0]):
-            if re.fullmatch(r"[0-9.]+ ± [0-9.]+", cells[1]):
-                return cells[1]
+            return cells[1]
     return ""
 
 
 def mean_std(xs: list[float]) -> str:
+    """Mean ± population std over seeds, as the reports' tables print them."""
     xs = [x for x in xs if not math.isnan(x)]
-    if not xs:
-        return "--"
-    return f"{statistics.mean(xs):.3f} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:.3f}"
+    return f"{statistics.mean(xs):.3f} ± {statistics.pstdev(xs):.3f}" if xs else "--"
 
 
 def margin(xs: list[float], ys: list[float]) -> str:
-    d = [x - y for x, y in zip(xs, ys, strict=True) if not (math.isnan(x) or math.isnan(y))]
-    if len(d) < 2:
+    """Paired margin over seeds ± its standard error (:func:`dial_trl.reproduce.claims.seed_margin`)."""
+    if len(xs) < 2 or any(math.isnan(v) for v in (*xs, *ys)):
         return "--"
-    se = statistics.stdev(d) / math.sqrt(len(d))
-    m = statistics.mean(d)
+    m, se = seed_margin(xs, ys, paired=True)
     return f"{m:+.3f} ± {se:.3f}{' *' if abs(m) > 2 * se else ''}"
 
 

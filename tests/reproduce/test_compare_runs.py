@@ -28,8 +28,8 @@ def test_paired_margins_and_table_three_d1(tmp_path):
     for name, d1 in (("base", "8.000 ± 0.500"), ("w2", "9.000 ± 0.100")):
         (tmp_path / name).mkdir()
         (tmp_path / name / "report.md").write_text(
-            "| multi | 8 | 2 | 16 | 5.7 ± 0.1 |\n"  # a Table 2 row: C in the second cell, not D1
-            f"| multi | {d1} | 1.5 ± 0.1 |\n"
+            "## Intent adherence\n\n| multi | 41.5 ± 1.0 | 70.9 ± 3.8 |\n\n"  # another table's row: not D1
+            f"## Diversity at a common iteration (DIAL Table 3)\n\n| multi | {d1} | 1.5 ± 0.1 |\n\n## Training\n"
         )
     out = subprocess.run(
         [sys.executable, "tools/compare_runs.py", "--variants", f"base={tmp_path / 'base'}", f"w2={tmp_path / 'w2'}"]
@@ -42,6 +42,6 @@ def test_paired_margins_and_table_three_d1(tmp_path):
     se = math.sqrt(((0.1 - 0.1) ** 2 + (0.2 - 0.1) ** 2 + (0.0 - 0.1) ** 2) / 2) / math.sqrt(3)  # 0.0577
     assert f"| held peak, margin over base | -- | +0.100 ± {se:.3f} |" in out  # 0.1 < 2 SE: no star
     assert "| full RFS at peak, margin over base | -- | +0.500 ± 0.000 * |" in out
-    assert "| held peak | 8.200 ± 0.200 | 8.300 ± 0.173 |" in out
+    assert "| held peak | 8.200 ± 0.163 | 8.300 ± 0.141 |" in out  # population std, as the reports print it
     assert "| update s/it | 3.000 ± 0.000 | 1.000 ± 0.000 |" in out
     assert "| D1 at end (m) | 8.000 ± 0.500 | 9.000 ± 0.100 |" in out
