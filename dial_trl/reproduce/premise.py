@@ -142,8 +142,11 @@ def measure_premise(
     }
 
 
-def _mean_std(xs: Sequence[float]) -> str:
-    return f"{statistics.mean(xs):.3f}" + (f" ± {statistics.stdev(xs):.3f}" if len(xs) > 1 else " (one seed)")
+def _mean_std(xs: Sequence[float], digits: int = 3, unit: str = "") -> str:
+    """Mean ± sample std over SFT seeds (the mean and "(one seed)" with one), ``unit`` after the numbers."""
+    if len(xs) > 1:
+        return f"{statistics.mean(xs):.{digits}f} ± {statistics.stdev(xs):.{digits}f}{unit}"
+    return f"{statistics.mean(xs):.{digits}f}{unit} (one seed)"
 
 
 def _beyond(margin: dict[str, float], sign: int) -> bool:
@@ -185,7 +188,7 @@ def premise_markdown(r: dict[str, Any]) -> str:
             f"{_mean_std([s['P5_ordinary'] for s in seeds])} vs {_mean_std([s['P5_multi'] for s in seeds])}"
         ),
         "P6 a non-logged feasible intent's best sample beats the best of 16 ordinary": (
-            f"{_mean_std([100 * s['P6'] for s in seeds])} %"
+            _mean_std([100 * s["P6"] for s in seeds], digits=1, unit="%")
         ),
     }
     lines = [

@@ -481,7 +481,9 @@ def test_premise_verdicts_and_table_read_each_target():
     assert v["P4"] == "missed (1 of 2 seeds not above 0)"
     assert v["P6"] == "missed"  # mean of 35% and 15% = 25% < 30%
     text = premise_markdown(r)
-    assert "| P6 a non-logged feasible intent's best sample beats the best of 16 ordinary | 25.000 ± 14.142 %" in text
+    assert "| P6 a non-logged feasible intent's best sample beats the best of 16 ordinary | 25.0 ± 14.1% |" in text
+    one = premise_markdown({**r, "seeds": [seed]})  # one SFT seed: the mean, said to be one seed's
+    assert "| P6 a non-logged feasible intent's best sample beats the best of 16 ordinary | 35.0% (one seed) |" in one
     assert "| 2 | +0.300 ± 0.200; +0.300 ± 0.400 | +0.500 ± 0.400; +0.300 ± 0.400 |" in text
     assert "| 1 | -1.000 ± 0.400; -1.000 ± 0.400 | – |" in text
 
