@@ -35,6 +35,7 @@ def make_record(
     raters: Sequence[tuple[np.ndarray, float | None]] | None = None,
     speed: float = 8.0,
     with_future: bool = True,
+    *,
     cameras: Sequence[int] = (1, 2),
 ) -> bytes:
     """One serialised ``E2EDFrame`` named ``<seq>-<idx:03d>``; ``raters`` = (trajectory [n, 2], score or None);
