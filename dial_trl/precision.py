@@ -26,6 +26,11 @@ if TYPE_CHECKING:
     import torch
 
 PRECISIONS = ("fp32", "bf16")
+#: The recipes' help for their ``--precision`` option.
+PRECISION_HELP = (
+    "network matmuls: fp32, or bf16 under autocast with every log-prob, ratio, loss and the RFS in fp32 "
+    "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)"
+)
 
 
 def check_precision(precision: str) -> str:

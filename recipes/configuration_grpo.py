@@ -13,7 +13,7 @@ from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import KERNELS, KERNELS_HELP
 from dial_trl.policy.samplers import noise_window
-from dial_trl.precision import PRECISIONS
+from dial_trl.precision import PRECISION_HELP, PRECISIONS
 from dial_trl.rewards.rfs import REWARD_VARIANTS
 from dial_trl.runtime.config import RUN_OPTION_FIELDS, RunConfig, group, option
 
@@ -186,12 +186,7 @@ class GRPOEvalConfig:
 class GRPOConfig:
     preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
     seed: int = option(0, "seed of scene order, sampling noise and the random strategy")
-    precision: str = option(
-        "fp32",
-        "network matmuls: fp32, or bf16 under autocast with every log-prob, ratio, loss and the RFS in fp32 "
-        "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)",
-        choices=PRECISIONS,
-    )
+    precision: str = option("fp32", PRECISION_HELP, choices=PRECISIONS)
     kernels: str = option("exact", KERNELS_HELP, choices=KERNELS)
     run: GRPORunConfig = group(GRPORunConfig)
     init: InitConfig = group(InitConfig)

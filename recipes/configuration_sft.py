@@ -14,7 +14,7 @@ from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, DEFAULT_P_SCENE_DR
 from dial_trl.policy.encoders import ENCODER_MODES, LORA_TARGETS, ImageEncoderSpec
 from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, KERNELS_HELP, RECIPE_CONDITIONING
-from dial_trl.precision import PRECISIONS
+from dial_trl.precision import PRECISION_HELP, PRECISIONS
 from dial_trl.runtime.config import RUN_OPTION_FIELDS, RunConfig, group, option
 
 #: Settings a resume may change (with --run.resume_override NAME): they do not alter what the steps compute, except
@@ -195,12 +195,7 @@ class EvalConfig:
 class SFTConfig:
     preset: str = option("default", "the preset these values started from (recorded; set it with --preset)")
     seed: int = option(0, "seed of weights, batches, noise and CFG dropout")
-    precision: str = option(
-        "fp32",
-        "network matmuls: fp32, or bf16 under autocast with every log-prob, ratio, loss and the RFS in fp32 "
-        "(dial_trl/precision.py); pays off on GPUs, slower on CPUs without bf16 units (~7x on the 2-core AMD EPYC)",
-        choices=PRECISIONS,
-    )
+    precision: str = option("fp32", PRECISION_HELP, choices=PRECISIONS)
     kernels: str = option("exact", KERNELS_HELP, choices=KERNELS)
     run: RunConfig = group(RunConfig)
     data: DataConfig = group(DataConfig)
