@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dial_trl.reproduce.claims import seed_margin  # noqa: E402
+from dial_trl.reproduce.plots import mean_spread  # noqa: E402
 
 HELD, FULL = "eval/rfs/held_out", "eval/rfs/full"
 ADHERENCE = "eval/adherence/w1.5/non_logged"
@@ -58,12 +59,6 @@ def report_d1(report: Path, strategy: str) -> str:
         if len(cells) > 2 and re.fullmatch(rf"{re.escape(strategy)}( \(.*\))?", cells[0]):
             return cells[1]
     return ""
-
-
-def mean_std(xs: list[float]) -> str:
-    """Mean ± population std over seeds, as the reports' tables print them."""
-    xs = [x for x in xs if not math.isnan(x)]
-    return f"{statistics.mean(xs):.3f} ± {statistics.pstdev(xs):.3f}" if xs else "--"
 
 
 def margin(xs: list[float], ys: list[float]) -> str:
@@ -101,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     for strategy in args.strategies:
         lines += [f"**{strategy}**", "", "| | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
         for name in names:
-            cells = [mean_std([f[name] for f in figures[label, strategy]]) for label in variants]
+            cells = [mean_spread([f[name] for f in figures[label, strategy]]) for label in variants]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
             if name in ("held peak", "full RFS at peak", "held at end", "non-logged adherence at end"):
                 ref = [f[name] for f in figures[base, strategy]]

@@ -99,7 +99,8 @@ class FrozenFeatureCache:
         known: dict[str, np.ndarray | None] = {k: None for k in keys}  # one read per distinct image
         for k in known:
             known[k] = self._read(self.path(namespace, k))
-        todo = {k: keys.index(k) for k, v in known.items() if v is None}  # first row of each missing image
+        first = {k: i for i, k in reversed(list(enumerate(keys)))}  # each image's first row in the batch
+        todo = {k: first[k] for k, v in known.items() if v is None}
         if todo:
             with torch.no_grad(), torch.autocast(images.device.type, enabled=False):
                 fresh = compute(images[list(todo.values())]).float().cpu().numpy()

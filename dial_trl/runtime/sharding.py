@@ -57,7 +57,7 @@ def minibatch_loss(
         out = loss_fn(batch[mine.to(batch.device)])
         loss = (out["loss_objective"] + out["loss_kl_ref"]) * share
         _add_outputs(local, loss_fn, out, share)
-    return _global_outputs(local, dist), loss
+    return _moments_to_outputs(dist.sum(local)), loss
 
 
 def accumulate_minibatch(
@@ -78,7 +78,7 @@ def accumulate_minibatch(
     torchrun), so the accumulated gradient is the one of :func:`minibatch_loss` up to float summation order."""
     if microbatch < 1:
         raise ValueError(f"microbatch must be at least 1 sample, got {microbatch}")
-    mine, share = _local_groups(batch, groups, dist) if dist.enabled else (groups, 1.0)
+    mine, share = _local_groups(batch, groups, dist)  # one process: every group, share 1
     local = dict.fromkeys([*loss_fn.out_keys, "ratio_sq_mean"], 0.0)
     if mine.numel():
         td = batch[mine.to(batch.device)]
@@ -97,9 +97,7 @@ def accumulate_minibatch(
             out = loss_fn(chunk)
             ((out["loss_objective"] + out["loss_kl_ref"]) * weight).backward()
             _add_outputs(local, loss_fn, out, weight)
-    if not dist.enabled:
-        return _moments_to_outputs(local)
-    return _global_outputs(local, dist)
+    return _moments_to_outputs(dist.sum(local))  # one process: the sums themselves
 
 
 def _local_groups(batch: TensorDictBase, groups: torch.Tensor, dist: Distributed) -> tuple[torch.Tensor, float]:
@@ -113,10 +111,6 @@ def _add_outputs(acc: dict[str, float], loss_fn: MultiIntentGRPOLoss, out: Tenso
     for key in loss_fn.out_keys:
         acc[key] += float(out[key].detach()) * weight
     acc["ratio_sq_mean"] += (float(out["ratio_std"]) ** 2 + float(out["ratio_mean"]) ** 2) * weight  # E[r^2]
-
-
-def _global_outputs(local: dict[str, float], dist: Distributed) -> dict[str, torch.Tensor]:
-    return _moments_to_outputs(dist.sum(local))
 
 
 def _moments_to_outputs(total: dict[str, float]) -> dict[str, torch.Tensor]:

@@ -83,19 +83,24 @@ def test_read_record_refuses_what_is_not_a_record(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_bench_all_runs_a_benchmark_and_rewrites_the_readme_block(tmp_path: Path) -> None:
-    readme = tmp_path / "README.md"
-    readme.write_text(f"# speed\n{BEGIN}\nstale\n{END}\n")
-    (tmp_path / "out").mkdir()
-    (tmp_path / "out" / "legacy.json").write_text("{}")  # ignored with a message, not fatal
+def bench_all_quick(name: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """``tools/bench_all.py --quick --only NAME --out OUT EXTRA`` from the checkout; asserts it succeeded."""
     done = subprocess.run(
-        [sys.executable, "tools/bench_all.py", "--quick", "--only", "rfs", "--out", str(tmp_path / "out")]
-        + ["--readme", str(readme)],
+        [sys.executable, "tools/bench_all.py", "--quick", "--only", name, "--out", str(out), *extra],
         cwd=ROOT,
         capture_output=True,
         text=True,
     )
     assert done.returncode == 0, done.stderr[-2000:]
+    return done
+
+
+def test_bench_all_runs_a_benchmark_and_rewrites_the_readme_block(tmp_path: Path) -> None:
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# speed\n{BEGIN}\nstale\n{END}\n")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "legacy.json").write_text("{}")  # ignored with a message, not fatal
+    done = bench_all_quick("rfs", tmp_path / "out", "--readme", str(readme))
     rec = read_record(tmp_path / "out" / "rfs.json")
     figures = {r["what"].split(",")[0]: r["value"] for r in rec["results"]}
     # the ratio is the quotient of the two rates it was measured from
@@ -109,13 +114,7 @@ def test_bench_all_runs_a_benchmark_and_rewrites_the_readme_block(tmp_path: Path
 
 
 def test_bench_actor_records_both_references_for_each_batch_size(tmp_path: Path) -> None:
-    done = subprocess.run(
-        [sys.executable, "tools/bench_all.py", "--quick", "--only", "actor", "--out", str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
+    bench_all_quick("actor", tmp_path)
     figures = {r["what"]: r["value"] for r in read_record(tmp_path / "actor.json")["results"]}
     # the main shape (--scenes 2) under both kernels, and the extra one (--also-scenes 1) under the exact kernels
     for what in (
@@ -135,13 +134,7 @@ def test_bench_actor_records_both_references_for_each_batch_size(tmp_path: Path)
 
 
 def test_bench_encoders_records_each_backbone_against_the_small_cnn(tmp_path: Path) -> None:
-    done = subprocess.run(
-        [sys.executable, "tools/bench_all.py", "--quick", "--only", "encoders", "--out", str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
+    bench_all_quick("encoders", tmp_path)
     rec = read_record(tmp_path / "encoders.json")
     figures = {r["what"]: r["value"] for r in rec["results"]}
     rows = {r["name"]: r for r in rec["details"]}
