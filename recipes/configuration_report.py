@@ -9,6 +9,8 @@ import shlex
 from pathlib import Path
 
 from dial_trl.runtime.config import option
+from recipes.configuration_grpo import GRPOConfig
+from recipes.configuration_sft import SFTConfig
 
 #: The single-intent GRPO recipes of DIAL §4.4 (Table 2), beside 'multi' and the plain Flow-GRPO control 'none'.
 SINGLE = ("gt", "predicted", "top_rater", "random")
@@ -91,6 +93,43 @@ class ReportConfig:
                 out.append(f"--sft_ablation {entry!r}: the name {name!r} is the report's own SFT run's")
         twice = sorted({n for n in names if names.count(n) > 1})
         return out + [f"--sft_ablation: the name {n!r} is used twice" for n in twice]
+
+
+#: DIAL's best-of-K proposal budget (DIAL §4.2, Figure 3: K up to 128).
+DIAL_BEST_OF_K = 128
+#: Seeds a claim needs before it is read against its noise (mean ± std; a margin counts beyond two standard errors).
+CLAIM_SEEDS = 3
+
+
+def reductions(cfg: ReportConfig, sft_steps: int, grpo_iterations: int) -> list[str]:
+    """What a report runs smaller than the full comparison, one phrase each, for the report's header: GRPO
+    recipes left out, fewer seeds, fewer SFT steps or GRPO iterations than the recipe defaults, a smaller best-of-K
+    budget than DIAL's, fewer closed-loop episodes than the default. ``sft_steps`` / ``grpo_iterations``: what the
+    report's runs are configured with."""
+    out = []
+    missing = [s for s in ("multi", *SINGLE, "none") if s not in cfg.strategies]
+    if missing:
+        out.append(f"GRPO recipes run: {', '.join(cfg.strategies)}; not run: {', '.join(missing)}")
+    if len(cfg.seeds) < CLAIM_SEEDS:
+        out.append(
+            f"{len(cfg.seeds)} GRPO seed{'s' if len(cfg.seeds) > 1 else ''} (claims are read against their noise "
+            f"with {CLAIM_SEEDS} or more)"
+        )
+    if sft_steps < (default := SFTConfig().optim.steps):
+        out.append(f"SFT {sft_steps} steps (recipe default {default})")
+    if grpo_iterations < (default := GRPOConfig().optim.iterations):
+        out.append(f"GRPO {grpo_iterations} iterations per run (recipe default {default})")
+    if cfg.best_of_k_samples < DIAL_BEST_OF_K:
+        out.append(f"best-of-K up to N = {cfg.best_of_k_samples} proposals per scene (DIAL §4.2: {DIAL_BEST_OF_K})")
+    default_episodes = ReportConfig().closed_loop_episodes
+    if cfg.closed_loop_episodes < default_episodes:
+        out.append(
+            "no closed loop"
+            if cfg.closed_loop_episodes == 0
+            else f"{cfg.closed_loop_episodes} closed-loop episode{'s' if cfg.closed_loop_episodes > 1 else ''} per "
+            f"scenario (default {default_episodes})"
+        )
+    return out
 
 
 PRESETS_DIR = Path(__file__).resolve().parent / "configs" / "report"

@@ -1,18 +1,19 @@
-"""The README's main job on the embedded default, stage by stage (about 80 minutes on 2 CPU cores, setup included).
+"""The README's main job on the embedded default, stage by stage (about 30 minutes on 2 CPU cores from a fresh
+clone, setup included; timed in reports/perf.md).
 
     python recipes/main_job.py            # (via: bash tools/run.sh main)
 
 1. build the default benchmark (datasets/highway_e2e; an intact build of the same version is reused, an older build
    of this project's there is replaced — never anything else) and render pool frames;
-2. recipes/report.py --preset quick: SFT with intents and the ordinary-SFT baseline, multi-intent GRPO and the
-   four single-intent baselines (same budget), then best-of-K ceilings, diversity, training curves and a gallery,
-   written to reports/quick/report.md;
-3. the speed benchmarks (RFS, flow actor, GRPO iteration) through tools/bench_all.py: records in reports/bench/,
-   the table in docs/speed.md.
+2. recipes/report.py --preset quick: SFT with intents and the ordinary-SFT baseline, then multi-intent GRPO, the
+   random single-intent baseline and the plain Flow-GRPO control (same budget), best-of-K ceilings, DIAL's
+   premise, diversity, adherence, the closed loop, training curves and a gallery, written to
+   reports/quick/report.md (what the quick preset runs smaller than --preset full is listed at its top).
 
-Each stage is a separate process running a recipe or tool that can also be run on its own; finished trainings are
-reused, so rerunning the job after an interruption continues where it stopped. The job stops at the first failing
-stage and prints where every output went.
+The speed benchmarks are one command of their own, `python tools/bench_all.py` (records in reports/bench/, the
+table in docs/speed.md). Each stage is a separate process running a recipe or tool that can also be run on its own;
+finished trainings are reused, so rerunning the job after an interruption continues where it stopped. The job stops
+at the first failing stage and prints where every output went.
 """
 
 from __future__ import annotations
@@ -52,14 +53,9 @@ STAGES: list[tuple[str, list[str], str]] = [
         "docs/pool_frames.png",
     ),
     (
-        "SFT, GRPO (multi + 4 single-intent) and the evaluation report",
+        "SFT, GRPO (multi-intent, random single-intent, plain Flow-GRPO) and the evaluation report",
         [sys.executable, "recipes/report.py", "--preset", "quick"],
         "reports/quick/report.md, runs/sft/, runs/grpo/",
-    ),
-    (
-        "speed benchmarks (RFS, flow actor, GRPO iteration)",
-        [sys.executable, "tools/bench_all.py", "--only", "rfs", "actor", "grpo", "--readme", "docs/speed.md"],
-        "reports/bench/{rfs,actor,grpo}.json, the table in docs/speed.md",
     ),
 ]
 
@@ -71,6 +67,7 @@ def main(argv: list[str] | None = None) -> None:
         argv
     )  # --help (and nothing else) answers without starting any stage
     done: list[str] = []
+    start = time.perf_counter()
     for name, cmd, outputs in STAGES:
         print(f"\n=== {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
@@ -78,7 +75,7 @@ def main(argv: list[str] | None = None) -> None:
         if result.returncode != 0:
             raise SystemExit(f"stage '{name}' failed with exit code {result.returncode}")
         done.append(f"{name}: {time.perf_counter() - t0:.0f} s -> {outputs}")
-    print("\n=== main job finished; outputs:")
+    print(f"\n=== main job finished in {(time.perf_counter() - start) / 60:.1f} min; outputs:")
     for line in done:
         print("  " + line)
 

@@ -44,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from recipes.configuration_grpo import PRESETS_DIR as GRPO_PRESETS  # noqa: E402
 from recipes.configuration_grpo import RESUME_OVERRIDABLE as GRPO_OVERRIDABLE  # noqa: E402
 from recipes.configuration_grpo import GRPOConfig  # noqa: E402
-from recipes.configuration_report import PRESETS_DIR, ReportConfig, ablation_row  # noqa: E402
+from recipes.configuration_report import PRESETS_DIR, ReportConfig, ablation_row, reductions  # noqa: E402
 from recipes.configuration_sft import PRESETS_DIR as SFT_PRESETS  # noqa: E402
 from recipes.configuration_sft import RESUME_OVERRIDABLE as SFT_OVERRIDABLE  # noqa: E402
 from recipes.configuration_sft import SFTConfig  # noqa: E402
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> Path:
         origin = pairs[seed if cfg.paired else 0]["uncond" if name == "none" else "intent"]
         start = origin.run_dir / CHECKPOINT_DIR / LAST
         args = ["--init.sft_checkpoint", str(start), *extra, *threads, *cfg.grpo_args, "--run.wandb", "false"]
-        run, _ = recipe_run("grpo_multi_intent.py", d, args)
+        run, grpo_cfg = recipe_run("grpo_multi_intent.py", d, args)
         stage2_runs[f"grpo-{name}-s{seed}"] = dataclasses.replace(run, after=(origin.name,))
         commands.append(command(run))
         variants.setdefault(name, []).append(d)
@@ -254,6 +254,7 @@ def main(argv: list[str] | None = None) -> Path:
             if seed
             for kind, run in runs.items()
         },
+        reductions=reductions(cfg, sft_cfg.optim.steps, grpo_cfg.optim.iterations),
         benchmark=BENCHMARK_NAMES.get(sft_cfg.data.dataset_preset, f"the {sft_cfg.data.dataset_preset} benchmark"),
         **closed,
     )

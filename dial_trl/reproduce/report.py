@@ -88,6 +88,8 @@ class ReportInputs:
     premise: dict[str, Any] | None = None
     #: GRPO seed i started from SFT seed i (of the intent and the ordinary model): claims use paired margins
     paired: bool = False
+    #: what the report runs smaller than the full comparison, one phrase each (recipes/configuration_report.py)
+    reductions: Sequence[str] = ()
     #: what the report ran on, for its title
     benchmark: str = "the embedded benchmark"
     #: logged training seconds of runs shown nowhere else (a paired report's SFT seeds > 0), by wall-time job name
@@ -130,6 +132,7 @@ def header_section(inp: ReportInputs) -> list[str]:
         + "; ".join(f"{m} ({n} run segment{'s' if n > 1 else ''})" for m, n in inp.machines.items())
         + ". Runs are bit-exact on one machine, not across CPU instruction sets.",
         "",
+        *([f"Reduced in this report: {'; '.join(inp.reductions)}.", ""] if inp.reductions else []),
     ]
 
 

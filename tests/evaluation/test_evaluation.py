@@ -344,6 +344,13 @@ def test_report_driver_smoke_writes_tables_and_figures(tmp_path, wandb_history):
     here = describe_machine({**machine_info(), "threads": threads_per_job(2)})  # --jobs 2: the cores shared out
     assert f"the trainings ran on {here} (8 run segments)." in text
     assert "## SFT ablation: what makes the intent steer" in text
+    # the header lists what the smoke preset runs smaller (recipes/configs/report/smoke.yaml, sft/smoke.yaml)
+    assert (
+        "Reduced in this report: GRPO recipes run: multi, random, none; not run: gt, predicted, top_rater; 1 GRPO "
+        "seed (claims are read against their noise with 3 or more); SFT 40 steps (recipe default 2000); GRPO 2 "
+        "iterations per run (recipe default 200); best-of-K up to N = 16 proposals per scene (DIAL §4.2: 128); "
+        "1 closed-loop episode per scenario (default 4)." in text
+    )
     # the premise section: P1-P6 on the one SFT pair, with the same P2 as the logged trajectory's mean RFS
     assert "## Premise, before any RL" in text and "| P6 a non-logged feasible intent" in text
     premise = json.loads((out / "premise.json").read_text())

@@ -38,7 +38,7 @@ def test_every_recipe_has_its_presets_as_files():
     }
     assert set(preset_files(grpo_multi_intent.PRESETS_DIR)) == {"default", "smoke"}
     assert set(preset_files(report.PRESETS_DIR)) == {
-        *("default", "quick", "full", "smoke", "longtail"),
+        *("default", "quick", "full", "full-paired", "smoke", "longtail"),
         *("window-whole", "window-w2", "window-w1"),
     }
 
@@ -207,3 +207,27 @@ def test_sft_ablation_rows_parse_or_are_refused_at_parse_time(capsys):
     with pytest.raises(SystemExit):
         parse_config(report.ReportConfig, ["--sft_ablation", "[a=--x 1, a@1=--y 2]"], presets_dir=report.PRESETS_DIR)
     assert "the name 'a' is used twice" in capsys.readouterr().err
+
+
+def test_the_quick_preset_lists_what_it_runs_smaller_and_the_full_preset_nothing():
+    from recipes.configuration_report import reductions
+
+    quick = parse_config(report.ReportConfig, ["--preset", "quick"], presets_dir=report.PRESETS_DIR)
+    grpo = parse_config(
+        grpo_multi_intent.GRPOConfig,
+        ["--preset", "default", *quick.grpo_args],
+        presets_dir=grpo_multi_intent.PRESETS_DIR,
+    )
+    # by hand from recipes/configs/report/quick.yaml: three of the six recipes, one seed, 60 of 200 iterations,
+    # N = 32 of DIAL's 128 proposals, 2 of 4 closed-loop episodes; the SFT models at the recipe default (2000 steps)
+    assert reductions(quick, 2000, grpo.optim.iterations) == [
+        "GRPO recipes run: multi, random, none; not run: gt, predicted, top_rater",
+        "1 GRPO seed (claims are read against their noise with 3 or more)",
+        "GRPO 60 iterations per run (recipe default 200)",
+        "best-of-K up to N = 32 proposals per scene (DIAL §4.2: 128)",
+        "2 closed-loop episodes per scenario (default 4)",
+    ]
+    assert reductions(quick, 500, 200)[2] == "SFT 500 steps (recipe default 2000)"
+    full = parse_config(report.ReportConfig, ["--preset", "full"], presets_dir=report.PRESETS_DIR)
+    assert reductions(full, 2000, 200) == []
+    assert reductions(dataclasses.replace(full, closed_loop_episodes=0), 2000, 200) == ["no closed loop"]
