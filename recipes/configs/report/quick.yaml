@@ -7,6 +7,9 @@
 # Two trainings side by side at 1 thread each on 2 cores: GRPO 1.45x and SFT ~1.85x the throughput of one
 # 2-thread training (tools/bench_distributed.py, reports/perf.md).
 jobs: 2
+# the SFT runs evaluate once, at their end (the mid-run evaluation at step 1000 only adds a point to their curve and
+# costs ~80 s of the intent model's run; eval.every changes no step's computation)
+sft_args: [--eval.every, "2000"]
 strategies: [multi, random, none]
 grpo_args: [--optim.iterations, "60"]
 best_of_k_samples: 32
