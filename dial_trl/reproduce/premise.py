@@ -48,8 +48,8 @@ from dial_trl.splits import pool_held_out
 TARGETS = {
     "P1": "≥ 40%",
     "P2": "7.5–8.5 (WOD-E2E 8.13)",
-    "P3": "largest K (128) not above 0 beyond 2 SE",
-    "P4": "largest K (128) above 0 beyond 2 SE",
+    "P3": "at the largest K (DIAL: 128) not above 0 beyond 2 SE",
+    "P4": "at the largest K (DIAL: 128) above 0 beyond 2 SE",
     "P5": "reported",
     "P6": "≥ 30%",
 }
