@@ -1,7 +1,8 @@
 """Run the trainings the paper's claims need and write reports/<name>/report.md.
 
-    python recipes/report.py --preset quick    # the README main job: 1 seed, multi vs 4 single-intent recipes
+    python recipes/report.py --preset quick    # the README main job: 1 seed of multi, random and none, 60 iterations
     python recipes/report.py --preset full     # 3 seeds, + reward ablation (Table 4) and S sweep (Figure 4)
+    python recipes/report.py --preset full-paired   # six recipes x 3 seeds, paired over SFT seeds
     python recipes/report.py --preset smoke    # seconds, on the smoke benchmark (tests)
 
 Every training is a separate `recipes/sft.py` / `recipes/grpo_multi_intent.py` process; a finished run is reused
