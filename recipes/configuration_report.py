@@ -8,6 +8,7 @@ import re
 import shlex
 from pathlib import Path
 
+from dial_trl.reproduce.ceiling import K_GRID
 from dial_trl.runtime.config import option
 from recipes.configuration_grpo import GRPOConfig
 from recipes.configuration_sft import SFTConfig
@@ -95,8 +96,8 @@ class ReportConfig:
         return out + [f"--sft_ablation: the name {n!r} is used twice" for n in twice]
 
 
-#: DIAL's best-of-K proposal budget (DIAL §4.2, Figure 3: K up to 128).
-DIAL_BEST_OF_K = 128
+#: DIAL's best-of-K proposal budget (DIAL §4.2, Figure 3): the top of the curves' K grid, 128.
+DIAL_BEST_OF_K = K_GRID[-1]
 #: Seeds a claim needs before it is read against its noise (mean ± std; a margin counts beyond two standard errors).
 CLAIM_SEEDS = 3
 
@@ -106,8 +107,8 @@ def reductions(cfg: ReportConfig, sft_steps: int, grpo_iterations: int) -> list[
     recipes left out, fewer seeds, fewer SFT steps or GRPO iterations than the recipe defaults, a smaller best-of-K
     budget than DIAL's, fewer closed-loop episodes than the default. ``sft_steps`` / ``grpo_iterations``: what the
     report's runs are configured with."""
-    out = []
-    missing = [s for s in ("multi", *SINGLE, "none") if s not in cfg.strategies]
+    out, full = [], ReportConfig()  # the defaults: every recipe, the default closed loop
+    missing = [s for s in full.strategies if s not in cfg.strategies]
     if missing:
         out.append(f"GRPO recipes run: {', '.join(cfg.strategies)}; not run: {', '.join(missing)}")
     if len(cfg.seeds) < CLAIM_SEEDS:
@@ -121,7 +122,7 @@ def reductions(cfg: ReportConfig, sft_steps: int, grpo_iterations: int) -> list[
         out.append(f"GRPO {grpo_iterations} iterations per run (recipe default {default})")
     if cfg.best_of_k_samples < DIAL_BEST_OF_K:
         out.append(f"best-of-K up to N = {cfg.best_of_k_samples} proposals per scene (DIAL §4.2: {DIAL_BEST_OF_K})")
-    default_episodes = ReportConfig().closed_loop_episodes
+    default_episodes = full.closed_loop_episodes
     if cfg.closed_loop_episodes < default_episodes:
         out.append(
             "no closed loop"
