@@ -21,9 +21,11 @@ def test_import_datasets_from_repo_root_gets_the_installed_package():
 
 
 def test_the_stack_imports_together():
+    import importlib.metadata as metadata
+
     code = "import dial_trl, torchrl, tensordict, lerobot, highway_env, wandb; print(torchrl.__version__)"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "0.13.3"
+    assert out.stdout.strip() == metadata.version("torchrl")  # the one installed (the lock's: test_packaging)
 
 
 def test_ci_runs_the_readme_test_command():

@@ -123,7 +123,7 @@ def test_every_imported_package_is_declared_and_extras_load_only_when_used(wheel
     assert "torch" in declared and declared["torch"] == {""}
     for req in meta.get_all("Requires-Dist"):
         if "extra ==" not in req:
-            assert re.search(r"[<>=~]", req) or normalise(req) == "tqdm", f"unbounded dependency {req}"
+            assert re.search(r"[<>=~]", req), f"unbounded dependency {req}"
     missing, eager = [], []
     for module, files in sorted(third_party_imports().items()):
         dists = providers(module)
@@ -172,3 +172,139 @@ def test_the_wheel_installs_into_a_fresh_environment_beside_the_stack_and_import
     where, facts = done.stdout.splitlines()
     assert Path(where).is_relative_to(site), where  # the installed copy, not the checkout
     assert facts.split() == [metadata.version("dial-trl"), "True", "True"]
+
+
+# --- the two locks: the newest stack tools/run.sh installs and the lowest one CI's second lane installs ----------
+
+LOCKS = {"newest": ROOT / "requirements.lock", "lowest": ROOT / "requirements-lowest.lock"}
+
+
+def read_lock(path: Path) -> dict[str, str]:
+    """Distribution name (normalised) -> pinned version, from a ``uv pip compile`` output."""
+    pins = {}
+    for line in path.read_text().splitlines():
+        m = re.match(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;]+)", line)
+        if m:
+            pins[normalise(m.group(1))] = m.group(2)
+    return pins
+
+
+@functools.cache
+def declared_requirements() -> dict[str, list]:
+    """pyproject.toml's requirements: "" for the base dependencies, else the extra's name."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    out = {"": [Requirement(r) for r in project["dependencies"]]}
+    for extra, reqs in project["optional-dependencies"].items():
+        out[extra] = [Requirement(r) for r in reqs]
+    return out
+
+
+def bounds(req) -> tuple[str | None, str | None]:
+    lower = [s.version for s in req.specifier if s.operator == ">="]
+    upper = [s.version for s in req.specifier if s.operator == "<"]
+    return (lower[0] if lower else None), (upper[0] if upper else None)
+
+
+def test_every_declared_requirement_is_bounded_on_both_sides():
+    unbounded = [
+        f"{extra or 'base'}: {req}"
+        for extra, reqs in declared_requirements().items()
+        for req in reqs
+        if None in bounds(req)
+    ]
+    assert not unbounded, unbounded
+
+
+@pytest.mark.parametrize("lock", sorted(LOCKS))
+def test_each_lock_lies_inside_the_declared_ranges(lock):
+    pins = read_lock(LOCKS[lock])
+    # the lowest stack predates LeRobot 0.7, whose training extra is the only one that needs it
+    extras = [e for e in declared_requirements() if not (lock == "lowest" and e == "lerobot-training")]
+    outside = []
+    for extra in extras:
+        for req in declared_requirements()[extra]:
+            version = pins.get(normalise(req.name))
+            assert version is not None, f"{req.name} ({extra or 'base'}) is not in {LOCKS[lock].name}"
+            if not req.specifier.contains(version, prereleases=True):
+                outside.append(f"{req.name}=={version} not in {req.specifier}")
+    assert not outside, outside
+
+
+def test_the_lowest_lock_pins_every_base_dependency_at_its_lower_bound():
+    """The lower bounds are what the lowest lane tested: each base dependency's pin there, cut to as many parts as
+    its bound has, is the bound (``torch>=2.11`` -> 2.11.x, ``highway-env>=1.12.1`` -> 1.12.1)."""
+    from packaging.version import Version
+
+    pins = read_lock(LOCKS["lowest"])
+    off = []
+    for req in declared_requirements()[""]:
+        lower, _ = bounds(req)
+        parts = len(Version(lower).release)
+        if Version(pins[normalise(req.name)]).release[:parts] != Version(lower).release:
+            off.append(f"{req.name}: bound {lower}, lowest lock {pins[normalise(req.name)]}")
+    assert not off, off
+
+
+def test_no_minor_release_newer_than_the_newest_lock_is_admitted():
+    """An upper bound ``<X.Y`` (Y > 0) stops right after the newest lock's minor release X.(Y-1): nothing newer than
+    what was tested is admitted (major bounds ``<X`` are for packages whose minor releases keep their API)."""
+    from packaging.version import Version
+
+    pins = read_lock(LOCKS["newest"])
+    off = []
+    for extra, reqs in declared_requirements().items():
+        for req in reqs:
+            _, upper = bounds(req)
+            release = Version(upper).release
+            if len(release) >= 2 and release[1] > 0:
+                tested = Version(pins[normalise(req.name)]).release[:2]
+                if tested != (release[0], release[1] - 1):
+                    off.append(f"{req.name} ({extra or 'base'}): <{upper} but the newest lock has {tested}")
+    assert not off, off
+
+
+def test_the_installed_stack_is_one_of_the_locks():
+    installed = {name: metadata.version(name) for name in ("torch", "torchrl", "tensordict", "lerobot", "wandb")}
+    matches = [
+        lock
+        for lock, path in LOCKS.items()
+        if all(read_lock(path)[n].split("+")[0] == v.split("+")[0] for n, v in installed.items())
+    ]
+    assert matches, f"the environment's {installed} is neither lock's stack"
+
+
+def test_lerobot_training_extra_is_satisfied_by_the_newest_lock():
+    """LeRobot 0.7's ``training`` extra (and the extras it names) installs beside dial_trl: each of its requirements
+    for this platform is met by a pin of requirements.lock. Read from the installed LeRobot's own metadata, so this
+    runs where the newest stack is installed."""
+    from packaging.markers import default_environment
+    from packaging.requirements import Requirement
+
+    pins = read_lock(LOCKS["newest"])
+    if metadata.version("lerobot") != pins["lerobot"]:
+        pytest.skip("the installed LeRobot is not the newest lock's (the lowest lane)")
+    reqs = [Requirement(r) for r in metadata.requires("lerobot") or []]
+    wanted, todo, unmet = set(), ["training"], []
+    while todo:
+        extra = todo.pop()
+        wanted.add(extra)
+        for req in reqs:
+            env = {**default_environment(), "extra": extra}
+            if req.marker is None or not req.marker.evaluate(env) or "extra" not in str(req.marker):
+                continue
+            if normalise(req.name) == "lerobot":
+                todo += [e for e in req.extras if e not in wanted]
+                continue
+            version = pins.get(normalise(req.name))
+            if version is None or not req.specifier.contains(version, prereleases=True):
+                unmet.append(f"{req} (lock: {version})")
+    assert "dataset" in wanted and not unmet, unmet
+
+
+def test_pip_check_finds_no_broken_requirement():
+    done = subprocess.run([sys.executable, "-m", "pip", "check"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

@@ -7,9 +7,10 @@ FLOP/s each achieves against two references measured in the same run: a plain to
 dominant shape (tokens x dim) @ (dim x 4 dim), and the workload's own matrix products — every mm / addmm / bmm it
 dispatches, forward and backward, and the products inside its attention calls — each timed as a plain matmul of
 the same shapes and layouts (``dial_trl.reproduce.flops``; "x its matmuls" = the time those products need alone over the
-workload's time). FLOPs are counted by ``dial_trl.reproduce.flops`` (PyTorch's flop counter, plus the CPU attention
-kernels it counts as zero). Both for the flow head's default ``exact`` kernels and, on the same model and
-rollouts, its ``fused`` ones (``FlowPolicy.set_kernels``; the additive head has no such kernels).
+workload's time). FLOPs are counted by ``dial_trl.reproduce.flops`` (every matrix product at the dispatcher,
+those inside the CPU attention kernels included, which PyTorch's flop counter before torch 2.15 counts as zero).
+Both for the flow head's default ``exact`` kernels and, on the same model and rollouts, its ``fused`` ones
+(``FlowPolicy.set_kernels``; the additive head has no such kernels).
 """
 
 from __future__ import annotations

@@ -10,11 +10,18 @@
 # The environment is .venv at the repository root, built from requirements.lock (every transitive version
 # pinned) with uv. It is rebuilt when requirements.lock or pyproject.toml changes.
 # Set DIAL_PYTHON=/path/to/python3.12 to choose the interpreter yourself.
+# DIAL_STACK=lowest uses requirements-lowest.lock (the oldest versions pyproject.toml admits) in .venv-lowest
+# instead: CI's second lane, and how to check a change against the bottom of the ranges.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
-VENV="$ROOT/.venv"
+case "${DIAL_STACK:-newest}" in
+  newest) LOCK="requirements.lock"; VENV="$ROOT/.venv" ;;
+  lowest) LOCK="requirements-lowest.lock"; VENV="$ROOT/.venv-lowest" ;;
+  *) echo "DIAL_STACK must be 'newest' (requirements.lock, the default) or 'lowest' (requirements-lowest.lock)" >&2
+     exit 2 ;;
+esac
 UV_VERSION="0.13.14"
 
 find_python312() {
@@ -47,7 +54,7 @@ find_python312() {
 SETUP_VERSION="2"  # 2: bytecode compiled at install
 
 lock_stamp() {
-  { cat requirements.lock pyproject.toml; echo "setup $SETUP_VERSION"; } | sha256sum | cut -c1-16
+  { cat "$LOCK" pyproject.toml; echo "setup $SETUP_VERSION"; } | sha256sum | cut -c1-16
 }
 
 setup() {
@@ -66,7 +73,7 @@ or point DIAL_PYTHON at a 3.12 interpreter: DIAL_PYTHON=/path/to/python3.12 bash
 MSG
     exit 2
   fi
-  echo "[setup] Python 3.12 at $py; building $VENV from requirements.lock" >&2
+  echo "[setup] Python 3.12 at $py; building $VENV from $LOCK" >&2
   if [ ! -x "$VENV/bin/python" ]; then
     "$py" -m venv "$VENV"
   fi
@@ -74,7 +81,7 @@ MSG
   # Bytecode compiled once here: with PYTHONDONTWRITEBYTECODE set (as on some CI machines) every process would
   # otherwise recompile torch, sympy and tensordict from source on import (18.9 s -> 7.5 s per process measured
   # on a 2-core machine; reports/perf.md).
-  "$VENV/bin/uv" pip sync --python "$VENV/bin/python" --compile-bytecode requirements.lock
+  "$VENV/bin/uv" pip sync --python "$VENV/bin/python" --compile-bytecode "$LOCK"
   "$VENV/bin/uv" pip install --python "$VENV/bin/python" --no-deps -e .
   echo "$stamp" > "$VENV/.dial_lock_stamp"
 }

@@ -90,7 +90,8 @@ class BuildConfig:
 
     def content_hash(self) -> str:
         """Hash of everything the data depends on: this config, :data:`BENCHMARK_VERSION` (our simulation,
-        frame and rater code) and the simulator's version. Worker count and machine never change the data."""
+        frame and rater code) and the simulator's version (releases in :data:`SIMULATOR_EQUIVALENT` as the one they
+        equal). Worker count and machine never change the data."""
         from importlib.metadata import version
 
         fields = asdict(self)
@@ -103,8 +104,10 @@ class BuildConfig:
             from dial_trl.benchmark.events import EVENTS_VERSION
 
             fields["events_version"] = EVENTS_VERSION
+        simulator = version("highway-env")
         blob = json.dumps(
-            {"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **fields}, sort_keys=True
+            {"version": BENCHMARK_VERSION, "highway_env": SIMULATOR_EQUIVALENT.get(simulator, simulator), **fields},
+            sort_keys=True,
         )
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -141,6 +144,12 @@ PRESETS: dict[str, BuildConfig] = {
     ),
 }
 
+
+#: highway-env releases found to simulate exactly as an earlier release (-> that release): built with both, the
+#: ``default`` and ``longtail`` presets gave identical frame tables, sequence tables and measured properties
+#: (2026-12-24, CHANGELOG). They hash as that release, so a content hash names the data, not which of two equivalent
+#: simulators made it; any other release hashes as itself, and a build is redone.
+SIMULATOR_EQUIVALENT: dict[str, str] = {"1.12.2": "1.12.1"}
 
 #: Benchmark designs frozen before the first GRPO run on them (preset -> content hash): DIAL's comparisons are read
 #: on these builds, so a design is never changed after a GRPO result on it was seen — a new design is a new preset.

@@ -5,8 +5,10 @@ matmul FLOP/s of its shapes" (a speed target of reports/perf.md; ``tools/bench_a
 every ``mm``, ``addmm``, ``bmm`` and ``baddbmm`` with its operand shapes and memory layouts, and the batched
 products inside each CPU flash-attention call: ``Q·Kᵀ`` and ``A·V`` forward, and the four of its backward that
 ``torch.utils.flop_counter`` counts for the GPU kernels (``dV = Aᵀ·dO``, ``dA = dO·Vᵀ``, ``dQ = dS·K``,
-``dK = dSᵀ·Q``). PyTorch's ``FlopCounterMode`` has no formula for the CPU attention kernels and counts them as
-zero; here they count, with the same formula. A product of ``[b, m, k] × [b, k, n]`` is ``2·b·m·k·n`` FLOPs.
+``dK = dSᵀ·Q``). PyTorch's ``FlopCounterMode`` in torch 2.11 has no formula for the CPU attention kernels and
+counts them as zero (torch 2.15's counts them, with the backward's recomputation of ``Q·Kᵀ`` as a seventh
+product); here they count as six products, the GPU formula of torch 2.11, so figures compare across the admitted
+torch range. A product of ``[b, m, k] × [b, k, n]`` is ``2·b·m·k·n`` FLOPs.
 Convolutions are not recorded (in the flow policy, its image tokenizer: about 0.1% of a replay's FLOPs).
 
 :func:`matmul_seconds` times each distinct product as a plain call of the same op on fresh operands of the same

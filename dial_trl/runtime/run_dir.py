@@ -34,6 +34,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import psutil
+
 from dial_trl.files import protected_path
 
 LOCK_FILE = "run.lock"
@@ -49,34 +51,30 @@ class RunDirError(RuntimeError):
 
 
 def _process_start(pid: int) -> str | None:
-    """The start time of ``pid`` in clock ticks since boot (Linux), to tell a live pid from a reused one."""
+    """The start time of ``pid`` (seconds since the epoch, as psutil reads it from the OS), to tell a live pid from
+    a reused one; None when there is no such process."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
+        return f"{psutil.Process(pid).create_time():.2f}"
+    except (psutil.NoSuchProcess, psutil.AccessDenied, ValueError):
         return None
-    return stat.rsplit(")", 1)[1].split()[19]  # field 22 of proc(5), counted after the command name
 
 
 def _zombie(pid: int) -> bool:
-    """Whether ``pid`` has exited but was not reaped yet (state Z, Linux): it holds nothing any more. A killed
-    process whose parent is gone stays so where the container's PID 1 does not reap orphans."""
+    """Whether ``pid`` has exited but was not reaped yet (a zombie): it holds nothing any more. A killed process
+    whose parent is gone stays so where the container's PID 1 does not reap orphans."""
     try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
-    except (OSError, IndexError):
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except (psutil.NoSuchProcess, psutil.AccessDenied, ValueError):
         return False
 
 
 def _alive(pid: int, start: str | None) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    if _zombie(pid):
+    """Whether the lock holder ``pid`` started at ``start`` still runs. A ``start`` in another format (clock ticks
+    since boot, as locks written before psutil recorded it) cannot tell a reused pid: the pid alone decides."""
+    if not psutil.pid_exists(pid) or _zombie(pid):
         return False
     now = _process_start(pid)
-    return start is None or now is None or now == start
+    return start is None or "." not in start or now is None or now == start
 
 
 class RunDirLock:

@@ -102,3 +102,25 @@ def test_frozen_benchmark_designs_still_hash_as_when_they_were_frozen():
     assert FROZEN_DESIGNS == {"longtail": "cd1351a48ab0fc5c"}  # the hash recorded when the premise was measured
     for name, digest in FROZEN_DESIGNS.items():
         assert PRESETS[name].content_hash() == digest, name
+
+
+def test_an_equivalent_simulator_release_hashes_as_the_one_it_equals(monkeypatch):
+    """highway-env 1.12.2 simulates the presets exactly as 1.12.1 (compared table by table) and once gave the same
+    frames another content hash; an unrelated release still hashes as itself."""
+    import importlib.metadata
+
+    from dial_trl.benchmark.build import PRESETS
+
+    real = importlib.metadata.version
+
+    def release(name: str) -> str:
+        return {"highway-env": current[0]}.get(name) or real(name)
+
+    current = ["1.12.1"]
+    monkeypatch.setattr(importlib.metadata, "version", release)
+    digests = {}
+    for v in ("1.12.1", "1.12.2", "1.13.0"):
+        current[0] = v
+        digests[v] = (PRESETS["default"].content_hash(), PRESETS["longtail"].content_hash())
+    assert digests["1.12.1"] == digests["1.12.2"] == ("87bca1b1ce124f37", "cd1351a48ab0fc5c")
+    assert digests["1.13.0"][0] != digests["1.12.1"][0] and digests["1.13.0"][1] != digests["1.12.1"][1]

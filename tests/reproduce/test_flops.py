@@ -34,7 +34,7 @@ def test_a_linear_layer_and_a_bmm_are_recorded_forward_and_backward_with_their_l
     assert total_flops(calls) == counter.get_total_flops() == 2 * (3 * 70 * 32 * 64 + 3 * 10 * 7 * 64 * 7)
 
 
-def test_cpu_attention_counts_its_products_which_the_torch_counter_misses():
+def test_cpu_attention_counts_its_products_which_older_torch_counters_miss():
     q = torch.randn(3, 4, 20, 32, requires_grad=True)
     k = torch.randn(3, 4, 18, 32, requires_grad=True)
 
@@ -47,7 +47,9 @@ def test_cpu_attention_counts_its_products_which_the_torch_counter_misses():
     assert total_flops(calls) == 6 * 2 * 12 * 20 * 18 * 32
     with FlopCounterMode(display=False) as counter:
         work()
-    assert counter.get_total_flops() == 0  # if a later torch counts them, bench_actor's note on this can go
+    # torch 2.11's counter has no formula for the CPU kernels (0); torch 2.15's counts them as the GPU kernels,
+    # with the backward's recomputation of Q·Kᵀ as a seventh product
+    assert counter.get_total_flops() in (0, 7 * 2 * 12 * 20 * 18 * 32)
 
 
 def test_matmul_seconds_times_each_distinct_product_on_operands_of_its_shapes_and_layouts(monkeypatch):
