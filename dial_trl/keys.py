@@ -48,7 +48,9 @@ Keys written by the scene env and the grouped collector:
 ``rfs_inside``                         [*, 1] bool          inside a rater trust region at both anchors
 ``group_id``                           [*] int64            one id per scene group (GRPO normalises within it)
 ``sample_index``                       [*] int64            index of the rollout within its intent (0 ... S-1)
-``advantage``                          [*] float32          group-relative advantage (DIAL eq. (3))
+``advantage``                          [*, 1] float32       group-relative advantage (DIAL eq. (3)); one shape,
+                                                            checked by the GRPO loss (TorchRL's, so ClipPPOLoss
+                                                            reads it per sample)
 =====================================  ===================  ======================================================
 """
 

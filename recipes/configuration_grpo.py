@@ -128,7 +128,9 @@ class GRPOLossConfig:
     """The clipped path-ratio objective with a k3 KL to the frozen SFT reference (DIAL §3.4)."""
 
     clip_epsilon: float = option(CLIP_EPSILON, "PPO clip on the path ratio (DIAL §4.1: 0.2)", gt=0.0)
-    kl_coef: float = option(KL_COEF, "beta of the k3 path-KL to the SFT reference (DIAL §4.1: 0.002)", ge=0.0)
+    kl_to_ref_coeff: float = option(
+        KL_COEF, "beta of the k3 path-KL to the SFT reference, TorchRL's GRPOLoss name (DIAL §4.1: 0.002)", ge=0.0
+    )
     advantage_eps: float = option(ADVANTAGE_EPS, "added to the group's reward std before dividing (DIAL §3.4)", gt=0.0)
     kl_delta_clamp: float = option(20.0, "clamp of log(pi_ref / pi) inside the k3 term (numerical guard)", gt=0.0)
 

@@ -222,8 +222,8 @@ def main(argv: list[str] | None = None) -> Path:
                         out, loss = accumulate_minibatch(loss_fn, batch, mb, dist, optim.microbatch), None
                     else:
                         out, loss = minibatch_loss(loss_fn, batch, mb, dist)
-                    if not torch.isfinite(out["loss_objective"] + out["loss_kl_ref"]):
-                        detail = f" ({out['loss_objective'].item()} + {out['loss_kl_ref'].item()})"
+                    if not torch.isfinite(out["loss_objective"] + out["loss_kl_to_ref"]):
+                        detail = f" ({out['loss_objective'].item()} + {out['loss_kl_to_ref'].item()})"
                         run.nan_stop("non-finite loss", it + 1, detail)
                     # A minibatch of only zero-spread groups carries no signal (DAPO-style filtering, not in DIAL):
                     # no step, so neither its zero gradient nor Adam's momentum moves the weights.

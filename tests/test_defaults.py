@@ -62,9 +62,9 @@ def test_flow_actor_defaults_are_the_grpo_recipe_sampler(grpo_cfg):
 
 def test_grpo_loss_defaults_are_the_grpo_recipe_loss(grpo_cfg):
     d = defaults(MultiIntentGRPOLoss)
-    for field in ("clip_epsilon", "kl_coef", "advantage_eps", "kl_delta_clamp"):
+    for field in ("clip_epsilon", "kl_to_ref_coeff", "advantage_eps", "kl_delta_clamp"):
         assert d[field] == getattr(grpo_cfg.loss, field), field
-    assert (d["clip_epsilon"], d["kl_coef"]) == (0.2, 0.002)  # DIAL §4.1
+    assert (d["clip_epsilon"], d["kl_to_ref_coeff"]) == (0.2, 0.002)  # DIAL §4.1
 
 
 def test_collector_and_reward_defaults_are_the_grpo_recipe_groups(grpo_cfg):

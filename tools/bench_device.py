@@ -89,7 +89,7 @@ def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float,
     env = SceneBanditEnv(pool, scenes, 16, device=device)
     actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=10, share_prefix=True)
     collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=2, seed=0)
-    loss_fn = MultiIntentGRPOLoss(actor, kl_coef=0.002)
+    loss_fn = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.002)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-5)
 
     def iteration() -> None:
@@ -98,7 +98,7 @@ def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float,
         for mb in torch.randperm(scenes).chunk(2):
             out = loss_fn(batch[mb.to(batch.device)])
             opt.zero_grad(set_to_none=True)
-            (out["loss_objective"] + out["loss_kl_ref"]).backward()
+            (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
             opt.step()
 
     return timed(iteration, device, 2, seconds)

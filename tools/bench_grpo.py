@@ -40,7 +40,7 @@ def torchrl_iteration(collector, loss_fn, optimizer, minibatches: int) -> dict[s
     for mb in torch.randperm(batch.batch_size[0]).chunk(minibatches):
         out = loss_fn(batch[mb])
         optimizer.zero_grad()
-        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
         optimizer.step()
     t2 = time.perf_counter()
     return {

@@ -139,7 +139,7 @@ def profile_grpo(policy, pool, held, repeats: int, top: int) -> list[dict]:
             ph.time("update: reference replay (no grad)", lambda s=sub: loss_fn.reference_log_prob(s))
             out = ph.time("update: current replay + loss", lambda s=sub: loss_fn(s))
             opt.zero_grad(set_to_none=True)
-            ph.time("update: backward", (out["loss_objective"] + out["loss_kl_ref"]).backward)
+            ph.time("update: backward", (out["loss_objective"] + out["loss_kl_to_ref"]).backward)
             ph.time("update: optimizer step", opt.step)
 
     iteration(Phases())

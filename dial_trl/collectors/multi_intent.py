@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import inspect
 import time
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 
@@ -109,7 +110,11 @@ class MultiIntentCollector(BaseCollector):
         samples_per_intent: S; None (the default) derives it from the env's group size K (:func:`group_layout`:
             K / C for multi, K for the single-intent strategies); given, it must agree with K.
         intent_predictor: td [G] → intents [G], for ``"predicted"``.
-        total_batches: stop after this many batches (−1: never).
+        frames_per_batch: TorchRL's name for a batch's size in samples; a batch is one step of the [G, K] env,
+            so it is G·K, and another value is refused (None: G·K).
+        total_frames: stop after this many samples, as TorchRL's collectors (−1: never); a count that is no
+            multiple of G·K is rounded up to whole batches, with a warning, as TorchRL rounds it.
+        total_batches: deprecated, ``total_frames = total_batches · G·K``.
         seed: seed of the policy's sampling noise and of the random strategy.
         rank, world_size: this process's place in a torchrun job; the env holds this rank's groups (module doc).
     """
@@ -123,7 +128,9 @@ class MultiIntentCollector(BaseCollector):
         num_intents: int = NUM_INTENTS,
         samples_per_intent: int | None = None,
         intent_predictor: Callable[[TensorDictBase], torch.Tensor] | None = None,
-        total_batches: int = -1,
+        frames_per_batch: int | None = None,
+        total_frames: int = -1,
+        total_batches: int | None = None,
         seed: int = 0,
         rank: int = 0,
         world_size: int = 1,
@@ -144,10 +151,36 @@ class MultiIntentCollector(BaseCollector):
         self.env, self.policy, self.strategy = env, policy, strategy
         self.num_intents, self.samples_per_intent = num_intents, samples_per_intent
         self.intent_predictor = intent_predictor
-        self.total_batches = total_batches
+        per_batch = env.batch_size.numel()
+        if frames_per_batch is not None and frames_per_batch != per_batch:
+            raise ValueError(
+                f"frames_per_batch {frames_per_batch}: a batch is one step of the [G, K] = {tuple(env.batch_size)} "
+                f"env, {per_batch} samples; choose G and K in the env instead"
+            )
+        if total_batches is not None:
+            warnings.warn(
+                "MultiIntentCollector(total_batches=...) is deprecated: pass total_frames (TorchRL's name), "
+                "total_batches x G x K",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            if total_frames != -1:
+                raise ValueError("give total_frames or the deprecated total_batches, not both")
+            total_frames = -1 if total_batches < 0 else total_batches * per_batch
+        if total_frames >= 0 and total_frames % per_batch:
+            rounded = -(-total_frames // per_batch) * per_batch
+            warnings.warn(
+                f"total_frames {total_frames} is no multiple of the batch's {per_batch} samples: rounded up to "
+                f"{rounded}",
+                UserWarning,
+                stacklevel=2,
+            )
+            total_frames = rounded
+        self.total_frames = total_frames
+        self.total_batches = -1 if total_frames < 0 else total_frames // per_batch
         self.trajs_per_batch = None
-        self.requested_frames_per_batch = env.batch_size.numel()
-        self.total_frames = -1 if total_batches < 0 else total_batches * self.requested_frames_per_batch
+        self.requested_frames_per_batch = per_batch
+        self.frames_per_batch = per_batch
         self._batches = 0
         self.generator = torch.Generator().manual_seed(seed)
         forward = getattr(policy, "forward", policy)

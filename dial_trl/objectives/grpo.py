@@ -59,6 +59,22 @@ from dial_trl import keys
 CLIP_EPSILON = 0.2  # DIAL §3.4 / §4.1
 KL_COEF = 0.002  # DIAL §3.4 / §4.1 (β)
 ADVANTAGE_EPS = 1e-6
+#: What :class:`MultiIntentGRPOLoss` writes (TorchRL's ``GRPOLoss`` names where they mean the same).
+OUT_KEYS = (
+    "loss_objective",
+    "loss_kl_to_ref",
+    "clip_fraction",
+    "ratio_mean",
+    "ratio_std",
+    "ESS",
+    "kl_to_ref",
+    "kl_approx",
+    "zero_spread_fraction",
+    "advantage_abs_mean",
+)
+#: Output keys renamed to TorchRL's ``GRPOLoss`` names: former name -> name. ``select_out_keys`` still reads the
+#: former ones (deprecated); the output holds the new ones only (a ``loss_*`` key twice would count twice in a sum).
+RENAMED_OUT_KEYS = {"loss_kl_ref": "loss_kl_to_ref", "kl_ref": "kl_to_ref", "ess": "ESS", "approx_kl_old": "kl_approx"}
 
 
 def group_advantages(reward: torch.Tensor, eps: float = ADVANTAGE_EPS) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,11 +106,34 @@ def grouped_by_id(x: torch.Tensor, group_id: torch.Tensor, group_size: int | Non
     return x[order].reshape(ids.numel(), int(counts[0]))
 
 
-def squeeze_time(td: TensorDictBase) -> TensorDictBase:
-    """Drop trailing batch dims of size 1 (a collector's time dim for one-step episodes): ``[G, K, 1] → [G, K]``.
+def _dim_names(td: TensorDictBase) -> list[str | None]:
+    try:
+        names = td.names
+    except (RuntimeError, ValueError, NotImplementedError):  # lazy stacks and some views have none
+        return [None] * td.batch_dims
+    return list(names) if names is not None else [None] * td.batch_dims
 
-    A batch with more than two dims left is refused: ``[G, K, T]`` with T > 1 (a collector asked for T env steps
-    per batch) would otherwise be normalised over the T steps instead of over the K samples of each group."""
+
+def squeeze_time(td: TensorDictBase) -> TensorDictBase:
+    """The batch as GRPO groups ``[G, K]`` (or flat ``[M]``): a collector's time dim for one-step episodes dropped
+    (``[G, K, 1] → [G, K]``), anything that is not one-step samples refused.
+
+    Refused, each a :class:`ValueError` rather than advantages normalised over the wrong samples:
+
+    * a dim that TorchRL's collectors name ``"time"`` holding more than one step — ``[N, T]`` from a batch-``[N]``
+      env collected over T steps would otherwise be read as N groups of T samples, and ``[G, K, T]`` as groups
+      normalised over time;
+    * a batch with more than two dims left once trailing size-1 dims are gone;
+    * a ``("next", "done")`` entry that is False anywhere: GRPO scores whole one-step trajectories (DIAL §3.2; the
+      scene bandit ends every episode after its one step), so a sample whose episode goes on is no proposal.
+    """
+    for dim, name in enumerate(_dim_names(td)):
+        if name == "time" and td.batch_size[dim] > 1:
+            raise ValueError(
+                f"batch {tuple(td.batch_size)}: dim {dim} is a collector's time dim of {td.batch_size[dim]} time "
+                "steps, not K samples of a scene; GRPO groups are [G, K] one-step samples. Collect one step per "
+                "scene (frames_per_batch = the env's batch numel) from a [G, K] env such as SceneBanditEnv"
+            )
     while td.batch_dims > 1 and td.batch_size[-1] == 1:
         td = td.squeeze(-1)
     if td.batch_dims > 2:
@@ -102,6 +141,12 @@ def squeeze_time(td: TensorDictBase) -> TensorDictBase:
             f"batch {tuple(td.batch_size)}: GRPO groups are [G, K] (or [G, K, 1]), but the last dim holds "
             f"{td.batch_size[-1]} time steps; collect one step per scene (frames_per_batch = the env's batch "
             "numel) or reshape to [G, K] yourself"
+        )
+    done = td.get(("next", keys.DONE), None)
+    if done is not None and not bool(done.all()):
+        raise ValueError(
+            f"('next', 'done') is False for {int((~done.bool()).sum())} of {done.numel()} samples: GRPO takes "
+            "one-step samples (a whole trajectory per step, as SceneBanditEnv emits), and these episodes go on"
         )
     return td
 
@@ -174,9 +219,14 @@ class GroupAdvantage(Transform):
 
     Use as ``ReplayBuffer(storage=..., transform=GroupAdvantage())`` and ``rb.extend(batch)`` with grouped batches
     (``[G, K]``, ``[G, K, 1]`` from a ``Collector``, or flat with ``group_id``); they are stored flat, one entry
-    per sample, with their ``advantage`` shaped ``[..., 1]`` as TorchRL's advantage estimators write it (so
-    ``ClipPPOLoss`` reads it per sample; :class:`MultiIntentGRPOLoss` takes either shape). Reading from the buffer
-    passes data through unchanged.
+    per sample, with their ``advantage`` shaped ``[..., 1]`` as TorchRL's advantage estimators write it (the one
+    shape :mod:`dial_trl.keys` documents; ``ClipPPOLoss`` reads it per sample). Reading from the buffer passes data
+    through unchanged.
+
+    Every ``extend`` must hold whole groups, since a group's advantages are computed from the samples written
+    together: ``group_size`` (K) is the size every group must have; None takes it from the first grouped batch
+    written, and a flat batch regrouped by ``group_id`` needs it known (given, or learned from an earlier grouped
+    batch). A group split over two ``extend`` calls, or a single sample written alone, is a :class:`ValueError`.
     """
 
     def __init__(
@@ -187,14 +237,41 @@ class GroupAdvantage(Transform):
         group_dim: int = -1,
         group_key: NestedKey = keys.GROUP_ID,
         eps: float = ADVANTAGE_EPS,
+        group_size: int | None = None,
     ):
         super().__init__(in_keys=[reward_key], out_keys=[advantage_key])
+        if group_size is not None and group_size < 2:
+            raise ValueError(f"group_size must be at least 2 samples, got {group_size}")
         self.reward_key, self.advantage_key = reward_key, advantage_key
         self.group_dim, self.group_key, self.eps = group_dim, group_key, eps
+        self.group_size = group_size
+
+    def _check_size(self, td: TensorDictBase) -> int | None:
+        """The group size this batch must be checked against (flat batches), after checking a grouped one."""
+        if td.batch_dims == 1:
+            if self.group_size is None:
+                raise ValueError(
+                    f"a flat batch {tuple(td.batch_size)} written to the buffer: GroupAdvantage normalises the "
+                    "samples written together, so it needs group_size=K to refuse a part of a group (or write "
+                    "[G, K] batches, which hold whole groups)"
+                )
+            return self.group_size
+        k = td.batch_size[self.group_dim]
+        if self.group_size is None:
+            if k < 2:
+                raise ValueError(f"batch {tuple(td.batch_size)}: groups of {k} sample have no spread to normalise")
+            self.group_size = int(k)
+        elif k != self.group_size:
+            raise ValueError(
+                f"batch {tuple(td.batch_size)}: groups of {k} samples, but this buffer's groups hold "
+                f"{self.group_size} (a group split over extend calls is normalised in parts)"
+            )
+        return None
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         td = squeeze_time(tensordict)
-        adv, zero = grouped_advantages(td, self.reward_key, self.group_dim, self.group_key, self.eps)
+        size = self._check_size(td)
+        adv, zero = grouped_advantages(td, self.reward_key, self.group_dim, self.group_key, self.eps, group_size=size)
         td.set(self.advantage_key, adv.detach().unsqueeze(-1))
         td.set(keys.ZERO_SPREAD, sample_zero_spread(td, zero, self.group_dim, self.group_key))
         return td.reshape(-1)  # stored as samples: minibatches then mix groups freely
@@ -217,7 +294,8 @@ class MultiIntentGRPOLoss(LossModule):
     Args:
         actor_network: the trained actor; must expose ``get_dist(td)``.
         clip_epsilon: ε for both sides, or ``(ε_low, ε_high)``.
-        kl_coef: β of the reference penalty (0 disables the reference replay).
+        kl_to_ref_coeff: β of the reference penalty (0 disables the reference replay); TorchRL's ``GRPOLoss`` name
+            (``kl_coef``, the former name, is a deprecated alias).
         advantage_eps: ε in the advantage denominator.
         kl_delta_clamp: |Δ| is clamped to this before exp(Δ) so a drifting path log-prob cannot overflow.
         group_dim: the batch dim that holds the K samples of a group (default −1).
@@ -232,9 +310,9 @@ class MultiIntentGRPOLoss(LossModule):
     weights when the loss is built: the first call warns if the actor's weights differ from it by then (weights
     loaded after the loss was built) unless the reference itself was loaded from a state dict (a resume).
 
-    Output keys: ``loss_objective``, ``loss_kl_ref`` and detached diagnostics ``clip_fraction``,
-    ``ratio_mean``, ``ratio_std``, ``ess`` (effective sample size of ρ as a fraction of the batch), ``kl_ref``
-    (mean k3), ``approx_kl_old`` (mean log p_old − log p_θ), ``zero_spread_fraction``, ``advantage_abs_mean``.
+    Output keys: ``loss_objective``, ``loss_kl_to_ref`` and detached diagnostics ``clip_fraction``,
+    ``ratio_mean``, ``ratio_std``, ``ESS`` (effective sample size of ρ as a fraction of the batch), ``kl_to_ref``
+    (mean k3), ``kl_approx`` (mean log p_old − log p_θ), ``zero_spread_fraction``, ``advantage_abs_mean``.
     """
 
     @dataclass
@@ -247,35 +325,32 @@ class MultiIntentGRPOLoss(LossModule):
         zero_spread: str = keys.ZERO_SPREAD
 
     default_keys = _AcceptedKeys
-    out_keys = [
-        "loss_objective",
-        "loss_kl_ref",
-        "clip_fraction",
-        "ratio_mean",
-        "ratio_std",
-        "ess",
-        "kl_ref",
-        "approx_kl_old",
-        "zero_spread_fraction",
-        "advantage_abs_mean",
-    ]
+    out_keys = list(OUT_KEYS)
 
     def __init__(
         self,
         actor_network: TensorDictModuleBase,
         *,
         clip_epsilon: float | tuple[float, float] = CLIP_EPSILON,
-        kl_coef: float = KL_COEF,
+        kl_to_ref_coeff: float = KL_COEF,
         advantage_eps: float = ADVANTAGE_EPS,
         kl_delta_clamp: float = 20.0,
         group_dim: int = -1,
         group_size: int | None = None,
+        kl_coef: float | None = None,
     ):
         super().__init__()
+        if kl_coef is not None:
+            warnings.warn(
+                "MultiIntentGRPOLoss(kl_coef=...) is deprecated: use kl_to_ref_coeff (TorchRL's GRPOLoss name)",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            kl_to_ref_coeff = kl_coef
         if not hasattr(actor_network, "get_dist"):
             raise TypeError("the actor must expose get_dist(td) (TorchRL convention)")
-        if not (kl_coef >= 0 and kl_coef < float("inf")):
-            raise ValueError(f"kl_coef must be a finite number >= 0, got {kl_coef}")
+        if not (kl_to_ref_coeff >= 0 and kl_to_ref_coeff < float("inf")):
+            raise ValueError(f"kl_to_ref_coeff must be a finite number >= 0, got {kl_to_ref_coeff}")
         if group_size is not None and group_size < 2:
             raise ValueError(f"group_size must be at least 2 samples, got {group_size}")
         self.actor_network = actor_network
@@ -292,13 +367,51 @@ class MultiIntentGRPOLoss(LossModule):
         eps = (clip_epsilon, clip_epsilon) if isinstance(clip_epsilon, float | int) else tuple(clip_epsilon)
         if len(eps) != 2 or not all(0.0 < float(e) < 1.0 for e in eps):
             raise ValueError(f"clip_epsilon is one number or (low, high), each in (0, 1), got {clip_epsilon!r}")
-        self.clip_low, self.clip_high = float(eps[0]), float(eps[1])
-        self.kl_coef, self.advantage_eps, self.kl_delta_clamp = kl_coef, advantage_eps, kl_delta_clamp
+        self.clip_epsilon_low, self.clip_epsilon_high = float(eps[0]), float(eps[1])
+        self.kl_to_ref_coeff, self.advantage_eps, self.kl_delta_clamp = kl_to_ref_coeff, advantage_eps, kl_delta_clamp
         # The frozen reference: a detached copy, stored as buffers so no optimizer ever sees it.
         params = TensorDict.from_module(actor_network)
         self.reference_params = TensorDictParams(params.data.clone(), no_convert=True)
         self._reference_checked = False  # the first forward compares the actor's weights with the reference
         self.register_load_state_dict_post_hook(_reference_loaded)
+
+    def select_out_keys(self, *out_keys: str) -> MultiIntentGRPOLoss:
+        """Keep only ``out_keys`` in the output (TorchRL's ``LossModule`` API); an unknown key is a
+        :class:`ValueError` naming the known ones, a former name (:data:`RENAMED_OUT_KEYS`) is read as its new one
+        with a :class:`DeprecationWarning`."""
+        chosen = []
+        for key in out_keys:
+            if key in RENAMED_OUT_KEYS:
+                warnings.warn(
+                    f"out key {key!r} is now {RENAMED_OUT_KEYS[key]!r} (TorchRL's GRPOLoss name)",
+                    DeprecationWarning,
+                    stacklevel=2,
+                )
+                key = RENAMED_OUT_KEYS[key]
+            if key not in OUT_KEYS:
+                raise ValueError(f"unknown out key {key!r}: the loss writes {list(OUT_KEYS)}")
+            chosen.append(key)
+        self.out_keys = chosen
+        self._selected_out_keys = tuple(chosen)
+        return self
+
+    @property
+    def kl_coef(self) -> float:
+        """Deprecated: :attr:`kl_to_ref_coeff`."""
+        warnings.warn("kl_coef is now kl_to_ref_coeff", DeprecationWarning, stacklevel=2)
+        return self.kl_to_ref_coeff
+
+    @property
+    def clip_low(self) -> float:
+        """Deprecated: :attr:`clip_epsilon_low`."""
+        warnings.warn("clip_low is now clip_epsilon_low", DeprecationWarning, stacklevel=2)
+        return self.clip_epsilon_low
+
+    @property
+    def clip_high(self) -> float:
+        """Deprecated: :attr:`clip_epsilon_high`."""
+        warnings.warn("clip_high is now clip_epsilon_high", DeprecationWarning, stacklevel=2)
+        return self.clip_epsilon_high
 
     def _log_prob(self, td: TensorDictBase) -> torch.Tensor:
         lp = self.actor_network.get_dist(td).log_prob(td.get(self.tensor_keys.action))
@@ -329,7 +442,7 @@ class MultiIntentGRPOLoss(LossModule):
     @torch.no_grad()
     def _check_reference(self) -> None:
         self._reference_checked = True
-        if self.kl_coef == 0:
+        if self.kl_to_ref_coeff == 0:
             return
         current = TensorDict.from_module(self.actor_network).data
         same = all(
@@ -339,7 +452,7 @@ class MultiIntentGRPOLoss(LossModule):
         if not same:
             warnings.warn(
                 "the actor's weights differ from the loss's frozen reference at its first call: weights loaded "
-                "after the loss was built stay out of the reference (kl_ref then measures the distance to the "
+                "after the loss was built stay out of the reference (kl_to_ref then measures the distance to the "
                 "weights at build time). Call loss.refresh_reference() after loading the starting weights, or "
                 "build the loss after loading them",
                 UserWarning,
@@ -377,6 +490,12 @@ class MultiIntentGRPOLoss(LossModule):
             old = old.sum(-1)
         if self.tensor_keys.advantage in td.keys(True):
             adv = td.get(self.tensor_keys.advantage)
+            if tuple(adv.shape) != (*td.batch_size, 1):
+                raise ValueError(
+                    f"advantage {tuple(adv.shape)} for a batch {tuple(td.batch_size)}: advantages are [*, 1], "
+                    "one per sample as TorchRL's estimators and GroupAdvantage write them (a [*] advantage "
+                    "broadcasts against ClipPPOLoss's [*, 1] ratio into an [M, M] objective); unsqueeze(-1) it"
+                )
             zero = td.get(self.tensor_keys.zero_spread, None)  # written beside it by GroupAdvantage
             zero = torch.zeros(td.batch_size, dtype=torch.bool, device=adv.device) if zero is None else zero
         else:
@@ -400,30 +519,32 @@ class MultiIntentGRPOLoss(LossModule):
         logp = self._log_prob(td)
         log_ratio = logp - old
         ratio = torch.exp(log_ratio)
-        clipped = torch.clamp(ratio, 1 - self.clip_low, 1 + self.clip_high)
+        clipped = torch.clamp(ratio, 1 - self.clip_epsilon_low, 1 + self.clip_epsilon_high)
         surrogate = torch.where(active, torch.minimum(ratio * adv, clipped * adv), 0.0)
         loss_objective = -surrogate.mean()
         out = {"loss_objective": loss_objective}
-        if self.kl_coef > 0:
+        if self.kl_to_ref_coeff > 0:
             ref = self.reference_log_prob(td)
             delta = torch.clamp(ref - logp, -self.kl_delta_clamp, self.kl_delta_clamp)
             k3 = torch.exp(delta) - delta - 1
-            out["loss_kl_ref"] = self.kl_coef * torch.where(active, k3, 0.0).mean()
-            out["kl_ref"] = k3.mean().detach()  # over every sample: how far θ has moved from θ0
+            out["loss_kl_to_ref"] = self.kl_to_ref_coeff * torch.where(active, k3, 0.0).mean()
+            out["kl_to_ref"] = k3.mean().detach()  # over every sample: how far θ has moved from θ0
         else:
-            out["loss_kl_ref"] = torch.zeros((), device=logp.device)
-            out["kl_ref"] = torch.zeros((), device=logp.device)
+            out["loss_kl_to_ref"] = torch.zeros((), device=logp.device)
+            out["kl_to_ref"] = torch.zeros((), device=logp.device)
         r = ratio.detach()
         n = r.numel()
         out.update(
             {
-                "clip_fraction": ((r < 1 - self.clip_low) | (r > 1 + self.clip_high)).float().mean(),
+                "clip_fraction": ((r < 1 - self.clip_epsilon_low) | (r > 1 + self.clip_epsilon_high)).float().mean(),
                 "ratio_mean": r.mean(),
                 "ratio_std": r.std(unbiased=False) if n > 1 else torch.zeros(()),
-                "ess": (r.sum() ** 2 / (r.pow(2).sum() * n)).clamp(max=1.0),
-                "approx_kl_old": (-log_ratio.detach()).mean(),
+                "ESS": (r.sum() ** 2 / (r.pow(2).sum() * n)).clamp(max=1.0),
+                "kl_approx": (-log_ratio.detach()).mean(),
                 "zero_spread_fraction": (~active).float().mean(),
                 "advantage_abs_mean": adv.abs().mean(),
             }
         )
-        return TensorDict(out, batch_size=[])
+        out = TensorDict(out, batch_size=[])
+        selected = getattr(self, "_selected_out_keys", None)
+        return out if selected is None else out.select(*selected)

@@ -38,32 +38,55 @@ from dial_trl.policy.samplers import noise_window as window_mask
 FLOW_OUT_KEYS = (keys.CHAIN, keys.TIMES, keys.STEP_LOG_PROB, keys.NOISE_LEVEL, keys.CFG_WEIGHT)
 
 
+#: Why a flow path distribution cannot be sampled or have an entropy, said wherever TorchRL would ask for either.
+NO_SAMPLE_OR_ENTROPY = (
+    "FlowPathDistribution replays stored chains: it has no entropy and cannot draw new samples (a flow path has no "
+    "tractable entropy, and sampling is the actor's forward pass). With torchrl's ClipPPOLoss pass "
+    "entropy_bonus=False; MultiIntentGRPOLoss needs neither"
+)
+
+
 class FlowPathDistribution:
     """The path distribution of stored chains under the current parameters.
 
     ``log_prob(action)`` returns the path log-prob [*] (sum over stochastic steps); ``step_log_prob`` [*, N].
-    The action argument is checked against the chain's endpoint (it must be the stored sample).
+    It is defined for the stored sample only: ``action`` must equal the chain's endpoint (the batch's action), or
+    a :class:`ValueError` says so — another trajectory has no path under these chains. ``entropy``, ``sample`` and
+    ``rsample`` raise :class:`NotImplementedError` naming the way out (:data:`NO_SAMPLE_OR_ENTROPY`).
     """
+
+    has_rsample = False
 
     def __init__(self, step_log_prob: torch.Tensor, endpoint: torch.Tensor):
         self.step_log_prob = step_log_prob
         self._endpoint = endpoint
 
     def log_prob(self, value: torch.Tensor | None = None) -> torch.Tensor:
-        if value is not None and value.shape != self._endpoint.shape:
-            raise ValueError(
-                f"action shape {tuple(value.shape)} does not match the stored chain {tuple(self._endpoint.shape)}"
-            )
+        if value is not None:
+            if value.shape != self._endpoint.shape:
+                raise ValueError(
+                    f"action shape {tuple(value.shape)} does not match the stored chain {tuple(self._endpoint.shape)}"
+                )
+            if value is not self._endpoint and not torch.equal(value.to(self._endpoint.dtype), self._endpoint):
+                raise ValueError(
+                    "log_prob(action): the action differs from the stored chain's endpoint; the path log-prob is "
+                    "that of the stored sample (pass the batch's own action), another trajectory has no path here"
+                )
         return self.step_log_prob.sum(-1)
 
     def entropy(self) -> torch.Tensor:
         """Not defined: a flow path has no tractable entropy under the current parameters (each step's Gaussian
         transition has a parameter-free σ, so its entropy would carry no gradient, and the marginal over the
-        endpoint has none in closed form). With torchrl's ``ClipPPOLoss`` pass ``entropy_bonus=False``."""
-        raise NotImplementedError(
-            "FlowPathDistribution has no entropy: use entropy_bonus=False (ClipPPOLoss) or "
-            "MultiIntentGRPOLoss, which needs none"
-        )
+        endpoint has none in closed form)."""
+        raise NotImplementedError(NO_SAMPLE_OR_ENTROPY)
+
+    def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
+        """Not defined: new samples come from the actor's forward pass (:data:`NO_SAMPLE_OR_ENTROPY`)."""
+        raise NotImplementedError(NO_SAMPLE_OR_ENTROPY)
+
+    def rsample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
+        """Not defined, as :meth:`sample`."""
+        raise NotImplementedError(NO_SAMPLE_OR_ENTROPY)
 
 
 def _flat_obs(td: TensorDictBase, obs_keys: Sequence[str], share_prefix: bool) -> tuple[dict, torch.Tensor, int]:

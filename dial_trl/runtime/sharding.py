@@ -46,16 +46,16 @@ def minibatch_loss(
     global batch (``g`` its own count); it computes the loss on those in the minibatch and weights it by their
     share of the minibatch, so that summing the ranks' gradients (:meth:`Distributed.sum_gradients`) gives the
     one-process gradient of the mean over all its samples. The outputs are the same weighted sums; ``ratio_std``
-    and ``ess`` are rebuilt from the global first and second moments of the ratio (population std, as the loss).
+    and ``ESS`` are rebuilt from the global first and second moments of the ratio (population std, as the loss).
     """
     if not dist.enabled:
         out = loss_fn(batch[groups])
-        return {k: v.detach() for k, v in out.items()}, out["loss_objective"] + out["loss_kl_ref"]
+        return {k: v.detach() for k, v in out.items()}, out["loss_objective"] + out["loss_kl_to_ref"]
     mine, share = _local_groups(batch, groups, dist)
     loss, local = None, dict.fromkeys([*loss_fn.out_keys, "ratio_sq_mean"], 0.0)
     if mine.numel():
         out = loss_fn(batch[mine.to(batch.device)])
-        loss = (out["loss_objective"] + out["loss_kl_ref"]) * share
+        loss = (out["loss_objective"] + out["loss_kl_to_ref"]) * share
         _add_outputs(local, loss_fn, out, share)
     return _moments_to_outputs(dist.sum(local)), loss
 
@@ -95,7 +95,7 @@ def accumulate_minibatch(
         for chunk in chunks:
             weight = share * chunk.numel() / td.numel()
             out = loss_fn(chunk)
-            ((out["loss_objective"] + out["loss_kl_ref"]) * weight).backward()
+            ((out["loss_objective"] + out["loss_kl_to_ref"]) * weight).backward()
             _add_outputs(local, loss_fn, out, weight)
     return _moments_to_outputs(dist.sum(local))  # one process: the sums themselves
 
@@ -114,10 +114,10 @@ def _add_outputs(acc: dict[str, float], loss_fn: MultiIntentGRPOLoss, out: Tenso
 
 
 def _moments_to_outputs(total: dict[str, float]) -> dict[str, torch.Tensor]:
-    """Weighted sums of the loss outputs → the outputs; ``ratio_std`` and ``ess`` from the ratio's first and second
+    """Weighted sums of the loss outputs → the outputs; ``ratio_std`` and ``ESS`` from the ratio's first and second
     moments (population std, as the loss)."""
     total = dict(total)
     mean, sq = total["ratio_mean"], total.pop("ratio_sq_mean")
     total["ratio_std"] = max(sq - mean**2, 0.0) ** 0.5
-    total["ess"] = min(mean**2 / sq, 1.0) if sq > 0 else 0.0  # (sum r)^2 / (n sum r^2)
+    total["ESS"] = min(mean**2 / sq, 1.0) if sq > 0 else 0.0  # (sum r)^2 / (n sum r^2)
     return {k: torch.tensor(v) for k, v in total.items()}

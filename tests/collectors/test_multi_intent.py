@@ -113,3 +113,17 @@ def test_collector_with_another_env_and_policy():
     b = MultiIntentCollector(LineEnv(), policy, "multi", num_intents=4, samples_per_intent=2).next()
     assert b["action"][0, :, 0].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
     assert b["next", "reward"][0, :, 0].tolist() == [-3, -3, -2, -2, -1, -1, 0, 0]
+
+
+def test_the_collector_takes_torchrl_frame_counts(pool):
+    env = SceneBanditEnv(pool, 2, 16, lambda pred, *a, **k: torch.zeros(pred.shape[:2]))  # G·K = 32 samples a batch
+    actor = tiny_actor()
+    collector = MultiIntentCollector(env, actor, "multi", frames_per_batch=32, total_frames=64)
+    assert (collector.frames_per_batch, collector.total_frames) == (32, 64)
+    assert [b.batch_size for b in collector] == [torch.Size([2, 16])] * 2  # 64 frames: two batches, then it stops
+    with pytest.raises(ValueError, match="frames_per_batch 16: a batch is one step"):
+        MultiIntentCollector(env, actor, "multi", frames_per_batch=16)
+    with pytest.warns(UserWarning, match="rounded up to 64"):
+        assert MultiIntentCollector(env, actor, "multi", total_frames=40).total_batches == 2
+    with pytest.warns(DeprecationWarning, match="total_frames"):
+        assert MultiIntentCollector(env, actor, "multi", total_batches=3).total_frames == 96

@@ -78,7 +78,7 @@ def test_plain_probabilistic_actor_with_torchrl_collector_and_replay_buffer(dist
     assert batch.batch_size == torch.Size([G, K, 1])  # the collector's time dim: once the trap
     out = loss_fn(batch)
     assert float(out["advantage_abs_mean"]) > 0.1 and float(out["zero_spread_fraction"]) == 0.0
-    (out["loss_objective"] + out["loss_kl_ref"]).backward()
+    (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
     assert grad_norm(actor) > 0
     # flat minibatches from a replay buffer: advantages computed at write time by GroupAdvantage
     rb = ReplayBuffer(
@@ -108,7 +108,7 @@ def test_group_advantage_matches_per_scene_normalisation():
     flat = TensorDict(
         {("next", keys.REWARD): r.reshape(-1), keys.GROUP_ID: torch.tensor([0, 0, 0, 1, 1, 1])}, batch_size=[6]
     )[torch.tensor([4, 0, 5, 2, 1, 3])]
-    got = GroupAdvantage().inv(flat)[keys.ADVANTAGE]
+    got = GroupAdvantage(group_size=3).inv(flat)[keys.ADVANTAGE]
     assert torch.allclose(got, ref.reshape(-1, 1)[torch.tensor([4, 0, 5, 2, 1, 3])])
 
 
@@ -209,7 +209,7 @@ def test_trap_equal_rewards_move_no_parameter_through_adam():
         out = loss_fn(collect(floor_reward, actor))
         assert float(out["zero_spread_fraction"]) == 1.0
         optim.zero_grad()
-        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
         optim.step()
     assert [k for k, v in actor.named_parameters() if not torch.equal(v, start[k])] == []
 
@@ -249,7 +249,7 @@ def test_trap_clip_ppo_loss_reads_group_advantages_per_sample():
     assert rho.std() > 1e-3  # the ratios do differ
     expected = -torch.minimum(rho * adv, rho.clamp(0.8, 1.2) * adv).mean()
     assert float(ppo(mb.clone())["loss_objective"]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
-    grpo = MultiIntentGRPOLoss(actor, kl_coef=0.0)
+    grpo = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.0)
     assert float(grpo(mb.clone())["loss_objective"]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
 
 
@@ -301,7 +301,7 @@ def test_trap_weights_loaded_after_the_loss_was_built_are_named():
     with pytest.warns(UserWarning, match="refresh_reference"):
         loss_fn(collect(make_reward_fn("main", floor=False), actor))
     loss_fn.refresh_reference()
-    assert float(loss_fn(collect(make_reward_fn("main", floor=False), actor))["kl_ref"]) == 0.0
+    assert float(loss_fn(collect(make_reward_fn("main", floor=False), actor))["kl_to_ref"]) == 0.0
 
 
 def test_trap_keys_and_hyperparameters_are_checked_where_they_are_given():
@@ -323,3 +323,104 @@ def test_trap_keys_and_hyperparameters_are_checked_where_they_are_given():
     td[keys.INTENT] = torch.tensor([[0, 9]])
     with torch.no_grad(), pytest.raises(ValueError, match="intent 9"):
         flow(td)
+
+
+# --- Traps of a TorchRL user composing with today's stack: each once a wrong number, now refused ------------------
+
+
+def test_trap_an_ordinary_env_collected_over_time_steps_is_not_taken_for_groups():
+    """A batch-[N] env collected over T steps gives [N, T] (TorchRL names the last dim "time"): once read as N
+    groups of T samples, each env's time steps normalised together."""
+    torch.manual_seed(0)
+    r = torch.randn(3, 5, 1)
+    batch = TensorDict({("next", keys.REWARD): r, ("next", keys.DONE): torch.ones(3, 5, 1, dtype=torch.bool)}, [3, 5])
+    batch.refine_names(None, "time")
+    with pytest.raises(ValueError, match="time dim of 5 time steps"):
+        ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage()).extend(batch)
+    batch[keys.ACTION] = torch.zeros(3, 5, 20, 2)
+    batch["action_log_prob"] = torch.zeros(3, 5)
+    with pytest.raises(ValueError, match="time dim of 5 time steps"):
+        MultiIntentGRPOLoss(gaussian_actor("independent"))(batch)
+    # a size-1 time dim ([G, K, 1] from a one-step env) is still the collector's, squeezed as before
+    one = TensorDict({("next", keys.REWARD): r[:, :, None]}, [3, 5, 1]).refine_names(None, None, "time")
+    assert ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage())._transform.inv(one).shape == (15,)
+
+
+def test_trap_samples_whose_episode_goes_on_are_refused():
+    done = torch.ones(G, K, 1, dtype=torch.bool)
+    done[1, 2] = False  # a multi-step env's sample: not a whole trajectory
+    batch = TensorDict({("next", keys.REWARD): torch.randn(G, K, 1), ("next", keys.DONE): done}, [G, K])
+    with pytest.raises(ValueError, match="1 of 12 samples"):
+        GroupAdvantage().inv(batch)
+
+
+def test_trap_a_group_split_over_extend_calls_is_refused():
+    """Two samples of each group per extend (equal sizes: once silently normalised in halves), and one sample per
+    extend (once: every group zero-spread, the loss 0)."""
+    torch.manual_seed(0)
+    r = torch.randn(G, K)
+    flat = TensorDict(
+        {("next", keys.REWARD): r.reshape(-1, 1), keys.GROUP_ID: torch.arange(G).repeat_interleave(K)}, [G * K]
+    )
+    halves = flat.reshape(G, K)[:, : K // 2].reshape(-1)
+    with pytest.raises(ValueError, match="group_size=K"):
+        ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage()).extend(halves)
+    with pytest.raises(ValueError, match=f"whole groups of {K} samples"):
+        ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage(group_size=K)).extend(halves)
+    rb = ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage())
+    rb.extend(TensorDict({("next", keys.REWARD): r[:, :2, None]}, [G, 2]))  # the buffer's groups: 2 samples
+    with pytest.raises(ValueError, match="groups of 3 samples, but this buffer's groups hold 2"):
+        rb.extend(TensorDict({("next", keys.REWARD): r[:, :3, None]}, [G, 3]))
+    with pytest.raises(ValueError, match=f"whole groups of {K} samples"):  # one sample per extend
+        ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage(group_size=K)).extend(flat[:1])
+    # whole groups, flat and shuffled, with the size known: eq. (3) by hand
+    rb = ReplayBuffer(storage=LazyTensorStorage(64), transform=GroupAdvantage(group_size=K))
+    perm = torch.randperm(G * K)
+    rb.extend(flat[perm])
+    ref = ((r - r.mean(1, keepdim=True)) / (r.std(1, unbiased=False, keepdim=True) + 1e-6)).reshape(-1, 1)[perm]
+    assert torch.allclose(rb[:][keys.ADVANTAGE], ref)
+
+
+def test_trap_an_advantage_without_its_trailing_dim_is_refused():
+    """keys.py once documented advantages [*]: ClipPPOLoss broadcasts them against its [M, 1] ratio."""
+    torch.manual_seed(0)
+    actor = gaussian_actor("independent")
+    batch = collect(make_reward_fn("main", floor=False), actor).reshape(-1)
+    batch[keys.ADVANTAGE] = torch.randn(G * K)
+    with pytest.raises(ValueError, match=r"advantages are \[\*, 1\]"):
+        MultiIntentGRPOLoss(actor)(batch)
+    batch[keys.ADVANTAGE] = batch[keys.ADVANTAGE].unsqueeze(-1)
+    out = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.0)(batch)
+    # at the rollout weights every ratio is 1: the objective is -mean(A)
+    assert float(out["loss_objective"]) == pytest.approx(-float(batch[keys.ADVANTAGE].mean()), abs=1e-6)
+
+
+def flow_batch() -> tuple[IntentFlowActor, TensorDict]:
+    torch.manual_seed(0)
+    policy = FlowPolicy(Normalizer.identity(), dim=32, encoder_depth=1, head_depth=1, heads=2, conditioning="additive")
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=3)
+    td = SceneBanditEnv(scenes(), 1, 2, floor_reward).reset()
+    td[keys.INTENT] = torch.tensor([[0, 3]])
+    with torch.no_grad():
+        return actor, actor(td)
+
+
+def test_trap_the_path_log_prob_is_only_that_of_the_stored_sample():
+    actor, td = flow_batch()
+    dist = actor.get_dist(td)
+    a = td[keys.ACTION]
+    assert torch.equal(dist.log_prob(a.clone()), dist.log_prob(a))
+    with pytest.raises(ValueError, match="differs from the stored chain's endpoint"):
+        dist.log_prob(a + 5.0)  # once the same log-prob as the stored action's
+
+
+def test_trap_clip_ppo_loss_with_its_default_entropy_bonus_names_the_way_out():
+    from torchrl.objectives import ClipPPOLoss
+
+    actor, td = flow_batch()
+    td[keys.ADVANTAGE] = torch.randn(1, 2, 1)
+    ppo = ClipPPOLoss(actor, critic_network=None, normalize_advantage=False)  # entropy_bonus=True by default
+    with pytest.raises(NotImplementedError, match="entropy_bonus=False"):
+        ppo(td)
+    with pytest.raises(NotImplementedError, match="entropy_bonus=False"):
+        actor.get_dist(td).sample()

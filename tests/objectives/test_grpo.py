@@ -92,7 +92,7 @@ def test_loss_equals_hand_computation_with_clipping_on_both_sides():
     old = torch.zeros(1, 4)
     new = torch.tensor([[0.5, -0.5, 0.05, -0.05]])  # ratios e^0.5 (clipped high), e^-0.5 (clipped low), ...
     actor = FixedLogProbActor(new)
-    loss_fn = MultiIntentGRPOLoss(actor, clip_epsilon=0.2, kl_coef=0.0)
+    loss_fn = MultiIntentGRPOLoss(actor, clip_epsilon=0.2, kl_to_ref_coeff=0.0)
     out = loss_fn(hand_batch(old, reward))
     mean, std = 3.0, math.sqrt(((1 - 3) ** 2 + (2 - 3) ** 2 + 0 + (6 - 3) ** 2) / 4)
     a = [(x - mean) / (std + 1e-6) for x in [1.0, 2.0, 3.0, 6.0]]
@@ -113,16 +113,16 @@ def test_loss_equals_hand_computation_with_clipping_on_both_sides():
 def test_k3_is_nonnegative_and_zero_at_the_reference():
     old = torch.zeros(2, 4)
     actor = FixedLogProbActor(torch.zeros(2, 4))
-    loss_fn = MultiIntentGRPOLoss(actor, kl_coef=0.002)
+    loss_fn = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.002)
     out = loss_fn(hand_batch(old, torch.randn(2, 4)))
-    assert float(out["kl_ref"]) == 0.0 and float(out["loss_kl_ref"]) == 0.0
+    assert float(out["kl_to_ref"]) == 0.0 and float(out["loss_kl_to_ref"]) == 0.0
     with torch.no_grad():
         actor.logp.copy_(torch.randn(2, 4))
     out = loss_fn(hand_batch(old, torch.randn(2, 4)))
     d = -actor.logp.detach()  # reference log-prob is 0, Δ = 0 − logp
     k3 = (torch.exp(d) - d - 1).mean()
-    assert float(out["kl_ref"]) == pytest.approx(float(k3), rel=1e-5) and float(k3) > 0
-    assert float(out["loss_kl_ref"]) == pytest.approx(0.002 * float(k3), rel=1e-5)
+    assert float(out["kl_to_ref"]) == pytest.approx(float(k3), rel=1e-5) and float(k3) > 0
+    assert float(out["loss_kl_to_ref"]) == pytest.approx(0.002 * float(k3), rel=1e-5)
 
 
 def test_reference_is_frozen_and_costs_no_optimizer_state():
@@ -148,8 +148,8 @@ def test_loss_with_the_flow_actor_ratio_is_one_before_the_update(pool, guidance)
     batch = MultiIntentCollector(env, actor, "multi", samples_per_intent=2).next()
     out = MultiIntentGRPOLoss(actor)(batch)
     assert float(out["ratio_mean"]) == pytest.approx(1.0, abs=1e-4) and float(out["clip_fraction"]) == 0.0
-    assert float(out["kl_ref"]) == pytest.approx(0.0, abs=1e-6)
-    (out["loss_objective"] + out["loss_kl_ref"]).backward()
+    assert float(out["kl_to_ref"]) == pytest.approx(0.0, abs=1e-6)
+    (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
     assert check_replay(actor, batch) < 1e-3
 
@@ -193,7 +193,7 @@ def test_the_reference_replay_is_the_same_computation_as_the_current_one(pool):
     loss_fn = MultiIntentGRPOLoss(actor)
     current = loss_fn._log_prob(batch).detach()
     assert torch.equal(loss_fn.reference_log_prob(batch), current)
-    assert float(loss_fn(batch)["kl_ref"]) == 0.0
+    assert float(loss_fn(batch)["kl_to_ref"]) == 0.0
 
 
 def test_no_parameter_moves_when_every_group_has_zero_spread(pool):
@@ -207,7 +207,7 @@ def test_no_parameter_moves_when_every_group_has_zero_spread(pool):
         out = loss_fn(collector.next())
         assert float(out["zero_spread_fraction"]) == 1.0
         optimizer.zero_grad()
-        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
         optimizer.step()
     moved = [k for k, v in actor.named_parameters() if not torch.equal(v, start[k])]
     assert moved == []
@@ -228,11 +228,11 @@ def test_a_zero_spread_group_adds_nothing_to_the_gradient(pool):
     def grads(td):
         actor.zero_grad()
         out = loss_fn(td)
-        (out["loss_objective"] + out["loss_kl_ref"]).backward()
+        (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
         return torch.cat([p.grad.flatten() for p in actor.parameters() if p.grad is not None]), out
 
     both, out = grads(batch)
-    assert float(out["zero_spread_fraction"]) == 0.5 and float(out["kl_ref"]) > 1e-3
+    assert float(out["zero_spread_fraction"]) == 0.5 and float(out["kl_to_ref"]) > 1e-3
     alone, _ = grads(batch[1:2])
     assert float((2 * both - alone).norm()) <= 1e-4 * float(alone.norm())
 
@@ -338,7 +338,7 @@ def test_group_advantage_feeds_torchrl_clip_ppo_loss_the_clipped_objective_it_sh
     adv = ((reward - reward.mean(-1, keepdim=True)) / (reward.std(-1, unbiased=False, keepdim=True) + 1e-6)).reshape(-1)
     hand = -torch.minimum(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
     assert float(out["loss_objective"]) == pytest.approx(float(hand), rel=1e-5)
-    assert float(MultiIntentGRPOLoss(actor, kl_coef=0.0)(stored)["loss_objective"]) == pytest.approx(
+    assert float(MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.0)(stored)["loss_objective"]) == pytest.approx(
         float(hand), rel=1e-5
     )
 
@@ -423,3 +423,40 @@ def test_an_intent_outside_the_vocabulary_is_refused_naming_it(pool):
     td["intent"] = torch.tensor([[0, 9]])
     with torch.no_grad(), pytest.raises(ValueError, match="intent 9"):
         actor(td)
+
+
+def test_output_names_are_torchrl_grpo_loss_names_where_they_mean_the_same():
+    import dataclasses
+
+    from torchrl.objectives.llm.grpo import GRPOLossOutput
+
+    from dial_trl.objectives.grpo import OUT_KEYS, RENAMED_OUT_KEYS
+
+    theirs = {f.name for f in dataclasses.fields(GRPOLossOutput)}
+    shared = {"loss_objective", "clip_fraction", "kl_approx", "ESS", "loss_kl_to_ref", "kl_to_ref"}
+    assert shared <= theirs and shared <= set(OUT_KEYS)
+
+    assert set(RENAMED_OUT_KEYS.values()) <= shared and not set(RENAMED_OUT_KEYS) & set(OUT_KEYS)
+
+
+def test_select_out_keys_keeps_what_is_asked_and_reads_the_former_names():
+    """torchrl 0.13's LossModule.select_out_keys once ignored one key and raised on two."""
+    actor = FixedLogProbActor(torch.tensor([[0.1, -0.1, 0.0, 0.2]]))
+    td = hand_batch(torch.zeros(1, 4), torch.tensor([[1.0, 2.0, 3.0, 6.0]]))
+    for chosen in (("loss_objective",), ("loss_objective", "kl_to_ref")):
+        loss_fn = MultiIntentGRPOLoss(actor).select_out_keys(*chosen)
+        assert tuple(loss_fn(td.clone()).keys()) == chosen
+    with pytest.warns(DeprecationWarning, match="'kl_ref' is now 'kl_to_ref'"):
+        loss_fn = MultiIntentGRPOLoss(actor).select_out_keys("loss_objective", "kl_ref")
+    assert set(loss_fn(td.clone()).keys()) == {"loss_objective", "kl_to_ref"}
+    with pytest.raises(ValueError, match="unknown out key 'loss_kl'"):
+        MultiIntentGRPOLoss(actor).select_out_keys("loss_kl")
+
+
+def test_former_coefficient_names_still_work_and_warn():
+    actor = FixedLogProbActor(torch.zeros(1, 4))
+    with pytest.warns(DeprecationWarning, match="kl_to_ref_coeff"):
+        loss_fn = MultiIntentGRPOLoss(actor, kl_coef=0.01)
+    assert loss_fn.kl_to_ref_coeff == 0.01
+    with pytest.warns(DeprecationWarning):
+        assert (loss_fn.kl_coef, loss_fn.clip_low, loss_fn.clip_high) == (0.01, 0.2, 0.2)

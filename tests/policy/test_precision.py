@@ -58,8 +58,8 @@ def test_bf16_log_probs_are_float32_and_replay_holds(cfg_weight):
     assert replayed.dtype == torch.float32
     assert (replayed - stored).abs().max().item() <= 1e-3
     td.set(("next", keys.REWARD), torch.randn(3, 4, 1))
-    out = MultiIntentGRPOLoss(actor, kl_coef=0.002)(td)
-    assert out["loss_objective"].dtype == torch.float32 and out["loss_kl_ref"].dtype == torch.float32
+    out = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.002)(td)
+    assert out["loss_objective"].dtype == torch.float32 and out["loss_kl_to_ref"].dtype == torch.float32
     assert out["ratio_mean"].item() == pytest.approx(1.0, abs=1e-3)
-    (out["loss_objective"] + out["loss_kl_ref"]).backward()
+    (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
     assert all(p.grad is None or p.grad.dtype == torch.float32 for p in policy.parameters())

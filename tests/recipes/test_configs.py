@@ -172,8 +172,9 @@ def test_every_loss_and_optimizer_hyperparameter_is_a_config_field():
     assert _hyperparameters(FlowMatchingLoss.__init__, {"self", "policy"}) <= sft_loss
     grpo_loss = {f.name for f in dataclasses.fields(configuration_grpo.GRPOLossConfig)}
     # group_dim and group_size are layout arguments (where a collector puts the group, how many samples a flat
-    # batch's group holds; the recipe passes [G, K] batches), not hyperparameters
-    layout = {"self", "actor_network", "group_dim", "group_size"}
+    # batch's group holds; the recipe passes [G, K] batches), not hyperparameters; kl_coef is the deprecated alias
+    # of kl_to_ref_coeff
+    layout = {"self", "actor_network", "group_dim", "group_size", "kl_coef"}
     assert _hyperparameters(MultiIntentGRPOLoss.__init__, layout) <= grpo_loss
     adam = {"lr", "betas", "eps", "weight_decay"}
     assert adam <= {f.name for f in dataclasses.fields(configuration_sft.OptimConfig)}

@@ -145,7 +145,7 @@ def test_iterations_whose_groups_all_have_zero_spread_leave_the_weights_unchange
     tmp_path, sft_checkpoint, load_recipe
 ):
     """With the reward floor the smoke model scores 4.0 everywhere: no group has spread, no update may happen
-    (once the k3 noise between two replays of the same weights moved them: kl_ref 0.001 → 0.83 in 40 iterations)."""
+    (once the k3 noise between two replays of the same weights moved them: kl_to_ref 0.001 → 0.83 in 40 iterations)."""
     grpo = load_recipe("grpo_multi_intent")
     run = tmp_path / "floor"
     argv = [
@@ -169,7 +169,7 @@ def test_iterations_whose_groups_all_have_zero_spread_leave_the_weights_unchange
     signal.signal(signal.SIGINT, old)
     train = [r for r in read_metrics(run) if "train/zero_spread_fraction" in r]
     assert len(train) == 3 and all(r["train/zero_spread_fraction"] == 1.0 for r in train)  # the premise
-    assert all(r["train/skipped"] == 1.0 and r["train/kl_ref"] == 0.0 for r in train)
+    assert all(r["train/skipped"] == 1.0 and r["train/kl_to_ref"] == 0.0 for r in train)
     start = load_checkpoint(sft_checkpoint)["model"]
     end = load_checkpoint(run / "checkpoints" / "last.pt")["model"]
     assert start.keys() == end.keys()

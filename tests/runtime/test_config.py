@@ -27,7 +27,12 @@ from dial_trl.runtime.config import parse_config
             ["--groups.group_size", "12"],
             "must be a multiple of --groups.num_intents",
         ),
-        ("grpo_multi_intent", "GRPOConfig", ["--loss.kl_coef", "nan"], "--loss.kl_coef nan: must be a finite number"),
+        (
+            "grpo_multi_intent",
+            "GRPOConfig",
+            ["--loss.kl_to_ref_coeff", "nan"],
+            "--loss.kl_to_ref_coeff nan: must be a finite number",
+        ),
         ("grpo_multi_intent", "GRPOConfig", ["--optim.iterations", "0"], "--optim.iterations 0: must be >= 1"),
         ("grpo_multi_intent", "GRPOConfig", ["--groups.strategy", "best"], "--groups.strategy 'best': must be one of"),
     ],

@@ -211,7 +211,7 @@ def test_grpo_two_processes_and_resume_across_world_sizes(tmp_path, smoke_sft):
             "train/reward",
             "train/ratio_mean",
             "train/ratio_std",
-            "train/ess",
+            "train/ESS",
             "eval/rfs/full",  # the sharded evaluation: each rank decoded its share of the frames
             "eval/rfs/held_out",
             "eval/intent/accuracy",

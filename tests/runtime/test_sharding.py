@@ -26,7 +26,7 @@ def grpo_batch(pool):
     actor = tiny_actor()
     env = SceneBanditEnv(pool, 4, 16, make_reward_fn("main", floor=False), image_keys=(keys.BEV,))
     batch = MultiIntentCollector(env, actor, "multi").next()  # [4, 16]: graded rewards, every group has spread
-    loss_fn = MultiIntentGRPOLoss(actor, kl_coef=0.5)  # a large beta, so the KL term's gradient counts too
+    loss_fn = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.5)  # a large beta, so the KL term's gradient counts too
     with torch.no_grad():  # move the weights off the reference, so ratio and KL are not trivially 1 and 0
         for p in actor.parameters():
             p.add_(0.01 * torch.randn_like(p))
@@ -64,7 +64,7 @@ def test_microbatches_accumulate_the_gradient_of_one_pass(grpo_batch, microbatch
     assert out.keys() == out_full.keys()
     for k in out:
         torch.testing.assert_close(out[k].float(), out_full[k].float(), rtol=1e-4, atol=1e-6, msg=k)
-    assert 0.0 < float(out["clip_fraction"]) + float(out["kl_ref"])  # the test has signal in both terms
+    assert 0.0 < float(out["clip_fraction"]) + float(out["kl_to_ref"])  # the test has signal in both terms
     with pytest.raises(ValueError, match="at least 1 sample"):
         accumulate_minibatch(loss_fn, batch, groups, one, 0)
 
