@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -130,6 +131,22 @@ class ImageEncoderSpec:
         return cls(**dict(data or {}))
 
 
+def unit_float_image(image: torch.Tensor) -> torch.Tensor:
+    """A camera image as float32 in [0, 1]: ``uint8`` 0–255 is divided by 255, a float image must already be in
+    [0, 1] (a float 0–255 image, or one normalised with a mean and std, would give the backbone inputs 255× too large
+    or shifted: refused with a :class:`ValueError`); any other dtype is refused."""
+    if image.dtype == torch.uint8:
+        return image.float() / 255.0
+    if not image.is_floating_point():
+        raise ValueError(f"camera images are uint8 0-255 or float in [0, 1], got dtype {image.dtype}")
+    if image.numel() and (float(image.min()) < -1e-3 or float(image.max()) > 1.0 + 1e-3):
+        raise ValueError(
+            f"a float camera image must lie in [0, 1], got values in [{float(image.min()):.3g}, "
+            f"{float(image.max()):.3g}]: pass uint8 0-255 images, or divide by 255 (the encoder normalises itself)"
+        )
+    return image.float()
+
+
 class ImageTokenizer(nn.Module):
     """Patchify (4 × 4, stride 4) then two strided convs → a ``grid × grid`` grid of tokens; any input size works
     (adaptive pooling). Cheap on purpose: ~3 M multiply-adds per 64 × 64 image, so 2 CPU cores can train it."""
@@ -150,9 +167,7 @@ class ImageTokenizer(nn.Module):
         self.pos = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        if image.dtype == torch.uint8:
-            image = image.float() / 255.0
-        return self.net(image).flatten(2).transpose(1, 2) + self.pos
+        return self.net(unit_float_image(image)).flatten(2).transpose(1, 2) + self.pos
 
 
 def _trunk(model: nn.Module, name: str) -> nn.Sequential:
@@ -232,7 +247,7 @@ class BackboneTokenizer(_CachedFeatures, nn.Module):
         return self
 
     def pooled(self, image: torch.Tensor) -> torch.Tensor:
-        x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        x = unit_float_image(image)
         x = (x - self.mean) / self.std
         return self.pool(self.trunk(x))
 
@@ -240,9 +255,17 @@ class BackboneTokenizer(_CachedFeatures, nn.Module):
         return self.proj(self.features(image)).flatten(2).transpose(1, 2) + self.pos
 
 
+#: Parameter-name prefixes of a classification backbone's head, which the trunk never uses: a weights file may
+#: hold a head of another class count (or none), and the model's own head need not be in it.
+HEAD_PREFIXES = ("fc.", "classifier.", "head.", "heads.", "head_dist.")
+
+
 def _load_local_weights(model: nn.Module, weights: str, name: str, *, hint: str = "") -> None:
-    """Load a local state-dict file into ``model`` (``name``: ``torchvision:<name>`` or ``timm:<name>``); a name
-    that is no file is refused with how to save the weights first."""
+    """Load a local state-dict file into ``model`` (``name``: ``torchvision:<name>`` or ``timm:<name>``) strictly:
+    every parameter and buffer of the trunk must be in the file with its shape and nothing else may be (resnet34
+    weights into a resnet18 would otherwise load their shared layers and drop the rest); only the classifier head
+    (:data:`HEAD_PREFIXES`) may differ. A name that is no file is refused with how to save the weights first; a file
+    that is no state dict, or one of another architecture, is a one-line :class:`ValueError`."""
     path = Path(weights).expanduser()
     if not path.is_file():
         hint = hint or f"torchvision.models.get_model({name.split(':', 1)[1]!r}, weights='DEFAULT')"
@@ -250,13 +273,48 @@ def _load_local_weights(model: nn.Module, weights: str, name: str, *, hint: str 
             f"{name} weights {weights!r} is not a local file; nothing is downloaded at run time. Save them once "
             f"where there is a network, e.g. torch.save({hint}.state_dict(), 'weights.pth'), and pass that path"
         )
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated, empty, text, or a pickle of objects (refused by weights_only)
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{path}: not a state dict saved with torch.save ({first[:200]})") from None
     if isinstance(state, Mapping) and "state_dict" in state:
         state = state["state_dict"]
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing:
-        raise ValueError(f"{path}: not a {name} state dict (missing {list(missing)[:3]} …)")
-    del unexpected  # a classifier head of another class count is never used
+    if not isinstance(state, Mapping) or not all(torch.is_tensor(v) for v in state.values()):
+        raise ValueError(f"{path}: not a state dict (a mapping of parameter names to tensors)")
+    own = model.state_dict()
+    trunk = {k: v for k, v in state.items() if not k.startswith(HEAD_PREFIXES)}
+    missing = [k for k in own if not k.startswith(HEAD_PREFIXES) and k not in trunk]
+    unexpected = [k for k in trunk if k not in own]
+    shapes = [
+        f"{k} {tuple(v.shape)} (model {tuple(own[k].shape)})"
+        for k, v in trunk.items()
+        if k in own and v.shape != own[k].shape
+    ]
+    if missing or unexpected or shapes:
+        found = (
+            [f"missing {missing[:3]}"] * bool(missing)
+            + [f"unexpected {unexpected[:3]}"] * bool(unexpected)
+            + [f"other shapes {shapes[:2]}"] * bool(shapes)
+        )
+        raise ValueError(f"{path}: not a {name} state dict ({'; '.join(found)})")
+    model.load_state_dict(trunk, strict=False)  # only the head, deliberately left out, is missing
+
+
+def _warn_random_frozen(spec: ImageEncoderSpec) -> None:
+    """A backbone kept (partly) frozen with no weights file stays a random network: almost surely a mistake."""
+    if spec.mode != "trainable" and not spec.weights:
+        warnings.warn(
+            f"image encoder {spec.backend} in mode {spec.mode!r} has no weights file: its frozen parameters stay "
+            "randomly initialised for the whole training. Pass --model.encoder.weights (a local file), or mode "
+            "trainable",
+            RandomBackboneWarning,
+            stacklevel=3,
+        )
+
+
+class RandomBackboneWarning(UserWarning):
+    """A frozen, last-k or LoRA backbone built with random weights (no weights file)."""
 
 
 def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
@@ -267,6 +325,7 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
         if spec.mode != "trainable":
             encoder.net.requires_grad_(False)  # positions stay trainable, as a backbone's projection does
         return encoder
+    _warn_random_frozen(spec)
     if spec.backend.startswith(("timm:", "hf:")):
         encoder = _external_encoder(spec, dim)
         encoder.use_cache(spec.cache_dir or None)
@@ -363,7 +422,7 @@ class TokenBackbone(_CachedFeatures, nn.Module):
         return self
 
     def pooled(self, image: torch.Tensor) -> torch.Tensor:
-        x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        x = unit_float_image(image)
         if self.image_size is not None and tuple(x.shape[-2:]) != tuple(self.image_size):
             x = nn.functional.interpolate(x, size=self.image_size, mode="bilinear", align_corners=False)
         x = (x - self.mean) / self.std

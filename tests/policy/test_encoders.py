@@ -266,8 +266,8 @@ def test_grpo_replays_the_reference_through_a_batchnorm_backbone(mode):
         td = actor(td)
     td["next", keys.REWARD] = torch.arange(8.0).reshape(2, 4, 1)
     out = MultiIntentGRPOLoss(actor)(td)
-    assert float(out["kl_ref"]) == 0.0  # at the reference weights, the same computation bit for bit
-    (out["loss_objective"] + out["loss_kl_ref"]).backward()
+    assert float(out["kl_to_ref"]) == 0.0  # at the reference weights, the same computation bit for bit
+    (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
     assert policy.encoder.images[keys.BEV.replace(".", "_")].proj.weight.grad is not None
 
 
@@ -294,3 +294,60 @@ def test_bf16_runs_a_vision_backbone_in_bf16_and_keeps_log_probs_in_fp32(name):
         replayed = actor.get_dist(out).log_prob(out[keys.ACTION])
     assert out[keys.ACTION_LOG_PROB].dtype == torch.float32 and torch.isfinite(out[keys.ACTION_LOG_PROB]).all()
     assert torch.allclose(replayed, out[keys.ACTION_LOG_PROB], atol=1e-3)
+
+
+# --- weights, dtypes and ranges that once loaded or ran silently --------------------------------------------------
+
+
+def test_weights_of_another_architecture_are_refused_but_another_head_is_not(tmp_path):
+    import torchvision
+
+    torch.save(torchvision.models.get_model("resnet34", weights=None).state_dict(), tmp_path / "r34.pth")
+    with pytest.raises(ValueError, match=r"not a torchvision:resnet18 state dict \(unexpected \['layer1.2"):
+        make_image_encoder(ImageEncoderSpec("torchvision:resnet18", weights=str(tmp_path / "r34.pth")), dim=16)
+    torch.manual_seed(2)
+    ten = torchvision.models.get_model("resnet18", weights=None, num_classes=10)  # a head of another class count
+    torch.save(ten.state_dict(), tmp_path / "r18-10.pth")
+    enc = make_image_encoder(ImageEncoderSpec("torchvision:resnet18", weights=str(tmp_path / "r18-10.pth")), dim=16)
+    assert torch.equal(enc.trunk[-1][-1].bn2.running_var, ten.layer4[-1].bn2.running_var)
+    wide = torchvision.models.get_model("resnet18", weights=None).state_dict()
+    wide["conv1.weight"] = torch.zeros(64, 3, 5, 5)
+    torch.save(wide, tmp_path / "r18-5x5.pth")
+    with pytest.raises(ValueError, match="other shapes"):
+        make_image_encoder(ImageEncoderSpec("torchvision:resnet18", weights=str(tmp_path / "r18-5x5.pth")), dim=16)
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint\n", b"PK\x03\x04truncated"])
+def test_a_weights_file_that_is_no_state_dict_is_one_line(tmp_path, content):
+    (tmp_path / "w.pth").write_bytes(content)
+    with pytest.raises(ValueError, match="not a state dict saved with torch.save"):
+        make_image_encoder(ImageEncoderSpec("torchvision:resnet18", weights=str(tmp_path / "w.pth")), dim=16)
+
+
+@pytest.mark.parametrize("backend", ["tiny_cnn", "torchvision:resnet18"])
+def test_float_images_outside_zero_one_are_refused(backend):
+    """A 0-255 float image once gave tokens off by up to 1349 against the same image as uint8."""
+    enc = make_image_encoder(ImageEncoderSpec(backend), dim=16).eval()
+    with pytest.raises(ValueError, match=r"must lie in \[0, 1\], got values in \[0, 255\]"):
+        enc(IMAGES.float())
+    with pytest.raises(ValueError, match="uint8 0-255 or float"):
+        enc(IMAGES.long())
+    assert torch.allclose(enc(IMAGES), enc(IMAGES.float() / 255.0), atol=1e-5)
+
+
+def test_a_frozen_backbone_with_no_weights_file_warns_that_it_stays_random(tmp_path):
+    import torchvision
+
+    from dial_trl.policy.encoders import RandomBackboneWarning
+
+    with pytest.warns(RandomBackboneWarning, match="randomly initialised"):
+        make_image_encoder(ImageEncoderSpec("torchvision:resnet18", mode="frozen"), dim=16)
+    torch.save(torchvision.models.get_model("resnet18", weights=None).state_dict(), tmp_path / "r18.pth")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RandomBackboneWarning)
+        make_image_encoder(
+            ImageEncoderSpec("torchvision:resnet18", mode="frozen", weights=str(tmp_path / "r18.pth")), 16
+        )
+        make_image_encoder(ImageEncoderSpec("torchvision:resnet18"), dim=16)  # trainable from scratch: no warning
