@@ -36,17 +36,23 @@ class MetricLogger:
     """Scalars to ``metrics.jsonl`` (always), W&B and the console.
 
     W&B runs offline unless ``WANDB_MODE`` says otherwise (``online`` is honoured; ``disabled`` or
-    ``use_wandb=False`` turns it off). All metrics of one :meth:`log` call go to W&B in one committed row, so the
-    synced history has every step (torchrl's ``log_scalar`` does not commit, which left one row per run), and
-    W&B's own step axis ``_step`` is the run's step, not a per-process counter.
+    ``use_wandb=False`` turns it off), and silently unless ``WANDB_SILENT`` says otherwise; both are passed to
+    ``wandb.init`` as arguments, so the process environment is left as it was. All metrics of one :meth:`log` call
+    go to W&B in one committed row, so the synced history has every step (torchrl's ``log_scalar`` does not commit,
+    which left one row per run), and W&B's own step axis ``_step`` is the run's step, not a per-process counter.
+    ``job_type`` (the recipe: ``sft``, ``grpo``) is W&B's, and ``exp_name`` is the run's name in W&B (the recipes
+    pass ``<recipe>-<exp_name>``, so an SFT and a GRPO run of one name stay apart in a project).
 
     Resuming: the run id is kept in ``<run_dir>/wandb_id``, so every segment of a resumed run writes the same W&B
     run, its ``_step`` continuing from the checkpoint (``resumed_at``, recorded in the run's config as
     ``resumed_at_step``). Offline, W&B writes each segment to its own ``wandb/offline-run-<time>-<id>`` folder
     and marks none of them resumed (that flag is the server's answer); ``wandb sync <run_dir>/wandb/offline-run-*``
-    uploads them in order into one run (``resume="allow"``). Rows a killed segment logged after its last
-    checkpoint are logged again by the resumed one with the same values (resumes are bit-exact); W&B keeps the
-    first. :meth:`close` writes a final summary.
+    uploads them in order into one run (``resume="allow"``). W&B buffers what it writes and has no public flush, so
+    a segment killed with SIGKILL may have lost rows that ``metrics.jsonl`` (written line by line) holds, back past
+    its last checkpoint; a resumed segment therefore first logs again every row of ``metrics.jsonl`` up to
+    ``resumed_at`` (the rows the run kept), and W&B's history is never behind ``metrics.jsonl`` at a resume point.
+    Rows that reached W&B twice carry the same values (resumes are bit-exact); W&B keeps the first. :meth:`close`
+    writes a final summary.
     """
 
     def __init__(
@@ -60,6 +66,7 @@ class MetricLogger:
         entity: str = "",
         group: str = "",
         tags: tuple[str, ...] = (),
+        job_type: str = "",
         resumed_at: int | None = None,
     ):
         self.path = run_dir / "metrics.jsonl"
@@ -71,17 +78,26 @@ class MetricLogger:
 
             offline = mode in ("", "offline", "dryrun")
             self.mode = "offline" if offline else mode
-            os.environ["WANDB_MODE"] = self.mode
-            os.environ.setdefault("WANDB_SILENT", "true")
             id_file = run_dir / "wandb_id"
             if not id_file.exists():
                 import uuid
 
                 atomic_write_text(id_file, uuid.uuid4().hex[:12])
-            extra = {k: v for k, v in (("entity", entity), ("group", group), ("tags", list(tags))) if v}
+            extra = {
+                k: v
+                for k, v in (("entity", entity), ("group", group), ("tags", list(tags)), ("job_type", job_type))
+                if v
+            }
+            if "WANDB_SILENT" not in os.environ:
+                import wandb
+
+                extra["settings"] = wandb.Settings(silent=True)
+            # offline=False: torchrl's own offline switch sets WANDB_MODE for the whole process; the mode goes to
+            # wandb.init instead
             self.wandb = WandbLogger(
                 exp_name=exp_name,
-                offline=offline,
+                offline=False,
+                mode=self.mode,
                 save_dir=str(run_dir),
                 project=project,
                 config=config,
@@ -91,7 +107,17 @@ class MetricLogger:
             )
             if resumed_at is not None:
                 self.wandb.experiment.config.update({"resumed_at_step": int(resumed_at)}, allow_val_change=True)
+                self._replay(resumed_at)
         self.t0 = time.time()
+
+    def _replay(self, resumed_at: int) -> None:
+        """Log to W&B again the scalar rows of ``metrics.jsonl`` up to ``resumed_at`` (class doc)."""
+        for row in read_metrics(self.path.parent):
+            if row.get("step", resumed_at + 1) > resumed_at:
+                continue
+            values = {k: v for k, v in row.items() if k not in ("step", "time_s") and isinstance(v, int | float)}
+            if values:
+                self.wandb.log_metrics(values, step=int(row["step"]), override_global_step=True)
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         values = {k: _scalar(v) for k, v in metrics.items()}

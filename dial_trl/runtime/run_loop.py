@@ -164,8 +164,9 @@ class TrainingRun:
             print(f"[{self.name}] resumed {self.last_path} at {self.unit} {at}")
         self.logger = MetricLogger(
             self.run_dir,
-            cfg.run.exp_name,
+            f"{self.name}-{cfg.run.exp_name}",  # an SFT and a GRPO run of one name apart in a W&B project
             config_dict(cfg),
+            job_type=self.name,
             resumed_at=at if self.payload is not None else None,
             **cfg.run.logger_kwargs(),
         )

@@ -71,7 +71,8 @@ def test_a_resumed_run_continues_the_same_wandb_run_and_its_step_axis(tmp_path, 
     ids = {run.run_id for segment in runs for run in segment}
     assert ids == {(tmp_path / "wandb_id").read_text().strip()}  # one W&B run
     rows = [[r for r in wandb_history(f) if "losses/flow" in r] for f in segments]  # per segment, in file order
-    assert [[r["_step"] for r in segment] for segment in rows] == [[1, 2, 3, 4, 5], [4, 5, 6]]
+    # the resumed segment first logs again the rows it kept (up to step 3), then continues
+    assert [[r["_step"] for r in segment] for segment in rows] == [[1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6]]
     assert {r["_step"]: r["losses/flow"] for segment in rows for r in segment} == {s: 10.0 * s for s in range(1, 7)}
 
     def config_updates(path):
@@ -80,6 +81,52 @@ def test_a_resumed_run_continues_the_same_wandb_run_and_its_step_axis(tmp_path, 
 
     assert config_updates(segments[1]).get("resumed_at_step") == 3
     assert "resumed_at_step" not in config_updates(segments[0])
+
+
+def test_a_segment_killed_before_wandb_flushed_loses_no_history_row(tmp_path, wandb_history):
+    """W&B buffers its offline file: a segment SIGKILLed before a flush left a ``.wandb`` with its header only, and
+    the synced history started at the resumed step while metrics.jsonl had every row. The lost file is modelled
+    by deleting the first segment's offline folder (what the kill leaves of its rows)."""
+    import shutil
+
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from dial_trl.runtime.metric_log import MetricLogger\n"
+        "first, last = int(sys.argv[2]), int(sys.argv[3])\n"
+        "log = MetricLogger(Path(sys.argv[1]), 't', {}, use_wandb=True, resumed_at=None if first == 1 else first - 1)\n"
+        "for step in range(first, last + 1):\n"
+        "    log.log(step, {'losses/flow': 10.0 * step})\n"
+        "log.close()\n"
+    )
+    offline_process(script, tmp_path, 1, 6)
+    for folder in (tmp_path / "wandb").glob("offline-run-*"):
+        shutil.rmtree(folder)  # the killed segment's rows never reached its file
+    offline_process(script, tmp_path, 7, 8)
+    steps = sorted({r["_step"] for r in wandb_history(tmp_path) if "losses/flow" in r})
+    kept = [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert steps == kept == list(range(1, 9))
+
+
+def test_the_logger_leaves_the_process_environment_as_it_was_and_names_the_job(tmp_path, wandb_records):
+    """torchrl's offline switch once left WANDB_MODE=dryrun, and the logger WANDB_SILENT=true, set for the whole
+    process; an SFT and a GRPO run of one name were both called by it in W&B."""
+    script = (
+        "import os, sys\n"
+        "from pathlib import Path\n"
+        "from dial_trl.runtime.metric_log import MetricLogger\n"
+        "log = MetricLogger(Path(sys.argv[1]), 'grpo-smoke', {}, use_wandb=True, job_type='grpo')\n"
+        "log.log(1, {'x': 1.0})\n"
+        "log.close()\n"
+        "print(log.mode, os.environ.get('WANDB_MODE'), os.environ.get('WANDB_SILENT'))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("WANDB_MODE", "WANDB_SILENT")}
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["offline", "None", "None"]
+    (segment,) = tmp_path.glob("wandb/offline-run-*/run-*.wandb")
+    (run,) = [r.run for r in wandb_records(segment) if r.WhichOneof("record_type") == "run"]
+    assert (run.job_type, run.display_name) == ("grpo", "grpo-smoke")
 
 
 def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch):
@@ -94,7 +141,7 @@ def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch)
     monkeypatch.setattr(loggers, "WandbLogger", Recorder)
     monkeypatch.setenv("WANDB_MODE", "online")
     log = MetricLogger(tmp_path, "t", {}, project="p", entity="team", group="g", tags=("a", "b"))
-    assert log.mode == "online" and made[-1]["offline"] is False
+    assert log.mode == "online" and made[-1]["mode"] == "online"
     assert (made[-1]["project"], made[-1]["entity"], made[-1]["group"], made[-1]["tags"]) == (
         "p",
         "team",
@@ -103,7 +150,8 @@ def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch)
     )
     monkeypatch.delenv("WANDB_MODE")
     MetricLogger(tmp_path, "t", {})
-    assert made[-1]["offline"] is True and made[-1]["id"] == made[0]["id"]  # a resume continues the same run
+    assert made[-1]["mode"] == "offline" and made[-1]["id"] == made[0]["id"]  # a resume continues the same run
+    assert all(m["offline"] is False for m in made)  # torchrl's switch would set WANDB_MODE for the process
     monkeypatch.setenv("WANDB_MODE", "disabled")
     assert MetricLogger(tmp_path, "t", {}).wandb is None
 
