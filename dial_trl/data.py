@@ -106,7 +106,13 @@ def lerobot_writer(root: Path, features: dict, fps: int) -> Iterator:
     dataset_writer.compute_episode_stats = episode_stats_any_length
     try:
         ds = LeRobotDataset.create(
-            repo_id=f"local/{root.name}", root=root, fps=fps, features=features, use_videos=False, video_backend="pyav"
+            repo_id=f"local/{root.name}",
+            root=root,
+            fps=fps,
+            features=features,
+            robot_type=ROBOT_TYPE,
+            use_videos=False,
+            video_backend="pyav",
         )
         try:
             yield ds
@@ -120,6 +126,18 @@ def lerobot_writer(root: Path, features: dict, fps: int) -> Iterator:
             raise
     finally:
         dataset_writer.compute_episode_stats = original
+
+
+def card_front_matter(tags: list[str], *, dataset: bool, license: str = "apache-2.0", license_name: str = "") -> str:
+    """The YAML front matter of a dataset card (Hugging Face's card metadata, as LeRobot writes it): license
+    (``other`` with a ``license_name`` for data under its own terms), tags, task category and, for a LeRobot dataset
+    directory (``dataset``), its parquet files as the default config."""
+    lines = ["---", f"license: {license}", *([f"license_name: {license_name}"] if license_name else [])]
+    lines += ["task_categories:", "- robotics", "tags:"]
+    lines += [f"- {t}" for t in ["LeRobot", "dial_trl", *tags]]
+    if dataset:
+        lines += ["configs:", "- config_name: default", "  data_files: data/*/*.parquet"]
+    return "\n".join([*lines, "---", ""]) + "\n"
 
 
 class DatasetError(ValueError):
@@ -169,6 +187,20 @@ SCHEMA: dict[str, tuple[tuple[int, ...], str]] = {
     keys.ACTION: ((keys.FUTURE_STEPS, keys.WAYPOINT_DIM), "float32"),
     keys.INTENT: ((1,), "int64"),
 }
+#: Names of each dim of the schema features (LeRobot's feature ``names``; images: height, width, channels). The
+#: elements: state x, y, vx, vy, ax, ay; waypoints and rater trajectories x, y (dial_trl.keys).
+FEATURE_NAMES: dict[str, list[str]] = {
+    keys.STATE: ["past_step", "x_y_vx_vy_ax_ay"],
+    keys.INIT_SPEED: ["speed"],
+    keys.ROUTE: ["route"],
+    keys.ACTION: ["waypoint", "x_y"],
+    keys.INTENT: ["intent"],
+    keys.RATER_TRAJECTORIES: ["rater", "waypoint", "x_y"],
+    keys.RATER_SCORES: ["rater"],
+    keys.RATER_MASK: ["rater"],
+}
+#: LeRobot's ``robot_type`` of the frame datasets: the ego car (the benchmark's and WOD-E2E's alike).
+ROBOT_TYPE = "ego_car"
 RATER_SCHEMA: dict[str, tuple[tuple[int, ...], str]] = {
     keys.RATER_TRAJECTORIES: ((keys.NUM_RATERS, keys.FUTURE_STEPS, 2), "float32"),
     keys.RATER_SCORES: ((keys.NUM_RATERS,), "float32"),
@@ -186,7 +218,7 @@ def features(
 
     def spec(key: str) -> dict[str, Any]:
         shape, dtype = {**SCHEMA, **RATER_SCHEMA}[key]
-        return {"dtype": dtype, "shape": shape, "names": None}
+        return {"dtype": dtype, "shape": shape, "names": FEATURE_NAMES[key]}
 
     f = {k: spec(k) for k in (keys.STATE, keys.INIT_SPEED, keys.ROUTE)}
     for key, (h, w) in images.items():

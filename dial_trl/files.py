@@ -12,17 +12,41 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same directory and ``os.replace``: the path holds
-    the old contents or the new ones, never a part (a full disk leaves nothing behind)."""
+    """Write ``data`` to ``path`` through a temporary file in the same directory and :func:`durable_replace`: the
+    path holds the old contents or the new ones, never a part (a full disk leaves nothing behind), also after a
+    power loss."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        with tmp.open("wb") as f:
+            f.write(data)
+        durable_replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def durable_replace(tmp: Path, path: Path) -> None:
+    """``os.replace(tmp, path)`` after the temporary file's data reached the disk (``fsync``), then the directory's
+    entry too: without the first, a crash soon after can leave ``path`` renamed but empty on file systems that
+    order metadata before data (ext4 ``data=writeback``, XFS)."""
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    try:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:  # a directory that cannot be opened (some network file systems): the rename stands
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
 
 
 def protected_path(out: Path) -> str | None:

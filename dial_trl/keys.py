@@ -121,3 +121,31 @@ WAYPOINT_HZ = 4.0
 
 #: The observation keys the default model reads, besides image features.
 OBSERVATION_KEYS: tuple[str, ...] = (STATE, INIT_SPEED, ROUTE)
+
+#: Per-sample shapes of the frame keys (the table above, without the batch dims ``*``).
+FRAME_SHAPES: dict[str, tuple[int, ...]] = {
+    STATE: (PAST_STEPS, STATE_DIM),
+    INIT_SPEED: (1,),
+    ROUTE: (1,),
+    ACTION: (FUTURE_STEPS, WAYPOINT_DIM),
+    INTENT: (1,),
+}
+
+
+def check_frame_shapes(td: object, names: tuple[str, ...] | list[str], batch_dims: int) -> None:
+    """Refuse, naming the key, a frame entry of ``td`` whose per-sample shape is not :data:`FRAME_SHAPES`' (after
+    ``batch_dims`` batch dims). A LeRobot ``delta_timestamps`` batch stacks several frames per sample
+    (``action [B, T, 20, 2]``), where each of these frames already holds the whole past and future."""
+    for name in names:
+        want = FRAME_SHAPES.get(name)
+        value = td.get(name, None)
+        if want is None or value is None:
+            continue
+        got = tuple(value.shape[batch_dims:])
+        if got != want:
+            raise ValueError(
+                f"{name!r} is {tuple(value.shape)} for a batch of {tuple(value.shape[:batch_dims])}: each sample's "
+                f"{name} is {want} (dial_trl.keys). A LeRobotDataset loaded with delta_timestamps stacks frames, "
+                "but a frame here already holds the 16 past states and the 20-waypoint future: load it without "
+                "delta_timestamps"
+            )

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from dial_trl import keys
 from dial_trl.benchmark import bev, events, raters
-from dial_trl.data import features
+from dial_trl.data import card_front_matter, features
 
 
 def _features_table(labelled: bool) -> str:
@@ -75,9 +75,10 @@ Training intent histogram: {props["train_intent_histogram"]} (target: every inte
 Pool intent histogram: {props["pool_intent_histogram"]}.
 """
     body += _events_section(meta)
-    (root / "README.md").write_text(body)
+    tags = ["driving", "highway-env", "wod-e2e-shaped", "trajectory-prediction"]
+    (root / "README.md").write_text(card_front_matter(tags, dataset=False) + body)
     for sub in ("train", "rfs_pool"):
-        (root / sub / "README.md").write_text(body)
+        (root / sub / "README.md").write_text(card_front_matter(tags, dataset=True) + body)
 
 
 def _pct(x: float | None) -> str:

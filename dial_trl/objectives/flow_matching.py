@@ -123,6 +123,9 @@ class FlowMatchingLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = tensordict.reshape(-1)
         n = td.batch_size[0]
+        keys.check_frame_shapes(
+            td, [*self.policy.observation_keys, self.tensor_keys.action, self.tensor_keys.intent], 1
+        )
         obs = {k: td.get(k) for k in self.policy.observation_keys}
         actions = self.policy.normalizer.normalize_action(td.get(self.tensor_keys.action).float())
         labels = td.get(self.tensor_keys.intent).reshape(n).long()

@@ -23,13 +23,16 @@ class CheckpointError(RuntimeError):
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically (temporary file in the same directory, then ``os.replace``)."""
+    """Write ``payload`` to ``path`` atomically and durably (temporary file in the same directory, ``fsync``, then
+    ``os.replace``: :func:`dial_trl.files.durable_replace`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
+        from dial_trl.files import durable_replace
+
+        durable_replace(tmp, path)
     except Exception as err:
         from dial_trl.files import is_disk_full
 

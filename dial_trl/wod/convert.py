@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from dial_trl import keys
-from dial_trl.data import LAYOUT_VERSION, META_FILE, SEQUENCES_FILE, features, lerobot_writer
+from dial_trl.data import LAYOUT_VERSION, META_FILE, SEQUENCES_FILE, card_front_matter, features, lerobot_writer
 from dial_trl.intents import label_intents
 from dial_trl.rewards.rfs import pad_rater_trajectories
 from dial_trl.wod.proto import CAMERA_NAMES, E2EDFrame
@@ -383,7 +383,12 @@ def _merge_parts(parts: list[Path], root: Path, options: ConvertOptions) -> None
 
 
 def write_card(root: Path, options: ConvertOptions, stats: ConvertStats) -> None:
-    (root / "README.md").write_text(f"""# WOD-E2E {options.split} (converted by dial_trl)
+    tags = ["driving", "waymo", "wod-e2e", "trajectory-prediction"]
+    # converted data stays under the Waymo Open Dataset's own license terms
+    card = card_front_matter(tags, dataset=True, license="other", license_name="waymo-open-dataset-license")
+    (root / "README.md").write_text(
+        card
+        + f"""# WOD-E2E {options.split} (converted by dial_trl)
 
 Converted with `python tools/convert_wod_e2e.py` from WOD-E2E TFRecords into the embedded benchmark's schema
 (`dial_trl/keys.py`); see `dial_trl/wod/convert.py` for the field mapping. Options: `{json.dumps(asdict(options))}`.
@@ -399,7 +404,8 @@ Converted with `python tools/convert_wod_e2e.py` from WOD-E2E TFRecords into the
 
 Camera calibrations: `meta/{CAMERAS_FILE}`. Sequence ids and original frame names per episode:
 `meta/{SEQUENCES_FILE}`.
-""")
+"""
+    )
 
 
 def write_benchmark_meta(root: str | Path, train_dir: str = "train", pool_dir: str = "val") -> Path:

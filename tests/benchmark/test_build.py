@@ -141,13 +141,14 @@ def test_counterfactual_demonstrations_are_other_maneuvers_from_the_same_states(
     import hashlib
     from importlib.metadata import version
 
-    from dial_trl.benchmark.build import BENCHMARK_VERSION
+    from dial_trl.benchmark.build import BENCHMARK_VERSION, SIMULATOR_EQUIVALENT
 
     # the options leave every build without them hashing exactly as before they existed (counterfactuals, the
     # long tail's pool mix)
     plain = dataclasses.asdict(PRESETS["smoke"])
     del plain["counterfactuals"], plain["counterfactual_min_score"], plain["pool_scenario_weights"]
-    blob = json.dumps({"version": BENCHMARK_VERSION, "highway_env": version("highway-env"), **plain}, sort_keys=True)
+    simulator = SIMULATOR_EQUIVALENT.get(version("highway-env"), version("highway-env"))
+    blob = json.dumps({"version": BENCHMARK_VERSION, "highway_env": simulator, **plain}, sort_keys=True)
     assert PRESETS["smoke"].content_hash() == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert PRESETS["smoke-cf"].content_hash() != PRESETS["smoke"].content_hash()
 
@@ -215,3 +216,25 @@ def test_two_processes_building_the_same_directory_build_it_once(tmp_path):
     reused = [("already holds this build" in log) for log in logs]
     assert sorted(reused) == [False, True], logs  # one built it, the other waited and reused that build
     assert not list(tmp_path.glob(".bench.building-*"))
+
+
+def test_the_datasets_carry_lerobot_metadata_a_hub_user_expects(smoke_benchmark):
+    """robot_type, a name for every dim of every feature, and a card with YAML front matter (license, tags, and the
+    parquet files as the default config)."""
+    import json
+
+    import yaml
+
+    from dial_trl import keys
+
+    for split in ("train", "rfs_pool"):
+        info = json.loads((smoke_benchmark / split / "meta" / "info.json").read_text())
+        assert info["robot_type"] == "ego_car"
+        for name, spec in info["features"].items():
+            if name in (keys.STATE, keys.ACTION, keys.INTENT, keys.RATER_TRAJECTORIES, keys.BEV):
+                assert spec["names"] is not None and len(spec["names"]) == len(spec["shape"]), name
+        card = (smoke_benchmark / split / "README.md").read_text()
+        assert card.startswith("---\n")
+        front = yaml.safe_load(card.split("---\n")[1])
+        assert front["license"] == "apache-2.0" and {"LeRobot", "driving", "highway-env"} <= set(front["tags"])
+        assert front["configs"] == [{"config_name": "default", "data_files": "data/*/*.parquet"}]

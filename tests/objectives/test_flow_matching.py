@@ -226,3 +226,16 @@ def test_ambiguous_labels_are_those_near_a_rule_threshold():
     for bad in (-0.1, 1.0):
         with pytest.raises(ValueError, match="margin"):
             ambiguous_labels(trajs, v0, bad)
+
+
+def test_a_delta_timestamps_batch_is_refused_naming_the_key():
+    """A LeRobotDataset read with delta_timestamps={"action": [...]} stacks frames, action [B, T, 20, 2]: once a
+    matmul shape error deep in the flow head."""
+    td = frames(4)
+    td[keys.ACTION] = td[keys.ACTION].unsqueeze(1).expand(4, 3, 20, 2).clone()
+    with pytest.raises(ValueError, match=r"'action' is \(4, 3, 20, 2\).*load it without delta_timestamps"):
+        FlowMatchingLoss(tiny_policy())(td)
+    td = frames(4)
+    td[keys.STATE] = td[keys.STATE].unsqueeze(1).expand(4, 2, 16, 6).clone()
+    with pytest.raises(ValueError, match=r"'observation.state' is \(4, 2, 16, 6\)"):
+        FlowMatchingLoss(tiny_policy())(td)

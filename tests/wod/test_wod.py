@@ -134,6 +134,11 @@ def test_val_raters_are_padded_and_invalid_frames_counted(converted):
     assert torch.allclose(short[12:], short[11].expand(8, 2))
     card = (root / "val" / "README.md").read_text()
     assert "| frames dropped: no rated rater trajectory (val) | 6 |" in card
+    import yaml
+
+    front = yaml.safe_load(card.split("---\n")[1])  # the data keeps the Waymo Open Dataset's license terms
+    assert (front["license"], front["license_name"]) == ("other", "waymo-open-dataset-license")
+    assert json.loads((root / "val" / "meta" / "info.json").read_text())["robot_type"] == "ego_car"
 
 
 def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_recipe):
