@@ -46,7 +46,7 @@ from dial_trl.runtime.checkpoint import rng_state, set_rng_state
 from dial_trl.runtime.config import config_dict, parse_config
 from dial_trl.runtime.datasets import grpo_benchmark
 from dial_trl.runtime.distributed import init_distributed, shutdown
-from dial_trl.runtime.policy_io import load_policy_state, policy_from_checkpoint
+from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
 from dial_trl.runtime.sharding import accumulate_minibatch, minibatch_loss
@@ -279,6 +279,7 @@ def main(argv: list[str] | None = None) -> Path:
         f"held-out RFS {best['rfs/held_out']:.3f}, full {best.get('rfs/full', float('nan')):.3f}"
     )
     print(f"[grpo] run directory {run.run_dir.resolve()}; final checkpoint: {run.last_path.resolve()}")
+    print(f"[grpo] selected policy for from_pretrained: {export_pretrained(best_path).resolve()}")
     return best_path
 
 

@@ -36,7 +36,7 @@ from dial_trl.runtime.checkpoint import rng_state, set_rng_state
 from dial_trl.runtime.config import config_dict, parse_config
 from dial_trl.runtime.datasets import ensure_benchmark
 from dial_trl.runtime.distributed import init_distributed, shutdown
-from dial_trl.runtime.policy_io import load_policy_state, make_policy
+from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, make_policy
 from dial_trl.runtime.run_loop import TrainingRun
 from dial_trl.runtime.schedule import warmup_cosine
 from dial_trl.runtime.sharding import global_slice
@@ -219,6 +219,7 @@ def main(argv: list[str] | None = None) -> Path:
     print(f"[sft] final metrics: {last_eval}")
     print(f"[sft] run directory {run.run_dir.resolve()}; W&B offline files under {run.run_dir.resolve() / 'wandb'}")
     print(f"[sft] final checkpoint: {run.last_path.resolve()}")
+    print(f"[sft] policy for from_pretrained: {export_pretrained(run.last_path).resolve()}")
     return run.last_path
 
 

@@ -5,23 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from dial_trl.policy.encoders import ImageEncoderSpec
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
+from dial_trl.policy.pretrained import FlowPolicyConfig, save_pretrained
 from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
 
 
 def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPolicy:
-    return FlowPolicy(
-        normalizer,
-        image_keys=tuple(model_config["image_keys"]),
-        dim=model_config["dim"],
-        encoder_depth=model_config["encoder_depth"],
-        head_depth=model_config["head_depth"],
-        heads=model_config["heads"],
-        conditioning=model_config.get("conditioning", "additive"),  # checkpoints from before the option: additive
-        image_encoder=ImageEncoderSpec.from_dict(model_config.get("image_encoder")),  # before it: the small CNN
-    )
+    return FlowPolicyConfig.from_model_config(model_config).build(normalizer)
 
 
 def policy_from_checkpoint(path: str | Path, kind: str | None = None) -> tuple[FlowPolicy, dict[str, Any]]:
@@ -53,3 +44,18 @@ def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | P
             f"(--model.dim/encoder_depth/head_depth/heads and --data.image_keys must match it): "
             f"{first}"
         ) from err
+
+
+#: Where a run's exported policy goes, beside its resume checkpoints (LeRobot's ``pretrained_model/``).
+PRETRAINED_DIR = "pretrained_model"
+
+
+def export_pretrained(checkpoint: str | Path) -> Path:
+    """Write the policy of a recipe checkpoint as ``<its directory>/pretrained_model/`` (``config.json`` and
+    ``model.safetensors``, :mod:`dial_trl.policy.pretrained`), readable with
+    ``dial_trl.policy.pretrained.from_pretrained``; returns the directory."""
+    policy, payload = policy_from_checkpoint(checkpoint)
+    config = FlowPolicyConfig.from_model_config(
+        payload["model_config"], unconditional=bool(payload.get("unconditional"))
+    )
+    return save_pretrained(policy, Path(checkpoint).parent / PRETRAINED_DIR, config)

@@ -132,6 +132,27 @@ def test_resume_is_exact(tmp_path, sft_checkpoint, load_recipe):
     assert la == lb and len(la) == 4
 
 
+def test_both_recipes_export_their_policy_for_from_pretrained(tmp_path, sft_checkpoint, load_recipe):
+    """SFT exports its final policy, GRPO its selected one, as <run>/checkpoints/pretrained_model/ (LeRobot's
+    layout: config.json + model.safetensors); each loads back equal to the checkpoint's weights."""
+    from dial_trl.policy.pretrained import from_pretrained
+
+    def same(directory, checkpoint):
+        policy, config = from_pretrained(directory)
+        want = load_checkpoint(checkpoint)["model"]
+        got = policy.state_dict()
+        return config.dim == 32 and want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+
+    assert same(sft_checkpoint.parent / "pretrained_model", sft_checkpoint)
+    grpo = load_recipe("grpo_multi_intent")
+    run = tmp_path / "grpo"
+    old = signal.getsignal(signal.SIGINT)
+    argv = ["--preset", "smoke", "--init.sft_checkpoint", str(sft_checkpoint), "--run.wandb", "false"]
+    best = grpo.main([*argv, "--optim.iterations", "2", "--eval.every", "1", "--run.dir", str(run)])
+    signal.signal(signal.SIGINT, old)
+    assert best.name == "best.pt" and same(run / "checkpoints" / "pretrained_model", best)
+
+
 def test_none_strategy_conditions_every_sample_on_null():
     from dial_trl.collectors.multi_intent import intent_layout
     from dial_trl.intents import NULL_INTENT
