@@ -8,7 +8,6 @@ import torch
 
 from dial_trl import keys
 from dial_trl.policy.pretrained import FlowPolicyConfig, from_pretrained, save_pretrained
-from dial_trl.runtime.checkpoint import load_checkpoint
 from dial_trl.runtime.policy_io import make_policy
 
 MODEL = {"dim": 32, "encoder_depth": 1, "head_depth": 1, "heads": 2, "image_keys": [keys.BEV]}
