@@ -154,6 +154,10 @@ def main(argv: list[str] | None = None) -> Path:
         )
 
     while step < optim.steps:
+        # The batch is drawn here, not by a torch sampler: RandomSampler draws its indices 32 at a time from the
+        # generator (another sequence than one randint per batch, so every committed run's batches would change),
+        # and under torchrun every rank draws the *global* batch and keeps its slice (runtime/distributed.py),
+        # which DistributedSampler's sharding does not give. WeightedRandomSampler is this multinomial draw.
         if weights is None:
             idx = torch.randint(0, train.batch_size[0], (optim.batch_size,), generator=batches)
         else:

@@ -154,6 +154,10 @@ class SceneBanditEnv(EnvBase):
         )
 
     def _draw(self) -> torch.Tensor:
+        # Epochs of randperm drawn by hand rather than torch's RandomSampler: the draw is of the *global* batch on
+        # every rank (each keeps its slice, module doc) and its state is two numbers and a generator, which a GRPO
+        # checkpoint holds; a DistributedSampler shards the scenes instead, so a run's batches would depend on its
+        # world size.
         idx = []
         while len(idx) < self.num_scenes:
             if self._cursor >= self._order.numel():

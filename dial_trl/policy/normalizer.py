@@ -3,6 +3,12 @@
 Actions (and the flow chain) live in normalised space a_n = (a − μ)/σ per waypoint coordinate, as in pi0 /
 lerobot. A near-constant dimension (σ below :data:`MIN_STD`, e.g. the t = 0 past state, which is exactly the
 origin) keeps σ = 1, so it is centred but never blown up by a tiny divisor.
+
+Why not TorchRL's ``ObservationNorm`` or LeRobot's normalisation processors: the statistics belong to the policy
+(buffers in its state dict, so a checkpoint or a ``pretrained_model/`` carries them and the flow chain's log-probs
+are in their space), they cover the action as well as the observation, and the guarded σ above has no counterpart
+there; ``ObservationNorm`` is an env transform of observations, LeRobot's processors are part of its own policy
+pipeline.
 """
 
 from __future__ import annotations

@@ -4,6 +4,10 @@ A payload is a plain dict of tensors, numbers, strings, lists and dicts (no pick
 ``torch.load(..., weights_only=True)`` reads it. :func:`rng_state` captures every generator a run uses (torch CPU,
 Python ``random``, NumPy's legacy global state as plain lists, and any named ``torch.Generator``), so a resumed
 run continues exactly where the interrupted one stopped.
+
+Why ``.pt`` and not safetensors for these: a resume needs the optimizer's and schedulers' state dicts and the random
+generators, nested structures of numbers, lists and tensors that safetensors (a flat map of tensors) cannot hold; a
+finished run's policy is exported in safetensors as well (:mod:`dial_trl.policy.pretrained`).
 """
 
 from __future__ import annotations

@@ -53,6 +53,11 @@ class MetricLogger:
     ``resumed_at`` (the rows the run kept), and W&B's history is never behind ``metrics.jsonl`` at a resume point.
     Rows that reached W&B twice carry the same values (resumes are bit-exact); W&B keeps the first. :meth:`close`
     writes a final summary.
+
+    Why no trackio backend (LeRobot 0.7's wandb-compatible local logger) yet: trackio keeps every run in one SQLite
+    database under the Hugging Face cache, whose directory it fixes from ``HF_HOME`` when it is imported, so a run
+    directory would no longer hold its own history (and setting the variable for it is the process-wide side effect
+    this logger avoids); it is also not in the lowest admitted stack. ``metrics.jsonl`` is the run's own record.
     """
 
     def __init__(

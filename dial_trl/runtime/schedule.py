@@ -2,7 +2,11 @@
 
 LeRobot's schedulers (``lerobot.optim.schedulers``) are built from its own training configs and saved beside a
 checkpoint directory; the recipes need one multiplier function of the step for ``torch.optim.lr_scheduler.LambdaLR``,
-whose state is then part of the one checkpoint file."""
+whose state is then part of the one checkpoint file. Why not torch's ``SequentialLR(LinearLR, CosineAnnealingLR)``: it
+reaches the same schedule through the schedulers' chainable form, each step's rate computed from the previous one,
+which drifts from the closed form in the last digits over thousands of steps and makes the rate depend on the
+history of ``step()`` calls; one closed-form multiplier under ``LambdaLR`` is exact at every step and resumes from
+one counter."""
 
 from __future__ import annotations
 
