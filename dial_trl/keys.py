@@ -134,7 +134,7 @@ FRAME_SHAPES: dict[str, tuple[int, ...]] = {
 
 def check_frame_shapes(td: object, names: tuple[str, ...] | list[str], batch_dims: int) -> None:
     """Refuse, naming the key, a frame entry of ``td`` whose per-sample shape is not :data:`FRAME_SHAPES`' (after
-    ``batch_dims`` batch dims). A LeRobot ``delta_timestamps`` batch stacks several frames per sample
+    ``batch_dims`` batch dims; a ``(1,)`` entry may also be a plain scalar per sample). A LeRobot ``delta_timestamps`` batch stacks several frames per sample
     (``action [B, T, 20, 2]``), where each of these frames already holds the whole past and future."""
     for name in names:
         want = FRAME_SHAPES.get(name)
@@ -142,7 +142,7 @@ def check_frame_shapes(td: object, names: tuple[str, ...] | list[str], batch_dim
         if want is None or value is None:
             continue
         got = tuple(value.shape[batch_dims:])
-        if got != want:
+        if got != want and not (want == (1,) and got == ()):  # a scalar per sample may leave out its trailing 1
             raise ValueError(
                 f"{name!r} is {tuple(value.shape)} for a batch of {tuple(value.shape[:batch_dims])}: each sample's "
                 f"{name} is {want} (dial_trl.keys). A LeRobotDataset loaded with delta_timestamps stacks frames, "
