@@ -133,9 +133,10 @@ FRAME_SHAPES: dict[str, tuple[int, ...]] = {
 
 
 def check_frame_shapes(td: object, names: tuple[str, ...] | list[str], batch_dims: int) -> None:
-    """Refuse, naming the key, a frame entry of ``td`` whose per-sample shape is not :data:`FRAME_SHAPES`' (after
-    ``batch_dims`` batch dims; a ``(1,)`` entry may also be a plain scalar per sample). A LeRobot ``delta_timestamps`` batch stacks several frames per sample
-    (``action [B, T, 20, 2]``), where each of these frames already holds the whole past and future."""
+    """Refuse, naming the key, a frame entry of ``td`` whose per-sample shape is not :data:`FRAME_SHAPES`'
+    (after ``batch_dims`` batch dims; a ``(1,)`` entry may also be a plain scalar per sample). A LeRobot
+    ``delta_timestamps`` batch stacks several frames per sample (``action [B, T, 20, 2]``), where each of these
+    frames already holds the whole past and future."""
     for name in names:
         want = FRAME_SHAPES.get(name)
         value = td.get(name, None)
