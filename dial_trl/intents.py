@@ -211,3 +211,44 @@ def logged_and_top_rater_intents(
     v = init_speed.reshape(-1)
     top = rater_trajectories[torch.arange(rater_trajectories.shape[0]), rater_scores.argmax(-1)]
     return label_intents(action, v), label_intents(top, v)
+
+
+#: P1's thresholds: another maneuver at least 2 m away at 5 s that raters score at least 2 points higher.
+MIN_DISTANCE_M = 2.0
+MIN_MARGIN = 2.0
+
+
+def another_maneuver_preferred(
+    rater_trajectories: torch.Tensor,
+    rater_scores: torch.Tensor,
+    logged: torch.Tensor,
+    logged_score: torch.Tensor,
+    logged_intent: torch.Tensor,
+    *,
+    init_speed: torch.Tensor,
+    min_distance_m: float = MIN_DISTANCE_M,
+    min_margin: float = MIN_MARGIN,
+) -> torch.Tensor:
+    """DIAL's premise P1 per frame → bool [N]: a rater of another maneuver than the logged one scores clearly
+    higher than every reference of the logged maneuver — the logged trajectory itself (its standard RFS) and every
+    rater with the logged intent — and ends at least ``min_distance_m`` from each at 5 s
+    (:mod:`dial_trl.evaluation.premise` has the whole premise).
+
+    Args: ``rater_trajectories`` [N, R, 20, 2] (ego frame), ``rater_scores`` [N, R] (−1: no rater), ``logged``
+    [N, 20, 2], ``logged_score`` [N] (its standard RFS), ``logged_intent`` [N], ``init_speed`` [N] or [N, 1].
+    """
+    n, r = rater_scores.shape
+    v0 = init_speed.reshape(n).float()
+    intents = rater_intents(rater_trajectories.float(), v0)  # [N, R]
+    logged_intent = logged_intent.reshape(n)
+    real = rater_scores >= 0
+    end = rater_trajectories[..., -1, :].float()  # [N, R, 2]
+    # references of the logged maneuver: the logged trajectory plus the raters that share its intent
+    ref_end = torch.cat([logged[:, None, -1, :].float(), end], 1)  # [N, 1 + R, 2]
+    ref_score = torch.cat([logged_score.reshape(n, 1).float(), rater_scores.float()], 1)
+    is_ref = torch.cat([torch.ones(n, 1, dtype=torch.bool), real & (intents == logged_intent[:, None])], 1)
+    other = real & (intents != logged_intent[:, None])  # [N, R] candidates j
+    dist = torch.linalg.vector_norm(end[:, :, None, :] - ref_end[:, None, :, :], dim=-1)  # [N, R, 1 + R]
+    beats = (dist >= min_distance_m) & (rater_scores.float()[:, :, None] >= ref_score[:, None, :] + min_margin)
+    beats_all = (beats | ~is_ref[:, None, :]).all(-1)  # [N, R]
+    return (other & beats_all).any(-1)

@@ -40,6 +40,7 @@ from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.objectives.grpo_update import NonFiniteUpdate, grpo_update, scene_group_buffer
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.rewards.rfs import make_reward_fn
 from dial_trl.runtime.checkpoint import rng_state, set_rng_state
@@ -49,7 +50,6 @@ from dial_trl.runtime.distributed import init_distributed, shutdown
 from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
-from dial_trl.runtime.sharding import accumulate_minibatch, minibatch_loss
 from dial_trl.splits import rl_split
 
 # The recipes run from a checkout (not installed with dial_trl): its root makes `recipes.<name>` importable.
@@ -138,6 +138,19 @@ def main(argv: list[str] | None = None) -> Path:
     optimizer = torch.optim.Adam(
         policy.parameters(), lr=optim.lr, betas=optim.betas, eps=optim.eps, weight_decay=optim.weight_decay
     )
+    # Whole scene groups per element; minibatches drawn over the global batch from the collector's generator (its
+    # state is checkpointed with the collector's), the same on every rank (dial_trl/objectives/grpo_update.py).
+    buffer = scene_group_buffer(
+        env.batch_size[0],
+        collector.generator,
+        num_minibatches=optim.minibatches,
+        rank=dist.rank,
+        world_size=dist.world_size,
+        group_size=cfg.groups.group_size,
+        reward_key=loss_fn.tensor_keys.reward,
+        advantage_eps=loss_fn.advantage_eps,
+        device=dist.device,
+    )
     it, best = 0, {"rfs/held_out": -1.0, "iteration": -1}
     if payload is not None:
         with run.validating():
@@ -210,34 +223,24 @@ def main(argv: list[str] | None = None) -> Path:
         batch.set(keys.REWARD, batch.get(("next", keys.REWARD)).squeeze(-1))
         stats = []
         with timeit("update"):
+            buffer.empty()
+            buffer.extend(batch)  # whole scene groups, DIAL eq. (3) advantages written with them
             for _ in range(optim.update_epochs):
-                # Minibatches are whole scene groups drawn over the *global* batch (every rank draws the same
-                # permutation), so under torchrun each rank weights its share and one all-reduce gives the
-                # one-process gradient. A TorchRL ReplayBuffer with GroupAdvantage (docs/api.md) samples samples,
-                # not groups, per process: right for one process, not for group-atomic sharded minibatches.
-                groups = cfg.groups.scenes_per_batch
-                for mb in torch.randperm(groups, generator=collector.generator).chunk(optim.minibatches):
-                    optimizer.zero_grad(set_to_none=True)
-                    if optim.microbatch:  # backward in chunks of samples (dial_trl/runtime/sharding.py)
-                        out, loss = accumulate_minibatch(loss_fn, batch, mb, dist, optim.microbatch), None
-                    else:
-                        out, loss = minibatch_loss(loss_fn, batch, mb, dist)
-                    if not torch.isfinite(out["loss_objective"] + out["loss_kl_to_ref"]):
-                        detail = f" ({out['loss_objective'].item()} + {out['loss_kl_to_ref'].item()})"
-                        run.nan_stop("non-finite loss", it + 1, detail)
-                    # A minibatch of only zero-spread groups carries no signal (DAPO-style filtering, not in DIAL):
-                    # no step, so neither its zero gradient nor Adam's momentum moves the weights.
-                    skip = float(out["zero_spread_fraction"]) >= 1.0
-                    if loss is not None and not skip:
-                        loss.backward()
-                    dist.sum_gradients(policy.parameters())
-                    grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), optim.grad_clip)
-                    run.check_finite(it + 1, **{"gradient norm": grad_norm})
-                    if not skip:
-                        optimizer.step()
-                    stats.append(
-                        {**{k: float(v) for k, v in out.items()}, "grad_norm": float(grad_norm), "skipped": float(skip)}
-                    )
+                for minibatch in buffer:  # [m, K]: this rank's groups of one minibatch of the global batch
+                    try:
+                        stats.append(
+                            grpo_update(
+                                loss_fn,
+                                optimizer,
+                                minibatch,
+                                buffer.sampler.share,
+                                microbatch=optim.microbatch,
+                                grad_clip=optim.grad_clip,
+                                ranks=dist,
+                            )
+                        )
+                    except NonFiniteUpdate as err:
+                        run.nan_stop(f"non-finite {err.what}", it + 1, err.detail)
         it += 1
         run.bar.update(1)
         mean = {k: sum(d[k] for d in stats) / len(stats) for k in stats[0]}

@@ -70,3 +70,20 @@ def test_the_layering_check_sees_imports_inside_functions_and_ignores_type_only_
     assert imported_modules(src) == {"dial_trl", "dial_trl.keys", "dial_trl.reproduce", "dial_trl.reproduce.report"}
     assert wing("dial_trl.reproduce.report") == "reproduce" and wing("dial_trl.policy.model") == "library"
     assert wing("dial_trl.runtime") == "runtime"
+
+
+#: Inside the library, imports that would point the wrong way (outside ``if TYPE_CHECKING:``): the runtime never
+#: imports the objectives (the algorithm lives in the library; ``dial_trl.objectives.grpo_update`` is the GRPO
+#: update), and the benchmark builder never imports the evaluation (what it measures of its data lives with the
+#: data's concepts, e.g. P1 in ``dial_trl.intents``).
+FORBIDDEN = {"dial_trl.runtime": "dial_trl.objectives", "dial_trl.benchmark": "dial_trl.evaluation"}
+
+
+def test_the_runtime_knows_no_algorithm_and_the_benchmark_no_evaluation():
+    bad = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        here = module_name(path)
+        for source, target in FORBIDDEN.items():
+            if here == source or here.startswith(source + "."):
+                bad += [f"{here} imports {m}" for m in sorted(imported_modules(path)) if m.startswith(target)]
+    assert bad == []

@@ -22,7 +22,7 @@ def test_the_readme_composition_example_is_short_and_runs():
     assert len(code.strip().splitlines()) <= 25
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
-    batch, out, actor = scope["batch"], scope["out"], scope["actor"]
+    batch, stats, actor = scope["batch"], scope["stats"], scope["actor"]
     assert batch.batch_size == torch.Size([2, 16])
     # every scene's group holds the eight intents twice each (C = 8, S = 2)
     intents = batch["intent"].reshape(2, 16)
@@ -30,7 +30,8 @@ def test_the_readme_composition_example_is_short_and_runs():
         assert torch.bincount(intents[g], minlength=8).tolist() == [2] * 8
     # the rewards differ within a scene, so the clipped objective moved the weights
     assert float(batch["next", "reward"].reshape(2, 16).std(-1).min()) > 0
-    assert float(out["zero_spread_fraction"]) == 0.0
+    assert stats["zero_spread_fraction"] == 0.0 and stats["skipped"] == 0.0
+    assert scope["collector"]._batches == 3  # total_frames = 3 batches of G x K
     current = TensorDict.from_module(actor).data
     start = scope["loss_fn"].reference_params.data  # the weights the loss froze when it was built
     moved = [k for k in current.keys(True, True) if not torch.equal(current[k], start[k])]

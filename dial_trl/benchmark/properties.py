@@ -23,8 +23,7 @@ import torch
 
 from dial_trl import keys
 from dial_trl.data import load_frames
-from dial_trl.evaluation.premise import another_maneuver_preferred
-from dial_trl.intents import intent_histogram, rater_intents
+from dial_trl.intents import another_maneuver_preferred, intent_histogram, rater_intents
 from dial_trl.rewards.rfs import rater_feedback_score, summarize_rfs
 from dial_trl.splits import held_out_count, split_sequences
 

@@ -18,44 +18,9 @@ from __future__ import annotations
 
 import torch
 
-from dial_trl.intents import rater_intents
-
-#: P1's thresholds: another maneuver at least 2 m away at 5 s that raters score at least 2 points higher.
-MIN_DISTANCE_M = 2.0
-MIN_MARGIN = 2.0
-
-
-def another_maneuver_preferred(
-    rater_trajectories: torch.Tensor,
-    rater_scores: torch.Tensor,
-    logged: torch.Tensor,
-    logged_score: torch.Tensor,
-    logged_intent: torch.Tensor,
-    *,
-    init_speed: torch.Tensor,
-    min_distance_m: float = MIN_DISTANCE_M,
-    min_margin: float = MIN_MARGIN,
-) -> torch.Tensor:
-    """P1 per frame (module doc) → bool [N].
-
-    Args: ``rater_trajectories`` [N, R, 20, 2] (ego frame), ``rater_scores`` [N, R] (−1: no rater), ``logged``
-    [N, 20, 2], ``logged_score`` [N] (its standard RFS), ``logged_intent`` [N], ``init_speed`` [N] or [N, 1].
-    """
-    n, r = rater_scores.shape
-    v0 = init_speed.reshape(n).float()
-    intents = rater_intents(rater_trajectories.float(), v0)  # [N, R]
-    logged_intent = logged_intent.reshape(n)
-    real = rater_scores >= 0
-    end = rater_trajectories[..., -1, :].float()  # [N, R, 2]
-    # references of the logged maneuver: the logged trajectory plus the raters that share its intent
-    ref_end = torch.cat([logged[:, None, -1, :].float(), end], 1)  # [N, 1 + R, 2]
-    ref_score = torch.cat([logged_score.reshape(n, 1).float(), rater_scores.float()], 1)
-    is_ref = torch.cat([torch.ones(n, 1, dtype=torch.bool), real & (intents == logged_intent[:, None])], 1)
-    other = real & (intents != logged_intent[:, None])  # [N, R] candidates j
-    dist = torch.linalg.vector_norm(end[:, :, None, :] - ref_end[:, None, :, :], dim=-1)  # [N, R, 1 + R]
-    beats = (dist >= min_distance_m) & (rater_scores.float()[:, :, None] >= ref_score[:, None, :] + min_margin)
-    beats_all = (beats | ~is_ref[:, None, :]).all(-1)  # [N, R]
-    return (other & beats_all).any(-1)
+# P1 is a property of the data (the raters against the logged maneuver), which the benchmark builder measures too:
+# it lives with the intents; named here as well, where the premise's other parts are.
+from dial_trl.intents import MIN_DISTANCE_M, MIN_MARGIN, another_maneuver_preferred  # noqa: F401
 
 
 def within_group_spread(scores: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""TorchRL losses: stage-1 flow matching with CFG dropout, stage-2 multi-intent GRPO."""
+"""TorchRL losses: stage-1 flow matching with CFG dropout, stage-2 multi-intent GRPO and its update step."""
 
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, FlowMatchingLoss
 from dial_trl.objectives.grpo import (
@@ -9,6 +9,7 @@ from dial_trl.objectives.grpo import (
     group_advantages,
     grouped_advantages,
 )
+from dial_trl.objectives.grpo_update import NonFiniteUpdate, SceneGroupSampler, grpo_update, scene_group_buffer
 
 __all__ = [
     "CLIP_EPSILON",
@@ -17,6 +18,10 @@ __all__ = [
     "FlowMatchingLoss",
     "GroupAdvantage",
     "MultiIntentGRPOLoss",
+    "NonFiniteUpdate",
+    "SceneGroupSampler",
     "group_advantages",
     "grouped_advantages",
+    "grpo_update",
+    "scene_group_buffer",
 ]

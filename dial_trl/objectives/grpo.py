@@ -58,6 +58,8 @@ from dial_trl import keys
 
 CLIP_EPSILON = 0.2  # DIAL §3.4 / §4.1
 KL_COEF = 0.002  # DIAL §3.4 / §4.1 (β)
+#: |Δ| of the k3 term is clamped to this before exp(Δ), so a drifting path log-prob cannot overflow (not in DIAL).
+KL_DELTA_CLAMP = 20.0
 ADVANTAGE_EPS = 1e-6
 #: What :class:`MultiIntentGRPOLoss` writes (TorchRL's ``GRPOLoss`` names where they mean the same).
 OUT_KEYS = (
@@ -227,6 +229,9 @@ class GroupAdvantage(Transform):
     together: ``group_size`` (K) is the size every group must have; None takes it from the first grouped batch
     written, and a flat batch regrouped by ``group_id`` needs it known (given, or learned from an earlier grouped
     batch). A group split over two ``extend`` calls, or a single sample written alone, is a :class:`ValueError`.
+
+    ``keep_groups=True`` stores each scene group as one element (``[G, K]`` batches stay ``[G, K]``), for a storage
+    of whole groups whose minibatches keep the actor's shared prefix (:mod:`dial_trl.objectives.grpo_update`).
     """
 
     def __init__(
@@ -238,8 +243,10 @@ class GroupAdvantage(Transform):
         group_key: NestedKey = keys.GROUP_ID,
         eps: float = ADVANTAGE_EPS,
         group_size: int | None = None,
+        keep_groups: bool = False,
     ):
         super().__init__(in_keys=[reward_key], out_keys=[advantage_key])
+        self.keep_groups = keep_groups
         if group_size is not None and group_size < 2:
             raise ValueError(f"group_size must be at least 2 samples, got {group_size}")
         self.reward_key, self.advantage_key = reward_key, advantage_key
@@ -274,6 +281,10 @@ class GroupAdvantage(Transform):
         adv, zero = grouped_advantages(td, self.reward_key, self.group_dim, self.group_key, self.eps, group_size=size)
         td.set(self.advantage_key, adv.detach().unsqueeze(-1))
         td.set(keys.ZERO_SPREAD, sample_zero_spread(td, zero, self.group_dim, self.group_key))
+        if self.keep_groups:
+            if td.batch_dims != 2:
+                raise ValueError(f"keep_groups stores [G, K] batches as G groups; got {tuple(td.batch_size)}")
+            return td
         return td.reshape(-1)  # stored as samples: minibatches then mix groups freely
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -334,7 +345,7 @@ class MultiIntentGRPOLoss(LossModule):
         clip_epsilon: float | tuple[float, float] = CLIP_EPSILON,
         kl_to_ref_coeff: float = KL_COEF,
         advantage_eps: float = ADVANTAGE_EPS,
-        kl_delta_clamp: float = 20.0,
+        kl_delta_clamp: float = KL_DELTA_CLAMP,
         group_dim: int = -1,
         group_size: int | None = None,
         kl_coef: float | None = None,
