@@ -14,6 +14,11 @@ import torch
 
 NOISE_TIME = 1.0
 DATA_TIME = 0.0
+#: Denoising steps N of a decode or a rollout (DIAL §4.1 and the flow-sampling convention: 10 Euler steps).
+NUM_STEPS = 10
+#: pi0's training-time distribution t = Beta(α, β)·(1 − t_min) + t_min: α = 1.5, β = 1 favour the noisy end, t_min
+#: keeps the velocity target finite.
+TIME_ALPHA, TIME_BETA, TIME_MIN = 1.5, 1.0, 0.001
 
 
 def interpolate(actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -47,9 +52,9 @@ def time_grid(num_steps: int, dtype: torch.dtype = torch.float32, device: torch.
 def sample_training_time(
     batch_shape: torch.Size | tuple[int, ...],
     *,
-    alpha: float = 1.5,
-    beta: float = 1.0,
-    t_min: float = 0.001,
+    alpha: float = TIME_ALPHA,
+    beta: float = TIME_BETA,
+    t_min: float = TIME_MIN,
     generator: torch.Generator | None = None,
     device: torch.device | None = None,
 ) -> torch.Tensor:

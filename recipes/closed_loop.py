@@ -24,6 +24,7 @@ import dataclasses
 from pathlib import Path
 
 from dial_trl import keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import INTENT_NAMES
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.closed_loop import POLICY_KINDS, PolicySpec, closed_loop_episodes
@@ -44,7 +45,7 @@ class ClosedLoopConfig:
     cfg_weight: float = option(
         DEPLOYMENT_WEIGHT, "deployment CFG weight (not in DIAL: it states none; ordinary SFT decodes with 1)", ge=0.0
     )
-    num_steps: int = option(10, "ODE steps of the deployment decode (DIAL §4.1: 10)", ge=1)
+    num_steps: int = option(NUM_STEPS, "ODE steps of the deployment decode (DIAL §4.1)", ge=1)
     episodes_per_scenario: int = option(17, "held-out episodes of each scenario (6 × 17 = 102 by default)", ge=1)
     scenarios: tuple[str, ...] = option((), "scenarios to drive (default: all six)")
     videos_per_scenario: int = option(1, "episodes recorded as video, per scenario (the first ones)", ge=0)

@@ -9,7 +9,8 @@ import dataclasses
 from pathlib import Path
 
 from dial_trl.collectors.multi_intent import STRATEGIES, group_layout
-from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF
+from dial_trl.flow_time import NUM_STEPS
+from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, KL_DELTA_CLAMP
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import KERNELS, KERNELS_HELP
 from dial_trl.policy.samplers import noise_window
@@ -78,7 +79,7 @@ class SamplerConfig:
 
     kind: str = option("cps", "stochastic sampler for rollouts (DIAL §4.1: CPS)", choices=("cps", "sde"))
     noise_level: float = option(0.5, "CPS eta (DIAL §4.1: 0.5)", gt=0.0)
-    num_steps: int = option(10, "denoising steps", ge=1)
+    num_steps: int = option(NUM_STEPS, "denoising steps of a rollout (DIAL §4.1)", ge=1)
     cfg_weight: float = option(
         1.0,
         "CFG weight w of the rollouts: guided velocity v_null + w (v_c - v_null); the stored and replayed path "
@@ -132,7 +133,9 @@ class GRPOLossConfig:
         KL_COEF, "beta of the k3 path-KL to the SFT reference, TorchRL's GRPOLoss name (DIAL §4.1: 0.002)", ge=0.0
     )
     advantage_eps: float = option(ADVANTAGE_EPS, "added to the group's reward std before dividing (DIAL §3.4)", gt=0.0)
-    kl_delta_clamp: float = option(20.0, "clamp of log(pi_ref / pi) inside the k3 term (numerical guard)", gt=0.0)
+    kl_delta_clamp: float = option(
+        KL_DELTA_CLAMP, "clamp of log(pi_ref / pi) inside the k3 term (a numerical guard, not in DIAL)", gt=0.0
+    )
 
 
 @dataclasses.dataclass
@@ -167,7 +170,7 @@ class GRPOEvalConfig:
     cfg_weight: float = option(
         DEPLOYMENT_WEIGHT, "CFG weight of the deployment decode at evaluation (not in DIAL)", ge=0.0
     )
-    num_steps: int = option(10, "ODE denoising steps of the deployment decode", ge=1)
+    num_steps: int = option(NUM_STEPS, "ODE denoising steps of the deployment decode (DIAL §4.1)", ge=1)
     adherence_weights: tuple[float, ...] = option(
         (DEPLOYMENT_WEIGHT,),
         "CFG weights at which intent adherence is measured on the held-out frames at every evaluation (empty: "

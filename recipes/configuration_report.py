@@ -8,6 +8,7 @@ import re
 import shlex
 from pathlib import Path
 
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.reproduce.ceiling import K_GRID
 from dial_trl.runtime.config import option
 from recipes.configuration_grpo import GRPOConfig
@@ -70,7 +71,7 @@ class ReportConfig:
     samples_per_intent: tuple[int, ...] = option((), "S sweep at C = 8 (DIAL Figure 4); S = 2 is the main run")
     best_of_k_samples: int = option(64, "N samples per held-out scene for the best-of-K curves (K <= N)")
     gallery_frames: int = option(4, "held-out frames in the gallery")
-    num_steps: int = option(10, "ODE steps of every evaluation decode")
+    num_steps: int = option(NUM_STEPS, "ODE steps of every evaluation decode (DIAL §4.1)")
     closed_loop_episodes: int = option(
         4, "closed-loop episodes per scenario for every compared policy (0: no closed-loop section)", ge=0
     )

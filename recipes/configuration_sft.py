@@ -10,6 +10,7 @@ from typing import Any, ClassVar
 
 from dial_trl import keys
 from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS
+from dial_trl.flow_time import NUM_STEPS, TIME_ALPHA, TIME_BETA, TIME_MIN
 from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, DEFAULT_P_SCENE_DROP
 from dial_trl.policy.encoders import ENCODER_MODES, LORA_TARGETS, ImageEncoderSpec
 from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
@@ -146,9 +147,11 @@ class LossConfig:
         "joint training); false reads a detached prefix (not in DIAL; more adherence and RFS, "
         "reports/notes/2026-12-17-intents-that-steer.md)",
     )
-    time_alpha: float = option(1.5, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
-    time_beta: float = option(1.0, "pi0 time distribution Beta(alpha, beta)", gt=0.0)
-    time_min: float = option(0.001, "smallest sampled flow time (pi0: 0.001; keeps the target finite)", ge=0.0, le=1.0)
+    time_alpha: float = option(TIME_ALPHA, "pi0 time distribution Beta(alpha, beta) (dial_trl.flow_time)", gt=0.0)
+    time_beta: float = option(TIME_BETA, "pi0 time distribution Beta(alpha, beta) (dial_trl.flow_time)", gt=0.0)
+    time_min: float = option(
+        TIME_MIN, "smallest sampled flow time, keeps the target finite (pi0; dial_trl.flow_time)", ge=0.0, le=1.0
+    )
 
 
 @dataclasses.dataclass
@@ -176,7 +179,7 @@ class EvalConfig:
     cfg_weight: float = option(
         DEPLOYMENT_WEIGHT, "CFG weight w of the deployment decode (not in DIAL: it states none)", ge=0.0
     )
-    num_steps: int = option(10, "ODE denoising steps (DIAL / flow-sampling spec: 10)", ge=1)
+    num_steps: int = option(NUM_STEPS, "ODE denoising steps of the evaluation decode (DIAL §4.1)", ge=1)
     adherence_weights: tuple[float, ...] = option(
         ADHERENCE_WEIGHTS,
         "CFG weights at which intent adherence is measured on the held-out frames (empty: off; intent models only)",

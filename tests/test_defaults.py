@@ -2,6 +2,7 @@
 the settings of the recipe's default preset. Someone composing the pieces gets what the recipes measured."""
 
 import inspect
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +13,8 @@ from dial_trl.policy import FlowPolicy, IntentFlowActor, deploy
 from dial_trl.rewards.rfs import make_reward_fn
 from dial_trl.runtime.config import parse_config
 from recipes import grpo_multi_intent, sft
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def defaults(fn) -> dict:
@@ -84,3 +87,82 @@ def test_deploy_defaults_are_the_recipes_evaluation_decode(sft_cfg, grpo_cfg):
     d = defaults(deploy)
     assert d["cfg_weight"] == sft_cfg.eval.cfg_weight == grpo_cfg.eval.cfg_weight
     assert d["num_steps"] == sft_cfg.eval.num_steps == grpo_cfg.eval.num_steps
+
+
+# --- one source per default: a named constant, never a restated number ------------------------------------------
+
+#: Parameters and options whose default has one named source (dial_trl.flow_time.NUM_STEPS, TIME_ALPHA/BETA/MIN;
+#: dial_trl.objectives.grpo.KL_COEF, CLIP_EPSILON, KL_DELTA_CLAMP; dial_trl.policy.guidance.DEPLOYMENT_WEIGHT).
+SOURCED = {
+    "num_steps",
+    "kl_to_ref_coeff",
+    "kl_coef",
+    "clip_epsilon",
+    "kl_delta_clamp",
+    "time_alpha",
+    "time_beta",
+    "time_min",
+    "t_min",
+}
+#: The deployment weight is a number only where it means the deployment decode; w = 1 (no guidance) is a value
+#: of its own, the RL rollouts' (DIAL §3.4).
+DEPLOYMENT = 1.5
+
+
+def _restated(path) -> list[str]:
+    import ast
+
+    tree = ast.parse(path.read_text())
+    found = []
+
+    def number(node):
+        return (
+            isinstance(node, ast.Constant) and isinstance(node.value, int | float) and not isinstance(node.value, bool)
+        )
+
+    def flag(name, node, where):
+        if number(node) and (name in SOURCED or (name == "cfg_weight" and node.value == DEPLOYMENT)):
+            found.append(f"{path.relative_to(ROOT)}:{node.lineno} {where} {name} = {node.value}")
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            args = node.args
+            positional = [*args.posonlyargs, *args.args]
+            for arg, default in zip(positional[len(positional) - len(args.defaults) :], args.defaults, strict=True):
+                flag(arg.arg, default, "default of")
+            for arg, default in zip(args.kwonlyargs, args.kw_defaults, strict=True):
+                if default is not None:
+                    flag(arg.arg, default, "default of")
+        elif isinstance(node, ast.Call):
+            for kw in node.keywords:
+                if kw.arg:
+                    flag(kw.arg, kw.value, "argument")
+            callee = ast.unparse(node.func)
+            if callee.endswith("add_argument") and node.args and isinstance(node.args[0], ast.Constant):
+                name = str(node.args[0].value).lstrip("-").replace("-", "_")
+                for kw in node.keywords:
+                    if kw.arg == "default":
+                        flag(name, kw.value, "--option")
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            value = node.value
+            if isinstance(value, ast.Call) and ast.unparse(value.func) == "option" and value.args:
+                flag(node.target.id, value.args[0], "config field")
+            elif value is not None:
+                flag(node.target.id, value, "field")
+    return found
+
+
+def test_no_library_recipe_or_tool_restates_a_default_that_has_a_named_source():
+    """``num_steps = 10`` once stood in 13 library signatures, 4 config fields and 2 tools; β, the clip, the time
+    distribution and the k3 clamp were literals in several places each."""
+    files = [p for d in ("dial_trl", "recipes", "tools") for p in sorted((ROOT / d).rglob("*.py"))]
+    restated = [line for p in files for line in _restated(p)]
+    assert restated == []
+
+
+def test_library_defaults_equal_the_recipes_where_both_have_one(grpo_cfg):
+    from dial_trl.policy import ode_decode
+    from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
+
+    assert defaults(ode_decode)["cfg_weight"] == DEPLOYMENT_WEIGHT == grpo_cfg.eval.cfg_weight
+    assert defaults(IntentFlowActor)["share_prefix"] is True  # every recipe's [G, K] batches share their scene

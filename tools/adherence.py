@@ -17,6 +17,8 @@ contradicting routing command overrides), with its per-intent fractions in the J
 
 from __future__ import annotations
 
+from dial_trl.flow_time import NUM_STEPS
+
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()
@@ -44,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", type=Path)
     p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
-    p.add_argument("--num-steps", type=int, default=10)
+    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
     p.add_argument(
         "--min-confidence",
         type=float,

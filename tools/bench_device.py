@@ -26,8 +26,9 @@ from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.envs.synthetic import synthetic_scenes
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
-from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.objectives.grpo import KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
@@ -87,9 +88,9 @@ def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float,
     policy = FlowPolicy(Normalizer.identity(), conditioning=RECIPE_CONDITIONING).to(device)
     policy.set_precision(precision).set_kernels(kernels)
     env = SceneBanditEnv(pool, scenes, 16, device=device)
-    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=10, share_prefix=True)
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=NUM_STEPS, share_prefix=True)
     collector = MultiIntentCollector(env, actor, "multi", samples_per_intent=2, seed=0)
-    loss_fn = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=0.002)
+    loss_fn = MultiIntentGRPOLoss(actor, kl_to_ref_coeff=KL_COEF)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-5)
 
     def iteration() -> None:

@@ -25,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.runtime.threads import set_wait_policy  # noqa: E402
 
 set_wait_policy()  # before torch loads, as recipes/report.py does: idle OpenMP threads sleep
@@ -49,7 +50,7 @@ def main() -> None:
     p.add_argument("--uncond-checkpoint", default="runs/sft/default-uncond/checkpoints/last.pt")
     p.add_argument("--n", type=int, default=16, help="proposals per scene (a multiple of 8)")
     p.add_argument("--frames", type=int, default=100, help="held-out frames evaluated (at most the split)")
-    p.add_argument("--num-steps", type=int, default=10, help="ODE steps of every decode")
+    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
     p.add_argument("--threads", type=int, default=2, help="torch threads of the one-process configuration")
     p.add_argument("--workers", type=int, default=2, help="worker processes (1 thread each)")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")

@@ -24,7 +24,7 @@ from dial_trl import flow_time, keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.envs.synthetic import synthetic_scenes
-from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.objectives.grpo import KL_COEF, MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
@@ -110,7 +110,7 @@ def plain_iteration(
         a = adv[mb]
         obj = -torch.minimum(ratio * a, ratio.clamp(0.8, 1.2) * a).mean()
         delta = ref - cur
-        loss = obj + 0.002 * (torch.exp(delta) - delta - 1).mean()
+        loss = obj + KL_COEF * (torch.exp(delta) - delta - 1).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -21,11 +21,13 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def main() -> None:
+    from dial_trl.flow_time import NUM_STEPS  # the default of --num-steps (DIAL §4.1)
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--intent", nargs="+", required=True, type=Path, help="intent SFT checkpoints, one per seed")
     p.add_argument("--ordinary", nargs="+", required=True, type=Path, help="ordinary SFT checkpoints, same seeds")
     p.add_argument("--n", type=int, default=128, help="proposals per scene and strategy (a multiple of 8)")
-    p.add_argument("--num-steps", type=int, default=10, help="ODE steps of every decode")
+    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
     p.add_argument("--cache", type=Path, default=Path("runs/eval-cache"), help="the report's evaluation cache")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--markdown", type=Path, default=None)

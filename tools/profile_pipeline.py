@@ -39,10 +39,12 @@ from dial_trl.data import load_benchmark
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import intent_adherence
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.objectives.flow_matching import FlowMatchingLoss
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.deployment import ode_decode
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import make_reward_fn
 from dial_trl.runtime.datasets import sft_dataset
@@ -118,7 +120,7 @@ def profile_sft(policy, train, repeats: int, top: int) -> list[dict]:
 
 def profile_grpo(policy, pool, held, repeats: int, top: int) -> list[dict]:
     env = SceneBanditEnv(pool[~held], 4, 16, make_reward_fn("main", True), image_keys=tuple(policy.image_keys))
-    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=10, share_prefix=True)
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=NUM_STEPS, share_prefix=True)
     loss_fn = MultiIntentGRPOLoss(actor)
     collector = MultiIntentCollector(
         env, actor, "multi", samples_per_intent=2, intent_predictor=actor.predict_intent, seed=0
@@ -171,7 +173,7 @@ def profile_eval(policy, pool, held, weights: tuple[float, ...], best_of_k: int)
     intents = torch.arange(8).repeat(best_of_k // 8 + 1)[:best_of_k].expand(hpool.batch_size[0], -1)
     phases.time(
         f"best-of-K sampling, held-out, N = {best_of_k} (CFG w = 1.5)",
-        lambda: ode_decode(policy, hpool, intents, cfg_weight=1.5, noise=noise),
+        lambda: ode_decode(policy, hpool, intents, cfg_weight=DEPLOYMENT_WEIGHT, noise=noise),
     )
     return print_phases("evaluations", phases, 1, "evaluation")
 

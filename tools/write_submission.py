@@ -22,6 +22,7 @@ def main() -> None:
     import torch
 
     from dial_trl.data import SEQUENCES_FILE, load_frames
+    from dial_trl.flow_time import NUM_STEPS  # the default of --num-steps (DIAL §4.1)
     from dial_trl.policy.deployment import deploy
     from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
     from dial_trl.runtime.policy_io import policy_from_checkpoint
@@ -49,7 +50,7 @@ def main() -> None:
         help="parameter count as the proto asks (e.g. 200K); default: counted from the checkpoint",
     )
     p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
-    p.add_argument("--num-steps", type=int, default=10)
+    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = p.parse_args()
     out = Path(args.out)

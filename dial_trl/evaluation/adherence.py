@@ -24,6 +24,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, implied_route, label_intents, rater_intents
 from dial_trl.policy.deployment import intent_logits, ode_decode
 from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
@@ -132,7 +133,7 @@ def intent_adherence(
     pool: TensorDict,
     *,
     cfg_weights: Sequence[float] = ADHERENCE_WEIGHTS,
-    num_steps: int = 10,
+    num_steps: int = NUM_STEPS,
     decode: Decoder | None = None,
     all_intents: bool = True,
     cfg_slope: float = 0.0,
@@ -189,7 +190,7 @@ def intent_adherence(
     return out
 
 
-def route_from_intent_decoder(policy: FlowPolicy, *, num_steps: int = 10) -> Decoder:
+def route_from_intent_decoder(policy: FlowPolicy, *, num_steps: int = NUM_STEPS) -> Decoder:
     """A :data:`Decoder` for :func:`intent_adherence` that decodes each request c with the routing command c implies
     (:func:`dial_trl.intents.implied_route`: GO_LEFT for turn left and U-turn, GO_RIGHT for turn right, the
     frame's own command otherwise; both CFG branches see it). A diagnostic, not the deployment decode: the gap to

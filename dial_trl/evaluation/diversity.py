@@ -15,6 +15,7 @@ from tensordict import TensorDict
 
 from dial_trl import keys
 from dial_trl.evaluation.best_of_k import expected_best_of_k
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import NULL_INTENT, NUM_INTENTS, logged_and_top_rater_intents
 from dial_trl.policy.deployment import intent_logits, ode_decode
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
@@ -40,7 +41,7 @@ def strategy_proposals(
     n: int,
     *,
     cfg_weight: float = DEPLOYMENT_WEIGHT,
-    num_steps: int = 10,
+    num_steps: int = NUM_STEPS,
     seed: int = 0,
 ) -> torch.Tensor:
     """Trajectories [F, N, 20, 2] for ``strategy`` (see module doc); ``pooled`` orders them intent-major."""
@@ -71,7 +72,7 @@ def score_proposals(pool: TensorDict, proposals: torch.Tensor) -> torch.Tensor:
 
 
 def diversity_metrics(
-    policy: FlowPolicy, pool: TensorDict, num_steps: int = 10, seed: int = 0, *, unconditional: bool = False
+    policy: FlowPolicy, pool: TensorDict, num_steps: int = NUM_STEPS, seed: int = 0, *, unconditional: bool = False
 ) -> dict[str, float]:
     """D1, D2, D3@1, D3@16 and the gap (Table 3) on ``pool`` (usually the held-out split), CFG off.
 

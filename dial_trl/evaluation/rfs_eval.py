@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import NULL_INTENT, NUM_INTENTS
 from dial_trl.policy.deployment import abstains, deploy, ode_decode
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
@@ -51,7 +52,7 @@ def evaluate_on_pool(
     held_out: torch.Tensor,
     *,
     cfg_weight: float = DEPLOYMENT_WEIGHT,
-    num_steps: int = 10,
+    num_steps: int = NUM_STEPS,
     unconditional: bool = False,
     best_of: bool = True,
     seed: int = 0,

@@ -87,9 +87,9 @@ class FlowMatchingLoss(LossModule):
         intent_coef: float = 0.5,
         classifier_trains_encoder: bool = False,
         unconditional: bool = False,
-        time_alpha: float = 1.5,
-        time_beta: float = 1.0,
-        time_min: float = 0.001,
+        time_alpha: float = flow_time.TIME_ALPHA,
+        time_beta: float = flow_time.TIME_BETA,
+        time_min: float = flow_time.TIME_MIN,
     ):
         super().__init__()
         if not 0.0 <= p_drop <= 1.0:

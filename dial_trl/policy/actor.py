@@ -21,6 +21,7 @@ from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 
 from dial_trl import flow_time, keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.deployment import check_min_confidence, deploy, eval_mode, intent_logits
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT, adaptive_cfg_weight, check_cfg_slope
@@ -126,7 +127,8 @@ class IntentFlowActor(TensorDictModuleBase):
             p the policy's classifier on the scene at sampling time; 0: the fixed weight w. Each sample's weight is
             stored (``cfg_weight`` key) and replay uses it, so later changes of the classifier do not move the
             ratio.
-        share_prefix: encode the scene once per group along the last batch dim.
+        share_prefix: encode the scene once per group along the last batch dim (the recipes' setting: a [G, K]
+            batch's K samples share their scene); False encodes every sample, for batches of unrelated scenes.
         default_interaction: what to do when no exploration type is set (RANDOM: this is the RL actor).
         noise_window: W, how many steps draw noise (:func:`~dial_trl.policy.samplers.noise_window`); the others
             are ODE steps and the path log-prob, its replay, the ratio and the k3 KL cover the window only. None:
@@ -149,12 +151,12 @@ class IntentFlowActor(TensorDictModuleBase):
         sampler: str = "cps",
         *,
         noise_level: float = 0.5,
-        num_steps: int = 10,
+        num_steps: int = NUM_STEPS,
         cfg_weight: float = 1.0,
         cfg_slope: float = 0.0,
         intent_key: str = keys.INTENT,
         action_key: str = keys.ACTION,
-        share_prefix: bool = False,
+        share_prefix: bool = True,
         default_interaction: InteractionType = InteractionType.RANDOM,
         noise_window: int | None = None,
         noise_window_start: int | str = 0,
@@ -329,7 +331,7 @@ class DeploymentPolicy(TensorDictModuleBase):
         self,
         policy: FlowPolicy,
         *,
-        num_steps: int = 10,
+        num_steps: int = NUM_STEPS,
         cfg_weight: float = DEPLOYMENT_WEIGHT,
         use_given_intent: bool = False,
         unconditional: bool = False,

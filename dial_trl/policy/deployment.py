@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from dial_trl import flow_time, keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import NULL_INTENT
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT, adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
@@ -101,8 +102,8 @@ def ode_decode(
     obs: Mapping[str, torch.Tensor],
     intents: torch.Tensor,
     *,
-    cfg_weight: float | torch.Tensor = 1.0,
-    num_steps: int = 10,
+    cfg_weight: float | torch.Tensor = DEPLOYMENT_WEIGHT,
+    num_steps: int = NUM_STEPS,
     noise: torch.Tensor | None = None,
     batch_size: int = BATCH_SIZE,
     max_rows: int = MAX_ROWS,
@@ -178,7 +179,7 @@ def deploy(
     obs: Mapping[str, torch.Tensor],
     *,
     cfg_weight: float = DEPLOYMENT_WEIGHT,
-    num_steps: int = 10,
+    num_steps: int = NUM_STEPS,
     unconditional: bool = False,
     intent: torch.Tensor | None = None,
     min_confidence: float = 0.0,

@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import INTENT_NAMES, NUM_INTENTS
 from dial_trl.policy.deployment import ode_decode
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
@@ -90,7 +91,7 @@ def plot_gallery(
     path: Path,
     *,
     cfg_weight: float = DEPLOYMENT_WEIGHT,
-    num_steps: int = 10,
+    num_steps: int = NUM_STEPS,
 ) -> None:
     """The eight intent-conditioned trajectories per frame on the BEV, with raters and each one's RFS."""
     from dial_trl.viz import plot_frame

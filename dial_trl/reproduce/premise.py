@@ -35,6 +35,7 @@ from dial_trl.evaluation.premise import (
     other_maneuver_beats_ordinary,
     within_group_spread,
 )
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import NUM_INTENTS, rater_intents
 from dial_trl.reproduce.cache import EvalCache
 from dial_trl.reproduce.ceiling import k_values
@@ -73,7 +74,7 @@ def measure_premise(
     cache: EvalCache,
     *,
     n: int = 128,
-    num_steps: int = 10,
+    num_steps: int = NUM_STEPS,
     jobs: int = 1,
 ) -> dict[str, Any]:
     """P1–P6 (module doc) for SFT checkpoints paired by position → a JSON-able dict: ``P1``, ``P2`` and per seed

@@ -171,7 +171,7 @@ def test_replayed_log_probs_equal_stored_right_after_sampling(sampler, noise_lev
 
 
 def test_actor_writes_documented_keys_and_shapes_for_b_and_bk_layouts():
-    actor = IntentFlowActor(tiny_policy(), num_steps=10)
+    actor = IntentFlowActor(tiny_policy(), num_steps=10, share_prefix=False)  # obs_td: unrelated scenes
     for batch in [(5,), (3, 4)]:
         td = actor(obs_td(batch))
         assert td[keys.ACTION].shape == (*batch, 20, 2)
@@ -478,8 +478,8 @@ def test_a_window_over_the_whole_path_is_todays_sampler_and_replay_bit_for_bit()
 
     policy = tiny_policy()
     assert noise_window("cps", 10, stochastic_step_count("cps", 10)) is None
-    whole = IntentFlowActor(policy, sampler="cps", num_steps=10)
-    windowed = IntentFlowActor(policy, sampler="cps", num_steps=10, noise_window=9)
+    whole = IntentFlowActor(policy, sampler="cps", num_steps=10, share_prefix=False)  # obs_td: unrelated scenes
+    windowed = IntentFlowActor(policy, sampler="cps", num_steps=10, noise_window=9, share_prefix=False)
     a = whole(obs_td((2, 3)), generator=torch.Generator().manual_seed(3))
     b = windowed(obs_td((2, 3)), generator=torch.Generator().manual_seed(3))
     for key in (keys.CHAIN, keys.STEP_LOG_PROB, keys.ACTION_LOG_PROB):
@@ -507,7 +507,13 @@ def test_a_window_over_the_whole_path_is_todays_sampler_and_replay_bit_for_bit()
 @pytest.mark.parametrize("sampler,size,start", [("cps", 2, 0), ("cps", 1, 5), ("sde", 3, 7), ("cps", 2, "random")])
 def test_a_window_replays_to_its_stored_log_probs_and_covers_only_its_steps(sampler, size, start):
     actor = IntentFlowActor(
-        tiny_policy(), sampler=sampler, noise_level=0.5, num_steps=10, noise_window=size, noise_window_start=start
+        tiny_policy(),
+        sampler=sampler,
+        noise_level=0.5,
+        num_steps=10,
+        noise_window=size,
+        noise_window_start=start,
+        share_prefix=False,  # obs_td: unrelated scenes
     )
     td = actor(obs_td((2, 4)), generator=torch.Generator().manual_seed(1))
     window = td[keys.STOCHASTIC_STEPS]

@@ -26,6 +26,7 @@ from typing import Protocol
 import numpy as np
 
 from dial_trl import keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 
 POLICY_KINDS = ("checkpoint", "demonstrator", "log_replay", "constant_velocity", "stand_still")
@@ -102,7 +103,7 @@ class CheckpointPolicy:
     drives_itself = False
 
     def __init__(
-        self, path: str, *, cfg_weight: float = DEPLOYMENT_WEIGHT, num_steps: int = 10, intent: int | None = None
+        self, path: str, *, cfg_weight: float = DEPLOYMENT_WEIGHT, num_steps: int = NUM_STEPS, intent: int | None = None
     ):
         import torch
 
@@ -144,7 +145,7 @@ class PolicySpec:
     checkpoint: str = ""
     intent: int | None = None
     cfg_weight: float = DEPLOYMENT_WEIGHT
-    num_steps: int = 10
+    num_steps: int = NUM_STEPS
 
     def __post_init__(self) -> None:
         if self.kind not in POLICY_KINDS:
