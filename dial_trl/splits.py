@@ -68,8 +68,9 @@ def pool_held_out(bench: Benchmark) -> torch.Tensor:
     return torch.tensor([mask[s] for s in ids])
 
 
-def rl_split(bench: Benchmark) -> torch.Tensor:
-    """:func:`pool_held_out` for GRPO, which needs scenes on both sides: a pool of one sequence (all held out) is a
+def grpo_held_out(bench: Benchmark) -> torch.Tensor:
+    """The held-out mask of a pool's frames for GRPO (True: held out, False: RL-train) — :func:`pool_held_out`,
+    which GRPO needs with scenes on both sides: a pool of one sequence (all held out) is a
     :class:`~dial_trl.data.DatasetError` naming the build, not an environment over no scenes."""
     held = pool_held_out(bench)
     if bool(held.all()) or not bool(held.any()):
@@ -81,3 +82,11 @@ def rl_split(bench: Benchmark) -> torch.Tensor:
             "train on (build or convert a larger pool)"
         )
     return held
+
+
+def rl_split(bench: Benchmark) -> torch.Tensor:
+    """Deprecated name of :func:`grpo_held_out` (it returns the held-out mask, not a split)."""
+    import warnings
+
+    warnings.warn("rl_split is now grpo_held_out", DeprecationWarning, stacklevel=2)
+    return grpo_held_out(bench)

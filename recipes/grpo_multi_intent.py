@@ -32,7 +32,6 @@ from pathlib import Path
 
 import torch
 from torchrl._utils import timeit
-from tqdm import tqdm
 
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
@@ -50,7 +49,7 @@ from dial_trl.runtime.distributed import init_distributed, shutdown
 from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
-from dial_trl.splits import rl_split
+from dial_trl.splits import grpo_held_out
 
 # The recipes run from a checkout (not installed with dial_trl): its root makes `recipes.<name>` importable.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -90,7 +89,7 @@ def main(argv: list[str] | None = None) -> Path:
         policy, sft = policy_from_checkpoint(cfg.init.sft_checkpoint, kind="sft")
         own = payload.get("dataset_hash") if payload else None  # a resume continues on its own data
         bench = grpo_benchmark(sft, cfg.init.sft_checkpoint, tuple(policy.image_keys), cfg.init.dataset, own)
-        pool, held = bench.pool.frames, rl_split(bench)  # scenes on both sides of the split
+        pool, held = bench.pool.frames, grpo_held_out(bench)  # scenes on both sides of the split
     unconditional = bool(sft.get("unconditional"))
     if unconditional and cfg.groups.strategy != "none" and dist.is_main:
         print(
@@ -160,7 +159,7 @@ def main(argv: list[str] | None = None) -> Path:
         collector.load_state_dict(payload["collector"])
         set_rng_state(payload["rng"], {"collector": collector.generator})
         it, best = payload["iteration"], payload["best"]
-    logger = run.start(
+    run.start(
         it,
         total=optim.iterations,
         desc=f"grpo {cfg.run.exp_name} [{cfg.groups.strategy}]",
@@ -203,9 +202,9 @@ def main(argv: list[str] | None = None) -> Path:
                 best_of=False,
                 dist=dist,
             )
-        logger.log(at, {f"eval/{k}": v for k, v in metrics.items()})
+        run.log(at, {f"eval/{k}": v for k, v in metrics.items()})
         if dist.is_main:
-            tqdm.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
+            run.bar.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
         if metrics["rfs/held_out"] > best["rfs/held_out"]:
             best.update(metrics, iteration=at)
             checkpoint(best_path, at)
@@ -219,7 +218,7 @@ def main(argv: list[str] | None = None) -> Path:
         if it == 0:
             err = dist.max(check_replay(actor, batch))
             if dist.is_main:
-                tqdm.write(f"[grpo] replay check passed: max |log ratio| = {err:.2e} before the first update")
+                run.bar.write(f"[grpo] replay check passed: max |log ratio| = {err:.2e} before the first update")
         batch.set(keys.REWARD, batch.get(("next", keys.REWARD)).squeeze(-1))
         stats = []
         with timeit("update"):
@@ -256,7 +255,7 @@ def main(argv: list[str] | None = None) -> Path:
                     "time/update_s": phases["update"],
                 }
             )
-            logger.log(
+            run.log(
                 it,
                 {
                     **{f"losses/{k}": v for k, v in mean.items() if k.startswith("loss")},

@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 PACKAGES = {
-    "dial_trl.objectives": ["FlowMatchingLoss", "MultiIntentGRPOLoss", "group_advantages"],
+    "dial_trl.objectives": ["FlowMatchingLoss", "MultiIntentGRPOLoss", "group_relative_advantages", "grpo_update"],
     "dial_trl.envs": ["SceneBanditEnv"],
     "dial_trl.collectors": ["MultiIntentCollector", "intent_layout"],
     "dial_trl.policy": ["IntentFlowActor", "DeploymentPolicy", "FlowPolicy", "Normalizer"],

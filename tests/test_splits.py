@@ -50,7 +50,7 @@ def test_grpo_refuses_a_pool_with_scenes_on_one_side_of_the_split_only():
     import pytest
 
     from dial_trl.data import DatasetError
-    from dial_trl.splits import rl_split
+    from dial_trl.splits import grpo_held_out
 
     def bench(ids):
         frames = [s for s in ids for _ in range(3)]  # three frames per sequence
@@ -58,6 +58,10 @@ def test_grpo_refuses_a_pool_with_scenes_on_one_side_of_the_split_only():
         return SimpleNamespace(root="/data/b", pool=pool)
 
     with pytest.raises(DatasetError, match="holds 1 sequence.*at least 2"):
-        rl_split(bench(["only"]))
-    held = rl_split(bench(["a", "b"]))  # one held out, one to train on
+        grpo_held_out(bench(["only"]))
+    held = grpo_held_out(bench(["a", "b"]))  # one held out, one to train on
     assert held.tolist().count(True) == 3 and held.tolist().count(False) == 3
+    from dial_trl.splits import rl_split  # the former name, kept for a release
+
+    with pytest.warns(DeprecationWarning, match="grpo_held_out"):
+        assert rl_split(bench(["a", "b"])).tolist() == held.tolist()

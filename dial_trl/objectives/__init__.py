@@ -7,6 +7,7 @@ from dial_trl.objectives.grpo import (
     GroupAdvantage,
     MultiIntentGRPOLoss,
     group_advantages,
+    group_relative_advantages,
     grouped_advantages,
 )
 from dial_trl.objectives.grpo_update import NonFiniteUpdate, SceneGroupSampler, grpo_update, scene_group_buffer
@@ -21,6 +22,7 @@ __all__ = [
     "NonFiniteUpdate",
     "SceneGroupSampler",
     "group_advantages",
+    "group_relative_advantages",
     "grouped_advantages",
     "grpo_update",
     "scene_group_buffer",

@@ -79,7 +79,7 @@ OUT_KEYS = (
 RENAMED_OUT_KEYS = {"loss_kl_ref": "loss_kl_to_ref", "kl_ref": "kl_to_ref", "ess": "ESS", "approx_kl_old": "kl_approx"}
 
 
-def group_advantages(reward: torch.Tensor, eps: float = ADVANTAGE_EPS) -> tuple[torch.Tensor, torch.Tensor]:
+def group_relative_advantages(reward: torch.Tensor, eps: float = ADVANTAGE_EPS) -> tuple[torch.Tensor, torch.Tensor]:
     """DIAL eq. (3) along the last dim of ``reward`` [..., K]: returns (advantages [..., K], zero_spread [...]).
 
     A group whose rewards are equal (to float rounding) has zero spread and gets exactly zero advantage.
@@ -89,6 +89,12 @@ def group_advantages(reward: torch.Tensor, eps: float = ADVANTAGE_EPS) -> tuple[
     zero = std <= 1e-6 * torch.clamp(mean.abs(), min=1.0)
     adv = torch.where(zero, torch.zeros_like(reward), (reward - mean) / (std + eps))
     return adv, zero.squeeze(-1)
+
+
+def group_advantages(reward: torch.Tensor, eps: float = ADVANTAGE_EPS) -> tuple[torch.Tensor, torch.Tensor]:
+    """Deprecated name of :func:`group_relative_advantages` (beside :func:`grouped_advantages`, of a batch)."""
+    warnings.warn("group_advantages is now group_relative_advantages", DeprecationWarning, stacklevel=2)
+    return group_relative_advantages(reward, eps)
 
 
 def grouped_by_id(x: torch.Tensor, group_id: torch.Tensor, group_size: int | None = None) -> torch.Tensor:
@@ -187,7 +193,7 @@ def grouped_advantages(
             )
         ids = ids.reshape(-1)
         order = torch.argsort(ids, stable=True)
-        adv, zero = group_advantages(grouped_by_id(reward, ids, group_size), eps)
+        adv, zero = group_relative_advantages(grouped_by_id(reward, ids, group_size), eps)
         out = torch.empty_like(reward)
         out[order] = adv.reshape(-1)
         return out, zero
@@ -200,7 +206,7 @@ def grouped_advantages(
                 "groups lie along another dim (a [K, G] layout?); pass group_dim for where the K samples are, or "
                 "transpose the batch to [G, K]"
             )
-    adv, zero = group_advantages(reward.movedim(group_dim, -1), eps)
+    adv, zero = group_relative_advantages(reward.movedim(group_dim, -1), eps)
     return adv.movedim(-1, group_dim), zero
 
 

@@ -60,7 +60,7 @@ def _obs(obs: Mapping[str, torch.Tensor], policy: FlowPolicy, s: int, e: int) ->
     return {key: obs[key][s:e].to(device, non_blocking=True) for key in policy.observation_keys}
 
 
-def _ode(
+def _decode_with_prefix(
     policy: FlowPolicy,
     prefix: torch.Tensor,
     intents: torch.Tensor,
@@ -124,7 +124,7 @@ def ode_decode(
             e = min(s + chunk, n)
             prefix = policy.encode(_obs(obs, policy, s, e))
             out.append(
-                _ode(
+                _decode_with_prefix(
                     policy,
                     prefix,
                     intents[s:e].to(prefix.device),
@@ -215,7 +215,7 @@ def deploy(
                 c, w = lg.argmax(-1), cfg_weight
                 if min_confidence > 0:
                     c = torch.where(abstains(lg, min_confidence), torch.full_like(c, NULL_INTENT), c)
-            trajs.append(_ode(policy, prefix, c[:, None], cfg_weight=w, num_steps=num_steps)[:, 0].cpu())
+            trajs.append(_decode_with_prefix(policy, prefix, c[:, None], cfg_weight=w, num_steps=num_steps)[:, 0].cpu())
             intents.append(c.cpu())
             logits.append(lg.cpu())
     return Deployment(torch.cat(trajs), torch.cat(intents), torch.cat(logits))

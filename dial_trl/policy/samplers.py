@@ -297,19 +297,3 @@ def _replay_window(
     out = torch.zeros(m, n, dtype=mean.dtype, device=mean.device)
     out[rows, steps] = gaussian_log_prob(chain[rows, steps + 1], mean, std)
     return out
-
-
-def stable_log_ratio(
-    x_next: torch.Tensor, mean_new: torch.Tensor, mean_old: torch.Tensor, std: torch.Tensor
-) -> torch.Tensor:
-    """ℓ_θ − ℓ_old at the stored x_{k+1} as Σ_i (ξ_i·δ_i − δ_i²/2), ξ = (x' − μ_old)/s, δ = (μ_θ − μ_old)/s.
-
-    Equal to the difference of two :func:`gaussian_log_prob` calls, without the cancellation of two large terms.
-    """
-    s = std.reshape(std.shape[:-2])
-    stochastic = s > 0
-    safe = torch.where(stochastic, s, torch.ones_like(s))[..., None, None]
-    xi = (x_next - mean_old) / safe
-    delta = (mean_new - mean_old) / safe
-    out = (xi * delta - 0.5 * delta**2).sum(dim=(-1, -2))
-    return torch.where(stochastic, out, torch.zeros_like(out))

@@ -69,9 +69,12 @@ def evaluate_checkpoints(
     uncond, _ = policy_from_checkpoint(uncond_ckpt)
     bench = load_benchmark(sft_dataset(sft_payload)[0], tuple(policy.image_keys))
     pool, held = bench.pool.frames, pool_held_out(bench)
-    hpool = pool[held]
+    held_pool = pool[held]
     logged_scenes = rater_feedback_score(
-        hpool[keys.ACTION], hpool[keys.RATER_TRAJECTORIES], hpool[keys.RATER_SCORES], hpool[keys.INIT_SPEED].reshape(-1)
+        held_pool[keys.ACTION],
+        held_pool[keys.RATER_TRAJECTORIES],
+        held_pool[keys.RATER_SCORES],
+        held_pool[keys.INIT_SPEED].reshape(-1),
     ).score.double()
     n = best_of_k_samples
     ks = k_values(n)
@@ -89,22 +92,24 @@ def evaluate_checkpoints(
         return EvalTask("diversity-null" if load_checkpoint(ckpt).get("unconditional") else "diversity", ckpt, settings)
 
     ceiling = ceiling_tasks(sft_ckpt, uncond_ckpt, n, settings, none_ckpt) if n else {}
-    div_tasks = {"sft_init": [diversity_task(sft_ckpt)]}
+    diversity_tasks = {"sft_init": [diversity_task(sft_ckpt)]}
     if none_ckpt is not None:  # its starting point, for the control's row
-        div_tasks["sft_uncond"] = [diversity_task(uncond_ckpt)]
-    div_tasks.update({name: [diversity_task(c) for c in ckpts] for name, ckpts in last.items()})
-    sft_div_tasks = {
+        diversity_tasks["sft_uncond"] = [diversity_task(uncond_ckpt)]
+    diversity_tasks.update({name: [diversity_task(c) for c in ckpts] for name, ckpts in last.items()})
+    sft_diversity_tasks = {
         name: [diversity_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
     }
-    adh_tasks = {"sft_init": [EvalTask("adherence", sft_ckpt, settings)]}
-    adh_tasks.update({k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in last.items() if k != "none"})
+    adherence_tasks = {"sft_init": [EvalTask("adherence", sft_ckpt, settings)]}
+    adherence_tasks.update(
+        {k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in last.items() if k != "none"}
+    )
     adaptive_settings = {**settings, "cfg_weight": DEPLOYMENT_WEIGHT, "cfg_slope": ADAPTIVE_SLOPE}
 
     def adaptive_task(ckpt: Path) -> EvalTask:
         return EvalTask("adherence-adaptive", ckpt, adaptive_settings)
 
-    ada_tasks = {"sft_init": [adaptive_task(sft_ckpt)]}
-    ada_tasks.update({k: [adaptive_task(c) for c in cs] for k, cs in last.items() if k != "none"})
+    adaptive_tasks = {"sft_init": [adaptive_task(sft_ckpt)]}
+    adaptive_tasks.update({k: [adaptive_task(c) for c in cs] for k, cs in last.items() if k != "none"})
     sft_ada_tasks = {
         name: [adaptive_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
     }
@@ -112,12 +117,17 @@ def evaluate_checkpoints(
         *ceiling.values(),
         *(
             t
-            for ts in (*div_tasks.values(), *adh_tasks.values(), *sft_div_tasks.values(), *ada_tasks.values())
+            for ts in (
+                *diversity_tasks.values(),
+                *adherence_tasks.values(),
+                *sft_diversity_tasks.values(),
+                *adaptive_tasks.values(),
+            )
             for t in ts
         ),
         *(t for ts in sft_ada_tasks.values() for t in ts),
     ]
-    warmed = warm_cache(everything, cache, hpool, jobs=jobs)  # the long proposal scorings first
+    warmed = warm_cache(everything, cache, held_pool, jobs=jobs)  # the long proposal scorings first
     timings: dict[str, float | str] = {}
     if warmed["computed"]:
         timings["eval-workers"] = warmed["seconds"]
@@ -136,7 +146,7 @@ def evaluate_checkpoints(
             uncond=uncond,
             policy_ckpt=sft_ckpt,
             uncond_ckpt=uncond_ckpt,
-            pool=hpool,
+            pool=held_pool,
             n=n,
             num_steps=num_steps,
             cache=cache,
@@ -152,23 +162,23 @@ def evaluate_checkpoints(
     def metrics_per_seed(tasks: dict[str, list[EvalTask]], desc: str) -> dict[str, dict[str, list[float]]]:
         out = {}
         for name, ts in tqdm(list(tasks.items()), desc=desc, unit="row"):
-            ds = [t.get(cache, None, hpool) for t in ts]
+            ds = [t.get(cache, None, held_pool) for t in ts]
             out[name] = {k: [x[k] for x in ds] for k in ds[0]}
         return out
 
-    diversity = metrics_per_seed(div_tasks, "diversity")
-    sft_diversity = metrics_per_seed(sft_div_tasks, "diversity (SFT ablation)")
+    diversity = metrics_per_seed(diversity_tasks, "diversity")
+    sft_diversity = metrics_per_seed(sft_diversity_tasks, "diversity (SFT ablation)")
     timings["eval-diversity"] = stage_timing(t0, before, "diversity")
     eval_seconds["eval-diversity"] = cache.seconds - eval_seconds["eval-best-of-k"]
 
     t0, before = time.perf_counter(), cache.computed
     adherence = {
-        name: [{w: Adherence.from_state(a) for w, a in t.get(cache, None, hpool).items()} for t in tasks]
-        for name, tasks in tqdm(list(adh_tasks.items()), desc="adherence", unit="recipe")
+        name: [{w: Adherence.from_state(a) for w, a in t.get(cache, None, held_pool).items()} for t in tasks]
+        for name, tasks in tqdm(list(adherence_tasks.items()), desc="adherence", unit="recipe")
     }
     adaptive, sft_adaptive = (
-        {name: [Adherence.from_state(t.get(cache, None, hpool)) for t in tasks] for name, tasks in group.items()}
-        for group in (ada_tasks, sft_ada_tasks)
+        {name: [Adherence.from_state(t.get(cache, None, held_pool)) for t in tasks] for name, tasks in group.items()}
+        for group in (adaptive_tasks, sft_ada_tasks)
     )
     timings["eval-adherence"] = stage_timing(t0, before, "adherence")
     eval_seconds["eval-adherence"] = cache.seconds - eval_seconds["eval-best-of-k"] - eval_seconds["eval-diversity"]

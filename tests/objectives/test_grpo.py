@@ -12,7 +12,7 @@ from torchrl.modules import NormalParamExtractor, ProbabilisticActor, TanhNormal
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
-from dial_trl.objectives.grpo import MultiIntentGRPOLoss, group_advantages, grouped_by_id
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss, group_relative_advantages, grouped_by_id
 from dial_trl.policy.actor import IntentFlowActor, check_replay
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
@@ -40,7 +40,7 @@ def tiny_actor(**kw):
 # ---------------------------------------------------------------- advantages
 def test_advantages_average_to_zero_per_group_and_have_unit_spread():
     r = torch.randn(5, 16) * 3 + 7
-    adv, zero = group_advantages(r)
+    adv, zero = group_relative_advantages(r)
     assert torch.allclose(adv.mean(-1), torch.zeros(5), atol=1e-5)
     assert torch.allclose(adv.std(-1, unbiased=False), torch.ones(5), atol=1e-4)
     assert not zero.any()
@@ -48,7 +48,7 @@ def test_advantages_average_to_zero_per_group_and_have_unit_spread():
 
 def test_zero_spread_group_gets_exactly_zero_advantage():
     r = torch.tensor([[4.0] * 16, [1.0, 2.0] * 8, [7.3] * 16])
-    adv, zero = group_advantages(r)
+    adv, zero = group_relative_advantages(r)
     assert zero.tolist() == [True, False, True]
     assert (adv[0] == 0).all() and (adv[2] == 0).all()
     assert torch.allclose(adv[1], torch.tensor([-1.0, 1.0] * 8), atol=1e-5)
@@ -460,3 +460,13 @@ def test_former_coefficient_names_still_work_and_warn():
     assert loss_fn.kl_to_ref_coeff == 0.01
     with pytest.warns(DeprecationWarning):
         assert (loss_fn.kl_coef, loss_fn.clip_low, loss_fn.clip_high) == (0.01, 0.2, 0.2)
+
+
+def test_the_former_advantage_function_name_warns_and_agrees():
+    from dial_trl.objectives import group_advantages
+
+    r = torch.tensor([[1.0, 2.0, 4.0]])
+    with pytest.warns(DeprecationWarning, match="group_relative_advantages"):
+        old = group_advantages(r)
+    new = group_relative_advantages(r)
+    assert torch.equal(old[0], new[0]) and torch.equal(old[1], new[1])

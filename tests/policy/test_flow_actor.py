@@ -18,7 +18,6 @@ from dial_trl.policy.samplers import (
     guided_velocity,
     replay_step_log_prob,
     sample_chain,
-    stable_log_ratio,
     step_mean_std,
 )
 
@@ -106,13 +105,6 @@ def test_per_step_log_prob_equals_torch_normal():
     want = torch.distributions.Normal(mean, std.expand_as(mean)).log_prob(x_next).sum(dim=(-1, -2))
     assert torch.allclose(gaussian_log_prob(x_next, mean, std), want, atol=1e-4)
     assert (gaussian_log_prob(x_next, mean, torch.zeros(5, 1, 1)) == 0).all()
-
-
-def test_stable_log_ratio_equals_difference_of_log_probs():
-    x_next, m_old, m_new = torch.randn(4, 20, 2), torch.randn(4, 20, 2), torch.randn(4, 20, 2)
-    std = torch.rand(4, 1, 1) + 0.5
-    want = gaussian_log_prob(x_next, m_new, std) - gaussian_log_prob(x_next, m_old, std)
-    assert torch.allclose(stable_log_ratio(x_next, m_new, m_old, std), want, atol=1e-4)
 
 
 def linear_velocity(x, t, intent, group):
