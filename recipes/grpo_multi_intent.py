@@ -26,24 +26,17 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import dataclasses
 import sys
 from pathlib import Path
 
-import torch
 from torchrl._utils import timeit
 
 from dial_trl import keys
-from dial_trl.collectors.multi_intent import MultiIntentCollector
-from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import console_summary
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
-from dial_trl.objectives.grpo import MultiIntentGRPOLoss
-from dial_trl.objectives.grpo_update import NonFiniteUpdate, grpo_update, scene_group_buffer
-from dial_trl.policy.actor import IntentFlowActor, check_replay
-from dial_trl.rewards.rfs import make_reward_fn
-from dial_trl.runtime.checkpoint import rng_state, set_rng_state
-from dial_trl.runtime.config import config_dict, parse_config
+from dial_trl.objectives.grpo_update import NonFiniteUpdate, grpo_update
+from dial_trl.policy.actor import check_replay
+from dial_trl.runtime.config import parse_config
 from dial_trl.runtime.datasets import grpo_benchmark
 from dial_trl.runtime.distributed import init_distributed, shutdown
 from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, policy_from_checkpoint
@@ -53,7 +46,9 @@ from dial_trl.splits import grpo_held_out
 
 # The recipes run from a checkout (not installed with dial_trl): its root makes `recipes.<name>` importable.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from recipes import grpo_parts  # noqa: E402
 from recipes.configuration_grpo import PRESETS_DIR, RESUME_OVERRIDABLE, GRPOConfig  # noqa: E402
+from recipes.grpo_parts import iteration_metrics, make_parts, restore  # noqa: E402
 
 __all__ = ["PRESETS_DIR", "RESUME_OVERRIDABLE", "GRPOConfig", "main"]
 
@@ -97,67 +92,14 @@ def main(argv: list[str] | None = None) -> Path:
             "Flow-GRPO control on it is --groups.strategy none"
         )
 
-    # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer.
-    env = SceneBanditEnv(  # [G, K]: scene groups x samples; the collector derives S = K / C (DIAL §3.2)
-        pool[~held],
-        cfg.groups.scenes_per_batch,
-        cfg.groups.group_size,
-        make_reward_fn(cfg.reward.variant, cfg.reward.floor),
-        image_keys=tuple(policy.image_keys),
-        seed=cfg.seed,
-        device=dist.device,
-        rank=dist.rank,
-        world_size=dist.world_size,
-    )
-    policy.to(dist.device).set_precision(cfg.precision).set_kernels(cfg.kernels)
-    sampler = cfg.sampler
-    actor = IntentFlowActor(
-        policy,
-        sampler.kind,
-        noise_level=sampler.noise_level,
-        num_steps=sampler.num_steps,
-        cfg_weight=sampler.cfg_weight,
-        cfg_slope=sampler.cfg_slope,
-        share_prefix=True,
-        noise_window=sampler.window or None,
-        noise_window_start="random" if sampler.window_random else sampler.window_start,
-    )
-    loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))
-    collector = MultiIntentCollector(
-        env,
-        actor,
-        cfg.groups.strategy,
-        num_intents=cfg.groups.num_intents,
-        intent_predictor=actor.predict_intent,
-        seed=cfg.seed,
-        rank=dist.rank,
-        world_size=dist.world_size,
-    )
-    optim = cfg.optim
-    optimizer = torch.optim.Adam(
-        policy.parameters(), lr=optim.lr, betas=optim.betas, eps=optim.eps, weight_decay=optim.weight_decay
-    )
-    # Whole scene groups per element; minibatches drawn over the global batch from the collector's generator (its
-    # state is checkpointed with the collector's), the same on every rank (dial_trl/objectives/grpo_update.py).
-    buffer = scene_group_buffer(
-        env.batch_size[0],
-        collector.generator,
-        num_minibatches=optim.minibatches,
-        rank=dist.rank,
-        world_size=dist.world_size,
-        group_size=cfg.groups.group_size,
-        reward_key=loss_fn.tensor_keys.reward,
-        advantage_eps=loss_fn.advantage_eps,
-        device=dist.device,
-    )
+    # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer, buffer.
+    parts = make_parts(cfg, policy, pool[~held], dist)
+    optim, collector, buffer = cfg.optim, parts.collector, parts.buffer
     it, best = 0, {"rfs/held_out": -1.0, "iteration": -1}
     if payload is not None:
         with run.validating():
             load_policy_state(policy, payload["model"], run.last_path)
-        optimizer.load_state_dict(payload["optimizer"])
-        loss_fn.load_state_dict(payload["loss"])  # the frozen reference travels with the loss
-        collector.load_state_dict(payload["collector"])
-        set_rng_state(payload["rng"], {"collector": collector.generator})
+        restore(parts, payload)
         it, best = payload["iteration"], payload["best"]
     run.start(
         it,
@@ -166,27 +108,12 @@ def main(argv: list[str] | None = None) -> Path:
         saved_at=it if payload is not None else None,
     )
 
-    def checkpoint(path: Path, at: int) -> None:
-        run.save(
-            path,
-            lambda: {
-                "kind": "grpo",
-                "iteration": at,
-                "model": policy.state_dict(),
-                "model_config": sft["model_config"],
-                "optimizer": optimizer.state_dict(),
-                "loss": loss_fn.state_dict(),
-                "collector": dict(collector.state_dict()),
-                "rng": rng_state({"collector": collector.generator}),
-                "config": config_dict(cfg),
-                "best": best,
-                "sft_checkpoint": cfg.init.sft_checkpoint,
-                "unconditional": unconditional,
-                "dataset_hash": bench.meta.get("content_hash"),
-            },
-            at=at,
-            finite={"model": policy.state_dict(), "optimizer": optimizer.state_dict()},
+    def checkpoint(path: Path, at: int) -> None:  # the state, written only once its model and optimizer are finite
+        data_hash, finite = (
+            bench.meta.get("content_hash"),
+            {"model": policy.state_dict(), "optimizer": parts.optimizer.state_dict()},
         )
+        run.save(path, lambda: grpo_parts.payload(parts, cfg, at, best, sft, data_hash), at=at, finite=finite)
 
     def run_eval(at: int) -> None:
         with timeit("eval"):  # sharded over the ranks; every rank gets the metrics, keeps the same best
@@ -216,7 +143,7 @@ def main(argv: list[str] | None = None) -> Path:
         with timeit("collect"):
             batch = collector.next()  # [G, K]: intents, chains, stored log-probs, rewards
         if it == 0:
-            err = dist.max(check_replay(actor, batch))
+            err = dist.max(check_replay(parts.actor, batch))
             if dist.is_main:
                 run.bar.write(f"[grpo] replay check passed: max |log ratio| = {err:.2e} before the first update")
         batch.set(keys.REWARD, batch.get(("next", keys.REWARD)).squeeze(-1))
@@ -229,8 +156,8 @@ def main(argv: list[str] | None = None) -> Path:
                     try:
                         stats.append(
                             grpo_update(
-                                loss_fn,
-                                optimizer,
+                                parts.loss_fn,
+                                parts.optimizer,
                                 minibatch,
                                 buffer.sampler.share,
                                 microbatch=optim.microbatch,
@@ -242,28 +169,10 @@ def main(argv: list[str] | None = None) -> Path:
                         run.nan_stop(f"non-finite {err.what}", it + 1, err.detail)
         it += 1
         run.bar.update(1)
-        mean = {k: sum(d[k] for d in stats) / len(stats) for k in stats[0]}
-        phases = timeit.todict(percall=False)
         if it % cfg.run.log_every == 0 or it == optim.iterations:
-            shared = dist.mean(  # equal shares per rank: the mean of the ranks' means is the global mean
-                {
-                    "train/reward": batch.get(keys.REWARD).mean(),
-                    "train/rfs": batch.get(("next", keys.RFS)).mean(),
-                    "time/collect_s": phases["collect"],
-                    "time/policy_s": collector.timings["policy"],
-                    "time/reward_s": collector.timings["env_step"],
-                    "time/update_s": phases["update"],
-                }
-            )
-            run.log(
-                it,
-                {
-                    **{f"losses/{k}": v for k, v in mean.items() if k.startswith("loss")},
-                    **{f"train/{k}": v for k, v in mean.items() if not k.startswith("loss")},
-                    **shared,
-                },
-            )
-        run.bar.set_postfix(reward=f"{float(batch.get(keys.REWARD).mean()):.2f}", clip=f"{mean['clip_fraction']:.2f}")
+            run.log(it, iteration_metrics(stats, batch, parts, timeit.todict(percall=False), dist))
+        clip = sum(d["clip_fraction"] for d in stats) / len(stats)
+        run.bar.set_postfix(reward=f"{float(batch.get(keys.REWARD).mean()):.2f}", clip=f"{clip:.2f}")
         if it % cfg.eval.every == 0 or it == optim.iterations:
             run_eval(it)
         run.step_done(

@@ -1,0 +1,153 @@
+"""The pieces of the GRPO recipe, built from its config (as TorchRL's sota-implementations keep their ``utils_*.py``
+beside each recipe): the scene env, the flow actor, the loss, the grouped collector, the optimizer and the replay
+buffer of scene groups; the checkpoint payload; the iteration's logged metrics. ``recipes/grpo_multi_intent.py``
+reads top to bottom with these."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
+
+from dial_trl import keys
+from dial_trl.collectors.multi_intent import MultiIntentCollector
+from dial_trl.envs.scene_bandit import SceneBanditEnv
+from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+from dial_trl.objectives.grpo_update import scene_group_buffer
+from dial_trl.policy.actor import IntentFlowActor
+from dial_trl.policy.model import FlowPolicy
+from dial_trl.rewards.rfs import make_reward_fn
+from dial_trl.runtime.checkpoint import rng_state
+from dial_trl.runtime.config import config_dict
+from dial_trl.runtime.distributed import Distributed
+from recipes.configuration_grpo import GRPOConfig
+
+
+@dataclasses.dataclass
+class GRPOParts:
+    """Everything one GRPO run trains with."""
+
+    env: SceneBanditEnv
+    actor: IntentFlowActor
+    loss_fn: MultiIntentGRPOLoss
+    collector: MultiIntentCollector
+    optimizer: torch.optim.Optimizer
+    buffer: ReplayBuffer
+
+
+def make_parts(cfg: GRPOConfig, policy: FlowPolicy, scenes: TensorDictBase, dist: Distributed) -> GRPOParts:
+    """The env over the RL-train ``scenes``, the actor, the loss (its frozen reference: the SFT weights), the
+    collector, Adam and the buffer of whole scene groups (DIAL §3.2–3.4)."""
+    env = SceneBanditEnv(  # [G, K]: scene groups x samples; the collector derives S = K / C (DIAL §3.2)
+        scenes,
+        cfg.groups.scenes_per_batch,
+        cfg.groups.group_size,
+        make_reward_fn(cfg.reward.variant, cfg.reward.floor),
+        image_keys=tuple(policy.image_keys),
+        seed=cfg.seed,
+        device=dist.device,
+        rank=dist.rank,
+        world_size=dist.world_size,
+    )
+    policy.to(dist.device).set_precision(cfg.precision).set_kernels(cfg.kernels)
+    sampler = cfg.sampler
+    actor = IntentFlowActor(
+        policy,
+        sampler.kind,
+        noise_level=sampler.noise_level,
+        num_steps=sampler.num_steps,
+        cfg_weight=sampler.cfg_weight,
+        cfg_slope=sampler.cfg_slope,
+        noise_window=sampler.window or None,
+        noise_window_start="random" if sampler.window_random else sampler.window_start,
+    )
+    loss_fn = MultiIntentGRPOLoss(actor, **dataclasses.asdict(cfg.loss))
+    collector = MultiIntentCollector(
+        env,
+        actor,
+        cfg.groups.strategy,
+        num_intents=cfg.groups.num_intents,
+        intent_predictor=actor.predict_intent,
+        seed=cfg.seed,
+        rank=dist.rank,
+        world_size=dist.world_size,
+    )
+    optim = cfg.optim
+    optimizer = torch.optim.Adam(
+        policy.parameters(), lr=optim.lr, betas=optim.betas, eps=optim.eps, weight_decay=optim.weight_decay
+    )
+    # Whole scene groups per element; minibatches drawn over the global batch from the collector's generator (its
+    # state is checkpointed with the collector's), the same on every rank (dial_trl/objectives/grpo_update.py).
+    buffer = scene_group_buffer(
+        env.batch_size[0],
+        collector.generator,
+        num_minibatches=optim.minibatches,
+        rank=dist.rank,
+        world_size=dist.world_size,
+        group_size=cfg.groups.group_size,
+        reward_key=loss_fn.tensor_keys.reward,
+        advantage_eps=loss_fn.advantage_eps,
+        device=dist.device,
+    )
+    return GRPOParts(env, actor, loss_fn, collector, optimizer, buffer)
+
+
+def restore(parts: GRPOParts, payload: Mapping[str, Any]) -> None:
+    """A resume's state, except the policy's weights (loaded, with their check, by the recipe)."""
+    from dial_trl.runtime.checkpoint import set_rng_state
+
+    parts.optimizer.load_state_dict(payload["optimizer"])
+    parts.loss_fn.load_state_dict(payload["loss"])  # the frozen reference travels with the loss
+    parts.collector.load_state_dict(payload["collector"])
+    set_rng_state(payload["rng"], {"collector": parts.collector.generator})
+
+
+def payload(parts: GRPOParts, cfg: GRPOConfig, at: int, best: dict, sft: Mapping[str, Any], data_hash: Any) -> dict:
+    """What a GRPO checkpoint holds: everything a resume needs to continue bit for bit, and where it came from."""
+    return {
+        "kind": "grpo",
+        "iteration": at,
+        "model": parts.actor.policy.state_dict(),
+        "model_config": sft["model_config"],
+        "optimizer": parts.optimizer.state_dict(),
+        "loss": parts.loss_fn.state_dict(),
+        "collector": dict(parts.collector.state_dict()),
+        "rng": rng_state({"collector": parts.collector.generator}),
+        "config": config_dict(cfg),
+        "best": best,
+        "sft_checkpoint": cfg.init.sft_checkpoint,
+        "unconditional": bool(sft.get("unconditional")),
+        "dataset_hash": data_hash,
+    }
+
+
+def iteration_metrics(
+    stats: list[dict[str, float]],
+    batch: TensorDictBase,
+    parts: GRPOParts,
+    phases: Mapping[str, float],
+    dist: Distributed,
+) -> dict[str, float]:
+    """The logged row of an iteration: the update's outputs averaged over its minibatches (``losses/*``,
+    ``train/*``), the collected rewards and the phases' seconds (averaged over the ranks, whose shares are
+    equal)."""
+    mean = {k: sum(d[k] for d in stats) / len(stats) for k in stats[0]}
+    shared = dist.mean(
+        {
+            "train/reward": batch.get(keys.REWARD).mean(),
+            "train/rfs": batch.get(("next", keys.RFS)).mean(),
+            "time/collect_s": phases["collect"],
+            "time/policy_s": parts.collector.timings["policy"],
+            "time/reward_s": parts.collector.timings["env_step"],
+            "time/update_s": phases["update"],
+        }
+    )
+    return {
+        **{f"losses/{k}": v for k, v in mean.items() if k.startswith("loss")},
+        **{f"train/{k}": v for k, v in mean.items() if not k.startswith("loss")},
+        **shared,
+    }
