@@ -83,9 +83,9 @@ class SamplerConfig:
     cfg_weight: float = option(
         1.0,
         "CFG weight w of the rollouts: guided velocity v_null + w (v_c - v_null); the stored and replayed path "
-        "log-probs are those of the guided chain (DIAL §4.1 'multi-intent CFG GRPO'); 1: no guidance. Default 1 "
-        "from a measured sweep: w = 1 / 1.5 / 2 reached held-out RFS 8.140 / 8.087 / 8.122 after 60 iterations "
-        "(one seed, within noise; reports/README.md)",
+        "log-probs are those of the guided chain (DIAL §4.1 'multi-intent CFG GRPO'); 1, no guidance, the default: "
+        "the rollouts are the pure intent-conditional proposals of DIAL §3.4 (guided rollouts trained no faster "
+        "in the sweep of reports/notes/2026-12-17-intents-that-steer.md)",
         ge=0.0,
     )
     cfg_slope: float = option(

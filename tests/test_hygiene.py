@@ -145,3 +145,49 @@ def test_recipe_help_is_plain_text_without_history(recipe):
     assert "usage" in text.lower()
     assert not history_hits(text), history_hits(text)
     assert not MARKUP.findall(text), [line for line in text.splitlines() if MARKUP.search(line)][:5]
+
+
+def test_every_tool_flag_says_what_it_does():
+    """``--help`` of every tool names each option's meaning (flags of tools/adherence.py and bench_actor.py once
+    had none)."""
+    import ast
+
+    bare = []
+    for path in sorted((ROOT / "tools").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and ast.unparse(node.func).endswith("add_argument"):
+                if not any(k.arg == "help" for k in node.keywords):
+                    bare.append(f"{path.name}:{node.lineno} {ast.unparse(node.args[0]) if node.args else ''}")
+    assert bare == []
+
+
+#: Modules whose tests live in another module's file today (e.g. the samplers in tests/policy/test_actor.py, the
+#: WOD-E2E records in tests/wod/test_convert.py, the closed loop in tests/reproduce/closed_loop/): each should get
+#: its own ``tests/<subpackage>/test_<module>.py``. The list only shrinks: a new module needs its mirror.
+NOT_YET_MIRRORED = frozenset(
+    {
+        "benchmark.bev", "benchmark.card", "benchmark.episodes", "benchmark.frames", "benchmark.properties",
+        "benchmark.raters", "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate", "envs.synthetic",
+        "evaluation.diversity", "flow_time", "keys", "policy.deployment", "policy.model", "policy.normalizer",
+        "policy.samplers", "precision", "reproduce.ceiling", "reproduce.claims", "reproduce.closed_loop.controller",
+        "reproduce.closed_loop.metrics", "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
+        "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
+        "reproduce.closed_loop_report", "reproduce.plots", "reproduce.premise", "reproduce.run_metrics",
+        "reproduce.suite", "runtime.cli", "runtime.machine", "runtime.schedule", "viz", "wod.proto",
+        "wod.submission", "wod.synthetic", "wod.tfrecord",
+    }
+)  # fmt: skip
+
+
+def test_the_tests_mirror_the_package():
+    """Every module of dial_trl has ``tests/<subpackage>/test_<module>.py``, but those listed above; a listed module
+    that gained its mirror must leave the list."""
+    unmirrored = set()
+    for path in sorted((ROOT / "dial_trl").rglob("*.py")):
+        if path.name == "__init__.py":
+            continue
+        rel = path.relative_to(ROOT / "dial_trl")
+        if not (ROOT / "tests" / rel.parent / f"test_{path.stem}.py").exists():
+            unmirrored.add(".".join(rel.with_suffix("").parts))
+    assert sorted(unmirrored - NOT_YET_MIRRORED) == []  # a new module without its test file
+    assert sorted(NOT_YET_MIRRORED - unmirrored) == []  # mirrored now: take it off the list

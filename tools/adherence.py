@@ -44,7 +44,9 @@ def summary(result, *extra: str) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoints", nargs="+", type=Path)
+    p.add_argument(
+        "checkpoints", nargs="+", type=Path, help="SFT or GRPO checkpoints (runs/<recipe>/<name>/checkpoints/last.pt)"
+    )
     p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
     p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
     p.add_argument(
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="also the adherence with each request decoded under the routing command its intent implies",
     )
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads (1 when another process shares the cores)")
     p.add_argument("--json", type=Path, default=None, help="write every number here")
     p.add_argument("--figure", type=Path, default=None, help="confusion matrices at the deployment weight")
     args = p.parse_args(argv)

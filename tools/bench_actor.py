@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
+from dial_trl.flow_time import NUM_STEPS
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
@@ -100,7 +101,7 @@ def measure(policy: FlowPolicy, b: int, args: argparse.Namespace) -> tuple[dict,
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", type=int, default=64)
+    p.add_argument("--scenes", type=int, default=64, help="scenes B per sampled batch")
     p.add_argument(
         "--also-scenes",
         type=int,
@@ -109,16 +110,16 @@ def main() -> None:
         help="further batch sizes, each measured the same way (default: 2 scenes x K, one replay minibatch of "
         "recipes/grpo_multi_intent.py: 4 scenes per iteration in 2 minibatches, DIAL §4.1 batch size 4)",
     )
-    p.add_argument("--group", type=int, default=16)
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--dim", type=int, default=128)
+    p.add_argument("--group", type=int, default=16, help="samples K per scene (DIAL: 16)")
+    p.add_argument("--steps", type=int, default=NUM_STEPS, help="denoising steps N (DIAL §4.1)")
+    p.add_argument("--dim", type=int, default=128, help="model width (the recipes' default: 128)")
     p.add_argument(
         "--conditioning",
         default=RECIPE_CONDITIONING,
         choices=CONDITIONINGS,
         help="flow-head conditioning (default: the one recipes/sft.py trains)",
     )
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats of each workload (the median is printed)")
     p.add_argument(
         "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
     )

@@ -107,13 +107,15 @@ def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float,
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
-    p.add_argument("--precision", default="fp32", choices=PRECISIONS)
+    p.add_argument(
+        "--device", default="cpu", choices=("cpu", "cuda", "auto"), help="where to run (auto: cuda when available)"
+    )
+    p.add_argument("--precision", default="fp32", choices=PRECISIONS, help="fp32 or bf16 autocast (dial_trl.precision)")
     p.add_argument("--scenes", type=int, nargs="+", default=[4, 32], help="GRPO scene groups per iteration")
     p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per figure (after warm-up)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--kernels", default="exact", choices=KERNELS, help="flow-head kernels (FlowPolicy.set_kernels)")
-    p.add_argument("--json", default="")
+    p.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

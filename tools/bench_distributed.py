@@ -95,7 +95,9 @@ def command(checkpoint: str, processes: int, threads: int, args: argparse.Namesp
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt")
+    p.add_argument(
+        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="the SFT checkpoint GRPO starts from"
+    )
     p.add_argument("--iterations", type=int, default=12, help="GRPO iterations per configuration")
     p.add_argument("--scenes", type=int, default=4, help="scene groups per iteration (global; K = 16 each)")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")

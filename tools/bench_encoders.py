@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--images", type=int, default=8, help="images per step (WOD-E2E: 8 cameras of one frame)")
     p.add_argument("--steps", type=int, default=3, help="timed steps after the warm-up")
     p.add_argument("--dim", type=int, default=128, help="token width (the flow head's; the recipe default)")
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="where to run")
     p.add_argument("--json", type=Path, help="write the benchmark record here")
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)

@@ -46,8 +46,14 @@ def max_difference(a, b) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt")
-    p.add_argument("--uncond-checkpoint", default="runs/sft/default-uncond/checkpoints/last.pt")
+    p.add_argument(
+        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="the intent SFT checkpoint evaluated"
+    )
+    p.add_argument(
+        "--uncond-checkpoint",
+        default="runs/sft/default-uncond/checkpoints/last.pt",
+        help="the ordinary SFT checkpoint evaluated",
+    )
     p.add_argument("--n", type=int, default=16, help="proposals per scene (a multiple of 8)")
     p.add_argument("--frames", type=int, default=100, help="held-out frames evaluated (at most the split)")
     p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")

@@ -159,11 +159,11 @@ def window_benchmark(args: argparse.Namespace, base: FlowPolicy, scenes: dict) -
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--iterations", type=int, default=10)
-    p.add_argument("--scenes", type=int, default=4)
-    p.add_argument("--group", type=int, default=16)
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--dim", type=int, default=128)
+    p.add_argument("--iterations", type=int, default=10, help="timed GRPO iterations per setting (after one warm-up)")
+    p.add_argument("--scenes", type=int, default=4, help="scene groups G per iteration (the recipe's default: 4)")
+    p.add_argument("--group", type=int, default=16, help="samples K per scene (DIAL: 16)")
+    p.add_argument("--steps", type=int, default=flow_time.NUM_STEPS, help="denoising steps N (DIAL §4.1)")
+    p.add_argument("--dim", type=int, default=128, help="model width (the recipes' default: 128)")
     p.add_argument(
         "--conditioning",
         default=RECIPE_CONDITIONING,

@@ -53,10 +53,10 @@ def numpy_frame_rfs(pred: np.ndarray, raters: np.ndarray, labels: np.ndarray, v:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=4096)
-    p.add_argument("--trajectories", type=int, default=16)
-    p.add_argument("--loop-frames", type=int, default=256)
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--frames", type=int, default=4096, help="frames scored per call")
+    p.add_argument("--trajectories", type=int, default=16, help="trajectories per frame (K)")
+    p.add_argument("--loop-frames", type=int, default=256, help="frames of the per-frame Python reference loop")
+    p.add_argument("--repeats", type=int, default=5, help="timed repeats (the median is printed)")
     p.add_argument(
         "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
     )

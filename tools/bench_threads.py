@@ -92,7 +92,7 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=8.0, help="measured seconds per configuration")
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time")
     p.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = p.parse_args()
     rows = []

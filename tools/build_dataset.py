@@ -25,12 +25,18 @@ def main() -> None:
     from dial_trl.benchmark.properties import measure_properties
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    p.add_argument(
+        "--preset", choices=sorted(PRESETS), default="default", help="build preset (dial_trl.benchmark.build.PRESETS)"
+    )
     p.add_argument("--out", default="datasets/highway_e2e", help="build directory")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
-    p.add_argument("--train-sequences", type=int, default=None)
-    p.add_argument("--pool-sequences", type=int, default=None)
+    p.add_argument(
+        "--train-sequences", type=int, default=None, help="override the preset's number of training sequences"
+    )
+    p.add_argument(
+        "--pool-sequences", type=int, default=None, help="override the preset's number of RFS pool sequences"
+    )
     p.add_argument(
         "--overwrite",
         action="store_true",

@@ -23,10 +23,17 @@ def main(argv: list[str] | None = None) -> Path:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="*", help="LABEL=PATH of each checkpoint to drive")
     p.add_argument("--episodes", type=int, default=4, help="episodes per scenario (default 4: 24 per policy)")
-    p.add_argument("--references", nargs="*", default=["demonstrator", "constant_velocity", "stand_still"])
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--runs-root", type=Path, default=Path("runs/closed_loop"))
-    p.add_argument("--out", type=Path, default=Path("reports/closed_loop"))
+    p.add_argument(
+        "--references",
+        nargs="*",
+        default=["demonstrator", "constant_velocity", "stand_still"],
+        help="reference drivers run beside the policies",
+    )
+    p.add_argument("--workers", type=int, default=2, help="episode worker processes")
+    p.add_argument("--runs-root", type=Path, default=Path("runs/closed_loop"), help="where the episodes are written")
+    p.add_argument(
+        "--out", type=Path, default=Path("reports/closed_loop"), help="where the comparison report is written"
+    )
     args = p.parse_args(argv)
 
     from dial_trl.reproduce.closed_loop import PolicySpec, closed_loop_episodes

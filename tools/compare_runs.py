@@ -73,9 +73,11 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--variants", nargs="+", required=True, help="LABEL=REPORT_DIR, the first is the baseline")
     p.add_argument("--prefix", nargs="*", default=[], help="LABEL=PREFIX of a variant's GRPO run directories")
-    p.add_argument("--strategies", nargs="+", default=["multi", "none"])
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--runs-root", type=Path, default=Path("runs"))
+    p.add_argument(
+        "--strategies", nargs="+", default=["multi", "none"], help="GRPO recipes (--groups.strategy) compared"
+    )
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds paired across the two reports")
+    p.add_argument("--runs-root", type=Path, default=Path("runs"), help="the runs directory the reports wrote")
     p.add_argument("--out", type=Path, help="also write the tables here (markdown)")
     args = p.parse_args(argv)
     variants = dict(v.split("=", 1) for v in args.variants)

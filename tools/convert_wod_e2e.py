@@ -34,9 +34,21 @@ def main() -> None:
         default=None,
         help="default: from the --out folder name (train / val / test)",
     )
-    p.add_argument("--cameras", nargs="+", default=["FRONT_LEFT", "FRONT", "FRONT_RIGHT"])
-    p.add_argument("--image-size", type=int, nargs=2, default=[64, 96], metavar=("H", "W"))
-    p.add_argument("--sequences-per-part", type=int, default=50)
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        default=["FRONT_LEFT", "FRONT", "FRONT_RIGHT"],
+        help="WOD-E2E cameras converted (observation.images.<name>)",
+    )
+    p.add_argument(
+        "--image-size", type=int, nargs=2, default=[64, 96], metavar=("H", "W"), help="camera images resized to H x W"
+    )
+    p.add_argument(
+        "--sequences-per-part",
+        type=int,
+        default=50,
+        help="sequences per part file (a killed conversion resumes at part granularity)",
+    )
     p.add_argument("--no-verify-crc", action="store_true", help="skip CRC checks (faster, unsafe)")
     args = p.parse_args()
     inputs = sorted(glob.glob(args.input))

@@ -29,8 +29,8 @@ def main() -> None:
     p.add_argument("--n", type=int, default=128, help="proposals per scene and strategy (a multiple of 8)")
     p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
     p.add_argument("--cache", type=Path, default=Path("runs/eval-cache"), help="the report's evaluation cache")
-    p.add_argument("--json", type=Path, default=None)
-    p.add_argument("--markdown", type=Path, default=None)
+    p.add_argument("--json", type=Path, default=None, help="also write the premise figures to this JSON file")
+    p.add_argument("--markdown", type=Path, default=None, help="also write the premise table to this markdown file")
     args = p.parse_args()
     if len(args.intent) != len(args.ordinary):
         raise SystemExit("give one ordinary SFT checkpoint per intent checkpoint (paired seeds)")

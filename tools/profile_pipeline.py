@@ -180,13 +180,21 @@ def profile_eval(policy, pool, held, weights: tuple[float, ...], best_of_k: int)
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt")
-    p.add_argument("--parts", nargs="+", default=["sft", "grpo", "eval"], choices=("sft", "grpo", "eval"))
+    p.add_argument(
+        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="the SFT checkpoint profiled"
+    )
+    p.add_argument(
+        "--parts",
+        nargs="+",
+        default=["sft", "grpo", "eval"],
+        choices=("sft", "grpo", "eval"),
+        help="pipeline stages profiled",
+    )
     p.add_argument("--repeats", type=int, default=10, help="timed SFT steps / GRPO iterations")
     p.add_argument("--top", type=int, default=12, help="operators listed per profile")
-    p.add_argument("--best-of-k", type=int, default=64)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--json", default="")
+    p.add_argument("--best-of-k", type=int, default=64, help="K of the profiled best-of-K evaluation")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--json", default="", help="also write the profile to this JSON file")
     args = p.parse_args()
     if not Path(args.sft_checkpoint).exists():
         raise SystemExit(f"no SFT checkpoint at {args.sft_checkpoint}: run recipes/sft.py first")

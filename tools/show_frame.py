@@ -24,9 +24,9 @@ def main() -> None:
     from dial_trl.viz import plot_frame
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bench", default="datasets/highway_e2e")
-    p.add_argument("--frames", type=int, nargs="+", default=[0, 1, 2, 3])
-    p.add_argument("--out", default="pool_frames.png")
+    p.add_argument("--bench", default="datasets/highway_e2e", help="benchmark build directory")
+    p.add_argument("--frames", type=int, nargs="+", default=[0, 1, 2, 3], help="pool frames drawn")
+    p.add_argument("--out", default="pool_frames.png", help="figure written")
     args = p.parse_args()
     pool = load_frames(os.path.join(args.bench, "rfs_pool"))
     f = pool.frames

@@ -29,14 +29,18 @@ def main() -> None:
     from dial_trl.wod.submission import write_submission
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", required=True, help="SFT or GRPO checkpoint to deploy")
     p.add_argument("--dataset", required=True, help="converted split (e.g. datasets/wod_e2e/test)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--account-name", required=True)
-    p.add_argument("--method-name", required=True)
-    p.add_argument("--authors", nargs="*", default=[])
-    p.add_argument("--affiliation", default="")
-    p.add_argument("--description", default="DIAL: intent-conditioned CFG flow policy + multi-intent GRPO")
+    p.add_argument("--out", required=True, help="submission file written (refused if it exists, unless --overwrite)")
+    p.add_argument("--account-name", required=True, help="the challenge account name")
+    p.add_argument("--method-name", required=True, help="the method's name on the leaderboard")
+    p.add_argument("--authors", nargs="*", default=[], help="author names")
+    p.add_argument("--affiliation", default="", help="the authors' affiliation")
+    p.add_argument(
+        "--description",
+        default="DIAL: intent-conditioned CFG flow policy + multi-intent GRPO",
+        help="method description",
+    )
     p.add_argument("--method-link", default="", help="URL describing the method (paper, code)")
     p.add_argument(
         "--uses-public-model-pretraining",

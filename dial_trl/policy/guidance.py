@@ -6,9 +6,9 @@ DIAL amplifies a driving intent c with classifier-free guidance (DIAL §3.1, "in
 
 with one weight w for every request. A request the scene already implies (the logged maneuver, the classifier's
 top intent) needs little amplification; a counterfactual one — "change lanes left" on a frame the model would
-cruise — needs more, and a single w trades the two against each other: on the embedded benchmark w = 1.5 realises
-~74% of the feasible counterfactual intents and w = 2 ~84%, but w = 2 also costs ~0.12 deployment RFS (the
-classifier's own intent over-amplified; reports/notes/2026-12-17-intents-that-steer.md). The
+cruise — needs more, and a single w trades the two against each other: on the embedded benchmark a larger w
+realises more of the feasible counterfactual intents but costs deployment RFS (the classifier's own intent
+over-amplified; measured in reports/notes/2026-12-17-intents-that-steer.md). The
 **intent-adaptive weight** spends guidance where the request departs from what the scene context predicts:
 
     w(c | s) = w₀ + α · (max_j p(j | s) − p(c | s)),

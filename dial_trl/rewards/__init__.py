@@ -2,9 +2,11 @@
 
 from dial_trl.rewards.rfs import (
     DENSE_ANCHORS_S,
+    REWARD_VARIANTS,
     STANDARD_ANCHORS_S,
     PaddedRaters,
     RFSResult,
+    make_reward_fn,
     pad_rater_trajectories,
     rater_feedback_score,
     shaped_rfs,
@@ -13,9 +15,11 @@ from dial_trl.rewards.rfs import (
 
 __all__ = [
     "DENSE_ANCHORS_S",
+    "REWARD_VARIANTS",
     "STANDARD_ANCHORS_S",
     "PaddedRaters",
     "RFSResult",
+    "make_reward_fn",
     "pad_rater_trajectories",
     "rater_feedback_score",
     "shaped_rfs",

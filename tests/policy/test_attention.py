@@ -16,7 +16,7 @@ from dial_trl import keys
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import AdaLNBlock, FlowPolicy, multihead_attention
 
-from .test_flow_actor import obs_td, tiny_policy
+from .test_actor import obs_td, tiny_policy
 
 
 def reference_block(block: AdaLNBlock, h, cond, prefix):
