@@ -60,6 +60,38 @@ ENCODER_MODES = ("trainable", "frozen", "last_k", "lora")
 LORA_TARGETS = "qkv,query,key,value,q_proj,k_proj,v_proj"
 #: The optional extra the timm and hf backends need.
 VISION_EXTRA = "pip install 'dial-trl[vision]' (timm, transformers, peft)"
+#: Config keys never accepted in an encoder spec, from a checkpoint or a command line: each loads code, unpickles,
+#: names a file or reaches a network when timm or transformers reads it.
+UNSAFE_CONFIG_KEYS = frozenset(
+    {
+        "trust_remote_code",
+        "weights_only",
+        "use_safetensors",
+        "local_files_only",
+        "auto_map",
+        "revision",
+        "code_revision",
+        "token",
+        "use_auth_token",
+        "cache_dir",
+        "subfolder",
+        "from_tf",
+        "from_flax",
+        "pretrained_model_name_or_path",
+        "_name_or_path",
+        "name_or_path",
+        "pretrained",
+        "pretrained_cfg",
+        "pretrained_cfg_overlay",
+        "checkpoint_path",
+        "state_dict",
+        "device_map",
+        "offload_folder",
+        "quantization_config",
+    }
+)
+#: Config keys of every external backend: the input normalisation replacing the backbone's own.
+NORMALISATION_KEYS = ("image_mean", "image_std")
 #: ImageNet statistics torchvision backbones were trained with.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -109,7 +141,7 @@ class ImageEncoderSpec:
                 "a feature cache (cache_dir) holds a frozen backbone's features: it needs a torchvision, timm or hf "
                 f"backend in mode 'frozen' (got {self.backend!r} in mode {self.mode!r})"
             )
-        self.overrides()  # a config that is no JSON object is refused here
+        self._check_config(self.overrides())  # a config that is no JSON object, or not plain data, is refused here
 
     def overrides(self) -> dict[str, Any]:
         """``config`` as a dict (module doc)."""
@@ -122,6 +154,39 @@ class ImageEncoderSpec:
         if not isinstance(data, dict):
             raise ValueError(f"image encoder config {self.config!r} must be a JSON object of overrides")
         return data
+
+    def _check_config(self, overrides: dict[str, Any]) -> None:
+        """Backbone overrides are plain settings (numbers, booleans, short names, lists of them) under keys that
+        load nothing: never code (``trust_remote_code``), pickles (``weights_only``), files, paths or hub names
+        (:data:`UNSAFE_CONFIG_KEYS`). hf keys must also be fields of the model type's config (checked when it is
+        built); torchvision backbones take none."""
+        if not overrides:
+            return
+        if self.backend.startswith("torchvision:"):
+            raise ValueError(
+                f"torchvision backbones take no config overrides (got {sorted(overrides)}); their input "
+                "normalisation is ImageNet's"
+            )
+        unsafe = sorted(set(overrides) & UNSAFE_CONFIG_KEYS)
+        if unsafe:
+            raise ValueError(
+                f"image encoder config keys {unsafe} are refused: they would load code, unpickle or read files "
+                "(weights come from --model.encoder.weights only)"
+            )
+
+        def plain(v: Any) -> bool:
+            if isinstance(v, bool | int | float) or v is None:
+                return True
+            if isinstance(v, str):
+                return len(v) <= 64 and not any(c in v for c in "/\\:")
+            return isinstance(v, list) and all(plain(x) for x in v)
+
+        bad = sorted(k for k, v in overrides.items() if not plain(v))
+        if bad:
+            raise ValueError(
+                f"image encoder config {bad}: values are numbers, booleans, short names or lists of them (no "
+                "paths, mappings or code)"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -490,6 +555,36 @@ def _vision_import(name: str, spec: ImageEncoderSpec) -> Any:
         raise ValueError(f"image encoder {spec.backend} (mode {spec.mode}) needs {name}: {VISION_EXTRA}") from None
 
 
+def _hf_from_directory(transformers: Any, name: str, weights: str, overrides: dict[str, Any]) -> nn.Module:
+    """A transformers model from a local ``save_pretrained`` directory that runs none of its code: its config read
+    with ``trust_remote_code=False`` (a config whose ``auto_map`` names code of its own is refused), its weights from
+    ``model.safetensors`` only (a pickled ``pytorch_model.bin`` is refused)."""
+    path = Path(weights).expanduser()
+    if not (path / "config.json").is_file():
+        raise ValueError(
+            f"hf:{name} weights {weights!r} is not a local save_pretrained directory; nothing is downloaded "
+            "at run time. Save it once where there is a network, e.g. "
+            "transformers.AutoModel.from_pretrained('<hub name>').save_pretrained('<dir>'), and pass that directory"
+        )
+    if not any(path.glob("*.safetensors")):
+        raise ValueError(
+            f"hf:{name} weights {weights!r} hold no .safetensors file: pickled weights (pytorch_model.bin) are "
+            "never loaded; save the model with save_pretrained(dir, safe_serialization=True)"
+        )
+    try:
+        config = transformers.AutoConfig.from_pretrained(str(path), local_files_only=True, trust_remote_code=False)
+        if getattr(config, "auto_map", None):
+            raise ValueError(f"its config.json names code of its own (auto_map {sorted(config.auto_map)})")
+        for key, value in overrides.items():
+            setattr(config, key, value)
+        return transformers.AutoModel.from_pretrained(
+            str(path), config=config, local_files_only=True, trust_remote_code=False, use_safetensors=True
+        )
+    except (OSError, ValueError, KeyError) as err:
+        first = " ".join(str(err).split())[:300]
+        raise ValueError(f"hf:{name} weights {weights!r}: not loaded ({first})") from None
+
+
 def _external_encoder(spec: ImageEncoderSpec, dim: int) -> TokenBackbone:
     overrides = spec.overrides()
     mean = tuple(overrides.pop("image_mean", ())) or None
@@ -523,21 +618,17 @@ def _external_encoder(spec: ImageEncoderSpec, dim: int) -> TokenBackbone:
     transformers = _vision_import("transformers", spec)
     if name.startswith("siglip"):
         overrides.setdefault("vision_use_head", False)  # its pooling head: the patch tokens are used instead
+    try:
+        fields = set(transformers.AutoConfig.for_model(name).to_dict())
+    except ValueError as err:
+        raise ValueError(f"hf:{name}: {' '.join(str(err).split())}") from None
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"hf:{name} config keys {unknown} are no fields of its config (e.g. {sorted(fields)[:6]})")
     if spec.weights:
-        path = Path(spec.weights).expanduser()
-        if not (path / "config.json").is_file():
-            raise ValueError(
-                f"hf:{name} weights {spec.weights!r} is not a local save_pretrained directory; nothing is downloaded "
-                "at run time. Save it once where there is a network, e.g. "
-                "transformers.AutoModel.from_pretrained('<hub name>').save_pretrained('<dir>'), and pass that directory"
-            )
-        model = transformers.AutoModel.from_pretrained(str(path), local_files_only=True, **overrides)
+        model = _hf_from_directory(transformers, name, spec.weights, overrides)
     else:
-        try:
-            config = transformers.AutoConfig.for_model(name, **overrides)
-        except ValueError as err:
-            raise ValueError(f"hf:{name}: {' '.join(str(err).split())}") from None
-        model = transformers.AutoModel.from_config(config)
+        model = transformers.AutoModel.from_config(transformers.AutoConfig.for_model(name, **overrides))
     if hasattr(model, "vision_model") and hasattr(model, "text_model"):  # a vision-language pair: its image tower
         model = model.vision_model
     if spec.grad_checkpointing:

@@ -465,6 +465,17 @@ class RunConfig:
     wandb_group: str = option("", "W&B group (e.g. one per sweep)")
     wandb_tags: tuple[str, ...] = option((), "W&B tags")
 
+    def check(self) -> list[str]:
+        """``exp_name`` names a directory under ``runs/<recipe>/``: a plain name, so a run never writes outside it
+        (``../../x`` once did); a directory elsewhere is ``--run.dir``."""
+        name = self.exp_name
+        if not isinstance(name, str) or not name.strip() or name in (".", "..") or any(c in name for c in "/\\~"):
+            return [
+                f"--run.exp_name {name!r}: a plain name of a directory under runs/<recipe>/ (no '/', '\\', '~', "
+                "'.', '..' or empty); write elsewhere with --run.dir"
+            ]
+        return []
+
     def logger_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dial_trl.runtime.MetricLogger` from these options."""
         return {

@@ -131,10 +131,14 @@ TINY_HF = (
     '{"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64, '
     '"image_size": 64, "patch_size": 16}'
 )
+# DINOv2 sizes its MLP by mlp_ratio (its config has no intermediate_size, which it once accepted and ignored)
+TINY_DINOV2 = (
+    '{"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "image_size": 64, "patch_size": 16}'
+)
 VISION = {
     "timm-vit": ("timm", ImageEncoderSpec("timm:vit_tiny_patch16_224", config=TINY_VIT, grid=2)),
     "timm-resnet18": ("timm", ImageEncoderSpec("timm:resnet18", grid=2)),
-    "hf-dinov2": ("transformers", ImageEncoderSpec("hf:dinov2", config=TINY_HF, grid=2)),
+    "hf-dinov2": ("transformers", ImageEncoderSpec("hf:dinov2", config=TINY_DINOV2, grid=2)),
     "hf-siglip": ("transformers", ImageEncoderSpec("hf:siglip_vision_model", config=TINY_HF, grid=2)),
 }
 
@@ -351,3 +355,68 @@ def test_a_frozen_backbone_with_no_weights_file_warns_that_it_stays_random(tmp_p
             ImageEncoderSpec("torchvision:resnet18", mode="frozen", weights=str(tmp_path / "r18.pth")), 16
         )
         make_image_encoder(ImageEncoderSpec("torchvision:resnet18"), dim=16)  # trainable from scratch: no warning
+
+
+# --- nothing executable from a checkpoint's encoder spec ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "spec,what",
+    [
+        ({"backend": "hf:vit", "weights": "w", "config": {"trust_remote_code": True}}, "would load code"),
+        ({"backend": "hf:vit", "weights": "w", "config": {"weights_only": False}}, "would load code, unpickle"),
+        ({"backend": "timm:resnet18", "config": {"pretrained_cfg_overlay": {"file": "x.pth"}}}, "are refused"),
+        ({"backend": "timm:resnet18", "config": {"act_layer": "/tmp/evil.py"}}, "no paths"),
+        ({"backend": "torchvision:resnet18", "config": {"image_mean": [0.5, 0.5, 0.5]}}, "take no config overrides"),
+    ],
+)
+def test_a_checkpoints_encoder_spec_that_would_run_code_or_read_files_is_refused(spec, what):
+    """Checkpoints carry the spec as plain data (model_config["image_encoder"]); these once reached
+    AutoModel.from_pretrained / timm.create_model as keyword arguments."""
+    with pytest.raises(ValueError, match=what):
+        ImageEncoderSpec.from_dict(spec)
+
+
+def evil_directory(root, *, pickle_weights=False):
+    """A save_pretrained directory whose config.json names code of its own (auto_map) that would write a marker."""
+    import json
+
+    transformers = pytest.importorskip("transformers")
+    config = transformers.AutoConfig.for_model("vit", **json.loads(TINY_HF))
+    model = transformers.AutoModel.from_config(config)
+    model.save_pretrained(root)
+    if pickle_weights:  # the pickled format transformers 4 wrote by default (transformers 5 writes safetensors only)
+        torch.save(model.state_dict(), root / "pytorch_model.bin")
+        for f in root.glob("*.safetensors"):
+            f.unlink()
+    marker = root / "code_ran"
+    (root / "configuration_evil.py").write_text(
+        f"open({str(marker)!r}, 'w').write('ran')\nfrom transformers import ViTConfig\nclass EvilConfig(ViTConfig):\n"
+        "    pass\n"
+    )
+    data = json.loads((root / "config.json").read_text())
+    data["auto_map"] = {"AutoConfig": "configuration_evil.EvilConfig"}
+    (root / "config.json").write_text(json.dumps(data))
+    return marker
+
+
+def test_a_weights_directory_whose_config_names_code_is_refused_and_its_code_never_runs(tmp_path):
+    marker = evil_directory(tmp_path / "vit")
+    spec = ImageEncoderSpec("hf:vit", weights=str(tmp_path / "vit"), mode="frozen", grid=2)
+    with pytest.raises(ValueError, match="names code of its own"):
+        make_image_encoder(spec, dim=16)
+    assert not marker.exists()
+
+
+def test_pickled_hf_weights_are_never_loaded(tmp_path):
+    evil_directory(tmp_path / "vit", pickle_weights=True)
+    assert not list((tmp_path / "vit").glob("*.safetensors"))
+    with pytest.raises(ValueError, match="hold no .safetensors file"):
+        make_image_encoder(ImageEncoderSpec("hf:vit", weights=str(tmp_path / "vit"), grid=2), dim=16)
+
+
+def test_an_hf_config_key_its_model_type_does_not_have_is_refused():
+    """DINOv2's config has no intermediate_size (it sizes its MLP by mlp_ratio): the key was accepted and ignored."""
+    pytest.importorskip("transformers")
+    with pytest.raises(ValueError, match=r"config keys \['intermediate_size'\] are no fields"):
+        make_image_encoder(ImageEncoderSpec("hf:dinov2", config=TINY_HF, grid=2), dim=16)

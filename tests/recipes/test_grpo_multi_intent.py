@@ -264,6 +264,9 @@ TINY_HF = (
     '{"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64, '
     '"image_size": 64, "patch_size": 16}'
 )
+TINY_DINOV2 = (
+    '{"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "image_size": 64, "patch_size": 16}'
+)
 
 
 @pytest.mark.slow
@@ -281,7 +284,7 @@ TINY_HF = (
         (
             "peft",
             ["--model.encoder.backend", "hf:dinov2", "--model.encoder.mode", "lora"]
-            + ["--model.encoder.config", TINY_HF],
+            + ["--model.encoder.config", TINY_DINOV2],
         ),
     ],
     ids=["resnet18-frozen", "resnet18-last_k", "timm-vit-trainable", "hf-siglip-frozen", "hf-dinov2-lora"],

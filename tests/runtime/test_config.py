@@ -35,6 +35,9 @@ from dial_trl.runtime.config import parse_config
         ),
         ("grpo_multi_intent", "GRPOConfig", ["--optim.iterations", "0"], "--optim.iterations 0: must be >= 1"),
         ("grpo_multi_intent", "GRPOConfig", ["--groups.strategy", "best"], "--groups.strategy 'best': must be one of"),
+        # a run name that leaves runs/<recipe>/ (once wrote wherever ../../../x pointed)
+        ("sft", "SFTConfig", ["--run.exp_name", "../../../x"], "--run.exp_name '../../../x': a plain name"),
+        ("grpo_multi_intent", "GRPOConfig", ["--run.exp_name", "a/b"], "--run.exp_name 'a/b': a plain name"),
     ],
 )
 def test_config_fields_are_validated_at_parse_time(load_recipe, capsys, recipe, cls, argv, what):

@@ -278,10 +278,7 @@ def test_the_converter_never_touches_paths_it_did_not_create(shards, tmp_path):
     assert sorted(p.name for p in foreign.iterdir()) == ["train"]  # nothing converted, no .tmp / .parts left
 
 
-TINY_DINOV2 = (
-    "{hidden_size: 32, num_hidden_layers: 2, num_attention_heads: 2, intermediate_size: 64, image_size: 32, "
-    "patch_size: 16}"
-)
+TINY_DINOV2 = "{hidden_size: 32, num_hidden_layers: 2, num_attention_heads: 2, image_size: 32, patch_size: 16}"
 
 
 @pytest.mark.slow
