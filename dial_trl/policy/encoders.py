@@ -90,8 +90,6 @@ UNSAFE_CONFIG_KEYS = frozenset(
         "quantization_config",
     }
 )
-#: Config keys of every external backend: the input normalisation replacing the backbone's own.
-NORMALISATION_KEYS = ("image_mean", "image_std")
 #: ImageNet statistics torchvision backbones were trained with.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
