@@ -5,6 +5,12 @@ deterministic hash of sequence_id ... with split_seed=43". The paper does not pu
 rank every sequence by ``sha256(f"{split_seed}:{sequence_id}")`` and hold out the ``num_held_out`` lowest. The
 sizes are exact for any pool (not a Bernoulli draw), the assignment depends only on the ids and the seed (not on
 their order or on the machine), and it applies unchanged to real WOD-E2E ``context.name`` sequence ids.
+
+A build may also set aside a **test split** (``BuildConfig.pool_test_sequences``, not in DIAL): the next
+``num_test`` sequences of the same ranking, after the held-out ones. Then the held-out split is the *selection*
+split (checkpoints are chosen on it, as DIAL §4.2 chooses its peak), the test split is read only for the
+checkpoints so chosen, and RL trains on the rest. Without it (DIAL's setup, every preset but ``longtail-3split``)
+nothing changes: the same two splits, the same sequences in each.
 """
 
 from __future__ import annotations
@@ -51,6 +57,28 @@ def split_sequences(
     return [s for s in ids if s not in held], [s for s in ids if s in held]
 
 
+def split_pool(
+    sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT, num_test: int = 0, split_seed: int = SPLIT_SEED
+) -> dict[str, list[str]]:
+    """``{"rl_train", "held_out", "test"}`` -> sequence ids, each sorted as in the input: the ``num_held_out``
+    lowest hashes held out (the same as :func:`split_sequences`), the next ``num_test`` the test split, the rest
+    RL-train. Raises ``ValueError`` on duplicate ids or splits larger than the pool."""
+    ids = list(sequence_ids)
+    if num_test < 0 or num_held_out + num_test > len(ids):
+        raise ValueError(
+            f"num_held_out={num_held_out} + num_test={num_test} does not fit a pool of {len(ids)} sequences"
+        )
+    _, held = split_sequences(ids, num_held_out, split_seed)
+    rest = sorted((s for s in ids if s not in set(held)), key=lambda s: sequence_hash(s, split_seed))
+    test = set(rest[:num_test])
+    held_set = set(held)
+    return {
+        "rl_train": [s for s in ids if s not in held_set and s not in test],
+        "held_out": [s for s in ids if s in held_set],
+        "test": [s for s in ids if s in test],
+    }
+
+
 def held_out_mask(
     sequence_ids: Sequence[str], num_held_out: int = NUM_HELD_OUT, split_seed: int = SPLIT_SEED
 ) -> list[bool]:
@@ -66,6 +94,39 @@ def pool_held_out(bench: Benchmark) -> torch.Tensor:
     n_held = held_out_count(len(set(ids)))
     mask = dict(zip(bench.pool.sequence_ids, held_out_mask(bench.pool.sequence_ids, n_held), strict=True))
     return torch.tensor([mask[s] for s in ids])
+
+
+def test_count(bench: Benchmark) -> int:
+    """Sequences of the build's test split (``BuildConfig.pool_test_sequences``; 0 for builds without one and for
+    converted WOD-E2E data)."""
+    config = bench.meta.get("config") or {}
+    return int(config.get("pool_test_sequences", 0) or 0)
+
+
+def pool_split_masks(bench: Benchmark) -> dict[str, torch.Tensor]:
+    """Masks [N] of the pool frames: ``rl_train``, ``held_out`` (DIAL §4.1's 100; the selection split where the
+    build has a test split) and ``test`` (all False without one); every frame is in exactly one."""
+    ids = bench.pool.frame_sequence_ids()
+    n_held = held_out_count(len(set(ids)))
+    parts = split_pool(bench.pool.sequence_ids, n_held, test_count(bench))
+    where = {s: name for name, seqs in parts.items() for s in seqs}
+    return {name: torch.tensor([where[s] == name for s in ids], dtype=torch.bool) for name in parts}
+
+
+def grpo_splits(bench: Benchmark) -> dict[str, torch.Tensor]:
+    """:func:`pool_split_masks` for GRPO, which needs scenes to train on and held-out scenes to select on: a pool
+    without either is a :class:`~dial_trl.data.DatasetError` naming the build, not an environment over no
+    scenes."""
+    masks = pool_split_masks(bench)
+    if not bool(masks["rl_train"].any()) or not bool(masks["held_out"].any()):
+        from dial_trl.data import DatasetError
+
+        n = len(bench.pool.sequence_ids)
+        raise DatasetError(
+            f"the RFS pool of {bench.root} holds {n} sequence(s), {test_count(bench)} of them in its test split: "
+            "GRPO needs at least one held out and one to train on (build or convert a larger pool)"
+        )
+    return masks
 
 
 def grpo_held_out(bench: Benchmark) -> torch.Tensor:

@@ -78,6 +78,9 @@ class BuildConfig:
     #: default: real WOD-E2E has one demonstration per scene, and both settings stay measurable.
     counterfactuals: bool = False
     counterfactual_min_score: float = 7.0
+    #: Pool sequences set aside as a test split (not in DIAL; :func:`dial_trl.splits.split_pool`): ranked by the
+    #: same hash after the held-out ones, which then serve as the selection split. 0: DIAL's two splits.
+    pool_test_sequences: int = 0
 
     @property
     def fps(self) -> int:
@@ -99,6 +102,8 @@ class BuildConfig:
             del fields["counterfactuals"], fields["counterfactual_min_score"]
         if self.pool_scenario_weights is None:  # likewise
             del fields["pool_scenario_weights"]
+        if not self.pool_test_sequences:  # likewise
+            del fields["pool_test_sequences"]
         weights = {**self.scenario_weights, **(self.pool_scenario_weights or {})}
         if any(w > 0 and SCENARIOS[n].event is not None for n, w in weights.items()):  # the rare-event code too
             from dial_trl.benchmark.events import EVENTS_VERSION
@@ -142,6 +147,25 @@ PRESETS: dict[str, BuildConfig] = {
         scenario_weights=LONGTAIL_TRAIN_WEIGHTS,
         pool_scenario_weights=LONGTAIL_POOL_WEIGHTS,
     ),
+    # Long tail with three disjoint pool splits (not in DIAL; the plan in
+    # reports/notes/2026-12-24-decisive-experiment-plan.md): the same mixes as ``longtail``, new scenes (seed 1),
+    # 1400 pool sequences split by hash into 100 selection (held-out), 300 test and 1000 RL-train.
+    "longtail-3split": BuildConfig(
+        num_pool_sequences=1400,
+        seed=1,
+        scenario_weights=LONGTAIL_TRAIN_WEIGHTS,
+        pool_scenario_weights=LONGTAIL_POOL_WEIGHTS,
+        pool_test_sequences=300,
+    ),
+    "smoke-longtail-3split": BuildConfig(
+        num_train_sequences=6,
+        num_pool_sequences=12,
+        frame_every_s=1.0,
+        seed=1,
+        scenario_weights=LONGTAIL_TRAIN_WEIGHTS,
+        pool_scenario_weights=LONGTAIL_POOL_WEIGHTS,
+        pool_test_sequences=3,
+    ),
 }
 
 
@@ -154,7 +178,9 @@ SIMULATOR_EQUIVALENT: dict[str, str] = {"1.12.2": "1.12.1"}
 #: Benchmark designs frozen before the first GRPO run on them (preset -> content hash): DIAL's comparisons are read
 #: on these builds, so a design is never changed after a GRPO result on it was seen — a new design is a new preset.
 #: ``longtail``: frozen 2026-12-22 with the premise measured in reports/notes/2026-12-20-longtail-premise.md.
-FROZEN_DESIGNS: dict[str, str] = {"longtail": "cd1351a48ab0fc5c"}
+#: ``longtail-3split``: frozen 2026-12-24, after its build and before any training on it
+#: (reports/notes/2026-12-24-decisive-experiment-plan.md).
+FROZEN_DESIGNS: dict[str, str] = {"longtail": "cd1351a48ab0fc5c", "longtail-3split": "d8600322442d40ba"}
 
 
 def make_tasks(config: BuildConfig) -> tuple[list[SequenceTask], list[SequenceTask]]:
@@ -400,7 +426,7 @@ def _build_locked(out: Path, config: BuildConfig, workers: int | None, overwrite
             "properties": None,
         }
         (tmp / META_FILE).write_text(json.dumps(meta))
-        meta["properties"] = measure_properties(tmp)
+        meta["properties"] = measure_properties(tmp, num_test=config.pool_test_sequences)
         meta["build_seconds"] = round(time.perf_counter() - t0, 1)
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
         write_card(tmp, meta)  # also writes a card into each dataset directory

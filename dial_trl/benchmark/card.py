@@ -29,6 +29,19 @@ def _features_table(labelled: bool) -> str:
     return "\n".join(rows)
 
 
+def _split_line(split: dict[str, int]) -> str:
+    if "test" in split:
+        return (
+            f"Split by `dial_trl.splits.split_pool` (split_seed 43): {split['rl_train']} RL-train / "
+            f"{split['held_out']} selection (held-out: checkpoints are chosen here) / {split['test']} test (read only "
+            "for the checkpoints so chosen)."
+        )
+    return (
+        f"Split by `dial_trl.splits.split_sequences` (split_seed 43): {split['rl_train']} RL-train / "
+        f"{split['held_out']} held-out."
+    )
+
+
 def write_card(root: Path, meta: dict) -> None:
     props = meta["properties"]
     cfg = meta["config"]
@@ -49,8 +62,7 @@ Built by `python tools/build_dataset.py` (benchmark version {meta["benchmark_ver
 - `train/`: {props["num_train_frames"]} frames from {props["num_train_sequences"]} sequences (every
   {cfg["frame_every_s"]} s with >= 4 s of past and 5 s of future). Scenarios: {props["train_scenarios"]}.
 - `rfs_pool/`: {props["num_pool_frames"]} rater-labelled frames, one per sequence. Scenarios:
-  {props["pool_scenarios"]}. Split by `dial_trl.splits.split_sequences` (split_seed 43):
-  {props["pool_split"]["rl_train"]} RL-train / {props["pool_split"]["held_out"]} held-out.
+  {props["pool_scenarios"]}. {_split_line(props["pool_split"])}
 
 ## Features (train)
 {_features_table(False)}

@@ -25,10 +25,12 @@ from dial_trl import keys
 from dial_trl.data import load_frames
 from dial_trl.intents import another_maneuver_preferred, intent_histogram, rater_intents
 from dial_trl.rewards.rfs import rater_feedback_score, summarize_rfs
-from dial_trl.splits import held_out_count, split_sequences
+from dial_trl.splits import held_out_count, split_pool
 
 
-def measure_properties(root: str | Path) -> dict:
+def measure_properties(root: str | Path, num_test: int = 0) -> dict:
+    """The measured properties of a build (module doc); ``num_test``: its test split's sequences
+    (``BuildConfig.pool_test_sequences``), which add ``pool_split['test']`` and P1 on that split."""
     root = Path(root)
     train = load_frames(root / "train", image_keys=())
     pool = load_frames(root / "rfs_pool", image_keys=())
@@ -44,13 +46,16 @@ def measure_properties(root: str | Path) -> dict:
     top = p[keys.RATER_SCORES].argmax(-1)
     top_intent = per_rater.gather(1, top[:, None]).squeeze(1)
     differs = (top_intent != p[keys.INTENT].reshape(-1)).double()
-    rl, held = split_sequences(pool.sequence_ids, num_held_out=held_out_count(n))
+    parts = split_pool(pool.sequence_ids, num_held_out=held_out_count(n), num_test=num_test)
+    rl, held = parts["rl_train"], parts["held_out"]
     scores = p[keys.RATER_SCORES].sort(dim=-1, descending=True).values
     p1 = another_maneuver_preferred(
         p[keys.RATER_TRAJECTORIES], p[keys.RATER_SCORES], p[keys.ACTION], res.score, p[keys.INTENT], init_speed=v0
     ).double()
     held_ids = set(held)
     held_mask = torch.tensor([s in held_ids for s in pool.sequence_ids])
+    test_ids = set(parts["test"])
+    test_mask = torch.tensor([s in test_ids for s in pool.sequence_ids])
     by_scenario: dict[str, list[int]] = {}
     for i, s in enumerate(pool.scenarios):
         by_scenario.setdefault(s, []).append(i)
@@ -58,7 +63,7 @@ def measure_properties(root: str | Path) -> dict:
         "num_train_sequences": len(train.sequence_ids),
         "num_train_frames": int(train.frames.batch_size[0]),
         "num_pool_frames": int(n),
-        "pool_split": {"rl_train": len(rl), "held_out": len(held)},
+        "pool_split": {"rl_train": len(rl), "held_out": len(held), **({"test": len(test_ids)} if num_test else {})},
         "logged_rfs": round(summary["rfs"], 4),
         "logged_trust_region_rate": round(summary["trust_region_rate"], 2),
         "rater_intent_span_2plus": round(float(span.mean()), 4),
@@ -70,6 +75,11 @@ def measure_properties(root: str | Path) -> dict:
         "pool_scenarios": dict(Counter(pool.scenarios)),
         "another_maneuver_preferred": round(float(p1.mean()), 4),
         "another_maneuver_preferred_held_out": round(float(p1[held_mask].mean()), 4) if held_mask.any() else None,
+        **(
+            {"another_maneuver_preferred_test": round(float(p1[test_mask].mean()), 4)}
+            if num_test and test_mask.any()
+            else {}
+        ),
         "another_maneuver_preferred_by_scenario": {
             s: round(float(p1[idx].mean()), 4) for s, idx in sorted(by_scenario.items())
         },

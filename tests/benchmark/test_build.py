@@ -144,9 +144,10 @@ def test_counterfactual_demonstrations_are_other_maneuvers_from_the_same_states(
     from dial_trl.benchmark.build import BENCHMARK_VERSION, SIMULATOR_EQUIVALENT
 
     # the options leave every build without them hashing exactly as before they existed (counterfactuals, the
-    # long tail's pool mix)
+    # long tail's pool mix, the test split)
     plain = dataclasses.asdict(PRESETS["smoke"])
     del plain["counterfactuals"], plain["counterfactual_min_score"], plain["pool_scenario_weights"]
+    del plain["pool_test_sequences"]
     simulator = SIMULATOR_EQUIVALENT.get(version("highway-env"), version("highway-env"))
     blob = json.dumps({"version": BENCHMARK_VERSION, "highway_env": simulator, **plain}, sort_keys=True)
     assert PRESETS["smoke"].content_hash() == hashlib.sha256(blob.encode()).hexdigest()[:16]

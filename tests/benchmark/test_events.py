@@ -99,7 +99,9 @@ def test_frozen_benchmark_designs_still_hash_as_when_they_were_frozen():
     its config, the rare-event code version, the benchmark version or the simulator version fails here."""
     from dial_trl.benchmark.build import FROZEN_DESIGNS, PRESETS
 
-    assert FROZEN_DESIGNS == {"longtail": "cd1351a48ab0fc5c"}  # the hash recorded when the premise was measured
+    # the hashes recorded when each design was frozen: longtail with its premise measured, longtail-3split after its
+    # build and before any training on it
+    assert FROZEN_DESIGNS == {"longtail": "cd1351a48ab0fc5c", "longtail-3split": "d8600322442d40ba"}
     for name, digest in FROZEN_DESIGNS.items():
         assert PRESETS[name].content_hash() == digest, name
 
