@@ -16,7 +16,7 @@ from dial_trl.policy.model import KERNELS, KERNELS_HELP
 from dial_trl.policy.samplers import noise_window
 from dial_trl.precision import PRECISION_HELP, PRECISIONS
 from dial_trl.rewards.rfs import REWARD_VARIANTS
-from dial_trl.runtime.config import RUN_OPTION_FIELDS, RunConfig, group, option
+from dial_trl.runtime.config import RUN_OPTION_FIELDS, ConfigError, RunConfig, group, option
 
 #: Settings a resume may change (with --run.resume_override NAME): none alters what an iteration computes (the LR
 #: is constant, so the total number of iterations only moves the end).
@@ -167,6 +167,14 @@ class GRPOEvalConfig:
     """Standard RFS of the deployment decode on the pool; the best held-out checkpoint is selected (DIAL §4.2)."""
 
     every: int = option(20, "evaluate every N iterations (and at 0 and the end)", ge=1)
+    decode: str = option(
+        "auto",
+        "the deployed decode scored and selected on: 'classifier', the classifier's intent with CFG (DIAL §3.1); "
+        "'null', the NULL intent without guidance (how ordinary SFT deploys); 'auto': 'null' for a model trained "
+        "without intents and for the plain Flow-GRPO control ('none', whose NULL rollouts train that branch), "
+        "'classifier' otherwise",
+        choices=("auto", "classifier", "null"),
+    )
     cfg_weight: float = option(
         DEPLOYMENT_WEIGHT, "CFG weight of the deployment decode at evaluation (not in DIAL)", ge=0.0
     )
@@ -178,6 +186,11 @@ class GRPOEvalConfig:
         "evaluation (reports/perf.md), and recipes/report.py measures it on every final checkpoint",
         ge=0.0,
     )
+    test_split: bool = option(
+        True,
+        "also score the build's test split at every evaluation, where the build has one (dial_trl.splits; not in "
+        "DIAL); checkpoints are selected on the held-out split either way. false: the test split is never read",
+    )
     adherence_slopes: tuple[float, ...] = option(
         (),
         "slopes a of the intent-adaptive CFG weight w + a*(max_j p_j - p_c) (dial_trl.policy.guidance) at which "
@@ -185,6 +198,13 @@ class GRPOEvalConfig:
         "measures it on every final checkpoint)",
         ge=0.0,
     )
+
+
+def null_decode(decode: str, strategy: str, unconditional: bool) -> bool:
+    """Whether the evaluation decodes with the NULL intent (``--eval.decode``; 'auto' as its help says)."""
+    if decode == "classifier" and unconditional:
+        raise ConfigError("--eval.decode classifier needs an intent model; this SFT checkpoint has no intents")
+    return decode == "null" or (decode == "auto" and (unconditional or strategy == "none"))
 
 
 @dataclasses.dataclass

@@ -42,12 +42,12 @@ from dial_trl.runtime.distributed import init_distributed, shutdown
 from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
-from dial_trl.splits import grpo_held_out
+from dial_trl.splits import grpo_splits
 
 # The recipes run from a checkout (not installed with dial_trl): its root makes `recipes.<name>` importable.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from recipes import grpo_parts  # noqa: E402
-from recipes.configuration_grpo import PRESETS_DIR, RESUME_OVERRIDABLE, GRPOConfig  # noqa: E402
+from recipes.configuration_grpo import PRESETS_DIR, RESUME_OVERRIDABLE, GRPOConfig, null_decode  # noqa: E402
 from recipes.grpo_parts import iteration_metrics, make_parts, restore  # noqa: E402
 
 __all__ = ["PRESETS_DIR", "RESUME_OVERRIDABLE", "GRPOConfig", "main"]
@@ -84,8 +84,10 @@ def main(argv: list[str] | None = None) -> Path:
         policy, sft = policy_from_checkpoint(cfg.init.sft_checkpoint, kind="sft")
         own = payload.get("dataset_hash") if payload else None  # a resume continues on its own data
         bench = grpo_benchmark(sft, cfg.init.sft_checkpoint, tuple(policy.image_keys), cfg.init.dataset, own)
-        pool, held = bench.pool.frames, grpo_held_out(bench)  # scenes on both sides of the split
-    unconditional = bool(sft.get("unconditional"))
+        pool, split = bench.pool.frames, grpo_splits(bench)  # RL-train, held-out (selection) and test frames
+        unconditional = bool(sft.get("unconditional"))
+        decode_null = null_decode(cfg.eval.decode, cfg.groups.strategy, unconditional)
+    held, test = split["held_out"], (split["test"] if split["test"].any() and cfg.eval.test_split else None)
     if unconditional and cfg.groups.strategy != "none" and dist.is_main:
         print(
             "[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline); the plain "
@@ -93,7 +95,7 @@ def main(argv: list[str] | None = None) -> Path:
         )
 
     # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer, buffer.
-    parts = make_parts(cfg, policy, pool[~held], dist)
+    parts = make_parts(cfg, policy, pool[split["rl_train"]], dist)
     optim, collector, buffer = cfg.optim, parts.collector, parts.buffer
     it, best = 0, {"rfs/held_out": -1.0, "iteration": -1}
     if payload is not None:
@@ -123,10 +125,11 @@ def main(argv: list[str] | None = None) -> Path:
                 held,
                 cfg_weight=cfg.eval.cfg_weight,
                 num_steps=cfg.eval.num_steps,
-                unconditional=unconditional,  # ordinary SFT (and the 'none' control on it) decodes with NULL
+                unconditional=decode_null,  # the NULL decode: ordinary SFT, the 'none' control (--eval.decode)
                 adherence_weights=cfg.eval.adherence_weights,
                 adherence_slopes=cfg.eval.adherence_slopes,
                 best_of=False,
+                test=test,
                 dist=dist,
             )
         run.log(at, {f"eval/{k}": v for k, v in metrics.items()})

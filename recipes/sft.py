@@ -40,7 +40,7 @@ from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, mak
 from dial_trl.runtime.run_loop import TrainingRun
 from dial_trl.runtime.schedule import warmup_cosine
 from dial_trl.runtime.sharding import global_slice
-from dial_trl.splits import pool_held_out
+from dial_trl.splits import pool_split_masks
 
 # The recipes run from a checkout (not installed with dial_trl): its root makes `recipes.<name>` importable.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -79,7 +79,8 @@ def main(argv: list[str] | None = None) -> Path:
             build_missing=payload is None,
             expect_hash=payload.get("dataset_hash") if payload else None,
         )
-    train, pool, held = bench.train.frames, bench.pool.frames, pool_held_out(bench)
+    train, pool, split = bench.train.frames, bench.pool.frames, pool_split_masks(bench)
+    held, test = split["held_out"], (split["test"] if split["test"].any() else None)  # test: builds that have one
     train.set(keys.COUNTERFACTUAL, torch.zeros(train.batch_size[0], dtype=torch.bool))
     if bench.counterfactual is not None and cfg.data.counterfactual and not cfg.loss.unconditional:
         demos = bench.counterfactual.frames
@@ -206,6 +207,7 @@ def main(argv: list[str] | None = None) -> Path:
                 unconditional=cfg.loss.unconditional,
                 adherence_weights=cfg.eval.adherence_weights,
                 adherence_slopes=cfg.eval.adherence_slopes,
+                test=test,
                 dist=dist,
             )
             run.log(step, {f"eval/{k}": v for k, v in last_eval.items()})

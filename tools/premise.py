@@ -29,6 +29,12 @@ def main() -> None:
     p.add_argument("--n", type=int, default=128, help="proposals per scene and strategy (a multiple of 8)")
     p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
     p.add_argument("--cache", type=Path, default=Path("runs/eval-cache"), help="the report's evaluation cache")
+    p.add_argument(
+        "--split",
+        choices=("held_out", "test"),
+        default="held_out",
+        help="pool split measured on: DIAL §4.1's held-out 100, or a build's test split (dial_trl.splits)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the premise figures to this JSON file")
     p.add_argument("--markdown", type=Path, default=None, help="also write the premise table to this markdown file")
     args = p.parse_args()
@@ -41,7 +47,9 @@ def main() -> None:
     from dial_trl.reproduce.premise import measure_premise, premise_markdown
 
     try:
-        result = measure_premise(args.intent, args.ordinary, EvalCache(args.cache), n=args.n, num_steps=args.num_steps)
+        result = measure_premise(
+            args.intent, args.ordinary, EvalCache(args.cache), n=args.n, num_steps=args.num_steps, split=args.split
+        )
     except ValueError as err:
         raise SystemExit(str(err)) from None
     text = premise_markdown(result)

@@ -59,6 +59,7 @@ def evaluate_on_pool(
     adherence_weights: Sequence[float] = (),
     adherence_slopes: Sequence[float] = (),
     min_confidence: float = 0.0,
+    test: torch.Tensor | None = None,
     dist: Distributed | None = None,
 ) -> dict[str, float]:
     """Standard-RFS metrics of the deployment policy on ``pool`` [N]; ``held_out`` [N] bool marks the held split.
@@ -68,7 +69,9 @@ def evaluate_on_pool(
     (``adherence-a<α>/w<w>/...``, :mod:`dial_trl.policy.guidance`).
 
     Keys: ``rfs/{held_out,rl_train,full}``, ``tr/{held_out,full}`` (%), ``intent/accuracy``,
-    ``rfs/best_of_8_{held_out,full}``. With ``min_confidence`` > 0 the deployment decode abstains to NULL where the
+    ``rfs/best_of_8_{held_out,full}``. ``test`` [N] bool marks a build's test split
+    (:func:`dial_trl.splits.pool_split_masks`; disjoint from ``held_out``): it adds ``rfs/test``, ``tr/test`` and
+    ``intent/accuracy_{held_out,test}``, and ``rl_train`` is then the frames in neither split. With ``min_confidence`` > 0 the deployment decode abstains to NULL where the
     classifier is less sure than that (:func:`~dial_trl.policy.deployment.deploy`), and ``intent/abstained`` (the
     fraction of frames that did) is added. ``dist``: sharded over the ranks of a torchrun job (module doc).
     """
@@ -92,14 +95,24 @@ def evaluate_on_pool(
     res = _score(pool, traj)
     score, inside = res.score.double(), res.inside.double()
     held = held_out.bool()
+    tested = torch.zeros_like(held) if test is None else test.bool()
+    if bool((held & tested).any()):
+        raise ValueError("the held-out and test masks overlap: a frame is in one split at most")
+    train = ~held & ~tested
     out = {
         "rfs/held_out": float(score[held].mean()) if held.any() else float("nan"),
-        "rfs/rl_train": float(score[~held].mean()) if (~held).any() else float("nan"),
+        "rfs/rl_train": float(score[train].mean()) if train.any() else float("nan"),
         "rfs/full": float(score.mean()),
         "tr/held_out": 100 * float(inside[held].mean()) if held.any() else float("nan"),
         "tr/full": 100 * float(inside.mean()),
         "intent/accuracy": float((predicted == pool[keys.INTENT].reshape(-1)).double().mean()),
     }
+    if test is not None:
+        correct = (predicted == pool[keys.INTENT].reshape(-1)).double()
+        out["rfs/test"] = float(score[tested].mean()) if tested.any() else float("nan")
+        out["tr/test"] = 100 * float(inside[tested].mean()) if tested.any() else float("nan")
+        out["intent/accuracy_held_out"] = float(correct[held].mean()) if held.any() else float("nan")
+        out["intent/accuracy_test"] = float(correct[tested].mean()) if tested.any() else float("nan")
     if min_confidence > 0 and not unconditional:
         out["intent/abstained"] = float(abstains(logits, min_confidence).double().mean())
     if best_of:

@@ -43,7 +43,7 @@ from dial_trl.reproduce.tasks import EvalTask, warm_cache
 from dial_trl.rewards.rfs import rater_feedback_score
 from dial_trl.runtime.datasets import sft_dataset
 from dial_trl.runtime.policy_io import policy_from_checkpoint
-from dial_trl.splits import pool_held_out
+from dial_trl.splits import pool_split_masks
 
 #: The design targets of a benchmark built to have DIAL's premise (the long-tail preset's specification).
 TARGETS = {
@@ -76,18 +76,26 @@ def measure_premise(
     n: int = 128,
     num_steps: int = NUM_STEPS,
     jobs: int = 1,
+    split: str = "held_out",
 ) -> dict[str, Any]:
     """P1–P6 (module doc) for SFT checkpoints paired by position → a JSON-able dict: ``P1``, ``P2`` and per seed
     ``P3``/``P4`` ({K: {mean, stderr}}), ``P5_ordinary``, ``P5_multi``, ``P6``. ``n``: proposals per scene and
     strategy, a multiple of 8 and at least 16; ``jobs`` > 1 computes the proposals the cache lacks in that many worker
-    processes first (:func:`~dial_trl.reproduce.tasks.warm_cache`)."""
+    processes first (:func:`~dial_trl.reproduce.tasks.warm_cache`). ``split``: the pool split measured on,
+    ``held_out`` (DIAL §4.1's 100) or, on builds that have one, ``test`` (:func:`dial_trl.splits.pool_split_masks`).
+    """
     if n % NUM_INTENTS or n < 16:
         raise ValueError(f"n must be a multiple of {NUM_INTENTS} and at least 16, got {n}")
     if len(intent_ckpts) != len(ordinary_ckpts) or not intent_ckpts:
         raise ValueError("give one ordinary SFT checkpoint per intent checkpoint (paired seeds), at least one pair")
     policy, payload = policy_from_checkpoint(intent_ckpts[0])
     bench = load_benchmark(sft_dataset(payload)[0], tuple(policy.image_keys))
-    held = pool_held_out(bench)
+    masks = pool_split_masks(bench)
+    if split not in ("held_out", "test"):
+        raise ValueError(f"split must be 'held_out' or 'test', got {split!r}")
+    held = masks[split]
+    if not bool(held.any()):
+        raise ValueError(f"the benchmark at {bench.root} has no {split} split (build a preset with a test split)")
     h = bench.pool.frames[held]
     v0 = h[keys.INIT_SPEED].reshape(-1)
     logged = rater_feedback_score(h[keys.ACTION], h[keys.RATER_TRAJECTORIES], h[keys.RATER_SCORES], v0).score.double()
@@ -106,6 +114,7 @@ def measure_premise(
         "scenes": int(held.sum()),
         "num_steps": num_steps,
         "n": n,
+        **({"split": split} if split != "held_out" else {}),  # held-out entries keep their cache keys
     }
     ks = k_values(n)
     tasks = premise_tasks(intent_ckpts, ordinary_ckpts, settings)
@@ -136,6 +145,7 @@ def measure_premise(
     return {
         "benchmark": settings["benchmark"],
         "held_out_scenes": settings["scenes"],
+        "split": split,
         "n": n,
         "P1": float(p1.double().mean()),
         "P2": float(logged.mean()),
@@ -193,7 +203,8 @@ def premise_markdown(r: dict[str, Any]) -> str:
         ),
     }
     lines = [
-        f"{r['held_out_scenes']} held-out scenes (benchmark version {r['benchmark'][0]}, content hash "
+        f"{r['held_out_scenes']} {'test' if r.get('split') == 'test' else 'held-out'} scenes "
+        f"(benchmark version {r['benchmark'][0]}, content hash "
         f"`{r['benchmark'][1]}`), "
         f"{len(seeds)} SFT seed pair(s), N = {k} proposals per scene and strategy; a margin counts beyond two "
         "standard errors over scenes. Targets: what a benchmark with DIAL's premise shows (WOD-E2E, DIAL §4.2).",
