@@ -86,7 +86,14 @@ def recipe_run(script: str, run_dir: Path, args: list[str]) -> tuple[RecipeRun, 
     done = lambda p: p[progress] >= length  # noqa: E731
     # a reused run must have trained on the data (and from the SFT checkpoint) asked for now, although a resume may
     # follow them to a new place
-    same = settings_check(cls, cfg, (*(f for f in overridable if f not in PATH_FIELDS), *NAMING_FIELDS))
+    settings = settings_check(cls, cfg, (*(f for f in overridable if f not in PATH_FIELDS), *NAMING_FIELDS))
+
+    def same(payload: dict[str, Any]) -> dict[str, tuple[Any, Any]]:  # a longer run is not the run asked for
+        diff = settings(payload)
+        if payload[progress] != length:
+            diff[f"length ({progress}s)"] = (payload[progress], length)
+        return diff
+
     return RecipeRun(script, run_dir, tuple(args), done, same), cfg
 
 
