@@ -32,10 +32,11 @@ from dial_trl.reproduce.cache import EvalCache
 from dial_trl.reproduce.closed_loop_report import drive_report_policies
 from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
 from dial_trl.reproduce.premise import measure_premise
-from dial_trl.reproduce.report import ReportInputs, code_version, write_report
+from dial_trl.reproduce.report import ReportInputs, write_report
 from dial_trl.reproduce.run_metrics import training_machines, training_seconds
 from dial_trl.reproduce.suite import evaluate_checkpoints
 from dial_trl.runtime.config import config_dict, parse_config, saved_config
+from dial_trl.runtime.machine import code_version
 from dial_trl.runtime.metric_log import MetricLogger, read_metrics
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
 

@@ -65,3 +65,36 @@ def test_grpo_refuses_a_pool_with_scenes_on_one_side_of_the_split_only():
 
     with pytest.warns(DeprecationWarning, match="grpo_held_out"):
         assert rl_split(bench(["a", "b"])).tolist() == held.tolist()
+
+
+def test_a_test_split_takes_the_next_hashes_after_the_held_out_ones():
+    """split_pool: the held-out split is split_sequences' own, the test split the next num_test sequences of the
+    documented ranking, RL-train the rest; a pool too small for both is refused."""
+    from dial_trl.splits import split_pool
+
+    pool = [f"seq-{i:04d}" for i in range(1400)]
+    keyed = sorted(pool, key=lambda s: hashlib.sha256(f"43:{s}".encode()).hexdigest())
+    parts = split_pool(pool, num_held_out=100, num_test=300)
+    assert set(parts["held_out"]) == set(keyed[:100]) == set(split_sequences(pool)[1])
+    assert set(parts["test"]) == set(keyed[100:400])
+    assert set(parts["rl_train"]) == set(keyed[400:])
+    assert parts["test"] == [s for s in pool if s in set(parts["test"])]  # in input order
+    assert split_pool(POOL)["test"] == [] and split_pool(POOL)["held_out"] == split_sequences(POOL)[1]
+    with pytest.raises(ValueError, match="does not fit"):
+        split_pool(pool[:10], num_held_out=5, num_test=6)
+
+
+def test_pool_masks_read_the_test_split_from_the_build():
+    from types import SimpleNamespace
+
+    from dial_trl.splits import pool_split_masks, test_count
+
+    ids = [f"v{i}" for i in range(40)]
+    pool = SimpleNamespace(sequence_ids=ids, frame_sequence_ids=lambda: ids + ids[:3])  # 3 sequences, 2 frames
+    bench = SimpleNamespace(pool=pool, meta={"config": {"pool_test_sequences": 8}}, root="b")
+    masks = pool_split_masks(bench)
+    assert test_count(bench) == 8 and int(masks["test"][:40].sum()) == 8
+    total = masks["rl_train"].int() + masks["held_out"].int() + masks["test"].int()
+    assert total.tolist() == [1] * 43  # every frame in exactly one split
+    assert masks["test"][40:].tolist() == masks["test"][:3].tolist()  # a sequence's frames share its split
+    assert test_count(SimpleNamespace(meta={})) == 0  # converted WOD-E2E builds: DIAL's two splits

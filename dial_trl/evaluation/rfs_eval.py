@@ -71,9 +71,10 @@ def evaluate_on_pool(
     Keys: ``rfs/{held_out,rl_train,full}``, ``tr/{held_out,full}`` (%), ``intent/accuracy``,
     ``rfs/best_of_8_{held_out,full}``. ``test`` [N] bool marks a build's test split
     (:func:`dial_trl.splits.pool_split_masks`; disjoint from ``held_out``): it adds ``rfs/test``, ``tr/test`` and
-    ``intent/accuracy_{held_out,test}``, and ``rl_train`` is then the frames in neither split. With ``min_confidence`` > 0 the deployment decode abstains to NULL where the
-    classifier is less sure than that (:func:`~dial_trl.policy.deployment.deploy`), and ``intent/abstained`` (the
-    fraction of frames that did) is added. ``dist``: sharded over the ranks of a torchrun job (module doc).
+    ``intent/accuracy_{held_out,test}``, and ``rl_train`` is then the frames in neither split. With
+    ``min_confidence`` > 0 the deployment decode abstains to NULL where the classifier is less sure than that
+    (:func:`~dial_trl.policy.deployment.deploy`), and ``intent/abstained`` (the fraction of frames that did) is
+    added. ``dist``: sharded over the ranks of a torchrun job (module doc).
     """
     n = pool.batch_size[0]
 

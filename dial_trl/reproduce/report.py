@@ -12,7 +12,6 @@ commands, wall time.
 from __future__ import annotations
 
 import dataclasses
-import subprocess
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -98,24 +97,6 @@ class ReportInputs:
     @property
     def logged(self) -> float:
         return float(self.logged_scenes.mean())
-
-
-def code_version(root: str | Path = ".") -> str:
-    """The git commit of the code (``+dirty`` with uncommitted changes outside reports/); ``unknown`` outside git."""
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!reports"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()  # reports are outputs
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty else "")
 
 
 def header_section(inp: ReportInputs) -> list[str]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -46,10 +47,28 @@ def describe_machine(info: dict[str, Any]) -> str:
 
 
 def record_machine(run_dir: Path, resume: bool) -> None:
-    """Append this segment's :func:`machine_info` to ``machines.jsonl`` (one line per start or resume), so a
-    report can say where its numbers were computed."""
+    """Append this segment's :func:`machine_info` and the code it ran (:func:`code_version` of the checkout
+    ``dial_trl`` was imported from) to ``machines.jsonl`` (one line per start or resume), so a report can say
+    where and with what its numbers were computed."""
+    code = code_version(Path(__file__).resolve().parents[2])
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     with open(run_dir / MACHINES, "a") as f:
-        f.write(
-            json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resume": resume, **machine_info()})
-            + "\n"
+        f.write(json.dumps({"time": stamp, "resume": resume, **machine_info(), "code": code}) + "\n")
+
+
+def code_version(root: str | Path = ".") -> str:
+    """The git commit of the code (``+dirty`` with uncommitted changes outside reports/); ``unknown`` outside git."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!reports"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()  # reports are outputs
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty else "")

@@ -110,3 +110,30 @@ def test_a_grpo_checkpoint_finds_its_benchmark_through_its_sft_checkpoint(smoke_
     tool.main([str(sft), str(grpo), "--num-steps", "2", "--threads", "1", "--json", str(out)])
     record = json.loads(out.read_text())
     assert record[str(grpo)]["adherence"] == record[str(sft)]["adherence"]
+
+
+def test_a_test_split_is_scored_apart_from_rl_train_and_held_out(smoke_benchmark):
+    """With a test mask, rfs/test is the mean over those frames of the deployed decode's standard RFS (scored here
+    by hand), rl_train covers only the frames in neither split, and overlapping masks are refused."""
+    from dial_trl.policy.deployment import deploy
+    from dial_trl.rewards.rfs import rater_feedback_score
+
+    pool = load_benchmark(smoke_benchmark, (keys.BEV,)).pool.frames
+    n = pool.batch_size[0]
+    held, test = torch.arange(n) % 4 == 0, torch.arange(n) % 4 == 1
+    torch.manual_seed(0)
+    policy = make_policy(CFG, Normalizer.identity())
+    out = evaluate_on_pool(policy, pool, held, num_steps=3, best_of=False, test=test)
+    traj = deploy(policy, pool, num_steps=3).trajectory
+    score = rater_feedback_score(
+        traj, pool[keys.RATER_TRAJECTORIES], pool[keys.RATER_SCORES], pool[keys.INIT_SPEED].reshape(-1)
+    ).score.double()
+    assert out["rfs/test"] == pytest.approx(float(score[test].mean()), abs=1e-6)
+    assert out["rfs/held_out"] == pytest.approx(float(score[held].mean()), abs=1e-6)
+    assert out["rfs/rl_train"] == pytest.approx(float(score[~held & ~test].mean()), abs=1e-6)
+    assert out["rfs/full"] == pytest.approx(float(score.mean()), abs=1e-6)
+    without = evaluate_on_pool(policy, pool, held, num_steps=3, best_of=False)
+    assert "rfs/test" not in without
+    assert without["rfs/rl_train"] == pytest.approx(float(score[~held].mean()), abs=1e-6)
+    with pytest.raises(ValueError, match="overlap"):
+        evaluate_on_pool(policy, pool, held, num_steps=3, best_of=False, test=held)
