@@ -245,17 +245,26 @@ def stage_premise(cfg: DecisiveConfig) -> None:
         split="test",
     )
     result["sft_sha256"] = {f"{m}-s{s}": file_sha256(p) for (s, m), p in ckpt.items()}
-    out = Path(cfg.out)
-    (out / "premise.json").write_text(json.dumps(result, indent=1) + "\n")
-    (out / "premise.md").write_text(premise_markdown(result) + "\n")
+    name = "premise-seeds-" + "-".join(map(str, cfg.seeds))  # one file per call; the report merges them
+    (Path(cfg.out) / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
     print(premise_markdown(result))
+
+
+def stage_report(cfg: DecisiveConfig) -> None:
+    """report.md and its figures from <out>'s records alone (dial_trl.reproduce.experiment_report)."""
+    from dial_trl.reproduce.experiment_report import write_experiment_report
+
+    print(f"[decisive] report {write_experiment_report(cfg.out)}")
 
 
 def main(argv: list[str] | None = None) -> None:
     cfg: DecisiveConfig = parse_config(DecisiveConfig, argv, presets_dir=PRESETS_DIR, description=__doc__)
-    ensure_data(cfg)
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
-    {"sft": stage_sft, "premise": stage_premise, "pilot": stage_pilot, "compare": stage_compare}[cfg.stage](cfg)
+    if cfg.stage == "report":  # from the records alone: no data, no runs
+        return stage_report(cfg)
+    ensure_data(cfg)
+    stages = {"sft": stage_sft, "premise": stage_premise, "pilot": stage_pilot, "compare": stage_compare}
+    return stages[cfg.stage](cfg)
 
 
 if __name__ == "__main__":
