@@ -105,7 +105,7 @@ def record_run(cfg: DecisiveConfig, run: RecipeRun, kind: str, decodes_on: tuple
         checkpoints["selected"] = file_sha256(ckpt_dir / "best.pt")
         roles["selected"] = ckpt_dir / "best.pt"
         sft_path = Path(payload["sft_checkpoint"])
-        parent = {"name": sft_path.parent.parent.name, "sha256": file_sha256(sft_path)}
+        parent = {"name": sft_path.parent.parent.name, "sha256": payload.get("sft_sha256") or file_sha256(sft_path)}
         extra["selected_iteration"] = int(payload["best"]["iteration"])
     decodes = {role: checkpoint_decodes(path, decodes_on) for role, path in roles.items()} if decodes_on else None
     machines = [json.loads(line) for line in (run.run_dir / "machines.jsonl").read_text().splitlines() if line]

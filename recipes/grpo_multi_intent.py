@@ -48,7 +48,7 @@ from dial_trl.splits import grpo_splits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from recipes import grpo_parts  # noqa: E402
 from recipes.configuration_grpo import PRESETS_DIR, RESUME_OVERRIDABLE, GRPOConfig, null_decode  # noqa: E402
-from recipes.grpo_parts import iteration_metrics, make_parts, restore  # noqa: E402
+from recipes.grpo_parts import iteration_metrics, make_parts, restore, sft_identity  # noqa: E402
 
 __all__ = ["PRESETS_DIR", "RESUME_OVERRIDABLE", "GRPOConfig", "main"]
 
@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> Path:
         pool, split = bench.pool.frames, grpo_splits(bench)  # RL-train, held-out (selection) and test frames
         unconditional = bool(sft.get("unconditional"))
         decode_null = null_decode(cfg.eval.decode, cfg.groups.strategy, unconditional)
+        sft_sha256 = sft_identity(cfg, payload)  # a resume refuses an SFT checkpoint retrained at its path
     held, test = split["held_out"], (split["test"] if split["test"].any() and cfg.eval.test_split else None)
     if unconditional and cfg.groups.strategy != "none" and dist.is_main:
         print(
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> Path:
         )
 
     # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer, buffer.
-    parts = make_parts(cfg, policy, pool[split["rl_train"]], dist)
+    parts = make_parts(cfg, policy, pool[split["rl_train"]], dist, sft_sha256)
     optim, collector, buffer = cfg.optim, parts.collector, parts.buffer
     it, best = 0, {"rfs/held_out": -1.0, "iteration": -1}
     if payload is not None:

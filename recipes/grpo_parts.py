@@ -16,12 +16,13 @@ from torchrl.data import ReplayBuffer
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
+from dial_trl.files import file_sha256
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.objectives.grpo_update import scene_group_buffer
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.rewards.rfs import make_reward_fn
-from dial_trl.runtime.checkpoint import rng_state
+from dial_trl.runtime.checkpoint import CheckpointError, rng_state
 from dial_trl.runtime.config import config_dict
 from dial_trl.runtime.distributed import Distributed
 from recipes.configuration_grpo import GRPOConfig
@@ -37,9 +38,12 @@ class GRPOParts:
     collector: MultiIntentCollector
     optimizer: torch.optim.Optimizer
     buffer: ReplayBuffer
+    sft_sha256: str = ""  # the SFT checkpoint it started from (sft_identity)
 
 
-def make_parts(cfg: GRPOConfig, policy: FlowPolicy, scenes: TensorDictBase, dist: Distributed) -> GRPOParts:
+def make_parts(
+    cfg: GRPOConfig, policy: FlowPolicy, scenes: TensorDictBase, dist: Distributed, sft_sha256: str = ""
+) -> GRPOParts:
     """The env over the RL-train ``scenes``, the actor, the loss (its frozen reference: the SFT weights), the
     collector, Adam and the buffer of whole scene groups (DIAL §3.2–3.4)."""
     env = SceneBanditEnv(  # [G, K]: scene groups x samples; the collector derives S = K / C (DIAL §3.2)
@@ -93,7 +97,7 @@ def make_parts(cfg: GRPOConfig, policy: FlowPolicy, scenes: TensorDictBase, dist
         advantage_eps=loss_fn.advantage_eps,
         device=dist.device,
     )
-    return GRPOParts(env, actor, loss_fn, collector, optimizer, buffer)
+    return GRPOParts(env, actor, loss_fn, collector, optimizer, buffer, sft_sha256)
 
 
 def restore(parts: GRPOParts, payload: Mapping[str, Any]) -> None:
@@ -104,6 +108,21 @@ def restore(parts: GRPOParts, payload: Mapping[str, Any]) -> None:
     parts.loss_fn.load_state_dict(payload["loss"])  # the frozen reference travels with the loss
     parts.collector.load_state_dict(payload["collector"])
     set_rng_state(payload["rng"], {"collector": parts.collector.generator})
+
+
+def sft_identity(cfg: GRPOConfig, resumed: Mapping[str, Any] | None) -> str:
+    """The sha256 of the SFT checkpoint the run starts from (kept in every checkpoint as ``sft_sha256``). A resume
+    whose ``--init.sft_checkpoint`` now holds another model (retrained at that path) is refused: the run's weights
+    and reference come from its own checkpoint, but its settings (the intents, the data) come from the SFT
+    checkpoint, so the two would no longer belong together."""
+    now = file_sha256(cfg.init.sft_checkpoint)
+    recorded = (resumed or {}).get("sft_sha256")
+    if recorded is not None and recorded != now:
+        raise CheckpointError(
+            f"{cfg.init.sft_checkpoint} is not the SFT checkpoint this run started from (sha256 {recorded[:12]}, "
+            f"now {now[:12]}: retrained or replaced); point --init.sft_checkpoint at the original, or start a new run"
+        )
+    return recorded or now
 
 
 def payload(parts: GRPOParts, cfg: GRPOConfig, at: int, best: dict, sft: Mapping[str, Any], data_hash: Any) -> dict:
@@ -120,6 +139,7 @@ def payload(parts: GRPOParts, cfg: GRPOConfig, at: int, best: dict, sft: Mapping
         "config": config_dict(cfg),
         "best": best,
         "sft_checkpoint": cfg.init.sft_checkpoint,
+        "sft_sha256": parts.sft_sha256,
         "unconditional": bool(sft.get("unconditional")),
         "dataset_hash": data_hash,
     }

@@ -95,7 +95,8 @@ def recipe_run(script: str, run_dir: Path, args: list[str]) -> tuple[RecipeRun, 
             diff[f"length ({progress}s)"] = (payload[progress], length)
         return diff
 
-    return RecipeRun(script, run_dir, tuple(args), done, same), cfg
+    parent = Path(cfg.init.sft_checkpoint) if progress == "iteration" else None  # GRPO: its SFT checkpoint
+    return RecipeRun(script, run_dir, tuple(args), done, same, parent=parent), cfg
 
 
 def sft_job(seed: int, kind: str) -> str:

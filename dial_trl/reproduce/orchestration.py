@@ -29,6 +29,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from dial_trl.files import file_sha256
 from dial_trl.runtime.checkpoint import load_checkpoint
 from dial_trl.runtime.config import flat_config, saved_config
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST, config_differences
@@ -78,13 +79,15 @@ def run_recipe(
     recipes_dir: Path = RECIPES_DIR,
     log: Path | None = None,
     differs: Differs | None = None,
+    parent: Path | None = None,
 ) -> float:
     """Run ``recipes/<script>`` into ``run_dir`` unless its last checkpoint says it is ``done``; resume it if it
     was interrupted. Returns the seconds spent (0.0 when reused). Raises ``SystemExit`` with the way forward when
-    the run was trained on other data than ``data`` holds now, or when it is done but ``differs`` finds settings
-    other than those asked for. With ``log``, the process's stdout and stderr are appended to that file (a
-    resumed run's segments follow one another) instead of going to this terminal; a failure then raises
-    ``RuntimeError`` naming the log and quoting its end."""
+    the run was trained on other data than ``data`` holds now, when it started from another checkpoint than
+    ``parent`` holds now (its ``sft_sha256``: an SFT model retrained at the same path), or when it is done but
+    ``differs`` finds settings other than those asked for. With ``log``, the process's stdout and stderr are
+    appended to that file (a resumed run's segments follow one another) instead of going to this terminal; a
+    failure then raises ``RuntimeError`` naming the log and quoting its end."""
     last = run_dir / CHECKPOINT_DIR / LAST
     if last.exists():
         payload = load_checkpoint(last)
@@ -95,6 +98,15 @@ def run_recipe(
                 f"{payload.get('dataset_hash')}) than {data} holds now ({current}): move {run_dir} "
                 "away to retrain it, or use another --run_prefix"
             )
+        if parent is not None:  # a GRPO run belongs to the SFT checkpoint it started from, not to its path
+            recorded, now = payload.get("sft_sha256"), file_sha256(parent) if Path(parent).is_file() else None
+            if recorded != now:
+                raise SystemExit(
+                    f"[report] {run_dir} started from another SFT checkpoint (sha256 "
+                    f"{(recorded or 'not recorded')[:12]}) than {parent} holds now "
+                    f"({(now or 'no file')[:12]}): it was retrained or replaced since; move {run_dir} away to "
+                    "retrain it from the new one, or use another --run_prefix"
+                )
         if done(payload):
             diff = differs(payload) if differs is not None else {}
             if diff:
@@ -129,7 +141,8 @@ class RecipeRun:
     """One training a driver needs: ``recipes/<script> <args> --run.dir <run_dir>``, finished once ``done`` holds
     for its last checkpoint's payload (e.g. ``lambda p: p["step"] >= 2000``); with ``differs``
     (:func:`settings_check`), a finished run is reused only if it finds no difference. ``after`` names the runs
-    (their :attr:`name`) that must have finished before this one starts, e.g. the SFT run a GRPO run starts from."""
+    (their :attr:`name`) that must have finished before this one starts, e.g. the SFT run a GRPO run starts from;
+    ``parent`` the checkpoint file it starts from, whose hash a reused or resumed run must have recorded."""
 
     script: str
     run_dir: Path
@@ -137,6 +150,7 @@ class RecipeRun:
     done: Callable[[dict[str, Any]], bool]
     differs: Differs | None = None
     after: tuple[str, ...] = ()
+    parent: Path | None = None  # the checkpoint it starts from (a GRPO run's SFT checkpoint; run_recipe)
 
     @property
     def name(self) -> str:
@@ -174,7 +188,14 @@ def run_recipes(
     if jobs == 1:
         return {
             r.name: run_recipe(
-                r.script, r.run_dir, r.args, done=r.done, data=data, recipes_dir=recipes_dir, differs=r.differs
+                r.script,
+                r.run_dir,
+                r.args,
+                done=r.done,
+                data=data,
+                recipes_dir=recipes_dir,
+                differs=r.differs,
+                parent=r.parent,
             )
             for r in runs
         }
@@ -187,7 +208,15 @@ def run_recipes(
         log = log_dir / f"{r.name.replace('/', '-')}.log"
         try:
             seconds[r.name] = run_recipe(
-                r.script, r.run_dir, args, done=r.done, data=data, recipes_dir=recipes_dir, log=log, differs=r.differs
+                r.script,
+                r.run_dir,
+                args,
+                done=r.done,
+                data=data,
+                recipes_dir=recipes_dir,
+                log=log,
+                differs=r.differs,
+                parent=r.parent,
             )
             if seconds[r.name]:
                 print(f"[report] finished {r.name} in {seconds[r.name]:.0f} s", flush=True)

@@ -207,7 +207,8 @@ def premise_markdown(r: dict[str, Any]) -> str:
         f"(benchmark version {r['benchmark'][0]}, content hash "
         f"`{r['benchmark'][1]}`), "
         f"{len(seeds)} SFT seed pair(s), N = {k} proposals per scene and strategy; a margin counts beyond two "
-        "standard errors over scenes. Targets: what a benchmark with DIAL's premise shows (WOD-E2E, DIAL §4.2).",
+        "standard errors over scenes (P3, P4: ± two standard errors over scenes; P5, P6: mean ± sample std over "
+        "seeds). Targets: what a benchmark with DIAL's premise shows (WOD-E2E, DIAL §4.2).",
         "",
         "| premise | measured | target | verdict |",
         "|---|---|---|---|",

@@ -17,13 +17,14 @@ are not among them.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dial_trl.files import durable_replace
+from dial_trl.files import durable_replace, file_sha256
+
+__all__ = ["RecordError", "check_parents", "file_sha256", "make_record", "read_records", "write_record"]
 
 RECORD_VERSION = 1
 #: What a record's bit-exactness rests on (CHANGELOG 2026-12-24; reports/perf.md "The main job on the new lock").
@@ -45,14 +46,6 @@ TRAIN_KEYS = (
 
 class RecordError(ValueError):
     """A record, or a set of records, that a report cannot be assembled from (the message says why)."""
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _round(x: Any, digits: int = 6) -> Any:

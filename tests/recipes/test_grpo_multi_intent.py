@@ -259,6 +259,40 @@ def test_a_resume_refuses_data_other_than_its_own_checkpoints(tmp_path, sft_chec
     assert load_checkpoint(tmp_path / "grpo" / "checkpoints" / "last.pt")["dataset_hash"] == ran_on
 
 
+def test_a_resume_refuses_an_sft_checkpoint_retrained_at_its_path(tmp_path, sft_checkpoint, load_recipe):
+    """The SFT model retrained (here: its weights changed and its intent flag flipped) at the path a GRPO run started
+    from: the resume took the new checkpoint's settings (e.g. ``unconditional``) for a run trained from the old
+    one. It is refused, naming both hashes, and the run's checkpoint is left as it was."""
+    import hashlib
+    import shutil
+
+    from dial_trl.runtime.checkpoint import save_checkpoint
+
+    grpo = load_recipe("grpo_multi_intent")
+    sft = tmp_path / "sft" / "last.pt"
+    sft.parent.mkdir()
+    shutil.copy(sft_checkpoint, sft)
+    original = sft.read_bytes()
+    common = ["--preset", "smoke", "--init.sft_checkpoint", str(sft), "--run.wandb", "false"]
+    common += ["--eval.every", "100", "--run.dir", str(tmp_path / "grpo"), "--run.checkpoint_every", "1"]
+    old = signal.getsignal(signal.SIGINT)
+    grpo.main([*common, "--optim.iterations", "1"])
+    before = (tmp_path / "grpo" / "checkpoints" / "last.pt").read_bytes()
+    payload = load_checkpoint(sft)
+    recorded = load_checkpoint(tmp_path / "grpo" / "checkpoints" / "last.pt").get("sft_sha256")
+    payload["unconditional"] = True
+    payload["model"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in payload["model"].items()}
+    save_checkpoint(sft, payload)
+    with pytest.raises(SystemExit) as err:
+        grpo.main(
+            [*common, "--optim.iterations", "2", "--run.resume", "true", "--run.resume_override", "optim.iterations"]
+        )
+    signal.signal(signal.SIGINT, old)
+    assert "not the SFT checkpoint this run started from" in str(err.value)
+    assert (tmp_path / "grpo" / "checkpoints" / "last.pt").read_bytes() == before
+    assert recorded == hashlib.sha256(original).hexdigest()
+
+
 TINY_VIT = '{"img_size": 64, "embed_dim": 32, "depth": 2, "num_heads": 2}'
 TINY_HF = (
     '{"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64, '

@@ -206,3 +206,34 @@ def test_a_run_saved_before_a_field_existed_is_judged_by_what_it_trained_with(tm
     assert today(payload) == {"loss.classifier_trains_encoder": (True, False), "loss.p_scene_drop": (0.0, 0.1)}
     coupled = ["--loss.classifier_trains_encoder", "true", "--loss.p_scene_drop", "0"]
     assert settings_check(SFTConfig, parse_config(SFTConfig, coupled), RESUME_OVERRIDABLE)(payload) == {}
+
+
+def test_a_finished_grpo_run_is_not_reused_once_its_sft_model_was_retrained(stub):
+    """The report reused a finished GRPO run although the SFT checkpoint it started from had been retrained at the
+    same path: GRPO from model A shown beside SFT model B. The run names the SFT checkpoint's hash it started from
+    (``sft_sha256``); a different hash now is refused and nothing is started."""
+    import hashlib
+
+    from dial_trl.runtime.checkpoint import save_checkpoint
+    from dial_trl.runtime.config import config_dict
+    from recipes.report import recipe_run
+
+    recipes, _, tmp = stub
+    sft = tmp / "sft" / "last.pt"
+    sft.parent.mkdir()
+    sft.write_bytes(b"model B")
+    run_dir = tmp / "runs" / "grp" / "multi"
+    run, cfg = recipe_run("grpo_multi_intent.py", run_dir, ["--preset", "smoke", "--init.sft_checkpoint", str(sft)])
+    finished = {"config": config_dict(cfg), "iteration": cfg.optim.iterations, "dataset_hash": None}
+    save_checkpoint(
+        run_dir / "checkpoints" / "last.pt", {**finished, "sft_sha256": hashlib.sha256(b"model A").hexdigest()}
+    )
+    stub_run = dataclasses_replace(run, script="stub.py", args=("--marks", str(tmp / "marks")))
+    with pytest.raises(SystemExit, match="started from another SFT checkpoint"):
+        run_recipes([stub_run], data=tmp, recipes_dir=recipes)
+    # the run of model B itself is reused
+    save_checkpoint(
+        run_dir / "checkpoints" / "last.pt", {**finished, "sft_sha256": hashlib.sha256(b"model B").hexdigest()}
+    )
+    assert run_recipes([stub_run], data=tmp, recipes_dir=recipes) == {"grp/multi": 0.0}
+    assert run.parent == sft
