@@ -100,7 +100,12 @@ def start_scores(rec: Mapping[str, Any], sft: Mapping[str, Mapping[str, Any]], s
 def comparison_section(records: Mapping[str, Mapping[str, Any]]) -> list[str]:
     arms, sft = _arm_records(records), _sft_by_hash(records)
     if not arms:
-        return ["## The comparison", "", "No comparison records yet (`python recipes/decisive.py --stage compare`)."]
+        return [
+            "## The comparison",
+            "",
+            "No comparison records yet (`python recipes/decisive.py --stage compare`).",
+            "",
+        ]
     lines = ["## The comparison (test split, 95% intervals)", ""]
     rows, gains = [], {}
     for arm in ARMS:
@@ -197,7 +202,7 @@ def decomposition_section(records: Mapping[str, Mapping[str, Any]]) -> list[str]
 def pilot_section(records: Mapping[str, Mapping[str, Any]], decision: Mapping[str, Any] | None, out: Path) -> list[str]:
     pilot = {r["name"]: r for r in records.values() if r.get("stage") == "pilot"}
     if not pilot:
-        return ["## The pilot", "", "No pilot records yet (`python recipes/decisive.py --stage pilot`)."]
+        return ["## The pilot", "", "No pilot records yet (`python recipes/decisive.py --stage pilot`).", ""]
     sft = _sft_by_hash(records)
     rows = []
     for _, r in sorted(pilot.items()):
@@ -231,6 +236,20 @@ def pilot_section(records: Mapping[str, Mapping[str, Any]], decision: Mapping[st
     return lines
 
 
+SMOOTH = 10  # iterations averaged per point of the training-diagnostic curves
+
+
+def moving_mean(xs: Sequence[int], ys: Sequence[float | None], n: int) -> tuple[list[int], list[float]]:
+    """Means of consecutive blocks of ``n`` points (the last block may be shorter), at each block's last x."""
+    out_x, out_y = [], []
+    for i in range(0, len(xs), n):
+        block = [y for y in ys[i : i + n] if y is not None]
+        if block:
+            out_x.append(xs[min(i + n, len(xs)) - 1])
+            out_y.append(sum(block) / len(block))
+    return out_x, out_y
+
+
 def plot_pilot(pilot: Mapping[str, Mapping[str, Any]], path: Path) -> None:
     """Selection RFS, rollout reward, k3 KL and clip fraction per pilot run against the iteration."""
     from dial_trl.reproduce.plots import _plt
@@ -239,13 +258,15 @@ def plot_pilot(pilot: Mapping[str, Mapping[str, Any]], path: Path) -> None:
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
     panels = [
         (axes[0][0], "curves", "rfs/held_out", "selection RFS (deployed decode)"),
-        (axes[0][1], "train", "train/reward", "rollout training reward"),
-        (axes[1][0], "train", "train/kl_to_ref", "k3 KL to the SFT policy (per path)"),
-        (axes[1][1], "train", "train/clip_fraction", "clip fraction"),
+        (axes[0][1], "train", "train/rfs", f"standard RFS of the rollouts (RL-train; mean of {SMOOTH} iterations)"),
+        (axes[1][0], "train", "train/kl_to_ref", f"k3 KL to the SFT policy per path (mean of {SMOOTH})"),
+        (axes[1][1], "train", "train/clip_fraction", f"clip fraction (mean of {SMOOTH})"),
     ]
     for ax, part, key, title in panels:
         for name, r in sorted(pilot.items()):
             xs, ys = r[part]["iteration"], r[part][key]
+            if part == "train":
+                xs, ys = moving_mean(xs, ys, SMOOTH)
             ax.plot(xs, ys, lw=1, label=name.removeprefix("pilot-"))
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("GRPO iteration")
@@ -284,6 +305,7 @@ def plot_comparison(records: Mapping[str, Mapping[str, Any]], path: Path) -> boo
 
 
 def header_section(records: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    trained = sorted({seg.get("code", "not recorded") for r in records.values() for seg in r["machine"]["segments"]})
     commits = sorted({r["commit"] for r in records.values()})
     machines = sorted(
         {
@@ -299,8 +321,10 @@ def header_section(records: Mapping[str, Mapping[str, Any]]) -> list[str]:
         "Assembled from the records in `records/` alone by `python recipes/decisive.py --stage report`. Design, "
         "rules and claims: [`../notes/2026-12-24-decisive-experiment-plan.md`]"
         "(../notes/2026-12-24-decisive-experiment-plan.md) and its addendum, committed before the runs. "
-        f"{len(records)} records; benchmark `longtail-3split` (content hash {', '.join(f'`{d}`' for d in data)}); "
-        f"code {', '.join(f'`{c}`' for c in commits)}; trainings on {'; '.join(machines)}.",
+        f"{len(records)} records; benchmark `longtail-3split` (content hash "
+        f"{', '.join(f'`{d}`' for d in data)}); "
+        f"trained with code {', '.join(f'`{c}`' for c in trained)}, recorded with "
+        f"{', '.join(f'`{c}`' for c in commits)}; trainings on {'; '.join(machines)}.",
         "",
         "Intervals are 95%: `t` over seeds (n − 1 degrees of freedom), `boot` the seeds × scenes bootstrap; the "
         "pilot's are t intervals over the 100 selection scenes. Reproducing a record: "
