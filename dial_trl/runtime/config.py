@@ -301,7 +301,7 @@ def parse_config(
         raise SystemExit(0)
     if (problem := _command_line_problem(cls, argv)) is not None:
         fail(problem)
-    argv = _sequence_values(cls, argv)
+    argv = _sequence_values(cls, _decimal_integers(cls, argv))
     if known.config_path is not None and not Path(known.config_path).is_file():
         fail(f"--config_path {known.config_path}: no such file")
     for path in (start, known.config_path):
@@ -343,6 +343,27 @@ def _leaf_types(cls: type, prefix: str = "") -> dict[str, Any]:
 
 
 _INTEGER = re.compile(r"^[+-]?\d+$")
+_YAML_NULLS = frozenset({"~", "null", "Null", "NULL"})
+
+
+def _optional(tp: Any) -> bool:
+    """Whether a field's type admits None (``X | None``)."""
+    return type(None) in typing.get_args(tp)
+
+
+def _decimal_integers(cls: type, argv: Sequence[str]) -> list[str]:
+    """Integer fields' values rewritten as plain decimals: YAML reads ``010`` as octal 8, and an integer typed
+    with leading zeros means ten (``_command_line_problem`` has already refused anything but digits)."""
+    types, out = _leaf_types(cls), list(argv)
+    for i, arg in enumerate(out):
+        name, eq, inline = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
+        if types.get(name) is not int:
+            continue
+        if eq and _INTEGER.match(inline.strip()):
+            out[i] = f"--{name}={int(inline.strip(), 10)}"
+        elif not eq and i + 1 < len(out) and _INTEGER.match(out[i + 1].strip()):
+            out[i + 1] = str(int(out[i + 1].strip(), 10))
+    return out
 
 
 def _command_line_problem(cls: type, argv: Sequence[str]) -> str | None:
@@ -360,10 +381,12 @@ def _command_line_problem(cls: type, argv: Sequence[str]) -> str | None:
             return f"--{name} is given twice (one starting point: give it once)"
         seen.add(name)
         tp = types.get(name)
-        if tp not in (int, float):
-            continue
         value = inline if eq else (argv[i + 1] if i + 1 < len(argv) else None)
-        if value is None:
+        if value is None or tp is None:
+            continue
+        if value.strip() in _YAML_NULLS and not _optional(tp):
+            return f"--{name} {value}: needs a value (YAML reads {value.strip()} as null)"
+        if tp not in (int, float):
             continue
         if tp is int and not _INTEGER.match(value.strip()):
             return f"--{name} {value}: must be an integer (decimal digits)"

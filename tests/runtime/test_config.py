@@ -59,6 +59,9 @@ def test_config_fields_are_validated_at_parse_time(load_recipe, capsys, recipe, 
         (["--seed", "1e23"], "--seed 1e23: must be an integer"),
         (["--optim.lr", "true"], "--optim.lr true: must be a number"),
         (["--run.resume_override", "optim.stepz"], "--run.resume_override optim.stepz: not a field"),
+        (["--run.exp_name", "null"], "--run.exp_name null: needs a value"),
+        (["--data.dataset", "~"], "--data.dataset ~: needs a value"),
+        (["--optim.steps=NULL"], "--optim.steps NULL: needs a value"),
     ],
 )
 def test_ambiguous_or_non_literal_command_lines_are_refused(load_recipe, capsys, argv, what):
@@ -69,6 +72,15 @@ def test_ambiguous_or_non_literal_command_lines_are_refused(load_recipe, capsys,
         parse_config(mod.SFTConfig, argv, presets_dir=mod.PRESETS_DIR)
     assert err.value.code == 2
     assert what in capsys.readouterr().err
+
+
+def test_integers_are_read_in_decimal(load_recipe):
+    """YAML reads 010 as octal: ``--optim.steps 010`` trained 8 steps. An integer with leading zeros is now the
+    decimal number it reads as."""
+    mod = load_recipe("sft")
+    for argv, steps in ((["--optim.steps", "010"], 10), (["--optim.steps=0020"], 20), (["--optim.steps", "+05"], 5)):
+        cfg = parse_config(mod.SFTConfig, [*argv, "--seed", "007"], presets_dir=mod.PRESETS_DIR)
+        assert (cfg.optim.steps, cfg.seed) == (steps, 7), argv
 
 
 def test_a_config_file_with_a_duplicate_key_is_refused(load_recipe, capsys, tmp_path):
