@@ -255,8 +255,13 @@ class _CachedFeatures:
     cache: FrozenFeatureCache | None = None
     _namespace: str | None = None
 
-    def use_cache(self, root: str | Path | None) -> None:
+    _spec_settings: tuple[Any, ...] = ()
+
+    def use_cache(self, root: str | Path | None, spec_settings: tuple[Any, ...] = ()) -> None:
+        """Serve :meth:`pooled` from a cache under ``root`` (None: no cache); ``spec_settings``: what the encoder's
+        spec adds to the features' identity (its backend and config overrides), part of the namespace."""
         self.cache = FrozenFeatureCache(root) if root else None
+        self._spec_settings = tuple(spec_settings)
         self._namespace = None
 
     def cache_namespace(self) -> str:
@@ -264,7 +269,8 @@ class _CachedFeatures:
         if self._namespace is None:
             net = self.feature_net()
             named = [*net.named_parameters(), *net.named_buffers()]
-            self._namespace = weights_key(named, type(net).__name__, *self.feature_settings())
+            extra = (*self.feature_settings(), *self._spec_settings)
+            self._namespace = weights_key(named, type(net).__name__, *extra)
         return self._namespace
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
@@ -391,7 +397,7 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
     _warn_random_frozen(spec)
     if spec.backend.startswith(("timm:", "hf:")):
         encoder = _external_encoder(spec, dim)
-        encoder.use_cache(spec.cache_dir or None)
+        encoder.use_cache(spec.cache_dir or None, (spec.backend, spec.config))
         return encoder
     import torchvision
 
@@ -407,7 +413,7 @@ def make_image_encoder(spec: ImageEncoderSpec, dim: int) -> nn.Module:
         channels = trunk.eval()(torch.zeros(1, 3, 64, 64)).shape[1]
     trunk.train()
     encoder = BackboneTokenizer(trunk, channels, dim, grid=spec.grid, mode=spec.mode, last_k=spec.last_k)
-    encoder.use_cache(spec.cache_dir or None)
+    encoder.use_cache(spec.cache_dir or None, (spec.backend, spec.config))
     return encoder
 
 

@@ -4,14 +4,17 @@ With a frozen backbone (``ImageEncoderSpec(mode="frozen")``) the pooled feature 
 of its bytes: the SFT epochs, every GRPO rollout and replay (under θ and under the frozen reference) and every
 evaluation decode of the same frame would recompute it. :class:`FrozenFeatureCache` stores it once per frame under
 
-    <root>/<namespace>/<ab>/<image hash>.npy
+    <root>/<namespace>/<ab>/<image hash>.npz
 
 where ``namespace`` is a hash of the backbone's weights and of everything else that shapes the features (its class,
-input normalisation, resize, token grid), and the image hash is a BLAKE2b digest of the image tensor's bytes, dtype
-and shape. A cached feature is therefore reused only for the same pixels through the same frozen weights; new
-weights (another checkpoint, another weights file) get a new namespace. Features are computed in float32 with
-autocast off, so a bf16 run and an fp32 run share them. Files are written to a temporary name and renamed, so an
-interrupted write leaves no partial entry; an unreadable entry is computed again and rewritten.
+its backend and config overrides such as the activation or a layer-norm epsilon, input normalisation, resize, token
+grid), and the image hash is a BLAKE2b digest of the image tensor's bytes, dtype and shape. A cached feature is
+therefore reused only for the same pixels through the same frozen network; new weights (another checkpoint, another
+weights file) or another config get a new namespace. Each entry holds the features and a check: its namespace,
+its image hash and a SHA-256 of the feature bytes, shape and dtype. An entry whose check fails (a flipped byte,
+another frame's entry copied over it, a file of another shape) or that cannot be read is computed again and
+rewritten. Features are computed in float32 with autocast off, so a bf16 run and an fp32 run share them. Files are
+written to a temporary name and renamed, so an interrupted write leaves no partial entry.
 
 Not in DIAL (the paper does not say how its VLA's encoder is run); the projection to the flow head's width and the
 token positions stay trainable and are applied after the cache.
@@ -22,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -71,20 +75,29 @@ class FrozenFeatureCache:
         self.misses = 0
 
     def path(self, namespace: str, key: str) -> Path:
-        return self.root / namespace / key[:2] / f"{key}.npy"
+        return self.root / namespace / key[:2] / f"{key}.npz"
 
-    def _read(self, path: Path) -> np.ndarray | None:
+    @staticmethod
+    def check(namespace: str, key: str, value: np.ndarray) -> str:
+        """What an entry must carry to be served: its place and a digest of its content."""
+        digest = hashlib.sha256(f"{value.dtype}{value.shape}".encode() + np.ascontiguousarray(value).tobytes())
+        return f"{namespace}/{key}:{digest.hexdigest()}"
+
+    def _read(self, namespace: str, key: str) -> np.ndarray | None:
         try:
-            return np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError):  # absent, or damaged: computed again
+            with np.load(self.path(namespace, key), allow_pickle=False) as entry:
+                value, check = entry["features"], str(entry["check"])
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):  # absent, or not an entry: again
             return None
+        return value if check == self.check(namespace, key, value) else None  # damaged or misplaced: again
 
-    def _write(self, path: Path, value: np.ndarray) -> None:
+    def _write(self, namespace: str, key: str, value: np.ndarray) -> None:
+        path = self.path(namespace, key)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
-                np.save(f, value, allow_pickle=False)
+                np.savez(f, features=value, check=np.array(self.check(namespace, key, value)))
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -98,7 +111,7 @@ class FrozenFeatureCache:
         keys = [image_key(img) for img in images]
         known: dict[str, np.ndarray | None] = {k: None for k in keys}  # one read per distinct image
         for k in known:
-            known[k] = self._read(self.path(namespace, k))
+            known[k] = self._read(namespace, k)
         first = {k: i for i, k in reversed(list(enumerate(keys)))}  # each image's first row in the batch
         todo = {k: first[k] for k, v in known.items() if v is None}
         if todo:
@@ -106,7 +119,7 @@ class FrozenFeatureCache:
                 fresh = compute(images[list(todo.values())]).float().cpu().numpy()
             for j, k in enumerate(todo):
                 known[k] = fresh[j]
-                self._write(self.path(namespace, k), fresh[j])
+                self._write(namespace, k, fresh[j])
         self.misses += len(todo)
         self.hits += len(keys) - len(todo)
         return torch.from_numpy(np.stack([known[k] for k in keys])).to(images.device)

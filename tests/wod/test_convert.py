@@ -308,7 +308,7 @@ def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(convert
         + ["--run.dir", str(tmp_path / "sft"), "--optim.steps", "2", "--eval.every", "2", "--optim.batch_size", "4"]
         + common
     )
-    cached = sorted(features.rglob("*.npy")) if features.exists() else []  # what the SFT run encoded
+    cached = sorted(features.rglob("*.npz")) if features.exists() else []  # what the SFT run encoded
     best = load_recipe("grpo_multi_intent").main(
         ["--preset", "smoke", "--init.sft_checkpoint", str(ckpt), "--run.dir", str(tmp_path / "grpo")]
         + ["--optim.iterations", "1", "--groups.scenes_per_batch", "1"]
@@ -320,7 +320,7 @@ def test_sft_then_grpo_with_a_pretrained_backbone_on_a_converted_dataset(convert
         # every camera frame the SFT run's evaluation encoded is on disk once, and GRPO (rollouts, replays under the
         # weights and the frozen reference, evaluation) encoded nothing new: its pool frames are the same frames
         assert cached and len({p.stem for p in cached}) == len(cached)
-        assert sorted(features.rglob("*.npy")) == cached
+        assert sorted(features.rglob("*.npz")) == cached
         from dial_trl.runtime.policy_io import policy_from_checkpoint
 
         policy, payload = policy_from_checkpoint(best)  # GRPO's policy reads the same cache
