@@ -28,6 +28,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
+from dial_trl.files import file_sha256
 
 #: Version of the layout below (a benchmark.json of an older dial_trl has only ``benchmark_version``, which was the
 #: layout version until both were separated).
@@ -229,6 +230,27 @@ def features(
         if rater_mask:
             f[keys.RATER_MASK] = spec(keys.RATER_MASK)
     return f
+
+
+def dataset_dirs(meta: Mapping[str, Any]) -> tuple[str, ...]:
+    """The dataset folders of a build, as its ``benchmark.json`` names them (a converted WOD-E2E build names its
+    own; the embedded builds use the default names)."""
+    return (
+        meta.get("train_dir", TRAIN_DIR),
+        meta.get("pool_dir", POOL_DIR),
+        meta.get("counterfactual_dir", COUNTERFACTUAL_DIR),
+    )
+
+
+def manifest_files(root: Path, dirs: Sequence[str] = (TRAIN_DIR, POOL_DIR, COUNTERFACTUAL_DIR)) -> list[Path]:
+    """The data files a build's manifest covers: every file under its dataset folders ``dirs``."""
+    return [f for sub in dict.fromkeys(dirs) for f in sorted((root / sub).rglob("*")) if f.is_file()]
+
+
+def file_manifest(root: Path, dirs: Sequence[str] = (TRAIN_DIR, POOL_DIR, COUNTERFACTUAL_DIR)) -> dict[str, str]:
+    """sha256 of every file under a build's dataset folders (relative path → digest), the ``files`` of its
+    ``benchmark.json``: a loader that verifies a build compares the two."""
+    return {str(f.relative_to(root)): file_sha256(f) for f in manifest_files(root, dirs)}
 
 
 def layout_version(meta: Mapping[str, Any]) -> Any:

@@ -30,14 +30,13 @@ from typing import Any
 import torch
 
 from dial_trl.benchmark.build import PRESETS, build_benchmark
-from dial_trl.data import load_benchmark
 from dial_trl.evaluation.decodes import decode_scores, refit_classifier
 from dial_trl.reproduce.experiment import ARMS, choose, end_gain, learns, setting_name
 from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, threads_per_job
 from dial_trl.reproduce.records import file_sha256, make_record, write_record
 from dial_trl.reproduce.statistics import t_interval
 from dial_trl.runtime.config import parse_config
-from dial_trl.runtime.datasets import checkpoint_dataset
+from dial_trl.runtime.datasets import checkpoint_benchmark
 from dial_trl.runtime.machine import code_version, machine_info
 from dial_trl.runtime.metric_log import read_metrics
 from dial_trl.runtime.policy_io import policy_from_checkpoint
@@ -83,7 +82,7 @@ def checkpoint_decodes(ckpt: Path, splits: tuple[str, ...]) -> dict[str, Any]:
     """Per split, per decode: the per-scene standard RFS of one checkpoint (the decomposition of
     dial_trl.evaluation.decodes; the refit classifier learns on the RL-train pool frames)."""
     policy, payload = policy_from_checkpoint(ckpt)
-    bench = load_benchmark(checkpoint_dataset(payload), tuple(policy.image_keys))
+    bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
     masks, pool = pool_split_masks(bench), bench.pool.frames
     unconditional = bool(payload.get("unconditional") or payload["config"].get("loss", {}).get("unconditional"))
     refit = None if unconditional else refit_classifier(policy, pool[masks["rl_train"]])

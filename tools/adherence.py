@@ -73,7 +73,6 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--figure", type=Path, default=None, help="confusion matrices at the deployment weight")
     args = p.parse_args(argv)
 
-    from dial_trl.data import load_benchmark
     from dial_trl.evaluation.adherence import (
         ADHERENCE_WEIGHTS,
         intent_adherence,
@@ -83,7 +82,7 @@ def main(argv: list[str] | None = None) -> None:
     from dial_trl.evaluation.diversity import diversity_metrics
     from dial_trl.evaluation.rfs_eval import evaluate_on_pool
     from dial_trl.reproduce.plots import markdown_table
-    from dial_trl.runtime.datasets import checkpoint_dataset
+    from dial_trl.runtime.datasets import checkpoint_benchmark
     from dial_trl.runtime.policy_io import policy_from_checkpoint
     from dial_trl.runtime.threads import configure_threads
     from dial_trl.splits import pool_held_out
@@ -93,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     results, rows, confusion = {}, [], {}
     for ckpt in args.checkpoints:
         policy, payload = policy_from_checkpoint(ckpt)
-        bench = load_benchmark(checkpoint_dataset(payload), tuple(policy.image_keys))
+        bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
         pool, held = bench.pool.frames, pool_held_out(bench)
         unconditional = bool(payload.get("unconditional"))
 

@@ -65,10 +65,9 @@ def main() -> None:
         if not Path(ckpt).exists():
             raise SystemExit(f"[bench] no checkpoint at {ckpt}: run the README main job first")
 
-    from dial_trl.data import load_benchmark
     from dial_trl.reproduce.cache import EvalCache
     from dial_trl.reproduce.tasks import EvalTask, warm_cache
-    from dial_trl.runtime.datasets import sft_dataset
+    from dial_trl.runtime.datasets import checkpoint_benchmark
     from dial_trl.runtime.machine import describe_machine, machine_info
     from dial_trl.runtime.policy_io import policy_from_checkpoint
     from dial_trl.runtime.threads import configure_threads
@@ -76,7 +75,7 @@ def main() -> None:
 
     sft, uncond = Path(args.sft_checkpoint), Path(args.uncond_checkpoint)
     policy, payload = policy_from_checkpoint(sft)
-    bench = load_benchmark(sft_dataset(payload)[0], tuple(policy.image_keys))
+    bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
     pool = bench.pool.frames[pool_held_out(bench)][: args.frames]
     settings = {"bench": "tools/bench_eval.py", "scenes": pool.batch_size[0], "num_steps": args.num_steps}
     props = {**settings, "n": args.n}

@@ -35,7 +35,6 @@ from torch.profiler import ProfilerActivity, profile
 
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
-from dial_trl.data import load_benchmark
 from dial_trl.envs.scene_bandit import SceneBanditEnv
 from dial_trl.evaluation.adherence import intent_adherence
 from dial_trl.evaluation.rfs_eval import evaluate_on_pool
@@ -47,7 +46,7 @@ from dial_trl.policy.deployment import ode_decode
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import make_reward_fn
-from dial_trl.runtime.datasets import sft_dataset
+from dial_trl.runtime.datasets import checkpoint_benchmark
 from dial_trl.runtime.policy_io import policy_from_checkpoint
 from dial_trl.runtime.threads import configure_threads
 from dial_trl.splits import pool_held_out
@@ -201,7 +200,7 @@ def main() -> None:
     configure_threads(args.threads)
     torch.manual_seed(0)
     policy, payload = policy_from_checkpoint(args.sft_checkpoint)
-    bench = load_benchmark(sft_dataset(payload)[0], tuple(policy.image_keys))
+    bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
     pool, held = bench.pool.frames, pool_held_out(bench)
     print(
         f"profile of {args.sft_checkpoint}: {sum(q.numel() for q in policy.parameters()) / 1e6:.2f} M parameters, "

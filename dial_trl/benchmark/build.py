@@ -51,6 +51,7 @@ from dial_trl.data import (
     SEQUENCES_FILE,
     TRAIN_DIR,
     features,
+    file_manifest,
     lerobot_writer,
 )
 from dial_trl.files import is_disk_full, protected_path
@@ -261,18 +262,6 @@ BUILD_ENTRIES = frozenset({META_FILE, "README.md", TRAIN_DIR, POOL_DIR, COUNTERF
 
 class BuildError(RuntimeError):
     """A build directory cannot be written safely (not ours, a protected place, or a full disk)."""
-
-
-def manifest_files(root: Path) -> list[Path]:
-    """The data files a build's manifest covers: every file under its datasets."""
-    return [
-        f for sub in (TRAIN_DIR, POOL_DIR, COUNTERFACTUAL_DIR) for f in sorted((root / sub).rglob("*")) if f.is_file()
-    ]
-
-
-def file_manifest(root: Path) -> dict[str, str]:
-    """sha256 of every file under the build's datasets (relative path → digest)."""
-    return {str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest() for f in manifest_files(root)}
 
 
 def read_build_meta(out: Path) -> dict | None:

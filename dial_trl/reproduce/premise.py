@@ -27,7 +27,6 @@ from typing import Any
 import torch
 
 from dial_trl import keys
-from dial_trl.data import load_benchmark
 from dial_trl.evaluation.best_of_k import expected_best_of_k, expected_best_pooled, paired_margin
 from dial_trl.evaluation.premise import (
     another_maneuver_preferred,
@@ -41,7 +40,7 @@ from dial_trl.reproduce.cache import EvalCache
 from dial_trl.reproduce.ceiling import k_values
 from dial_trl.reproduce.tasks import EvalTask, warm_cache
 from dial_trl.rewards.rfs import rater_feedback_score
-from dial_trl.runtime.datasets import sft_dataset
+from dial_trl.runtime.datasets import checkpoint_benchmark
 from dial_trl.runtime.policy_io import policy_from_checkpoint
 from dial_trl.splits import pool_split_masks
 
@@ -89,7 +88,7 @@ def measure_premise(
     if len(intent_ckpts) != len(ordinary_ckpts) or not intent_ckpts:
         raise ValueError("give one ordinary SFT checkpoint per intent checkpoint (paired seeds), at least one pair")
     policy, payload = policy_from_checkpoint(intent_ckpts[0])
-    bench = load_benchmark(sft_dataset(payload)[0], tuple(policy.image_keys))
+    bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
     masks = pool_split_masks(bench)
     if split not in ("held_out", "test"):
         raise ValueError(f"split must be 'held_out' or 'test', got {split!r}")

@@ -13,7 +13,6 @@ import torch
 from tqdm import tqdm
 
 from dial_trl import keys
-from dial_trl.data import load_benchmark
 from dial_trl.evaluation.adherence import Adherence, plot_confusion
 from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.cache import EvalCache
@@ -22,7 +21,7 @@ from dial_trl.reproduce.plots import plot_gallery
 from dial_trl.reproduce.tasks import EvalTask, warm_cache
 from dial_trl.rewards.rfs import rater_feedback_score
 from dial_trl.runtime.checkpoint import load_checkpoint
-from dial_trl.runtime.datasets import sft_dataset
+from dial_trl.runtime.datasets import checkpoint_benchmark
 from dial_trl.runtime.policy_io import policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
 from dial_trl.splits import pool_held_out
@@ -67,7 +66,7 @@ def evaluate_checkpoints(
     RFS are in their own evaluation logs)."""
     policy, sft_payload = policy_from_checkpoint(sft_ckpt)
     uncond, _ = policy_from_checkpoint(uncond_ckpt)
-    bench = load_benchmark(sft_dataset(sft_payload)[0], tuple(policy.image_keys))
+    bench = checkpoint_benchmark(sft_payload, tuple(policy.image_keys))
     pool, held = bench.pool.frames, pool_held_out(bench)
     held_pool = pool[held]
     logged_scenes = rater_feedback_score(

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from dial_trl.data import Benchmark, DatasetError, load_benchmark
+from dial_trl.data import Benchmark, DatasetError, dataset_dirs, file_manifest, load_benchmark, manifest_files
 from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
 
 
@@ -76,13 +76,12 @@ def damaged_files(path: str | Path, meta: dict[str, Any]) -> list[str]:
     files = meta.get("files")
     if files is None:
         return []
-    from dial_trl.benchmark.build import file_manifest, manifest_files
-
-    root = Path(path).resolve()
-    stamp = tuple((str(f.relative_to(root)), (st := f.stat()).st_size, st.st_mtime_ns) for f in manifest_files(root))
+    root, dirs = Path(path).resolve(), dataset_dirs(meta)
+    listed = manifest_files(root, dirs)
+    stamp = tuple((str(f.relative_to(root)), (st := f.stat()).st_size, st.st_mtime_ns) for f in listed)
     key = (str(root), stamp)
     if key not in _VERIFIED:
-        found = file_manifest(root)
+        found = file_manifest(root, dirs)
         _VERIFIED[key] = sorted(n for n in {*files, *found} if files.get(n) != found.get(n))
     return _VERIFIED[key]
 
@@ -113,6 +112,15 @@ def checkpoint_dataset(payload: dict[str, Any]) -> str:
             "and the run set no --init.dataset: run from that directory"
         )
     return sft_dataset(load_checkpoint(sft))[0]
+
+
+def checkpoint_benchmark(payload: dict[str, Any], image_keys: tuple[str, ...] | None = None) -> Benchmark:
+    """The benchmark a checkpoint's policy was trained on, verified as a training verifies it: every data file
+    against the build's manifest, the build's version, and its content hash against the checkpoint's (an SFT or a
+    GRPO checkpoint; :func:`checkpoint_dataset`). Every evaluation reads its data through this."""
+    return ensure_benchmark(
+        checkpoint_dataset(payload), image_keys=image_keys, build_missing=False, expect_hash=payload.get("dataset_hash")
+    )
 
 
 def grpo_benchmark(

@@ -36,7 +36,15 @@ import numpy as np
 import torch
 
 from dial_trl import keys
-from dial_trl.data import LAYOUT_VERSION, META_FILE, SEQUENCES_FILE, card_front_matter, features, lerobot_writer
+from dial_trl.data import (
+    LAYOUT_VERSION,
+    META_FILE,
+    SEQUENCES_FILE,
+    card_front_matter,
+    features,
+    file_manifest,
+    lerobot_writer,
+)
 from dial_trl.intents import label_intents
 from dial_trl.rewards.rfs import pad_rater_trajectories
 from dial_trl.wod.proto import CAMERA_NAMES, E2EDFrame
@@ -427,6 +435,9 @@ def write_benchmark_meta(root: str | Path, train_dir: str = "train", pool_dir: s
         "pool_dir": pool_dir,
         "content_hash": "wod-" + h.hexdigest()[:16],
         "config": {},
+        # every data file's sha256, as the embedded builds record theirs: a loader that verifies (training,
+        # resuming, evaluating) refuses files edited after the conversion
+        "files": file_manifest(root, (train_dir, pool_dir)),
     }
     path = root / META_FILE
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")

@@ -45,3 +45,45 @@ def test_a_data_file_edited_after_the_build_is_named_at_load(tmp_path, smoke_ben
     target.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match=re.escape(str(target.relative_to(copy)))):
         ensure_benchmark(copy, build_missing=False)
+
+
+def test_evaluations_read_their_data_through_the_verifying_loader(tmp_path, smoke_benchmark):
+    """tools/premise.py, tools/adherence.py and the report's evaluations read the benchmark with the plain loader:
+    rc 0 on a pool edited after training, which GRPO refuses. checkpoint_benchmark verifies as training does, and
+    no evaluation module or tool calls the plain loader any more."""
+    import ast
+    import shutil
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    readers = [
+        "dial_trl/reproduce/suite.py",
+        "dial_trl/reproduce/premise.py",
+        "tools/adherence.py",
+        "tools/bench_eval.py",
+        "tools/profile_pipeline.py",
+        "recipes/decisive.py",
+    ]
+    plain = [
+        name
+        for name in readers
+        for node in ast.walk(ast.parse((root / name).read_text()))
+        if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) == "load_benchmark"
+    ]
+    assert plain == []
+
+    from dial_trl.runtime.datasets import checkpoint_benchmark
+
+    copy = tmp_path / "bench"
+    shutil.copytree(smoke_benchmark, copy)
+    found = json.loads((copy / META_FILE).read_text())["content_hash"]
+    payload = {"kind": "sft", "config": {"data": {"dataset": str(copy)}}, "dataset_hash": found}
+    assert checkpoint_benchmark(payload).meta["content_hash"] == found
+    with pytest.raises(DatasetError, match="other data"):
+        checkpoint_benchmark({**payload, "dataset_hash": "0123456789abcdef"})
+    target = sorted((copy / "rfs_pool").rglob("*.parquet"))[0]
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x01  # still a readable parquet file: only the manifest can tell
+    target.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="differ from what the build wrote"):
+        checkpoint_benchmark(payload)

@@ -100,6 +100,26 @@ def converted(shards, tmp_path_factory):
     return root, train, val
 
 
+def test_converted_data_edited_after_conversion_is_refused(converted, tmp_path):
+    """write_benchmark_meta wrote no file manifest: GRPO and an SFT resume trained on an edited parquet (rc 0).
+    Converted builds now record every data file's sha256, and the verifying loader names the edited one."""
+    import shutil
+
+    from dial_trl.data import DatasetError
+    from dial_trl.runtime.datasets import ensure_benchmark
+
+    root, _, _ = converted
+    copy = tmp_path / "wod"
+    shutil.copytree(root, copy)
+    ensure_benchmark(copy, build_missing=False)  # intact: loads
+    target = sorted((copy / "val").rglob("*.parquet"))[0]
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x01  # still a readable parquet file: only the manifest can tell
+    target.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="differ from what the build wrote"):
+        ensure_benchmark(copy, build_missing=False)
+
+
 def test_conversion_groups_shuffled_frames_into_time_ordered_episodes(converted):
     root, train, _ = converted
     assert train.records == 12 and train.sequences == 3 and train.frames_written == 12
