@@ -343,6 +343,9 @@ def premise_section(folder: Path) -> list[str]:
     merged = None
     for f in files:
         r = json.loads(f.read_text())
+        for seed in r["seeds"]:  # JSON keys are strings: K back to an integer
+            for p in ("P3", "P4"):
+                seed[p] = {int(k): v for k, v in seed[p].items()}
         merged = r if merged is None else {**merged, "seeds": [*merged["seeds"], *r["seeds"]]}
     return ["## The premise (test split, before any RL)", "", premise_markdown(merged), ""]
 
