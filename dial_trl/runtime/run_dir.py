@@ -270,9 +270,25 @@ RUN_FILES = frozenset(
 )
 
 
+def _stillborn(run_dir: Path, names: set[str], checkpoints: list[str]) -> bool:
+    """A run of ours killed after its iteration-0 evaluation wrote ``best.pt`` and before its first ``last.pt``:
+    it cannot be resumed (no state), and its ``best.pt`` holds nothing trained (the start's own weights), so a fresh
+    run may start over it. Anything else in ``checkpoints/``, a ``best.pt`` of a later iteration or one that does
+    not load is kept and refused."""
+    if checkpoints != ["best.pt"] or "machines.jsonl" not in names:
+        return False
+    from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        return load_checkpoint(run_dir / CHECKPOINT_DIR / "best.pt").get("iteration") == 0
+    except CheckpointError:
+        return False
+
+
 def _refuse_foreign(run_dir: Path) -> None:
-    """A fresh run's directory must be new, empty, or a run of this project killed before its first checkpoint:
-    never the working directory or a checkout, never one holding checkpoints or files no run wrote."""
+    """A fresh run's directory must be new, empty, or a run of this project killed before its first checkpoint
+    (:func:`_stillborn` included): never the working directory or a checkout, never one holding checkpoints or files
+    no run wrote."""
     where = run_dir.resolve()
     why = protected_path(where) or (
         "it is a checkout" if (where / ".git").exists() or (where / "pyproject.toml").exists() else None
@@ -286,7 +302,7 @@ def _refuse_foreign(run_dir: Path) -> None:
         sorted(p.name for p in (run_dir / CHECKPOINT_DIR).iterdir()) if (run_dir / CHECKPOINT_DIR).is_dir() else []
     )
     foreign = sorted(names - RUN_FILES)
-    if checkpoints:
+    if checkpoints and not _stillborn(run_dir, names, checkpoints):
         foreign = [f"{CHECKPOINT_DIR}/{n}" for n in checkpoints] + foreign
     elif names & {CONFIG_FILE, "metrics.jsonl"} and "machines.jsonl" not in names:
         foreign = sorted(names & {CONFIG_FILE, "metrics.jsonl"}) + foreign  # no run of ours wrote them

@@ -225,6 +225,25 @@ def test_a_fresh_run_never_writes_into_a_directory_holding_what_it_did_not_write
         lock.release()
 
 
+def test_a_grpo_run_killed_between_its_first_best_and_last_checkpoints_starts_over(tmp_path):
+    """A GRPO run SIGKILLed after its iteration-0 best.pt and before its first last.pt could neither restart (its
+    best.pt counted as another's file) nor resume (no last.pt), and the report hit the same wall. Its best.pt holds
+    nothing trained: a fresh run starts over it. A best.pt of a later iteration is still kept and refused."""
+    from dial_trl.runtime.checkpoint import save_checkpoint
+    from dial_trl.runtime.run_dir import RunDirError, prepare_run_dir
+
+    run = tmp_path / "grpo"
+    (run / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "metrics.jsonl", "machines.jsonl"):
+        (run / name).write_text("{}\n")
+    save_checkpoint(run / "checkpoints" / "best.pt", {"kind": "grpo", "iteration": 0})
+    _, lock = prepare_run_dir(run, resume=False)
+    lock.release()
+    save_checkpoint(run / "checkpoints" / "best.pt", {"kind": "grpo", "iteration": 40})
+    with pytest.raises(RunDirError, match="best.pt"):
+        prepare_run_dir(run, resume=False)
+
+
 def test_a_moved_run_directory_and_moved_data_resume(sft_run, tmp_path):
     """A copied or moved run directory could not be resumed ("run.dir differs", not overridable), nor a run whose
     dataset moved: the directory is the run, and the data is verified by its content hash."""
