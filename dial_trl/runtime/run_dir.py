@@ -24,13 +24,15 @@ directly (:func:`dial_trl.benchmark.build.build_lock`).
 from __future__ import annotations
 
 import atexit
+import contextlib
 import errno
 import json
 import math
 import os
+import re
 import socket
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +41,9 @@ import psutil
 from dial_trl.files import protected_path
 
 LOCK_FILE = "run.lock"
+#: Held with ``flock`` only while a lock is taken (POSIX): two processes that both find a stale lock take turns, so
+#: the second sees the first's live lock instead of deleting it.
+LOCK_GUARD_FILE = ".run.lock.guard"
 CONFIG_FILE = "config.json"
 CONFIG_CHANGES_FILE = "config_changes.jsonl"
 #: Fields that never affect what a run computes: how it resumes, and the preset label (its values are compared).
@@ -75,6 +80,23 @@ def _alive(pid: int, start: str | None) -> bool:
         return False
     now = _process_start(pid)
     return start is None or "." not in start or now is None or now == start
+
+
+@contextlib.contextmanager
+def _guard(path: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``path`` for the duration (released when the process dies); without ``fcntl``
+    (Windows) nothing: concurrent starts in one directory are then the caller's to avoid."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 class RunDirLock:
@@ -126,32 +148,34 @@ class RunDirLock:
                     f"the disk holding {self.run_dir} is full: not even its lock could be written. Free some space "
                     "and rerun (nothing of the run was changed)"
                 ) from None
-            for _ in range(3):
-                try:
-                    os.link(tmp, self.path)  # atomic, fails if the lock exists; the content is complete
-                except FileExistsError:
-                    holder = self._holder()
-                    if not self._stale(holder):
-                        raise RunDirError(
-                            f"{self.run_dir} is in use by pid {holder.get('pid')} on {holder.get('host')} "
-                            f"(since {holder.get('time')}): one writer per run directory. Wait for it to finish, "
-                            f"or use another --run.exp_name / --run.dir. If that process is gone (another machine "
-                            f"that crashed), delete {self.path}."
-                        ) from None
-                    if holder is None or holder.get("pid") != os.getpid():
-                        print(
-                            f"[run] removing stale lock {self.path} (pid {holder.get('pid') if holder else '?'} "
-                            "is gone)"
-                        )
-                    self.path.unlink(missing_ok=True)
-                    continue
-                self.held = True
-                atexit.register(self.release)
-                remove_stale_temp_files(self.run_dir)
-                return self
-            raise RunDirError(f"could not take the lock {self.path}")
+            with _guard(self.run_dir / LOCK_GUARD_FILE):
+                return self._take(tmp)
         finally:
             tmp.unlink(missing_ok=True)
+
+    def _take(self, tmp: Path) -> RunDirLock:
+        """Link ``tmp`` (this process's lock record) into place, taking over a stale lock; under the guard."""
+        for _ in range(3):
+            try:
+                os.link(tmp, self.path)  # atomic, fails if the lock exists; the content is complete
+            except FileExistsError:
+                holder = self._holder()
+                if not self._stale(holder):
+                    raise RunDirError(
+                        f"{self.run_dir} is in use by pid {holder.get('pid')} on {holder.get('host')} "
+                        f"(since {holder.get('time')}): one writer per run directory. Wait for it to finish, "
+                        f"or use another --run.exp_name / --run.dir. If that process is gone (another machine "
+                        f"that crashed), delete {self.path}."
+                    ) from None
+                if holder is None or holder.get("pid") != os.getpid():
+                    print(f"[run] removing stale lock {self.path} (pid {holder.get('pid') if holder else '?'} is gone)")
+                self.path.unlink(missing_ok=True)
+                continue
+            self.held = True
+            atexit.register(self.release)
+            remove_stale_temp_files(self.run_dir)
+            return self
+        raise RunDirError(f"could not take the lock {self.path}")
 
     def release(self) -> None:
         if self.held:
@@ -168,12 +192,16 @@ class RunDirLock:
 
 
 def remove_stale_temp_files(run_dir: str | Path) -> list[Path]:
-    """Remove ``.NAME.tmp-PID`` files under ``run_dir`` (called by the lock holder: no other writer is alive)."""
+    """Remove the temporaries a killed writer left under ``run_dir``: ``.NAME.tmp-PID`` where NAME is a file the
+    run writes (:data:`TEMP_OWNERS`) and process PID is gone. A file of another name (the user's
+    ``.draft.tmp-2024``) or of a live process (a contender for the lock) is never touched."""
     removed = []
     for p in Path(run_dir).rglob(".*.tmp-*"):
-        if p.is_file() and p.name != f".{LOCK_FILE}.tmp-{os.getpid()}":
-            p.unlink(missing_ok=True)
-            removed.append(p)
+        m = _TEMP.match(p.name)
+        if not (p.is_file() and m and m["name"] in TEMP_OWNERS) or psutil.pid_exists(int(m["pid"])):
+            continue
+        p.unlink(missing_ok=True)
+        removed.append(p)
     if removed:
         print(
             f"[run] removed {len(removed)} temporary file(s) left by a killed writer: "
@@ -265,9 +293,18 @@ RUN_FILES = frozenset(
         "wandb_id",
         "wandb",
         LOCK_FILE,
+        LOCK_GUARD_FILE,
         CHECKPOINT_DIR,
     }
 )
+
+
+#: The files a run writes through a temporary ``.NAME.tmp-PID`` beside them (its checkpoints, its exported policy,
+#: its records): only temporaries of these names are ever removed as a killed writer's.
+TEMP_OWNERS = frozenset(
+    {*RUN_FILES, LAST, "best.pt", "model.safetensors", "config.json", "wandb_id", "metrics.jsonl", LOCK_FILE}
+)
+_TEMP = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)$")
 
 
 def _stillborn(run_dir: Path, names: set[str], checkpoints: list[str]) -> bool:

@@ -258,3 +258,64 @@ def test_a_moved_run_directory_and_moved_data_resume(sft_run, tmp_path):
     sft.main([*argv, "--optim.steps", str(before + 2), "--run.resume_override", "optim.steps", "data.dataset"])
     assert load_checkpoint(moved / "checkpoints" / "last.pt")["step"] == before + 2
     assert json.loads((moved / "config.json").read_text())["run"]["dir"] == str(moved)
+
+
+RACER = """
+import json, sys, time
+from dial_trl.runtime import run_dir as rd
+original = rd.RunDirLock._stale
+def slow(self, holder):  # the window between reading a stale lock and removing it, widened
+    verdict = original(self, holder)
+    time.sleep(0.6)
+    return verdict
+rd.RunDirLock._stale = slow
+try:
+    rd.RunDirLock(sys.argv[1]).acquire()
+except rd.RunDirError:
+    print("refused", flush=True)
+    sys.exit(0)
+print("held", flush=True)
+time.sleep(2.0)  # still alive while the other contender decides
+"""
+
+
+def test_two_processes_taking_over_one_stale_lock_never_both_hold_it(tmp_path):
+    """Stale-lock takeover raced: B, acting on its stale read, deleted A's fresh live lock and both believed they
+    held the directory. The takeover is now serialised (flock), so exactly one of two contenders holds it."""
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    run.mkdir()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    from dial_trl.runtime.run_dir import LOCK_FILE, _process_start
+
+    stale = {"pid": dead.pid, "host": __import__("socket").gethostname(), "start": _process_start(dead.pid)}
+    (run / LOCK_FILE).write_text(__import__("json").dumps({**stale, "start": stale["start"] or 1.0, "time": "then"}))
+    procs = [
+        subprocess.Popen([sys.executable, "-c", RACER, str(run)], stdout=subprocess.PIPE, text=True) for _ in range(2)
+    ]
+    outcomes = sorted(p.communicate(timeout=60)[0].strip().splitlines()[-1:] for p in procs)
+    outcomes = [o[0] if o else "crashed" for o in outcomes]
+    assert outcomes == ["held", "refused"], outcomes
+
+
+def test_only_a_killed_writers_own_temporaries_are_removed(tmp_path):
+    """A fresh run deleted the user's .draft.tmp-2024 (any .*.tmp-* counted as its own), and a lock holder deleted
+    a live contender's lock temporary. Only temporaries of the run's own files whose writer is gone are removed."""
+    import subprocess
+    import sys
+
+    from dial_trl.runtime.run_dir import remove_stale_temp_files
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / "checkpoints").mkdir()
+    stale = tmp_path / "checkpoints" / f".last.pt.tmp-{dead.pid}"
+    users = tmp_path / ".draft.tmp-2024"
+    live = tmp_path / f".run.lock.tmp-{os.getpid()}"
+    for f in (stale, users, live):
+        f.write_text("x")
+    assert remove_stale_temp_files(tmp_path) == [stale]
+    assert users.exists() and live.exists() and not stale.exists()
