@@ -110,7 +110,14 @@ class SamplerConfig:
 
     def check(self) -> list[str]:
         if not self.window:
-            return []
+            alone = [
+                f"--sampler.{n}"
+                for n, on in (("window_start", self.window_start), ("window_random", self.window_random))
+                if on
+            ]
+            return (
+                [f"{' and '.join(alone)} need --sampler.window W (without it every step draws noise)"] if alone else []
+            )
         try:
             noise_window(self.kind, self.num_steps, self.window, 0 if self.window_random else self.window_start)
         except ValueError as err:

@@ -38,6 +38,14 @@ from dial_trl.runtime.config import parse_config
         # a run name that leaves runs/<recipe>/ (once wrote wherever ../../../x pointed)
         ("sft", "SFTConfig", ["--run.exp_name", "../../../x"], "--run.exp_name '../../../x': a plain name"),
         ("grpo_multi_intent", "GRPOConfig", ["--run.exp_name", "a/b"], "--run.exp_name 'a/b': a plain name"),
+        # options that act only with another one (once recorded and ignored)
+        (
+            "grpo_multi_intent",
+            "GRPOConfig",
+            ["--sampler.window_start", "2"],
+            "--sampler.window_start need --sampler.window",
+        ),
+        ("grpo_multi_intent", "GRPOConfig", ["--sampler.window_random", "true"], "--sampler.window_random need"),
     ],
 )
 def test_config_fields_are_validated_at_parse_time(load_recipe, capsys, recipe, cls, argv, what):
