@@ -130,6 +130,8 @@ def test_the_logger_leaves_the_process_environment_as_it_was_and_names_the_job(t
 
 
 def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch):
+    import types
+
     import torchrl.record.loggers as loggers
 
     made = []
@@ -137,6 +139,10 @@ def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch)
     class Recorder:
         def __init__(self, **kwargs):
             made.append(kwargs)
+            self.experiment = types.SimpleNamespace(config=types.SimpleNamespace(update=lambda *a, **k: None))
+
+        def log_metrics(self, *args, **kwargs):
+            pass
 
     monkeypatch.setattr(loggers, "WandbLogger", Recorder)
     monkeypatch.setenv("WANDB_MODE", "online")
@@ -149,8 +155,12 @@ def test_wandb_mode_online_is_honoured_and_the_id_is_kept(tmp_path, monkeypatch)
         ["a", "b"],
     )
     monkeypatch.delenv("WANDB_MODE")
-    MetricLogger(tmp_path, "t", {})
+    MetricLogger(tmp_path, "t", {}, resumed_at=3)
     assert made[-1]["mode"] == "offline" and made[-1]["id"] == made[0]["id"]  # a resume continues the same run
+    # a fresh start in the directory of a segment killed before its first checkpoint is another training: it got
+    # the killed segment's id, so two trainings' offline segments shared one W&B run
+    MetricLogger(tmp_path, "t", {"lr": 2e-3})
+    assert made[-1]["id"] != made[0]["id"]
     assert all(m["offline"] is False for m in made)  # torchrl's switch would set WANDB_MODE for the process
     monkeypatch.setenv("WANDB_MODE", "disabled")
     assert MetricLogger(tmp_path, "t", {}).wandb is None
