@@ -67,6 +67,27 @@ def premise_tasks(
     ]
 
 
+def check_roles(intent_ckpts: Sequence[Path], ordinary_ckpts: Sequence[Path]) -> None:
+    """Each intent checkpoint is an SFT model trained with intents, each ordinary one an SFT model trained without,
+    and all of them on the same data (one content hash); else a :class:`ValueError` naming the checkpoint (a GRPO
+    checkpoint as ordinary, the two roles swapped, or an ordinary model of another benchmark gave full tables)."""
+    from dial_trl.runtime.checkpoint import load_checkpoint
+
+    hashes = {}
+    for role, paths, want in (("--intent", intent_ckpts, False), ("--ordinary", ordinary_ckpts, True)):
+        for path in paths:
+            payload = load_checkpoint(path)
+            if payload.get("kind") != "sft":
+                raise ValueError(f"{role} {path}: a {payload.get('kind', 'unknown')!r} checkpoint, not an SFT one")
+            if bool(payload.get("unconditional")) != want:
+                what = "without intents (ordinary SFT)" if payload.get("unconditional") else "with intents"
+                raise ValueError(f"{role} {path}: trained {what}; the roles are swapped or the checkpoint is wrong")
+            hashes[str(path)] = payload.get("dataset_hash")
+    if len(set(hashes.values())) > 1:
+        listed = ", ".join(f"{p} ({h})" for p, h in hashes.items())
+        raise ValueError(f"the checkpoints were trained on different data: {listed}")
+
+
 def measure_premise(
     intent_ckpts: Sequence[Path],
     ordinary_ckpts: Sequence[Path],
@@ -87,6 +108,7 @@ def measure_premise(
         raise ValueError(f"n must be a multiple of {NUM_INTENTS} and at least 16, got {n}")
     if len(intent_ckpts) != len(ordinary_ckpts) or not intent_ckpts:
         raise ValueError("give one ordinary SFT checkpoint per intent checkpoint (paired seeds), at least one pair")
+    check_roles(intent_ckpts, ordinary_ckpts)
     policy, payload = policy_from_checkpoint(intent_ckpts[0])
     bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
     masks = pool_split_masks(bench)
