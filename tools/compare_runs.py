@@ -34,6 +34,8 @@ ADHERENCE = "eval/adherence/w1.5/non_logged"
 
 
 def run_figures(run: Path) -> dict[str, float]:
+    if not (run / "metrics.jsonl").is_file():
+        raise SystemExit(f"[compare_runs] {run}: no such run (no metrics.jsonl); check --runs-root and --prefix")
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     evals = [r for r in rows if HELD in r]
     if not evals:
@@ -61,6 +63,14 @@ def report_d1(report: Path, strategy: str) -> str:
     return ""
 
 
+def data_hash(run: Path) -> str | None:
+    """The content hash of the data a run trained on (its last checkpoint's), None without a checkpoint."""
+    from dial_trl.runtime.checkpoint import load_checkpoint
+
+    last = run / "checkpoints" / "last.pt"
+    return load_checkpoint(last).get("dataset_hash") if last.is_file() else None
+
+
 def margin(xs: list[float], ys: list[float]) -> str:
     """Paired margin over seeds ± its standard error (:func:`dial_trl.reproduce.claims.seed_margin`)."""
     if len(xs) < 2 or any(math.isnan(v) for v in (*xs, *ys)):
@@ -80,14 +90,22 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--runs-root", type=Path, default=Path("runs"), help="the runs directory the reports wrote")
     p.add_argument("--out", type=Path, help="also write the tables here (markdown)")
     args = p.parse_args(argv)
+    for given in (*args.variants, *args.prefix):
+        if "=" not in given or not given.split("=", 1)[0]:
+            p.error(f"{given!r}: give LABEL=VALUE (e.g. whole=reports/window/whole)")
     variants = dict(v.split("=", 1) for v in args.variants)
     prefixes = dict(v.split("=", 1) for v in args.prefix)
     figures: dict[tuple[str, str], list[dict[str, float]]] = {}
+    hashes: dict[str, str] = {}
     for label, report in variants.items():
         prefix = prefixes.get(label, Path(report).name + "-")
         for strategy in args.strategies:
             runs = [args.runs_root / "grpo" / f"{prefix}{strategy}-s{seed}" for seed in args.seeds]
             figures[label, strategy] = [run_figures(r) for r in runs]
+            hashes.update({str(r): h for r in runs if (h := data_hash(r)) is not None})
+    if len(set(hashes.values())) > 1:
+        listed = ", ".join(f"{r} ({h})" for r, h in hashes.items())
+        raise SystemExit(f"[compare_runs] the runs trained on different data, so no margin pairs them: {listed}")
     base = next(iter(variants))
     names = list(next(iter(figures.values()))[0])
     lines = [
@@ -113,4 +131,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from dial_trl.runtime.cli import run_cli
+
+    run_cli(main, "compare_runs")

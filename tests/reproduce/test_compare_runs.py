@@ -45,3 +45,24 @@ def test_paired_margins_and_table_three_d1(tmp_path):
     assert "| held peak | 8.200 ± 0.163 | 8.300 ± 0.141 |" in out  # population std, as the reports print it
     assert "| update s/it | 3.000 ± 0.000 | 1.000 ± 0.000 |" in out
     assert "| D1 at end (m) | 8.000 ± 0.500 | 9.000 ± 0.100 |" in out
+
+
+def test_runs_of_two_datasets_are_not_paired_and_bad_input_is_one_line(tmp_path):
+    """Runs of two different datasets gave a table of margins (starred); a malformed variant and a missing run
+    ended in tracebacks. Each is now one line, exit 2."""
+    from dial_trl.runtime.checkpoint import save_checkpoint
+
+    runs = tmp_path / "runs"
+    for name, data in (("a-multi-s0", "1111111111111111"), ("b-multi-s0", "2222222222222222")):
+        write_run(runs / "grpo" / name, [7.0, 8.0], [6.0, 6.5], 1.0)
+        save_checkpoint(runs / "grpo" / name / "checkpoints" / "last.pt", {"kind": "grpo", "dataset_hash": data})
+    base = [sys.executable, "tools/compare_runs.py", "--strategies", "multi", "--seeds", "0", "--runs-root", str(runs)]
+    for extra, what in (
+        (["--variants", f"a={tmp_path / 'a'}", f"b={tmp_path / 'b'}"], "trained on different data"),
+        (["--variants", "a"], "give LABEL=VALUE"),
+        (["--variants", f"a={tmp_path / 'a'}", f"c={tmp_path / 'c'}"], "no such run"),
+    ):
+        done = subprocess.run([*base, *extra], cwd=ROOT, capture_output=True, text=True)
+        lines = [line for line in done.stderr.splitlines() if line.strip()]
+        assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-800:]
+        assert what in lines[-1], done.stderr[-800:]
