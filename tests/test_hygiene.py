@@ -172,7 +172,7 @@ NOT_YET_MIRRORED = frozenset(
         "policy.samplers", "precision", "reproduce.ceiling", "reproduce.claims", "reproduce.closed_loop.controller",
         "reproduce.closed_loop.metrics", "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
-        "reproduce.closed_loop_report", "reproduce.plots", "reproduce.premise", "reproduce.run_metrics",
+        "reproduce.closed_loop_report", "reproduce.plots", "reproduce.run_metrics",
         "reproduce.suite", "runtime.cli", "runtime.machine", "runtime.schedule", "viz", "wod.proto",
         "wod.submission", "wod.synthetic", "wod.tfrecord",
     }

@@ -44,7 +44,8 @@ class MetricLogger:
     pass ``<recipe>-<exp_name>``, so an SFT and a GRPO run of one name stay apart in a project).
 
     Resuming: the run id is kept in ``<run_dir>/wandb_id``, so every segment of a resumed run writes the same W&B
-    run (a fresh start always draws a new id: a segment killed before its first checkpoint is another training), its ``_step`` continuing from the checkpoint (``resumed_at``, recorded in the run's config as
+    run (a fresh start always draws a new id: a segment killed before its first checkpoint is another training),
+    its ``_step`` continuing from the checkpoint (``resumed_at``, recorded in the run's config as
     ``resumed_at_step``). Offline, W&B writes each segment to its own ``wandb/offline-run-<time>-<id>`` folder
     and marks none of them resumed (that flag is the server's answer); ``wandb sync <run_dir>/wandb/offline-run-*``
     uploads them in order into one run (``resume="allow"``). W&B buffers what it writes and has no public flush, so
