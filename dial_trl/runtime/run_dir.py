@@ -41,9 +41,6 @@ import psutil
 from dial_trl.files import protected_path
 
 LOCK_FILE = "run.lock"
-#: Held with ``flock`` only while a lock is taken (POSIX): two processes that both find a stale lock take turns, so
-#: the second sees the first's live lock instead of deleting it.
-LOCK_GUARD_FILE = ".run.lock.guard"
 CONFIG_FILE = "config.json"
 CONFIG_CHANGES_FILE = "config_changes.jsonl"
 #: Fields that never affect what a run computes: how it resumes, and the preset label (its values are compared).
@@ -83,20 +80,21 @@ def _alive(pid: int, start: str | None) -> bool:
 
 
 @contextlib.contextmanager
-def _guard(path: Path) -> Iterator[None]:
-    """An exclusive ``flock`` on ``path`` for the duration (released when the process dies); without ``fcntl``
-    (Windows) nothing: concurrent starts in one directory are then the caller's to avoid."""
+def _guard(directory: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on the run directory itself for the duration (released when the process dies; no file
+    is created, so a refused start leaves nothing); without ``fcntl`` (Windows) nothing: concurrent starts in one
+    directory are then the caller's to avoid."""
     try:
         import fcntl
     except ImportError:
         yield
         return
-    with open(path, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the flock
 
 
 class RunDirLock:
@@ -148,7 +146,7 @@ class RunDirLock:
                     f"the disk holding {self.run_dir} is full: not even its lock could be written. Free some space "
                     "and rerun (nothing of the run was changed)"
                 ) from None
-            with _guard(self.run_dir / LOCK_GUARD_FILE):
+            with _guard(self.run_dir):  # two contenders for a stale lock take turns: the second sees a live one
                 return self._take(tmp)
         finally:
             tmp.unlink(missing_ok=True)
@@ -293,7 +291,6 @@ RUN_FILES = frozenset(
         "wandb_id",
         "wandb",
         LOCK_FILE,
-        LOCK_GUARD_FILE,
         CHECKPOINT_DIR,
     }
 )
