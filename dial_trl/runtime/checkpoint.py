@@ -32,6 +32,7 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    had_one = path.exists()
     try:
         torch.save(payload, tmp)
         from dial_trl.files import durable_replace
@@ -41,10 +42,13 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
         from dial_trl.files import is_disk_full
 
         if is_disk_full(err):
-            raise CheckpointError(
-                f"disk full while writing {path}; the previous checkpoint there is intact. Free "
-                f"space on {path.parent} and rerun with --run.resume true"
-            ) from err
+            then = (
+                "the previous checkpoint there is intact. Free space on {} and rerun with --run.resume true"
+                if had_one
+                else "there was no checkpoint there before (nothing to resume). Free space on {} and start the run "
+                "again"
+            ).format(path.parent)
+            raise CheckpointError(f"disk full while writing {path}; {then}") from err
         raise
     finally:
         if tmp.exists():

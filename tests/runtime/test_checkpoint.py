@@ -14,11 +14,15 @@ def test_checkpoint_disk_full_says_so_and_keeps_the_previous_one(tmp_path, monke
         "save",
         lambda *a, **k: (_ for _ in ()).throw(RuntimeError("[enforce fail] basic_ios::clear: iostream error")),
     )
-    with pytest.raises(CheckpointError, match="disk full"):
+    with pytest.raises(CheckpointError, match="disk full.*previous checkpoint there is intact.*--run.resume true"):
         save_checkpoint(path, {"step": 2})
+    # the first checkpoint of a run: there is nothing to resume, and the message said there was
+    with pytest.raises(CheckpointError, match="no checkpoint there before") as err:
+        save_checkpoint(tmp_path / "first" / "last.pt", {"step": 1})
+    assert "--run.resume" not in str(err.value)
     monkeypatch.undo()
     assert load_checkpoint(path)["step"] == 1
-    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["first", "last.pt"]
 
 
 def test_a_checkpoint_with_flipped_bytes_is_refused_naming_the_damaged_member(tmp_path):
