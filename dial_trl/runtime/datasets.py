@@ -32,6 +32,11 @@ def ensure_benchmark(
             if expect_hash
             else ""
         )
+        if not path.is_absolute():  # maybe not gone at all: another working directory
+            raise DatasetError(
+                f"the dataset {path} this run depends on is not under {Path.cwd()} (a relative path: run from the "
+                "directory the run started in, or point --data.dataset (SFT) or --init.dataset (GRPO) at it)"
+            )
         raise DatasetError(
             f"the dataset {path} this run depends on is gone. Rebuild the same data there{same}: "
             f"python tools/build_dataset.py --preset {preset} --out {path}; or point --data.dataset (SFT) or "

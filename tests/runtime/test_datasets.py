@@ -22,6 +22,15 @@ def test_checkpoint_dataset_is_verified_by_hash_never_rebuilt(tmp_path, smoke_be
     assert ensure_benchmark(smoke_benchmark, expect_hash=found).meta["content_hash"] == found
 
 
+def test_a_relative_dataset_path_from_another_directory_is_not_called_gone(tmp_path, monkeypatch):
+    """A run started in one directory and resumed from another looked up its relative dataset path from there and
+    said the data was gone; it now says the path is relative and where it looked."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(DatasetError, match=r"is not under .* \(a relative path") as err:
+        ensure_benchmark("datasets/highway_e2e", "smoke", expect_hash="abc")
+    assert "gone" not in str(err.value)
+
+
 def test_a_missing_dataset_names_flags_the_recipes_have(tmp_path):
     """The hint names only options that exist: --data.dataset (SFT) and --init.dataset (GRPO)."""
     with pytest.raises(DatasetError) as err:
