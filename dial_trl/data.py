@@ -383,6 +383,13 @@ def load_frames(root: str | Path, image_keys: tuple[str, ...] | None = None) -> 
         ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root, video_backend="pyav")
         table = ds.hf_dataset.with_format("torch")[:]
     except Exception as err:  # lerobot/arrow raise many types for a damaged directory
+        from dial_trl.files import is_disk_full
+
+        if is_disk_full(err) or isinstance(err, PermissionError):  # the reader's own cache, not the dataset
+            raise DatasetError(
+                f"could not read the LeRobot dataset at {root}: writing its cache failed ({err}); the dataset itself "
+                "may be intact: free space (or fix permissions) where Hugging Face datasets caches (HF_HOME) and retry"
+            ) from err
         bad = _corrupt_files(root)
         what = f"corrupt file(s) {bad}" if bad else repr(err)
         raise DatasetError(

@@ -102,3 +102,19 @@ def test_a_corrupt_or_keyless_sequences_file_is_named(tmp_path, text, what):
     with pytest.raises(DatasetError, match=what) as err:
         load_frames(root)
     assert SEQUENCES_FILE in str(err.value)
+
+
+def test_a_cache_write_failure_while_loading_does_not_blame_the_dataset(smoke_benchmark, monkeypatch):
+    """A full disk where the reader caches (Hugging Face datasets) was reported as a corrupt dataset to delete and
+    rebuild, about a good one."""
+    import errno
+
+    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", "/cache/arrow")
+
+    monkeypatch.setattr(lerobot_dataset, "LeRobotDataset", full)
+    with pytest.raises(DatasetError) as err:
+        load_frames(smoke_benchmark / "rfs_pool", image_keys=())
+    assert "writing its cache failed" in str(err.value) and "Delete it" not in str(err.value)
