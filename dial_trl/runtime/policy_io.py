@@ -28,9 +28,31 @@ def policy_from_checkpoint(path: str | Path, kind: str | None = None) -> tuple[F
             f"{kind.upper()} one: pass the "
             f"runs/{kind}/<name>/checkpoints/last.pt of a {recipe} run"
         )
-    policy = make_policy(payload["model_config"], Normalizer.identity())
+    import warnings
+
+    from dial_trl.policy.encoders import RandomBackboneWarning
+
+    config = _without_moved_weights(payload["model_config"])
+    with warnings.catch_warnings():
+        if config is not payload["model_config"]:  # the weights come from the state dict next, not at random
+            warnings.simplefilter("ignore", RandomBackboneWarning)
+        policy = make_policy(config, Normalizer.identity())
     load_policy_state(policy, payload["model"], path)
     return policy, payload
+
+
+def _without_moved_weights(model_config: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's model config, its camera backbone's weights file dropped where that file is gone: the
+    checkpoint's state dict holds the backbone's weights (torchvision and timm build their architecture from the
+    name and the config overrides alone). An hf weights directory is still needed: its ``config.json`` is the
+    architecture."""
+    from pathlib import Path
+
+    enc = dict(model_config.get("image_encoder") or {})
+    weights, backend = str(enc.get("weights") or ""), str(enc.get("backend") or "")
+    if not weights or not backend.startswith(("torchvision:", "timm:")) or Path(weights).expanduser().is_file():
+        return model_config
+    return {**model_config, "image_encoder": {**enc, "weights": ""}}
 
 
 def load_policy_state(policy: FlowPolicy, state: dict[str, Any], source: str | Path) -> None:
