@@ -27,6 +27,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import shutil
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
@@ -248,19 +249,35 @@ def _write_part(
     return table
 
 
+_PART = re.compile(r"^part-\d{5}$")  # the part folders the converter names (part-00000, ...)
+
+
 def _ours(path: Path, names: set[str]) -> list[str]:
-    """The entries of ``path`` the converter did not write (``names`` and ``part-*`` folders are its own)."""
+    """The entries of ``path`` the converter did not write (``names`` and its ``part-NNNNN`` folders are its own)."""
     if not path.exists():
         return []
     if not path.is_dir():
         return [path.name]
-    return sorted(p.name for p in path.iterdir() if p.name not in names and not p.name.startswith("part-"))
+    return sorted(p.name for p in path.iterdir() if p.name not in names and not _PART.match(p.name))
+
+
+def _merge_marker(out: Path) -> Path:
+    """The file beside ``<out>.tmp`` that says the converter made it (written before the merge starts, removed
+    once ``<out>.tmp`` became ``out``): a ``<out>.tmp`` without it is someone else's and is never removed."""
+    return out.with_name(f".{out.name}.tmp.dial_trl")
 
 
 def _refuse_foreign_paths(out: Path, parts: Path) -> None:
     """Refuse, before any work, an ``--out`` or ``<out>.tmp`` / ``<out>.parts`` holding what the converter did not
     write (it removes and replaces those paths as it goes)."""
     tmp = out.with_name(out.name + ".tmp")
+    if tmp.exists() and not _merge_marker(out).exists():
+        held = sorted(p.name for p in tmp.iterdir())[:5] if tmp.is_dir() else [tmp.name]
+        raise FileExistsError(
+            f"{tmp} (holding {', '.join(held) or 'nothing'}) was not made by the converter (no "
+            f"{_merge_marker(out).name} beside it); it never removes or writes over it: choose another --out, or "
+            "move it away"
+        )
     checks = [
         (out, set()),  # a finished dataset was refused above: anything here is someone else's
         (parts, {"index.json"}),
@@ -304,8 +321,9 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
             index = saved["records"]
         else:  # made from other inputs or options (or an older layout): start over, removing only our entries
             print(f"[convert] {parts} was made from other inputs or options; starting over")
-            for p in parts.iterdir():
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
+            for p in parts.iterdir():  # only what it wrote: anything else was refused above
+                if p.name == "index.json" or _PART.match(p.name):
+                    shutil.rmtree(p) if p.is_dir() else p.unlink()
     if index is None:
         try:
             index = build_index(paths, options.verify_crc)
@@ -339,7 +357,8 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     if not done:
         raise ValueError("no frame survived conversion (all raters unrated?)")
     tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
+    _merge_marker(out).write_text("made by dial_trl.wod.convert; removed when the merge is renamed into place\n")
+    shutil.rmtree(tmp, ignore_errors=True)  # ours (the marker was there, or there was none): an interrupted merge
     _merge_parts([p for p, _ in done], tmp, options)
     seqs = [r for _, t in done for r in t]
     (tmp / "meta" / SEQUENCES_FILE).write_text(
@@ -363,6 +382,7 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     write_card(tmp, options, stats)
     check_unchanged(paths, key, options)  # the frames were read by offset after indexing
     tmp.rename(out)
+    _merge_marker(out).unlink(missing_ok=True)
     shutil.rmtree(parts)
     return stats
 

@@ -278,6 +278,34 @@ def test_a_submission_never_replaces_a_file_unasked_nor_leaves_a_partial_one(tmp
     assert not fresh.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["sub.binproto"]
 
 
+def test_user_files_named_like_the_converters_own_are_never_removed(shards, tmp_path):
+    """val.tmp/{meta/info.json, data/chunk-000/*.parquet} counted as the converter's own names and were deleted, and
+    so was val.parts/part-notes/todo.txt (any part-* counted). Only what the converter marked as its own is removed:
+    an interrupted merge of its own is redone."""
+    opts = ConvertOptions("val", ("FRONT",), (24, 32), sequences_per_part=2)
+    user = tmp_path / "user"
+    for name in ("val.tmp/meta/info.json", "val.tmp/data/chunk-000/file-000.parquet"):
+        (user / name).parent.mkdir(parents=True, exist_ok=True)
+        (user / name).write_text("mine")
+    with pytest.raises(FileExistsError, match="not made by the converter"):
+        convert_wod_e2e(shards, user / "val", opts)
+    assert (user / "val.tmp/meta/info.json").read_text() == "mine"
+    assert (user / "val.tmp/data/chunk-000/file-000.parquet").read_text() == "mine"
+    notes = tmp_path / "notes"
+    (notes / "val.parts" / "part-notes").mkdir(parents=True)
+    (notes / "val.parts" / "part-notes" / "todo.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="part-notes"):
+        convert_wod_e2e(shards, notes / "val", opts)
+    assert (notes / "val.parts" / "part-notes" / "todo.txt").read_text() == "mine"
+    # the converter's own interrupted merge (its marker beside it) is removed and redone
+    ours = tmp_path / "ours"
+    (ours / "val.tmp" / "meta").mkdir(parents=True)
+    (ours / "val.tmp" / "meta" / "half.json").write_text("{}")
+    (ours / ".val.tmp.dial_trl").write_text("made by dial_trl.wod.convert")
+    convert_wod_e2e(shards, ours / "val", opts)
+    assert sorted(p.name for p in ours.iterdir()) == ["val"]
+
+
 def test_the_converter_never_touches_paths_it_did_not_create(shards, tmp_path):
     """It deleted sibling folders <out>.tmp / <out>.parts holding a user's files, and with a non-empty foreign
     --out it converted first, then failed with a traceback, leaving .tmp/.parts behind."""
