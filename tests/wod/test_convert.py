@@ -298,12 +298,12 @@ def test_user_files_named_like_the_converters_own_are_never_removed(shards, tmp_
         convert_wod_e2e(shards, notes / "val", opts)
     assert (notes / "val.parts" / "part-notes" / "todo.txt").read_text() == "mine"
     # the converter's own interrupted merge (its marker beside it) is removed and redone
-    ours = tmp_path / "ours"
-    (ours / "val.tmp" / "meta").mkdir(parents=True)
-    (ours / "val.tmp" / "meta" / "half.json").write_text("{}")
-    (ours / ".val.tmp.dial_trl").write_text("made by dial_trl.wod.convert")
-    convert_wod_e2e(shards, ours / "val", opts)
-    assert sorted(p.name for p in ours.iterdir()) == ["val"]
+    own = tmp_path / "own"
+    (own / "val.tmp" / "meta").mkdir(parents=True)
+    (own / "val.tmp" / "meta" / "half.json").write_text("{}")
+    (own / ".val.tmp.dial_trl").write_text("made by dial_trl.wod.convert")
+    convert_wod_e2e(shards, own / "val", opts)
+    assert sorted(p.name for p in own.iterdir()) == ["val"]
 
 
 def test_the_converter_never_touches_paths_it_did_not_create(shards, tmp_path):
