@@ -304,6 +304,42 @@ def plot_comparison(records: Mapping[str, Mapping[str, Any]], path: Path) -> boo
     return True
 
 
+def plot_comparison_diagnostics(records: Mapping[str, Mapping[str, Any]], path: Path) -> bool:
+    """Seed-mean training diagnostics per arm (block means of :data:`SMOOTH` iterations): the rollout reward GRPO
+    optimises, the standard RFS of the same rollouts, the k3 KL per path, the clip fraction, the ratio's spread and
+    the gradient norm before clipping."""
+    from dial_trl.reproduce.plots import _plt
+
+    arms = _arm_records(records)
+    if not arms:
+        return False
+    plt = _plt()
+    keys_ = [
+        ("train/reward", "rollout training reward"),
+        ("train/rfs", "standard RFS of the rollouts (RL-train)"),
+        ("train/kl_to_ref", "k3 KL to the SFT policy per path"),
+        ("train/clip_fraction", "clip fraction"),
+        ("train/ratio_std", "spread of the path ratio"),
+        ("train/grad_norm", "gradient norm (before clipping)"),
+    ]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
+    for ax, (key, title) in zip(axes.reshape(-1), keys_, strict=True):
+        for arm, by_seed in arms.items():
+            runs = list(by_seed.values())
+            xs = runs[0]["train"]["iteration"]
+            ys = [_mean([r["train"][key][i] or 0.0 for r in runs]) for i in range(len(xs))]
+            bx, by = moving_mean(xs, ys, SMOOTH)
+            ax.plot(bx, by, lw=1, label=f"{arm} ({len(runs)} seeds)")
+        ax.set_title(f"{title}, mean of {SMOOTH} iterations", fontsize=9)
+        ax.set_xlabel("GRPO iteration")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def header_section(records: Mapping[str, Mapping[str, Any]]) -> list[str]:
     trained = sorted({seg.get("code", "not recorded") for r in records.values() for seg in r["machine"]["segments"]})
     commits = sorted({r["commit"] for r in records.values()})
@@ -367,6 +403,14 @@ def write_experiment_report(folder: str | Path) -> Path:
     lines += decomposition_section(records)
     if plot_comparison(records, folder / "comparison_curves.png"):
         lines += ["![comparison curves](comparison_curves.png)", ""]
+    if plot_comparison_diagnostics(records, folder / "comparison_diagnostics.png"):
+        lines += [
+            "Training diagnostics of the same runs (RL-train rollouts; the reward is the standard RFS at the pilot's "
+            "setting):",
+            "",
+            "![comparison diagnostics](comparison_diagnostics.png)",
+            "",
+        ]
     path = folder / "report.md"
     path.write_text("\n".join(lines).rstrip() + "\n")
     return path
