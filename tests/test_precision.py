@@ -9,7 +9,7 @@ from dial_trl.objectives.grpo import MultiIntentGRPOLoss
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.precision import autocast
 
-from .test_actor import obs_td, tiny_policy
+from .policy.test_actor import obs_td, tiny_policy
 
 
 def _obs(td):
