@@ -172,8 +172,8 @@ NOT_YET_MIRRORED = frozenset(
         "reproduce.ceiling", "reproduce.closed_loop.controller",
         "reproduce.closed_loop.metrics", "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
-        "reproduce.closed_loop_report", "reproduce.plots",
-        "reproduce.suite", "runtime.cli", "runtime.schedule", "viz", "wod.proto",
+        "reproduce.closed_loop_report",
+        "reproduce.suite", "runtime.cli", "viz", "wod.proto",
         "wod.submission", "wod.synthetic", "wod.tfrecord",
     }
 )  # fmt: skip
