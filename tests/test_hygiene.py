@@ -174,7 +174,7 @@ NOT_YET_MIRRORED = frozenset(
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
         "reproduce.suite", "runtime.cli", "viz", "wod.proto",
-        "wod.submission", "wod.synthetic", "wod.tfrecord",
+        "wod.submission", "wod.synthetic",
     }
 )  # fmt: skip
 
