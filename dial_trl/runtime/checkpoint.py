@@ -13,7 +13,9 @@ finished run's policy is exported in safetensors as well (:mod:`dial_trl.policy.
 from __future__ import annotations
 
 import os
+import pickle
 import random
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -77,8 +79,16 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         )
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:  # objects the weights-only reader refuses: never loaded, never advised to
+        found = re.search(r"GLOBAL (\S+)", str(err))
+        what = f" (here {found.group(1)})" if found else ""
+        raise CheckpointError(
+            f"{path} holds pickled Python objects{what}, which no checkpoint of this project contains; it is not "
+            "loaded, since loading it would run code from the file"
+        ) from None
     except Exception as err:  # torch raises several types for truncated or foreign files
-        raise CheckpointError(f"could not read checkpoint {path}: {err}") from err
+        first = " ".join(str(err).split())[:300]
+        raise CheckpointError(f"could not read checkpoint {path}: {first}") from err
 
 
 def rng_state(generators: dict[str, torch.Generator] | None = None) -> dict[str, Any]:

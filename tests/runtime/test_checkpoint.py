@@ -54,3 +54,19 @@ def test_a_file_that_is_no_checkpoint_is_one_line_without_unsafe_advice(tmp_path
         load_checkpoint(path)
     text = str(err.value)
     assert "weights_only" not in text and "\n" not in text and "not a checkpoint" in text
+
+
+class Pickled:  # an object the weights-only reader refuses
+    pass
+
+
+def test_a_pickled_checkpoint_is_one_line_that_never_advises_loading_it(tmp_path):
+    """A checkpoint holding pickled objects was refused in torch's words: several lines, ending in the advice to
+    retry with weights_only=False (which would run the file's code)."""
+    path = tmp_path / "pickled.pt"
+    torch.save({"model": Pickled()}, path)
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(path)
+    text = str(err.value)
+    assert "\n" not in text and "weights_only" not in text and "pickled Python objects" in text
+    assert "Pickled" in text  # names what it found
