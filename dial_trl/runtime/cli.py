@@ -10,6 +10,7 @@ its own handler ends with status 130. The traceback is shown with ``--debug`` on
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from collections.abc import Callable
@@ -63,6 +64,11 @@ def memory_line(err: BaseException) -> str:
     )
 
 
+def _one_line_error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
+    """``argparse``'s error, in one line: the usage block of a tool with many options ran to seven lines."""
+    parser.exit(EXIT_ERROR, f"{parser.prog}: error: {message} (--help lists the options)\n")
+
+
 def run_cli(main: Callable[[], Any], name: str) -> NoReturn:
     """Run ``main`` and exit: 0 on success (or ``main``'s own status), 2 with one line on an expected failure, 130
     on Ctrl-C (module doc)."""
@@ -73,6 +79,15 @@ def run_cli(main: Callable[[], Any], name: str) -> NoReturn:
     from dial_trl.runtime.run_dir import RunDirError
 
     expected = (DatasetError, CheckpointError, ConfigError, RunDirError, OSError, ValueError)
+    previous = argparse.ArgumentParser.error
+    argparse.ArgumentParser.error = _one_line_error  # a bad flag is one line too, not the whole usage block
+    try:
+        _run(main, name, debug, expected)
+    finally:
+        argparse.ArgumentParser.error = previous
+
+
+def _run(main: Callable[[], Any], name: str, debug: bool, expected: tuple[type[BaseException], ...]) -> NoReturn:
     try:
         status = main()
     except SystemExit as done:
