@@ -250,6 +250,18 @@ def moving_mean(xs: Sequence[int], ys: Sequence[float | None], n: int) -> tuple[
     return out_x, out_y
 
 
+def _style(ax, title: str) -> None:  # noqa: ANN001 - a matplotlib Axes
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("GRPO iteration")
+    ax.grid(alpha=0.3)
+
+
+def _save(plt, fig, path: Path, dpi: int) -> None:  # noqa: ANN001
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def plot_pilot(pilot: Mapping[str, Mapping[str, Any]], path: Path) -> None:
     """Selection RFS, rollout reward, k3 KL and clip fraction per pilot run against the iteration."""
     from dial_trl.reproduce.plots import _plt
@@ -268,13 +280,9 @@ def plot_pilot(pilot: Mapping[str, Mapping[str, Any]], path: Path) -> None:
             if part == "train":
                 xs, ys = moving_mean(xs, ys, SMOOTH)
             ax.plot(xs, ys, lw=1, label=name.removeprefix("pilot-"))
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("GRPO iteration")
-        ax.grid(alpha=0.3)
+        _style(ax, title)
     axes[0][0].legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(plt, fig, path, 120)
 
 
 def plot_comparison(records: Mapping[str, Mapping[str, Any]], path: Path) -> bool:
@@ -294,13 +302,9 @@ def plot_comparison(records: Mapping[str, Mapping[str, Any]], path: Path) -> boo
             xs = runs[0]["curves"]["iteration"]
             ys = [_mean([r["curves"][key][i] for r in runs]) for i in range(len(xs))]
             ax.plot(xs, ys, marker="o", ms=2, label=f"{arm} ({len(runs)} seeds)")
-        ax.set_title(f"{title} RFS (deployed decode, seed mean)", fontsize=9)
-        ax.set_xlabel("GRPO iteration")
-        ax.grid(alpha=0.3)
+        _style(ax, f"{title} RFS (deployed decode, seed mean)")
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(plt, fig, path, 120)
     return True
 
 
@@ -330,13 +334,9 @@ def plot_comparison_diagnostics(records: Mapping[str, Mapping[str, Any]], path: 
             ys = [_mean([r["train"][key][i] or 0.0 for r in runs]) for i in range(len(xs))]
             bx, by = moving_mean(xs, ys, SMOOTH)
             ax.plot(bx, by, lw=1, label=f"{arm} ({len(runs)} seeds)")
-        ax.set_title(f"{title}, mean of {SMOOTH} iterations", fontsize=9)
-        ax.set_xlabel("GRPO iteration")
-        ax.grid(alpha=0.3)
+        _style(ax, f"{title}, mean of {SMOOTH} iterations")
     axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path, 110)
     return True
 
 
