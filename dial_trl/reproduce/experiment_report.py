@@ -386,9 +386,140 @@ def premise_section(folder: Path) -> list[str]:
     return ["## The premise (test split, before any RL)", "", premise_markdown(merged), ""]
 
 
+#: The markers of the generated block in ``findings.md``: the text between them is rewritten from the records on
+#: every report, so the findings' figures are the report's; the prose around them is the authors'.
+FINDINGS_BEGIN = "<!-- comparison: generated from records/ -->"
+FINDINGS_END = "<!-- /comparison -->"
+
+
+def _side(low: float, high: float) -> str:
+    return "above 0" if low > 0 else "below 0" if high < 0 else "covering 0"
+
+
+def _margin_words(t: Mapping[str, float], boot: Mapping[str, float]) -> str:
+    """``+m (t [lo, hi], bootstrap [lo, hi]): t interval above 0, bootstrap covering 0``."""
+    return (
+        f"{_f(t['mean'])} (t [{_f(t['low'])}, {_f(t['high'])}], bootstrap [{_f(boot['low'])}, {_f(boot['high'])}]): "
+        f"t interval {_side(t['low'], t['high'])}, bootstrap {_side(boot['low'], boot['high'])}"
+    )
+
+
+def findings_block(records: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The comparison's figures as the findings' bullets (test split, selected checkpoints, 95% intervals): each
+    arm's gain over its SFT start, DIAL's three margins, the decode decomposition of the intent model and whether
+    GRPO moved its conditional policy (the logged-intent decode). Empty without comparison records."""
+    arms, sft = _arm_records(records), _sft_by_hash(records)
+    if not arms:
+        return []
+    n = max(len(v) for v in arms.values())
+    parts = []
+    for arm in (a for a in ARMS if a in arms):
+        by_seed = arms[arm]
+        t, boot = margin_table({s: (start_scores(r, sft), arm_scores(r, "selected")) for s, r in by_seed.items()})
+        parts.append(f"`{arm}` {_margin_words(t, boot)}")
+    lines = [
+        f"- **Each arm's gain over its own SFT start** (deployed decode, selected checkpoints, {n} seeds): "
+        + "; ".join(parts)
+        + "."
+    ]
+    for a, b, what, paper in (
+        ("multi", "none-intent", "the intent helps, same start (multi − none-intent)", None),
+        ("multi", "none", "DIAL against plain Flow-GRPO from ordinary SFT (multi − none, DIAL Table 1)", None),
+        ("multi", "random", "multi − random (DIAL Table 2; the paper's +0.22)", PAPER_MULTI_MINUS_RANDOM),
+    ):
+        pairs = _pair(arms, a, b)
+        if not pairs:
+            continue
+        t, boot = margin_table(pairs)
+        line = f"- **{what}**: {_margin_words(t, boot)}"
+        if paper is not None:
+            inside = t["low"] <= paper <= t["high"]
+            line += f" — the paper's {paper:+.2f} lies {'inside' if inside else 'outside'} the t interval"
+        lines.append(line + ".")
+    lines += _decomposition_words(arms, sft)
+    return lines
+
+
+def _decomposition_words(arms: Mapping[str, Mapping[int, Any]], sft: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    starts = {int(r["seed"]): r for r in sft.values() if r.get("model") == "intent" and r.get("decodes")}
+    ordinary = {int(r["seed"]): r for r in sft.values() if r.get("model") == "ordinary" and r.get("decodes")}
+    if not starts:
+        return []
+
+    def mean_of(recs: Sequence[Mapping[str, Any]], role: str, decode: str) -> float:
+        return _mean([_mean(scene_scores(r, role, "test", decode)) for r in recs])
+
+    intent = list(starts.values())
+    dec = {d: mean_of(intent, "last", d) for d in DECODE_LABELS}
+    acc = _mean([_mean(r["decodes"]["last"]["test"]["accuracy/classifier"]) for r in intent])
+    refit_acc = _mean([_mean(r["decodes"]["last"]["test"]["accuracy/refit"]) for r in intent])
+    text = (
+        f"- **The decomposition** ({len(intent)} intent SFT starts): the deployed decode (classifier, w = 1.5) scores "
+        f"{dec['classifier']:.3f}, at w = 1 {dec['classifier_w1']:.3f}, the NULL decode {dec['null']:.3f}, the "
+        f"logged intent {dec['oracle']:.3f}, a classifier refit on the RL-train frames {dec['refit']:.3f} (accuracy "
+        f"{100 * refit_acc:.1f}% against the SFT classifier's {100 * acc:.1f}%)"
+    )
+    paired = sorted(set(starts) & set(ordinary))
+    if paired:
+        plain = mean_of([ordinary[s] for s in paired], "last", "null")
+        text += f"; ordinary SFT scores {plain:.3f}."
+        deficit = plain - dec["classifier"]
+        if deficit > 0:
+            text += f" The refit closes {100 * (dec['refit'] - dec['classifier']) / deficit:.0f}% of the intent "
+            text += "model's deficit to ordinary SFT."
+        t, boot = margin_table(
+            {
+                s: (
+                    scene_scores(ordinary[s], "last", "test", "null"),
+                    scene_scores(starts[s], "last", "test", "oracle"),
+                )
+                for s in paired
+            }
+        )
+        text += f" The logged intent against ordinary SFT, seed by seed: {_margin_words(t, boot)}."
+    lines = [text]
+    moved = []
+    for arm, (_, model, _) in ARMS.items():
+        if model != "intent" or arm not in arms:
+            continue
+        t, boot = margin_table(
+            {
+                s: (
+                    scene_scores(sft[r["parent"]["sha256"]], "last", "test", "oracle"),
+                    scene_scores(r, "selected", "test", "oracle"),
+                )
+                for s, r in arms[arm].items()
+            }
+        )
+        moved.append(f"`{arm}` {_margin_words(t, boot)}")
+    if moved:
+        lines.append(
+            "- **Did GRPO move the conditional policy?** The logged-intent decode of each intent arm's selected "
+            f"checkpoints against its SFT start ({dec['oracle']:.3f}): " + "; ".join(moved) + "."
+        )
+    return lines
+
+
+def update_findings(path: str | Path, records: Mapping[str, Mapping[str, Any]]) -> bool:
+    """Rewrite the generated block of a findings file (between :data:`FINDINGS_BEGIN` and :data:`FINDINGS_END`)
+    from ``records``; a file without both markers is left as it is. Returns whether it was rewritten."""
+    path = Path(path)
+    if not path.exists():
+        return False
+    text = path.read_text()
+    if FINDINGS_BEGIN not in text or FINDINGS_END not in text:
+        return False
+    head, rest = text.split(FINDINGS_BEGIN, 1)
+    _, tail = rest.split(FINDINGS_END, 1)
+    block = "\n".join(findings_block(records))
+    path.write_text(f"{head}{FINDINGS_BEGIN}\n{block}\n{FINDINGS_END}{tail}")
+    return True
+
+
 def write_experiment_report(folder: str | Path) -> Path:
     """Write ``folder/report.md`` (and its figures) from ``folder/records/``, ``folder/pilot_decision.json`` and
-    ``folder/premise-*.json``; returns its path. Refuses records whose GRPO parents are missing."""
+    ``folder/premise-*.json``, and the generated block of ``folder/findings.md`` (:func:`update_findings`); returns
+    the report's path. Refuses records whose GRPO parents are missing."""
     folder = Path(folder)
     records = read_records(folder / "records")
     if not records:
@@ -413,4 +544,5 @@ def write_experiment_report(folder: str | Path) -> Path:
         ]
     path = folder / "report.md"
     path.write_text("\n".join(lines).rstrip() + "\n")
+    update_findings(folder / "findings.md", records)
     return path
