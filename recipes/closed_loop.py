@@ -16,6 +16,10 @@ dial_trl/reproduce/closed_loop/metrics.py and docs/closed_loop.md.
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("closed_loop")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads (dial_trl/runtime/threads.py)

@@ -22,6 +22,10 @@ its share of the pool frames); rank 0 writes the run directory.
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("grpo_multi_intent")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)

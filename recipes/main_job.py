@@ -18,6 +18,10 @@ at the first failing stage and prints where every output went.
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("main_job")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 import subprocess
 import sys
 import time

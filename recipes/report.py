@@ -16,6 +16,10 @@ report is written with its figures (dial_trl.reproduce.report). Presets: recipes
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("report")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)

@@ -15,6 +15,10 @@ checkpoints/last.pt, wandb/ (offline).
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("sft")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)

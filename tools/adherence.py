@@ -17,6 +17,10 @@ contradicting routing command overrides), with its per-intent fractions in the J
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("adherence")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 from dial_trl.flow_time import NUM_STEPS
 
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip

@@ -9,6 +9,10 @@ An existing build with the same content hash is reused; another one is never ove
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("build_dataset")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 import argparse
 import json
 import os

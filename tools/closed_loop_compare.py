@@ -11,6 +11,10 @@ recipes/closed_loop.py); a checkpoint whose file changed is driven again.
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("closed_loop_compare")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()

@@ -15,6 +15,10 @@ as mean ± standard error over seeds; a margin counts beyond two standard errors
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("compare_runs")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 import argparse
 import json
 import math

@@ -12,6 +12,10 @@ an interruption continues from the saved index and the finished parts.
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("convert_wod_e2e")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 import argparse
 import glob
 import os

@@ -12,6 +12,10 @@ take seconds.
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("premise")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 import argparse
 import json
 import os

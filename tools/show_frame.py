@@ -5,6 +5,10 @@ python tools/show_frame.py --bench datasets/highway_e2e --frames 0 5 17 --out do
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("show_frame")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 import argparse
 import os
 

@@ -10,6 +10,10 @@ Predictions come from the deployment policy (classifier intent → ODE with CFG)
 
 from __future__ import annotations
 
+from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
+
+interrupt_quietly("write_submission")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
+
 import argparse
 import json
 import os

@@ -4,7 +4,8 @@
 An expected failure — bad input (a missing, empty or foreign file, a value out of range), a full disk, a read-only
 path, a failure the code already words as one line (``sys.exit("…")``), memory a size option asks for that the
 machine does not have — ends with that one line on stderr and exit status 2; Ctrl-C before a training loop has
-its own handler ends with status 130. The traceback is shown with ``--debug`` on the command line or
+its own handler ends with status 130, and so does Ctrl-C in the first seconds, while the entry point still imports
+torch (:func:`interrupt_quietly`, its first statement). The traceback is shown with ``--debug`` on the command line or
 ``DIAL_DEBUG=1`` in the environment. Anything else (a programming error) keeps its traceback.
 """
 
@@ -62,6 +63,26 @@ def memory_line(err: BaseException) -> str:
         f"out of memory{what}: a size option is larger than this machine holds; reduce the batch size "
         "(--optim.batch_size, --groups.group_size) or the model (--model.dim)"
     )
+
+
+def interrupt_quietly(name: str) -> None:
+    """Make Ctrl-C before :func:`run_cli` starts (an entry point importing torch and TorchRL, its first seconds) end
+    as one in ``main`` does: ``[name] interrupted`` on stderr and status 130, not the import machinery's traceback.
+    Call it as the entry point's first statement; ``--debug`` or ``DIAL_DEBUG=1`` keep the traceback. Nothing has
+    been written by then, so nothing is left to clean up."""
+    if "--debug" in sys.argv or os.environ.get("DIAL_DEBUG", "").strip().lower() in ("1", "true", "yes"):
+        return
+    previous = sys.excepthook
+
+    def hook(kind: type[BaseException], value: BaseException, tb: Any) -> None:
+        if not issubclass(kind, KeyboardInterrupt):
+            return previous(kind, value, tb)
+        print(f"[{name}] interrupted", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED)  # Python would re-raise SIGINT on itself; the status is run_cli's
+
+    sys.excepthook = hook
 
 
 def _one_line_error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
