@@ -17,8 +17,8 @@ differ in the parquet files' metadata (HF ``datasets`` stores a random ``fingerp
 of ``meta/stats.json`` (LeRobot aggregates over a set of feature names), so the manifest checks a build's own
 integrity, not that two builds are the same — compare the tables for that. An existing directory with another hash
 is never reused or overwritten silently, and ``overwrite`` never replaces anything that is not one of our builds.
-Processes that build one directory at the same time take turns on a lock file beside it (``.NAME.lock``): one
-builds, the rest reuse its build.
+Processes that build one directory at the same time take turns on a lock file beside it (``.NAME.lock``, removed
+when the build ends, however it ends): one builds, the rest reuse its build.
 """
 
 from __future__ import annotations
@@ -307,23 +307,41 @@ def build_lock(out: Path) -> Iterator[None]:
     """Hold an exclusive lock on ``.NAME.lock`` beside ``out`` (POSIX ``flock``; released when the process dies,
     so a killed build never leaves it held). Builders of one directory take turns: two trainings that start
     together on a missing dataset build it once, and the second reuses the first's build instead of renaming its
-    own over the directory the first is already reading."""
+    own over the directory the first is already reading.
+
+    The holder removes the lock file before it releases the lock, so nothing is left beside ``out`` (a refused
+    build included). A waiter that then gets the lock on the removed file sees that the path no longer names the
+    file it locked, and locks the path anew: only a lock on the file the path names counts."""
     try:
         import fcntl
     except ImportError:  # no flock (Windows): concurrent builds of one directory are the caller's to avoid
         yield
         return
     out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.parent / f".{out.name}.lock", "a") as f:
+    path = out.parent / f".{out.name}.lock"
+    while True:
+        f = open(path, "a")  # noqa: SIM115 - held open for the lock's lifetime, closed below
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             print(f"[build] another process is building {out}; waiting for it")
             fcntl.flock(f, fcntl.LOCK_EX)
         try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+            current = os.stat(path).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == os.fstat(f.fileno()).st_ino:
+            break
+        f.close()  # the holder removed the file we waited on: lock the one the path names now
+    try:
+        yield
+    finally:
+        try:
+            path.unlink()
+        except FileNotFoundError:  # pragma: no cover - only a user removes it while we hold it
+            pass
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
 
 
 def build_benchmark(out: str | Path, config: BuildConfig, workers: int | None = None, overwrite: bool = False) -> Path:

@@ -16,6 +16,7 @@ from dial_trl.benchmark.build import (
     PRESETS,
     BuildError,
     build_benchmark,
+    build_lock,
     make_tasks,
     protected_path,
     remove_stale_build_dirs,
@@ -154,9 +155,7 @@ def test_disk_full_during_a_build_says_so_and_leaves_nothing(tmp_path, monkeypat
     out = tmp_path / "bench"
     with pytest.raises(BuildError, match="disk full"):
         build_benchmark(out, build_mod.BuildConfig(num_train_sequences=1, num_pool_sequences=1), workers=1)
-    # nothing of the build; only the (empty) lock file that concurrent builders of this directory take turns on
-    assert [p.name for p in tmp_path.iterdir()] == [".bench.lock"]
-    assert (tmp_path / ".bench.lock").stat().st_size == 0
+    assert list(tmp_path.iterdir()) == []  # nothing of the build, nor the lock builders of it take turns on
 
 
 def test_lerobot_writer_cleans_up_completely_on_disk_full(tmp_path):
@@ -223,3 +222,40 @@ def test_build_tool_refuses_impossible_sizes_in_one_line(tmp_path, argv, what):
     assert out.returncode == 2, out.stderr[-2000:]
     assert what in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "b").exists()
+
+
+def test_a_refused_build_leaves_nothing_beside_its_output(tmp_path):
+    """``--out`` naming a user's file is refused, and the folder holds the user's file only (a ``.afile.lock`` was
+    left before)."""
+    (tmp_path / "afile").write_text("mine")
+    with pytest.raises(BuildError, match="is not a benchmark build"):
+        build_benchmark(tmp_path / "afile", PRESETS["smoke"], workers=1)
+    assert [p.name for p in tmp_path.iterdir()] == ["afile"]
+
+
+def test_the_build_lock_is_removed_and_still_serialises_builders(tmp_path):
+    """A holds the lock; B waits on the file; A removes it and releases; B must then hold a lock on the file the
+    path names (a third builder is kept out), not on the removed one."""
+    import fcntl
+    import threading
+
+    out = tmp_path / "bench"
+    b_holds, b_may_go, order = threading.Event(), threading.Event(), []
+
+    def second() -> None:
+        with build_lock(out):
+            order.append("B")
+            b_holds.set()
+            b_may_go.wait(10)
+
+    with build_lock(out):
+        order.append("A")
+        waiter = threading.Thread(target=second)
+        waiter.start()
+        assert not b_holds.wait(0.3)  # B waits while A holds it
+    assert b_holds.wait(10) and order == ["A", "B"]
+    with open(tmp_path / ".bench.lock", "a") as third, pytest.raises(BlockingIOError):
+        fcntl.flock(third, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    b_may_go.set()
+    waiter.join(10)
+    assert list(tmp_path.iterdir()) == []
