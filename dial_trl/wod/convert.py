@@ -109,13 +109,18 @@ def inputs_key(paths: list[Path], options: ConvertOptions) -> dict:
     return {"files": files, "options": json.loads(json.dumps(asdict(options)))}
 
 
+class InputsChanged(ValueError):
+    """An input shard changed while the converter read it (:func:`check_unchanged`)."""
+
+
 def check_unchanged(paths: list[Path], key: dict, options: ConvertOptions) -> None:
     """Refuse inputs that changed since ``key`` was taken (a shard still being downloaded or written): what was
-    read of them is not what they hold now, so nothing of it is kept."""
+    read of them is not what they hold now, so nothing of it is kept (:func:`convert_wod_e2e` removes its index,
+    parts and merge)."""
     now = inputs_key(paths, options)
     for was, new in zip(key["files"], now["files"], strict=True):
         if was != new:
-            raise ValueError(
+            raise InputsChanged(
                 f"{was['path']} changed while it was read (size {was['size']} -> {new['size']} bytes): convert it "
                 "once it is complete"
             )
@@ -294,7 +299,6 @@ def _refuse_foreign_paths(out: Path, parts: Path) -> None:
 
 def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertOptions) -> ConvertStats:
     """Convert shards into a LeRobot dataset at ``out`` (see module doc). Returns the counts."""
-    from tqdm import tqdm
 
     paths = sorted(Path(p) for p in inputs)
     if not paths:
@@ -307,7 +311,39 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
         raise FileExistsError(f"{out} already holds a dataset; remove it or choose another --out")
     parts = out.with_name(out.name + ".parts")
     _refuse_foreign_paths(out, parts)
+    created = not parts.exists()
     parts.mkdir(parents=True, exist_ok=True)
+    try:
+        return _convert(paths, out, parts, options)
+    except InputsChanged:  # what was made is of inputs that no longer hold it: nothing is worth keeping
+        _discard(out, parts)
+        raise
+    except BaseException:  # interrupted or failed: finished parts stay for a rerun, an empty folder does not
+        if created and parts.is_dir() and not any(parts.iterdir()):
+            parts.rmdir()
+        raise
+
+
+def _discard(out: Path, parts: Path) -> None:
+    """Remove what this conversion wrote: ``<out>.tmp`` (ours when its marker is there), the index, the parts and
+    their temporaries, and ``<out>.parts`` once empty (anything else in it was refused before the work began)."""
+    tmp = out.with_name(out.name + ".tmp")
+    if _merge_marker(out).exists():
+        shutil.rmtree(tmp, ignore_errors=True)
+        _merge_marker(out).unlink(missing_ok=True)
+    if parts.is_dir():
+        for p in parts.iterdir():
+            if p.name == "index.json" or _PART.match(p.name) or p.name.startswith(".index.json.tmp-"):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+            elif p.is_dir() and p.name.endswith(".tmp") and _PART.match(p.name[: -len(".tmp")]):
+                shutil.rmtree(p)  # a part being written (_write_part's temporary)
+        if not any(parts.iterdir()):
+            parts.rmdir()
+
+
+def _convert(paths: list[Path], out: Path, parts: Path, options: ConvertOptions) -> ConvertStats:
+    from tqdm import tqdm
+
     index_file = parts / "index.json"
     stats = ConvertStats()
     key = inputs_key(paths, options)

@@ -120,3 +120,38 @@ def test_a_shard_that_grows_while_it_is_read_is_refused_and_converts_once_comple
     monkeypatch.setattr(convert_mod, "decode_frame", decode)
     stats = convert_wod_e2e([shard], out, ConvertOptions(split="val", cameras=("FRONT",)))  # now complete
     assert stats.records == 7 and stats.frames_written == 7
+
+
+def test_a_shard_that_grows_after_indexing_leaves_nothing_behind(tmp_path, monkeypatch):
+    """The shard grows while its frames are read (after the index): the conversion is refused at its last check,
+    and what it made of the old bytes goes with it — ``val.parts/`` and the merged ``val.tmp/`` (123 files of a
+    real shard) were left behind. Only the input remains."""
+    import dial_trl.wod.convert as convert_mod
+
+    rated = [(straight(8), 9.0)]
+    shard = tmp_path / "val.tfrecord"
+    write_records(shard, [make_record(f"s{i}", j, rated) for i in range(3) for j in range(2)])
+    merge = convert_mod._merge_parts
+
+    def merge_while_the_writer_appends(done, root, options):
+        merge(done, root, options)
+        with shard.open("ab") as f:
+            f.write(b"more bytes arriving")
+
+    monkeypatch.setattr(convert_mod, "_merge_parts", merge_while_the_writer_appends)
+    with pytest.raises(ValueError, match="changed while it was read"):
+        convert_wod_e2e(
+            [shard], tmp_path / "val", ConvertOptions(split="val", cameras=("FRONT",), sequences_per_part=1)
+        )
+    assert [p.name for p in tmp_path.iterdir()] == ["val.tfrecord"]
+
+
+def test_a_shard_cut_off_before_indexing_ends_leaves_no_parts_folder(tmp_path):
+    """A truncated shard (a download cut off) is refused while indexing; the empty ``val.parts/`` made for the
+    index is not left behind."""
+    shard = tmp_path / "val.tfrecord"
+    write_records(shard, [make_record("s1", i, [(straight(8), 9.0)]) for i in range(2)])
+    shard.write_bytes(shard.read_bytes()[:-7])
+    with pytest.raises(TFRecordError):
+        convert_wod_e2e([shard], tmp_path / "val", ConvertOptions(split="val", cameras=("FRONT",)))
+    assert [p.name for p in tmp_path.iterdir()] == ["val.tfrecord"]
