@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow  # a fresh interpreter per case (~10 s each on 2 idle cores)
 
-# {tmp}: the test's directory, holding one.pt (a 1-byte file), foreign/ (a folder of notes) and empty/
+# {tmp}: the test's directory, holding one.pt (a 1-byte file), empty.pt, foreign/ (a folder of notes) and empty/
 CASES = [
     (
         "recipes/grpo_multi_intent.py --preset smoke --init.sft_checkpoint {tmp}/one.pt --run.dir {tmp}/run",
@@ -32,6 +32,19 @@ CASES = [
     ("tools/premise.py --intent {tmp}/one.pt --ordinary {tmp}/one.pt --cache {tmp}/run", "one.pt is not a checkpoint"),
     # memory a size option asks for: refused when the model is built, before the run directory holds anything
     ("recipes/sft.py --preset smoke --data.dataset {bench} --model.dim 1048576 --run.dir {tmp}/run", "out of memory"),
+    # backbone weights that are not a state dict (1 byte, empty, text), found after the run directory was made:
+    # its checkpoints/ folder was left behind
+    *(
+        (
+            "recipes/sft.py --preset smoke --data.dataset {bench} --model.encoder.backend torchvision:resnet18 "
+            f"--model.encoder.weights {{tmp}}/{name} --run.dir {{tmp}}/run",
+            "not a state dict",
+        )
+        for name in ("one.pt", "empty.pt", "foreign/notes.txt")
+    ),
+    ("tools/compare_runs.py --variants a={tmp}/x b={tmp}/y --runs-root {tmp}/missing", "no such run"),
+    ("tools/compare_runs.py --variants {tmp}/x", "give LABEL=VALUE"),
+    ("recipes/sft.py --preset smoke --data.dataset null --run.dir {tmp}/run", "data.dataset"),
     # a W&B mode W&B does not know: refused before anything is written (W&B itself failed after the records)
     ("WANDB_MODE=weird recipes/sft.py --preset smoke --data.dataset {bench} --run.dir {tmp}/run", "WANDB_MODE='weird'"),
 ]
@@ -40,6 +53,7 @@ CASES = [
 @pytest.fixture
 def places(tmp_path):
     (tmp_path / "one.pt").write_bytes(b"x")
+    (tmp_path / "empty.pt").write_bytes(b"")
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "notes.txt").write_text("mine")
     return tmp_path

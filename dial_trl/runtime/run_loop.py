@@ -21,6 +21,7 @@ at a barrier after each checkpoint, and every rank stops together (a Ctrl-C or e
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import signal
 import sys
@@ -105,6 +106,8 @@ class TrainingRun:
             sys.exit(f"[{name}] error: {error}")
         run = cls(name, cfg, run_dir, lock, unit, dist=dist)
         run.created = created and dist.is_main
+        if run.created:  # however this process ends before start() (any error, caught or not): no empty run left
+            atexit.register(run.remove_if_untouched)
         if cfg.run.resume:
             with run.validating():
                 run.payload = load_checkpoint(run.last_path)
@@ -120,8 +123,9 @@ class TrainingRun:
         sys.exit(f"[{self.name}] error: {err}")
 
     def remove_if_untouched(self) -> None:
-        """Remove the run directory this segment created when nothing was written into it yet (a failure during
-        validation leaves no empty run behind)."""
+        """Remove the run directory this segment created when nothing was written into it yet: a failure during
+        validation, or any error before :meth:`start` (a weights file that is not one, raised wherever it is
+        found), leaves no empty run behind. Registered at exit by :meth:`open`; only empty directories go."""
         if not self.created or self.logger is not None:
             return
         if self.lock is not None:
