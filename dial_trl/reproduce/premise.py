@@ -40,7 +40,7 @@ from dial_trl.reproduce.cache import EvalCache
 from dial_trl.reproduce.ceiling import k_values
 from dial_trl.reproduce.tasks import EvalTask, warm_cache
 from dial_trl.rewards.rfs import rater_feedback_score
-from dial_trl.runtime.datasets import checkpoint_benchmark
+from dial_trl.runtime.datasets import benchmark_key, checkpoint_benchmark
 from dial_trl.runtime.policy_io import policy_from_checkpoint
 from dial_trl.splits import pool_split_masks
 
@@ -131,7 +131,7 @@ def measure_premise(
     feasible.scatter_(1, torch.where(real, ri, logged_intent[:, None].long()), True)
     feasible[torch.arange(len(logged)), logged_intent.long()] = True
     settings = {
-        "benchmark": [bench.meta.get("benchmark_version"), bench.meta.get("content_hash")],
+        "benchmark": benchmark_key(bench),  # the data files as they are now: an edit is a new entry
         "scenes": int(held.sum()),
         "num_steps": num_steps,
         "n": n,

@@ -21,7 +21,7 @@ from dial_trl.reproduce.plots import plot_gallery
 from dial_trl.reproduce.tasks import EvalTask, warm_cache
 from dial_trl.rewards.rfs import rater_feedback_score
 from dial_trl.runtime.checkpoint import load_checkpoint
-from dial_trl.runtime.datasets import checkpoint_benchmark
+from dial_trl.runtime.datasets import benchmark_key, checkpoint_benchmark
 from dial_trl.runtime.policy_io import policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST
 from dial_trl.splits import pool_held_out
@@ -79,7 +79,7 @@ def evaluate_checkpoints(
     ks = k_values(n)
     # What an evaluation depends on besides the checkpoints: the scenes it decodes and the decode itself.
     settings = {
-        "benchmark": [bench.meta.get("benchmark_version"), bench.meta.get("content_hash")],
+        "benchmark": benchmark_key(bench),  # the data files as they are now: an edit is a new entry
         "scenes": int(held.sum()),
         "num_steps": num_steps,
     }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +73,19 @@ def ensure_benchmark(
     return bench
 
 
-_VERIFIED: dict[tuple[str, tuple], list[str]] = {}  # (build, every file's size and mtime) -> damaged files
+_MANIFESTS: dict[tuple[str, tuple], dict[str, str]] = {}  # (build, every file's size and mtime) -> sha256 per file
+
+
+def current_manifest(path: str | Path, meta: dict[str, Any]) -> dict[str, str]:
+    """sha256 of every data file of the build at ``path`` as it is now (relative path → digest), computed once per
+    process while the files keep their size and modification time."""
+    root, dirs = Path(path).resolve(), dataset_dirs(meta)
+    listed = manifest_files(root, dirs)
+    stamp = tuple((str(f.relative_to(root)), (st := f.stat()).st_size, st.st_mtime_ns) for f in listed)
+    key = (str(root), stamp)
+    if key not in _MANIFESTS:
+        _MANIFESTS[key] = file_manifest(root, dirs)
+    return _MANIFESTS[key]
 
 
 def damaged_files(path: str | Path, meta: dict[str, Any]) -> list[str]:
@@ -81,14 +95,22 @@ def damaged_files(path: str | Path, meta: dict[str, Any]) -> list[str]:
     files = meta.get("files")
     if files is None:
         return []
-    root, dirs = Path(path).resolve(), dataset_dirs(meta)
-    listed = manifest_files(root, dirs)
-    stamp = tuple((str(f.relative_to(root)), (st := f.stat()).st_size, st.st_mtime_ns) for f in listed)
-    key = (str(root), stamp)
-    if key not in _VERIFIED:
-        found = file_manifest(root, dirs)
-        _VERIFIED[key] = sorted(n for n in {*files, *found} if files.get(n) != found.get(n))
-    return _VERIFIED[key]
+    found = current_manifest(path, meta)
+    return sorted(n for n in {*files, *found} if files.get(n) != found.get(n))
+
+
+def data_fingerprint(bench: Benchmark) -> str:
+    """A short sha256 over every data file's digest as the files are now (:func:`current_manifest`): what an
+    evaluation cache keys its entries on, so an entry is never served for data edited since, whether or not the
+    build has a manifest that would refuse the edit."""
+    manifest = current_manifest(bench.root, bench.meta)
+    return hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def benchmark_key(bench: Benchmark) -> list[Any]:
+    """The ``benchmark`` setting of evaluation-cache keys: the build's version, its content hash (what it was built
+    from) and :func:`data_fingerprint` (what its files hold now)."""
+    return [bench.meta.get("benchmark_version"), bench.meta.get("content_hash"), data_fingerprint(bench)]
 
 
 def sft_dataset(payload: dict[str, Any]) -> tuple[str, str]:

@@ -96,3 +96,37 @@ def test_evaluations_read_their_data_through_the_verifying_loader(tmp_path, smok
     target.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match="differ from what the build wrote"):
         checkpoint_benchmark(payload)
+
+
+def test_evaluation_cache_keys_change_with_any_data_file(tmp_path, smoke_benchmark):
+    """The evaluation cache keyed its entries on the build's version and content hash only: a build without a
+    manifest (converted or older data), edited after its first evaluation, was served the entries of the data it
+    held before. Its key now carries a fingerprint of every data file as the files are now: equal for equal bytes
+    (here checked against sha256 computed in the test), another one after a one-byte edit."""
+    import hashlib
+    import shutil
+
+    from dial_trl.data import load_benchmark
+    from dial_trl.runtime.datasets import benchmark_key
+
+    copy = tmp_path / "bench"
+    shutil.copytree(smoke_benchmark, copy)
+    meta = json.loads((copy / META_FILE).read_text())
+    meta.pop("files")  # a build without a manifest: nothing refuses an edit at load
+    (copy / META_FILE).write_text(json.dumps(meta))
+    by_hand = {
+        str(f.relative_to(copy)): hashlib.sha256(f.read_bytes()).hexdigest()
+        for sub in ("train", "rfs_pool")
+        for f in sorted((copy / sub).rglob("*"))
+        if f.is_file()
+    }
+    before = benchmark_key(load_benchmark(copy))
+    assert before[:2] == [meta.get("benchmark_version"), meta["content_hash"]]
+    assert before[2] == hashlib.sha256(json.dumps(by_hand, sort_keys=True).encode()).hexdigest()[:16]
+    assert benchmark_key(load_benchmark(copy)) == before  # the same bytes: the same entries
+    target = sorted((copy / "rfs_pool").rglob("*.parquet"))[0]
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    target.write_bytes(bytes(data))
+    after = benchmark_key(load_benchmark(copy))
+    assert after[:2] == before[:2] and after[2] != before[2]
