@@ -10,12 +10,50 @@ from pathlib import Path
 
 from dial_trl.flow_time import NUM_STEPS
 from dial_trl.reproduce.ceiling import K_GRID
-from dial_trl.runtime.config import option
+from dial_trl.reproduce.launchers import CLUSTERS
+from dial_trl.runtime.config import group, option
 from recipes.configuration_grpo import GRPOConfig
 from recipes.configuration_sft import SFTConfig
 
 #: The single-intent GRPO recipes of DIAL §4.4 (Table 2), beside 'multi' and the plain Flow-GRPO control 'none'.
 SINGLE = ("gt", "predicted", "top_rater", "random")
+
+
+@dataclasses.dataclass
+class LauncherConfig:
+    """Where the report's trainings run (dial_trl/reproduce/launchers.py): this machine, or submitit jobs on a
+    SLURM cluster (or submitit's local executor). '--launcher submitit' is short for '--launcher.kind submitit'."""
+
+    kind: str = option(
+        "local",
+        "'local': child processes of the report, --jobs side by side; 'submitit': one cluster job per training "
+        "(needs the [cluster] extra; run directories, logs and the checkout on a path the nodes share)",
+        choices=("local", "submitit"),
+    )
+    cluster: str = option(
+        "slurm",
+        "submitit's executor: 'slurm' (sbatch), 'local' (each job a process of its own on this machine: a cluster "
+        "setup tried without a cluster) or 'debug' (in the report's process)",
+        choices=CLUSTERS,
+    )
+    partition: str = option("", "SLURM partition (empty: the cluster's default)")
+    account: str = option("", "SLURM account to charge (empty: the user's default)")
+    gpus_per_job: int = option(
+        0, "GPUs per training job (pass the recipes' device flags in --sft_args/--grpo_args)", ge=0
+    )
+    cpus_per_job: int = option(8, "CPUs per training job; each training gets as many torch threads", ge=1)
+    mem_gb: float = option(32.0, "memory per training job, GiB", gt=0.0)
+    timeout_min: int = option(
+        240, "time limit per job, minutes; a job that reaches it is checkpointed and requeued (resumed)", ge=1
+    )
+    array_parallelism: int = option(64, "training jobs in flight at once", ge=1)
+    retries: int = option(
+        1, "times a failed job is submitted again (each resumes its run); then the report fails", ge=0
+    )
+    folder: str = option("", "submitit's job folders (scripts, logs, results); empty: <runs_root>/submitit")
+    setup: tuple[str, ...] = option(
+        (), "shell lines each SLURM job runs first, e.g. '[source /shared/dial_trl/.venv/bin/activate]'"
+    )
 
 
 @dataclasses.dataclass
@@ -77,6 +115,7 @@ class ReportConfig:
     )
     closed_loop_scenarios: tuple[str, ...] = option((), "closed-loop scenarios (default: all six)")
     closed_loop_workers: int = option(2, "closed-loop episode worker processes (1 torch thread each)", ge=1)
+    launcher: LauncherConfig = group(LauncherConfig, "where the trainings run (dial_trl/reproduce/launchers.py)")
     wandb: bool = option(
         True,
         "log the report's figures and galleries to W&B as images (offline unless WANDB_MODE "

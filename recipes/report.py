@@ -34,7 +34,8 @@ from typing import Any
 from dial_trl.intents import NUM_INTENTS
 from dial_trl.reproduce.cache import EvalCache
 from dial_trl.reproduce.closed_loop_report import drive_report_policies
-from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, settings_check, threads_per_job
+from dial_trl.reproduce.launchers import Launcher, LocalLauncher, SubmititLauncher
+from dial_trl.reproduce.orchestration import RecipeRun, run_recipes, settings_check
 from dial_trl.reproduce.premise import measure_premise
 from dial_trl.reproduce.report import ReportInputs, write_report
 from dial_trl.reproduce.run_metrics import training_machines, training_seconds
@@ -120,14 +121,38 @@ def grpo_jobs(cfg: ReportConfig) -> list[tuple[str, int, list[str]]]:
     return jobs
 
 
+def make_launcher(cfg: ReportConfig, root: Path) -> Launcher:
+    """The report's trainings on this machine (``--jobs`` side by side) or as submitit jobs (``--launcher``)."""
+    lc = cfg.launcher
+    if lc.kind == "local":
+        return LocalLauncher(cfg.jobs)
+    return SubmititLauncher(
+        lc.folder or root / "submitit",
+        cluster=lc.cluster,
+        partition=lc.partition,
+        account=lc.account,
+        gpus_per_job=lc.gpus_per_job,
+        cpus_per_job=lc.cpus_per_job,
+        mem_gb=lc.mem_gb,
+        timeout_min=lc.timeout_min,
+        array_parallelism=lc.array_parallelism,
+        retries=lc.retries,
+        setup=lc.setup,
+    )
+
+
 def main(argv: list[str] | None = None) -> Path:
     cfg: ReportConfig = parse_config(ReportConfig, argv, presets_dir=PRESETS_DIR, description=__doc__)
     invocation = shlex.join(["python", "recipes/report.py", *(sys.argv[1:] if argv is None else argv)])
     out, root = Path(cfg.reports_root) / cfg.name, Path(cfg.runs_root)
     out.mkdir(parents=True, exist_ok=True)
     commands, timings = [], {}
-    # side by side, every training gets its share of the cores (the flag is then in the recorded commands too)
-    threads = [] if cfg.jobs == 1 else ["--run.threads", str(threads_per_job(cfg.jobs))]
+    # side by side, every training gets its share of the cores (the flag is then in the recorded commands too);
+    # a cluster job its CPUs
+    launcher = make_launcher(cfg, root)
+    threads = (
+        [] if launcher.parallel == 1 and cfg.launcher.kind == "local" else ["--run.threads", str(launcher.threads())]
+    )
 
     # 1. SFT: intent-conditioned and ordinary (no intents); one pair per GRPO seed when paired.
     prefix = cfg.run_prefix if cfg.run_prefix != "auto" else ("" if cfg.name == "quick" else f"{cfg.name}-")
@@ -183,7 +208,7 @@ def main(argv: list[str] | None = None) -> Path:
     # One queue for both stages: a GRPO run starts as soon as its SFT run has finished and a slot is free (the
     # `none` control beside the longer intent SFT run, the ablation's SFT runs whenever nothing else is ready).
     queue = {**{sft_job(seed, kind): r for seed, runs in pairs.items() for kind, r in runs.items()}, **stage2_runs}
-    spent = run_recipes(list(queue.values()), data=data, jobs=cfg.jobs, log_dir=root / "logs")
+    spent = run_recipes(list(queue.values()), data=data, log_dir=root / "logs", launcher=launcher)
     timings.update({key: spent[r.name] for key, r in queue.items()})
 
     # 3. Evaluation on the held-out split, then the report.

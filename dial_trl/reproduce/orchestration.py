@@ -21,15 +21,21 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import json
-import os
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from dial_trl.files import file_sha256
+from dial_trl.reproduce.launchers import (  # noqa: F401 - available_cpus, threads_per_job: re-exported
+    Launcher,
+    LocalLauncher,
+    RecipeCommand,
+    available_cpus,
+    threads_per_job,
+)
 from dial_trl.runtime.checkpoint import load_checkpoint
 from dial_trl.runtime.config import flat_config, saved_config
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR, LAST, config_differences
@@ -42,14 +48,6 @@ def dataset_hash(data: str | Path) -> str | None:
     """The content hash in ``<data>/benchmark.json`` (None when there is none)."""
     meta = Path(data) / "benchmark.json"
     return json.loads(meta.read_text()).get("content_hash") if meta.exists() else None
-
-
-def available_cpus() -> int:
-    """CPUs this process may run on (the affinity mask where the OS has one, else ``os.cpu_count()``)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
 
 
 #: ``differs(payload)`` → ``{field: (the checkpoint's value, the value asked for)}``; empty when they agree.
@@ -80,14 +78,17 @@ def run_recipe(
     log: Path | None = None,
     differs: Differs | None = None,
     parent: Path | None = None,
+    launcher: Launcher | None = None,
 ) -> float:
-    """Run ``recipes/<script>`` into ``run_dir`` unless its last checkpoint says it is ``done``; resume it if it
-    was interrupted. Returns the seconds spent (0.0 when reused). Raises ``SystemExit`` with the way forward when
-    the run was trained on other data than ``data`` holds now, when it started from another checkpoint than
-    ``parent`` holds now (its ``sft_sha256``: an SFT model retrained at the same path), or when it is done but
-    ``differs`` finds settings other than those asked for. With ``log``, the process's stdout and stderr are
-    appended to that file (a resumed run's segments follow one another) instead of going to this terminal; a
-    failure then raises ``RuntimeError`` naming the log and quoting its end."""
+    """Run ``recipes/<script>`` into ``run_dir`` (on ``launcher``: this machine by default) unless its last
+    checkpoint says it is ``done``; resume it if it was interrupted. Returns the seconds spent (0.0 when reused).
+    Raises ``SystemExit`` with the way forward when the run was trained on other data than ``data`` holds now,
+    when it started from another checkpoint than ``parent`` holds now (its ``sft_sha256``: an SFT model retrained
+    at the same path), or when it is done but ``differs`` finds settings other than those asked for. With ``log``,
+    the process's stdout and stderr are appended to that file (a resumed run's segments follow one another)
+    instead of going to this terminal; a failure then raises ``RuntimeError`` naming the log and quoting its end.
+    The checks above run here, before anything is launched; the command (resume or not) is resolved where the run
+    starts (:class:`~dial_trl.reproduce.launchers.RecipeCommand`)."""
     last = run_dir / CHECKPOINT_DIR / LAST
     if last.exists():
         payload = load_checkpoint(last)
@@ -117,22 +118,10 @@ def run_recipe(
                 )
             print(f"[report] reusing finished run {run_dir}")
             return 0.0
-    cmd = [sys.executable, str(recipes_dir / script), *args, "--run.dir", str(run_dir)]
-    cmd += ["--run.resume", "true"] if last.exists() else []
-    shown = " ".join([f"recipes/{script}", *cmd[2:]])
-    print(f"[report] $ {shown}" + (f"  (output: {log})" if log is not None else ""), flush=True)
+    command = RecipeCommand(script, run_dir, tuple(args), recipes_dir)
+    print(f"[report] $ {command.shown()}" + (f"  (output: {log})" if log is not None else ""), flush=True)
     t0 = time.perf_counter()
-    if log is None:
-        subprocess.run(cmd, check=True)
-        return time.perf_counter() - t0
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("a") as f:
-        f.write(f"$ {shown}\n")
-        f.flush()
-        code = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
-    if code != 0:
-        tail = "".join(log.read_text(errors="replace").replace("\r", "\n").splitlines(keepends=True)[-15:])
-        raise RuntimeError(f"recipes/{script} into {run_dir} exited with status {code}; its log {log} ends:\n{tail}")
+    (launcher or LocalLauncher()).run(command, log)
     return time.perf_counter() - t0
 
 
@@ -157,13 +146,6 @@ class RecipeRun:
         return f"{self.run_dir.parent.name}/{self.run_dir.name}"
 
 
-def threads_per_job(jobs: int, cpus: int | None = None) -> int:
-    """Torch threads for each of ``jobs`` side-by-side trainings: the available CPUs shared out, at least 1."""
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
-    return max(1, (available_cpus() if cpus is None else cpus) // jobs)
-
-
 def run_recipes(
     runs: Sequence[RecipeRun],
     *,
@@ -171,8 +153,14 @@ def run_recipes(
     jobs: int = 1,
     log_dir: Path | None = None,
     recipes_dir: Path = RECIPES_DIR,
+    launcher: Launcher | None = None,
 ) -> dict[str, float]:
     """Run every one of ``runs`` (see :func:`run_recipe`), ``jobs`` at a time; returns seconds per run name.
+
+    ``launcher`` (:mod:`dial_trl.reproduce.launchers`) says where they run: by default this machine
+    (``LocalLauncher(jobs)``); a ``SubmititLauncher`` makes each run a cluster job, as many in flight as its
+    ``parallel``, each with its ``threads()``, its output in ``log_dir`` as below (a shared path), and a progress
+    bar over the jobs (done of all, running, failed).
 
     ``jobs = 1`` runs them one after another in this terminal, exactly as :func:`run_recipe` does. With
     ``jobs > 1`` they run side by side, each with :func:`threads_per_job` torch threads (unless its arguments
@@ -184,8 +172,9 @@ def run_recipes(
     failure with the end of its log.
     """
     check_order(runs)
-    threads = threads_per_job(jobs)
-    if jobs == 1:
+    launcher = launcher or LocalLauncher(jobs)
+    jobs, threads = launcher.parallel, launcher.threads()
+    if jobs == 1 and isinstance(launcher, LocalLauncher):
         return {
             r.name: run_recipe(
                 r.script,
@@ -200,7 +189,9 @@ def run_recipes(
             for r in runs
         }
     if log_dir is None:
-        raise ValueError("run_recipes with jobs > 1 needs a log_dir for the runs' output")
+        raise ValueError(
+            f"run_recipes with jobs > 1 or the {launcher.name} launcher needs a log_dir for the runs' output"
+        )
     failures, seconds = {}, {}
 
     def one(r: RecipeRun) -> None:
@@ -217,6 +208,7 @@ def run_recipes(
                 log=log,
                 differs=r.differs,
                 parent=r.parent,
+                launcher=launcher,
             )
             if seconds[r.name]:
                 print(f"[report] finished {r.name} in {seconds[r.name]:.0f} s", flush=True)
@@ -224,7 +216,8 @@ def run_recipes(
             failures[r.name] = str(err)
 
     pending, in_flight = list(runs), {}
-    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+    bar = tqdm(total=len(runs), desc=f"jobs ({launcher.name})", unit="job", dynamic_ncols=True, leave=True)
+    with bar, concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
         while pending or in_flight:
             while not failures and len(in_flight) < jobs:
                 ready = next((r for r in pending if all(name in seconds for name in r.after)), None)
@@ -238,6 +231,8 @@ def run_recipes(
             for future in finished:
                 del in_flight[future]
                 future.result()  # `one` catches a run's failure; anything else is a bug and surfaces here
+                bar.update(1)
+            bar.set_postfix(running=len(in_flight), failed=len(failures), refresh=True)
     if failures:
         raise SystemExit("[report] trainings failed:\n" + "\n".join(f"- {k}: {v}" for k, v in failures.items()))
     return seconds

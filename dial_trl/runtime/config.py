@@ -299,6 +299,7 @@ def parse_config(
                 action.help = argparse.SUPPRESS  # draccus's per-group "--run FILE" entries: not used here
         parser.print_help()
         raise SystemExit(0)
+    argv = _kind_shorthand(cls, argv)
     if (problem := _command_line_problem(cls, argv)) is not None:
         fail(problem)
     argv = _sequence_values(cls, _decimal_integers(cls, argv))
@@ -328,6 +329,30 @@ def parse_config(
     if unknown:
         fail(f"--run.resume_override {' '.join(unknown)}: not a field of this config (fields are group.field)")
     return cfg
+
+
+def _kind_shorthand(cls: type, argv: Sequence[str]) -> list[str]:
+    """``--GROUP VALUE`` (or ``--GROUP=VALUE``) for a top-level group with a ``kind`` field means ``--GROUP.kind
+    VALUE``: ``--launcher submitit``. (draccus would read VALUE as a config file for the group.)"""
+    hints = typing.get_type_hints(cls)
+    kinds = {
+        f.name
+        for f in dataclasses.fields(cls)
+        if dataclasses.is_dataclass(hints.get(f.name)) and "kind" in {g.name for g in dataclasses.fields(hints[f.name])}
+    }
+    out, i = [], 0
+    while i < len(argv):
+        word = argv[i]
+        name, eq, value = word[2:].partition("=") if word.startswith("--") else ("", "", "")
+        if name in kinds and eq:
+            out += [f"--{name}.kind", value]
+        elif name in kinds and i + 1 < len(argv) and not argv[i + 1].startswith("-"):
+            out += [f"--{name}.kind", argv[i + 1]]
+            i += 1
+        else:
+            out.append(word)
+        i += 1
+    return out
 
 
 def _leaf_types(cls: type, prefix: str = "") -> dict[str, Any]:

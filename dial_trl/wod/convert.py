@@ -325,7 +325,7 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
 
 
 def _discard(out: Path, parts: Path) -> None:
-    """Remove what this conversion wrote: ``<out>.tmp`` (ours when its marker is there), the index, the parts and
+    """Remove what this conversion wrote: ``<out>.tmp`` (the converter's when its marker is there), the index, the parts and
     their temporaries, and ``<out>.parts`` once empty (anything else in it was refused before the work began)."""
     tmp = out.with_name(out.name + ".tmp")
     if _merge_marker(out).exists():

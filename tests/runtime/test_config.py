@@ -101,3 +101,28 @@ def test_a_config_file_with_a_duplicate_key_is_refused(load_recipe, capsys, tmp_
     assert "duplicate key 'optim'" in capsys.readouterr().err
     path.write_text("optim:\n  steps: 10\n  lr: 0.001\n")
     assert parse_config(mod.SFTConfig, ["--config_path", str(path)], presets_dir=mod.PRESETS_DIR).optim.steps == 10
+
+
+def test_a_group_with_a_kind_takes_it_as_its_own_flag():
+    """``--launcher submitit`` (or ``--launcher=submitit``) is ``--launcher.kind submitit``; the group's other
+    fields stay dotted, and a kind outside the choices is refused as ``--launcher.kind`` would be."""
+    import dataclasses
+
+    from dial_trl.runtime.config import group, option
+
+    @dataclasses.dataclass
+    class Where:
+        kind: str = option("local", "where", choices=("local", "submitit"))
+        cpus: int = option(8, "cpus", ge=1)
+
+    @dataclasses.dataclass
+    class Top:
+        launcher: Where = group(Where)
+        name: str = option("x", "a name")
+
+    cfg = parse_config(Top, ["--launcher", "submitit", "--launcher.cpus", "2", "--name", "y"])
+    assert (cfg.launcher.kind, cfg.launcher.cpus, cfg.name) == ("submitit", 2, "y")
+    assert parse_config(Top, ["--launcher=submitit"]).launcher.kind == "submitit"
+    assert parse_config(Top, []).launcher.kind == "local"
+    with pytest.raises(SystemExit):
+        parse_config(Top, ["--launcher", "pbs"])
