@@ -325,8 +325,9 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
 
 
 def _discard(out: Path, parts: Path) -> None:
-    """Remove what this conversion wrote: ``<out>.tmp`` (the converter's when its marker is there), the index, the parts and
-    their temporaries, and ``<out>.parts`` once empty (anything else in it was refused before the work began)."""
+    """Remove what this conversion wrote: ``<out>.tmp`` (the converter's when its marker is there), the index, the
+    parts and their temporaries, and ``<out>.parts`` once empty (anything else in it was refused before the work
+    began)."""
     tmp = out.with_name(out.name + ".tmp")
     if _merge_marker(out).exists():
         shutil.rmtree(tmp, ignore_errors=True)
