@@ -54,7 +54,25 @@ def main() -> None:
         help="sequences per part file (a killed conversion resumes at part granularity)",
     )
     p.add_argument("--no-verify-crc", action="store_true", help="skip CRC checks (faster, unsafe)")
+    p.add_argument(
+        "--launcher",
+        choices=["local", "submitit"],
+        default="local",
+        help="where the parts are written: in this process, or as submitit jobs of --parts-per-job parts each "
+        "(the [cluster] extra; the inputs and the output's folder on a path the nodes share). The index and the "
+        "merge run here either way",
+    )
+    p.add_argument("--cluster", choices=["slurm", "local", "debug"], default="slurm", help="submitit's executor")
+    p.add_argument("--parts-per-job", type=int, default=20, help="parts written by each job (submitit)")
+    p.add_argument("--partition", default="", help="SLURM partition (submitit; empty: the cluster's default)")
+    p.add_argument("--account", default="", help="SLURM account (submitit; empty: the user's default)")
+    p.add_argument("--cpus-per-job", type=int, default=4, help="CPUs per job (submitit)")
+    p.add_argument("--mem-gb", type=float, default=16.0, help="memory per job, GiB (submitit)")
+    p.add_argument("--timeout-min", type=int, default=240, help="time limit per job, minutes (submitit)")
+    p.add_argument("--array-parallelism", type=int, default=64, help="jobs in flight at once (submitit)")
     args = p.parse_args()
+    if args.parts_per_job < 1:
+        p.error("--parts-per-job must be at least 1")
     inputs = sorted(glob.glob(args.input))
     if not inputs:
         sys.exit(f"error: no file matches {args.input!r}")
@@ -69,8 +87,28 @@ def main() -> None:
         sequences_per_part=args.sequences_per_part,
         verify_crc=not args.no_verify_crc,
     )
+    runner = None
+    if args.launcher == "submitit":
+        from dial_trl.reproduce.launchers import SubmititLauncher
+        from dial_trl.wod.convert import JOBS_DIR, write_parts
+
+        launcher = SubmititLauncher(
+            out.with_name(out.name + ".parts") / JOBS_DIR,
+            cluster=args.cluster,
+            partition=args.partition,
+            account=args.account,
+            cpus_per_job=args.cpus_per_job,
+            mem_gb=args.mem_gb,
+            timeout_min=args.timeout_min,
+            array_parallelism=args.array_parallelism,
+        )
+
+        def runner(tasks):  # noqa: ANN001, ANN202 - the converter's PartRunner
+            groups = [tasks[i : i + args.parts_per_job] for i in range(0, len(tasks), args.parts_per_job)]
+            return launcher.map_groups(write_parts, groups, name=f"convert-{split}", desc=f"convert {split} (jobs)")
+
     try:
-        stats = convert_wod_e2e(inputs, out, opts)
+        stats = convert_wod_e2e(inputs, out, opts, part_runner=runner)
     except (TFRecordError, FileExistsError, ValueError) as err:
         sys.exit(f"error: {err}")
     print(

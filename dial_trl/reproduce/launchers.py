@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -293,3 +294,37 @@ class SubmititLauncher:
             f"recipes/{command.script} into {command.run_dir} failed {len(errors)} times as a submitit job; its log "
             f"{log}; " + "; ".join(errors)
         )
+
+    def map_groups(self, fn: Any, groups: Sequence[Any], *, name: str, desc: str) -> list[Any]:
+        """``fn(group)`` for every group, each as a job of its own (at most :attr:`parallel` in flight), with a
+        progress bar over the groups; a failed group is submitted again up to ``retries`` times (``fn`` must
+        resume: e.g. :func:`dial_trl.wod.convert.write_parts` skips finished parts). Returns the results in
+        order; ``RuntimeError`` naming every group that failed each time, with its submitit log."""
+        from tqdm import tqdm
+
+        ex = self.executor(name)
+        results: dict[int, Any] = {}
+        failed: dict[int, str] = {}
+        todo = list(range(len(groups)))
+        with tqdm(total=len(groups), desc=desc, unit="job", dynamic_ncols=True) as bar:
+            for attempt in range(1 + self.retries):
+                failed = {}
+                for start in range(0, len(todo), self.parallel):
+                    batch = todo[start : start + self.parallel]
+                    jobs = {i: ex.submit(fn, groups[i]) for i in batch}
+                    for i, job in jobs.items():
+                        try:
+                            results[i] = job.result()
+                            bar.update(1)
+                        except Exception as err:
+                            failed[i] = f"{' '.join(str(err).split())[-300:]} (submitit log {job.paths.stdout})"
+                        bar.set_postfix(failed=len(failed), attempt=attempt + 1, refresh=True)
+                todo = sorted(failed)
+                if not todo:
+                    break
+        if failed:
+            raise RuntimeError(
+                f"{len(failed)} of {len(groups)} jobs of {name} failed {1 + self.retries} times: "
+                + "; ".join(f"group {i}: {why}" for i, why in failed.items())
+            )
+        return [results[i] for i in range(len(groups))]

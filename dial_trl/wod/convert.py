@@ -30,6 +30,7 @@ import os
 import re
 import shutil
 from collections import defaultdict
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -254,6 +255,7 @@ def _write_part(
     return table
 
 
+JOBS_DIR = "jobs"  # <out>.parts/jobs: where a part runner may keep its job folders (removed with the parts)
 _PART = re.compile(r"^part-\d{5}$")  # the part folders the converter names (part-00000, ...)
 
 
@@ -285,7 +287,7 @@ def _refuse_foreign_paths(out: Path, parts: Path) -> None:
         )
     checks = [
         (out, set()),  # a finished dataset was refused above: anything here is someone else's
-        (parts, {"index.json"}),
+        (parts, {"index.json", JOBS_DIR}),
         (tmp, {"data", "meta", "videos", "images"}),  # a merge an interruption left
     ]
     for path, own in checks:
@@ -297,8 +299,38 @@ def _refuse_foreign_paths(out: Path, parts: Path) -> None:
             )
 
 
-def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertOptions) -> ConvertStats:
-    """Convert shards into a LeRobot dataset at ``out`` (see module doc). Returns the counts."""
+@dataclass(frozen=True)
+class PartTask:
+    """One part of a conversion: the sequences (with their records' shards and offsets) written to ``root``."""
+
+    root: Path
+    sequences: list
+    paths: list[Path]
+    options: ConvertOptions
+
+
+#: Writes a conversion's unfinished parts, ``runner(tasks)``, anywhere the inputs and ``<out>.parts`` are
+#: reachable: e.g. as cluster jobs of a few parts each (:func:`write_parts` per job). A part is written to a
+#: temporary folder and renamed when finished, so a job killed midway leaves nothing a rerun would trust.
+PartRunner = Callable[[list[PartTask]], object]
+
+
+def write_parts(tasks: Sequence[PartTask]) -> int:
+    """Write every part of ``tasks`` not finished yet (one job's share of a conversion); returns how many it wrote."""
+    written = 0
+    for t in tasks:
+        if not (t.root / "meta" / "part_sequences.json").exists():
+            _write_part(t.root, t.sequences, t.paths, t.options, stats=ConvertStats(), cameras={})
+            written += 1
+    return written
+
+
+def convert_wod_e2e(
+    inputs: list[str | Path], out: str | Path, options: ConvertOptions, part_runner: PartRunner | None = None
+) -> ConvertStats:
+    """Convert shards into a LeRobot dataset at ``out`` (see module doc). Returns the counts. ``part_runner``
+    writes the parts (:data:`PartRunner`; default: one after another in this process); the index and the merge
+    run here."""
 
     paths = sorted(Path(p) for p in inputs)
     if not paths:
@@ -314,7 +346,7 @@ def convert_wod_e2e(inputs: list[str | Path], out: str | Path, options: ConvertO
     created = not parts.exists()
     parts.mkdir(parents=True, exist_ok=True)
     try:
-        return _convert(paths, out, parts, options)
+        return _convert(paths, out, parts, options, part_runner)
     except InputsChanged:  # what was made is of inputs that no longer hold it: nothing is worth keeping
         _discard(out, parts)
         raise
@@ -334,7 +366,7 @@ def _discard(out: Path, parts: Path) -> None:
         _merge_marker(out).unlink(missing_ok=True)
     if parts.is_dir():
         for p in parts.iterdir():
-            if p.name == "index.json" or _PART.match(p.name) or p.name.startswith(".index.json.tmp-"):
+            if p.name in ("index.json", JOBS_DIR) or _PART.match(p.name) or p.name.startswith(".index.json.tmp-"):
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
             elif p.is_dir() and p.name.endswith(".tmp") and _PART.match(p.name[: -len(".tmp")]):
                 shutil.rmtree(p)  # a part being written (_write_part's temporary)
@@ -342,7 +374,9 @@ def _discard(out: Path, parts: Path) -> None:
             parts.rmdir()
 
 
-def _convert(paths: list[Path], out: Path, parts: Path, options: ConvertOptions) -> ConvertStats:
+def _convert(
+    paths: list[Path], out: Path, parts: Path, options: ConvertOptions, part_runner: PartRunner | None
+) -> ConvertStats:
     from tqdm import tqdm
 
     index_file = parts / "index.json"
@@ -382,10 +416,19 @@ def _convert(paths: list[Path], out: Path, parts: Path, options: ConvertOptions)
     chunks = [ordered[i : i + options.sequences_per_part] for i in range(0, len(ordered), options.sequences_per_part)]
     cameras: dict = {}
     tables = []
-    for i, chunk in enumerate(tqdm(chunks, desc=f"convert {options.split}", unit="part")):
+    tasks = [
+        PartTask(parts / f"part-{i:05d}", chunk, paths, options)
+        for i, chunk in enumerate(chunks)
+        if not (parts / f"part-{i:05d}" / "meta" / "part_sequences.json").exists()  # not finished before
+    ]
+    if part_runner is not None and tasks:
+        part_runner(tasks)
+    for task in tqdm(tasks if part_runner is None else [], desc=f"convert {options.split}", unit="part"):
+        _write_part(task.root, task.sequences, paths, options, stats=ConvertStats(), cameras=cameras)
+    for i in range(len(chunks)):
         part = parts / f"part-{i:05d}"
-        if not (part / "meta" / "part_sequences.json").exists():  # not finished before an interruption
-            _write_part(part, chunk, paths, options, stats=ConvertStats(), cameras=cameras)
+        if not (part / "meta" / "part_sequences.json").exists():
+            raise RuntimeError(f"{part} was not written (the part runner returned without it)")
         tables.append(json.loads((part / "meta" / "part_sequences.json").read_text()))
         done_stats = json.loads((part / "meta" / "part_stats.json").read_text())
         for k in ("frames_without_raters", "unrated_rater_trajectories", "missing_camera_images"):

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from dial_trl import keys
-from dial_trl.data import load_frames
+from dial_trl.data import SEQUENCES_FILE, load_frames
 from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e
 from dial_trl.wod.submission import build_submission, format_num_parameters, validate_submission
 from dial_trl.wod.synthetic import make_record, straight
@@ -155,3 +155,34 @@ def test_a_shard_cut_off_before_indexing_ends_leaves_no_parts_folder(tmp_path):
     with pytest.raises(TFRecordError):
         convert_wod_e2e([shard], tmp_path / "val", ConvertOptions(split="val", cameras=("FRONT",)))
     assert [p.name for p in tmp_path.iterdir()] == ["val.tfrecord"]
+
+
+def test_parts_written_as_submitit_jobs_equal_the_ones_written_here(tmp_path):
+    """tools/convert_wod_e2e.py --launcher submitit (submitit's local executor: each job a process of its own)
+    writes the dataset the in-process conversion writes, frame for frame, and leaves no job folders behind."""
+    pytest.importorskip("submitit")
+    rated = [(straight(8), 9.0), (straight(8, y=3.5), 4.0)]
+    recs = [make_record(f"s{k}", i, rated) for k in range(5) for i in range(2)]
+    shard = tmp_path / "val.tfrecord"
+    write_records(shard, recs)
+    here = tmp_path / "here" / "val"
+    convert_wod_e2e([shard], here, ConvertOptions(split="val", cameras=("FRONT",), sequences_per_part=1))
+    jobs = tmp_path / "jobs" / "val"
+    done = subprocess.run(
+        [sys.executable, "tools/convert_wod_e2e.py", "--input", str(shard), "--out", str(jobs), "--cameras", "FRONT"]
+        + ["--sequences-per-part", "1", "--launcher", "submitit", "--cluster", "local", "--parts-per-job", "2"]
+        + ["--cpus-per-job", "1"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    a, b = load_frames(here).frames, load_frames(jobs).frames
+    assert a.batch_size == b.batch_size and a.batch_size[0] == 10
+    for key in (keys.STATE, keys.ACTION, keys.RATER_SCORES, keys.RATER_TRAJECTORIES, keys.INTENT):
+        assert torch.equal(a[key], b[key]), key
+    assert json.loads((here / "meta" / SEQUENCES_FILE).read_text()) == json.loads(
+        (jobs / "meta" / SEQUENCES_FILE).read_text()
+    )
+    assert sorted(p.name for p in jobs.parent.iterdir()) == ["val"]  # no val.parts/ (nor its jobs/) left
