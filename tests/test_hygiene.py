@@ -170,7 +170,7 @@ NOT_YET_MIRRORED = frozenset(
         "benchmark.raters", "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate", "envs.synthetic",
         "keys", "policy.model",
         "reproduce.ceiling", "reproduce.closed_loop.controller",
-        "reproduce.closed_loop.metrics", "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
+        "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
         "reproduce.suite", "viz", "wod.proto",
