@@ -173,8 +173,7 @@ NOT_YET_MIRRORED = frozenset(
         "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
-        "reproduce.suite", "viz", "wod.proto",
-        "wod.submission", "wod.synthetic",
+        "reproduce.suite", "viz",
     }
 )  # fmt: skip
 

@@ -6,7 +6,6 @@ import random
 import signal
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -14,8 +13,7 @@ from dial_trl import keys
 from dial_trl.data import load_benchmark, load_frames
 from dial_trl.intents import label_intents
 from dial_trl.wod.convert import ConvertOptions, camera_key, convert_wod_e2e, write_benchmark_meta
-from dial_trl.wod.proto import CAMERA_NAMES, MESSAGES, PROTO_FILE, parse_proto
-from dial_trl.wod.submission import build_submission, validate_submission, write_submission
+from dial_trl.wod.proto import CAMERA_NAMES
 from dial_trl.wod.synthetic import FUTURE_T, make_record, straight
 from dial_trl.wod.tfrecord import TFRecordError, crc32c, crc32c_python, iter_records, write_records
 
@@ -48,16 +46,6 @@ def test_crc32c_matches_the_reference_vector_and_python():
     assert crc32c(b"123456789") == 0xE3069283 == crc32c_python(b"123456789")
     data = bytes(range(256)) * 3
     assert crc32c(data) == crc32c_python(data)
-
-
-def test_proto_file_and_runtime_messages_agree():
-    parsed = dict(parse_proto(PROTO_FILE.read_text()))
-    assert set(parsed) == set(MESSAGES)
-    for msg, fields in parsed.items():
-        desc = MESSAGES[msg].DESCRIPTOR
-        assert sorted((f.name, f.number) for f in desc.fields) == sorted((f[2], f[3]) for f in fields)
-    assert MESSAGES["E2EDFrame"].DESCRIPTOR.fields_by_name["preference_trajectories"].number == 8
-    assert MESSAGES["E2EDChallengeSubmission"].DESCRIPTOR.fields_by_name["num_model_parameters"].number == 12
 
 
 def test_records_round_trip_and_corruption_is_located(shards, tmp_path):
@@ -208,21 +196,6 @@ def test_recipes_run_unchanged_on_a_converted_dataset(converted, tmp_path, load_
     assert best.exists()
 
 
-def test_submission_round_trip(tmp_path):
-    names = ["seqA-000", "seqA-001"]
-    traj = torch.randn(2, 20, 2)
-    path = write_submission(
-        tmp_path / "sub.binproto", names, traj, account_name="me@x", method_name="dial_trl", authors=["A", "B"]
-    )
-    sub = validate_submission(path.read_bytes(), names)
-    assert sub.unique_method_name == "dial_trl" and list(sub.authors) == ["A", "B"]
-    assert np.allclose(sub.predictions[1].trajectory.pos_y, traj[1, :, 1].numpy(), atol=1e-6)
-    with pytest.raises(ValueError):
-        build_submission(names, torch.randn(2, 19, 2), account_name="a", method_name="b")
-    with pytest.raises(ValueError):
-        build_submission(["x", "x"], traj, account_name="a", method_name="b")
-
-
 def test_interrupted_conversion_resumes_from_the_index_and_finished_parts(shards, tmp_path, monkeypatch):
     import dial_trl.wod.convert as conv
 
@@ -251,31 +224,6 @@ def test_interrupted_conversion_resumes_from_the_index_and_finished_parts(shards
     assert ids == ["seqA", "seqB", "seqC"]
     with pytest.raises(FileExistsError):
         convert_wod_e2e(shards, out, opts)
-
-
-def test_a_submission_never_replaces_a_file_unasked_nor_leaves_a_partial_one(tmp_path, monkeypatch):
-    """It overwrote an existing file without asking and left a 0-byte file on a full disk."""
-    import errno
-    import os
-
-    names, traj = ["seqA-000"], torch.randn(1, 20, 2)
-    meta = {"account_name": "me@x", "method_name": "dial_trl"}
-    path = tmp_path / "sub.binproto"
-    path.write_bytes(b"the user's earlier submission")
-    with pytest.raises(FileExistsError, match="overwrite"):
-        write_submission(path, names, traj, **meta)
-    assert path.read_bytes() == b"the user's earlier submission"
-    write_submission(path, names, traj, overwrite=True, **meta)
-    validate_submission(path.read_bytes(), names)
-    fresh = tmp_path / "new.binproto"
-
-    def full_disk(*_a, **_k):
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr(os, "replace", full_disk)
-    with pytest.raises(OSError):
-        write_submission(fresh, names, traj, **meta)
-    assert not fresh.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["sub.binproto"]
 
 
 def test_user_files_named_like_the_converters_own_are_never_removed(shards, tmp_path):

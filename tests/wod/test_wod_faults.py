@@ -12,7 +12,6 @@ import torch
 from dial_trl import keys
 from dial_trl.data import SEQUENCES_FILE, load_frames
 from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e
-from dial_trl.wod.submission import build_submission, format_num_parameters, validate_submission
 from dial_trl.wod.synthetic import make_record, straight
 from dial_trl.wod.tfrecord import TFRecordError, iter_records, masked_crc, write_records
 
@@ -58,38 +57,6 @@ def test_length_field_is_checked_against_the_file_and_garbage_payloads_are_locat
     second = [o for o, _ in iter_records(tmp_path / "g.tfrecord")][1]
     with pytest.raises(TFRecordError, match=f"g.tfrecord: the record at byte offset {second} is not an E2EDFrame"):
         convert_wod_e2e([tmp_path / "g.tfrecord"], tmp_path / "out", ConvertOptions(cameras=("FRONT",)))
-
-
-def test_submission_parameter_count_and_optional_fields():
-    assert format_num_parameters(77994) == "78K"
-    assert format_num_parameters(1_370_000) == "1370K"
-    assert format_num_parameters(3_200_000_000) == "3200M" and format_num_parameters(25_000_000) == "25M"
-    assert format_num_parameters(512) == "512"
-    traj = torch.zeros(1, 20, 2)
-    data = build_submission(
-        ["f-000"],
-        traj,
-        account_name="me@x.org",
-        method_name="dial",
-        num_model_parameters=77994,
-        method_link="https://example.org/dial",
-        uses_public_model_pretraining=True,
-        public_model_names=["pi0"],
-    )
-    sub = validate_submission(data, ["f-000"])
-    assert (
-        sub.num_model_parameters,
-        sub.method_link,
-        sub.uses_public_model_pretraining,
-        list(sub.public_model_names),
-    ) == ("78K", "https://example.org/dial", True, ["pi0"])
-    with pytest.raises(ValueError, match="multiplier suffix"):
-        build_submission(["f-000"], traj, account_name="me@x.org", method_name="dial", num_model_parameters="77,994")
-    helptext = subprocess.run(
-        [sys.executable, "tools/write_submission.py", "--help"], cwd=ROOT, capture_output=True, text=True
-    ).stdout
-    for flag in ("--method-link", "--uses-public-model-pretraining", "--public-model-names", "--num-model-parameters"):
-        assert flag in helptext
 
 
 def test_a_shard_that_grows_while_it_is_read_is_refused_and_converts_once_complete(tmp_path, monkeypatch):
