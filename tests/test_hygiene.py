@@ -168,7 +168,6 @@ NOT_YET_MIRRORED = frozenset(
     {
         "benchmark.bev", "benchmark.card", "benchmark.episodes", "benchmark.frames", "benchmark.properties",
         "benchmark.raters", "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate", "envs.synthetic",
-        "policy.model",
         "reproduce.ceiling", "reproduce.closed_loop.controller",
         "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
