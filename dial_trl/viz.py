@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dial_trl.benchmark.bev import BEV_RESOLUTION_M, EGO_COL, EGO_ROW
+from dial_trl.benchmark.bev import ego_to_pixels
 
 if TYPE_CHECKING:
     import matplotlib.axes
@@ -33,9 +33,10 @@ def bev_to_rgb(bev: np.ndarray) -> np.ndarray:
 
 
 def ego_to_image(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ego-frame points → (column, row) in BEV pixel coordinates."""
-    xy = np.asarray(xy)
-    return EGO_COL - xy[..., 1] / BEV_RESOLUTION_M, EGO_ROW - xy[..., 0] / BEV_RESOLUTION_M
+    """Ego-frame points → (columns, rows) in BEV pixel coordinates, the raster's own grid
+    (:func:`dial_trl.benchmark.bev.ego_to_pixels`)."""
+    px = ego_to_pixels(np.asarray(xy, dtype=float))
+    return px[..., 0], px[..., 1]
 
 
 def plot_frame(

@@ -166,13 +166,13 @@ def test_every_tool_flag_says_what_it_does():
 #: its own ``tests/<subpackage>/test_<module>.py``. The list only shrinks: a new module needs its mirror.
 NOT_YET_MIRRORED = frozenset(
     {
-        "benchmark.card", "benchmark.episodes", "benchmark.frames", "benchmark.properties",
+        "benchmark.episodes", "benchmark.frames", "benchmark.properties",
         "benchmark.raters", "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate", "envs.synthetic",
         "reproduce.ceiling", "reproduce.closed_loop.controller",
         "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
-        "reproduce.suite", "viz",
+        "reproduce.suite",
     }
 )  # fmt: skip
 
