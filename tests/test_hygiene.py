@@ -166,7 +166,7 @@ def test_every_tool_flag_says_what_it_does():
 #: its own ``tests/<subpackage>/test_<module>.py``. The list only shrinks: a new module needs its mirror.
 NOT_YET_MIRRORED = frozenset(
     {
-        "benchmark.episodes", "benchmark.frames", "benchmark.properties",
+        "benchmark.episodes", "benchmark.properties",
         "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate", "envs.synthetic",
         "reproduce.ceiling", "reproduce.closed_loop.controller",
         "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
