@@ -167,9 +167,9 @@ def test_every_tool_flag_says_what_it_does():
 NOT_YET_MIRRORED = frozenset(
     {
         "benchmark.episodes", "benchmark.properties",
-        "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate", "envs.synthetic",
+        "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate",
         "reproduce.ceiling", "reproduce.closed_loop.controller",
-        "reproduce.closed_loop.navigation", "reproduce.closed_loop.policies",
+        "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
         "reproduce.suite",
