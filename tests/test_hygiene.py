@@ -168,7 +168,7 @@ NOT_YET_MIRRORED = frozenset(
     {
         "benchmark.episodes", "benchmark.properties",
         "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate",
-        "reproduce.ceiling", "reproduce.closed_loop.controller",
+        "reproduce.ceiling",
         "reproduce.closed_loop.policies",
         "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
