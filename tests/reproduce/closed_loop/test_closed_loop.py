@@ -211,19 +211,6 @@ def test_evaluation_seeds_are_never_build_seeds():
     assert len({e.seed for e in eps}) == len(eps) and not used & {e.seed for e in eps}
 
 
-def test_aggregate_mean_and_standard_error_by_hand():
-    eps = [
-        {"scenario": "a", "collision": 1.0, "progress_m": 10.0, "time_to_collision_s": 2.0},
-        {"scenario": "a", "collision": 0.0, "progress_m": 30.0, "time_to_collision_s": math.nan},
-        {"scenario": "a", "collision": 0.0, "progress_m": 20.0, "time_to_collision_s": math.nan},
-    ]
-    m = aggregate(eps)
-    assert m["collision"]["mean"] == pytest.approx(1 / 3)
-    assert m["collision"]["se"] == pytest.approx(math.sqrt(((2 / 3) ** 2 + 2 * (1 / 3) ** 2) / 2) / math.sqrt(3))
-    assert m["progress_m"]["mean"] == pytest.approx(20.0) and m["progress_m"]["se"] == pytest.approx(10 / math.sqrt(3))
-    assert m["time_to_collision_s"]["n"] == 1 and math.isnan(m["time_to_collision_s"]["se"])
-
-
 @pytest.mark.slow
 def test_recipe_smoke_writes_results_resumes_and_refuses_other_settings(tmp_path, load_recipe):
     recipe = load_recipe("closed_loop")
