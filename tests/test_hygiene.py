@@ -170,7 +170,7 @@ NOT_YET_MIRRORED = frozenset(
         "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate",
         "reproduce.ceiling",
         "reproduce.closed_loop.policies",
-        "reproduce.closed_loop.results", "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
+        "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
         "reproduce.suite",
     }
