@@ -168,7 +168,6 @@ NOT_YET_MIRRORED = frozenset(
     {
         "benchmark.episodes", "benchmark.properties",
         "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate",
-        "reproduce.ceiling",
         "reproduce.closed_loop.policies",
         "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
