@@ -167,7 +167,7 @@ def test_every_tool_flag_says_what_it_does():
 NOT_YET_MIRRORED = frozenset(
     {
         "benchmark.episodes", "benchmark.properties",
-        "benchmark.road_map", "benchmark.scenarios", "benchmark.simulate",
+        "benchmark.scenarios", "benchmark.simulate",
         "reproduce.closed_loop.policies",
         "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
         "reproduce.closed_loop_report",
