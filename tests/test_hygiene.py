@@ -167,8 +167,7 @@ def test_every_tool_flag_says_what_it_does():
 NOT_YET_MIRRORED = frozenset(
     {
         "benchmark.episodes", "benchmark.properties",
-        "reproduce.closed_loop.policies",
-        "reproduce.closed_loop.runner", "reproduce.closed_loop.video",
+        "reproduce.closed_loop.runner",
         "reproduce.closed_loop_report",
         "reproduce.suite",
     }
