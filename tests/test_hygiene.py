@@ -167,7 +167,6 @@ def test_every_tool_flag_says_what_it_does():
 NOT_YET_MIRRORED = frozenset(
     {
         "benchmark.episodes", "benchmark.properties",
-        "reproduce.closed_loop.runner",
         "reproduce.closed_loop_report",
         "reproduce.suite",
     }
