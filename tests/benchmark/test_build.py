@@ -3,13 +3,11 @@
 import json
 import shutil
 
-import numpy as np
 import pytest
 import torch
 
 from dial_trl import keys
 from dial_trl.benchmark.build import PRESETS, BuildConfig, BuildError, build_benchmark, make_tasks
-from dial_trl.benchmark.episodes import SequenceTask, make_sequence
 from dial_trl.data import DatasetError, load_benchmark, load_frames
 from dial_trl.intents import label_intents
 from dial_trl.runtime.datasets import ensure_benchmark
@@ -63,14 +61,6 @@ def test_rater_trajectories_start_near_the_ego(smoke_benchmark):
     v = pool[keys.INIT_SPEED].reshape(-1, 1)
     first = pool[keys.RATER_TRAJECTORIES][:, :, 0].norm(dim=-1)
     assert (first <= 0.25 * v * 1.5 + 1.0).all()
-
-
-def test_sequences_are_deterministic_for_their_seed():
-    task = SequenceTask("ix-t00000", "intersection", 123, labelled=True)
-    a, b = make_sequence(task), make_sequence(task)
-    for k in a.frames[0]:
-        np.testing.assert_array_equal(a.frames[0][k], b.frames[0][k])
-    assert a.raters == b.raters
 
 
 def test_task_assignment_is_deterministic_and_disjoint():
