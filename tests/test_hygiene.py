@@ -166,7 +166,6 @@ def test_every_tool_flag_says_what_it_does():
 #: its own ``tests/<subpackage>/test_<module>.py``. The list only shrinks: a new module needs its mirror.
 NOT_YET_MIRRORED = frozenset(
     {
-        "reproduce.closed_loop_report",
         "reproduce.suite",
     }
 )  # fmt: skip

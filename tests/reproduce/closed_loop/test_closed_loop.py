@@ -1,7 +1,6 @@
 """Closed-loop evaluation: the shared observation builder, the controller, sanity by construction,
 reproducibility and failure reporting."""
 
-import math
 import os
 import signal
 import subprocess
@@ -133,35 +132,6 @@ def test_recipe_smoke_writes_results_resumes_and_refuses_other_settings(tmp_path
         recipe.main([*args, "--cfg_weight", "2.0"])
     with pytest.raises(SystemExit):
         recipe.main(["--preset", "smoke", "--policy", "stand_still", "--intent", "turn_left", "--out", str(out)])
-
-
-def test_report_rows_pool_seeds_and_correlation_by_hand(tmp_path):
-    from dial_trl.reproduce.closed_loop_report import (
-        ClosedLoopEntry,
-        pearson,
-        plot_rfs_vs_driving,
-        rfs_driving_correlations,
-        table_rows,
-    )
-
-    def eps(collisions, progress):
-        return [{"scenario": "a", "collision": c, "progress_m": p} for c, p in zip(collisions, progress, strict=True)]
-
-    a = ClosedLoopEntry("multi s0", eps([1.0, 0.0], [10.0, 20.0]), 7.0)
-    b = ClosedLoopEntry("multi s1", eps([0.0, 0.0], [30.0, 40.0]), 8.0)
-    c = ClosedLoopEntry("sft", eps([1.0, 1.0], [5.0, 5.0]), 6.0, failed=1)
-    rows = table_rows({"multi": [a, b], "sft": [c]})
-    assert rows[0][:3] == ["multi", "4", "25.0 ± 25.0"]  # pooled over seeds: 1 of 4 collided, se = 0.5/sqrt(4)
-    assert rows[1][:2] == ["sft", "2 (+1 failed)"]
-    # x = 7, 8, 6; collision % = 50, 0, 100 -> exactly anti-correlated; progress 15, 35, 5 -> r by hand
-    r = rfs_driving_correlations([a, b, c])
-    assert r["collision"] == pytest.approx(-1.0)
-    x, y = np.array([7.0, 8.0, 6.0]), np.array([15.0, 35.0, 5.0])
-    by_hand = ((x - x.mean()) * (y - y.mean())).sum() / np.sqrt(
-        ((x - x.mean()) ** 2).sum() * ((y - y.mean()) ** 2).sum()
-    )
-    assert r["progress_m"] == pytest.approx(by_hand) and math.isnan(pearson([1.0, 2.0], [3.0, 4.0]))
-    assert plot_rfs_vs_driving([a, b, c], tmp_path / "s.png") == r and (tmp_path / "s.png").stat().st_size > 1000
 
 
 def test_log_replay_tracks_the_demonstrator_on_the_highway():
