@@ -161,25 +161,13 @@ def test_every_tool_flag_says_what_it_does():
     assert bare == []
 
 
-#: Modules whose tests live in another module's file today (e.g. the samplers in tests/policy/test_actor.py, the
-#: WOD-E2E records in tests/wod/test_convert.py, the closed loop in tests/reproduce/closed_loop/): each should get
-#: its own ``tests/<subpackage>/test_<module>.py``. The list only shrinks: a new module needs its mirror.
-NOT_YET_MIRRORED = frozenset(
-    {
-        "reproduce.suite",
-    }
-)  # fmt: skip
-
-
 def test_the_tests_mirror_the_package():
-    """Every module of dial_trl has ``tests/<subpackage>/test_<module>.py``, but those listed above; a listed module
-    that gained its mirror must leave the list."""
-    unmirrored = set()
+    """Every module of dial_trl has ``tests/<subpackage>/test_<module>.py`` (a new module needs its mirror)."""
+    unmirrored = []
     for path in sorted((ROOT / "dial_trl").rglob("*.py")):
         if path.name == "__init__.py":
             continue
         rel = path.relative_to(ROOT / "dial_trl")
         if not (ROOT / "tests" / rel.parent / f"test_{path.stem}.py").exists():
-            unmirrored.add(".".join(rel.with_suffix("").parts))
-    assert sorted(unmirrored - NOT_YET_MIRRORED) == []  # a new module without its test file
-    assert sorted(NOT_YET_MIRRORED - unmirrored) == []  # mirrored now: take it off the list
+            unmirrored.append(".".join(rel.with_suffix("").parts))
+    assert unmirrored == []
