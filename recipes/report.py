@@ -141,36 +141,56 @@ def make_launcher(cfg: ReportConfig, root: Path) -> Launcher:
     )
 
 
-def main(argv: list[str] | None = None) -> Path:
-    cfg: ReportConfig = parse_config(ReportConfig, argv, presets_dir=PRESETS_DIR, description=__doc__)
-    invocation = shlex.join(["python", "recipes/report.py", *(sys.argv[1:] if argv is None else argv)])
-    out, root = Path(cfg.reports_root) / cfg.name, Path(cfg.runs_root)
-    out.mkdir(parents=True, exist_ok=True)
-    commands, timings = [], {}
-    # side by side, every training gets its share of the cores (the flag is then in the recorded commands too);
-    # a cluster job its CPUs
-    launcher = make_launcher(cfg, root)
-    threads = (
-        [] if launcher.parallel == 1 and cfg.launcher.kind == "local" else ["--run.threads", str(launcher.threads())]
-    )
+@dataclasses.dataclass
+class ReportPlan:
+    """Every training a report needs, named and queued: the SFT seed pairs, the GRPO variants (name → one run
+    directory per seed), the SFT ablation rows, the commands shown in the report and the one queue of both stages."""
 
+    prefix: str
+    data: Path
+    pairs: dict[int, dict[str, RecipeRun]]  # SFT seed → kind ('intent', 'uncond') → run
+    variants: dict[str, list[Path]]
+    ablation: dict[str, list[Path]]
+    ablation_args: dict[str, str]
+    ablation_jobs: dict[str, list[str]]  # the wall-time table's name of each ablation run
+    queue: dict[str, RecipeRun]
+    commands: list[str]
+    sft_cfg: Any
+    grpo_cfg: Any
+
+    @property
+    def sft_dirs(self) -> dict[str, Path]:
+        return {kind: run.run_dir for kind, run in self.pairs[0].items()}
+
+    def run_dirs(self) -> list[Path]:
+        """Every run once, in queue order."""
+        return list(
+            dict.fromkeys(
+                [
+                    *(r.run_dir for runs in self.pairs.values() for r in runs.values()),
+                    *(d for dirs in self.variants.values() for d in dirs),
+                    *(d for dirs in self.ablation.values() for d in dirs),
+                ]
+            )
+        )
+
+
+def plan_runs(cfg: ReportConfig, root: Path, threads: list[str]) -> ReportPlan:
+    """The report's trainings (:class:`ReportPlan`); ``threads``: the ``--run.threads`` arguments every run gets."""
+    commands: list[str] = []
     # 1. SFT: intent-conditioned and ordinary (no intents); one pair per GRPO seed when paired.
     prefix = cfg.run_prefix if cfg.run_prefix != "auto" else ("" if cfg.name == "quick" else f"{cfg.name}-")
     sft_prefix = prefix if cfg.sft_prefix == "auto" else cfg.sft_prefix
     sft_seeds = sorted({0, *cfg.seeds}) if cfg.paired else [0]
-    pairs: dict[int, dict[str, RecipeRun]] = {}  # SFT seed -> kind -> run
+    pairs: dict[int, dict[str, RecipeRun]] = {}
     for seed in sft_seeds:
         for kind, name in (("intent", "default"), ("uncond", "default-uncond")):
             uncond = ["--loss.unconditional", "true"] if kind == "uncond" else []
             seeded = ["--seed", str(seed)] if seed else []
             args = ["--preset", cfg.sft_preset, *uncond, *threads, *cfg.sft_args, *seeded]
             run, sft_cfg = recipe_run("sft.py", sft_seed_dir(root, sft_prefix, name, seed), args)
-            data = Path(sft_cfg.data.dataset)
             pairs.setdefault(seed, {})[kind] = run
             commands.append(command(run))
-    sft_dirs = {kind: run.run_dir for kind, run in pairs[0].items()}
-    sft_ckpt = sft_dirs["intent"] / CHECKPOINT_DIR / LAST
-
     # 2. GRPO variants, each from the intent SFT checkpoint (the 'none' control from the ordinary one) of seed 0,
     # or of their own seed when paired.
     variants: dict[str, list[Path]] = {}
@@ -184,11 +204,11 @@ def main(argv: list[str] | None = None) -> Path:
         stage2_runs[f"grpo-{name}-s{seed}"] = dataclasses.replace(run, after=(origin.name,))
         commands.append(command(run))
         variants.setdefault(name, []).append(d)
-    # The SFT ablation: more seeds of the intent recipe and variants of it, queued after the GRPO runs
+    # 3. The SFT ablation: more seeds of the intent recipe and variants of it, queued after the GRPO runs
     # (nothing else starts from them).
     ablation: dict[str, list[Path]] = {}
     ablation_args: dict[str, str] = {}
-    ablation_jobs: dict[str, list[str]] = {}  # the wall-time table's name of each ablation run
+    ablation_jobs: dict[str, list[str]] = {}
     if cfg.sft_ablation or len(cfg.sft_seeds) > 1:
         rows = [("default", tuple(cfg.sft_seeds), []), *(ablation_row(e) for e in cfg.sft_ablation)]
         for name, seeds, row_args in rows:
@@ -208,27 +228,104 @@ def main(argv: list[str] | None = None) -> Path:
     # One queue for both stages: a GRPO run starts as soon as its SFT run has finished and a slot is free (the
     # `none` control beside the longer intent SFT run, the ablation's SFT runs whenever nothing else is ready).
     queue = {**{sft_job(seed, kind): r for seed, runs in pairs.items() for kind, r in runs.items()}, **stage2_runs}
-    spent = run_recipes(list(queue.values()), data=data, log_dir=root / "logs", launcher=launcher)
-    timings.update({key: spent[r.name] for key, r in queue.items()})
+    return ReportPlan(
+        prefix,
+        Path(sft_cfg.data.dataset),
+        pairs,
+        variants,
+        ablation,
+        ablation_args,
+        ablation_jobs,
+        queue,
+        commands,
+        sft_cfg,
+        grpo_cfg,
+    )
 
-    # 3. Evaluation on the held-out split, then the report.
+
+def report_inputs(
+    cfg: ReportConfig, plan: ReportPlan, invocation: str, timings: dict, results: Any, premise: Any, closed: dict
+) -> ReportInputs:
+    """Everything the report is written from: the runs' metrics, the evaluations, the premise, the closed loop."""
+    variants = plan.variants
+    layouts = {
+        name: saved_config(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
+        for name, dirs in variants.items()
+    }
+    sft_cfg = plan.sft_cfg
+    return ReportInputs(
+        name=cfg.name,
+        invocation=invocation,
+        seeds=cfg.seeds,
+        strategies=cfg.strategies,
+        best_of_k_samples=cfg.best_of_k_samples,
+        sft_rows={k: read_metrics(d) for k, d in plan.sft_dirs.items()},
+        runs={name: [read_metrics(d) for d in dirs] for name, dirs in variants.items()},
+        layouts=layouts,
+        diversity=results.diversity,
+        adherence=results.adherence,
+        per_scene=results.per_scene,
+        logged_scenes=results.logged_scenes,
+        ks=results.ks,
+        commands=plan.commands,
+        timings={**timings, **results.timings},
+        eval_seconds=results.eval_seconds,
+        machines=training_machines(plan.run_dirs()),
+        code_version=code_version(),
+        sft_ablation={name: [read_metrics(d) for d in dirs] for name, dirs in plan.ablation.items()},
+        sft_ablation_args=plan.ablation_args,
+        sft_ablation_jobs=plan.ablation_jobs,
+        sft_ablation_d1={name: ds["D1"] for name, ds in results.sft_diversity.items()},
+        adaptive=results.adaptive,
+        sft_adaptive=results.sft_adaptive,
+        premise=premise,
+        paired=cfg.paired,
+        other_training_seconds={
+            sft_job(seed, kind): training_seconds(read_metrics(run.run_dir))
+            for seed, runs in plan.pairs.items()
+            if seed
+            for kind, run in runs.items()
+        },
+        reductions=reductions(cfg, sft_cfg.optim.steps, plan.grpo_cfg.optim.iterations),
+        benchmark=BENCHMARK_NAMES.get(sft_cfg.data.dataset_preset, f"the {sft_cfg.data.dataset_preset} benchmark"),
+        **closed,
+    )
+
+
+def main(argv: list[str] | None = None) -> Path:
+    cfg: ReportConfig = parse_config(ReportConfig, argv, presets_dir=PRESETS_DIR, description=__doc__)
+    invocation = shlex.join(["python", "recipes/report.py", *(sys.argv[1:] if argv is None else argv)])
+    out, root = Path(cfg.reports_root) / cfg.name, Path(cfg.runs_root)
+    out.mkdir(parents=True, exist_ok=True)
+    # side by side, every training gets its share of the cores (the flag is then in the recorded commands too);
+    # a cluster job its CPUs
+    launcher = make_launcher(cfg, root)
+    threads = (
+        [] if launcher.parallel == 1 and cfg.launcher.kind == "local" else ["--run.threads", str(launcher.threads())]
+    )
+    plan = plan_runs(cfg, root, threads)
+    spent = run_recipes(list(plan.queue.values()), data=plan.data, log_dir=root / "logs", launcher=launcher)
+    timings = {key: spent[r.name] for key, r in plan.queue.items()}
+
+    # Evaluation on the held-out split, then the report.
+    sft_dirs = plan.sft_dirs
     results = evaluate_checkpoints(
-        sft_ckpt=sft_ckpt,
+        sft_ckpt=sft_dirs["intent"] / CHECKPOINT_DIR / LAST,
         uncond_ckpt=sft_dirs["uncond"] / CHECKPOINT_DIR / LAST,
-        variants=variants,
+        variants=plan.variants,
         best_of_k_samples=cfg.best_of_k_samples,
         num_steps=cfg.num_steps,
         gallery_frames=cfg.gallery_frames,
         cache=EvalCache(root / "eval-cache"),
         out=out,
         jobs=cfg.jobs,
-        sft_variants=ablation,
+        sft_variants=plan.ablation,
     )
     premise = None  # DIAL's premise before any RL, on every SFT seed pair (dial_trl/reproduce/premise.py)
     if cfg.best_of_k_samples >= 16 and cfg.best_of_k_samples % NUM_INTENTS == 0:
         premise = measure_premise(
-            [runs["intent"].run_dir / CHECKPOINT_DIR / LAST for runs in pairs.values()],
-            [runs["uncond"].run_dir / CHECKPOINT_DIR / LAST for runs in pairs.values()],
+            [runs["intent"].run_dir / CHECKPOINT_DIR / LAST for runs in plan.pairs.values()],
+            [runs["uncond"].run_dir / CHECKPOINT_DIR / LAST for runs in plan.pairs.values()],
             EvalCache(root / "eval-cache"),
             n=cfg.best_of_k_samples,
             num_steps=cfg.num_steps,
@@ -237,67 +334,16 @@ def main(argv: list[str] | None = None) -> Path:
         (out / "premise.json").write_text(json.dumps(premise, indent=1))
     closed = drive_report_policies(
         root / "closed_loop" / f"report-{cfg.name}",
-        prefix,
+        plan.prefix,
         sft_dirs,
-        variants,
+        plan.variants,
         out,
         episodes_per_scenario=cfg.closed_loop_episodes,
         scenarios=cfg.closed_loop_scenarios,
         strategies=cfg.strategies,
         workers=cfg.closed_loop_workers,
     )
-    layouts = {
-        name: saved_config(GRPOConfig, json.loads((dirs[0] / "config.json").read_text())).groups.layout()
-        for name, dirs in variants.items()
-    }
-    inputs = ReportInputs(
-        name=cfg.name,
-        invocation=invocation,
-        seeds=cfg.seeds,
-        strategies=cfg.strategies,
-        best_of_k_samples=cfg.best_of_k_samples,
-        sft_rows={k: read_metrics(d) for k, d in sft_dirs.items()},
-        runs={name: [read_metrics(d) for d in dirs] for name, dirs in variants.items()},
-        layouts=layouts,
-        diversity=results.diversity,
-        adherence=results.adherence,
-        per_scene=results.per_scene,
-        logged_scenes=results.logged_scenes,
-        ks=results.ks,
-        commands=commands,
-        timings={**timings, **results.timings},
-        eval_seconds=results.eval_seconds,
-        machines=training_machines(
-            list(
-                dict.fromkeys(  # every run once, in queue order
-                    [
-                        *(r.run_dir for runs in pairs.values() for r in runs.values()),
-                        *(d for dirs in variants.values() for d in dirs),
-                        *(d for dirs in ablation.values() for d in dirs),
-                    ]
-                )
-            )
-        ),
-        code_version=code_version(),
-        sft_ablation={name: [read_metrics(d) for d in dirs] for name, dirs in ablation.items()},
-        sft_ablation_args=ablation_args,
-        sft_ablation_jobs=ablation_jobs,
-        sft_ablation_d1={name: ds["D1"] for name, ds in results.sft_diversity.items()},
-        adaptive=results.adaptive,
-        sft_adaptive=results.sft_adaptive,
-        premise=premise,
-        paired=cfg.paired,
-        other_training_seconds={
-            sft_job(seed, kind): training_seconds(read_metrics(run.run_dir))
-            for seed, runs in pairs.items()
-            if seed
-            for kind, run in runs.items()
-        },
-        reductions=reductions(cfg, sft_cfg.optim.steps, grpo_cfg.optim.iterations),
-        benchmark=BENCHMARK_NAMES.get(sft_cfg.data.dataset_preset, f"the {sft_cfg.data.dataset_preset} benchmark"),
-        **closed,
-    )
-    report = write_report(inputs, out)
+    report = write_report(report_inputs(cfg, plan, invocation, timings, results, premise, closed), out)
     print(f"[report] wrote {report.resolve()}")
     if cfg.wandb:  # the figures as W&B images (offline unless WANDB_MODE says otherwise), never under reports/
         (wandb_dir := root / "report-wandb" / cfg.name).mkdir(parents=True, exist_ok=True)
