@@ -37,12 +37,10 @@ from torchrl._utils import timeit
 
 from dial_trl import keys
 from dial_trl.evaluation.adherence import console_summary
-from dial_trl.evaluation.rfs_eval import evaluate_on_pool
-from dial_trl.objectives.grpo_update import NonFiniteUpdate, grpo_update
 from dial_trl.policy.actor import check_replay
 from dial_trl.runtime.config import parse_config
 from dial_trl.runtime.datasets import grpo_benchmark
-from dial_trl.runtime.distributed import init_distributed, shutdown
+from dial_trl.runtime.distributed import Distributed, init_distributed, shutdown
 from dial_trl.runtime.policy_io import export_pretrained, load_policy_state, policy_from_checkpoint
 from dial_trl.runtime.run_dir import CHECKPOINT_DIR
 from dial_trl.runtime.run_loop import TrainingRun
@@ -52,12 +50,14 @@ from dial_trl.splits import grpo_splits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from recipes import grpo_parts  # noqa: E402
 from recipes.configuration_grpo import PRESETS_DIR, RESUME_OVERRIDABLE, GRPOConfig, null_decode  # noqa: E402
-from recipes.grpo_parts import iteration_metrics, make_parts, restore, sft_identity  # noqa: E402
+from recipes.grpo_parts import evaluate, iteration_metrics, make_parts, restore, sft_identity, update_on  # noqa: E402
 
 __all__ = ["PRESETS_DIR", "RESUME_OVERRIDABLE", "GRPOConfig", "main"]
 
 
-def main(argv: list[str] | None = None) -> Path:
+def open_run(argv: list[str] | None) -> tuple[GRPOConfig, Distributed, TrainingRun]:
+    """The config from the command line, the process group (torchrun; the scene groups shared over its ranks) and
+    the run directory (resumed with its checkpoint checked against the config)."""
     cfg: GRPOConfig = parse_config(
         GRPOConfig,
         argv,
@@ -83,6 +83,11 @@ def main(argv: list[str] | None = None) -> Path:
         unit="iteration",
         dist=dist,
     )
+    return cfg, dist, run
+
+
+def main(argv: list[str] | None = None) -> Path:
+    cfg, dist, run = open_run(argv)
     payload, best_path = run.payload, run.run_dir / CHECKPOINT_DIR / "best.pt"
     with run.validating():  # everything is validated before anything in the run directory is rewritten
         policy, sft = policy_from_checkpoint(cfg.init.sft_checkpoint, kind="sft")
@@ -101,7 +106,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer, buffer.
     parts = make_parts(cfg, policy, pool[split["rl_train"]], dist, sft_sha256)
-    optim, collector, buffer = cfg.optim, parts.collector, parts.buffer
+    optim, collector = cfg.optim, parts.collector
     it, best = 0, {"rfs/held_out": -1.0, "iteration": -1}
     if payload is not None:
         with run.validating():
@@ -124,19 +129,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     def run_eval(at: int) -> None:
         with timeit("eval"):  # sharded over the ranks; every rank gets the metrics, keeps the same best
-            metrics = evaluate_on_pool(
-                policy,
-                pool,
-                held,
-                cfg_weight=cfg.eval.cfg_weight,
-                num_steps=cfg.eval.num_steps,
-                unconditional=decode_null,  # the NULL decode: ordinary SFT, the 'none' control (--eval.decode)
-                adherence_weights=cfg.eval.adherence_weights,
-                adherence_slopes=cfg.eval.adherence_slopes,
-                best_of=False,
-                test=test,
-                dist=dist,
-            )
+            metrics = evaluate(cfg, policy, pool, held, test, decode_null, dist)
         run.log(at, {f"eval/{k}": v for k, v in metrics.items()})
         if dist.is_main:
             run.bar.write(f"[grpo] iteration {at}: " + console_summary(metrics, cfg.eval.cfg_weight))
@@ -155,26 +148,8 @@ def main(argv: list[str] | None = None) -> Path:
             if dist.is_main:
                 run.bar.write(f"[grpo] replay check passed: max |log ratio| = {err:.2e} before the first update")
         batch.set(keys.REWARD, batch.get(("next", keys.REWARD)).squeeze(-1))
-        stats = []
         with timeit("update"):
-            buffer.empty()
-            buffer.extend(batch)  # whole scene groups, DIAL eq. (3) advantages written with them
-            for _ in range(optim.update_epochs):
-                for minibatch in buffer:  # [m, K]: this rank's groups of one minibatch of the global batch
-                    try:
-                        stats.append(
-                            grpo_update(
-                                parts.loss_fn,
-                                parts.optimizer,
-                                minibatch,
-                                buffer.sampler.share,
-                                microbatch=optim.microbatch,
-                                grad_clip=optim.grad_clip,
-                                ranks=dist,
-                            )
-                        )
-                    except NonFiniteUpdate as err:
-                        run.nan_stop(f"non-finite {err.what}", it + 1, err.detail)
+            stats = update_on(batch, parts, optim, run, dist, it)
         it += 1
         run.bar.update(1)
         if it % cfg.run.log_every == 0 or it == optim.iterations:
@@ -191,14 +166,13 @@ def main(argv: list[str] | None = None) -> Path:
         )
     run.finish(summary={f"best/{k}": v for k, v in best.items()})
     shutdown(dist)
-    if not dist.is_main:
-        return best_path
-    print(
-        f"[grpo] selected (best held-out) checkpoint: {best_path.resolve()} at iteration {best['iteration']}: "
-        f"held-out RFS {best['rfs/held_out']:.3f}, full {best.get('rfs/full', float('nan')):.3f}"
-    )
-    print(f"[grpo] run directory {run.run_dir.resolve()}; final checkpoint: {run.last_path.resolve()}")
-    print(f"[grpo] selected policy for from_pretrained: {export_pretrained(best_path).resolve()}")
+    if dist.is_main:
+        print(
+            f"[grpo] selected (best held-out) checkpoint: {best_path.resolve()} at iteration {best['iteration']}: "
+            f"held-out RFS {best['rfs/held_out']:.3f}, full {best.get('rfs/full', float('nan')):.3f}"
+        )
+        print(f"[grpo] run directory {run.run_dir.resolve()}; final checkpoint: {run.last_path.resolve()}")
+        print(f"[grpo] selected policy for from_pretrained: {export_pretrained(best_path).resolve()}")
     return best_path
 
 

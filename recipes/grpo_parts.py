@@ -1,7 +1,7 @@
 """The pieces of the GRPO recipe, built from its config (as TorchRL's sota-implementations keep their ``utils_*.py``
 beside each recipe): the scene env, the flow actor, the loss, the grouped collector, the optimizer and the replay
-buffer of scene groups; the checkpoint payload; the iteration's logged metrics. ``recipes/grpo_multi_intent.py``
-reads top to bottom with these."""
+buffer of scene groups; the checkpoint payload; the iteration's update and logged metrics; the evaluation.
+``recipes/grpo_multi_intent.py`` reads top to bottom with these."""
 
 from __future__ import annotations
 
@@ -16,15 +16,17 @@ from torchrl.data import ReplayBuffer
 from dial_trl import keys
 from dial_trl.collectors.multi_intent import MultiIntentCollector
 from dial_trl.envs.scene_bandit import SceneBanditEnv
+from dial_trl.evaluation.rfs_eval import evaluate_on_pool
 from dial_trl.files import file_sha256
 from dial_trl.objectives.grpo import MultiIntentGRPOLoss
-from dial_trl.objectives.grpo_update import scene_group_buffer
+from dial_trl.objectives.grpo_update import NonFiniteUpdate, grpo_update, scene_group_buffer
 from dial_trl.policy.actor import IntentFlowActor
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.rewards.rfs import make_reward_fn
 from dial_trl.runtime.checkpoint import CheckpointError, rng_state
 from dial_trl.runtime.config import config_dict
 from dial_trl.runtime.distributed import Distributed
+from dial_trl.runtime.run_loop import TrainingRun
 from recipes.configuration_grpo import GRPOConfig
 
 
@@ -171,3 +173,57 @@ def iteration_metrics(
         **{f"train/{k}": v for k, v in mean.items() if not k.startswith("loss")},
         **shared,
     }
+
+
+def update_on(
+    batch: TensorDictBase, parts: GRPOParts, optim: Any, run: TrainingRun, dist: Distributed, it: int
+) -> list[dict]:
+    """The iteration's update: the collected groups into the buffer (DIAL eq. (3) advantages written with them),
+    then ``update_epochs`` passes of one optimizer step per minibatch (DIAL eq. (4)); each step's statistics."""
+    stats = []
+    parts.buffer.empty()
+    parts.buffer.extend(batch)
+    for _ in range(optim.update_epochs):
+        for minibatch in parts.buffer:  # [m, K]: this rank's groups of one minibatch of the global batch
+            try:
+                stats.append(
+                    grpo_update(
+                        parts.loss_fn,
+                        parts.optimizer,
+                        minibatch,
+                        parts.buffer.sampler.share,
+                        microbatch=optim.microbatch,
+                        grad_clip=optim.grad_clip,
+                        ranks=dist,
+                    )
+                )
+            except NonFiniteUpdate as err:
+                run.nan_stop(f"non-finite {err.what}", it + 1, err.detail)
+    return stats
+
+
+def evaluate(
+    cfg: GRPOConfig,
+    policy: FlowPolicy,
+    pool: TensorDictBase,
+    held: torch.Tensor,
+    test: torch.Tensor | None,
+    decode_null: bool,
+    dist: Distributed,
+) -> dict[str, float]:
+    """The deployed decode's standard RFS on the selection (held-out) split, the test split where the run scores
+    it, and adherence; ``decode_null``: the NULL decode (ordinary SFT, the plain control; ``--eval.decode``).
+    Sharded over the ranks; every rank gets the metrics."""
+    return evaluate_on_pool(
+        policy,
+        pool,
+        held,
+        cfg_weight=cfg.eval.cfg_weight,
+        num_steps=cfg.eval.num_steps,
+        unconditional=decode_null,
+        adherence_weights=cfg.eval.adherence_weights,
+        adherence_slopes=cfg.eval.adherence_slopes,
+        best_of=False,
+        test=test,
+        dist=dist,
+    )
