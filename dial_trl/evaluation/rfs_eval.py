@@ -92,72 +92,124 @@ def evaluate_on_pool(
     packed = sharded(deployed, n, dist)
     traj = packed[:, : keys.FUTURE_STEPS * 2].reshape(n, keys.FUTURE_STEPS, 2)
     logits = packed[:, keys.FUTURE_STEPS * 2 :]
-    predicted = logits.argmax(-1)
-    res = _score(pool, traj)
-    score, inside = res.score.double(), res.inside.double()
     held = held_out.bool()
     tested = torch.zeros_like(held) if test is None else test.bool()
     if bool((held & tested).any()):
         raise ValueError("the held-out and test masks overlap: a frame is in one split at most")
-    train = ~held & ~tested
-    out = {
-        "rfs/held_out": float(score[held].mean()) if held.any() else float("nan"),
-        "rfs/rl_train": float(score[train].mean()) if train.any() else float("nan"),
-        "rfs/full": float(score.mean()),
-        "tr/held_out": 100 * float(inside[held].mean()) if held.any() else float("nan"),
-        "tr/full": 100 * float(inside.mean()),
-        "intent/accuracy": float((predicted == pool[keys.INTENT].reshape(-1)).double().mean()),
-    }
-    if test is not None:
-        correct = (predicted == pool[keys.INTENT].reshape(-1)).double()
-        out["rfs/test"] = float(score[tested].mean()) if tested.any() else float("nan")
-        out["tr/test"] = 100 * float(inside[tested].mean()) if tested.any() else float("nan")
-        out["intent/accuracy_held_out"] = float(correct[held].mean()) if held.any() else float("nan")
-        out["intent/accuracy_test"] = float(correct[tested].mean()) if tested.any() else float("nan")
+    out = _split_metrics(pool, traj, logits.argmax(-1), held, tested, with_test=test is not None)
     if min_confidence > 0 and not unconditional:
         out["intent/abstained"] = float(abstains(logits, min_confidence).double().mean())
     if best_of:
-        if unconditional:
-            g = torch.Generator().manual_seed(seed)
-            noise = torch.randn(n, NUM_INTENTS, keys.FUTURE_STEPS, 2, generator=g)
-            null = torch.full((n, NUM_INTENTS), NULL_INTENT)
-            props = sharded(
-                lambda r: ode_decode(policy, pool[r], null[r], cfg_weight=1.0, num_steps=num_steps, noise=noise[r]),
-                n,
-                dist,
-            )
-        else:
-            every = torch.arange(NUM_INTENTS).expand(n, -1)
-            props = sharded(
-                lambda r: ode_decode(policy, pool[r], every[r], cfg_weight=cfg_weight, num_steps=num_steps), n, dist
-            )
-        best = _score(pool, props).score.double().amax(-1)
+        best = _best_of_8(policy, pool, cfg_weight, num_steps, unconditional, seed, dist)
         out["rfs/best_of_8_held_out"] = float(best[held].mean()) if held.any() else float("nan")
         out["rfs/best_of_8_full"] = float(best.mean())
     if (adherence_weights or adherence_slopes) and not unconditional:
-        from dial_trl.evaluation.adherence import adherence_metrics, intent_adherence
-
-        def decode(p: TensorDict, intents: torch.Tensor, w: float | torch.Tensor) -> torch.Tensor:
-            per_row = isinstance(w, torch.Tensor)
-            return sharded(
-                lambda r: ode_decode(policy, p[r], intents[r], cfg_weight=w[r] if per_row else w, num_steps=num_steps),
-                p.batch_size[0],
-                dist,
+        out.update(
+            _adherence(
+                policy, pool, held, logits[held], cfg_weight, num_steps, adherence_weights, adherence_slopes, dist
             )
+        )
+    return out
 
-        held_logits = logits[held]
-        for slope, weights in ((0.0, adherence_weights), *((a, (cfg_weight,)) for a in adherence_slopes)):
-            if not weights:
-                continue
-            res = intent_adherence(  # feasible intents only: the same fractions as the report's all-intent decode
-                policy,
-                pool[held],
-                cfg_weights=weights,
-                num_steps=num_steps,
-                decode=decode,
-                all_intents=False,
-                cfg_slope=slope,
-                logits=held_logits if slope > 0 else None,
-            )
-            out.update(adherence_metrics(res))
+
+def _mean(x: torch.Tensor, mask: torch.Tensor) -> float:
+    return float(x[mask].mean()) if mask.any() else float("nan")
+
+
+def _split_metrics(
+    pool: TensorDict,
+    traj: torch.Tensor,
+    predicted: torch.Tensor,
+    held: torch.Tensor,
+    tested: torch.Tensor,
+    *,
+    with_test: bool,
+) -> dict[str, float]:
+    """The deployed decode's standard RFS and trust-region rate per split, and the classifier's accuracy."""
+    res = _score(pool, traj)
+    score, inside = res.score.double(), res.inside.double()
+    train = ~held & ~tested
+    correct = (predicted == pool[keys.INTENT].reshape(-1)).double()
+    out = {
+        "rfs/held_out": _mean(score, held),
+        "rfs/rl_train": _mean(score, train),
+        "rfs/full": float(score.mean()),
+        "tr/held_out": 100 * _mean(inside, held),
+        "tr/full": 100 * float(inside.mean()),
+        "intent/accuracy": float(correct.mean()),
+    }
+    if with_test:
+        out["rfs/test"] = _mean(score, tested)
+        out["tr/test"] = 100 * _mean(inside, tested)
+        out["intent/accuracy_held_out"] = _mean(correct, held)
+        out["intent/accuracy_test"] = _mean(correct, tested)
+    return out
+
+
+def _best_of_8(
+    policy: FlowPolicy,
+    pool: TensorDict,
+    cfg_weight: float,
+    num_steps: int,
+    unconditional: bool,
+    seed: int,
+    dist: Distributed | None,
+) -> torch.Tensor:
+    """Per frame, the best standard RFS of 8 ODE proposals: one per intent at ``cfg_weight``, or for an ordinary
+    model 8 NULL-intent decodes from seeded noise."""
+    n = pool.batch_size[0]
+    if unconditional:
+        g = torch.Generator().manual_seed(seed)
+        noise = torch.randn(n, NUM_INTENTS, keys.FUTURE_STEPS, 2, generator=g)
+        null = torch.full((n, NUM_INTENTS), NULL_INTENT)
+        props = sharded(
+            lambda r: ode_decode(policy, pool[r], null[r], cfg_weight=1.0, num_steps=num_steps, noise=noise[r]),
+            n,
+            dist,
+        )
+    else:
+        every = torch.arange(NUM_INTENTS).expand(n, -1)
+        props = sharded(
+            lambda r: ode_decode(policy, pool[r], every[r], cfg_weight=cfg_weight, num_steps=num_steps), n, dist
+        )
+    return _score(pool, props).score.double().amax(-1)
+
+
+def _adherence(
+    policy: FlowPolicy,
+    pool: TensorDict,
+    held: torch.Tensor,
+    held_logits: torch.Tensor,
+    cfg_weight: float,
+    num_steps: int,
+    adherence_weights: Sequence[float],
+    adherence_slopes: Sequence[float],
+    dist: Distributed | None,
+) -> dict[str, float]:
+    """Intent adherence of the held-out frames at ``adherence_weights`` and under each adaptive slope."""
+    from dial_trl.evaluation.adherence import adherence_metrics, intent_adherence
+
+    def decode(p: TensorDict, intents: torch.Tensor, w: float | torch.Tensor) -> torch.Tensor:
+        per_row = isinstance(w, torch.Tensor)
+        return sharded(
+            lambda r: ode_decode(policy, p[r], intents[r], cfg_weight=w[r] if per_row else w, num_steps=num_steps),
+            p.batch_size[0],
+            dist,
+        )
+
+    out: dict[str, float] = {}
+    for slope, weights in ((0.0, adherence_weights), *((a, (cfg_weight,)) for a in adherence_slopes)):
+        if not weights:
+            continue
+        res = intent_adherence(  # feasible intents only: the same fractions as the report's all-intent decode
+            policy,
+            pool[held],
+            cfg_weights=weights,
+            num_steps=num_steps,
+            decode=decode,
+            all_intents=False,
+            cfg_slope=slope,
+            logits=held_logits if slope > 0 else None,
+        )
+        out.update(adherence_metrics(res))
     return out
