@@ -25,6 +25,30 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
+def submitit_runner(args: argparse.Namespace, out: Path, split: str):  # noqa: ANN201 - a PartRunner
+    """The converter's parts written as submitit jobs of ``--parts-per-job`` parts each (job folders in
+    ``<out>.parts/jobs/``)."""
+    from dial_trl.reproduce.launchers import SubmititLauncher
+    from dial_trl.wod.convert import JOBS_DIR, write_parts
+
+    launcher = SubmititLauncher(
+        out.with_name(out.name + ".parts") / JOBS_DIR,
+        cluster=args.cluster,
+        partition=args.partition,
+        account=args.account,
+        cpus_per_job=args.cpus_per_job,
+        mem_gb=args.mem_gb,
+        timeout_min=args.timeout_min,
+        array_parallelism=args.array_parallelism,
+    )
+
+    def runner(tasks: list) -> list:
+        groups = [tasks[i : i + args.parts_per_job] for i in range(0, len(tasks), args.parts_per_job)]
+        return launcher.map_groups(write_parts, groups, name=f"convert-{split}", desc=f"convert {split} (jobs)")
+
+    return runner
+
+
 def main() -> None:
     from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e, write_benchmark_meta
     from dial_trl.wod.tfrecord import TFRecordError
@@ -87,26 +111,7 @@ def main() -> None:
         sequences_per_part=args.sequences_per_part,
         verify_crc=not args.no_verify_crc,
     )
-    runner = None
-    if args.launcher == "submitit":
-        from dial_trl.reproduce.launchers import SubmititLauncher
-        from dial_trl.wod.convert import JOBS_DIR, write_parts
-
-        launcher = SubmititLauncher(
-            out.with_name(out.name + ".parts") / JOBS_DIR,
-            cluster=args.cluster,
-            partition=args.partition,
-            account=args.account,
-            cpus_per_job=args.cpus_per_job,
-            mem_gb=args.mem_gb,
-            timeout_min=args.timeout_min,
-            array_parallelism=args.array_parallelism,
-        )
-
-        def runner(tasks):  # noqa: ANN001, ANN202 - the converter's PartRunner
-            groups = [tasks[i : i + args.parts_per_job] for i in range(0, len(tasks), args.parts_per_job)]
-            return launcher.map_groups(write_parts, groups, name=f"convert-{split}", desc=f"convert {split} (jobs)")
-
+    runner = submitit_runner(args, out, split) if args.launcher == "submitit" else None
     try:
         stats = convert_wod_e2e(inputs, out, opts, part_runner=runner)
     except (TFRecordError, FileExistsError, ValueError) as err:
