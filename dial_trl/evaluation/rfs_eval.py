@@ -100,13 +100,23 @@ def evaluate_on_pool(
     if min_confidence > 0 and not unconditional:
         out["intent/abstained"] = float(abstains(logits, min_confidence).double().mean())
     if best_of:
-        best = _best_of_8(policy, pool, cfg_weight, num_steps, unconditional, seed, dist)
+        best = _best_of_8(
+            policy, pool, cfg_weight=cfg_weight, num_steps=num_steps, unconditional=unconditional, seed=seed, dist=dist
+        )
         out["rfs/best_of_8_held_out"] = float(best[held].mean()) if held.any() else float("nan")
         out["rfs/best_of_8_full"] = float(best.mean())
     if (adherence_weights or adherence_slopes) and not unconditional:
         out.update(
             _adherence(
-                policy, pool, held, logits[held], cfg_weight, num_steps, adherence_weights, adherence_slopes, dist
+                policy,
+                pool,
+                held,
+                logits[held],
+                cfg_weight=cfg_weight,
+                num_steps=num_steps,
+                adherence_weights=adherence_weights,
+                adherence_slopes=adherence_slopes,
+                dist=dist,
             )
         )
     return out
@@ -149,6 +159,7 @@ def _split_metrics(
 def _best_of_8(
     policy: FlowPolicy,
     pool: TensorDict,
+    *,
     cfg_weight: float,
     num_steps: int,
     unconditional: bool,
@@ -180,6 +191,7 @@ def _adherence(
     pool: TensorDict,
     held: torch.Tensor,
     held_logits: torch.Tensor,
+    *,
     cfg_weight: float,
     num_steps: int,
     adherence_weights: Sequence[float],
