@@ -8,6 +8,7 @@ import dataclasses
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from tqdm import tqdm
@@ -42,6 +43,68 @@ class SuiteResults:
     #: weight at the deployment weight (:data:`~dial_trl.policy.guidance.ADAPTIVE_SLOPE`)
     adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
     sft_adaptive: dict[str, list[Adherence]] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class SuiteTasks:
+    """The cached evaluations behind a report, by table: the proposal ceiling (curve → task), and per row (model
+    id or SFT ablation row) one task per seed for diversity, adherence and adaptive adherence."""
+
+    ceiling: dict[str, EvalTask]
+    diversity: dict[str, list[EvalTask]]
+    sft_diversity: dict[str, list[EvalTask]]
+    adherence: dict[str, list[EvalTask]]
+    adaptive: dict[str, list[EvalTask]]
+    sft_adaptive: dict[str, list[EvalTask]]
+
+    def everything(self) -> list[EvalTask]:
+        """Every task, the long proposal scorings first (the order the worker pool computes them in)."""
+        rows = (*self.diversity.values(), *self.adherence.values(), *self.sft_diversity.values())
+        rows += (*self.adaptive.values(), *self.sft_adaptive.values())
+        return [*self.ceiling.values(), *(t for ts in rows for t in ts)]
+
+
+def suite_tasks(
+    sft_ckpt: Path,
+    uncond_ckpt: Path,
+    last: Mapping[str, Sequence[Path]],
+    sft_variants: Mapping[str, Sequence[Path]],
+    n: int,
+    settings: Mapping[str, Any],
+) -> SuiteTasks:
+    """The report's evaluations of the intent SFT model, ordinary SFT, each GRPO variant's last checkpoints
+    (``last``: name → one per seed) and the SFT ablation's run directories; ``n`` proposals per scene (0: no
+    ceiling)."""
+    none_ckpt = last["none"][0] if "none" in last else None
+
+    def diversity_task(ckpt: Path) -> EvalTask:  # no intents: diversity from noise alone (a separate entry)
+        return EvalTask("diversity-null" if load_checkpoint(ckpt).get("unconditional") else "diversity", ckpt, settings)
+
+    adaptive_settings = {**settings, "cfg_weight": DEPLOYMENT_WEIGHT, "cfg_slope": ADAPTIVE_SLOPE}
+
+    def adaptive_task(ckpt: Path) -> EvalTask:
+        return EvalTask("adherence-adaptive", ckpt, adaptive_settings)
+
+    diversity = {"sft_init": [diversity_task(sft_ckpt)]}
+    if none_ckpt is not None:  # its starting point, for the control's row
+        diversity["sft_uncond"] = [diversity_task(uncond_ckpt)]
+    diversity.update({name: [diversity_task(c) for c in ckpts] for name, ckpts in last.items()})
+    intent_rows = {k: cs for k, cs in last.items() if k != "none"}  # the control has no intents to adhere to
+    sft_last = {name: [d / CHECKPOINT_DIR / LAST for d in dirs] for name, dirs in sft_variants.items()}
+    return SuiteTasks(
+        ceiling=ceiling_tasks(sft_ckpt, uncond_ckpt, n, settings, none_ckpt) if n else {},
+        diversity=diversity,
+        sft_diversity={name: [diversity_task(c) for c in cs] for name, cs in sft_last.items()},
+        adherence={
+            "sft_init": [EvalTask("adherence", sft_ckpt, settings)],
+            **{k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in intent_rows.items()},
+        },
+        adaptive={
+            "sft_init": [adaptive_task(sft_ckpt)],
+            **{k: [adaptive_task(c) for c in cs] for k, cs in intent_rows.items()},
+        },
+        sft_adaptive={name: [adaptive_task(c) for c in cs] for name, cs in sft_last.items()},
+    )
 
 
 def evaluate_checkpoints(
@@ -84,48 +147,11 @@ def evaluate_checkpoints(
         "num_steps": num_steps,
     }
     last = {name: [d / CHECKPOINT_DIR / LAST for d in dirs] for name, dirs in variants.items()}
-    # the plain Flow-GRPO control's proposals, NULL intent (its seed-0 last checkpoint)
-    none_ckpt = last["none"][0] if "none" in last else None
-
-    def diversity_task(ckpt: Path) -> EvalTask:  # no intents: diversity from noise alone (a separate entry)
-        return EvalTask("diversity-null" if load_checkpoint(ckpt).get("unconditional") else "diversity", ckpt, settings)
-
-    ceiling = ceiling_tasks(sft_ckpt, uncond_ckpt, n, settings, none_ckpt) if n else {}
-    diversity_tasks = {"sft_init": [diversity_task(sft_ckpt)]}
-    if none_ckpt is not None:  # its starting point, for the control's row
-        diversity_tasks["sft_uncond"] = [diversity_task(uncond_ckpt)]
-    diversity_tasks.update({name: [diversity_task(c) for c in ckpts] for name, ckpts in last.items()})
-    sft_diversity_tasks = {
-        name: [diversity_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
-    }
-    adherence_tasks = {"sft_init": [EvalTask("adherence", sft_ckpt, settings)]}
-    adherence_tasks.update(
-        {k: [EvalTask("adherence", c, settings) for c in cs] for k, cs in last.items() if k != "none"}
-    )
-    adaptive_settings = {**settings, "cfg_weight": DEPLOYMENT_WEIGHT, "cfg_slope": ADAPTIVE_SLOPE}
-
-    def adaptive_task(ckpt: Path) -> EvalTask:
-        return EvalTask("adherence-adaptive", ckpt, adaptive_settings)
-
-    adaptive_tasks = {"sft_init": [adaptive_task(sft_ckpt)]}
-    adaptive_tasks.update({k: [adaptive_task(c) for c in cs] for k, cs in last.items() if k != "none"})
-    sft_ada_tasks = {
-        name: [adaptive_task(d / CHECKPOINT_DIR / LAST) for d in dirs] for name, dirs in (sft_variants or {}).items()
-    }
-    everything = [
-        *ceiling.values(),
-        *(
-            t
-            for ts in (
-                *diversity_tasks.values(),
-                *adherence_tasks.values(),
-                *sft_diversity_tasks.values(),
-                *adaptive_tasks.values(),
-            )
-            for t in ts
-        ),
-        *(t for ts in sft_ada_tasks.values() for t in ts),
-    ]
+    none_ckpt = last["none"][0] if "none" in last else None  # the plain control's NULL proposals (its seed 0)
+    tasks = suite_tasks(sft_ckpt, uncond_ckpt, last, sft_variants or {}, n, settings)
+    diversity_tasks, sft_diversity_tasks = tasks.diversity, tasks.sft_diversity
+    adherence_tasks, adaptive_tasks, sft_ada_tasks = tasks.adherence, tasks.adaptive, tasks.sft_adaptive
+    everything = tasks.everything()
     warmed = warm_cache(everything, cache, held_pool, jobs=jobs)  # the long proposal scorings first
     timings: dict[str, float | str] = {}
     if warmed["computed"]:
