@@ -46,7 +46,7 @@ def summary(result, *extra: str) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
         "checkpoints", nargs="+", type=Path, help="SFT or GRPO checkpoints (runs/<recipe>/<name>/checkpoints/last.pt)"
@@ -75,120 +75,121 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads (1 when another process shares the cores)")
     p.add_argument("--json", type=Path, default=None, help="write every number here")
     p.add_argument("--figure", type=Path, default=None, help="confusion matrices at the deployment weight")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
 
-    from dial_trl.evaluation.adherence import (
-        ADHERENCE_WEIGHTS,
-        intent_adherence,
-        plot_confusion,
-        route_from_intent_decoder,
-    )
+
+def measure(ckpt: Path, args: argparse.Namespace, weights: list[float]) -> tuple[dict, list[str], object]:
+    """One checkpoint's numbers: (its JSON entry, its table row, its adherence at the deployment weight or None)."""
+    from dial_trl.evaluation.adherence import intent_adherence, route_from_intent_decoder
     from dial_trl.evaluation.diversity import diversity_metrics
     from dial_trl.evaluation.rfs_eval import evaluate_on_pool
-    from dial_trl.reproduce.plots import markdown_table
     from dial_trl.runtime.datasets import checkpoint_benchmark
     from dial_trl.runtime.policy_io import policy_from_checkpoint
-    from dial_trl.runtime.threads import configure_threads
     from dial_trl.splits import pool_held_out
+
+    policy, payload = policy_from_checkpoint(ckpt)
+    bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
+    pool, held = bench.pool.frames, pool_held_out(bench)
+    unconditional = bool(payload.get("unconditional"))
+
+    deployment_rfs = functools.partial(
+        evaluate_on_pool,
+        policy,
+        pool,
+        held,
+        cfg_weight=args.cfg_weight,
+        num_steps=args.num_steps,
+        unconditional=unconditional,
+        best_of=False,
+    )
+    rfs = deployment_rfs()
+    div = diversity_metrics(policy, pool[held], args.num_steps, unconditional=unconditional)
+    adh = {} if unconditional else intent_adherence(policy, pool[held], cfg_weights=weights, num_steps=args.num_steps)
+    abstain = {tau: deployment_rfs(min_confidence=tau) for tau in ([] if unconditional else args.min_confidence)}
+    adaptive = {
+        a: intent_adherence(policy, pool[held], cfg_weights=(args.cfg_weight,), num_steps=args.num_steps, cfg_slope=a)[
+            args.cfg_weight
+        ]
+        for a in ([] if unconditional else args.cfg_slope)
+    }
+    routed = (
+        intent_adherence(
+            None,
+            pool[held],
+            cfg_weights=(args.cfg_weight,),
+            decode=route_from_intent_decoder(policy, num_steps=args.num_steps),
+            all_intents=False,
+        )[args.cfg_weight]
+        if args.route_from_intent and not unconditional
+        else None
+    )
+    entry = {
+        "rfs": rfs,
+        "abstain": {str(tau): m for tau, m in abstain.items()},
+        "diversity": div,
+        "adherence": {str(w): summary(a, "per_intent", "confusion") for w, a in adh.items()},
+        "adaptive": {str(alpha): summary(a) for alpha, a in adaptive.items()},
+        "route_from_intent": None if routed is None else summary(routed, "per_intent"),
+    }
+    dep = adh.get(args.cfg_weight)
+    row = [
+        str(ckpt),
+        *[f"{100 * adh[w].non_logged:.1f}" if adh else "--" for w in weights],
+        f"{100 * dep.logged:.1f}" if dep else "--",
+        f"{div['D1']:.2f}",
+        f"{rfs['rfs/held_out']:.3f}",
+        f"{rfs['rfs/full']:.3f}",
+        f"{rfs['intent/accuracy']:.3f}",
+        *[
+            f"{abstain[t]['rfs/held_out']:.3f} / {abstain[t]['rfs/full']:.3f} "
+            f"({100 * abstain[t]['intent/abstained']:.0f}%)"
+            if t in abstain
+            else "--"
+            for t in args.min_confidence
+        ],
+        *[
+            f"{100 * adaptive[a].non_logged:.1f} / {100 * adaptive[a].logged:.1f}" if a in adaptive else "--"
+            for a in args.cfg_slope
+        ],
+        *(
+            [f"{100 * routed.non_logged:.1f} / {100 * routed.logged:.1f}" if routed else "--"]
+            if args.route_from_intent
+            else []
+        ),
+    ]
+    return entry, row, dep
+
+
+def header(args: argparse.Namespace, weights: list[float]) -> list[str]:
+    return [
+        "checkpoint",
+        *[f"non-logged w={w:g} %" for w in weights],
+        f"logged w={args.cfg_weight:g} %",
+        "D1 (m)",
+        "held RFS",
+        "full RFS",
+        "intent acc.",
+        *[f"held / full RFS, abstain below p={t:g} (abstained)" for t in args.min_confidence],
+        *[f"non-logged / logged %, adaptive a={a:g}" for a in args.cfg_slope],
+        *(["non-logged / logged %, route from intent"] if args.route_from_intent else []),
+    ]
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, plot_confusion
+    from dial_trl.reproduce.plots import markdown_table
+    from dial_trl.runtime.threads import configure_threads
 
     configure_threads(args.threads)
     weights = sorted({*ADHERENCE_WEIGHTS, args.cfg_weight})
     results, rows, confusion = {}, [], {}
     for ckpt in args.checkpoints:
-        policy, payload = policy_from_checkpoint(ckpt)
-        bench = checkpoint_benchmark(payload, tuple(policy.image_keys))
-        pool, held = bench.pool.frames, pool_held_out(bench)
-        unconditional = bool(payload.get("unconditional"))
-
-        deployment_rfs = functools.partial(
-            evaluate_on_pool,
-            policy,
-            pool,
-            held,
-            cfg_weight=args.cfg_weight,
-            num_steps=args.num_steps,
-            unconditional=unconditional,
-            best_of=False,
-        )
-        rfs = deployment_rfs()
-        div = diversity_metrics(policy, pool[held], args.num_steps, unconditional=unconditional)
-        adh = (
-            {} if unconditional else intent_adherence(policy, pool[held], cfg_weights=weights, num_steps=args.num_steps)
-        )
-        abstain = {tau: deployment_rfs(min_confidence=tau) for tau in ([] if unconditional else args.min_confidence)}
-        adaptive = {
-            a: intent_adherence(
-                policy, pool[held], cfg_weights=(args.cfg_weight,), num_steps=args.num_steps, cfg_slope=a
-            )[args.cfg_weight]
-            for a in ([] if unconditional else args.cfg_slope)
-        }
-        routed = (
-            intent_adherence(
-                None,
-                pool[held],
-                cfg_weights=(args.cfg_weight,),
-                decode=route_from_intent_decoder(policy, num_steps=args.num_steps),
-                all_intents=False,
-            )[args.cfg_weight]
-            if args.route_from_intent and not unconditional
-            else None
-        )
-        name = str(ckpt)
-        results[name] = {
-            "rfs": rfs,
-            "abstain": {str(tau): m for tau, m in abstain.items()},
-            "diversity": div,
-            "adherence": {str(w): summary(a, "per_intent", "confusion") for w, a in adh.items()},
-            "adaptive": {str(alpha): summary(a) for alpha, a in adaptive.items()},
-            "route_from_intent": None if routed is None else summary(routed, "per_intent"),
-        }
-        dep = adh.get(args.cfg_weight)
-        rows.append(
-            [
-                name,
-                *[f"{100 * adh[w].non_logged:.1f}" if adh else "--" for w in weights],
-                f"{100 * dep.logged:.1f}" if dep else "--",
-                f"{div['D1']:.2f}",
-                f"{rfs['rfs/held_out']:.3f}",
-                f"{rfs['rfs/full']:.3f}",
-                f"{rfs['intent/accuracy']:.3f}",
-                *[
-                    f"{abstain[t]['rfs/held_out']:.3f} / {abstain[t]['rfs/full']:.3f} "
-                    f"({100 * abstain[t]['intent/abstained']:.0f}%)"
-                    if t in abstain
-                    else "--"
-                    for t in args.min_confidence
-                ],
-                *[
-                    f"{100 * adaptive[a].non_logged:.1f} / {100 * adaptive[a].logged:.1f}" if a in adaptive else "--"
-                    for a in args.cfg_slope
-                ],
-                *(
-                    [f"{100 * routed.non_logged:.1f} / {100 * routed.logged:.1f}" if routed else "--"]
-                    if args.route_from_intent
-                    else []
-                ),
-            ]
-        )
+        results[str(ckpt)], row, dep = measure(ckpt, args, weights)
+        rows.append(row)
         if dep is not None:
             confusion[ckpt.parent.parent.name] = dep
-    print(
-        markdown_table(
-            [
-                "checkpoint",
-                *[f"non-logged w={w:g} %" for w in weights],
-                f"logged w={args.cfg_weight:g} %",
-                "D1 (m)",
-                "held RFS",
-                "full RFS",
-                "intent acc.",
-                *[f"held / full RFS, abstain below p={t:g} (abstained)" for t in args.min_confidence],
-                *[f"non-logged / logged %, adaptive a={a:g}" for a in args.cfg_slope],
-                *(["non-logged / logged %, route from intent"] if args.route_from_intent else []),
-            ],
-            rows,
-        )
-    )
+    print(markdown_table(header(args, weights), rows))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     if args.figure and confusion:

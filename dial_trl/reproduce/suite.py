@@ -69,6 +69,7 @@ def suite_tasks(
     uncond_ckpt: Path,
     last: Mapping[str, Sequence[Path]],
     sft_variants: Mapping[str, Sequence[Path]],
+    *,
     n: int,
     settings: Mapping[str, Any],
 ) -> SuiteTasks:
@@ -148,7 +149,7 @@ def evaluate_checkpoints(
     }
     last = {name: [d / CHECKPOINT_DIR / LAST for d in dirs] for name, dirs in variants.items()}
     none_ckpt = last["none"][0] if "none" in last else None  # the plain control's NULL proposals (its seed 0)
-    tasks = suite_tasks(sft_ckpt, uncond_ckpt, last, sft_variants or {}, n, settings)
+    tasks = suite_tasks(sft_ckpt, uncond_ckpt, last, sft_variants or {}, n=n, settings=settings)
     diversity_tasks, sft_diversity_tasks = tasks.diversity, tasks.sft_diversity
     adherence_tasks, adaptive_tasks, sft_ada_tasks = tasks.adherence, tasks.adaptive, tasks.sft_adaptive
     everything = tasks.everything()
