@@ -148,17 +148,10 @@ def run_episode(
     controller = controller or TrackingController(dt=1.0 / SIM_HZ)
     controller.reset()
     record = video_path is not None
-    sim = Simulation(scenario, spec.seed, render=record)
+    sim, handover = _handed_over(policy, spec, render=record)
     road_map = RoadMap(sim.road)
-    handover = int(round(HANDOVER_S * SIM_HZ))
     every = int(round(PLAN_EVERY_S * SIM_HZ))
     last = sim.num_steps - 1
-    if handover >= last:
-        raise EpisodeError(f"{spec.scenario} seed {spec.seed}: episode shorter than the {HANDOVER_S} s hand-over")
-    while sim.step < handover:
-        sim.advance()
-    if not policy.drives_itself:
-        sim.take_over()
     route = ReferenceRoute(reference, handover)
     plans: list[PlanRecord] = []
     frames: list[np.ndarray] = []
@@ -178,17 +171,11 @@ def run_episode(
                     j = route.index + np.arange(1, keys.FUTURE_STEPS + 1) * (SIM_HZ // 4)
                     fut = reference[np.minimum(j, len(reference) - 1), :2]
                     policy.set_reference_future(to_ego(fut, xy, heading))
-                plan = policy.plan(obs)
-                if not policy.drives_itself:
-                    traj = np.asarray(plan.trajectory, dtype=float)
-                    if traj.shape != (keys.FUTURE_STEPS, keys.WAYPOINT_DIM) or not np.isfinite(traj).all():
-                        raise ValueError(f"the policy returned a plan of shape {traj.shape} (finite [20, 2] needed)")
-                    c, s = np.cos(heading), np.sin(heading)
-                    plan_world = xy + traj @ np.array([[c, s], [-s, c]])
+                record_, world = _plan(policy, obs, sim.step, route.index, xy, heading)
+                if world is not None:
+                    plan_world = world
                     controller.set_plan(plan_world, xy)
-                    plans.append(PlanRecord(sim.step, traj.astype(np.float32), plan.intent, route.index))
-                else:
-                    plans.append(PlanRecord(sim.step, np.zeros((keys.FUTURE_STEPS, 2), np.float32), None, route.index))
+                plans.append(record_)
                 t_plan = sim.step
             if record:
                 from dial_trl.reproduce.closed_loop.video import render_frame
@@ -212,17 +199,80 @@ def run_episode(
     progress = route.progress(log.ego[end, :2]) - progress0
     ref_progress = float(route.s[min(last, len(reference) - 1)] - route.s[handover])
     if policy.drives_itself:  # its executed future is its plan
-        for p in plans:
-            if p.step + FUTURE_SPAN <= end:
-                o, h = log.ego[p.step, :2], float(log.ego[p.step, 2])
-                p.trajectory = to_ego(log.ego[p.step + 5 : p.step + FUTURE_SPAN + 1 : 5, :2], o, h).astype(np.float32)
+        _executed_as_plans(log, plans, end)
     rfs = (
         _plan_rfs(log, road_map, plans, reference, speed_limit=scenario.speed_range[1], every=rate_plans_every)
         if rate_plans_every
         else []
     )
+    out = _episode_metrics(spec, log, road_map, handover, end, collided_at, progress, ref_progress)
+    out.update(
+        {
+            "plan_rfs": float(np.mean(rfs)) if rfs else math.nan,
+            "plans_rated": len(rfs),
+            "plans": len(plans),
+            "duration_s": (end - handover) / SIM_HZ,
+            "intents": [p.intent for p in plans if p.intent is not None],
+        }
+    )
+    if record:
+        from dial_trl.reproduce.closed_loop.video import write_video
+
+        out["video"] = str(write_video(frames, video_path))
+    return out
+
+
+def _handed_over(policy: ClosedLoopPolicy, spec: EpisodeSpec, *, render: bool) -> tuple[Simulation, int]:
+    """The episode simulated with its demonstrator up to the hand-over, then handed to ``policy`` (unless it
+    drives itself): (the simulation, the hand-over step)."""
+    sim = Simulation(SCENARIOS[spec.scenario], spec.seed, render=render)
+    handover = int(round(HANDOVER_S * SIM_HZ))
+    if handover >= sim.num_steps - 1:
+        raise EpisodeError(f"{spec.scenario} seed {spec.seed}: episode shorter than the {HANDOVER_S} s hand-over")
+    while sim.step < handover:
+        sim.advance()
+    if not policy.drives_itself:
+        sim.take_over()
+    return sim, handover
+
+
+def _plan(
+    policy: ClosedLoopPolicy, obs: dict, step: int, route_index: int, xy: np.ndarray, heading: float
+) -> tuple[PlanRecord, np.ndarray | None]:
+    """The policy's plan at ``step``: its record and, for a policy that plans, its waypoints in the world (None for
+    one that drives itself). A plan that is not 20 finite (x, y) waypoints is refused."""
+    plan = policy.plan(obs)
+    if policy.drives_itself:
+        return PlanRecord(step, np.zeros((keys.FUTURE_STEPS, 2), np.float32), None, route_index), None
+    traj = np.asarray(plan.trajectory, dtype=float)
+    if traj.shape != (keys.FUTURE_STEPS, keys.WAYPOINT_DIM) or not np.isfinite(traj).all():
+        raise ValueError(f"the policy returned a plan of shape {traj.shape} (finite [20, 2] needed)")
+    c, s = np.cos(heading), np.sin(heading)
+    world = xy + traj @ np.array([[c, s], [-s, c]])
+    return PlanRecord(step, traj.astype(np.float32), plan.intent, route_index), world
+
+
+def _executed_as_plans(log: EpisodeLog, plans: list[PlanRecord], end: int) -> None:
+    """A self-driving policy's plans are what it then drove: the executed 5 s after each plan (where recorded)."""
+    for p in plans:
+        if p.step + FUTURE_SPAN <= end:
+            o, h = log.ego[p.step, :2], float(log.ego[p.step, 2])
+            p.trajectory = to_ego(log.ego[p.step + 5 : p.step + FUTURE_SPAN + 1 : 5, :2], o, h).astype(np.float32)
+
+
+def _episode_metrics(
+    spec: EpisodeSpec,
+    log: EpisodeLog,
+    road_map: RoadMap,
+    handover: int,
+    end: int,
+    collided_at: int | None,
+    progress: float,
+    ref_progress: float,
+) -> dict[str, Any]:
+    """The episode's driving metrics after the hand-over (:mod:`~dial_trl.reproduce.closed_loop.metrics`)."""
     jerk, lat = kinematics(log, handover, end)
-    out = {
+    return {
         "scenario": spec.scenario,
         "seed": spec.seed,
         "collision": float(collided_at is not None),
@@ -235,17 +285,7 @@ def run_episode(
         "min_ttc_s": 0.0 if collided_at is not None else min_time_to_collision(log, handover, end),
         "mean_abs_jerk": jerk,
         "mean_abs_lat_acc": lat,
-        "plan_rfs": float(np.mean(rfs)) if rfs else math.nan,
-        "plans_rated": len(rfs),
-        "plans": len(plans),
-        "duration_s": (end - handover) / SIM_HZ,
-        "intents": [p.intent for p in plans if p.intent is not None],
     }
-    if record:
-        from dial_trl.reproduce.closed_loop.video import write_video
-
-        out["video"] = str(write_video(frames, video_path))
-    return out
 
 
 # --- many episodes, in worker processes ---------------------------------------------------------------------
