@@ -171,7 +171,7 @@ def run_episode(
                     j = route.index + np.arange(1, keys.FUTURE_STEPS + 1) * (SIM_HZ // 4)
                     fut = reference[np.minimum(j, len(reference) - 1), :2]
                     policy.set_reference_future(to_ego(fut, xy, heading))
-                record_, world = _plan(policy, obs, sim.step, route.index, xy, heading)
+                record_, world = _plan(policy, obs, step=sim.step, route_index=route.index, xy=xy, heading=heading)
                 if world is not None:
                     plan_world = world
                     controller.set_plan(plan_world, xy)
@@ -205,7 +205,16 @@ def run_episode(
         if rate_plans_every
         else []
     )
-    out = _episode_metrics(spec, log, road_map, handover, end, collided_at, progress, ref_progress)
+    out = _episode_metrics(
+        spec,
+        log,
+        road_map,
+        handover=handover,
+        end=end,
+        collided_at=collided_at,
+        progress=progress,
+        ref_progress=ref_progress,
+    )
     out.update(
         {
             "plan_rfs": float(np.mean(rfs)) if rfs else math.nan,
@@ -237,7 +246,7 @@ def _handed_over(policy: ClosedLoopPolicy, spec: EpisodeSpec, *, render: bool) -
 
 
 def _plan(
-    policy: ClosedLoopPolicy, obs: dict, step: int, route_index: int, xy: np.ndarray, heading: float
+    policy: ClosedLoopPolicy, obs: dict, *, step: int, route_index: int, xy: np.ndarray, heading: float
 ) -> tuple[PlanRecord, np.ndarray | None]:
     """The policy's plan at ``step``: its record and, for a policy that plans, its waypoints in the world (None for
     one that drives itself). A plan that is not 20 finite (x, y) waypoints is refused."""
@@ -264,6 +273,7 @@ def _episode_metrics(
     spec: EpisodeSpec,
     log: EpisodeLog,
     road_map: RoadMap,
+    *,
     handover: int,
     end: int,
     collided_at: int | None,
