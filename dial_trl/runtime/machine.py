@@ -57,18 +57,19 @@ def record_machine(run_dir: Path, resume: bool) -> None:
 
 
 def code_version(root: str | Path = ".") -> str:
-    """The git commit of the code (``+dirty`` with uncommitted changes outside reports/); ``unknown`` outside git."""
+    """The git commit of the code (``+dirty`` with uncommitted changes outside the outputs: reports/ and the figures
+    in docs/, which the main job renders); ``unknown`` outside git."""
     try:
         head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         )
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!reports"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!reports", ":!docs/*.png"],
             cwd=root,
             capture_output=True,
             text=True,
             check=True,
-        ).stdout.strip()  # reports are outputs
+        ).stdout.strip()  # reports and rendered figures are outputs
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head.stdout.strip() + ("+dirty" if dirty else "")

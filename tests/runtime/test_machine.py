@@ -10,11 +10,13 @@ def _git(repo, *args):
     subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True)
 
 
-def test_code_version_names_the_commit_and_a_dirty_tree_but_not_reports(tmp_path):
+def test_code_version_names_the_commit_and_a_dirty_tree_but_not_reports_or_figures(tmp_path):
     repo = tmp_path / "repo"
     (repo / "reports").mkdir(parents=True)
+    (repo / "docs").mkdir()
     (repo / "code.py").write_text("x = 1\n")
     (repo / "reports" / "r.md").write_text("a\n")
+    (repo / "docs" / "pool_frames.png").write_bytes(b"a")
     _git(repo, "init", "-q")
     _git(repo, "-c", "user.email=a@b", "-c", "user.name=a", "add", ".")
     _git(repo, "-c", "user.email=a@b", "-c", "user.name=a", "commit", "-qm", "first")
@@ -23,6 +25,7 @@ def test_code_version_names_the_commit_and_a_dirty_tree_but_not_reports(tmp_path
     ).stdout.strip()
     assert code_version(repo) == head
     (repo / "reports" / "r.md").write_text("b\n")  # a report is an output: still clean
+    (repo / "docs" / "pool_frames.png").write_bytes(b"b")  # so is a figure the main job renders into docs/
     (repo / "new.py").write_text("untracked\n")
     assert code_version(repo) == head
     (repo / "code.py").write_text("x = 2\n")
