@@ -32,6 +32,23 @@ def load_recipe():
     return lambda name: importlib.import_module(f"recipes.{name}")
 
 
+@pytest.fixture(scope="session")
+def smoke_sft_pair(tmp_path_factory, smoke_benchmark, load_recipe):
+    """(intent, ordinary) last checkpoints of two 4-step smoke SFT runs on the smoke benchmark, trained once per
+    session (tests copy them before changing anything)."""
+    import signal
+
+    root = tmp_path_factory.mktemp("sft_pair")
+    sft = load_recipe("sft")
+    old = signal.getsignal(signal.SIGINT)  # a training run installs its Ctrl-C handler
+    common = ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.wandb", "false"]
+    common += ["--optim.steps", "4", "--eval.every", "100"]
+    intent = sft.main([*common, "--run.dir", str(root / "intent")])
+    ordinary = sft.main([*common, "--loss.unconditional", "true", "--run.dir", str(root / "ordinary")])
+    signal.signal(signal.SIGINT, old)
+    return intent, ordinary
+
+
 # --- W&B offline files, read back (what a run really sent, without a network) ----------------------------------
 
 

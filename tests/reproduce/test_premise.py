@@ -1,12 +1,10 @@
 """DIAL's premise from SFT checkpoints (dial_trl/reproduce/premise.py): inputs that do not make a premise."""
 
-import signal
-
 import pytest
 
 
 @pytest.mark.slow  # two smoke SFT runs
-def test_checkpoints_in_the_wrong_roles_or_of_other_data_are_refused(tmp_path, smoke_benchmark, load_recipe):
+def test_checkpoints_in_the_wrong_roles_or_of_other_data_are_refused(tmp_path, smoke_sft_pair):
     """tools/premise.py printed full tables for an intent and an ordinary model swapped, and for an ordinary model
     of another benchmark; each is now refused naming the checkpoint."""
     import shutil
@@ -15,13 +13,7 @@ def test_checkpoints_in_the_wrong_roles_or_of_other_data_are_refused(tmp_path, s
     from dial_trl.reproduce.premise import measure_premise
     from dial_trl.runtime.checkpoint import load_checkpoint, save_checkpoint
 
-    sft = load_recipe("sft")
-    old = signal.getsignal(signal.SIGINT)
-    common = ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.wandb", "false"]
-    common += ["--optim.steps", "4", "--eval.every", "100"]
-    intent = sft.main([*common, "--run.dir", str(tmp_path / "intent")])
-    ordinary = sft.main([*common, "--loss.unconditional", "true", "--run.dir", str(tmp_path / "ordinary")])
-    signal.signal(signal.SIGINT, old)
+    intent, ordinary = smoke_sft_pair
     cache = EvalCache(tmp_path / "cache")
     with pytest.raises(ValueError, match="roles are swapped"):
         measure_premise([ordinary], [intent], cache, n=16, num_steps=2)

@@ -1,13 +1,11 @@
 """The report's evaluation suite (dial_trl/reproduce/suite.py) on two tiny SFT models: what it writes, the logged
 trajectory's RFS on the held-out split, and a second call that reads every evaluation back from the cache."""
 
-import signal
-
 import pytest
 
 
 @pytest.mark.slow  # two smoke SFT runs and their evaluations
-def test_the_suite_evaluates_once_and_reads_back_from_the_cache(tmp_path, smoke_benchmark, load_recipe):
+def test_the_suite_evaluates_once_and_reads_back_from_the_cache(tmp_path, smoke_benchmark, smoke_sft_pair):
     from dial_trl import keys
     from dial_trl.data import load_benchmark
     from dial_trl.reproduce.cache import EvalCache
@@ -15,13 +13,7 @@ def test_the_suite_evaluates_once_and_reads_back_from_the_cache(tmp_path, smoke_
     from dial_trl.rewards.rfs import rater_feedback_score
     from dial_trl.splits import pool_held_out
 
-    sft = load_recipe("sft")
-    old = signal.getsignal(signal.SIGINT)
-    common = ["--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--run.wandb", "false"]
-    common += ["--optim.steps", "4", "--eval.every", "100"]
-    intent = sft.main([*common, "--run.dir", str(tmp_path / "intent")])
-    ordinary = sft.main([*common, "--loss.unconditional", "true", "--run.dir", str(tmp_path / "ordinary")])
-    signal.signal(signal.SIGINT, old)
+    intent, ordinary = smoke_sft_pair
 
     def suite(cache: EvalCache, out):
         out.mkdir()
