@@ -15,6 +15,8 @@ from dial_trl.objectives.flow_matching import DEFAULT_P_DROP, DEFAULT_P_SCENE_DR
 from dial_trl.policy.encoders import ENCODER_MODES, LORA_TARGETS, ImageEncoderSpec
 from dial_trl.policy.guidance import ADAPTIVE_SLOPE, DEPLOYMENT_WEIGHT
 from dial_trl.policy.model import CONDITIONINGS, KERNELS, KERNELS_HELP, RECIPE_CONDITIONING
+from dial_trl.policy.vla import ARCHITECTURE_DEFAULTS as VLA_ARCHITECTURE
+from dial_trl.policy.vla import POLICY_KINDS, VLA_LORA_TARGETS, VLA_MODES, VLA_POLICY
 from dial_trl.precision import PRECISION_HELP, PRECISIONS
 from dial_trl.runtime.config import RUN_OPTION_FIELDS, RunConfig, group, option
 
@@ -99,8 +101,66 @@ class EncoderConfig:
 
 
 @dataclasses.dataclass
+class VLAConfig:
+    """LeRobot's SmolVLA as the policy under --model.policy smolvla (dial_trl/policy/vla.py, docs/vla.md): DIAL
+    fine-tunes a VLA with a flow-matching action expert (DIAL §4.1). The architecture fields are SmolVLA's own
+    defaults; a --model.vla.weights directory must have been saved with the same."""
+
+    vlm: str = option(
+        "",
+        "local SmolVLM save_pretrained directory: its config.json (the architecture) and tokenizer/processor files; "
+        "nothing is downloaded",
+    )
+    weights: str = option(
+        "",
+        "local SmolVLA policy directory (config.json + model.safetensors, e.g. a copy of lerobot/smolvla_base); "
+        "empty: random initialisation",
+    )
+    build_tiny: bool = option(
+        False,
+        "write a tiny random SmolVLM config and tokenizer at --model.vla.vlm when it is missing (CPU smoke runs "
+        "and tests; dial_trl.policy.vla.write_tiny_smolvlm)",
+    )
+    mode: str = option(
+        "expert",
+        "'expert' (the VLM frozen, the action expert and projections trained: SmolVLA's default), 'lora' (plus "
+        "low-rank adapters on the VLM's language layers) or 'full'",
+        choices=VLA_MODES,
+    )
+    lora_rank: int = option(8, "LoRA rank under --model.vla.mode lora", ge=1)
+    lora_targets: str = option(VLA_LORA_TARGETS, "comma-separated names of the VLM linear layers LoRA adapts")
+    grad_checkpointing: bool = option(False, "recompute each VLM pass and each action-expert call in backward")
+    num_vlm_layers: int = option(
+        VLA_ARCHITECTURE["num_vlm_layers"], "VLM layers kept (the first N; SmolVLA's default)", ge=1
+    )
+    num_expert_layers: int = option(
+        VLA_ARCHITECTURE["num_expert_layers"], "action-expert layers (<= 0: as many as the VLM's; SmolVLA's default)"
+    )
+    self_attn_every_n_layers: int = option(
+        VLA_ARCHITECTURE["self_attn_every_n_layers"],
+        "every n-th expert layer self-attends over prefix and suffix, the others cross-attend (SmolVLA's default)",
+    )
+    expert_width_multiplier: float = option(
+        VLA_ARCHITECTURE["expert_width_multiplier"], "action-expert width over the VLM's (SmolVLA's default)", gt=0.0
+    )
+    attention_mode: str = option(VLA_ARCHITECTURE["attention_mode"], "SmolVLA's attention mode (its default)")
+    max_action_dim: int = option(
+        VLA_ARCHITECTURE["max_action_dim"],
+        "action channels of the expert's projections; the 2 waypoint channels are zero-padded (SmolVLA's default)",
+        ge=keys.WAYPOINT_DIM,
+    )
+
+
+@dataclasses.dataclass
 class ModelConfig:
     """Sized for 2 CPU cores; DIAL's backbone is a multi-billion-parameter VLA (DIAL §4.1)."""
+
+    policy: str = option(
+        "flow",
+        "'flow' (the scene encoder and flow head of dial_trl/policy/model.py) or 'smolvla' (LeRobot's SmolVLA with "
+        "an intent embedding in its action expert, --model.vla.*; DIAL §4.1's kind of model)",
+        choices=POLICY_KINDS,
+    )
 
     dim: int = option(128, "token width", ge=1)
     encoder_depth: int = option(2, "prefix transformer layers", ge=1)
@@ -114,11 +174,17 @@ class ModelConfig:
         choices=CONDITIONINGS,
     )
     encoder: EncoderConfig = group(EncoderConfig, "the image encoder of every camera")
+    vla: VLAConfig = group(VLAConfig, "the SmolVLA policy of --model.policy smolvla")
 
     def check(self) -> list[str]:
-        return (
+        errors = (
             [f"--model.dim {self.dim} must be divisible by --model.heads {self.heads}"] if self.dim % self.heads else []
         )
+        if self.policy == VLA_POLICY and not self.vla.vlm:
+            errors.append(
+                "--model.policy smolvla needs --model.vla.vlm DIR (a local SmolVLM save_pretrained directory)"
+            )
+        return errors
 
 
 @dataclasses.dataclass

@@ -45,6 +45,17 @@ CASES = [
     ("tools/compare_runs.py --variants a={tmp}/x b={tmp}/y --runs-root {tmp}/missing", "no such run"),
     ("tools/compare_runs.py --variants {tmp}/x", "give LABEL=VALUE"),
     ("recipes/sft.py --preset smoke --data.dataset null --run.dir {tmp}/run", "data.dataset"),
+    # the SmolVLA policy's local directories: a missing one, or a hub id, is refused (nothing is downloaded)
+    (
+        "recipes/sft.py --preset smoke-vla --data.dataset {bench} --model.vla.vlm {tmp}/novlm "
+        "--model.vla.build_tiny false --run.dir {tmp}/run",
+        "novlm' is no local directory",
+    ),
+    (
+        "recipes/sft.py --preset smoke-vla --data.dataset {bench} --model.vla.build_tiny false --run.dir {tmp}/run "
+        "--model.vla.vlm HuggingFaceTB/SmolVLM2-500M-Video-Instruct",
+        "is no local directory",
+    ),
     # a W&B mode W&B does not know: refused before anything is written (W&B itself failed after the records)
     ("WANDB_MODE=weird recipes/sft.py --preset smoke --data.dataset {bench} --run.dir {tmp}/run", "WANDB_MODE='weird'"),
 ]

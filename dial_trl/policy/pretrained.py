@@ -143,7 +143,7 @@ def save_pretrained(policy: torch.nn.Module, directory: str | Path, config: Flow
     return directory
 
 
-def from_pretrained(directory: str | Path) -> tuple[Any, FlowPolicyConfig]:
+def from_pretrained(directory: str | Path) -> tuple[Any, Any]:
     """Rebuild a policy written by :func:`save_pretrained` → (policy in eval mode, config). A directory without
     both files, a config of another policy, or weights of another architecture is a one-line :class:`ValueError`."""
     from safetensors import SafetensorError
@@ -154,7 +154,13 @@ def from_pretrained(directory: str | Path) -> tuple[Any, FlowPolicyConfig]:
     if missing:
         raise ValueError(f"{directory} is no pretrained policy directory: {missing} missing")
     try:
-        config = FlowPolicyConfig.from_dict(json.loads((directory / CONFIG_FILE).read_text()))
+        data = json.loads((directory / CONFIG_FILE).read_text())
+        from dial_trl.policy.vla import VLA_CONFIG_TYPE, SmolVLAPolicyConfig
+
+        if isinstance(data, dict) and data.get("type") == VLA_CONFIG_TYPE:  # a SmolVLA-based policy
+            config = SmolVLAPolicyConfig.from_dict(data)
+        else:
+            config = FlowPolicyConfig.from_dict(data)
     except (json.JSONDecodeError, TypeError, KeyError) as err:
         raise ValueError(f"{directory / CONFIG_FILE}: not a policy config ({err})") from None
     policy = config.build()

@@ -8,10 +8,16 @@ from typing import Any
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.pretrained import FlowPolicyConfig, save_pretrained
+from dial_trl.policy.vla import VLA_POLICY, SmolVLAPolicyConfig, make_vla_policy
 from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
 
 
-def make_policy(model_config: dict[str, Any], normalizer: Normalizer) -> FlowPolicy:
+def make_policy(model_config: dict[str, Any], normalizer: Normalizer, *, load_weights: bool = True) -> FlowPolicy:
+    """The policy of a recipe's model config: a :class:`FlowPolicy`, or with ``policy: smolvla`` a
+    :class:`~dial_trl.policy.vla.SmolVLAFlowPolicy` (``load_weights=False``: without reading its SmolVLA weights
+    directory, for a checkpoint whose state dict holds them)."""
+    if model_config.get("policy", "flow") == VLA_POLICY:
+        return make_vla_policy(model_config, normalizer, load_weights=load_weights)
     return FlowPolicyConfig.from_model_config(model_config).build(normalizer)
 
 
@@ -36,7 +42,7 @@ def policy_from_checkpoint(path: str | Path, kind: str | None = None) -> tuple[F
     with warnings.catch_warnings():
         if config is not payload["model_config"]:  # the weights come from the state dict next, not at random
             warnings.simplefilter("ignore", RandomBackboneWarning)
-        policy = make_policy(config, Normalizer.identity())
+        policy = make_policy(config, Normalizer.identity(), load_weights=False)
     load_policy_state(policy, payload["model"], path)
     return policy, payload
 
@@ -77,7 +83,9 @@ def export_pretrained(checkpoint: str | Path) -> Path:
     ``model.safetensors``, :mod:`dial_trl.policy.pretrained`), readable with
     ``dial_trl.policy.pretrained.from_pretrained``; returns the directory."""
     policy, payload = policy_from_checkpoint(checkpoint)
-    config = FlowPolicyConfig.from_model_config(
-        payload["model_config"], unconditional=bool(payload.get("unconditional"))
-    )
+    unconditional = bool(payload.get("unconditional"))
+    if payload["model_config"].get("policy", "flow") == VLA_POLICY:
+        config: Any = SmolVLAPolicyConfig.from_model_config(payload["model_config"], unconditional=unconditional)
+    else:
+        config = FlowPolicyConfig.from_model_config(payload["model_config"], unconditional=unconditional)
     return save_pretrained(policy, Path(checkpoint).parent / PRETRAINED_DIR, config)

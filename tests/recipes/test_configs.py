@@ -35,8 +35,10 @@ def test_every_recipe_has_its_presets_as_files():
         "wod-resnet",
         "wod-siglip-frozen",
         "wod-dinov2-lora",
+        "smoke-vla",
+        "wod-smolvla",
     }
-    assert set(preset_files(grpo_multi_intent.PRESETS_DIR)) == {"default", "smoke"}
+    assert set(preset_files(grpo_multi_intent.PRESETS_DIR)) == {"default", "smoke", "smoke-vla", "wod-smolvla"}
     assert set(preset_files(report.PRESETS_DIR)) == {
         *("default", "quick", "full", "full-paired", "smoke", "longtail"),
         *("window-whole", "window-w2", "window-w1"),
