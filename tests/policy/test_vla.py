@@ -85,10 +85,15 @@ def test_shapes_and_the_prefix_length_counted_from_the_tiny_config(tiny_vlm):
     assert policy.model.state_proj.in_features == STATE_INPUT == 16 * 6 + 1
 
 
-def test_velocity_is_smolvlas_own_decode_step_plus_the_intent(tiny_vlm):
+def test_velocity_is_smolvlas_own_decode_step_plus_the_intent(tiny_vlm, monkeypatch):
     """With the intent embedding at zero, the velocity is LeRobot's SmolVLA denoise step (its own prefix embedding,
     KV cache and expert) on the zero-padded action; the intent then only adds to the suffix."""
     from lerobot.policies.common.vla_utils import make_att_2d_masks
+    from transformers.cache_utils import DynamicLayer
+
+    # LeRobot 0.6's denoise step trims its cache after computing the velocity with a call today's transformers
+    # refuses; the velocity is computed before it, and this test's cache is used once
+    monkeypatch.setattr(DynamicLayer, "crop", lambda self, tokens: None)
 
     policy = make(tiny_vlm).eval()
     td = frames((3,), seed=1)
