@@ -41,7 +41,18 @@ class LauncherConfig:
     gpus_per_job: int = option(
         0, "GPUs per training job (pass the recipes' device flags in --sft_args/--grpo_args)", ge=0
     )
-    cpus_per_job: int = option(8, "CPUs per training job; each training gets as many torch threads", ge=1)
+    cpus_per_job: int = option(
+        8,
+        "CPUs per training job (per rank with --launcher.ranks_per_job); each process gets as many torch threads",
+        ge=1,
+    )
+    ranks_per_job: int = option(
+        1,
+        "processes per node of each training, as torchrun's --nproc_per_node: submitit starts one task per rank and "
+        "the recipe joins their process group (one GPU per rank with --launcher.gpus_per_job)",
+        ge=1,
+    )
+    nodes_per_job: int = option(1, "nodes per training job (ranks_per_job processes on each)", ge=1)
     mem_gb: float = option(32.0, "memory per training job, GiB", gt=0.0)
     timeout_min: int = option(
         240, "time limit per job, minutes; a job that reaches it is checkpointed and requeued (resumed)", ge=1

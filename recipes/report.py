@@ -138,6 +138,8 @@ def make_launcher(cfg: ReportConfig, root: Path) -> Launcher:
         array_parallelism=lc.array_parallelism,
         retries=lc.retries,
         setup=lc.setup,
+        ranks_per_job=lc.ranks_per_job,
+        nodes_per_job=lc.nodes_per_job,
     )
 
 

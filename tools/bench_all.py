@@ -19,7 +19,9 @@ The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documen
 - ``eval``: the report's evaluations of the two SFT checkpoints in one process against worker processes side by
   side (needs ``--sft-checkpoint`` and ``--uncond-checkpoint``; skipped, and said so, without them);
 - ``encoders``: one training step per camera backbone and training mode at WOD-E2E image sizes, seconds and peak
-  memory, against the small CNN.
+  memory, against the small CNN;
+- ``vla``: one SFT step and one GRPO replay of the tiny SmolVLA and of SmolVLA at its released size (random
+  weights), seconds and peak memory, against the default flow policy (needs the ``[vla]`` extra).
 
 Every figure that compares is a ratio against a baseline measured in the same process or run. Run it on an idle
 machine: a neighbour process changes every number (``tools/bench_threads.py`` shows by how much). Each record is
@@ -57,6 +59,7 @@ BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {
         [],
         ["--image", "64", "--images", "2", "--steps", "1", "--only", "tiny_cnn", "resnet18-frozen-cached"],
     ),
+    "vla": ([], ["--quick"]),
 }
 #: benchmarks that measure trained checkpoints: name -> the options that pass them
 NEEDS_CHECKPOINTS = {"distributed": ("sft_checkpoint",), "eval": ("sft_checkpoint", "uncond_checkpoint")}

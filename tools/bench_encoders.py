@@ -27,12 +27,10 @@ set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial
 import argparse
 import importlib.util
 import json
-import resource
 import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -76,38 +74,12 @@ CONFIGS: dict[str, tuple[dict, str]] = {
 }
 
 
-def current_rss_mib() -> float:
-    """This process's resident set now (Linux /proc)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return float(line.split()[1]) / 1024
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-class PeakRSS:
-    """The largest resident set seen while the ``with`` block runs (sampled every 2 ms)."""
-
-    def __enter__(self) -> PeakRSS:
-        self.peak, self._stop = current_rss_mib(), threading.Event()
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._thread.start()
-        return self
-
-    def _poll(self) -> None:
-        while not self._stop.wait(0.002):
-            self.peak = max(self.peak, current_rss_mib())
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, current_rss_mib())
-
-
 def measure(name: str, image: int, images: int, steps: int, dim: int, device: str) -> dict:
     """One configuration, in this process (the child)."""
     import torch
 
     from dial_trl.policy.encoders import ImageEncoderSpec, make_image_encoder
+    from dial_trl.reproduce.benchmarking import PeakRSS, current_rss_mib
 
     fields, _ = CONFIGS[name]
     with tempfile.TemporaryDirectory() as tmp:

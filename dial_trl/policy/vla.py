@@ -107,10 +107,34 @@ def _local_dir(path: str | Path, what: str, needs: Sequence[str]) -> Path:
     return directory.resolve()
 
 
-def write_tiny_smolvlm(directory: str | Path) -> Path:
-    """Write a tiny SmolVLM configuration, tokenizer and processor (no weights: the model is built at random from
-    the config) to ``directory``: a 32 × 32 vision tower of one layer, a two-layer language model of width 64, a
-    word-level vocabulary of the route prompts. Offline and deterministic; for tests and CPU smoke runs only."""
+#: The tiny SmolVLM of :func:`write_tiny_smolvlm`: a 32 × 32 vision tower of one layer (8 × 8 patches), a two-layer
+#: language model of width 64, pixel shuffle 2 (four tokens per image).
+TINY_VISION: Mapping[str, Any] = {
+    "hidden_size": 32,
+    "intermediate_size": 64,
+    "num_hidden_layers": 1,
+    "num_attention_heads": 2,
+    "image_size": 32,
+    "patch_size": 8,
+}
+TINY_TEXT: Mapping[str, Any] = {
+    "hidden_size": 64,
+    "intermediate_size": 128,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 4,
+    "num_key_value_heads": 2,
+    "head_dim": 16,
+    "max_position_embeddings": 256,
+}
+
+
+def write_smolvlm_config(
+    directory: str | Path, *, vision: Mapping[str, Any], text: Mapping[str, Any], scale_factor: int
+) -> Path:
+    """Write a SmolVLM configuration of the given vision and language architecture (transformers' ``SmolVLMConfig``
+    fields), with a word-level tokenizer of the route prompts and a processor, to ``directory`` — no weights: the
+    adapter builds the model at random from the config. Offline and deterministic; for tests, CPU smoke runs and
+    cost benchmarks at a real model's size (``tools/bench_vla.py``), never for a trained policy."""
     _require_transformers()
     from tokenizers import Tokenizer, models, pre_tokenizers
     from transformers import (
@@ -137,41 +161,29 @@ def write_tiny_smolvlm(directory: str | Path) -> Path:
             "end_of_utterance_token": "<end_of_utterance>",
         },
     )
+    text = {"model_type": "llama", "vocab_size": len(vocab), "pad_token_id": 0, **text}
     config = SmolVLMConfig(
-        vision_config={
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 1,
-            "num_attention_heads": 2,
-            "image_size": 32,
-            "patch_size": 8,
-        },
-        text_config={
-            "model_type": "llama",
-            "hidden_size": 64,
-            "intermediate_size": 128,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "num_key_value_heads": 2,
-            "head_dim": 16,
-            "vocab_size": len(vocab),
-            "max_position_embeddings": 256,
-            "pad_token_id": 0,
-        },
-        scale_factor=2,
-        image_token_id=vocab["<image>"],
+        vision_config=dict(vision), text_config=text, scale_factor=scale_factor, image_token_id=vocab["<image>"]
     )
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     config.save_pretrained(directory)
+    side = int(vision["image_size"])
     image_processor = SmolVLMImageProcessor(
-        size={"longest_edge": 32}, max_image_size={"longest_edge": 32}, do_image_splitting=False
+        size={"longest_edge": side}, max_image_size={"longest_edge": side}, do_image_splitting=False
     )
+    tokens = (side // int(vision["patch_size"])) ** 2 // scale_factor**2
     processor = SmolVLMProcessor(
-        image_processor=image_processor, tokenizer=fast, video_processor=SmolVLMVideoProcessor(), image_seq_len=4
+        image_processor=image_processor, tokenizer=fast, video_processor=SmolVLMVideoProcessor(), image_seq_len=tokens
     )
     processor.save_pretrained(directory)
     return directory
+
+
+def write_tiny_smolvlm(directory: str | Path) -> Path:
+    """:func:`write_smolvlm_config` of the tiny SmolVLM (:data:`TINY_VISION`, :data:`TINY_TEXT`; ~0.2 M parameters
+    with its action expert): tests and CPU smoke runs only."""
+    return write_smolvlm_config(directory, vision=TINY_VISION, text=TINY_TEXT, scale_factor=2)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,17 +16,51 @@ after a warm-up, interleaving the variants compared so that noise from shared co
 ``torch.utils.benchmark.Timer`` is built for microbenchmarks repeated many times and runs them at its own
 ``num_threads`` (1 by default), not at the thread count the recipes use; ``tools/bench_device.py`` synchronises
 the device before and after each timed stretch of calls itself.
+
+Memory on CPU: :class:`PeakRSS` samples the process's resident set while a block runs (Linux ``/proc``), so a
+benchmark reports the peak of one step less the resident set before it.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import resource
+import threading
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
+
+
+def current_rss_mib() -> float:
+    """This process's resident set now, MiB (Linux ``/proc``; elsewhere its peak so far)."""
+    status = Path("/proc/self/status")
+    if status.is_file():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return float(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+class PeakRSS:
+    """The largest resident set (MiB, ``.peak``) seen while the ``with`` block runs, sampled every 2 ms."""
+
+    def __enter__(self) -> PeakRSS:
+        self.peak, self._stop = current_rss_mib(), threading.Event()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+        return self
+
+    def _poll(self) -> None:
+        while not self._stop.wait(0.002):
+            self.peak = max(self.peak, current_rss_mib())
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, current_rss_mib())
 
 
 def result(what: str, value: float, unit: str) -> dict[str, Any]:

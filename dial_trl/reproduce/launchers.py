@@ -25,7 +25,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -118,14 +118,17 @@ class LocalLauncher:
             raise failure(command, code, log)
 
 
-def _run_logged(command: RecipeCommand, log: Path, started: list | None = None) -> int:
+def _run_logged(
+    command: RecipeCommand, log: Path, started: list | None = None, env: Mapping[str, str] | None = None
+) -> int:
     """Run ``command`` with its output appended to ``log`` (after a ``$ command`` line); its exit status. The
-    process is appended to ``started`` while it runs (for :meth:`RecipeJob.checkpoint`)."""
+    process is appended to ``started`` while it runs (for :meth:`RecipeJob.checkpoint`); ``env``: its environment
+    (default: this process's)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("a") as f:
         f.write(f"$ {command.shown()}\n")
         f.flush()
-        proc = subprocess.Popen(command.argv(), stdout=f, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(command.argv(), stdout=f, stderr=subprocess.STDOUT, env=env)
         if started is not None:
             started.append(proc)
         try:
@@ -152,21 +155,53 @@ def _reaped(proc: subprocess.Popen, timeout_s: float) -> bool:
     return False
 
 
+def rank_log(log: Path, rank: int) -> Path:
+    """Where rank ``rank`` of a multi-process job writes: rank 0 to ``log`` itself, rank r to ``<stem>.rank<r>``."""
+    return log if rank == 0 else log.with_name(f"{log.stem}.rank{rank}{log.suffix}")
+
+
+def torch_distributed_env() -> tuple[dict[str, str], int]:
+    """This submitit task's process-group environment as torchrun would set it (``MASTER_ADDR``, ``MASTER_PORT``,
+    ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``LOCAL_WORLD_SIZE``: submitit's task count and this task's rank; the
+    master the job's first node) → (the environment for the training, its rank). Every GPU of the node stays
+    visible: the recipes pick theirs by local rank (dial_trl/runtime/distributed.py)."""
+    from submitit.helpers import TorchDistributedEnvironment
+
+    before = dict(os.environ)
+    try:
+        dist = TorchDistributedEnvironment().export(set_cuda_visible_devices=False, overwrite=True)
+        env = dict(os.environ)
+    finally:  # this process itself stays as it was
+        os.environ.clear()
+        os.environ.update(before)
+    return env, dist.rank
+
+
 class RecipeJob:
     """The callable a submitit job runs: one training (:class:`RecipeCommand`), its output appended to ``log``.
 
     Returns the exit status 0, or raises ``RuntimeError`` with the log's end (submitit then marks the job failed).
     submitit calls :meth:`checkpoint` when the job is signalled before its time limit (preemption, timeout): the
-    training gets Ctrl-C, writes its checkpoint and exits, and the job is requeued to resume it."""
+    training gets Ctrl-C, writes its checkpoint and exits, and the job is requeued to resume it.
 
-    def __init__(self, command: RecipeCommand, log: Path, stop_wait_s: float = 600.0) -> None:
-        self.command, self.log, self.stop_wait_s = command, Path(log), stop_wait_s
+    ``distributed``: the job has several tasks (submitit's ``tasks_per_node`` × ``nodes``), each one rank of one
+    training — what ``torchrun`` would start, with the rank and world size from submitit's task count
+    (:func:`torch_distributed_env`); rank r > 0 logs to :func:`rank_log`."""
+
+    def __init__(
+        self, command: RecipeCommand, log: Path, stop_wait_s: float = 600.0, *, distributed: bool = False
+    ) -> None:
+        self.command, self.log, self.stop_wait_s, self.distributed = command, Path(log), stop_wait_s, distributed
         self._running: list[subprocess.Popen] = []
 
     def __call__(self) -> int:
-        code = _run_logged(self.command, self.log, self._running)
+        env, log = None, self.log
+        if self.distributed:
+            env, rank = torch_distributed_env()
+            log = rank_log(self.log, rank)
+        code = _run_logged(self.command, log, self._running, env)
         if code != 0:
-            raise failure(self.command, code, self.log)
+            raise failure(self.command, code, log)
         return 0
 
     def checkpoint(self, *args: Any, **kwargs: Any) -> Any:
@@ -178,21 +213,29 @@ class RecipeJob:
             if not _reaped(proc, self.stop_wait_s):  # its last checkpoint is still there: the resume starts from it
                 proc.kill()
                 _reaped(proc, 30.0)
-        return DelayedSubmission(RecipeJob(self.command, self.log, self.stop_wait_s))
+        return DelayedSubmission(RecipeJob(self.command, self.log, self.stop_wait_s, distributed=self.distributed))
 
     def __getstate__(self) -> dict[str, Any]:  # pickled by submitit: without the live process
-        return {"command": self.command, "log": self.log, "stop_wait_s": self.stop_wait_s}
+        return {
+            "command": self.command,
+            "log": self.log,
+            "stop_wait_s": self.stop_wait_s,
+            "distributed": self.distributed,
+        }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
+        self.__dict__.update({"distributed": False, **state})
         self._running = []
 
 
 class SubmititLauncher:
-    """Trainings as submitit jobs, one job per training (one task, ``cpus_per_job`` CPUs, ``gpus_per_job`` GPUs),
-    at most ``array_parallelism`` in flight. ``cluster``: ``slurm`` (sbatch; ``partition`` and ``account`` are
-    passed to it), ``local`` (submitit's local executor: each job a process of its own on this machine, the way to
-    try a cluster setup without one) or ``debug`` (in this process). Job folders (submission scripts, submitit's
+    """Trainings as submitit jobs, one job per training (``cpus_per_job`` CPUs and ``gpus_per_job`` GPUs per node),
+    at most ``array_parallelism`` in flight. ``ranks_per_job`` > 1 or ``nodes_per_job`` > 1 makes each training a
+    multi-process one, as under ``torchrun``: submitit starts ``ranks_per_job`` tasks on each of ``nodes_per_job``
+    nodes, each task one rank (:class:`RecipeJob` with ``distributed``), ``cpus_per_job`` CPUs per task.
+    ``cluster``: ``slurm`` (sbatch; ``partition`` and ``account`` are passed to it), ``local`` (submitit's local
+    executor: each job a process of its own on this machine, the way to try a cluster setup without one) or
+    ``debug`` (in this process). Job folders (submission scripts, submitit's
     logs, pickled results) go under ``folder/<run name>/``, which must be on a path the cluster's nodes share with
     this machine, as must the run directories and the checkout. A job that fails is submitted again up to
     ``retries`` times (each new job resumes the run from its last checkpoint); preempted and timed-out jobs are
@@ -215,6 +258,8 @@ class SubmititLauncher:
         retries: int = 1,
         max_timeouts: int = 3,
         setup: tuple[str, ...] = (),
+        ranks_per_job: int = 1,
+        nodes_per_job: int = 1,
     ) -> None:
         if cluster not in CLUSTERS:
             raise ValueError(f"cluster must be one of {', '.join(CLUSTERS)}, got {cluster!r}")
@@ -225,6 +270,8 @@ class SubmititLauncher:
             ("array_parallelism", array_parallelism, 1),
             ("retries", retries, 0),
             ("max_timeouts", max_timeouts, 0),
+            ("ranks_per_job", ranks_per_job, 1),
+            ("nodes_per_job", nodes_per_job, 1),
         ):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{what} must be an integer >= {low}, got {value!r}")
@@ -233,6 +280,7 @@ class SubmititLauncher:
         self.folder, self.cluster = Path(folder), cluster
         self.partition, self.account, self.setup = partition, account, tuple(setup)
         self.gpus_per_job, self.cpus_per_job, self.mem_gb = gpus_per_job, cpus_per_job, mem_gb
+        self.ranks_per_job, self.nodes_per_job = ranks_per_job, nodes_per_job
         self.timeout_min, self.parallel, self.retries, self.max_timeouts = (
             timeout_min,
             array_parallelism,
@@ -258,8 +306,8 @@ class SubmititLauncher:
             "name": name.replace("/", "-"),
             "timeout_min": self.timeout_min,
             "cpus_per_task": self.cpus_per_job,
-            "tasks_per_node": 1,
-            "nodes": 1,
+            "tasks_per_node": self.ranks_per_job,
+            "nodes": self.nodes_per_job,
             "mem_gb": self.mem_gb,
             "slurm_array_parallelism": self.parallel,
         }
@@ -280,10 +328,10 @@ class SubmititLauncher:
         name = f"{command.run_dir.parent.name}/{command.run_dir.name}"
         ex, errors = self.executor(name), []
         for attempt in range(1 + self.retries):
-            job = ex.submit(RecipeJob(command, log))
+            job = ex.submit(RecipeJob(command, log, distributed=self.ranks_per_job * self.nodes_per_job > 1))
             print(f"[report] {name}: submitit job {job.job_id} ({self.cluster}, attempt {attempt + 1})", flush=True)
             try:
-                job.result()
+                job.results()  # every task's (a multi-rank job has one per rank)
                 return
             except Exception as err:  # submitit's FailedJobError / UncompletedJobError, or our RuntimeError
                 errors.append(

@@ -118,8 +118,8 @@ def test_velocity_is_smolvlas_own_decode_step_plus_the_intent(tiny_vlm, monkeypa
         )
         padded = torch.nn.functional.pad(x, (0, model.config.max_action_dim - 2))
         reference = model.denoise_step(pad, cache, padded, t)[..., :2]
-        ours = policy.velocity(policy.encode(obs), x, t, torch.full((3,), NULL_INTENT))
-    torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-5)
+        adapter = policy.velocity(policy.encode(obs), x, t, torch.full((3,), NULL_INTENT))
+    torch.testing.assert_close(adapter, reference, rtol=1e-5, atol=1e-5)
 
 
 def test_the_two_cfg_branches_and_two_intents_differ(tiny_vlm):

@@ -147,3 +147,21 @@ def test_bench_encoders_records_each_backbone_against_the_small_cnn(tmp_path: Pa
     frozen = rows["resnet18-frozen-cached"]
     assert frozen["params_m"] > 11 and frozen["trainable_m"] < 0.1  # ResNet-18's 11.2 M frozen; projection trains
     assert frozen["tokens"] == [16, 128]  # grid 4 x 4 at the recipe's width
+
+
+def test_bench_vla_records_the_tiny_vla_against_the_flow_policy(tmp_path: Path) -> None:
+    pytest.importorskip("transformers")
+    pytest.importorskip("num2words")
+    bench_all_quick("vla", tmp_path)
+    rec = read_record(tmp_path / "vla.json")
+    figures = {r["what"]: r["value"] for r in rec["results"]}
+    rows = {r["name"]: r for r in rec["details"]}
+    assert set(rows) == {"flow", "tiny-vla"}  # --quick leaves the released size out
+    for phase in ("sft", "grpo"):
+        assert figures[f"tiny-vla {phase} vs flow"] == pytest.approx(
+            figures[f"tiny-vla {phase} s/step"] / figures[f"flow {phase} s/step"]
+        )
+    # the tiny VLM's prefix: 4 image tokens + a two-word prompt + the state token; 64 hidden + 2 layers x K, V of
+    # 2 heads x 16 + the mask channel
+    assert rows["tiny-vla"]["prefix"] == [7, 64 + 2 * 2 * 32 + 1]
+    assert rows["tiny-vla"]["trainable_m"] < rows["tiny-vla"]["params_m"]  # the VLM is frozen

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from dial_trl.reproduce.launchers import LocalLauncher, RecipeCommand, RecipeJob, SubmititLauncher
 
@@ -125,6 +126,10 @@ def test_slurm_gets_the_resources_asked_for(tmp_path, monkeypatch):
     ):
         assert line in script, script
     assert launcher.threads() == 12 and launcher.parallel == 16
+    ranks = SubmititLauncher(tmp_path / "jobs2", cluster="slurm", gpus_per_job=4, ranks_per_job=4, nodes_per_job=2)
+    script = ranks.executor("sft/multi-node")._executor._make_submission_file_text("python -c 0", "uid")
+    for line in ("#SBATCH --ntasks-per-node=4", "#SBATCH --nodes=2", "#SBATCH --gpus-per-node=4"):
+        assert line in script, script
 
 
 def test_bad_launcher_settings_are_refused():
@@ -192,3 +197,66 @@ def test_the_smoke_report_through_submitit_equals_the_local_one(tmp_path):
 
     for run in ("sft/smoke-default", "sft/smoke-default-uncond", "grpo/smoke-multi-s0", "grpo/smoke-none-s0"):
         assert rows(tmp_path / "submitit", run) == rows(tmp_path / "local", run), run
+
+
+#: A stand-in recipe that records the process-group environment it was started with, one file per rank.
+ENV_RECIPE = """
+import json, os, sys
+from pathlib import Path
+args = sys.argv[1:]
+run = Path(args[args.index("--run.dir") + 1])
+run.mkdir(parents=True, exist_ok=True)
+keys = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
+(run / f"env{os.environ['RANK']}.json").write_text(json.dumps({k: os.environ.get(k) for k in keys}))
+print("rank", os.environ["RANK"], flush=True)
+"""
+
+
+def test_a_job_with_two_ranks_starts_each_as_torchrun_would(tmp_path, recipes):
+    """ranks_per_job 2: two submitit tasks, each a rank of one training with torchrun's variables (ranks 0 and 1
+    of world 2, one master for both), rank 1's output in its own log."""
+    pytest.importorskip("submitit")
+    (recipes / "env.py").write_text(ENV_RECIPE)
+    run, log = tmp_path / "runs" / "d", tmp_path / "logs" / "d.log"
+    launcher = SubmititLauncher(tmp_path / "submitit", cluster="local", cpus_per_job=1, ranks_per_job=2)
+    launcher.run(RecipeCommand("env.py", run, (), recipes), log)
+    import json
+
+    envs = [json.loads((run / f"env{r}.json").read_text()) for r in (0, 1)]
+    assert [(e["RANK"], e["LOCAL_RANK"], e["WORLD_SIZE"], e["LOCAL_WORLD_SIZE"]) for e in envs] == [
+        ("0", "0", "2", "2"),
+        ("1", "1", "2", "2"),
+    ]
+    assert envs[0]["MASTER_ADDR"] == envs[1]["MASTER_ADDR"] and envs[0]["MASTER_PORT"] == envs[1]["MASTER_PORT"]
+    assert "rank 0" in log.read_text() and "rank 1" in (tmp_path / "logs" / "d.rank1.log").read_text()
+
+
+@pytest.mark.slow
+def test_a_two_rank_job_trains_as_torchrun_does(tmp_path, smoke_benchmark):
+    """The smoke SFT as one submitit job of two ranks (the local executor's two processes, gloo) gives the weights
+    of the same command under ``torchrun --standalone --nproc_per_node 2``, bit for bit."""
+    import subprocess
+
+    pytest.importorskip("submitit")
+    from dial_trl.runtime.checkpoint import load_checkpoint
+
+    root = Path(__file__).resolve().parents[2]
+    args = ("--preset", "smoke", "--data.dataset", str(smoke_benchmark), "--optim.steps", "4")
+    args += ("--run.threads", "1", "--run.wandb", "false", "--run.device", "cpu", "--eval.every", "100")
+    launcher = SubmititLauncher(tmp_path / "submitit", cluster="local", cpus_per_job=1, ranks_per_job=2)
+    launcher.run(RecipeCommand("sft.py", tmp_path / "job", args, root / "recipes"), tmp_path / "job.log")
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
+    done = subprocess.run(
+        [*torchrun, "recipes/sft.py", *args, "--run.dir", str(tmp_path / "torchrun")],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    job, ref = (load_checkpoint(tmp_path / d / "checkpoints" / "last.pt") for d in ("job", "torchrun"))
+    assert job["step"] == ref["step"] == 4
+    assert job["model"].keys() == ref["model"].keys()
+    for k in ref["model"]:
+        assert torch.equal(job["model"][k], ref["model"][k]), k
+    assert len((tmp_path / "job" / "machines.jsonl").read_text().splitlines()) == 1  # rank 0 alone wrote the run
