@@ -309,7 +309,8 @@ def main(argv: list[str] | None = None) -> Path:
     spent = run_recipes(list(plan.queue.values()), data=plan.data, log_dir=root / "logs", launcher=launcher)
     timings = {key: spent[r.name] for key, r in plan.queue.items()}
 
-    # Evaluation on the held-out split, then the report.
+    # Evaluation on the held-out split, then the report; with submitit, each evaluation the cache lacks is a job.
+    eval_launcher = launcher if cfg.launcher.kind == "submitit" else None
     sft_dirs = plan.sft_dirs
     results = evaluate_checkpoints(
         sft_ckpt=sft_dirs["intent"] / CHECKPOINT_DIR / LAST,
@@ -322,6 +323,7 @@ def main(argv: list[str] | None = None) -> Path:
         out=out,
         jobs=cfg.jobs,
         sft_variants=plan.ablation,
+        launcher=eval_launcher,
     )
     premise = None  # DIAL's premise before any RL, on every SFT seed pair (dial_trl/reproduce/premise.py)
     if cfg.best_of_k_samples >= 16 and cfg.best_of_k_samples % NUM_INTENTS == 0:
@@ -332,6 +334,7 @@ def main(argv: list[str] | None = None) -> Path:
             n=cfg.best_of_k_samples,
             num_steps=cfg.num_steps,
             jobs=cfg.jobs,
+            launcher=eval_launcher,
         )
         (out / "premise.json").write_text(json.dumps(premise, indent=1))
     closed = drive_report_policies(

@@ -97,11 +97,13 @@ def measure_premise(
     num_steps: int = NUM_STEPS,
     jobs: int = 1,
     split: str = "held_out",
+    launcher: Any = None,
 ) -> dict[str, Any]:
     """P1–P6 (module doc) for SFT checkpoints paired by position → a JSON-able dict: ``P1``, ``P2`` and per seed
     ``P3``/``P4`` ({K: {mean, stderr}}), ``P5_ordinary``, ``P5_multi``, ``P6``. ``n``: proposals per scene and
     strategy, a multiple of 8 and at least 16; ``jobs`` > 1 computes the proposals the cache lacks in that many worker
-    processes first (:func:`~dial_trl.reproduce.tasks.warm_cache`). ``split``: the pool split measured on,
+    processes first (:func:`~dial_trl.reproduce.tasks.warm_cache`; with a submitit ``launcher``, as cluster jobs).
+    ``split``: the pool split measured on,
     ``held_out`` (DIAL §4.1's 100) or, on builds that have one, ``test`` (:func:`dial_trl.splits.pool_split_masks`).
     """
     if n % NUM_INTENTS or n < 16:
@@ -139,7 +141,7 @@ def measure_premise(
     }
     ks = k_values(n)
     tasks = premise_tasks(intent_ckpts, ordinary_ckpts, settings)
-    warm_cache([t for pair in tasks for t in pair], cache, h, jobs=jobs)
+    warm_cache([t for pair in tasks for t in pair], cache, h, jobs=jobs, launcher=launcher)
     seeds = []
     for ordinary_task, pooled_task in tasks:
         ordinary = ordinary_task.get(cache, None, h).double()

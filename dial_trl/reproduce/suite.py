@@ -120,6 +120,7 @@ def evaluate_checkpoints(
     out: Path,
     jobs: int = 1,
     sft_variants: Mapping[str, Sequence[Path]] | None = None,
+    launcher: Any = None,
 ) -> SuiteResults:
     """Evaluate the intent SFT model, ordinary SFT and every GRPO run directory of ``variants`` (name → one run
     per seed) on the held-out pool of the SFT model's benchmark; writes the ceiling's and galleries' figures into
@@ -127,7 +128,8 @@ def evaluate_checkpoints(
     (:func:`dial_trl.reproduce.tasks.warm_cache`; equal to the sequential results to float round-off); their wall
     time is the ``eval-workers`` timing, and the stages they served read ``workers``. ``sft_variants`` (SFT
     ablation row → one run directory per seed) adds the diversity of those final checkpoints (their adherence and
-    RFS are in their own evaluation logs)."""
+    RFS are in their own evaluation logs). ``launcher``: a submitit launcher computes the missing evaluations as
+    cluster jobs instead, one job each (:func:`~dial_trl.reproduce.tasks.warm_cache`)."""
     policy, sft_payload = policy_from_checkpoint(sft_ckpt)
     uncond, _ = policy_from_checkpoint(uncond_ckpt)
     bench = checkpoint_benchmark(sft_payload, tuple(policy.image_keys))
@@ -153,7 +155,7 @@ def evaluate_checkpoints(
     diversity_tasks, sft_diversity_tasks = tasks.diversity, tasks.sft_diversity
     adherence_tasks, adaptive_tasks, sft_ada_tasks = tasks.adherence, tasks.adaptive, tasks.sft_adaptive
     everything = tasks.everything()
-    warmed = warm_cache(everything, cache, held_pool, jobs=jobs)  # the long proposal scorings first
+    warmed = warm_cache(everything, cache, held_pool, jobs=jobs, launcher=launcher)  # the long proposals first
     timings: dict[str, float | str] = {}
     if warmed["computed"]:
         timings["eval-workers"] = warmed["seconds"]

@@ -21,6 +21,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
+import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
@@ -100,18 +101,77 @@ def _run_task(task: EvalTask) -> None:
     task.get(_WORKER["cache"], None, _WORKER["pool"])  # stored in the cache; the caller reads it back
 
 
+class EvalJob:
+    """One evaluation as a cluster job (:meth:`~dial_trl.reproduce.launchers.SubmititLauncher.map_groups`): reads
+    the pool from the memory-mapped copy :func:`warm_cache` wrote beside the cache (plain tensor files, no pickle),
+    computes ``task`` with ``threads`` torch threads and stores it in the cache at ``root``, which the report reads
+    back. Cache, pool copy and checkpoints must lie on a path the job's node shares."""
+
+    def __init__(self, root: str | Path, pool_dir: str | Path, threads: int) -> None:
+        self.root, self.pool_dir, self.threads = str(root), str(pool_dir), threads
+
+    def __call__(self, task: EvalTask) -> str:
+        configure_threads(self.threads)
+        task.get(EvalCache(self.root), None, TensorDict.load_memmap(self.pool_dir))
+        return task.what
+
+
+def shared_pool(pool: TensorDict, cache: EvalCache) -> Path:
+    """``pool`` memory-mapped under the cache's ``pools/`` folder, named by its content (written once, atomically:
+    a concurrent writer of the same pool leaves one copy)."""
+    import hashlib
+    import os
+    import shutil
+    import tempfile
+
+    digest = hashlib.sha256()
+    for key in sorted(pool.keys(include_nested=True, leaves_only=True), key=str):
+        value = pool.get(key).contiguous().cpu()
+        digest.update(f"{key}:{value.dtype}:{tuple(value.shape)}".encode())
+        digest.update(value.view(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+    target = Path(cache.root) / "pools" / digest.hexdigest()[:16]
+    if (target / "meta.json").is_file():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    try:
+        pool.cpu().memmap(tmp)
+        os.replace(tmp, target)
+    except OSError:
+        if not (target / "meta.json").is_file():
+            raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
 def warm_cache(
-    tasks: Sequence[EvalTask], cache: EvalCache, pool: TensorDict, *, jobs: int, threads: int | None = None
+    tasks: Sequence[EvalTask],
+    cache: EvalCache,
+    pool: TensorDict,
+    *,
+    jobs: int,
+    threads: int | None = None,
+    launcher: Any = None,
 ) -> dict[str, Any]:
     """Compute the tasks of ``tasks`` that ``cache`` lacks in ``jobs`` worker processes (``threads`` torch threads
     each; default: the available CPUs shared out), each storing its result in the cache. ``jobs = 1`` does nothing
     (the caller computes in turn). Tasks run in the given order as workers free up — put the long ones first.
+
+    ``launcher``: a :class:`~dial_trl.reproduce.launchers.SubmititLauncher` makes each missing evaluation a cluster
+    job of its own instead (:class:`EvalJob`; ``jobs`` is then ignored, the launcher's CPUs per job are the
+    threads), with a progress bar over the jobs; a failed job is submitted again as the launcher's trainings are.
 
     Returns ``{"computed": [what of each task run], "seconds": wall time, "jobs": jobs}``. A failing task stops
     the pool (the ones already stored stay cached) and its error is raised here.
     """
     unique = {cache.key(t.what, [t.ckpt], t.settings)[1]: t for t in tasks}  # one run per cache entry
     todo = [t for t in unique.values() if not cache.has(t.what, [t.ckpt], t.settings)]
+    if launcher is not None and hasattr(launcher, "map_groups") and todo:
+        t0 = time.perf_counter()
+        job = EvalJob(cache.root, shared_pool(pool, cache), threads or launcher.threads())
+        launcher.map_groups(job, todo, name="evaluations", desc=f"evaluations ({launcher.name} jobs)")
+        return {"computed": [t.what for t in todo], "seconds": time.perf_counter() - t0, "jobs": len(todo)}
     if jobs <= 1 or not todo:
         return {"computed": [], "seconds": 0.0, "jobs": jobs}
     threads = threads if threads is not None else threads_per_job(jobs)

@@ -67,6 +67,34 @@ def test_workers_fill_the_cache_with_what_the_sequential_pass_computes(setup):
     assert tasks[0].get(reader, None, pool).shape == (5, 8)  # scores [F, N]
 
 
+@pytest.mark.slow
+def test_evaluations_as_submitit_jobs_fill_the_cache_with_the_sequential_values(setup):
+    """With a submitit launcher (its local executor: each evaluation a process of its own) every missing evaluation
+    is one job; the pool travels as a memory-mapped copy beside the cache; the values are the sequential pass's."""
+    pytest.importorskip("submitit")
+    from dial_trl.reproduce.launchers import SubmititLauncher
+
+    pool, tasks, tmp = setup
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # each job's thread count (cpus_per_job 1): then the results are the same bits
+    try:
+        want = [t.compute(policy_from_checkpoint(t.ckpt)[0], pool) for t in tasks[:3]]
+    finally:
+        torch.set_num_threads(threads)
+    cache = EvalCache(tmp / "cache")
+    launcher = SubmititLauncher(tmp / "submitit", cluster="local", cpus_per_job=1, retries=0)
+    got = warm_cache(tasks[:3], cache, pool, jobs=1, launcher=launcher)  # jobs=1 would compute nothing ahead
+    assert sorted(got["computed"]) == sorted(t.what for t in tasks[:3]) and got["jobs"] == 3
+    assert len(list((tmp / "submitit" / "evaluations").glob("*_submitted.pkl"))) == 3  # one job per evaluation
+    reader = EvalCache(tmp / "cache")
+    for task, value in zip(tasks[:3], want, strict=True):
+        assert same(task.get(reader, None, pool), value), task.what
+    assert reader.computed == 0
+    assert [p.name for p in (tmp / "cache" / "pools").iterdir()] and not any(
+        p.name.startswith(".") for p in (tmp / "cache" / "pools").iterdir()
+    )
+
+
 def test_one_job_computes_nothing_ahead(setup):
     pool, tasks, tmp = setup
     assert warm_cache(tasks, EvalCache(tmp / "cache"), pool, jobs=1) == {"computed": [], "seconds": 0.0, "jobs": 1}
