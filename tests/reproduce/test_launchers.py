@@ -142,9 +142,9 @@ def test_bad_launcher_settings_are_refused():
 @pytest.mark.slow  # two smoke reports (~1.5 min each on 2 cores)
 def test_the_smoke_report_through_submitit_equals_the_local_one(tmp_path):
     """``recipes/report.py --preset smoke --launcher submitit --launcher.cluster local`` (each training and each
-    evaluation the cache lacks a submitit job, a process of its own) writes the report ``--launcher local --jobs 2`` writes: every table and figure
-    value equal (both give each training 1 torch thread); only the invocation and the wall times differ. Every
-    run's metrics agree row by row too (times aside)."""
+    evaluation the cache lacks a submitit job, a process of its own) writes the report ``--launcher local --jobs 2``
+    writes: every table and figure value equal (both give each training 1 torch thread); only the invocation and
+    the wall times differ. Every run's metrics agree row by row too (times aside)."""
     pytest.importorskip("submitit")
     import json
     import os
