@@ -50,7 +50,16 @@ from dial_trl.splits import grpo_splits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from recipes import grpo_parts  # noqa: E402
 from recipes.configuration_grpo import PRESETS_DIR, RESUME_OVERRIDABLE, GRPOConfig, null_decode  # noqa: E402
-from recipes.grpo_parts import evaluate, iteration_metrics, make_parts, restore, sft_identity, update_on  # noqa: E402
+from recipes.grpo_parts import (  # noqa: E402
+    UNCONDITIONAL_WARNING,
+    evaluate,
+    iteration_metrics,
+    make_parts,
+    outcome,
+    restore,
+    sft_identity,
+    update_on,
+)
 
 __all__ = ["PRESETS_DIR", "RESUME_OVERRIDABLE", "GRPOConfig", "main"]
 
@@ -99,10 +108,7 @@ def main(argv: list[str] | None = None) -> Path:
         sft_sha256 = sft_identity(cfg, payload)  # a resume refuses an SFT checkpoint retrained at its path
     held, test = split["held_out"], (split["test"] if split["test"].any() and cfg.eval.test_split else None)
     if unconditional and cfg.groups.strategy != "none" and dist.is_main:
-        print(
-            "[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline); the plain "
-            "Flow-GRPO control on it is --groups.strategy none"
-        )
+        print(UNCONDITIONAL_WARNING)
 
     # Env over the RL-train scenes, actor, loss (reference = the SFT weights, frozen), collector, optimizer, buffer.
     parts = make_parts(cfg, policy, pool[split["rl_train"]], dist, sft_sha256)
@@ -167,12 +173,7 @@ def main(argv: list[str] | None = None) -> Path:
     run.finish(summary={f"best/{k}": v for k, v in best.items()})
     shutdown(dist)
     if dist.is_main:
-        print(
-            f"[grpo] selected (best held-out) checkpoint: {best_path.resolve()} at iteration {best['iteration']}: "
-            f"held-out RFS {best['rfs/held_out']:.3f}, full {best.get('rfs/full', float('nan')):.3f}"
-        )
-        print(f"[grpo] run directory {run.run_dir.resolve()}; final checkpoint: {run.last_path.resolve()}")
-        print(f"[grpo] selected policy for from_pretrained: {export_pretrained(best_path).resolve()}")
+        print(outcome(run, best_path, best, exported=export_pretrained(best_path)))
     return best_path
 
 

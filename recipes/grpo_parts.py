@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -226,4 +227,24 @@ def evaluate(
         best_of=False,
         test=test,
         dist=dist,
+    )
+
+
+#: Printed when an ordinary-SFT checkpoint starts an intent strategy (DIAL §4.2's control is ``none`` on it).
+UNCONDITIONAL_WARNING = (
+    "[grpo] warning: the SFT checkpoint was trained without intents (ordinary-SFT baseline); the plain "
+    "Flow-GRPO control on it is --groups.strategy none"
+)
+
+
+def outcome(run: TrainingRun, best_path: Path, best: Mapping[str, Any], *, exported: Path) -> str:
+    """The lines a finished run ends with: the selected checkpoint and its held-out RFS, the run directory, the
+    exported policy."""
+    return "\n".join(
+        [
+            f"[grpo] selected (best held-out) checkpoint: {best_path.resolve()} at iteration {best['iteration']}: "
+            f"held-out RFS {best['rfs/held_out']:.3f}, full {best.get('rfs/full', float('nan')):.3f}",
+            f"[grpo] run directory {run.run_dir.resolve()}; final checkpoint: {run.last_path.resolve()}",
+            f"[grpo] selected policy for from_pretrained: {exported.resolve()}",
+        ]
     )

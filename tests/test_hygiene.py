@@ -171,3 +171,43 @@ def test_the_tests_mirror_the_package():
         if not (ROOT / "tests" / rel.parent / f"test_{path.stem}.py").exists():
             unmirrored.append(".".join(rel.with_suffix("").parts))
     assert unmirrored == []
+
+
+#: The most lines a function of the library or a recipe may take, its docstring aside: past it, a function does
+#: several things that read better as named pieces.
+MAX_FUNCTION_LINES = 80
+
+
+def function_lengths(source: str) -> dict[str, int]:
+    """``name`` → lines of every function (methods and nested ones included) of ``source``, counted from its
+    ``def`` to its last line, less its docstring's lines."""
+    import ast
+
+    out = {}
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            first = node.body[0]
+            doc = (
+                isinstance(first, ast.Expr)
+                and isinstance(first.value, ast.Constant)
+                and isinstance(first.value.value, str)
+            )
+            doc_lines = first.end_lineno - first.lineno + 1 if doc else 0
+            out[f"{node.name}:{node.lineno}"] = node.end_lineno - node.lineno + 1 - doc_lines
+    return out
+
+
+def test_function_lengths_are_counted_without_the_docstring():
+    source = 'def f(x):\n    """One.\n\n    Three."""\n    y = x\n    return y\n\n\ndef g():\n    pass\n'
+    assert function_lengths(source) == {"f:1": 3, "g:9": 2}
+
+
+def test_no_library_or_recipe_function_is_over_the_limit():
+    files = [p for p in _tracked(".py") if p.relative_to(ROOT).parts[0] in ("dial_trl", "recipes")]
+    long = [
+        f"{p.relative_to(ROOT)}:{name} ({n} lines)"
+        for p in files
+        for name, n in function_lengths(p.read_text()).items()
+        if n > MAX_FUNCTION_LINES
+    ]
+    assert files and not long, f"over {MAX_FUNCTION_LINES} lines (split by concern): {long}"

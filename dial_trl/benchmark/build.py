@@ -365,80 +365,15 @@ def _build_locked(out: Path, config: BuildConfig, workers: int | None, overwrite
     hf_datasets.disable_progress_bars()
     digest = config.content_hash()
     remove_stale_build_dirs(out)
-    if out.exists():
-        meta = read_build_meta(out) if out.is_dir() else None
-        if meta is None:
-            raise BuildError(
-                f"{out} exists and is not a benchmark build (no {META_FILE} of ours, or other files "
-                "in it); it is never overwritten. Choose another --out."
-            )
-        found = meta.get("content_hash")
-        if found == digest and build_is_intact(out, meta):
-            print(f"[build] {out} already holds this build (hash {digest}); reusing it")
-            return out
-        if found == digest:
-            print(f"[build] {out} holds this build but its files are damaged or incomplete; rebuilding it")
-        elif not overwrite:
-            raise BuildError(
-                f"{out} holds another build ({found}), not {digest}. Choose another --out, or pass "
-                "--overwrite to replace that build."
-            )
-        why = protected_path(out)
-        if why:
-            raise BuildError(f"refusing to replace {out}: {why}")
+    if _reusable(out, digest, overwrite):
+        return out
     workers = workers or max(1, min(os.cpu_count() or 1, 8))
     tmp = out.parent / f".{out.name}.building-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    t0 = time.perf_counter()
     try:
-        train_tasks, pool_tasks = make_tasks(config)
-        tables: dict[str, list[dict]] = {"train": [], "rfs_pool": []}
-        demos: list[SequenceData] = []  # counterfactual demonstrations, written as their own split
-
-        def keep_demos(seqs: Iterable[SequenceData]) -> Iterator[SequenceData]:
-            for seq in seqs:
-                if seq.counterfactual_frames:
-                    times = [seq.frame_times_s[d["frame"]] for d in seq.counterfactual_info]
-                    demos.append(
-                        dataclasses.replace(
-                            seq, frames=seq.counterfactual_frames, frame_times_s=times, counterfactual_frames=[]
-                        )
-                    )
-                seq.counterfactual_frames = []
-                yield seq
-
-        train_seqs = keep_demos(_run_tasks(train_tasks, workers, "train sequences"))
-        _write(tmp / TRAIN_DIR, train_seqs, False, tables["train"], config.fps)
-        if config.counterfactuals:
-            if not demos:
-                raise BuildError("no training frame had a counterfactual demonstration: lower counterfactual_min_score")
-            tables[COUNTERFACTUAL_DIR] = []
-            _write(tmp / COUNTERFACTUAL_DIR, demos, False, tables[COUNTERFACTUAL_DIR], config.fps)
-            for row, seq in zip(tables[COUNTERFACTUAL_DIR], demos, strict=True):
-                row["demonstrations"] = seq.counterfactual_info
-        _write(
-            tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"], config.fps
-        )
-        meta = {
-            "layout_version": LAYOUT_VERSION,
-            "benchmark_version": BENCHMARK_VERSION,
-            **({"counterfactual_dir": COUNTERFACTUAL_DIR} if config.counterfactuals else {}),
-            "content_hash": digest,
-            "config": asdict(config),
-            "fps": config.fps,
-            "sequences": tables,
-            "build_seconds": None,
-            "properties": None,
-        }
-        (tmp / META_FILE).write_text(json.dumps(meta))
-        meta["properties"] = measure_properties(tmp, num_test=config.pool_test_sequences)
-        meta["build_seconds"] = round(time.perf_counter() - t0, 1)
-        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
-        write_card(tmp, meta)  # also writes a card into each dataset directory
-        meta["files"] = file_manifest(tmp)
-        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+        _write_build(tmp, config, digest, workers)
     except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)  # nothing half-built survives an error, Ctrl-C or a full disk
         if isinstance(err, Exception) and is_disk_full(err):
@@ -450,3 +385,81 @@ def _build_locked(out: Path, config: BuildConfig, workers: int | None, overwrite
         shutil.rmtree(out)
     tmp.rename(out)
     return out
+
+
+def _reusable(out: Path, digest: str, overwrite: bool) -> bool:
+    """Whether ``out`` already holds this build intact (reused); an absent ``out``, or a damaged copy of this build,
+    or another build with ``overwrite``, is rebuilt (False); anything else is a :class:`BuildError`."""
+    if not out.exists():
+        return False
+    meta = read_build_meta(out) if out.is_dir() else None
+    if meta is None:
+        raise BuildError(
+            f"{out} exists and is not a benchmark build (no {META_FILE} of ours, or other files "
+            "in it); it is never overwritten. Choose another --out."
+        )
+    found = meta.get("content_hash")
+    if found == digest and build_is_intact(out, meta):
+        print(f"[build] {out} already holds this build (hash {digest}); reusing it")
+        return True
+    if found == digest:
+        print(f"[build] {out} holds this build but its files are damaged or incomplete; rebuilding it")
+    elif not overwrite:
+        raise BuildError(
+            f"{out} holds another build ({found}), not {digest}. Choose another --out, or pass "
+            "--overwrite to replace that build."
+        )
+    why = protected_path(out)
+    if why:
+        raise BuildError(f"refusing to replace {out}: {why}")
+    return False
+
+
+def _write_build(tmp: Path, config: BuildConfig, digest: str, workers: int) -> None:
+    """The build of ``config`` into the empty directory ``tmp``: the training split (and its counterfactual
+    demonstrations), the rater-labelled pool, the metadata with the measured properties, the cards, the manifest."""
+    t0 = time.perf_counter()
+    train_tasks, pool_tasks = make_tasks(config)
+    tables: dict[str, list[dict]] = {"train": [], "rfs_pool": []}
+    demos: list[SequenceData] = []  # counterfactual demonstrations, written as their own split
+
+    def keep_demos(seqs: Iterable[SequenceData]) -> Iterator[SequenceData]:
+        for seq in seqs:
+            if seq.counterfactual_frames:
+                times = [seq.frame_times_s[d["frame"]] for d in seq.counterfactual_info]
+                demos.append(
+                    dataclasses.replace(
+                        seq, frames=seq.counterfactual_frames, frame_times_s=times, counterfactual_frames=[]
+                    )
+                )
+            seq.counterfactual_frames = []
+            yield seq
+
+    train_seqs = keep_demos(_run_tasks(train_tasks, workers, "train sequences"))
+    _write(tmp / TRAIN_DIR, train_seqs, False, tables["train"], config.fps)
+    if config.counterfactuals:
+        if not demos:
+            raise BuildError("no training frame had a counterfactual demonstration: lower counterfactual_min_score")
+        tables[COUNTERFACTUAL_DIR] = []
+        _write(tmp / COUNTERFACTUAL_DIR, demos, False, tables[COUNTERFACTUAL_DIR], config.fps)
+        for row, seq in zip(tables[COUNTERFACTUAL_DIR], demos, strict=True):
+            row["demonstrations"] = seq.counterfactual_info
+    _write(tmp / POOL_DIR, _run_tasks(pool_tasks, workers, "rfs pool sequences"), True, tables["rfs_pool"], config.fps)
+    meta = {
+        "layout_version": LAYOUT_VERSION,
+        "benchmark_version": BENCHMARK_VERSION,
+        **({"counterfactual_dir": COUNTERFACTUAL_DIR} if config.counterfactuals else {}),
+        "content_hash": digest,
+        "config": asdict(config),
+        "fps": config.fps,
+        "sequences": tables,
+        "build_seconds": None,
+        "properties": None,
+    }
+    (tmp / META_FILE).write_text(json.dumps(meta))
+    meta["properties"] = measure_properties(tmp, num_test=config.pool_test_sequences)
+    meta["build_seconds"] = round(time.perf_counter() - t0, 1)
+    (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+    write_card(tmp, meta)  # also writes a card into each dataset directory
+    meta["files"] = file_manifest(tmp)
+    (tmp / META_FILE).write_text(json.dumps(meta, indent=1))

@@ -22,7 +22,7 @@ import concurrent.futures
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -215,27 +215,43 @@ def run_recipes(
         except (RuntimeError, SystemExit) as err:
             failures[r.name] = str(err)
 
-    pending, in_flight = list(runs), {}
-    bar = tqdm(total=len(runs), desc=f"jobs ({launcher.name})", unit="job", dynamic_ncols=True, leave=True)
-    with bar, concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
-        while pending or in_flight:
-            while not failures and len(in_flight) < jobs:
-                ready = next((r for r in pending if all(name in seconds for name in r.after)), None)
-                if ready is None:
-                    break
-                pending.remove(ready)
-                in_flight[pool.submit(one, ready)] = ready
-            if not in_flight:
-                break  # a failure stopped new starts (listed order guarantees progress otherwise)
-            finished, _ = concurrent.futures.wait(in_flight, return_when=concurrent.futures.FIRST_COMPLETED)
-            for future in finished:
-                del in_flight[future]
-                future.result()  # `one` catches a run's failure; anything else is a bug and surfaces here
-                bar.update(1)
-            bar.set_postfix(running=len(in_flight), failed=len(failures), refresh=True)
+    schedule(runs, one, jobs=jobs, finished=seconds, failures=failures, desc=f"jobs ({launcher.name})")
     if failures:
         raise SystemExit("[report] trainings failed:\n" + "\n".join(f"- {k}: {v}" for k, v in failures.items()))
     return seconds
+
+
+def schedule(
+    runs: Sequence[RecipeRun],
+    start: Callable[[RecipeRun], None],
+    *,
+    jobs: int,
+    finished: Mapping[str, Any],
+    failures: Mapping[str, str],
+    desc: str,
+) -> None:
+    """Call ``start(run)`` for every one of ``runs``, ``jobs`` at a time on threads, with a progress bar: whenever a
+    slot frees, the first run in list order whose ``after`` runs are all in ``finished`` starts. ``start`` records a
+    run's result in ``finished`` or its failure in ``failures`` (and raises nothing); after a failure no further
+    run starts and the ones in flight finish."""
+    pending, in_flight = list(runs), {}
+    bar = tqdm(total=len(runs), desc=desc, unit="job", dynamic_ncols=True, leave=True)
+    with bar, concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        while pending or in_flight:
+            while not failures and len(in_flight) < jobs:
+                ready = next((r for r in pending if all(name in finished for name in r.after)), None)
+                if ready is None:
+                    break
+                pending.remove(ready)
+                in_flight[pool.submit(start, ready)] = ready
+            if not in_flight:
+                break  # a failure stopped new starts (listed order guarantees progress otherwise)
+            done, _ = concurrent.futures.wait(in_flight, return_when=concurrent.futures.FIRST_COMPLETED)
+            for future in done:
+                del in_flight[future]
+                future.result()  # `start` catches a run's failure; anything else is a bug and surfaces here
+                bar.update(1)
+            bar.set_postfix(running=len(in_flight), failed=len(failures), refresh=True)
 
 
 def check_order(runs: Sequence[RecipeRun]) -> None:

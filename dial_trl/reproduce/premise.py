@@ -142,29 +142,21 @@ def measure_premise(
     ks = k_values(n)
     tasks = premise_tasks(intent_ckpts, ordinary_ckpts, settings)
     warm_cache([t for pair in tasks for t in pair], cache, h, jobs=jobs, launcher=launcher)
-    seeds = []
-    for ordinary_task, pooled_task in tasks:
-        ordinary = ordinary_task.get(cache, None, h).double()
-        pooled = pooled_task.get(cache, None, h).double().reshape(-1, NUM_INTENTS, n // NUM_INTENTS)
-        p3 = {k: paired_margin(expected_best_of_k(ordinary, k), logged) for k in ks}
-        p4 = {
-            k: paired_margin(expected_best_pooled(pooled, k // NUM_INTENTS), expected_best_of_k(ordinary, k))
-            for k in ks
-            if k % NUM_INTENTS == 0
+    seeds = [
+        {
+            "intent": str(pooled_task.ckpt),
+            "ordinary": str(ordinary_task.ckpt),
+            **seed_premise(
+                ordinary_task.get(cache, None, h).double(),
+                pooled_task.get(cache, None, h).double().reshape(-1, NUM_INTENTS, n // NUM_INTENTS),
+                logged=logged,
+                feasible=feasible,
+                logged_intent=logged_intent,
+                ks=ks,
+            ),
         }
-        seeds.append(
-            {
-                "intent": str(pooled_task.ckpt),
-                "ordinary": str(ordinary_task.ckpt),
-                "P3": {k: {"mean": m, "stderr": e} for k, (m, e) in p3.items()},
-                "P4": {k: {"mean": m, "stderr": e} for k, (m, e) in p4.items()},
-                "P5_ordinary": float(within_group_spread(ordinary[:, :16]).median()),
-                "P5_multi": float(within_group_spread(multi_intent_group(pooled, 2)).median()),
-                "P6": float(
-                    other_maneuver_beats_ordinary(pooled, ordinary, feasible, logged_intent, 2).double().mean()
-                ),
-            }
-        )
+        for ordinary_task, pooled_task in tasks
+    ]
     return {
         "benchmark": settings["benchmark"],
         "held_out_scenes": settings["scenes"],
@@ -173,6 +165,33 @@ def measure_premise(
         "P1": float(p1.double().mean()),
         "P2": float(logged.mean()),
         "seeds": seeds,
+    }
+
+
+def seed_premise(
+    ordinary: torch.Tensor,
+    pooled: torch.Tensor,
+    *,
+    logged: torch.Tensor,
+    feasible: torch.Tensor,
+    logged_intent: torch.Tensor,
+    ks: Sequence[int],
+) -> dict[str, Any]:
+    """P3–P6 of one SFT seed pair from its proposals' scores: ``ordinary`` [F, n] (ordinary SFT's samples),
+    ``pooled`` [F, 8, n / 8] (the intent model's, per intent), the logged trajectories' RFS [F], the feasible
+    intents [F, 8] and the logged intent [F]; ``ks`` the K of P3 and P4 (P4 at the multiples of 8)."""
+    p3 = {k: paired_margin(expected_best_of_k(ordinary, k), logged) for k in ks}
+    p4 = {
+        k: paired_margin(expected_best_pooled(pooled, k // NUM_INTENTS), expected_best_of_k(ordinary, k))
+        for k in ks
+        if k % NUM_INTENTS == 0
+    }
+    return {
+        "P3": {k: {"mean": m, "stderr": e} for k, (m, e) in p3.items()},
+        "P4": {k: {"mean": m, "stderr": e} for k, (m, e) in p4.items()},
+        "P5_ordinary": float(within_group_spread(ordinary[:, :16]).median()),
+        "P5_multi": float(within_group_spread(multi_intent_group(pooled, 2)).median()),
+        "P6": float(other_maneuver_beats_ordinary(pooled, ordinary, feasible, logged_intent, 2).double().mean()),
     }
 
 

@@ -233,6 +233,49 @@ def _targets(non_logged: float, logged: float, d1: float, rfs_change: float) -> 
     return "all" if not missed else "missed: " + ", ".join(missed)
 
 
+def _eval_values(evs: list[dict] | None, key: str, scale: float = 1.0) -> list[float]:
+    """``key`` of each evaluation in ``evs`` times ``scale`` (NaN where an evaluation lacks it)."""
+    return [scale * e[key] if key in e else float("nan") for e in evs or []]
+
+
+def _sft_ablation_row(
+    inp: ReportInputs, name: str, evs: list[dict], *, base: list[dict] | None, weights: list[float], adaptive: str
+) -> list[Any]:
+    """One row of the SFT ablation table: its arguments, seeds, adherence per weight, D1, RFS, the change against
+    the default row, the targets, and with ``adaptive`` the same under the intent-adaptive weight."""
+    nl15 = _eval_values(evs, "eval/adherence/w1.5/non_logged")
+    logged = _eval_values(evs, "eval/adherence/w1.5/logged")
+    ada = inp.sft_adaptive.get(name, [])
+    d1 = list(inp.sft_ablation_d1.get(name, []))
+    held, full = _eval_values(evs, HELD_OUT), _eval_values(evs, "eval/rfs/full")
+    d_held = _mean(held) - _mean(_eval_values(base, HELD_OUT)) if base else float("nan")
+    d_full = _mean(full) - _mean(_eval_values(base, "eval/rfs/full")) if base else float("nan")
+    rfs_change = min(d_held, d_full) if base else float("nan")
+    ada_cells = []  # under the intent-adaptive weight: the same RFS and D1, its own adherence
+    if adaptive and ada:
+        ada_nl, ada_logged = [a.non_logged for a in ada], [a.logged for a in ada]
+        ada_cells = [
+            mean_spread([100 * x for x in ada_nl], 1),
+            mean_spread([100 * x for x in ada_logged], 1),
+            _targets(_mean(ada_nl), _mean(ada_logged), _mean(d1), rfs_change),
+        ]
+    elif adaptive:
+        ada_cells = ["n/a"] * 3
+    return [
+        name,
+        f"`{inp.sft_ablation_args.get(name, '')}`",
+        len(evs),
+        *[mean_spread(_eval_values(evs, f"eval/adherence/w{w:g}/non_logged", 100), 1) for w in weights],
+        mean_spread([100 * x for x in logged], 1),
+        mean_spread(d1, 2) if d1 else "n/a",
+        mean_spread(held),
+        mean_spread(full),
+        f"{d_held:+.3f} / {d_full:+.3f}" if name != "default" else "--",
+        _targets(_mean(nl15), _mean(logged), _mean(d1), rfs_change),
+        *ada_cells,
+    ]
+
+
 def sft_ablation_section(inp: ReportInputs) -> list[str]:
     """What was tried to make the intent steer: every row's final evaluation (its own log: adherence
     per CFG weight, deployment RFS) and D1 of its final checkpoint, mean ± std over its seeds, against the targets."""
@@ -249,46 +292,11 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         }
     )
 
-    def values(evs: list[dict], key: str, scale: float = 1.0) -> list[float]:
-        return [scale * e[key] if key in e else float("nan") for e in evs]
-
     base = finals.get("default")
     adaptive = _adaptive_label(inp.sft_adaptive)
-    rows = []
-    for name, evs in finals.items():
-        nl15 = values(evs, "eval/adherence/w1.5/non_logged")
-        logged = values(evs, "eval/adherence/w1.5/logged")
-        ada = inp.sft_adaptive.get(name, [])
-        d1 = list(inp.sft_ablation_d1.get(name, []))
-        held, full = values(evs, HELD_OUT), values(evs, "eval/rfs/full")
-        d_held = _mean(held) - _mean(values(base, HELD_OUT)) if base else float("nan")
-        d_full = _mean(full) - _mean(values(base, "eval/rfs/full")) if base else float("nan")
-        rfs_change = min(d_held, d_full) if base else float("nan")
-        ada_cells = []  # under the intent-adaptive weight: the same RFS and D1, its own adherence
-        if adaptive and ada:
-            ada_nl, ada_logged = [a.non_logged for a in ada], [a.logged for a in ada]
-            ada_cells = [
-                mean_spread([100 * x for x in ada_nl], 1),
-                mean_spread([100 * x for x in ada_logged], 1),
-                _targets(_mean(ada_nl), _mean(ada_logged), _mean(d1), rfs_change),
-            ]
-        elif adaptive:
-            ada_cells = ["n/a"] * 3
-        rows.append(
-            [
-                name,
-                f"`{inp.sft_ablation_args.get(name, '')}`",
-                len(evs),
-                *[mean_spread(values(evs, f"eval/adherence/w{w:g}/non_logged", 100), 1) for w in weights],
-                mean_spread([100 * x for x in logged], 1),
-                mean_spread(d1, 2) if d1 else "n/a",
-                mean_spread(held),
-                mean_spread(full),
-                f"{d_held:+.3f} / {d_full:+.3f}" if name != "default" else "--",
-                _targets(_mean(nl15), _mean(logged), _mean(d1), rfs_change),
-                *ada_cells,
-            ]
-        )
+    rows = [
+        _sft_ablation_row(inp, name, evs, base=base, weights=weights, adaptive=adaptive) for name, evs in finals.items()
+    ]
     head = [
         "SFT row",
         "arguments",

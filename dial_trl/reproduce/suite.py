@@ -108,6 +108,94 @@ def suite_tasks(
     )
 
 
+@dataclasses.dataclass
+class HeldOut:
+    """The held-out scenes a report evaluates on, and the two SFT models: the intent model's benchmark pool, its
+    held-out mask and frames, the logged trajectories' RFS per scene, and the cache settings every evaluation of
+    these scenes shares (what it depends on besides its checkpoint: the data, the scenes, the decode)."""
+
+    policy: Any
+    uncond: Any
+    pool: Any
+    held: torch.Tensor
+    held_pool: Any
+    logged_scenes: torch.Tensor
+    settings: dict[str, Any]
+
+    @classmethod
+    def of(cls, sft_ckpt: Path, uncond_ckpt: Path, num_steps: int) -> HeldOut:
+        policy, sft_payload = policy_from_checkpoint(sft_ckpt)
+        uncond, _ = policy_from_checkpoint(uncond_ckpt)
+        bench = checkpoint_benchmark(sft_payload, tuple(policy.image_keys))
+        pool, held = bench.pool.frames, pool_held_out(bench)
+        held_pool = pool[held]
+        logged_scenes = rater_feedback_score(
+            held_pool[keys.ACTION],
+            held_pool[keys.RATER_TRAJECTORIES],
+            held_pool[keys.RATER_SCORES],
+            held_pool[keys.INIT_SPEED].reshape(-1),
+        ).score.double()
+        settings = {
+            "benchmark": benchmark_key(bench),  # the data files as they are now: an edit is a new entry
+            "scenes": int(held.sum()),
+            "num_steps": num_steps,
+        }
+        return cls(policy, uncond, pool, held, held_pool, logged_scenes, settings)
+
+
+def diversity_per_seed(
+    tasks: Mapping[str, Sequence[EvalTask]], cache: EvalCache, pool: Any, desc: str
+) -> dict[str, dict[str, list[float]]]:
+    """Row → diversity metric → one value per seed, read from the cache (computed where missing)."""
+    out = {}
+    for name, ts in tqdm(list(tasks.items()), desc=desc, unit="row"):
+        ds = [t.get(cache, None, pool) for t in ts]
+        out[name] = {k: [x[k] for x in ds] for k in ds[0]}
+    return out
+
+
+def adherence_per_seed(
+    tasks: SuiteTasks, cache: EvalCache, pool: Any
+) -> tuple[dict[str, list[dict[float, Adherence]]], dict[str, list[Adherence]], dict[str, list[Adherence]]]:
+    """(adherence per weight, adaptive adherence, the SFT ablation's adaptive adherence), row → one per seed."""
+    adherence = {
+        name: [{w: Adherence.from_state(a) for w, a in t.get(cache, None, pool).items()} for t in ts]
+        for name, ts in tqdm(list(tasks.adherence.items()), desc="adherence", unit="recipe")
+    }
+    adaptive, sft_adaptive = (
+        {name: [Adherence.from_state(t.get(cache, None, pool)) for t in ts] for name, ts in group.items()}
+        for group in (tasks.adaptive, tasks.sft_adaptive)
+    )
+    return adherence, adaptive, sft_adaptive
+
+
+def draw_figures(
+    data: HeldOut,
+    adherence: Mapping[str, Sequence[Mapping[float, Adherence]]],
+    variants: Mapping[str, Sequence[Path]],
+    *,
+    gallery_frames: int,
+    num_steps: int,
+    out: Path,
+) -> None:
+    """Into ``out``: the intent confusion matrices of the SFT model and the multi-intent run at the deployment
+    weight, the SFT model's decodes on the first ``gallery_frames`` held-out frames and the multi-intent run's
+    peak's."""
+    if "multi" in adherence:
+        plot_confusion(
+            {
+                "SFT init": adherence["sft_init"][0][DEPLOYMENT_WEIGHT],
+                "multi (last)": adherence["multi"][0][DEPLOYMENT_WEIGHT],
+            },
+            str(out / "adherence_confusion.png"),
+        )
+    frames = torch.nonzero(data.held).reshape(-1)[:gallery_frames].tolist()
+    plot_gallery(data.policy, data.pool, frames, out / "gallery_sft.png", num_steps=num_steps)
+    if "multi" in variants:
+        best_multi = policy_from_checkpoint(variants["multi"][0] / CHECKPOINT_DIR / "best.pt")[0]
+        plot_gallery(best_multi, data.pool, frames, out / "gallery_multi_peak.png", num_steps=num_steps)
+
+
 def evaluate_checkpoints(
     *,
     sft_ckpt: Path,
@@ -130,32 +218,13 @@ def evaluate_checkpoints(
     ablation row → one run directory per seed) adds the diversity of those final checkpoints (their adherence and
     RFS are in their own evaluation logs). ``launcher``: a submitit launcher computes the missing evaluations as
     cluster jobs instead, one job each (:func:`~dial_trl.reproduce.tasks.warm_cache`)."""
-    policy, sft_payload = policy_from_checkpoint(sft_ckpt)
-    uncond, _ = policy_from_checkpoint(uncond_ckpt)
-    bench = checkpoint_benchmark(sft_payload, tuple(policy.image_keys))
-    pool, held = bench.pool.frames, pool_held_out(bench)
-    held_pool = pool[held]
-    logged_scenes = rater_feedback_score(
-        held_pool[keys.ACTION],
-        held_pool[keys.RATER_TRAJECTORIES],
-        held_pool[keys.RATER_SCORES],
-        held_pool[keys.INIT_SPEED].reshape(-1),
-    ).score.double()
-    n = best_of_k_samples
+    data = HeldOut.of(sft_ckpt, uncond_ckpt, num_steps)
+    held_pool, n = data.held_pool, best_of_k_samples
     ks = k_values(n)
-    # What an evaluation depends on besides the checkpoints: the scenes it decodes and the decode itself.
-    settings = {
-        "benchmark": benchmark_key(bench),  # the data files as they are now: an edit is a new entry
-        "scenes": int(held.sum()),
-        "num_steps": num_steps,
-    }
     last = {name: [d / CHECKPOINT_DIR / LAST for d in dirs] for name, dirs in variants.items()}
     none_ckpt = last["none"][0] if "none" in last else None  # the plain control's NULL proposals (its seed 0)
-    tasks = suite_tasks(sft_ckpt, uncond_ckpt, last, sft_variants or {}, n=n, settings=settings)
-    diversity_tasks, sft_diversity_tasks = tasks.diversity, tasks.sft_diversity
-    adherence_tasks, adaptive_tasks, sft_ada_tasks = tasks.adherence, tasks.adaptive, tasks.sft_adaptive
-    everything = tasks.everything()
-    warmed = warm_cache(everything, cache, held_pool, jobs=jobs, launcher=launcher)  # the long proposals first
+    tasks = suite_tasks(sft_ckpt, uncond_ckpt, last, sft_variants or {}, n=n, settings=data.settings)
+    warmed = warm_cache(tasks.everything(), cache, held_pool, jobs=jobs, launcher=launcher)  # long ones first
     timings: dict[str, float | str] = {}
     if warmed["computed"]:
         timings["eval-workers"] = warmed["seconds"]
@@ -170,60 +239,41 @@ def evaluate_checkpoints(
     if n:
         none_run = (policy_from_checkpoint(none_ckpt)[0], none_ckpt) if none_ckpt is not None else None
         per_scene = proposal_ceiling(
-            policy=policy,
-            uncond=uncond,
+            policy=data.policy,
+            uncond=data.uncond,
             policy_ckpt=sft_ckpt,
             uncond_ckpt=uncond_ckpt,
             pool=held_pool,
             n=n,
             num_steps=num_steps,
             cache=cache,
-            settings=settings,
+            settings=data.settings,
             none_run=none_run,
         )
-        write_ceiling_outputs(per_scene, logged_scenes, ks, out)
+        write_ceiling_outputs(per_scene, data.logged_scenes, ks, out)
     timings["eval-best-of-k"] = stage_timing(t0, 0, "proposals-")
     eval_seconds = {"eval-best-of-k": cache.seconds}
 
     t0, before = time.perf_counter(), cache.computed
-
-    def metrics_per_seed(tasks: dict[str, list[EvalTask]], desc: str) -> dict[str, dict[str, list[float]]]:
-        out = {}
-        for name, ts in tqdm(list(tasks.items()), desc=desc, unit="row"):
-            ds = [t.get(cache, None, held_pool) for t in ts]
-            out[name] = {k: [x[k] for x in ds] for k in ds[0]}
-        return out
-
-    diversity = metrics_per_seed(diversity_tasks, "diversity")
-    sft_diversity = metrics_per_seed(sft_diversity_tasks, "diversity (SFT ablation)")
+    diversity = diversity_per_seed(tasks.diversity, cache, held_pool, "diversity")
+    sft_diversity = diversity_per_seed(tasks.sft_diversity, cache, held_pool, "diversity (SFT ablation)")
     timings["eval-diversity"] = stage_timing(t0, before, "diversity")
     eval_seconds["eval-diversity"] = cache.seconds - eval_seconds["eval-best-of-k"]
 
     t0, before = time.perf_counter(), cache.computed
-    adherence = {
-        name: [{w: Adherence.from_state(a) for w, a in t.get(cache, None, held_pool).items()} for t in tasks]
-        for name, tasks in tqdm(list(adherence_tasks.items()), desc="adherence", unit="recipe")
-    }
-    adaptive, sft_adaptive = (
-        {name: [Adherence.from_state(t.get(cache, None, held_pool)) for t in tasks] for name, tasks in group.items()}
-        for group in (adaptive_tasks, sft_ada_tasks)
-    )
+    adherence, adaptive, sft_adaptive = adherence_per_seed(tasks, cache, held_pool)
     timings["eval-adherence"] = stage_timing(t0, before, "adherence")
     eval_seconds["eval-adherence"] = cache.seconds - eval_seconds["eval-best-of-k"] - eval_seconds["eval-diversity"]
-    if "multi" in adherence:
-        plot_confusion(
-            {
-                "SFT init": adherence["sft_init"][0][DEPLOYMENT_WEIGHT],
-                "multi (last)": adherence["multi"][0][DEPLOYMENT_WEIGHT],
-            },
-            str(out / "adherence_confusion.png"),
-        )
-
-    frames = torch.nonzero(held).reshape(-1)[:gallery_frames].tolist()
-    plot_gallery(policy, pool, frames, out / "gallery_sft.png", num_steps=num_steps)
-    if "multi" in variants:
-        best_multi = policy_from_checkpoint(variants["multi"][0] / CHECKPOINT_DIR / "best.pt")[0]
-        plot_gallery(best_multi, pool, frames, out / "gallery_multi_peak.png", num_steps=num_steps)
+    draw_figures(data, adherence, variants, gallery_frames=gallery_frames, num_steps=num_steps, out=out)
     return SuiteResults(
-        per_scene, logged_scenes, ks, diversity, adherence, timings, eval_seconds, sft_diversity, adaptive, sft_adaptive
+        per_scene,
+        data.logged_scenes,
+        ks,
+        diversity,
+        adherence,
+        timings,
+        eval_seconds,
+        sft_diversity,
+        adaptive,
+        sft_adaptive,
     )

@@ -240,6 +240,22 @@ def preset_files(presets_dir: str | Path) -> dict[str, Path]:
     return {p.stem: p for p in sorted(Path(presets_dir).glob("*.yaml"))}
 
 
+def _print_help(cls: type, shown: Any, *, prog: str, description: str, epilog: str) -> None:
+    """draccus's help of ``cls`` with the values of ``shown`` (the chosen preset's or file's) as the defaults."""
+    from draccus.argparsing import ArgumentParser
+
+    parser = ArgumentParser(config_class=cls, description=description, prog=prog, epilog=epilog).parser
+    values = {name: value for name, value, _ in leaves(shown)}
+    groups = {name.rsplit(".", i)[0] for name in values for i in range(1, name.count(".") + 1)}
+    actions = [*parser._actions, *(a for g in parser._action_groups for a in g._group_actions)]
+    for action in actions:  # draccus shows the class defaults: show the preset's instead
+        if action.dest in values:
+            action.default = values[action.dest]
+        elif action.dest in groups:
+            action.help = argparse.SUPPRESS  # draccus's per-group "--run FILE" entries: not used here
+    parser.print_help()
+
+
 def parse_config(
     cls: type,
     argv: Sequence[str] | None = None,
@@ -286,18 +302,7 @@ def parse_config(
                 setattr(shown, PRESET_FIELD, known.preset or "default")
         except (OSError, ConfigError) as err:
             fail(f"{shown_from}: {err}")
-        parser = ArgumentParser(
-            config_class=cls, description=description, prog=prog, epilog=epilog + _presets_epilog(presets)
-        ).parser
-        values = {name: value for name, value, _ in leaves(shown)}
-        groups = {name.rsplit(".", i)[0] for name in values for i in range(1, name.count(".") + 1)}
-        actions = [*parser._actions, *(a for g in parser._action_groups for a in g._group_actions)]
-        for action in actions:  # draccus shows the class defaults: show the preset's instead
-            if action.dest in values:
-                action.default = values[action.dest]
-            elif action.dest in groups:
-                action.help = argparse.SUPPRESS  # draccus's per-group "--run FILE" entries: not used here
-        parser.print_help()
+        _print_help(cls, shown, prog=prog, description=description, epilog=epilog + _presets_epilog(presets))
         raise SystemExit(0)
     argv = _kind_shorthand(cls, argv)
     if (problem := _command_line_problem(cls, argv)) is not None:

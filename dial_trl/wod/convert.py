@@ -374,37 +374,44 @@ def _discard(out: Path, parts: Path) -> None:
             parts.rmdir()
 
 
-def _convert(
-    paths: list[Path], out: Path, parts: Path, options: ConvertOptions, part_runner: PartRunner | None
-) -> ConvertStats:
-    from tqdm import tqdm
-
+def _record_index(paths: list[Path], parts: Path, key: dict, options: ConvertOptions) -> list[dict]:
+    """The index of every record of ``paths`` (shard, offset, sequence, time, frame), read back from
+    ``parts/index.json`` when it was made from these inputs and options (``key``), else built and saved there; a
+    parts folder made from other inputs is emptied of our entries first. Inputs that change while they are indexed
+    are refused (:func:`check_unchanged`)."""
     index_file = parts / "index.json"
-    stats = ConvertStats()
-    key = inputs_key(paths, options)
-    index = None
     if index_file.exists():
         try:
             saved = json.loads(index_file.read_text())
         except json.JSONDecodeError:
             saved = None
         if isinstance(saved, dict) and saved.get("inputs") == key:
-            index = saved["records"]
-        else:  # made from other inputs or options (or an older layout): start over, removing only our entries
-            print(f"[convert] {parts} was made from other inputs or options; starting over")
-            for p in parts.iterdir():  # only what it wrote: anything else was refused above
-                if p.name == "index.json" or _PART.match(p.name):
-                    shutil.rmtree(p) if p.is_dir() else p.unlink()
-    if index is None:
-        try:
-            index = build_index(paths, options.verify_crc)
-        except TFRecordError:
-            check_unchanged(paths, key, options)  # a record cut off because the shard is still growing
-            raise
-        check_unchanged(paths, key, options)
-        tmp_index = index_file.with_name(f".index.json.tmp-{os.getpid()}")
-        tmp_index.write_text(json.dumps({"inputs": key, "records": index}))
-        os.replace(tmp_index, index_file)
+            return saved["records"]
+        # made from other inputs or options (or an older layout): start over, removing only our entries
+        print(f"[convert] {parts} was made from other inputs or options; starting over")
+        for p in parts.iterdir():  # only what it wrote: anything else was refused above
+            if p.name == "index.json" or _PART.match(p.name):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+    try:
+        index = build_index(paths, options.verify_crc)
+    except TFRecordError:
+        check_unchanged(paths, key, options)  # a record cut off because the shard is still growing
+        raise
+    check_unchanged(paths, key, options)
+    tmp_index = index_file.with_name(f".index.json.tmp-{os.getpid()}")
+    tmp_index.write_text(json.dumps({"inputs": key, "records": index}))
+    os.replace(tmp_index, index_file)
+    return index
+
+
+def _convert(
+    paths: list[Path], out: Path, parts: Path, options: ConvertOptions, part_runner: PartRunner | None
+) -> ConvertStats:
+    from tqdm import tqdm
+
+    stats = ConvertStats()
+    key = inputs_key(paths, options)
+    index = _record_index(paths, parts, key, options)
     if not index:
         raise ValueError(f"the inputs hold no records: {', '.join(map(str, paths))}")
     stats.records = len(index)

@@ -126,39 +126,30 @@ def _plan_rfs(
     return scores
 
 
-def run_episode(
+def _drive(
     policy: ClosedLoopPolicy,
     spec: EpisodeSpec,
+    sim: Simulation,
     *,
-    controller: TrackingController | None = None,
-    rate_plans_every: int = 4,
-    reference: np.ndarray | None = None,
-    video_path: str | Path | None = None,
-    on_observation: Callable[[int, dict], None] | None = None,
-) -> dict[str, Any]:
-    """One closed-loop episode (module doc) → its metrics and plans.
-
-    ``rate_plans_every``: score every n-th plan's RFS (0: none; rating costs about as much as the plan).
-    ``reference``: the demonstrator's ego track of this episode ([N, 6], e.g. cached); simulated when omitted.
-    ``on_observation(step, observation)`` sees every observation (tests, debugging).
-    """
-    scenario = SCENARIOS[spec.scenario]
-    if reference is None:
-        reference = simulate_episode(scenario, spec.seed).ego
-    controller = controller or TrackingController(dt=1.0 / SIM_HZ)
-    controller.reset()
-    record = video_path is not None
-    sim, handover = _handed_over(policy, spec, render=record)
-    road_map = RoadMap(sim.road)
+    handover: int,
+    road_map: RoadMap,
+    route: ReferenceRoute,
+    reference: np.ndarray,
+    controller: TrackingController,
+    record: bool,
+    on_observation: Callable[[int, dict], None] | None,
+) -> tuple[list[PlanRecord], list[np.ndarray], int | None]:
+    """Drive ``sim`` from the handover to the end or a crash: a plan every :data:`PLAN_EVERY_S` seconds, the
+    controller tracking it in between (or the policy driving itself) → (the plans, the video frames when
+    ``record``, the step of the first collision). A failure inside is an :class:`EpisodeError` naming the episode
+    and the step."""
     every = int(round(PLAN_EVERY_S * SIM_HZ))
     last = sim.num_steps - 1
-    route = ReferenceRoute(reference, handover)
     plans: list[PlanRecord] = []
     frames: list[np.ndarray] = []
     plan_world = None
     t_plan = 0
     collided_at = None
-    progress0 = route.progress(sim.ego_state()[0])
     try:
         while True:
             xy, heading, speed = sim.ego_state()
@@ -194,6 +185,48 @@ def run_episode(
             f"{spec.scenario} seed {spec.seed}, step {sim.step} (t = {sim.step / SIM_HZ:.2f} s): "
             f"{type(err).__name__}: {err}"
         ) from err
+    return plans, frames, collided_at
+
+
+def run_episode(
+    policy: ClosedLoopPolicy,
+    spec: EpisodeSpec,
+    *,
+    controller: TrackingController | None = None,
+    rate_plans_every: int = 4,
+    reference: np.ndarray | None = None,
+    video_path: str | Path | None = None,
+    on_observation: Callable[[int, dict], None] | None = None,
+) -> dict[str, Any]:
+    """One closed-loop episode (module doc) → its metrics and plans.
+
+    ``rate_plans_every``: score every n-th plan's RFS (0: none; rating costs about as much as the plan).
+    ``reference``: the demonstrator's ego track of this episode ([N, 6], e.g. cached); simulated when omitted.
+    ``on_observation(step, observation)`` sees every observation (tests, debugging).
+    """
+    scenario = SCENARIOS[spec.scenario]
+    if reference is None:
+        reference = simulate_episode(scenario, spec.seed).ego
+    controller = controller or TrackingController(dt=1.0 / SIM_HZ)
+    controller.reset()
+    record = video_path is not None
+    sim, handover = _handed_over(policy, spec, render=record)
+    road_map = RoadMap(sim.road)
+    last = sim.num_steps - 1
+    route = ReferenceRoute(reference, handover)
+    progress0 = route.progress(sim.ego_state()[0])
+    plans, frames, collided_at = _drive(
+        policy,
+        spec,
+        sim,
+        handover=handover,
+        road_map=road_map,
+        route=route,
+        reference=reference,
+        controller=controller,
+        record=record,
+        on_observation=on_observation,
+    )
     log = sim.log()
     end = sim.step
     progress = route.progress(log.ego[end, :2]) - progress0
