@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from dial_trl.collectors.multi_intent import STRATEGIES, group_layout
+from dial_trl.collectors.multi_intent import STRATEGIES, split_group
 from dial_trl.flow_time import NUM_STEPS
 from dial_trl.objectives.grpo import ADVANTAGE_EPS, CLIP_EPSILON, KL_COEF, KL_DELTA_CLAMP
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
@@ -62,7 +62,7 @@ class GroupsConfig:
 
     def layout(self) -> tuple[int, int]:
         """(C, S) of this strategy."""
-        return group_layout(self.strategy, self.num_intents, self.group_size)
+        return split_group(self.strategy, self.num_intents, self.group_size)
 
     def check(self) -> list[str]:
         if self.strategy == "multi" and self.group_size % self.num_intents:

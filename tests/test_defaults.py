@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from dial_trl.collectors import MultiIntentCollector, group_layout
+from dial_trl.collectors import MultiIntentCollector, split_group
 from dial_trl.envs import SceneBanditEnv
 from dial_trl.objectives import FlowMatchingLoss, MultiIntentGRPOLoss
 from dial_trl.policy import FlowPolicy, IntentFlowActor, deploy
@@ -76,7 +76,7 @@ def test_collector_and_reward_defaults_are_the_grpo_recipe_groups(grpo_cfg):
     assert d["strategy"] == g.strategy and d["num_intents"] == g.num_intents
     # K is the env's group size, C the collector's: S = K / C is derived, not a second default that could disagree
     assert d["samples_per_intent"] is None
-    assert group_layout(g.strategy, g.num_intents, g.group_size) == (8, 2)  # C = 8, S = K / C = 16 / 8 (DIAL §4.1)
+    assert split_group(g.strategy, g.num_intents, g.group_size) == (8, 2)  # C = 8, S = K / C = 16 / 8 (DIAL §4.1)
     env = defaults(SceneBanditEnv.__init__)
     assert (env["num_scenes"], env["group_size"]) == (g.scenes_per_batch, g.group_size)  # DIAL §4.1: 4 x 16
     r = defaults(make_reward_fn)

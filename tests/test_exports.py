@@ -8,7 +8,7 @@ import sys
 PACKAGES = {
     "dial_trl.objectives": ["FlowMatchingLoss", "MultiIntentGRPOLoss", "group_relative_advantages", "grpo_update"],
     "dial_trl.envs": ["SceneBanditEnv"],
-    "dial_trl.collectors": ["MultiIntentCollector", "intent_layout"],
+    "dial_trl.collectors": ["MultiIntentCollector", "intents_and_samples", "split_group"],
     "dial_trl.policy": ["IntentFlowActor", "DeploymentPolicy", "FlowPolicy", "Normalizer"],
     "dial_trl.rewards": ["rater_feedback_score", "shaped_rfs"],
     "dial_trl.evaluation": ["evaluate_on_pool", "expected_best_of_k"],

@@ -6,6 +6,16 @@ from dial_trl.collectors.multi_intent import (
     assign_intents,
     group_layout,
     intent_layout,
+    intents_and_samples,
+    split_group,
 )
 
-__all__ = ["STRATEGIES", "MultiIntentCollector", "assign_intents", "group_layout", "intent_layout"]
+__all__ = [
+    "STRATEGIES",
+    "MultiIntentCollector",
+    "assign_intents",
+    "group_layout",  # deprecated: split_group
+    "intent_layout",  # deprecated: intents_and_samples
+    "intents_and_samples",
+    "split_group",
+]

@@ -49,14 +49,15 @@ from dial_trl.policy.samplers import NoiseShard
 STRATEGIES = ("multi", "gt", "predicted", "top_rater", "random", "none")
 
 
-def intent_layout(strategy: str, num_intents: int, samples_per_intent: int) -> tuple[int, int]:
-    """(C, S) of a strategy: multi uses C intents × S samples; single-intent strategies C = 1."""
+def intents_and_samples(strategy: str, num_intents: int, samples_per_intent: int) -> tuple[int, int]:
+    """(C, S) of a strategy given S: ``multi`` uses C = ``num_intents`` intents × S samples; a single-intent
+    strategy C = 1."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     return (num_intents, samples_per_intent) if strategy == "multi" else (1, samples_per_intent)
 
 
-def group_layout(strategy: str, num_intents: int, group_size: int) -> tuple[int, int]:
+def split_group(strategy: str, num_intents: int, group_size: int) -> tuple[int, int]:
     """(C, S) of a scene group of K = ``group_size`` samples: ``multi`` spreads them over C = ``num_intents``
     intents, S = K / C each (DIAL §3.2: C = 8, S = 2); a single-intent strategy is C = 1, S = K (DIAL §4.4, the
     same K). The one place S is derived from K and C."""
@@ -65,7 +66,19 @@ def group_layout(strategy: str, num_intents: int, group_size: int) -> tuple[int,
         raise ValueError(
             f"a group of K = {group_size} samples cannot be split over C = {c} intents for {strategy!r} (S = K / C)"
         )
-    return intent_layout(strategy, num_intents, group_size // c)
+    return intents_and_samples(strategy, num_intents, group_size // c)
+
+
+def intent_layout(strategy: str, num_intents: int, samples_per_intent: int) -> tuple[int, int]:
+    """Deprecated name of :func:`intents_and_samples` (given S; beside :func:`split_group`, given K)."""
+    warnings.warn("intent_layout is now intents_and_samples", DeprecationWarning, stacklevel=2)
+    return intents_and_samples(strategy, num_intents, samples_per_intent)
+
+
+def group_layout(strategy: str, num_intents: int, group_size: int) -> tuple[int, int]:
+    """Deprecated name of :func:`split_group`."""
+    warnings.warn("group_layout is now split_group", DeprecationWarning, stacklevel=2)
+    return split_group(strategy, num_intents, group_size)
 
 
 def assign_intents(
@@ -82,7 +95,7 @@ def assign_intents(
     ``multi``: intents 0,0,1,1,…,C−1,C−1 (S each); single-intent strategies: one intent per group, from
     ``scene_intent`` [G] (gt/predicted/top_rater), a uniform draw (random) or NULL for every sample (none).
     """
-    c, s = intent_layout(strategy, num_intents, samples_per_intent)
+    c, s = intents_and_samples(strategy, num_intents, samples_per_intent)
     k = c * s
     if strategy == "multi":
         intents = torch.arange(c).repeat_interleave(s).expand(num_groups, k)
@@ -107,7 +120,7 @@ class MultiIntentCollector(BaseCollector):
         policy: reads the observation and ``intent``; writes ``action`` and ``action_log_prob``.
         strategy: one of :data:`STRATEGIES`.
         num_intents: C of the multi strategy (DIAL: 8).
-        samples_per_intent: S; None (the default) derives it from the env's group size K (:func:`group_layout`:
+        samples_per_intent: S; None (the default) derives it from the env's group size K (:func:`split_group`:
             K / C for multi, K for the single-intent strategies); given, it must agree with K.
         intent_predictor: td [G] → intents [G], for ``"predicted"``.
         frames_per_batch: TorchRL's name for a batch's size in samples; a batch is one step of the [G, K] env,
@@ -139,8 +152,8 @@ class MultiIntentCollector(BaseCollector):
         if env.batch_dims != 2:
             raise ValueError(f"env batch size must be [G, K] (scene groups, samples); got {tuple(env.batch_size)}")
         if samples_per_intent is None:
-            c, samples_per_intent = group_layout(strategy, num_intents, env.batch_size[-1])
-        c, s = intent_layout(strategy, num_intents, samples_per_intent)
+            c, samples_per_intent = split_group(strategy, num_intents, env.batch_size[-1])
+        c, s = intents_and_samples(strategy, num_intents, samples_per_intent)
         if env.batch_size[-1] != c * s:
             raise ValueError(
                 f"env batch size must be [G, K={c * s}] for strategy {strategy!r} with C={c}, S={s}; "

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from dial_trl import keys
-from dial_trl.collectors.multi_intent import MultiIntentCollector, assign_intents, group_layout
+from dial_trl.collectors.multi_intent import MultiIntentCollector, assign_intents, split_group
 from dial_trl.envs.scene_bandit import GT_INTENT, TOP_RATER_INTENT, SceneBanditEnv
 
 from ..objectives.test_grpo import tiny_actor
@@ -60,7 +60,7 @@ def test_collector_rejects_a_mismatched_group_size(pool):
 def test_the_collector_derives_s_from_the_envs_group_size(pool, strategy, k, expected):
     """K is given once (the env's group size) and C once (num_intents): S = K / C for multi, K for a single intent
     (DIAL §3.2, §4.4). The old default S = 2 made a single-intent collector on a K = 16 env an error."""
-    assert group_layout(strategy, 8, k) == expected
+    assert split_group(strategy, 8, k) == expected
     env = SceneBanditEnv(pool, num_scenes=2, group_size=k)
     coll = MultiIntentCollector(env, tiny_actor(), strategy)
     assert (coll.num_intents if strategy == "multi" else 1, coll.samples_per_intent) == expected
@@ -68,7 +68,7 @@ def test_the_collector_derives_s_from_the_envs_group_size(pool, strategy, k, exp
         torch.bincount(coll.next()[keys.SAMPLE_INDEX][0], minlength=expected[1]).tolist() == [expected[0]] * expected[1]
     )
     with pytest.raises(ValueError, match="cannot be split over C = 8"):
-        group_layout("multi", 8, 12)
+        split_group("multi", 8, 12)
     with pytest.raises(ValueError, match="cannot be split over C = 8"):
         MultiIntentCollector(SceneBanditEnv(pool, num_scenes=2, group_size=12), tiny_actor(), "multi")
 
@@ -127,3 +127,12 @@ def test_the_collector_takes_torchrl_frame_counts(pool):
         assert MultiIntentCollector(env, actor, "multi", total_frames=40).total_batches == 2
     with pytest.warns(DeprecationWarning, match="total_frames"):
         assert MultiIntentCollector(env, actor, "multi", total_batches=3).total_frames == 96
+
+
+def test_the_former_layout_names_warn_and_agree():
+    from dial_trl.collectors import group_layout, intent_layout, intents_and_samples
+
+    with pytest.warns(DeprecationWarning, match="split_group"):
+        assert group_layout("multi", 8, 16) == split_group("multi", 8, 16) == (8, 2)
+    with pytest.warns(DeprecationWarning, match="intents_and_samples"):
+        assert intent_layout("gt", 8, 16) == intents_and_samples("gt", 8, 16) == (1, 16)

@@ -154,12 +154,12 @@ def test_both_recipes_export_their_policy_for_from_pretrained(tmp_path, sft_chec
 
 
 def test_none_strategy_conditions_every_sample_on_null():
-    from dial_trl.collectors.multi_intent import intent_layout
+    from dial_trl.collectors.multi_intent import intents_and_samples
     from dial_trl.intents import NULL_INTENT
 
     intents, sample = assign_intents("none", 3, 8, 16)
     assert intents.shape == (3, 16) and bool((intents == NULL_INTENT).all())
-    assert sample[0].tolist() == list(range(16)) and intent_layout("none", 8, 16) == (1, 16)
+    assert sample[0].tolist() == list(range(16)) and intents_and_samples("none", 8, 16) == (1, 16)
 
 
 def test_iterations_whose_groups_all_have_zero_spread_leave_the_weights_unchanged(
