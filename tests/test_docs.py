@@ -1,7 +1,9 @@
-"""The examples of docs/api.md run as written (doctest, one shared namespace, in page order)."""
+"""The examples of docs/api.md run as written (doctest, one shared namespace, in page order), and every page names
+only code and files that exist."""
 
 import doctest
 import logging
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,3 +18,45 @@ def test_api_page_examples_run():
     )
     assert tried >= 30, f"only {tried} examples found"
     assert failures == 0, f"{failures} of {tried} examples in docs/api.md failed (see the captured output)"
+
+
+#: A backticked dotted name of the package in a page (``dial_trl.policy.vla.SmolVLAFlowPolicy``) or a backticked
+#: path of the checkout (``dial_trl/policy/vla.py``, ``recipes/configs/sft/smoke.yaml``, ``tools/bench_vla.py``).
+DOTTED = re.compile(r"`(dial_trl(?:\.\w+)+)")
+PATH = re.compile(r"`((?:dial_trl|recipes|tools|tests|docs|reports)/[\w./-]+\.(?:py|md|yaml|sh|json))")
+PAGES = ("README.md", *(f"docs/{p.name}" for p in sorted((ROOT / "docs").glob("*.md"))))
+
+
+def resolves(dotted: str) -> bool:
+    """Whether ``dotted`` names a module of the package or an attribute of one (a class's attribute included)."""
+    import importlib
+
+    parts = dotted.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        try:
+            for name in parts[cut:]:
+                obj = getattr(obj, name)
+        except AttributeError:
+            return False
+        return True
+    return False
+
+
+def test_a_name_that_is_gone_does_not_resolve():
+    assert resolves("dial_trl.policy.vla.SmolVLAFlowPolicy") and resolves("dial_trl.flow_time.NUM_STEPS")
+    assert not resolves("dial_trl.policy.vla.NoSuchThing") and not resolves("dial_trl.no_such_module")
+
+
+def test_the_pages_name_only_code_and_files_that_exist():
+    """Every package name and checkout path the README and the docs pages cite in backticks is there: a page
+    cannot keep naming a function after a rename, or a file after a move."""
+    missing = []
+    for page in PAGES:
+        text = (ROOT / page).read_text()
+        missing += [f"{page}: {d}" for d in sorted(set(DOTTED.findall(text))) if not resolves(d)]
+        missing += [f"{page}: {p}" for p in sorted(set(PATH.findall(text))) if not (ROOT / p).exists()]
+    assert not missing, "\n".join(missing)
