@@ -21,7 +21,8 @@ The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documen
 - ``encoders``: one training step per camera backbone and training mode at WOD-E2E image sizes, seconds and peak
   memory, against the small CNN;
 - ``vla``: one SFT step and one GRPO replay of the tiny SmolVLA and of SmolVLA at its released size (random
-  weights), seconds and peak memory, against the default flow policy (needs the ``[vla]`` extra).
+  weights), seconds and peak memory, against the default flow policy (needs the ``[vla]`` extra; the released size
+  about 12 GB of memory and a few minutes on 2 CPU cores).
 
 Every figure that compares is a ratio against a baseline measured in the same process or run. Run it on an idle
 machine: a neighbour process changes every number (``tools/bench_threads.py`` shows by how much). Each record is
