@@ -357,3 +357,23 @@ def test_both_recipes_run_end_to_end_on_the_tiny_vla(smoke_benchmark, tmp_path):
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     assert any(k.startswith("model.vlm_with_expert.lm_expert.") for k in moved)
     assert not any(k.startswith("model.vlm_with_expert.vlm.") for k in moved)
+
+
+def test_every_camera_goes_through_the_vision_tower(tiny_vlm):
+    """WOD-E2E's three front cameras: four image tokens each in the prefix (12 + a two-word prompt + the state),
+    and each camera's pixels reach the velocity."""
+    cams = ("observation.images.front_left", "observation.images.front", "observation.images.front_right")
+    policy = make(tiny_vlm, image_keys=cams).eval()
+    g = torch.Generator().manual_seed(4)
+    td = frames((2,))
+    for c in cams:
+        td.set(c, torch.randint(0, 256, (2, 3, 40, 60), generator=g, dtype=torch.uint8))
+    obs = {k: td.get(k) for k in policy.observation_keys}
+    x, t, c = torch.randn(2, 20, 2), torch.full((2,), 0.5), torch.zeros(2, dtype=torch.long)
+    with torch.no_grad():
+        prefix = policy.encode(obs)
+        assert prefix.shape[1] == 3 * 4 + 2 + 1
+        v = policy.velocity(prefix, x, t, c)
+        for cam in cams:
+            other = {**obs, cam: 255 - obs[cam]}
+            assert (policy.velocity(policy.encode(other), x, t, c) - v).abs().max() > 1e-6, cam
