@@ -1,9 +1,12 @@
-"""File writes that never leave a half-written file, and telling a full disk from other I/O errors."""
+"""File and directory writes that never leave a half-written one, and telling a full disk from other I/O errors."""
 
 from __future__ import annotations
 
 import hashlib
 import os
+import shutil
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -26,6 +29,27 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def publish_directory(target: str | Path, write: Callable[[Path], object], *, done: str) -> Path:
+    """Make the directory ``target`` once: unless ``target/done`` exists already, ``write(tmp)`` fills a fresh
+    directory beside it, which is then renamed into place. A reader never sees half a directory, a failed write
+    leaves nothing, and of two processes writing the same ``target`` one rename wins and the other's copy is
+    dropped (``done`` names the file that marks a finished directory)."""
+    target = Path(target)
+    if (target / done).is_file():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    try:
+        write(tmp)
+        os.replace(tmp, target)
+    except OSError:
+        if not (target / done).is_file():  # not another writer's directory that won the rename
+            raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
 
 
 def file_sha256(path: str | Path) -> str:

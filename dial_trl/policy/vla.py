@@ -48,6 +48,7 @@ import torch
 from torch import nn
 
 from dial_trl import keys
+from dial_trl.files import publish_directory
 from dial_trl.intents import NUM_INTENTS, Route
 from dial_trl.policy.encoders import unit_float_image
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
@@ -513,25 +514,8 @@ def _add_lora(module: nn.Module, rank: int, targets: str) -> None:
 
 def ensure_tiny_smolvlm(directory: str | Path) -> Path:
     """:func:`write_tiny_smolvlm` at ``directory`` unless it holds a VLM config already; written beside it and
-    renamed into place, so a concurrent reader never sees half a directory."""
-    import os
-    import shutil
-    import tempfile
-
-    directory = Path(directory)
-    if (directory / "config.json").is_file():
-        return directory
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
-    try:
-        write_tiny_smolvlm(tmp)
-        os.replace(tmp, directory)
-    except OSError:
-        if not (directory / "config.json").is_file():  # not another writer's directory that won the rename
-            raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return directory
+    renamed into place (:func:`dial_trl.files.publish_directory`), so a concurrent reader never sees half of it."""
+    return publish_directory(directory, write_tiny_smolvlm, done="config.json")
 
 
 def make_vla_policy(model_config: Mapping[str, Any], normalizer: Normalizer, *, load_weights: bool = True) -> Any:

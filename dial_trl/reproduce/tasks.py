@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from dial_trl.evaluation.adherence import intent_adherence
 from dial_trl.evaluation.diversity import PROPOSAL_STRATEGIES, diversity_metrics, score_proposals, strategy_proposals
+from dial_trl.files import publish_directory
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.reproduce.cache import EvalCache
 from dial_trl.reproduce.orchestration import threads_per_job
@@ -120,9 +121,6 @@ def shared_pool(pool: TensorDict, cache: EvalCache) -> Path:
     """``pool`` memory-mapped under the cache's ``pools/`` folder, named by its content (written once, atomically:
     a concurrent writer of the same pool leaves one copy)."""
     import hashlib
-    import os
-    import shutil
-    import tempfile
 
     digest = hashlib.sha256()
     for key in sorted(pool.keys(include_nested=True, leaves_only=True), key=str):
@@ -130,19 +128,7 @@ def shared_pool(pool: TensorDict, cache: EvalCache) -> Path:
         digest.update(f"{key}:{value.dtype}:{tuple(value.shape)}".encode())
         digest.update(value.view(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
     target = Path(cache.root) / "pools" / digest.hexdigest()[:16]
-    if (target / "meta.json").is_file():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
-    try:
-        pool.cpu().memmap(tmp)
-        os.replace(tmp, target)
-    except OSError:
-        if not (target / "meta.json").is_file():
-            raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return target
+    return publish_directory(target, lambda tmp: pool.cpu().memmap(tmp), done="meta.json")
 
 
 def warm_cache(
