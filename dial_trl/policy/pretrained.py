@@ -5,8 +5,9 @@ LeRobot writes a policy as its config (a ``PreTrainedConfig``: the policy ``type
 ``output_features`` with their types and shapes, its hyperparameters) beside its weights in safetensors, and loads
 it back with ``from_pretrained``. :class:`FlowPolicyConfig` is that config for :class:`~dial_trl.policy.FlowPolicy`
 (DIAL §3.1: a scene encoder, a flow-matching head over the 20 × 2 waypoint chunk at 4 Hz, conditioned on one of
-eight intents or NULL, and the intent classifier), and :func:`save_pretrained` / :func:`from_pretrained` write and
-read the directory. Safetensors holds tensors only, so loading runs no code; the config is plain JSON.
+eight intents or NULL, and the intent classifier), :class:`SmolVLAPolicyConfig` the same for the SmolVLA-based
+policy (:mod:`dial_trl.policy.vla`), and :func:`save_pretrained` / :func:`from_pretrained` write and read the
+directory of either. Safetensors holds tensors only, so loading runs no code; the config is plain JSON.
 
 The recipes export ``<run>/pretrained_model/`` when a training finishes (GRPO: also
 ``<run>/pretrained_model_best/``, the checkpoint selected on the held-out split). The run's ``checkpoints/*.pt``
@@ -38,6 +39,35 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 #: LeRobot's ``type`` of this policy.
 POLICY_TYPE = "dial_flow"
+#: LeRobot's ``type`` of a SmolVLA-based policy (:class:`SmolVLAPolicyConfig`).
+VLA_CONFIG_TYPE = "dial_smolvla"
+
+
+def _check_type(config: Any, policy_type: str) -> None:
+    if config.type != policy_type:
+        raise ValueError(f"a {policy_type!r} policy config, not {config.type!r}")
+
+
+def _fill_features(config: Any) -> None:
+    """LeRobot's ``input_features`` (state, speed, route, each camera, the intent unless ``unconditional``) and
+    ``output_features`` (the 20 × 2 waypoint action) of ``config``, where it has none."""
+    config.image_keys = list(config.image_keys)
+    if not config.input_features:
+        shapes = {k: list(keys.FRAME_SHAPES[k]) for k in keys.OBSERVATION_KEYS}
+        config.input_features = {k: {"type": "STATE", "shape": s} for k, s in shapes.items()}
+        config.input_features.update({k: {"type": "VISUAL", "shape": [3]} for k in config.image_keys})
+        if not config.unconditional:
+            config.input_features[keys.INTENT] = {"type": "STATE", "shape": [1]}
+    if not config.output_features:
+        config.output_features = {keys.ACTION: {"type": "ACTION", "shape": list(keys.FRAME_SHAPES[keys.ACTION])}}
+
+
+def _from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown policy config fields {unknown} (a config of another policy or version?)")
+    return cls(**dict(data))
 
 
 @dataclasses.dataclass
@@ -68,17 +98,8 @@ class FlowPolicyConfig:
     output_features: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.type != POLICY_TYPE:
-            raise ValueError(f"a {POLICY_TYPE!r} policy config, not {self.type!r}")
-        self.image_keys = list(self.image_keys)
-        if not self.input_features:
-            shapes = {k: list(keys.FRAME_SHAPES[k]) for k in keys.OBSERVATION_KEYS}
-            self.input_features = {k: {"type": "STATE", "shape": s} for k, s in shapes.items()}
-            self.input_features.update({k: {"type": "VISUAL", "shape": [3]} for k in self.image_keys})
-            if not self.unconditional:
-                self.input_features[keys.INTENT] = {"type": "STATE", "shape": [1]}
-        if not self.output_features:
-            self.output_features = {keys.ACTION: {"type": "ACTION", "shape": list(keys.FRAME_SHAPES[keys.ACTION])}}
+        _check_type(self, POLICY_TYPE)
+        _fill_features(self)
 
     @classmethod
     def from_model_config(cls, model_config: Mapping[str, Any], *, unconditional: bool = False) -> FlowPolicyConfig:
@@ -97,11 +118,7 @@ class FlowPolicyConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> FlowPolicyConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown policy config fields {unknown} (a config of another policy or version?)")
-        return cls(**dict(data))
+        return _from_dict(cls, data)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -122,6 +139,58 @@ class FlowPolicyConfig:
             conditioning=self.conditioning,
             image_encoder=ImageEncoderSpec.from_dict(self.image_encoder),
         )
+
+
+@dataclasses.dataclass
+class SmolVLAPolicyConfig:
+    """What rebuilds a :class:`~dial_trl.policy.vla.SmolVLAFlowPolicy` from a ``pretrained_model/`` directory (the
+    counterpart of :class:`FlowPolicyConfig`, LeRobot's field names where they mean the same). ``vla``: the adapter's
+    arguments (the VLM directory is still needed: its config is the architecture, its tokenizer the prompts); the
+    weights are the directory's ``model.safetensors``."""
+
+    image_keys: list[str]
+    vla: dict[str, Any]
+    unconditional: bool = False
+    num_intents: int = NUM_INTENTS
+    cfg_weight: float = DEPLOYMENT_WEIGHT
+    chunk_size: int = keys.FUTURE_STEPS
+    n_action_steps: int = keys.FUTURE_STEPS
+    type: str = VLA_CONFIG_TYPE
+    input_features: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    output_features: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_type(self, VLA_CONFIG_TYPE)
+        self.vla = {k: v for k, v in self.vla.items() if k not in ("weights", "build_tiny")}
+        _fill_features(self)
+
+    @classmethod
+    def from_model_config(
+        cls, model_config: Mapping[str, Any], *, unconditional: bool = False, cfg_weight: float = DEPLOYMENT_WEIGHT
+    ) -> SmolVLAPolicyConfig:
+        """From a recipe checkpoint's ``model_config`` (``image_keys`` and its ``vla`` group)."""
+        return cls(
+            image_keys=list(model_config["image_keys"]),
+            vla=dict(model_config["vla"]),
+            unconditional=unconditional,
+            cfg_weight=cfg_weight,
+        )
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SmolVLAPolicyConfig:
+        return _from_dict(cls, data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def build(self, normalizer: Any = None) -> Any:
+        """The :class:`~dial_trl.policy.vla.SmolVLAFlowPolicy` this config describes (identity normalisation unless
+        given: :func:`from_pretrained` loads the statistics with the weights)."""
+        from dial_trl.policy.normalizer import Normalizer
+        from dial_trl.policy.vla import SmolVLAFlowPolicy
+
+        norm = normalizer if normalizer is not None else Normalizer.identity()
+        return SmolVLAFlowPolicy(norm, image_keys=tuple(self.image_keys), **self.vla)
 
 
 def save_pretrained(policy: torch.nn.Module, directory: str | Path, config: FlowPolicyConfig) -> Path:
@@ -155,10 +224,8 @@ def from_pretrained(directory: str | Path) -> tuple[Any, Any]:
         raise ValueError(f"{directory} is no pretrained policy directory: {missing} missing")
     try:
         data = json.loads((directory / CONFIG_FILE).read_text())
-        from dial_trl.policy.vla import VLA_CONFIG_TYPE, SmolVLAPolicyConfig
-
         if isinstance(data, dict) and data.get("type") == VLA_CONFIG_TYPE:  # a SmolVLA-based policy
-            config = SmolVLAPolicyConfig.from_dict(data)
+            config: Any = SmolVLAPolicyConfig.from_dict(data)
         else:
             config = FlowPolicyConfig.from_dict(data)
     except (json.JSONDecodeError, TypeError, KeyError) as err:

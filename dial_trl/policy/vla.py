@@ -51,15 +51,11 @@ from dial_trl import keys
 from dial_trl.files import publish_directory
 from dial_trl.intents import NUM_INTENTS, Route
 from dial_trl.policy.encoders import unit_float_image
-from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.precision import autocast, check_precision
 
 #: The ``--model.policy`` value of this adapter (the default, ``flow``, is :class:`~dial_trl.policy.FlowPolicy`).
 VLA_POLICY = "smolvla"
-#: LeRobot's ``type`` of an exported SmolVLA-based policy (``pretrained_model/config.json``;
-#: :func:`dial_trl.policy.pretrained.from_pretrained` reads either kind).
-VLA_CONFIG_TYPE = "dial_smolvla"
 #: The policies a recipe builds (``--model.policy``).
 POLICY_KINDS = ("flow", VLA_POLICY)
 #: What trains (module doc): SmolVLA's own default first.
@@ -528,66 +524,3 @@ def make_vla_policy(model_config: Mapping[str, Any], normalizer: Normalizer, *, 
     if not load_weights:
         vla["weights"] = ""
     return SmolVLAFlowPolicy(normalizer, image_keys=tuple(model_config["image_keys"]), **vla)
-
-
-@dataclasses.dataclass
-class SmolVLAPolicyConfig:
-    """What rebuilds a :class:`SmolVLAFlowPolicy` from a ``pretrained_model/`` directory (the counterpart of
-    :class:`~dial_trl.policy.pretrained.FlowPolicyConfig`; LeRobot's field names where they mean the same). ``vla``:
-    the adapter's arguments (the VLM directory is still needed: its config is the architecture, its tokenizer the
-    prompts); the weights are the directory's ``model.safetensors``."""
-
-    image_keys: list[str]
-    vla: dict[str, Any]
-    unconditional: bool = False
-    num_intents: int = NUM_INTENTS
-    cfg_weight: float = DEPLOYMENT_WEIGHT
-    chunk_size: int = keys.FUTURE_STEPS
-    n_action_steps: int = keys.FUTURE_STEPS
-    type: str = VLA_CONFIG_TYPE
-    input_features: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
-    output_features: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.type != VLA_CONFIG_TYPE:
-            raise ValueError(f"a {VLA_CONFIG_TYPE!r} policy config, not {self.type!r}")
-        self.image_keys = list(self.image_keys)
-        self.vla = {k: v for k, v in self.vla.items() if k not in ("weights", "build_tiny")}
-        if not self.input_features:
-            self.input_features = {
-                k: {"type": "STATE", "shape": list(keys.FRAME_SHAPES[k])} for k in keys.OBSERVATION_KEYS
-            }
-            self.input_features.update({k: {"type": "VISUAL", "shape": [3]} for k in self.image_keys})
-            if not self.unconditional:
-                self.input_features[keys.INTENT] = {"type": "STATE", "shape": [1]}
-        if not self.output_features:
-            self.output_features = {keys.ACTION: {"type": "ACTION", "shape": list(keys.FRAME_SHAPES[keys.ACTION])}}
-
-    @classmethod
-    def from_model_config(
-        cls, model_config: Mapping[str, Any], *, unconditional: bool = False, cfg_weight: float = DEPLOYMENT_WEIGHT
-    ) -> SmolVLAPolicyConfig:
-        return cls(
-            image_keys=list(model_config["image_keys"]),
-            vla=dict(model_config["vla"]),
-            unconditional=unconditional,
-            cfg_weight=cfg_weight,
-        )
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> SmolVLAPolicyConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown policy config fields {unknown} (a config of another policy or version?)")
-        return cls(**dict(data))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def build(self, normalizer: Normalizer | None = None) -> SmolVLAFlowPolicy:
-        return SmolVLAFlowPolicy(
-            normalizer if normalizer is not None else Normalizer.identity(),
-            image_keys=tuple(self.image_keys),
-            **self.vla,
-        )

@@ -7,8 +7,8 @@ from typing import Any
 
 from dial_trl.policy.model import FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
-from dial_trl.policy.pretrained import FlowPolicyConfig, save_pretrained
-from dial_trl.policy.vla import VLA_POLICY, SmolVLAPolicyConfig, make_vla_policy
+from dial_trl.policy.pretrained import FlowPolicyConfig, SmolVLAPolicyConfig, save_pretrained
+from dial_trl.policy.vla import VLA_POLICY, make_vla_policy
 from dial_trl.runtime.checkpoint import CheckpointError, load_checkpoint
 
 

@@ -23,7 +23,6 @@ from dial_trl.policy.normalizer import Normalizer  # noqa: E402
 from dial_trl.policy.vla import (  # noqa: E402
     STATE_INPUT,
     SmolVLAFlowPolicy,
-    SmolVLAPolicyConfig,
     ensure_tiny_smolvlm,
     make_vla_policy,
 )
@@ -218,7 +217,7 @@ def test_gradient_checkpointing_gives_the_same_gradients(tiny_vlm):
 
 
 def test_a_recipe_checkpoint_and_a_pretrained_export_rebuild_the_same_policy(tiny_vlm, tmp_path):
-    from dial_trl.policy.pretrained import from_pretrained, save_pretrained
+    from dial_trl.policy.pretrained import SmolVLAPolicyConfig, from_pretrained, save_pretrained
     from dial_trl.runtime.checkpoint import save_checkpoint
     from dial_trl.runtime.policy_io import make_policy, policy_from_checkpoint
 
