@@ -535,19 +535,24 @@ def _set_mode(backbone: nn.Module, spec: ImageEncoderSpec) -> nn.Module:
         for block in blocks[-spec.last_k :]:
             block.requires_grad_(True)
     elif spec.mode == "lora":
-        peft = _vision_import("peft", spec)
-        wanted = [t.strip() for t in spec.lora_targets.split(",") if t.strip()]
-        linear = {n.rsplit(".", 1)[-1] for n, m in backbone.named_modules() if isinstance(m, nn.Linear)}
-        targets = [t for t in wanted if t in linear]
-        if not targets:
-            raise ValueError(
-                f"lora_targets {spec.lora_targets!r} name no linear layer of {spec.backend}; it has {sorted(linear)}"
-            )
-        config = peft.LoraConfig(r=spec.lora_rank, lora_alpha=spec.lora_rank, target_modules=targets, lora_dropout=0.0)
-        backbone = peft.inject_adapter_in_model(config, backbone)
-        for name, p in backbone.named_parameters():
-            p.requires_grad_("lora_" in name)
+        backbone = inject_lora(_vision_import("peft", spec), backbone, spec.lora_rank, spec.lora_targets, spec.backend)
     return backbone
+
+
+def inject_lora(peft: Any, module: nn.Module, rank: int, targets: str, what: str) -> nn.Module:
+    """Rank-``rank`` LoRA adapters (peft, alpha = rank, no dropout) on the linear layers of ``module`` named in the
+    comma-separated ``targets``; afterwards only the adapters of ``module`` train. Targets that name no linear layer
+    of ``module`` (``what``, for the message) are a :class:`ValueError` listing the ones it has."""
+    wanted = [t.strip() for t in targets.split(",") if t.strip()]
+    linear = {n.rsplit(".", 1)[-1] for n, m in module.named_modules() if isinstance(m, nn.Linear)}
+    chosen = [t for t in wanted if t in linear]
+    if not chosen:
+        raise ValueError(f"lora_targets {targets!r} name no linear layer of {what}; it has {sorted(linear)}")
+    config = peft.LoraConfig(r=rank, lora_alpha=rank, target_modules=chosen, lora_dropout=0.0)
+    module = peft.inject_adapter_in_model(config, module)
+    for name, p in module.named_parameters():
+        p.requires_grad_("lora_" in name)
+    return module
 
 
 def _vision_import(name: str, spec: ImageEncoderSpec) -> Any:

@@ -50,7 +50,7 @@ from torch import nn
 from dial_trl import keys
 from dial_trl.files import publish_directory
 from dial_trl.intents import NUM_INTENTS, Route
-from dial_trl.policy.encoders import unit_float_image
+from dial_trl.policy.encoders import inject_lora, unit_float_image
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.precision import autocast, check_precision
 
@@ -501,11 +501,7 @@ def _add_lora(module: nn.Module, rank: int, targets: str) -> None:
         import peft
     except ImportError:
         raise ImportError("--model.vla.mode lora needs peft: pip install 'dial-trl[vla]'") from None
-    wanted = [t.strip() for t in targets.split(",") if t.strip()]
-    config = peft.LoraConfig(r=rank, lora_alpha=rank, target_modules=wanted, lora_dropout=0.0)
-    peft.inject_adapter_in_model(config, module)
-    for name, p in module.named_parameters():
-        p.requires_grad_("lora_" in name)
+    inject_lora(peft, module, rank, targets, "the SmolVLM language model")
 
 
 def ensure_tiny_smolvlm(directory: str | Path) -> Path:
