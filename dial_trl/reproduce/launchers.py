@@ -167,14 +167,16 @@ def torch_distributed_env() -> tuple[dict[str, str], int]:
     visible: the recipes pick theirs by local rank (dial_trl/runtime/distributed.py)."""
     from submitit.helpers import TorchDistributedEnvironment
 
-    before = dict(os.environ)
-    try:
-        dist = TorchDistributedEnvironment().export(set_cuda_visible_devices=False, overwrite=True)
-        env = dict(os.environ)
-    finally:  # this process itself stays as it was
-        os.environ.clear()
-        os.environ.update(before)
-    return env, dist.rank
+    dist = TorchDistributedEnvironment()
+    group = {
+        "MASTER_ADDR": dist.master_addr,
+        "MASTER_PORT": dist.master_port,
+        "RANK": dist.rank,
+        "WORLD_SIZE": dist.world_size,
+        "LOCAL_RANK": dist.local_rank,
+        "LOCAL_WORLD_SIZE": dist.local_world_size,
+    }
+    return {**os.environ, **{k: str(v) for k, v in group.items()}}, dist.rank
 
 
 class RecipeJob:
