@@ -179,7 +179,7 @@ def implied_route(intents: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
 
     On the embedded benchmark the command is derived from the logged ego's own next 8 s, so a counterfactual turn
     usually contradicts it (GO_LEFT with a requested right turn); decoding with the implied command measures how
-    much of a turn request the routing command overrides (``tools/adherence.py --route-from-intent``)."""
+    much of a turn request the routing command overrides (``tools/adherence.py --route_from_intent``)."""
     out = torch.broadcast_to(route, intents.shape).clone()
     for intent, command in ROUTE_OF_INTENT.items():
         out = torch.where(intents == intent, torch.full_like(out, command), out)

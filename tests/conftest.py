@@ -33,6 +33,25 @@ def load_recipe():
 
 
 @pytest.fixture(scope="session")
+def load_tool():
+    """``tools/<name>.py`` as a module, registered in ``sys.modules`` (its config dataclass resolves its annotations
+    through it), loaded once per session."""
+    import importlib.util
+    import sys
+
+    def load(name: str):
+        key = f"dial_trl_tool_{name}"
+        if key not in sys.modules:
+            spec = importlib.util.spec_from_file_location(key, Path(__file__).parents[1] / "tools" / f"{name}.py")
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[key] = module
+            spec.loader.exec_module(module)
+        return sys.modules[key]
+
+    return load
+
+
+@pytest.fixture(scope="session")
 def smoke_sft_pair(tmp_path_factory, smoke_benchmark, load_recipe):
     """(intent, ordinary) last checkpoints of two 4-step smoke SFT runs on the smoke benchmark, trained once per
     session (tests copy them before changing anything)."""

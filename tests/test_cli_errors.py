@@ -24,10 +24,10 @@ CASES = [
     ("recipes/sft.py --preset smoke --data.dataset {tmp}/foreign --run.dir {tmp}/run", "no benchmark at"),
     (
         "tools/write_submission.py --checkpoint {tmp}/one.pt --dataset {tmp}/foreign --out {tmp}/run.binproto "
-        "--account-name a --method-name b",
+        "--account_name a --method_name b",
         "one.pt is not a checkpoint",
     ),
-    ("tools/adherence.py {tmp}/one.pt", "one.pt is not a checkpoint"),
+    ("tools/adherence.py --checkpoints {tmp}/one.pt", "one.pt is not a checkpoint"),
     ("recipes/closed_loop.py --checkpoint {tmp}/one.pt", "one.pt"),
     ("tools/premise.py --intent {tmp}/one.pt --ordinary {tmp}/one.pt --cache {tmp}/run", "one.pt is not a checkpoint"),
     # memory a size option asks for: refused when the model is built, before the run directory holds anything
@@ -42,7 +42,7 @@ CASES = [
         )
         for name in ("one.pt", "empty.pt", "foreign/notes.txt")
     ),
-    ("tools/compare_runs.py --variants a={tmp}/x b={tmp}/y --runs-root {tmp}/missing", "no such run"),
+    ("tools/compare_runs.py --variants a={tmp}/x b={tmp}/y --runs_root {tmp}/missing", "no such run"),
     ("tools/compare_runs.py --variants {tmp}/x", "give LABEL=VALUE"),
     ("recipes/sft.py --preset smoke --data.dataset null --run.dir {tmp}/run", "data.dataset"),
     # the SmolVLA policy's local directories: a missing one, or a hub id, is refused (nothing is downloaded)
@@ -95,6 +95,6 @@ def test_an_expected_failure_is_one_line_exit_2_and_leaves_nothing(places, smoke
 
 
 def test_the_traceback_is_behind_debug(places):
-    command = "tools/adherence.py {tmp}/one.pt"
+    command = "tools/adherence.py --checkpoints {tmp}/one.pt"
     assert "Traceback" in run(command + " --debug", places).stderr
     assert "Traceback" in run(command, places, DIAL_DEBUG="1").stderr

@@ -147,18 +147,25 @@ def test_recipe_help_is_plain_text_without_history(recipe):
     assert not MARKUP.findall(text), [line for line in text.splitlines() if MARKUP.search(line)][:5]
 
 
-def test_every_tool_flag_says_what_it_does():
-    """``--help`` of every tool names each option's meaning (flags of tools/adherence.py and bench_actor.py once
-    had none)."""
+def test_every_tool_reads_the_recipes_options_and_says_what_each_does():
+    """Every tool parses its command line as the recipes do (``parse_config``: draccus's ``--name value``, YAML
+    values, ``--config_path``, one-line errors), never argparse's own flags, and every option has a help (flags of
+    tools/adherence.py and bench_actor.py once had none)."""
     import ast
 
-    bare = []
+    argparse_users, bare = [], []
     for path in sorted((ROOT / "tools").glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Call) and ast.unparse(node.func).endswith("add_argument"):
-                if not any(k.arg == "help" for k in node.keywords):
-                    bare.append(f"{path.name}:{node.lineno} {ast.unparse(node.args[0]) if node.args else ''}")
-    assert bare == []
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and ast.unparse(node.func).endswith(("add_argument", "ArgumentParser")):
+                argparse_users.append(f"{path.name}:{node.lineno}")
+            if isinstance(node, ast.Call) and ast.unparse(node.func) == "option":
+                help_text = node.args[1] if len(node.args) > 1 else None
+                if not (isinstance(help_text, ast.Constant | ast.JoinedStr) and ast.unparse(help_text).strip("'\" f")):
+                    bare.append(f"{path.name}:{node.lineno}")
+        if not any(isinstance(n, ast.Call) and ast.unparse(n.func) == "parse_config" for n in ast.walk(tree)):
+            argparse_users.append(f"{path.name}: no parse_config")
+    assert argparse_users == [] and bare == []
 
 
 def test_the_tests_mirror_the_package():

@@ -1,15 +1,15 @@
 """Intent adherence, diversity and deployment RFS of checkpoints on their benchmark's held-out frames (adherence
 is not in DIAL).
 
-    python tools/adherence.py runs/sft/default/checkpoints/last.pt [more checkpoints] --json out.json --figure c.png
+    python tools/adherence.py --checkpoints runs/sft/default/checkpoints/last.pt [more] --json out.json --figure c.png
 
 For each checkpoint: adherence (non-logged / logged / all feasible intents realised, per CFG weight; per intent at
 the deployment weight), D1 (mean pairwise ADE of the eight intent decodes, CFG off) and the deployment RFS
 (classifier intent + CFG; NULL for ordinary SFT) on the held-out and full pool. Prints a Markdown table.
-``--min-confidence 0.7 0.9`` adds the deployment RFS with the classifier abstaining (NULL, unguided) below each
-top-intent probability, and the fraction of frames it abstained on. ``--cfg-slope 0.5 0.75`` adds the adherence
+``--min_confidence 0.7 0.9`` adds the deployment RFS with the classifier abstaining (NULL, unguided) below each
+top-intent probability, and the fraction of frames it abstained on. ``--cfg_slope 0.5 0.75`` adds the adherence
 under the intent-adaptive CFG weight w + α·(max_j p_j − p_c) at the deployment weight, one column pair per α
-(:mod:`dial_trl.policy.guidance`; the deployment RFS does not change with α). ``--route-from-intent`` adds the
+(:mod:`dial_trl.policy.guidance`; the deployment RFS does not change with α). ``--route_from_intent`` adds the
 adherence at the deployment weight when every request is decoded with the routing command its intent implies
 (:func:`dial_trl.evaluation.adherence.route_from_intent_decoder`, a diagnostic: how much of a turn request a
 contradicting routing command overrides), with its per-intent fractions in the JSON.
@@ -21,18 +21,18 @@ from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
 
 interrupt_quietly("adherence")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
 
-from dial_trl.flow_time import NUM_STEPS
-
 from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
-set_wait_policy()
+set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import argparse
+import dataclasses
 import functools
 import json
 from pathlib import Path
 
+from dial_trl.flow_time import NUM_STEPS  # noqa: E402  (loads torch: after the wait policy)
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT  # noqa: E402  (loads torch: after the wait policy)
+from dial_trl.runtime.config import option, parse_config  # noqa: E402
 
 
 def summary(result, *extra: str) -> dict:
@@ -46,39 +46,30 @@ def summary(result, *extra: str) -> dict:
     return out
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "checkpoints", nargs="+", type=Path, help="SFT or GRPO checkpoints (runs/<recipe>/<name>/checkpoints/last.pt)"
+@dataclasses.dataclass
+class AdherenceConfig:
+    """What tools/adherence.py measures, of which checkpoints."""
+
+    checkpoints: tuple[Path, ...] = option(
+        (), "SFT or GRPO checkpoints (runs/<recipe>/<name>/checkpoints/last.pt)", required=True
     )
-    p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
-    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
-    p.add_argument(
-        "--min-confidence",
-        type=float,
-        nargs="*",
-        default=[],
-        help="also the deployment RFS when the classifier abstains below each of these top-intent probabilities",
+    cfg_weight: float = option(DEPLOYMENT_WEIGHT, "deployment CFG weight (dial_trl.policy.guidance.DEPLOYMENT_WEIGHT)")
+    num_steps: int = option(NUM_STEPS, "ODE steps of every decode (DIAL §4.1)", ge=1)
+    min_confidence: tuple[float, ...] = option(
+        (), "also the deployment RFS when the classifier abstains below each of these top-intent probabilities"
     )
-    p.add_argument(
-        "--cfg-slope",
-        type=float,
-        nargs="*",
-        default=[],
-        help="also the adherence under the intent-adaptive CFG weight with each of these slopes (alpha)",
+    cfg_slope: tuple[float, ...] = option(
+        (), "also the adherence under the intent-adaptive CFG weight with each of these slopes (alpha)"
     )
-    p.add_argument(
-        "--route-from-intent",
-        action="store_true",
-        help="also the adherence with each request decoded under the routing command its intent implies",
+    route_from_intent: bool = option(
+        False, "also the adherence with each request decoded under the routing command its intent implies"
     )
-    p.add_argument("--threads", type=int, default=2, help="torch threads (1 when another process shares the cores)")
-    p.add_argument("--json", type=Path, default=None, help="write every number here")
-    p.add_argument("--figure", type=Path, default=None, help="confusion matrices at the deployment weight")
-    return p.parse_args(argv)
+    threads: int = option(2, "torch threads (1 when another process shares the cores)", ge=1)
+    json: Path | None = option(None, "write every number here")
+    figure: Path | None = option(None, "confusion matrices at the deployment weight")
 
 
-def measure(ckpt: Path, args: argparse.Namespace, weights: list[float]) -> tuple[dict, list[str], object]:
+def measure(ckpt: Path, args: AdherenceConfig, weights: list[float]) -> tuple[dict, list[str], object]:
     """One checkpoint's numbers: (its JSON entry, its table row, its adherence at the deployment weight or None)."""
     from dial_trl.evaluation.adherence import intent_adherence, route_from_intent_decoder
     from dial_trl.evaluation.diversity import diversity_metrics
@@ -160,7 +151,7 @@ def measure(ckpt: Path, args: argparse.Namespace, weights: list[float]) -> tuple
     return entry, row, dep
 
 
-def header(args: argparse.Namespace, weights: list[float]) -> list[str]:
+def header(args: AdherenceConfig, weights: list[float]) -> list[str]:
     return [
         "checkpoint",
         *[f"non-logged w={w:g} %" for w in weights],
@@ -176,7 +167,7 @@ def header(args: argparse.Namespace, weights: list[float]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
+    args = parse_config(AdherenceConfig, argv, description=__doc__)
     from dial_trl.evaluation.adherence import ADHERENCE_WEIGHTS, plot_confusion
     from dial_trl.reproduce.plots import markdown_table
     from dial_trl.runtime.threads import configure_threads

@@ -19,7 +19,7 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import argparse
+import dataclasses
 import time
 
 import torch
@@ -32,6 +32,7 @@ from dial_trl.policy.model import CONDITIONINGS, KERNELS, RECIPE_CONDITIONING, F
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.reproduce.flops import matmul_seconds, record_matmuls, total_flops
+from dial_trl.runtime.config import option, parse_config
 
 
 def timed(fn, repeats: int) -> float:
@@ -42,7 +43,7 @@ def timed(fn, repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
-def measure(policy: FlowPolicy, b: int, args: argparse.Namespace) -> tuple[dict, list[float]]:
+def measure(policy: FlowPolicy, b: int, args: ActorBenchConfig) -> tuple[dict, list[float]]:
     """Time sampling and replay of ``b`` scenes x K rollouts under each of the policy's kernels → ({kernel: (t_sample,
     t_replay, FLOPs sample, FLOPs replay, x its matmuls sample, x its matmuls replay)}, matmul reference readings)."""
     k = args.group
@@ -99,31 +100,28 @@ def measure(policy: FlowPolicy, b: int, args: argparse.Namespace) -> tuple[dict,
     return figures, mm_rates
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", type=int, default=64, help="scenes B per sampled batch")
-    p.add_argument(
-        "--also-scenes",
-        type=int,
-        nargs="*",
-        default=[2],
-        help="further batch sizes, each measured the same way (default: 2 scenes x K, one replay minibatch of "
-        "recipes/grpo_multi_intent.py: 4 scenes per iteration in 2 minibatches, DIAL §4.1 batch size 4)",
+@dataclasses.dataclass
+class ActorBenchConfig:
+    """The sizes tools/bench_actor.py measures."""
+
+    scenes: int = option(64, "scenes B per sampled batch", ge=1)
+    also_scenes: tuple[int, ...] = option(
+        (2,),
+        "further batch sizes, each measured the same way (default: one replay minibatch of "
+        "recipes/grpo_multi_intent.py, DIAL §4.1's batch of 4 scenes in 2 minibatches)",
     )
-    p.add_argument("--group", type=int, default=16, help="samples K per scene (DIAL: 16)")
-    p.add_argument("--steps", type=int, default=NUM_STEPS, help="denoising steps N (DIAL §4.1)")
-    p.add_argument("--dim", type=int, default=128, help="model width (the recipes' default: 128)")
-    p.add_argument(
-        "--conditioning",
-        default=RECIPE_CONDITIONING,
-        choices=CONDITIONINGS,
-        help="flow-head conditioning (default: the one recipes/sft.py trains)",
+    group: int = option(16, "samples K per scene (DIAL §4.1: 16)", ge=1)
+    steps: int = option(NUM_STEPS, "denoising steps N (DIAL §4.1)", ge=1)
+    dim: int = option(128, "model width (the recipes' default, recipes/configuration_sft.py)", ge=1)
+    conditioning: str = option(
+        RECIPE_CONDITIONING, "flow-head conditioning (default: the one recipes/sft.py trains)", choices=CONDITIONINGS
     )
-    p.add_argument("--repeats", type=int, default=3, help="timed repeats of each workload (the median is printed)")
-    p.add_argument(
-        "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
-    )
-    args = p.parse_args()
+    repeats: int = option(3, "timed repeats of each workload (the median is printed)", ge=1)
+    json: str = option("", "also write the figures to this JSON file (dial_trl.reproduce.benchmarking)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(ActorBenchConfig, argv, description=__doc__)
     torch.manual_seed(0)
     policy = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning)
     print(

@@ -15,9 +15,9 @@ The benchmarks (``tools/bench_<name>.py``; each also runs on its own and documen
 - ``device``: SFT steps/s and GRPO iterations/s of the default model on this machine's CPU;
 - ``threads``: SFT steps/s idle and beside a CPU-bound neighbour, per thread count and OpenMP wait policy;
 - ``distributed``: GRPO iterations/s with 1 and 2 processes under ``torchrun`` (needs an SFT checkpoint:
-  ``--sft-checkpoint``; skipped, and said so, when there is none);
+  ``--sft_checkpoint``; skipped, and said so, when there is none);
 - ``eval``: the report's evaluations of the two SFT checkpoints in one process against worker processes side by
-  side (needs ``--sft-checkpoint`` and ``--uncond-checkpoint``; skipped, and said so, without them);
+  side (needs ``--sft_checkpoint`` and ``--uncond_checkpoint``; skipped, and said so, without them);
 - ``encoders``: one training step per camera backbone and training mode at WOD-E2E image sizes, seconds and peak
   memory, against the small CNN;
 - ``vla``: one SFT step and one GRPO replay of the tiny SmolVLA and of SmolVLA at its released size (random
@@ -33,7 +33,7 @@ replaces the table between the ``<!-- bench:begin -->`` / ``<!-- bench:end -->``
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import subprocess
 import sys
 import time
@@ -43,19 +43,20 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dial_trl.reproduce.benchmarking import read_record, replace_block, results_table  # noqa: E402
+from dial_trl.runtime.config import option, parse_config
 
 #: name -> (arguments of a full run, arguments of a --quick run)
 BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {
-    "rfs": ([], ["--frames", "256", "--loop-frames", "16", "--repeats", "1"]),
+    "rfs": ([], ["--frames", "256", "--loop_frames", "16", "--repeats", "1"]),
     "actor": (
         [],
-        ["--scenes", "2", "--also-scenes", "1", "--group", "8", "--steps", "2", "--dim", "32", "--repeats", "1"],
+        ["--scenes", "2", "--also_scenes", "1", "--group", "8", "--steps", "2", "--dim", "32", "--repeats", "1"],
     ),
     "grpo": ([], ["--iterations", "1", "--scenes", "2", "--steps", "2", "--dim", "32"]),
     "device": (["--device", "cpu", "--seconds", "10"], ["--device", "cpu", "--seconds", "0.5", "--scenes", "1"]),
     "threads": (["--seconds", "8"], ["--seconds", "0.5", "--threads", "1"]),
     "distributed": (["--iterations", "12"], ["--iterations", "3", "--scenes", "2"]),
-    "eval": ([], ["--frames", "4", "--n", "8", "--num-steps", "2"]),
+    "eval": ([], ["--frames", "4", "--n", "8", "--num_steps", "2"]),
     "encoders": (
         [],
         ["--image", "64", "--images", "2", "--steps", "1", "--only", "tiny_cnn", "resnet18-frozen-cached"],
@@ -79,19 +80,20 @@ def stored(out: Path) -> list[dict]:
     return sorted(records, key=lambda r: (order.get(r["benchmark"].split("-")[0], len(order)), r["benchmark"]))
 
 
+@dataclasses.dataclass
+class BenchAllConfig:
+    """Which benchmarks tools/bench_all.py runs, and where their records go."""
+
+    only: tuple[str, ...] = option((), "run these (default: all)", choices=tuple(BENCHMARKS))
+    out: Path = option(Path("reports/bench"), "where the JSON records are written")
+    quick: bool = option(False, "tiny sizes: checks the wiring, the figures mean nothing")
+    sft_checkpoint: str = option("runs/sft/default/checkpoints/last.pt", "for 'distributed' and 'eval'")
+    uncond_checkpoint: str = option("runs/sft/default-uncond/checkpoints/last.pt", "ordinary SFT, for 'eval'")
+    readme: Path | None = option(None, "rewrite the table between this file's markers")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", nargs="+", choices=tuple(BENCHMARKS), help="run these (default: all)")
-    p.add_argument("--out", type=Path, default=Path("reports/bench"), help="where the JSON records are written")
-    p.add_argument("--quick", action="store_true", help="tiny sizes: checks the wiring, the figures mean nothing")
-    p.add_argument(
-        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="for 'distributed' and 'eval'"
-    )
-    p.add_argument(
-        "--uncond-checkpoint", default="runs/sft/default-uncond/checkpoints/last.pt", help="ordinary SFT, for 'eval'"
-    )
-    p.add_argument("--readme", type=Path, default=None, help="rewrite the table between this file's markers")
-    args = p.parse_args(argv)
+    args = parse_config(BenchAllConfig, argv, description=__doc__)
     names = args.only or list(BENCHMARKS)
     skipped = []
     for name in names:
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                 skipped.append(f"{name} (no checkpoint at {', '.join(missing)})")
                 print(f"[bench_all] skipping {name}: no checkpoint at {', '.join(missing)}", flush=True)
                 continue
-            extra += [a for f, p in paths.items() for a in ("--" + f.replace("_", "-"), p)]
+            extra += [a for f, p in paths.items() for a in ("--" + f, p)]
         out = args.out / f"{name}.json"
         out.unlink(missing_ok=True)  # a failed benchmark must not leave an old record to be read as new
         cmd = [sys.executable, str(ROOT / "tools" / f"bench_{name}.py"), *extra, "--json", str(out)]

@@ -16,7 +16,7 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import argparse
+import dataclasses
 import time
 
 import torch
@@ -34,6 +34,7 @@ from dial_trl.policy.model import KERNELS, RECIPE_CONDITIONING, FlowPolicy
 from dial_trl.policy.normalizer import Normalizer
 from dial_trl.precision import PRECISIONS
 from dial_trl.reproduce.benchmarking import make_record, result, write_record
+from dial_trl.runtime.config import option, parse_config
 from dial_trl.runtime.distributed import resolve_device
 from dial_trl.runtime.machine import describe_machine, machine_info
 
@@ -105,18 +106,21 @@ def grpo_rate(device: torch.device, precision: str, scenes: int, seconds: float,
     return timed(iteration, device, 2, seconds)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--device", default="cpu", choices=("cpu", "cuda", "auto"), help="where to run (auto: cuda when available)"
-    )
-    p.add_argument("--precision", default="fp32", choices=PRECISIONS, help="fp32 or bf16 autocast (dial_trl.precision)")
-    p.add_argument("--scenes", type=int, nargs="+", default=[4, 32], help="GRPO scene groups per iteration")
-    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per figure (after warm-up)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--kernels", default="exact", choices=KERNELS, help="flow-head kernels (FlowPolicy.set_kernels)")
-    p.add_argument("--json", default="", help="also write the figures to this JSON file")
-    args = p.parse_args()
+@dataclasses.dataclass
+class DeviceBenchConfig:
+    """The workload and precision tools/bench_device.py times."""
+
+    device: str = option("cpu", "where to run (auto: cuda when available)", choices=("cpu", "cuda", "auto"))
+    precision: str = option("fp32", "fp32 or bf16 autocast (dial_trl.precision)", choices=PRECISIONS)
+    scenes: tuple[int, ...] = option((4, 32), "GRPO scene groups per iteration", ge=1)
+    seconds: float = option(10.0, "measured seconds per figure (after warm-up)", gt=0)
+    threads: int = option(0, "torch CPU threads (0: torch's default)", ge=0)
+    kernels: str = option("exact", "flow-head kernels (FlowPolicy.set_kernels)", choices=KERNELS)
+    json: str = option("", "also write the figures to this JSON file")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(DeviceBenchConfig, argv, description=__doc__)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)

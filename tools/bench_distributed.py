@@ -1,7 +1,7 @@
 """Benchmark GRPO with 1 and 2 processes on this machine (torchrun, and independent runs side by side): iterations/s
 as ratios in one run.
 
-    python tools/bench_distributed.py [--sft-checkpoint runs/sft/default/checkpoints/last.pt] [--iterations 12]
+    python tools/bench_distributed.py [--sft_checkpoint runs/sft/default/checkpoints/last.pt] [--iterations 12]
                                       [--json reports/bench/distributed.json]
 
 Each configuration is a real ``recipes/grpo_multi_intent.py`` run (default model, K = 16, the checkpoint's own
@@ -17,12 +17,14 @@ core the process group turns into work compared with a second intra-op thread.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from dial_trl.runtime.config import option, parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -44,7 +46,9 @@ def iterations_per_s(run_dir: Path) -> float:
     return (len(times) - 1) / (times[-1] - times[0])
 
 
-def run(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path, lanes: int = 1) -> float:
+def run(
+    checkpoint: str, processes: int, threads: int, args: DistributedBenchConfig, out: Path, lanes: int = 1
+) -> float:
     """Iterations/s of one run (``processes`` > 1: under torchrun), summed over ``lanes`` independent runs
     started together (1: a single run)."""
     outs = [out] if lanes == 1 else [out.with_name(f"{out.name}-lane{i}") for i in range(lanes)]
@@ -67,7 +71,7 @@ def run(checkpoint: str, processes: int, threads: int, args: argparse.Namespace,
     return sum(iterations_per_s(o) for o in outs)
 
 
-def command(checkpoint: str, processes: int, threads: int, args: argparse.Namespace, out: Path) -> list[str]:
+def command(checkpoint: str, processes: int, threads: int, args: DistributedBenchConfig, out: Path) -> list[str]:
     recipe = [
         "recipes/grpo_multi_intent.py",
         "--init.sft_checkpoint",
@@ -93,15 +97,18 @@ def command(checkpoint: str, processes: int, threads: int, args: argparse.Namesp
     return [*launch, *recipe]
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="the SFT checkpoint GRPO starts from"
-    )
-    p.add_argument("--iterations", type=int, default=12, help="GRPO iterations per configuration")
-    p.add_argument("--scenes", type=int, default=4, help="scene groups per iteration (global; K = 16 each)")
-    p.add_argument("--json", default="", help="also write the figures to this JSON file")
-    args = p.parse_args()
+@dataclasses.dataclass
+class DistributedBenchConfig:
+    """The workload tools/bench_distributed.py times."""
+
+    sft_checkpoint: str = option("runs/sft/default/checkpoints/last.pt", "the SFT checkpoint GRPO starts from")
+    iterations: int = option(12, "GRPO iterations per configuration", ge=2)
+    scenes: int = option(4, "scene groups per iteration (global; K = 16 each)", ge=2)
+    json: str = option("", "also write the figures to this JSON file")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(DistributedBenchConfig, argv, description=__doc__)
     if not Path(args.sft_checkpoint).exists():
         raise SystemExit(f"[bench] no SFT checkpoint at {args.sft_checkpoint}: run the README main job first")
     from dial_trl.runtime.machine import describe_machine, machine_info

@@ -24,7 +24,7 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import argparse
+import dataclasses
 import importlib.util
 import json
 import statistics
@@ -33,6 +33,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from dial_trl.runtime.config import option, parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -119,17 +121,27 @@ def measure(name: str, image: int, images: int, steps: int, dim: int, device: st
     }
 
 
+@dataclasses.dataclass
+class EncoderBenchConfig:
+    """The backbones and sizes tools/bench_encoders.py times."""
+
+    only: tuple[str, ...] = option((), "configurations to run (default: all)", choices=sorted(CONFIGS))
+    image: int = option(224, "image side in pixels (WOD-E2E crops are resized to it)", ge=8)
+    images: int = option(8, "images per step (WOD-E2E: 8 cameras of one frame)", ge=1)
+    steps: int = option(3, "timed steps after the warm-up", ge=1)
+    dim: int = option(128, "token width (the flow head's; the recipe default)", ge=1)
+    device: str = option("cpu", "where to run", choices=("cpu", "cuda"))
+    json: Path | None = option(None, "write the benchmark record here")
+    child: str = option(
+        "",
+        "measure only this configuration, in this process, and print its figures as one JSON line (how the tool runs "
+        "each configuration in a fresh process)",
+        choices=("", *sorted(CONFIGS)),
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", nargs="+", choices=sorted(CONFIGS), help="configurations to run (default: all)")
-    p.add_argument("--image", type=int, default=224, help="image side in pixels (WOD-E2E crops are resized to it)")
-    p.add_argument("--images", type=int, default=8, help="images per step (WOD-E2E: 8 cameras of one frame)")
-    p.add_argument("--steps", type=int, default=3, help="timed steps after the warm-up")
-    p.add_argument("--dim", type=int, default=128, help="token width (the flow head's; the recipe default)")
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="where to run")
-    p.add_argument("--json", type=Path, help="write the benchmark record here")
-    p.add_argument("--child", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    args = parse_config(EncoderBenchConfig, argv, description=__doc__)
     if args.child:  # one configuration in this fresh process: its figures as one JSON line
         print(json.dumps(measure(args.child, args.image, args.images, args.steps, args.dim, args.device)))
         return

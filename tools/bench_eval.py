@@ -1,8 +1,8 @@
 """Benchmark the report's evaluations: one process in turn (as ``recipes/report.py --jobs 1``) against worker
 processes side by side (``--jobs 2``: :func:`dial_trl.reproduce.tasks.warm_cache`), as a ratio in one run.
 
-    python tools/bench_eval.py [--sft-checkpoint runs/sft/default/checkpoints/last.pt]
-                               [--uncond-checkpoint runs/sft/default-uncond/checkpoints/last.pt]
+    python tools/bench_eval.py [--sft_checkpoint runs/sft/default/checkpoints/last.pt]
+                               [--uncond_checkpoint runs/sft/default-uncond/checkpoints/last.pt]
                                [--n 16] [--frames 100] [--json reports/bench/eval.json]
 
 The tasks are the report's own for the two SFT checkpoints on their benchmark's held-out frames: the scores of
@@ -16,7 +16,7 @@ of the different thread counts, nothing more).
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import sys
 import tempfile
 import time
@@ -25,10 +25,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dial_trl.flow_time import NUM_STEPS
 from dial_trl.runtime.threads import set_wait_policy  # noqa: E402
 
 set_wait_policy()  # before torch loads, as recipes/report.py does: idle OpenMP threads sleep
+
+from dial_trl.flow_time import NUM_STEPS  # noqa: E402
+from dial_trl.runtime.config import option, parse_config  # noqa: E402
 
 
 def max_difference(a, b) -> float:
@@ -44,23 +46,27 @@ def max_difference(a, b) -> float:
     return abs(float(a) - float(b))
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="the intent SFT checkpoint evaluated"
+@dataclasses.dataclass
+class EvalBenchConfig:
+    """The evaluation tools/bench_eval.py times."""
+
+    sft_checkpoint: str = option("runs/sft/default/checkpoints/last.pt", "the intent SFT checkpoint evaluated")
+    uncond_checkpoint: str = option(
+        "runs/sft/default-uncond/checkpoints/last.pt", "the ordinary SFT checkpoint evaluated"
     )
-    p.add_argument(
-        "--uncond-checkpoint",
-        default="runs/sft/default-uncond/checkpoints/last.pt",
-        help="the ordinary SFT checkpoint evaluated",
-    )
-    p.add_argument("--n", type=int, default=16, help="proposals per scene (a multiple of 8)")
-    p.add_argument("--frames", type=int, default=100, help="held-out frames evaluated (at most the split)")
-    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads of the one-process configuration")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (1 thread each)")
-    p.add_argument("--json", default="", help="also write the figures to this JSON file")
-    args = p.parse_args()
+    n: int = option(16, "proposals per scene (a multiple of 8)", ge=8)
+    frames: int = option(100, "held-out frames evaluated (at most the split)", ge=1)
+    num_steps: int = option(NUM_STEPS, "ODE steps of every decode (DIAL §4.1)", ge=1)
+    threads: int = option(2, "torch threads of the one-process configuration", ge=1)
+    workers: int = option(2, "worker processes (1 thread each)", ge=1)
+    json: str = option("", "also write the figures to this JSON file")
+
+    def check(self) -> list[str]:
+        return [f"--n {self.n}: must be a multiple of 8 (one share per intent)"] if self.n % 8 else []
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(EvalBenchConfig, argv, description=__doc__)
     for ckpt in (args.sft_checkpoint, args.uncond_checkpoint):
         if not Path(ckpt).exists():
             raise SystemExit(f"[bench] no checkpoint at {ckpt}: run the README main job first")

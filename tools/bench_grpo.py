@@ -14,8 +14,8 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import argparse
 import copy
+import dataclasses
 import time
 
 import torch
@@ -31,6 +31,7 @@ from dial_trl.policy.normalizer import Normalizer
 from dial_trl.policy.samplers import replay_step_log_prob, sample_chain
 from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import rater_feedback_score, shaped_rfs
+from dial_trl.runtime.config import option, parse_config
 
 
 def torchrl_iteration(collector, loss_fn, optimizer, minibatches: int) -> dict[str, float]:
@@ -118,7 +119,7 @@ def plain_iteration(
     return {"collect": t2 - t0, "policy": t1 - t0, "reward": t2 - t1, "update": t3 - t2, "total": t3 - t0}
 
 
-def window_benchmark(args: argparse.Namespace, base: FlowPolicy, scenes: dict) -> None:
+def window_benchmark(args: GRPOBenchConfig, base: FlowPolicy, scenes: dict) -> None:
     """Seconds per TorchRL GRPO iteration for each noise window of ``args.windows`` (0: every step), the settings
     interleaved iteration by iteration so that machine noise falls on all of them alike; ratios against the first."""
     setups = []
@@ -157,31 +158,27 @@ def window_benchmark(args: argparse.Namespace, base: FlowPolicy, scenes: dict) -
         write_record(args.json, make_record("grpo-window", results, vars(args), {str(s[0]): s[4] for s in setups}))
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--iterations", type=int, default=10, help="timed GRPO iterations per setting (after one warm-up)")
-    p.add_argument("--scenes", type=int, default=4, help="scene groups G per iteration (the recipe's default: 4)")
-    p.add_argument("--group", type=int, default=16, help="samples K per scene (DIAL: 16)")
-    p.add_argument("--steps", type=int, default=flow_time.NUM_STEPS, help="denoising steps N (DIAL §4.1)")
-    p.add_argument("--dim", type=int, default=128, help="model width (the recipes' default: 128)")
-    p.add_argument(
-        "--conditioning",
-        default=RECIPE_CONDITIONING,
-        choices=CONDITIONINGS,
-        help="flow-head conditioning (default: the one recipes/sft.py trains)",
+@dataclasses.dataclass
+class GRPOBenchConfig:
+    """The GRPO iteration tools/bench_grpo.py times."""
+
+    iterations: int = option(10, "timed GRPO iterations per setting (after one warm-up)", ge=1)
+    scenes: int = option(4, "scene groups G per iteration (the recipe's default: 4)")
+    group: int = option(16, "samples K per scene (DIAL §4.1: 16)", ge=1)
+    steps: int = option(flow_time.NUM_STEPS, "denoising steps N (DIAL §4.1)", ge=1)
+    dim: int = option(128, "model width (the recipes' default, recipes/configuration_sft.py)", ge=1)
+    conditioning: str = option(
+        RECIPE_CONDITIONING, "flow-head conditioning (default: the one recipes/sft.py trains)", choices=CONDITIONINGS
     )
-    p.add_argument("--kernels", default="exact", choices=KERNELS, help="flow-head kernels (FlowPolicy.set_kernels)")
-    p.add_argument(
-        "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
+    kernels: str = option("exact", "flow-head kernels (FlowPolicy.set_kernels)", choices=KERNELS)
+    json: str = option("", "also write the figures to this JSON file (dial_trl.reproduce.benchmarking)")
+    windows: tuple[int, ...] | None = option(
+        None, "time the iteration for each stochastic-step window W (0: every step) instead of TorchRL vs plain"
     )
-    p.add_argument(
-        "--windows",
-        type=int,
-        nargs="+",
-        default=None,
-        help="time the iteration for each stochastic-step window W (0: every step) instead of TorchRL vs plain",
-    )
-    args = p.parse_args()
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(GRPOBenchConfig, argv, description=__doc__)
     torch.manual_seed(0)
     scenes = synthetic_scenes(64)
     base = FlowPolicy(Normalizer.identity(), dim=args.dim, conditioning=args.conditioning).set_kernels(args.kernels)

@@ -1,6 +1,6 @@
 """Benchmark: frames/s of the vectorised RFS against a per-frame NumPy loop in the official style.
 
-    python tools/bench_rfs.py [--frames 4096] [--trajectories 16] [--loop-frames 256]
+    python tools/bench_rfs.py [--frames 4096] [--trajectories 16] [--loop_frames 256]
 
 Both run in the same process on the same data; the loop is timed on a subset (it is slow) and scaled per frame.
 The loop's scores are checked against the vectorised ones on that subset before any figure is printed.
@@ -12,7 +12,7 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -20,6 +20,7 @@ import torch
 
 from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import rater_feedback_score
+from dial_trl.runtime.config import option, parse_config
 
 
 def numpy_frame_rfs(pred: np.ndarray, raters: np.ndarray, labels: np.ndarray, v: float) -> np.ndarray:
@@ -51,16 +52,19 @@ def numpy_frame_rfs(pred: np.ndarray, raters: np.ndarray, labels: np.ndarray, v:
     return out
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=4096, help="frames scored per call")
-    p.add_argument("--trajectories", type=int, default=16, help="trajectories per frame (K)")
-    p.add_argument("--loop-frames", type=int, default=256, help="frames of the per-frame Python reference loop")
-    p.add_argument("--repeats", type=int, default=5, help="timed repeats (the median is printed)")
-    p.add_argument(
-        "--json", default="", help="also write the figures to this JSON file (dial_trl.reproduce.benchmarking)"
-    )
-    args = p.parse_args()
+@dataclasses.dataclass
+class RFSBenchConfig:
+    """The sizes tools/bench_rfs.py scores."""
+
+    frames: int = option(4096, "frames scored per call", ge=1)
+    trajectories: int = option(16, "trajectories per frame (K)", ge=1)
+    loop_frames: int = option(256, "frames of the per-frame Python reference loop", ge=1)
+    repeats: int = option(5, "timed repeats (the median is printed)", ge=1)
+    json: str = option("", "also write the figures to this JSON file (dial_trl.reproduce.benchmarking)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(RFSBenchConfig, argv, description=__doc__)
     g = torch.Generator().manual_seed(0)
     b, i = args.frames, args.trajectories
     tt = torch.arange(1, 21) * 0.25

@@ -12,11 +12,13 @@ every configuration to the project default (:mod:`dial_trl.runtime.threads`) mea
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import subprocess
 import sys
 import time
+
+from dial_trl.runtime.config import option, parse_config
 
 WORKER = r"""
 import sys, time, os
@@ -87,14 +89,19 @@ def run_config(threads: int, policy: str | None, neighbours: int, seconds: float
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
+@dataclasses.dataclass
+class ThreadsBenchConfig:
+    """The thread counts tools/bench_threads.py compares."""
+
+    seconds: float = option(8.0, "measured seconds per configuration", gt=0)
+    threads: tuple[int, ...] = option((1, 2), "torch thread counts to time", ge=1)
+    json: str = option("", "also write the figures to this JSON file")
+
+
+def main(argv: list[str] | None = None) -> None:
     from dial_trl.runtime.threads import DEFAULT_THREADS, DEFAULT_WAIT_POLICY
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seconds", type=float, default=8.0, help="measured seconds per configuration")
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time")
-    p.add_argument("--json", default="", help="also write the figures to this JSON file")
-    args = p.parse_args()
+    args = parse_config(ThreadsBenchConfig, argv, description=__doc__)
     rows = []
     for threads in args.threads:
         for policy in (None, "PASSIVE"):

@@ -30,7 +30,7 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()  # before torch loads: OpenMP reads its wait policy once (dial_trl/runtime/threads.py)
 
-import argparse
+import dataclasses
 import importlib.util
 import json
 import resource
@@ -40,6 +40,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from dial_trl.flow_time import NUM_STEPS
+from dial_trl.runtime.config import option, parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -90,7 +93,7 @@ def build(name: str, tmp: str, cameras: list[str]):  # noqa: ANN201 (a policy)
     return SmolVLAFlowPolicy(Normalizer.identity(), vlm=vlm, image_keys=cameras)
 
 
-def measure(name: str, args: argparse.Namespace) -> dict:
+def measure(name: str, args: VLABenchConfig) -> dict:
     """One policy, in this process (the child): its SFT step and its GRPO replay."""
     import torch
     from tensordict import TensorDict
@@ -175,22 +178,30 @@ def measure(name: str, args: argparse.Namespace) -> dict:
     return row
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", nargs="+", choices=POLICIES, help="policies to run (default: all; flow always runs)")
-    p.add_argument("--cameras", type=int, default=1, help="cameras per frame (WOD-E2E: 3 front cameras, or 8)")
-    p.add_argument("--image", type=int, default=256, help="camera image side in pixels (each VLM resizes to its own)")
-    p.add_argument("--batch", type=int, default=4, help="frames per SFT step")
-    p.add_argument(
-        "--group", type=int, default=16, help="samples per scene group in the GRPO replay (DIAL §4.1: K = 16)"
+@dataclasses.dataclass
+class VLABenchConfig:
+    """The policies and sizes tools/bench_vla.py times."""
+
+    only: tuple[str, ...] = option((), "policies to run (default: all; flow always runs)", choices=POLICIES)
+    cameras: int = option(1, "cameras per frame (WOD-E2E: 3 front cameras, or 8)", ge=1)
+    image: int = option(256, "camera image side in pixels (each VLM resizes to its own)", ge=8)
+    batch: int = option(4, "frames per SFT step", ge=1)
+    group: int = option(16, "samples per scene group in the GRPO replay (DIAL §4.1: K = 16)", ge=1)
+    steps: int = option(NUM_STEPS, "denoising steps of the replayed path (DIAL §4.1)", ge=1)
+    repeats: int = option(2, "timed repetitions of each phase after the warm-up", ge=1)
+    device: str = option("cpu", "where to run", choices=("cpu", "cuda"))
+    quick: bool = option(False, "tiny sizes and no smolvla-500m: checks the wiring only")
+    json: Path | None = option(None, "write the benchmark record here")
+    child: str = option(
+        "",
+        "measure only this policy, in this process, and print its figures as one JSON line (how the tool runs each "
+        "policy in a fresh process)",
+        choices=("", *POLICIES),
     )
-    p.add_argument("--steps", type=int, default=10, help="denoising steps of the replayed path (DIAL §4.1: 10)")
-    p.add_argument("--repeats", type=int, default=2, help="timed repetitions of each phase after the warm-up")
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="where to run")
-    p.add_argument("--quick", action="store_true", help="tiny sizes and no smolvla-500m: checks the wiring only")
-    p.add_argument("--json", type=Path, help="write the benchmark record here")
-    p.add_argument("--child", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(VLABenchConfig, argv, description=__doc__)
     if args.quick:
         args.image, args.batch, args.group, args.steps, args.repeats = 32, 2, 4, 2, 1
     if args.child:  # one policy in this fresh process: its figures as one JSON line

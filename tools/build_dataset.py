@@ -13,7 +13,7 @@ from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
 
 interrupt_quietly("build_dataset")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
 
-import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -23,42 +23,41 @@ from dataclasses import replace
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from dial_trl.benchmark.build import PRESETS  # noqa: E402  (after the environment: the builder loads pygame)
+from dial_trl.runtime.config import option, parse_config  # noqa: E402
 
-def main() -> None:
-    from dial_trl.benchmark.build import PRESETS, BuildError, build_benchmark
+
+@dataclasses.dataclass
+class BuildDatasetConfig:
+    """Which benchmark tools/build_dataset.py builds, and where."""
+
+    preset: str = option("default", "build preset (dial_trl.benchmark.build.PRESETS)", choices=sorted(PRESETS))
+    out: str = option("datasets/highway_e2e", "build directory")
+    workers: int | None = option(None, "worker processes (default: all cores)", ge=1)
+    seed: int | None = option(None, "override the preset's seed")
+    train_sequences: int | None = option(None, "override the preset's number of training sequences", ge=1)
+    pool_sequences: int | None = option(
+        None, "override the preset's number of RFS pool sequences (a held-out split and an RL split)", ge=2
+    )
+    overwrite: bool = option(
+        False,
+        "replace an existing build of another config (only ever a directory that is one of our builds: never a "
+        "folder with other files, the working directory or the checkout)",
+    )
+    properties: str | None = option(None, "only measure and print the properties of this build directory")
+
+    def check(self) -> list[str]:
+        if self.properties and not os.path.isfile(os.path.join(self.properties, "benchmark.json")):
+            return [f"--properties {self.properties} is not a benchmark build (no benchmark.json)"]
+        return []
+
+
+def main(argv: list[str] | None = None) -> None:
+    from dial_trl.benchmark.build import BuildError, build_benchmark
     from dial_trl.benchmark.properties import measure_properties
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--preset", choices=sorted(PRESETS), default="default", help="build preset (dial_trl.benchmark.build.PRESETS)"
-    )
-    p.add_argument("--out", default="datasets/highway_e2e", help="build directory")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
-    p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
-    p.add_argument(
-        "--train-sequences", type=int, default=None, help="override the preset's number of training sequences"
-    )
-    p.add_argument(
-        "--pool-sequences", type=int, default=None, help="override the preset's number of RFS pool sequences"
-    )
-    p.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace an existing build of another config (only ever a directory that is one of our "
-        "builds: never a folder with other files, the working directory or the checkout)",
-    )
-    p.add_argument("--properties", metavar="DIR", help="only measure and print the properties of a build")
-    args = p.parse_args()
-    for flag, value, least in (
-        ("--train-sequences", args.train_sequences, 1),
-        ("--pool-sequences", args.pool_sequences, 2),  # a held-out split and an RL split
-        ("--workers", args.workers, 1),
-    ):
-        if value is not None and value < least:
-            p.error(f"{flag} {value}: must be at least {least}")
+    args = parse_config(BuildDatasetConfig, argv, description=__doc__)
     if args.properties:
-        if not os.path.isfile(os.path.join(args.properties, "benchmark.json")):
-            p.error(f"--properties {args.properties} is not a benchmark build (no benchmark.json)")
         print(json.dumps(measure_properties(os.path.abspath(args.properties)), indent=1))
         return
     cfg = PRESETS[args.preset]

@@ -1,11 +1,11 @@
 """Drive several checkpoints (and the reference policies) in the closed loop and compare them (not in DIAL).
 
-    python tools/closed_loop_compare.py sft=runs/sft/default/checkpoints/last.pt \
+    python tools/closed_loop_compare.py --checkpoints sft=runs/sft/default/checkpoints/last.pt \
         multi=runs/grpo/multi-s0/checkpoints/last.pt --episodes 4 --out reports/closed_loop
 
 Writes OUT/report.md (the report's closed-loop table: mean ± standard error over episodes) and
 OUT/closed_loop_vs_rfs.png (open-loop held-out RFS from each checkpoint's run, against closed-loop collision rate
-and progress, with Pearson's r). Each policy's episodes live in <runs-root>/<label>/ (resumable; see
+and progress, with Pearson's r). Each policy's episodes live in <runs_root>/compare-<label>/ (resumable; see
 recipes/closed_loop.py); a checkpoint whose file changed is driven again.
 """
 
@@ -19,26 +19,35 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()
 
-import argparse
+import dataclasses
 from pathlib import Path
+
+from dial_trl.runtime.config import option, parse_config
+
+
+@dataclasses.dataclass
+class ClosedLoopCompareConfig:
+    """Which checkpoints tools/closed_loop_compare.py drives, and how long."""
+
+    checkpoints: tuple[str, ...] = option((), "LABEL=PATH of each checkpoint to drive (none: the references only)")
+    episodes: int = option(4, "episodes per scenario (six scenarios: 24 per policy)", ge=1)
+    references: tuple[str, ...] = option(
+        ("demonstrator", "constant_velocity", "stand_still"), "reference drivers run beside the policies"
+    )
+    workers: int = option(2, "episode worker processes", ge=1)
+    runs_root: Path = option(Path("runs/closed_loop"), "where the episodes are written")
+    out: Path = option(Path("reports/closed_loop"), "where the comparison report is written")
+
+    def check(self) -> list[str]:
+        return [
+            f"--checkpoints {item!r}: expected LABEL=PATH of an existing checkpoint"
+            for item in self.checkpoints
+            if not (item.partition("=")[1] and Path(item.partition("=")[2]).is_file())
+        ]
 
 
 def main(argv: list[str] | None = None) -> Path:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoints", nargs="*", help="LABEL=PATH of each checkpoint to drive")
-    p.add_argument("--episodes", type=int, default=4, help="episodes per scenario (default 4: 24 per policy)")
-    p.add_argument(
-        "--references",
-        nargs="*",
-        default=["demonstrator", "constant_velocity", "stand_still"],
-        help="reference drivers run beside the policies",
-    )
-    p.add_argument("--workers", type=int, default=2, help="episode worker processes")
-    p.add_argument("--runs-root", type=Path, default=Path("runs/closed_loop"), help="where the episodes are written")
-    p.add_argument(
-        "--out", type=Path, default=Path("reports/closed_loop"), help="where the comparison report is written"
-    )
-    args = p.parse_args(argv)
+    args = parse_config(ClosedLoopCompareConfig, argv, description=__doc__)
 
     from dial_trl.reproduce.closed_loop import PolicySpec, closed_loop_episodes
     from dial_trl.reproduce.closed_loop_report import (
@@ -50,9 +59,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     pairs = []
     for item in args.checkpoints:
-        label, sep, path = item.partition("=")
-        if not sep or not Path(path).is_file():
-            p.error(f"{item!r}: expected LABEL=PATH of an existing checkpoint")
+        label, _, path = item.partition("=")
         pairs.append((label, PolicySpec("checkpoint", path), Path(path).parent.parent))
     pairs = [(r, PolicySpec(r), None) for r in args.references] + pairs
     episodes = closed_loop_episodes(args.episodes)

@@ -4,7 +4,7 @@
         --strategies multi none --seeds 0 1 2 --out reports/window/README.md
 
 Each variant is ``LABEL=REPORT_DIR``: a report written by ``recipes/report.py`` whose GRPO runs are
-``<runs_root>/grpo/<prefix><strategy>-s<seed>`` (``--runs-root``; the prefix is the report's name and a dash unless
+``<runs_root>/grpo/<prefix><strategy>-s<seed>`` (``--runs_root``; the prefix is the report's name and a dash unless
 ``--prefix LABEL=PREFIX`` says otherwise). Per run, from its ``metrics.jsonl``: the held-out peak (the best of its
 held-out evaluations, the checkpoint selection rule), the full-pool RFS at that evaluation, the held-out RFS at the
 last iteration, the held-out adherence of non-logged intents at the deployment weight at the last iteration, and
@@ -19,7 +19,7 @@ from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
 
 interrupt_quietly("compare_runs")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
 
-import argparse
+import dataclasses
 import json
 import math
 import re
@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from dial_trl.reproduce.claims import seed_margin  # noqa: E402
 from dial_trl.reproduce.plots import mean_spread  # noqa: E402
+from dial_trl.runtime.config import option, parse_config
 
 HELD, FULL = "eval/rfs/held_out", "eval/rfs/full"
 ADHERENCE = "eval/adherence/w1.5/non_logged"
@@ -39,7 +40,7 @@ ADHERENCE = "eval/adherence/w1.5/non_logged"
 
 def run_figures(run: Path) -> dict[str, float]:
     if not (run / "metrics.jsonl").is_file():
-        raise SystemExit(f"[compare_runs] {run}: no such run (no metrics.jsonl); check --runs-root and --prefix")
+        raise SystemExit(f"[compare_runs] {run}: no such run (no metrics.jsonl); check --runs_root and --prefix")
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     evals = [r for r in rows if HELD in r]
     if not evals:
@@ -83,20 +84,27 @@ def margin(xs: list[float], ys: list[float]) -> str:
     return f"{m:+.3f} ± {se:.3f}{' *' if abs(m) > 2 * se else ''}"
 
 
+@dataclasses.dataclass
+class CompareRunsConfig:
+    """Which runs tools/compare_runs.py pairs."""
+
+    variants: tuple[str, ...] = option((), "LABEL=REPORT_DIR, the first is the baseline", required=True)
+    prefix: tuple[str, ...] = option((), "LABEL=PREFIX of a variant's GRPO run directories")
+    strategies: tuple[str, ...] = option(("multi", "none"), "GRPO recipes (--groups.strategy) compared")
+    seeds: tuple[int, ...] = option((0, 1, 2), "seeds paired across the two reports")
+    runs_root: Path = option(Path("runs"), "the runs directory the reports wrote")
+    out: Path | None = option(None, "also write the tables here (markdown)")
+
+    def check(self) -> list[str]:
+        return [
+            f"{given!r}: give LABEL=VALUE (e.g. whole=reports/window/whole)"
+            for given in (*self.variants, *self.prefix)
+            if "=" not in given or not given.split("=", 1)[0]
+        ]
+
+
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--variants", nargs="+", required=True, help="LABEL=REPORT_DIR, the first is the baseline")
-    p.add_argument("--prefix", nargs="*", default=[], help="LABEL=PREFIX of a variant's GRPO run directories")
-    p.add_argument(
-        "--strategies", nargs="+", default=["multi", "none"], help="GRPO recipes (--groups.strategy) compared"
-    )
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds paired across the two reports")
-    p.add_argument("--runs-root", type=Path, default=Path("runs"), help="the runs directory the reports wrote")
-    p.add_argument("--out", type=Path, help="also write the tables here (markdown)")
-    args = p.parse_args(argv)
-    for given in (*args.variants, *args.prefix):
-        if "=" not in given or not given.split("=", 1)[0]:
-            p.error(f"{given!r}: give LABEL=VALUE (e.g. whole=reports/window/whole)")
+    args = parse_config(CompareRunsConfig, argv, description=__doc__)
     variants = dict(v.split("=", 1) for v in args.variants)
     prefixes = dict(v.split("=", 1) for v in args.prefix)
     figures: dict[tuple[str, str], list[dict[str, float]]] = {}

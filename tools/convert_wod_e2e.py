@@ -16,17 +16,20 @@ from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
 
 interrupt_quietly("convert_wod_e2e")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
 
-import argparse
+import dataclasses
 import glob
 import os
 import sys
 from pathlib import Path
 
+from dial_trl.reproduce.launchers import CLUSTERS
+from dial_trl.runtime.config import group, option, parse_config
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-def submitit_runner(args: argparse.Namespace, out: Path, split: str):  # noqa: ANN201 - a PartRunner
-    """The converter's parts written as submitit jobs of ``--parts-per-job`` parts each (job folders in
+def submitit_runner(args: ConvertLauncherConfig, out: Path, split: str):  # noqa: ANN201 - a PartRunner
+    """The converter's parts written as submitit jobs of ``--launcher.parts_per_job`` parts each (job folders in
     ``<out>.parts/jobs/``)."""
     from dial_trl.reproduce.launchers import SubmititLauncher
     from dial_trl.wod.convert import JOBS_DIR, write_parts
@@ -49,54 +52,52 @@ def submitit_runner(args: argparse.Namespace, out: Path, split: str):  # noqa: A
     return runner
 
 
-def main() -> None:
+@dataclasses.dataclass
+class ConvertLauncherConfig:
+    """Where the parts are written: in this process, or as submitit jobs (the names of recipes/report.py's
+    --launcher group). '--launcher submitit' is short for '--launcher.kind submitit'."""
+
+    kind: str = option(
+        "local",
+        "'local': in this process; 'submitit': jobs of --launcher.parts_per_job parts each (the [cluster] extra; the "
+        "inputs and the output's folder on a path the nodes share). The index and the merge run here either way",
+        choices=("local", "submitit"),
+    )
+    cluster: str = option("slurm", "submitit's executor", choices=CLUSTERS)
+    parts_per_job: int = option(20, "parts written by each job", ge=1)
+    partition: str = option("", "SLURM partition (empty: the cluster's default)")
+    account: str = option("", "SLURM account (empty: the user's default)")
+    cpus_per_job: int = option(4, "CPUs per job", ge=1)
+    mem_gb: float = option(16.0, "memory per job, GiB", gt=0)
+    timeout_min: int = option(240, "time limit per job, minutes", ge=1)
+    array_parallelism: int = option(64, "jobs in flight at once", ge=1)
+
+
+@dataclasses.dataclass
+class ConvertConfig:
+    """What tools/convert_wod_e2e.py converts, and where it runs."""
+
+    input: str = option("", "glob of TFRecord shards (quote it)", required=True)
+    out: str = option("", "output dataset directory, e.g. datasets/wod_e2e/val", required=True)
+    split: str | None = option(
+        None, "default: from the --out folder name (train / val / test)", choices=(None, "train", "val", "test")
+    )
+    cameras: tuple[str, ...] = option(
+        ("FRONT_LEFT", "FRONT", "FRONT_RIGHT"), "WOD-E2E cameras converted (observation.images.<name>)"
+    )
+    image_size: tuple[int, int] = option((64, 96), "camera images resized to H W", ge=8)
+    sequences_per_part: int = option(
+        50, "sequences per part file (a killed conversion resumes at part granularity)", ge=1
+    )
+    verify_crc: bool = option(True, "check every record's CRCs (false: faster, unsafe)")
+    launcher: ConvertLauncherConfig = group(ConvertLauncherConfig, "where the parts are written")
+
+
+def main(argv: list[str] | None = None) -> None:
     from dial_trl.wod.convert import ConvertOptions, convert_wod_e2e, write_benchmark_meta
     from dial_trl.wod.tfrecord import TFRecordError
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--input", required=True, help="glob of TFRecord shards (quote it)")
-    p.add_argument("--out", required=True, help="output dataset directory, e.g. datasets/wod_e2e/val")
-    p.add_argument(
-        "--split",
-        choices=["train", "val", "test"],
-        default=None,
-        help="default: from the --out folder name (train / val / test)",
-    )
-    p.add_argument(
-        "--cameras",
-        nargs="+",
-        default=["FRONT_LEFT", "FRONT", "FRONT_RIGHT"],
-        help="WOD-E2E cameras converted (observation.images.<name>)",
-    )
-    p.add_argument(
-        "--image-size", type=int, nargs=2, default=[64, 96], metavar=("H", "W"), help="camera images resized to H x W"
-    )
-    p.add_argument(
-        "--sequences-per-part",
-        type=int,
-        default=50,
-        help="sequences per part file (a killed conversion resumes at part granularity)",
-    )
-    p.add_argument("--no-verify-crc", action="store_true", help="skip CRC checks (faster, unsafe)")
-    p.add_argument(
-        "--launcher",
-        choices=["local", "submitit"],
-        default="local",
-        help="where the parts are written: in this process, or as submitit jobs of --parts-per-job parts each "
-        "(the [cluster] extra; the inputs and the output's folder on a path the nodes share). The index and the "
-        "merge run here either way",
-    )
-    p.add_argument("--cluster", choices=["slurm", "local", "debug"], default="slurm", help="submitit's executor")
-    p.add_argument("--parts-per-job", type=int, default=20, help="parts written by each job (submitit)")
-    p.add_argument("--partition", default="", help="SLURM partition (submitit; empty: the cluster's default)")
-    p.add_argument("--account", default="", help="SLURM account (submitit; empty: the user's default)")
-    p.add_argument("--cpus-per-job", type=int, default=4, help="CPUs per job (submitit)")
-    p.add_argument("--mem-gb", type=float, default=16.0, help="memory per job, GiB (submitit)")
-    p.add_argument("--timeout-min", type=int, default=240, help="time limit per job, minutes (submitit)")
-    p.add_argument("--array-parallelism", type=int, default=64, help="jobs in flight at once (submitit)")
-    args = p.parse_args()
-    if args.parts_per_job < 1:
-        p.error("--parts-per-job must be at least 1")
+    args = parse_config(ConvertConfig, argv, description=__doc__)
     inputs = sorted(glob.glob(args.input))
     if not inputs:
         sys.exit(f"error: no file matches {args.input!r}")
@@ -109,9 +110,9 @@ def main() -> None:
         cameras=tuple(args.cameras),
         image_size=tuple(args.image_size),
         sequences_per_part=args.sequences_per_part,
-        verify_crc=not args.no_verify_crc,
+        verify_crc=args.verify_crc,
     )
-    runner = submitit_runner(args, out, split) if args.launcher == "submitit" else None
+    runner = submitit_runner(args.launcher, out, split) if args.launcher.kind == "submitit" else None
     try:
         stats = convert_wod_e2e(inputs, out, opts, part_runner=runner)
     except (TFRecordError, FileExistsError, ValueError) as err:

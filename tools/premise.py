@@ -16,36 +16,43 @@ from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
 
 interrupt_quietly("premise")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
 
-import argparse
+import dataclasses
 import json
 import os
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from dial_trl.flow_time import NUM_STEPS  # noqa: E402
+from dial_trl.runtime.config import option, parse_config  # noqa: E402
 
-def main() -> None:
-    from dial_trl.flow_time import NUM_STEPS  # the default of --num-steps (DIAL §4.1)
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--intent", nargs="+", required=True, type=Path, help="intent SFT checkpoints, one per seed")
-    p.add_argument("--ordinary", nargs="+", required=True, type=Path, help="ordinary SFT checkpoints, same seeds")
-    p.add_argument("--n", type=int, default=128, help="proposals per scene and strategy (a multiple of 8)")
-    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
-    p.add_argument("--cache", type=Path, default=Path("runs/eval-cache"), help="the report's evaluation cache")
-    p.add_argument(
-        "--split",
+@dataclasses.dataclass
+class PremiseToolConfig:
+    """Which checkpoints tools/premise.py measures the premise of."""
+
+    intent: tuple[Path, ...] = option((), "intent SFT checkpoints, one per seed", required=True)
+    ordinary: tuple[Path, ...] = option((), "ordinary SFT checkpoints, same seeds", required=True)
+    n: int = option(128, "proposals per scene and strategy (a multiple of 8)", ge=16)
+    num_steps: int = option(NUM_STEPS, "ODE steps of every decode (DIAL §4.1)", ge=1)
+    cache: Path = option(Path("runs/eval-cache"), "the report's evaluation cache")
+    split: str = option(
+        "held_out",
+        "pool split measured on: DIAL §4.1's held-out 100, or a build's test split (dial_trl.splits)",
         choices=("held_out", "test"),
-        default="held_out",
-        help="pool split measured on: DIAL §4.1's held-out 100, or a build's test split (dial_trl.splits)",
     )
-    p.add_argument("--json", type=Path, default=None, help="also write the premise figures to this JSON file")
-    p.add_argument("--markdown", type=Path, default=None, help="also write the premise table to this markdown file")
-    args = p.parse_args()
-    if len(args.intent) != len(args.ordinary):
-        raise SystemExit("give one ordinary SFT checkpoint per intent checkpoint (paired seeds)")
-    if args.n % 8 or args.n < 16:
-        raise SystemExit("--n must be a multiple of 8 and at least 16")
+    json: Path | None = option(None, "also write the premise figures to this JSON file")
+    markdown: Path | None = option(None, "also write the premise table to this markdown file")
+
+    def check(self) -> list[str]:
+        out = [f"--n {self.n}: must be a multiple of 8 (one share per intent)"] if self.n % 8 else []
+        if len(self.intent) != len(self.ordinary):
+            out.append("give one --ordinary SFT checkpoint per --intent checkpoint (paired seeds)")
+        return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(PremiseToolConfig, argv, description=__doc__)
 
     from dial_trl.reproduce.cache import EvalCache
     from dial_trl.reproduce.premise import measure_premise, premise_markdown

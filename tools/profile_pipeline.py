@@ -1,6 +1,6 @@
 """Where the time goes: SFT steps, GRPO iterations and the evaluations, phase by phase, on the real pipeline.
 
-    python tools/profile_pipeline.py [--sft-checkpoint runs/sft/default/checkpoints/last.pt] [--json FILE]
+    python tools/profile_pipeline.py [--sft_checkpoint runs/sft/default/checkpoints/last.pt] [--json FILE]
 
 Builds what the recipes build from the checkpoint and its benchmark (the default model, the recipes' default
 settings) and times each phase over ``--repeats`` runs after a warm-up, then profiles one more run of each part
@@ -25,7 +25,7 @@ from dial_trl.runtime.threads import set_wait_policy  # isort: skip
 
 set_wait_policy()
 
-import argparse
+import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -46,6 +46,7 @@ from dial_trl.policy.deployment import ode_decode
 from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.benchmarking import make_record, result, write_record
 from dial_trl.rewards.rfs import make_reward_fn
+from dial_trl.runtime.config import option, parse_config
 from dial_trl.runtime.datasets import checkpoint_benchmark
 from dial_trl.runtime.policy_io import policy_from_checkpoint
 from dial_trl.runtime.threads import configure_threads
@@ -177,24 +178,23 @@ def profile_eval(policy, pool, held, weights: tuple[float, ...], best_of_k: int)
     return print_phases("evaluations", phases, 1, "evaluation")
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--sft-checkpoint", default="runs/sft/default/checkpoints/last.pt", help="the SFT checkpoint profiled"
+@dataclasses.dataclass
+class ProfileConfig:
+    """What tools/profile_pipeline.py profiles."""
+
+    sft_checkpoint: str = option("runs/sft/default/checkpoints/last.pt", "the SFT checkpoint profiled")
+    parts: tuple[str, ...] = option(
+        ("sft", "grpo", "eval"), "pipeline stages profiled", choices=("sft", "grpo", "eval")
     )
-    p.add_argument(
-        "--parts",
-        nargs="+",
-        default=["sft", "grpo", "eval"],
-        choices=("sft", "grpo", "eval"),
-        help="pipeline stages profiled",
-    )
-    p.add_argument("--repeats", type=int, default=10, help="timed SFT steps / GRPO iterations")
-    p.add_argument("--top", type=int, default=12, help="operators listed per profile")
-    p.add_argument("--best-of-k", type=int, default=64, help="K of the profiled best-of-K evaluation")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--json", default="", help="also write the profile to this JSON file")
-    args = p.parse_args()
+    repeats: int = option(10, "timed SFT steps / GRPO iterations", ge=1)
+    top: int = option(12, "operators listed per profile", ge=1)
+    best_of_k: int = option(64, "K of the profiled best-of-K evaluation", ge=1)
+    threads: int = option(2, "torch threads", ge=1)
+    json: str = option("", "also write the profile to this JSON file")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(ProfileConfig, argv, description=__doc__)
     if not Path(args.sft_checkpoint).exists():
         raise SystemExit(f"no SFT checkpoint at {args.sft_checkpoint}: run recipes/sft.py first")
     configure_threads(args.threads)

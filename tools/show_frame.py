@@ -9,13 +9,24 @@ from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
 
 interrupt_quietly("show_frame")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
 
-import argparse
+import dataclasses
 import os
+
+from dial_trl.runtime.config import option, parse_config
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-def main() -> None:
+@dataclasses.dataclass
+class ShowFrameConfig:
+    """Which pool frames tools/show_frame.py draws."""
+
+    bench: str = option("datasets/highway_e2e", "benchmark build directory")
+    frames: tuple[int, ...] = option((0, 1, 2, 3), "pool frames drawn")
+    out: str = option("pool_frames.png", "figure written")
+
+
+def main(argv: list[str] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,11 +38,7 @@ def main() -> None:
     from dial_trl.rewards.rfs import rater_feedback_score
     from dial_trl.viz import plot_frame
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bench", default="datasets/highway_e2e", help="benchmark build directory")
-    p.add_argument("--frames", type=int, nargs="+", default=[0, 1, 2, 3], help="pool frames drawn")
-    p.add_argument("--out", default="pool_frames.png", help="figure written")
-    args = p.parse_args()
+    args = parse_config(ShowFrameConfig, argv, description=__doc__)
     pool = load_frames(os.path.join(args.bench, "rfs_pool"))
     f = pool.frames
     fig, axes = plt.subplots(1, len(args.frames), figsize=(4.4 * len(args.frames), 4.6), squeeze=False)

@@ -1,8 +1,8 @@
 """Write a WOD-E2E challenge submission from a policy checkpoint and a converted test split.
 
     python tools/write_submission.py --checkpoint runs/grpo/multi-s0/checkpoints/best.pt \
-        --dataset datasets/wod_e2e/test --out submission.binproto --account-name me@example.com \
-        --method-name dial_trl --authors "A. Author"
+        --dataset datasets/wod_e2e/test --out submission.binproto --account_name me@example.com \
+        --method_name dial_trl --authors "A. Author"
 
 Predictions come from the deployment policy (classifier intent → ODE with CFG); frame names are the records'
 ``context.name`` kept by the converter. The file is parsed back and validated before the path is printed.
@@ -14,53 +14,50 @@ from dial_trl.runtime.cli import interrupt_quietly  # isort: skip
 
 interrupt_quietly("write_submission")  # Ctrl-C while torch loads: one line, status 130 (dial_trl/runtime/cli.py)
 
-import argparse
+import dataclasses
 import json
 import os
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from dial_trl.flow_time import NUM_STEPS  # noqa: E402
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT  # noqa: E402
+from dial_trl.runtime.config import option, parse_config  # noqa: E402
 
-def main() -> None:
+
+@dataclasses.dataclass
+class SubmissionConfig:
+    """What tools/write_submission.py writes, and the submission's metadata."""
+
+    checkpoint: str = option("", "SFT or GRPO checkpoint to deploy", required=True)
+    dataset: str = option("", "converted split (e.g. datasets/wod_e2e/test)", required=True)
+    out: str = option("", "submission file written (refused if it exists, unless --overwrite)", required=True)
+    account_name: str = option("", "the challenge account name", required=True)
+    method_name: str = option("", "the method's name on the leaderboard", required=True)
+    authors: tuple[str, ...] = option((), "author names")
+    affiliation: str = option("", "the authors' affiliation")
+    description: str = option("DIAL: intent-conditioned CFG flow policy + multi-intent GRPO", "method description")
+    method_link: str = option("", "URL describing the method (paper, code)")
+    uses_public_model_pretraining: bool = option(False, "the model starts from publicly available pretrained weights")
+    public_model_names: tuple[str, ...] = option((), "names of those public models")
+    num_model_parameters: str = option(
+        "", "parameter count as the proto asks (e.g. 200K); default: counted from the checkpoint"
+    )
+    cfg_weight: float = option(DEPLOYMENT_WEIGHT, "deployment CFG weight (dial_trl.policy.guidance.DEPLOYMENT_WEIGHT)")
+    num_steps: int = option(NUM_STEPS, "ODE steps of every decode (DIAL §4.1)", ge=1)
+    overwrite: bool = option(False, "replace --out if it exists")
+
+
+def main(argv: list[str] | None = None) -> None:
     import torch
 
     from dial_trl.data import SEQUENCES_FILE, load_frames
-    from dial_trl.flow_time import NUM_STEPS  # the default of --num-steps (DIAL §4.1)
     from dial_trl.policy.deployment import deploy
-    from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
     from dial_trl.runtime.policy_io import policy_from_checkpoint
     from dial_trl.wod.submission import write_submission
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="SFT or GRPO checkpoint to deploy")
-    p.add_argument("--dataset", required=True, help="converted split (e.g. datasets/wod_e2e/test)")
-    p.add_argument("--out", required=True, help="submission file written (refused if it exists, unless --overwrite)")
-    p.add_argument("--account-name", required=True, help="the challenge account name")
-    p.add_argument("--method-name", required=True, help="the method's name on the leaderboard")
-    p.add_argument("--authors", nargs="*", default=[], help="author names")
-    p.add_argument("--affiliation", default="", help="the authors' affiliation")
-    p.add_argument(
-        "--description",
-        default="DIAL: intent-conditioned CFG flow policy + multi-intent GRPO",
-        help="method description",
-    )
-    p.add_argument("--method-link", default="", help="URL describing the method (paper, code)")
-    p.add_argument(
-        "--uses-public-model-pretraining",
-        action="store_true",
-        help="the model starts from publicly available pretrained weights",
-    )
-    p.add_argument("--public-model-names", nargs="*", default=[], help="names of those public models")
-    p.add_argument(
-        "--num-model-parameters",
-        default="",
-        help="parameter count as the proto asks (e.g. 200K); default: counted from the checkpoint",
-    )
-    p.add_argument("--cfg-weight", type=float, default=DEPLOYMENT_WEIGHT, help="deployment CFG weight")
-    p.add_argument("--num-steps", type=int, default=NUM_STEPS, help="ODE steps of every decode (DIAL §4.1)")
-    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    args = p.parse_args()
+    args = parse_config(SubmissionConfig, argv, description=__doc__)
     out = Path(args.out)
     if out.is_dir():
         raise SystemExit(f"--out {out} is a directory; give a file name, e.g. {out / 'submission.binproto'}")

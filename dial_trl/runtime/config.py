@@ -16,6 +16,11 @@ false``, ``--run.wandb_tags '[a, b]'``), and:
 
 Values given on the command line override the file. :func:`parse_config` then checks every range
 (:func:`validate_config`) and exits with one line (status 2) before a recipe writes anything.
+
+The tools (``tools/*.py``) parse theirs the same way, from a flat config (``--num_steps 3``; groups where options
+belong together, ``--launcher.parts_per_job``): a boolean named alone means true (``--quick``), an
+``option(..., required=True)`` is an input the command must give, and argparse's dash spelling (``--num-steps``) is
+refused naming the underscore one.
 """
 
 from __future__ import annotations
@@ -47,13 +52,17 @@ def option(
     gt: float | None = None,  # noqa: A002
     le: float | None = None,
     choices: Sequence[Any] | None = None,
+    required: bool = False,
 ) -> Any:
     """A config field with a default, a one-line help and its valid range: ``ge`` / ``gt`` / ``le`` bounds for
-    numbers, ``choices`` for an enumeration. Float fields must also be finite. :func:`validate_config` checks
-    them; the help reaches ``--help`` through draccus's ``custom_args``."""
+    numbers, ``choices`` for an enumeration. Float fields must also be finite. A ``required`` field (a tool's
+    inputs) must be given a value other than its empty default. :func:`validate_config` checks them; the help
+    reaches ``--help`` through draccus's ``custom_args``."""
     shown = f"{help} (choices: {', '.join(map(str, choices))})" if choices is not None else help
+    shown = f"{shown} (required)" if required else shown
     meta = {
         "help": help,
+        "required": required,
         "ge": ge,
         "gt": gt,
         "le": le,
@@ -88,6 +97,8 @@ def leaves(cfg: Any, prefix: str = "") -> Iterator[tuple[str, Any, Mapping[str, 
 def field_problem(name: str, value: Any, meta: Mapping[str, Any]) -> str | None:
     """Why ``value`` is not valid for the field ``name`` (dotted; None when it is valid)."""
     flag = "--" + name
+    if meta.get("required") and value in (None, "", (), []):
+        return f"{flag} is required"
     values = value if isinstance(value, tuple | list) else (value,)
     for v in values:
         if isinstance(v, float) and not math.isfinite(v):
@@ -285,7 +296,7 @@ def parse_config(
 
     if known.preset is not None and known.config_path is not None:
         fail("give either --preset or --config_path, not both (a saved config already records its preset)")
-    if known.preset is not None and known.preset not in presets:
+    if presets_dir is not None and known.preset is not None and known.preset not in presets:
         fail(f"--preset {known.preset}: unknown; the presets are {', '.join(presets) or '(none)'}")
     has_preset_field = PRESET_FIELD in {f.name for f in dataclasses.fields(cls)}
     start = None  # the file the command line's values are laid over (draccus reads --config_path itself)
@@ -304,7 +315,7 @@ def parse_config(
             fail(f"{shown_from}: {err}")
         _print_help(cls, shown, prog=prog, description=description, epilog=epilog + _presets_epilog(presets))
         raise SystemExit(0)
-    argv = _kind_shorthand(cls, argv)
+    argv = _bare_booleans(cls, _kind_shorthand(cls, argv))
     if (problem := _command_line_problem(cls, argv)) is not None:
         fail(problem)
     argv = _sequence_values(cls, _decimal_integers(cls, argv))
@@ -360,6 +371,17 @@ def _kind_shorthand(cls: type, argv: Sequence[str]) -> list[str]:
     return out
 
 
+def _bare_booleans(cls: type, argv: Sequence[str]) -> list[str]:
+    """A boolean field named without a value (``--quick``, followed by another option or nothing) means ``--quick
+    true``; ``--quick false`` and ``--quick=false`` still say false."""
+    types, out = _leaf_types(cls), []
+    for i, arg in enumerate(argv):
+        out.append(arg)
+        if arg.startswith("--") and types.get(arg[2:]) is bool and (i + 1 == len(argv) or argv[i + 1].startswith("--")):
+            out.append("true")
+    return out
+
+
 def _leaf_types(cls: type, prefix: str = "") -> dict[str, Any]:
     """Dotted name → type of every leaf of a config class."""
     out: dict[str, Any] = {}
@@ -407,6 +429,8 @@ def _command_line_problem(cls: type, argv: Sequence[str]) -> str | None:
         if not arg.startswith("--"):
             continue
         name, eq, inline = arg[2:].partition("=")
+        if "-" in name and name.replace("-", "_") in types:
+            return f"--{name}: unknown; options are spelled with underscores, as in --{name.replace('-', '_')}"
         if name in seen and name in (PRESET_FIELD, "config_path"):
             return f"--{name} is given twice (one starting point: give it once)"
         seen.add(name)

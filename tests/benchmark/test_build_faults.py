@@ -196,16 +196,16 @@ def test_long_tail_sequences_are_the_same_for_any_number_of_workers():
 @pytest.mark.parametrize(
     "argv,what",
     [
-        (["--train-sequences", "0"], "--train-sequences 0: must be at least 1"),
-        (["--train-sequences", "-5"], "--train-sequences -5: must be at least 1"),
-        (["--pool-sequences", "1"], "--pool-sequences 1: must be at least 2"),
-        (["--workers", "0"], "--workers 0: must be at least 1"),
-        (["--workers", "-1"], "--workers -1: must be at least 1"),
+        (["--train_sequences", "0"], "--train_sequences 0: must be >= 1"),
+        (["--train_sequences", "-5"], "--train_sequences -5: must be >= 1"),
+        (["--pool_sequences", "1"], "--pool_sequences 1: must be >= 2"),
+        (["--workers", "0"], "--workers 0: must be >= 1"),
+        (["--workers", "-1"], "--workers -1: must be >= 1"),
         (["--properties", "."], "is not a benchmark build"),
     ],
 )
 def test_build_tool_refuses_impossible_sizes_in_one_line(tmp_path, argv, what):
-    """`--train-sequences 0` went on to LeRobot, which tried the hub; `--workers 0`, `-1` and `--properties` on a
+    """`--train_sequences 0` went on to LeRobot, which tried the hub; `--workers 0`, `-1` and `--properties` on a
     non-build ended in tracebacks."""
     import subprocess
     import sys

@@ -34,11 +34,9 @@ def test_abstaining_classifier_metrics(smoke_benchmark):
         assert abs(everywhere[k] - null[k]) < 1e-4, k
 
 
-def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_path, capsys):
-    """tools/adherence.py --min-confidence: one RFS entry per threshold, equal to evaluate_on_pool's own."""
-    import importlib.util
+def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_path, capsys, load_tool):
+    """tools/adherence.py --min_confidence: one RFS entry per threshold, equal to evaluate_on_pool's own."""
     import json
-    from pathlib import Path
 
     from dial_trl.runtime.checkpoint import save_checkpoint
     from dial_trl.splits import pool_held_out
@@ -48,13 +46,11 @@ def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_pa
     ckpt = tmp_path / "last.pt"
     payload = {"kind": "sft", "model": policy.state_dict(), "model_config": CFG, "dataset": str(smoke_benchmark)}
     save_checkpoint(ckpt, payload)
-    spec = importlib.util.spec_from_file_location("adherence_tool", Path(__file__).parents[2] / "tools/adherence.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("adherence")
     out = tmp_path / "out.json"
     tool.main(
-        [str(ckpt), "--num-steps", "3", "--threads", "1", "--min-confidence", "0.2", "1.0", "--json", str(out)]
-        + ["--cfg-slope", "0", "2"]
+        ["--checkpoints", str(ckpt), "--num_steps", "3", "--threads", "1", "--min_confidence", "0.2", "1.0"]
+        + ["--json", str(out), "--cfg_slope", "0", "2"]
     )
     record = json.loads(out.read_text())[str(ckpt)]
     got = record["abstain"]
@@ -80,12 +76,10 @@ def test_adherence_tool_sweeps_the_abstaining_classifier(smoke_benchmark, tmp_pa
     assert record["adaptive"]["2.0"]["counts"] == two.counts
 
 
-def test_a_grpo_checkpoint_finds_its_benchmark_through_its_sft_checkpoint(smoke_benchmark, tmp_path):
+def test_a_grpo_checkpoint_finds_its_benchmark_through_its_sft_checkpoint(smoke_benchmark, tmp_path, load_tool):
     """GRPO checkpoints name their SFT checkpoint (and --init.dataset when set), not a dataset: tools/adherence.py
     used to fail on them with KeyError 'dataset'. The same weights give the same numbers as the SFT checkpoint."""
-    import importlib.util
     import json
-    from pathlib import Path
 
     from dial_trl.runtime.checkpoint import CheckpointError, save_checkpoint
     from dial_trl.runtime.datasets import checkpoint_dataset
@@ -103,11 +97,9 @@ def test_a_grpo_checkpoint_finds_its_benchmark_through_its_sft_checkpoint(smoke_
     assert checkpoint_dataset(grpo_payload) == str(smoke_benchmark)
     with pytest.raises(CheckpointError, match="SFT checkpoint"):
         checkpoint_dataset({"kind": "grpo", "sft_checkpoint": str(tmp_path / "gone.pt")})
-    spec = importlib.util.spec_from_file_location("adherence_tool", Path(__file__).parents[2] / "tools/adherence.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("adherence")
     out = tmp_path / "out.json"
-    tool.main([str(sft), str(grpo), "--num-steps", "2", "--threads", "1", "--json", str(out)])
+    tool.main(["--checkpoints", str(sft), str(grpo), "--num_steps", "2", "--threads", "1", "--json", str(out)])
     record = json.loads(out.read_text())
     assert record[str(grpo)]["adherence"] == record[str(sft)]["adherence"]
 

@@ -116,7 +116,7 @@ def test_bench_all_runs_a_benchmark_and_rewrites_the_readme_block(tmp_path: Path
 def test_bench_actor_records_both_references_for_each_batch_size(tmp_path: Path) -> None:
     bench_all_quick("actor", tmp_path)
     figures = {r["what"]: r["value"] for r in read_record(tmp_path / "actor.json")["results"]}
-    # the main shape (--scenes 2) under both kernels, and the extra one (--also-scenes 1) under the exact kernels
+    # the main shape (--scenes 2) under both kernels, and the extra one (--also_scenes 1) under the exact kernels
     for what in (
         "replay FLOP/s / its own matmuls' FLOP/s",
         "replay FLOP/s / its own matmuls' FLOP/s, fused kernels",

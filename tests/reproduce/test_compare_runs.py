@@ -33,7 +33,7 @@ def test_paired_margins_and_table_three_d1(tmp_path):
         )
     out = subprocess.run(
         [sys.executable, "tools/compare_runs.py", "--variants", f"base={tmp_path / 'base'}", f"w2={tmp_path / 'w2'}"]
-        + ["--strategies", "multi", "--runs-root", str(runs)],
+        + ["--strategies", "multi", "--runs_root", str(runs)],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -56,7 +56,7 @@ def test_runs_of_two_datasets_are_not_paired_and_bad_input_is_one_line(tmp_path)
     for name, data in (("a-multi-s0", "1111111111111111"), ("b-multi-s0", "2222222222222222")):
         write_run(runs / "grpo" / name, [7.0, 8.0], [6.0, 6.5], 1.0)
         save_checkpoint(runs / "grpo" / name / "checkpoints" / "last.pt", {"kind": "grpo", "dataset_hash": data})
-    base = [sys.executable, "tools/compare_runs.py", "--strategies", "multi", "--seeds", "0", "--runs-root", str(runs)]
+    base = [sys.executable, "tools/compare_runs.py", "--strategies", "multi", "--seeds", "0", "--runs_root", str(runs)]
     for extra, what in (
         (["--variants", f"a={tmp_path / 'a'}", f"b={tmp_path / 'b'}"], "trained on different data"),
         (["--variants", "a"], "give LABEL=VALUE"),

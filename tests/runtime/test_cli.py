@@ -24,7 +24,7 @@ def test_a_bad_flag_of_a_tool_is_one_line():
     )
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert done.returncode == EXIT_ERROR and len(lines) == 1, done.stderr
-    assert "invalid choice: 'nope'" in lines[0] and "--help" in lines[0]
+    assert "--preset 'nope': must be one of" in lines[0] and "--help" in lines[0]
 
 
 def test_expected_failures_are_one_line_and_interrupts_exit_130(capsys):

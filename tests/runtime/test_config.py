@@ -126,3 +126,62 @@ def test_a_group_with_a_kind_takes_it_as_its_own_flag():
     assert parse_config(Top, []).launcher.kind == "local"
     with pytest.raises(SystemExit):
         parse_config(Top, ["--launcher", "pbs"])
+
+
+def tool_config():
+    """A tool's kind of config: inputs that must be given, a switch, a field named ``preset`` of its own."""
+    import dataclasses
+    from pathlib import Path
+
+    from dial_trl.runtime.config import group, option
+
+    @dataclasses.dataclass
+    class Jobs:
+        kind: str = option("local", "where", choices=("local", "submitit"))
+        dry_run: bool = option(False, "say what would run")
+
+    @dataclasses.dataclass
+    class Tool:
+        checkpoints: tuple[Path, ...] = option((), "checkpoints", required=True)
+        num_steps: int = option(10, "steps", ge=1)
+        quick: bool = option(False, "tiny sizes")
+        preset: str = option("default", "build preset", choices=("default", "smoke"))
+        launcher: Jobs = group(Jobs)
+
+    return Tool
+
+
+def test_a_boolean_named_alone_is_true():
+    tool = tool_config()
+    base = ["--checkpoints", "a.pt"]
+    assert parse_config(tool, [*base, "--quick"]).quick is True
+    assert parse_config(tool, ["--quick", *base]).quick is True  # followed by another option
+    assert parse_config(tool, [*base, "--quick", "false"]).quick is False
+    assert parse_config(tool, [*base, "--quick=false"]).quick is False
+    assert parse_config(tool, [*base]).quick is False
+    cfg = parse_config(tool, [*base, "--launcher.dry_run", "--launcher", "submitit"])
+    assert cfg.launcher.dry_run is True and cfg.launcher.kind == "submitit"
+
+
+@pytest.mark.parametrize(
+    "argv,what",
+    [
+        ([], "--checkpoints is required"),
+        (["--checkpoints", "a.pt", "--num-steps", "3"], "--num-steps: unknown; options are spelled with underscores"),
+        (["--checkpoints", "a.pt", "--preset", "huge"], "--preset 'huge': must be one of default, smoke"),
+    ],
+)
+def test_a_tool_config_refuses_in_one_line(capsys, argv, what):
+    """A required input left out, argparse's dash spelling of an option (the tools took it once), a value outside
+    a field named ``preset`` of the tool's own (not a preset file: no presets directory)."""
+    with pytest.raises(SystemExit) as err:
+        parse_config(tool_config(), argv)
+    assert err.value.code == 2
+    assert what in capsys.readouterr().err
+
+
+def test_a_tool_config_reads_sequences_and_its_own_preset_field():
+    from pathlib import Path
+
+    cfg = parse_config(tool_config(), ["--checkpoints", "a.pt", "b.pt", "--preset", "smoke", "--num_steps", "3"])
+    assert cfg.checkpoints == (Path("a.pt"), Path("b.pt")) and cfg.preset == "smoke" and cfg.num_steps == 3

@@ -82,5 +82,5 @@ def test_submission_parameter_count_and_optional_fields():
     helptext = subprocess.run(
         [sys.executable, "tools/write_submission.py", "--help"], cwd=ROOT, capture_output=True, text=True
     ).stdout
-    for flag in ("--method-link", "--uses-public-model-pretraining", "--public-model-names", "--num-model-parameters"):
+    for flag in ("--method_link", "--uses_public_model_pretraining", "--public_model_names", "--num_model_parameters"):
         assert flag in helptext

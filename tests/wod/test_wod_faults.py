@@ -137,8 +137,8 @@ def test_parts_written_as_submitit_jobs_equal_the_ones_written_here(tmp_path):
     jobs = tmp_path / "jobs" / "val"
     done = subprocess.run(
         [sys.executable, "tools/convert_wod_e2e.py", "--input", str(shard), "--out", str(jobs), "--cameras", "FRONT"]
-        + ["--sequences-per-part", "1", "--launcher", "submitit", "--cluster", "local", "--parts-per-job", "2"]
-        + ["--cpus-per-job", "1"],
+        + ["--sequences_per_part", "1", "--launcher", "submitit", "--launcher.cluster", "local"]
+        + ["--launcher.parts_per_job", "2", "--launcher.cpus_per_job", "1"],
         cwd=ROOT,
         capture_output=True,
         text=True,
