@@ -163,7 +163,7 @@ class GRPOBenchConfig:
     """The GRPO iteration tools/bench_grpo.py times."""
 
     iterations: int = option(10, "timed GRPO iterations per setting (after one warm-up)", ge=1)
-    scenes: int = option(4, "scene groups G per iteration (the recipe's default: 4)")
+    scenes: int = option(4, "scene groups G per iteration (DIAL §4.1: batch size 4)", ge=1)
     group: int = option(16, "samples K per scene (DIAL §4.1: 16)", ge=1)
     steps: int = option(flow_time.NUM_STEPS, "denoising steps N (DIAL §4.1)", ge=1)
     dim: int = option(128, "model width (the recipes' default, recipes/configuration_sft.py)", ge=1)
