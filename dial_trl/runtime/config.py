@@ -318,7 +318,7 @@ def parse_config(
     argv = _bare_booleans(cls, _kind_shorthand(cls, argv))
     if (problem := _command_line_problem(cls, argv)) is not None:
         fail(problem)
-    argv = _sequence_values(cls, _decimal_integers(cls, argv))
+    argv = _sequence_values(cls, _literal_text(cls, _decimal_integers(cls, argv)))
     if known.config_path is not None and not Path(known.config_path).is_file():
         fail(f"--config_path {known.config_path}: no such file")
     for path in (start, known.config_path):
@@ -418,6 +418,33 @@ def _decimal_integers(cls: type, argv: Sequence[str]) -> list[str]:
     return out
 
 
+def _is_text(tp: Any) -> bool:
+    """Whether a field (or a sequence's element) holds text: ``str`` or ``Path``, optional or not."""
+    return bool(tp) and all(a in (str, Path) for a in (typing.get_args(tp) or (tp,)) if a is not type(None))
+
+
+def _text_word(word: str, tp: Any) -> str:
+    """``word`` as the YAML of the string typed, so YAML cannot read ``007`` as 7 or ``yes`` as true; the null
+    of an optional field stays null."""
+    return word if word.strip() in _YAML_NULLS and _optional(tp) else json.dumps(word)
+
+
+def _literal_text(cls: type, argv: Sequence[str]) -> list[str]:
+    """Text fields' values kept as typed: draccus reads every value as YAML, so ``--run.exp_name 007`` named the
+    run ``7`` and ``--run.exp_name yes`` named it ``True``."""
+    types, out = _leaf_types(cls), list(argv)
+    for i, arg in enumerate(out):
+        name, eq, inline = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
+        tp = types.get(name)
+        if not _is_text(tp):
+            continue
+        if eq:
+            out[i] = f"--{name}={_text_word(inline, tp)}"
+        elif i + 1 < len(out) and not out[i + 1].startswith("--"):
+            out[i + 1] = _text_word(out[i + 1], tp)
+    return out
+
+
 def _command_line_problem(cls: type, argv: Sequence[str]) -> str | None:
     """``--preset`` or ``--config_path`` given twice (the last would silently replace the first's whole starting
     point; a field given twice follows argparse, the last wins), or an integer / number field given a value that
@@ -469,7 +496,7 @@ def _sequence_values(cls: type, argv: Sequence[str]) -> list[str]:
     the words become one YAML list. Without this a single word would be read as a sequence of characters."""
     import yaml
 
-    seq = _sequence_fields(cls)
+    seq, types = _sequence_fields(cls), _leaf_types(cls)
     out: list[str] = []
     i = 0
     while i < len(argv):
@@ -484,8 +511,11 @@ def _sequence_values(cls: type, argv: Sequence[str]) -> list[str]:
         while not eq and i < len(argv) and not argv[i].startswith("--"):
             words.append(argv[i])
             i += 1
+        element = (typing.get_args(types[name]) or (None,))[0]
         if len(words) == 1 and words[0].lstrip().startswith("["):
             out += [f"--{name}", words[0]]
+        elif _is_text(element):  # words of text stay as typed (a tag ``on`` is not true)
+            out += [f"--{name}", json.dumps(words)]
         else:
             out += [f"--{name}", json.dumps([yaml.safe_load(w) for w in words])]
     return out

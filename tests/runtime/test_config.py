@@ -185,3 +185,29 @@ def test_a_tool_config_reads_sequences_and_its_own_preset_field():
 
     cfg = parse_config(tool_config(), ["--checkpoints", "a.pt", "b.pt", "--preset", "smoke", "--num_steps", "3"])
     assert cfg.checkpoints == (Path("a.pt"), Path("b.pt")) and cfg.preset == "smoke" and cfg.num_steps == 3
+
+
+@pytest.mark.parametrize(
+    "argv,field,value",
+    [
+        (["--run.exp_name", "007"], "exp_name", "007"),
+        (["--run.exp_name=007"], "exp_name", "007"),
+        (["--run.exp_name", "yes"], "exp_name", "yes"),
+        (["--run.exp_name", "1e3"], "exp_name", "1e3"),
+        (["--run.wandb_tags", "on", "08", "no"], "wandb_tags", ("on", "08", "no")),
+        (["--run.wandb_group", "0x10"], "wandb_group", "0x10"),
+    ],
+)
+def test_a_text_option_keeps_the_words_typed(load_recipe, argv, field, value):
+    """A string field took its value as YAML: ``--run.exp_name 007`` named the run ``7`` (runs/sft/7) and ``yes``
+    became ``True``; a tag ``on`` became ``True``."""
+    mod = load_recipe("sft")
+    cfg = parse_config(mod.SFTConfig, argv, presets_dir=mod.PRESETS_DIR)
+    assert getattr(cfg.run, field) == value
+
+
+def test_a_path_option_keeps_the_words_typed():
+    from pathlib import Path
+
+    cfg = parse_config(tool_config(), ["--checkpoints", "yes", "007.pt", "on"])
+    assert cfg.checkpoints == (Path("yes"), Path("007.pt"), Path("on"))
