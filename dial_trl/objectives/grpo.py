@@ -19,7 +19,9 @@ DIAL §3.4 eqs. (5)–(6), with the stored SDE path log-prob log p_old(τ_i | x,
 θ0 is the frozen SFT policy: a copy of the actor's parameters held as buffers (no optimizer state), swapped in to
 replay the reference log-prob with the same computation as the replay under θ — autograd on, its output detached —
 so that at θ = θ0 the two agree bit for bit (replayed without autograd, kernels differ by ~1e-5 and the k3 term
-becomes noise that Adam scales to full steps).
+becomes noise that Adam scales to full steps). A parameter that does not train (``requires_grad=False`` when the
+loss is built, e.g. a VLA's frozen vision-language model) is its own reference: the reference holds the actor's
+tensor rather than a copy (``share_frozen``; at SmolVLA's released size 1.8 GB less, docs/vla.md).
 
 Works with any actor exposing ``get_dist(td)`` whose ``log_prob(action)`` is the sample's log-prob (a trailing
 event dimension is summed), e.g. :class:`~dial_trl.policy.actor.IntentFlowActor` or a TorchRL Gaussian actor.
@@ -46,6 +48,7 @@ takes whole groups only.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -300,6 +303,28 @@ class GroupAdvantage(Transform):
         return self._call(tensordict)
 
 
+def _reference_copy(share_frozen: bool) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The reference's tensor of one actor tensor: a copy, or — a frozen parameter, with ``share_frozen`` — the
+    parameter's own storage (buffers are always copied: a BatchNorm's statistics move without gradients)."""
+
+    def copy(t: torch.Tensor) -> torch.Tensor:
+        frozen = isinstance(t, torch.nn.Parameter) and not t.requires_grad
+        return t.data if share_frozen and frozen else t.data.clone()
+
+    return copy
+
+
+def _reference_view(ref: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """A view of a reference tensor asking for gradients where the actor's own does; a shared reference whose
+    parameter trains again is refused (it would move with the actor)."""
+    if current.requires_grad and ref.data_ptr() == current.data_ptr() and ref.numel():
+        raise RuntimeError(
+            "a parameter frozen when MultiIntentGRPOLoss was built trains now, and the loss shares its reference "
+            "with it (share_frozen=True): build the loss after unfreezing, or with share_frozen=False"
+        )
+    return ref.detach().requires_grad_(current.requires_grad)
+
+
 def _reference_loaded(module: MultiIntentGRPOLoss, incompatible: object) -> None:
     """After ``load_state_dict`` the reference is a saved one (a resume): the actor may legitimately differ."""
     module._reference_checked = True
@@ -318,6 +343,9 @@ class MultiIntentGRPOLoss(LossModule):
         group_dim: the batch dim that holds the K samples of a group (default −1).
         group_size: K, needed only to regroup a flat batch by ``group_id`` here (a minibatch must then hold whole
             groups); flat batches with advantages from :class:`GroupAdvantage` need none.
+        share_frozen: the reference of a parameter frozen when the loss is built is that parameter itself, not a
+            copy (it never moves while frozen). A parameter unfrozen later would move its reference with it: the
+            loss then raises; build the loss after unfreezing, or with ``share_frozen=False``.
 
     Input: a TensorDict ``[G, K]`` (or ``[G, K, 1]``, or flat ``[M]`` with an ``advantage`` entry or
     ``group_id`` s; see module doc) with the stored log-prob, the action, and either an ``advantage`` entry or the
@@ -354,6 +382,7 @@ class MultiIntentGRPOLoss(LossModule):
         kl_delta_clamp: float = KL_DELTA_CLAMP,
         group_dim: int = -1,
         group_size: int | None = None,
+        share_frozen: bool = True,
         kl_coef: float | None = None,
     ):
         super().__init__()
@@ -386,9 +415,11 @@ class MultiIntentGRPOLoss(LossModule):
             raise ValueError(f"clip_epsilon is one number or (low, high), each in (0, 1), got {clip_epsilon!r}")
         self.clip_epsilon_low, self.clip_epsilon_high = float(eps[0]), float(eps[1])
         self.kl_to_ref_coeff, self.advantage_eps, self.kl_delta_clamp = kl_to_ref_coeff, advantage_eps, kl_delta_clamp
-        # The frozen reference: a detached copy, stored as buffers so no optimizer ever sees it.
+        # The frozen reference: a detached copy, stored as buffers so no optimizer ever sees it; a frozen parameter
+        # is shared, not copied (it cannot move while frozen).
         params = TensorDict.from_module(actor_network)
-        self.reference_params = TensorDictParams(params.data.clone(), no_convert=True)
+        self.share_frozen = share_frozen
+        self.reference_params = TensorDictParams(params.apply(_reference_copy(share_frozen)), no_convert=True)
         self._reference_checked = False  # the first forward compares the actor's weights with the reference
         self.register_load_state_dict_post_hook(_reference_loaded)
 
@@ -482,7 +513,7 @@ class MultiIntentGRPOLoss(LossModule):
         # autograd then takes the kernels the replay under θ takes — a frozen backbone stays frozen, a BatchNorm
         # buffer never asks. Nothing backpropagates into them, the result is detached.
         current = TensorDict.from_module(self.actor_network)
-        params = self.reference_params.data.apply(lambda r, c: r.detach().requires_grad_(c.requires_grad), current)
+        params = self.reference_params.data.apply(_reference_view, current)
         with params.to_module(self.actor_network, preserve_module_state=False):
             return self._log_prob(td).detach()
 

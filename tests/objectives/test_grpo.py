@@ -470,3 +470,74 @@ def test_the_former_advantage_function_name_warns_and_agrees():
         old = group_advantages(r)
     new = group_relative_advantages(r)
     assert torch.equal(old[0], new[0]) and torch.equal(old[1], new[1])
+
+
+# ---------------------------------------------------------------- a frozen part of the actor
+def frozen_encoder_run(pool, share_frozen: bool):
+    """Two GRPO updates of the tiny actor with its scene encoder frozen: (actor, loss, the two outputs)."""
+    actor = tiny_actor()
+    for p in actor.policy.encoder.parameters():
+        p.requires_grad_(False)
+    env = SceneBanditEnv(pool, 2, 16, reward_fn=make_reward_fn("main", floor=False), image_keys=(keys.BEV,))
+    batch = MultiIntentCollector(env, actor, "multi").next()
+    loss_fn = MultiIntentGRPOLoss(actor, share_frozen=share_frozen)
+    optimizer = torch.optim.Adam([p for p in actor.parameters() if p.requires_grad], lr=1e-2)
+    outs = []
+    for _ in range(2):
+        out = loss_fn(batch)
+        (out["loss_objective"] + out["loss_kl_to_ref"]).backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        outs.append(out.detach())
+    return actor, loss_fn, outs
+
+
+def test_a_frozen_parameter_is_its_own_reference_and_the_updates_are_unchanged(pool):
+    """The frozen encoder's reference is the encoder's own storage (a VLA's frozen VLM is not copied); trainable
+    parameters and buffers (the normaliser's statistics) are copies; the losses of two updates, the k3 term of the
+    second (non-zero) included, and the weights after them are bit for bit those of a copied reference."""
+    actor, loss_fn, shared = frozen_encoder_run(pool, share_frozen=True)
+    current = TensorDict.from_module(actor)
+    pairs = list(zip(current.values(True, True), loss_fn.reference_params.data.values(True, True), strict=True))
+    frozen = [isinstance(c, nn.Parameter) and not c.requires_grad for c, _ in pairs]
+    assert any(frozen) and not all(frozen)
+    assert all((c.data_ptr() == r.data_ptr()) == f for (c, r), f in zip(pairs, frozen, strict=True))
+    assert any(not isinstance(c, nn.Parameter) for c, _ in pairs)  # buffers are among the copies
+    copied_actor, _, copied = frozen_encoder_run(pool, share_frozen=False)
+    assert float(shared[1]["kl_to_ref"]) > 0
+    for a, b in zip(shared, copied, strict=True):
+        assert all(torch.equal(a[k], b[k]) for k in a.keys())
+    assert all(
+        torch.equal(a, b) for a, b in zip(actor.state_dict().values(), copied_actor.state_dict().values(), strict=True)
+    )
+
+
+def test_a_parameter_unfrozen_after_the_loss_was_built_is_refused(pool):
+    """Its shared reference would move with it: the loss says so instead of measuring KL to a moving target."""
+    actor = tiny_actor()
+    for p in actor.policy.encoder.parameters():
+        p.requires_grad_(False)
+    batch = MultiIntentCollector(SceneBanditEnv(pool, 2, 16, image_keys=(keys.BEV,)), actor, "multi").next()
+    loss_fn, copied = MultiIntentGRPOLoss(actor), MultiIntentGRPOLoss(actor, share_frozen=False)
+    for p in actor.policy.encoder.parameters():
+        p.requires_grad_(True)
+    with pytest.raises(RuntimeError, match="share_frozen=False"):
+        loss_fn(batch)
+    assert float(copied(batch)["kl_to_ref"]) == 0.0
+
+
+def test_a_shared_reference_survives_a_checkpoint(pool, tmp_path):
+    """Saved and loaded as the GRPO recipe does (the loss's state dict beside the model's, one file read with
+    weights_only): the loaded loss gives the same output."""
+    actor, loss_fn, _ = frozen_encoder_run(pool, share_frozen=True)
+    torch.save({"model": actor.state_dict(), "loss": loss_fn.state_dict()}, tmp_path / "c.pt")
+    payload = torch.load(tmp_path / "c.pt", weights_only=True)
+    actor2 = tiny_actor()
+    for p in actor2.policy.encoder.parameters():
+        p.requires_grad_(False)
+    loss2 = MultiIntentGRPOLoss(actor2)
+    actor2.load_state_dict(payload["model"])
+    loss2.load_state_dict(payload["loss"])
+    batch = MultiIntentCollector(SceneBanditEnv(pool, 2, 16, image_keys=(keys.BEV,)), actor, "multi").next()
+    a, b = loss_fn(batch), loss2(batch)
+    assert all(torch.equal(a[k], b[k]) for k in a.keys())

@@ -151,6 +151,22 @@ def test_the_stored_path_log_prob_equals_its_replay(tiny_vlm, precision, toleran
     assert policy.intent.weight.grad is not None and policy.intent.weight.grad.abs().sum() > 0
 
 
+def test_the_grpo_reference_copies_only_what_trains(tiny_vlm):
+    """In expert mode the frozen VLM is its own reference in the GRPO loss (share_frozen): the loss's reference owns
+    the bytes of the trained parameters and the buffers, not the VLM's (at the released size 0.4 GB, not 1.8 GB)."""
+    from dial_trl.objectives.grpo import MultiIntentGRPOLoss
+
+    policy = make(tiny_vlm)
+    actor = IntentFlowActor(policy, "cps", noise_level=0.5, num_steps=2)
+    loss_fn = MultiIntentGRPOLoss(actor)
+    actor_ptrs = {t.data_ptr() for t in TensorDict.from_module(actor).values(True, True)}
+    owned = sum(r.numel() for r in loss_fn.reference_params.values(True, True) if r.data_ptr() not in actor_ptrs)
+    trained = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    buffers = sum(b.numel() for b in actor.buffers())
+    frozen = sum(p.numel() for p in policy.parameters() if not p.requires_grad)
+    assert frozen > 0 and owned == trained + buffers
+
+
 def sft_step(policy, td, lr=1e-2):
     loss_fn = FlowMatchingLoss(policy)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=lr)
