@@ -175,8 +175,8 @@ def test_every_loss_and_optimizer_hyperparameter_is_a_config_field():
     grpo_loss = {f.name for f in dataclasses.fields(configuration_grpo.GRPOLossConfig)}
     # group_dim and group_size are layout arguments (where a collector puts the group, how many samples a flat
     # batch's group holds; the recipe passes [G, K] batches), not hyperparameters; kl_coef is the deprecated alias
-    # of kl_to_ref_coeff
-    layout = {"self", "actor_network", "group_dim", "group_size", "kl_coef"}
+    # of kl_to_ref_coeff; share_frozen is where the reference of a frozen weight lives (the same values either way)
+    layout = {"self", "actor_network", "group_dim", "group_size", "kl_coef", "share_frozen"}
     assert _hyperparameters(MultiIntentGRPOLoss.__init__, layout) <= grpo_loss
     adam = {"lr", "betas", "eps", "weight_decay"}
     assert adam <= {f.name for f in dataclasses.fields(configuration_sft.OptimConfig)}
