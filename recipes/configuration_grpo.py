@@ -147,11 +147,13 @@ class GRPOLossConfig:
 
 @dataclasses.dataclass
 class GRPOOptimConfig:
-    iterations: int = option(200, "GRPO iterations (collect + update); ~5 min on 2 cores", ge=1)
+    iterations: int = option(
+        200, "GRPO iterations (collect + update); the time of one on 2 cores is in reports/perf.md", ge=1
+    )
     lr: float = option(
         1e-5,
         "constant Adam learning rate; DIAL's 5e-7 is for a billion-parameter VLA, this one is "
-        "sized for this 1.4 M-parameter head (clip fraction stays moderate)",
+        "sized for the default flow head of dial_trl/policy/model.py (clip fraction stays moderate)",
         gt=0.0,
     )
     betas: tuple[float, float] = option((0.9, 0.999), "Adam betas (torch defaults)", ge=0.0, le=1.0)
