@@ -1,7 +1,9 @@
 """The library's defaults are the recommended setup: every class a recipe builds, built with no arguments, has
 the settings of the recipe's default preset. Someone composing the pieces gets what the recipes measured."""
 
+import ast
 import inspect
+import re
 from pathlib import Path
 
 import pytest
@@ -157,6 +159,52 @@ def test_no_library_recipe_or_tool_restates_a_default_that_has_a_named_source():
     distribution and the k3 clamp were literals in several places each."""
     files = [p for d in ("dial_trl", "recipes", "tools") for p in sorted((ROOT / d).rglob("*.py"))]
     restated = [line for p in files for line in _restated(p)]
+    assert restated == []
+
+
+#: Text that states the deployment weight as a number ("w = 1.5"): a label that goes wrong when the weight moves.
+DEPLOYMENT_TEXT = re.compile(r"\bw ?= ?1\.5\b")
+
+
+def _deployment_weight_restated(path) -> list[str]:
+    """The deployment weight written as a number where the code means it: a lookup (``a[1.5]``, ``1.5 in a``), a
+    weight sequence (``cfg_weights=(1.5,)``) or the text of a label, help or report line (docstrings and comments
+    may quote it: they describe, they decide nothing)."""
+    tree = ast.parse(path.read_text())
+    docstrings = {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+        and node.body
+        and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
+
+    def is_weight(node):
+        return isinstance(node, ast.Constant) and type(node.value) is float and node.value == DEPLOYMENT
+
+    found = []
+    for node in ast.walk(tree):
+        where = f"{path.relative_to(ROOT)}:{getattr(node, 'lineno', '?')}"
+        if isinstance(node, ast.Subscript) and is_weight(node.slice):
+            found.append(f"{where} lookup [{DEPLOYMENT}]")
+        elif isinstance(node, ast.Compare) and any(isinstance(op, ast.In | ast.NotIn) for op in node.ops):
+            if is_weight(node.left):
+                found.append(f"{where} {DEPLOYMENT} in …")
+        elif isinstance(node, ast.keyword) and node.arg and "weight" in node.arg:
+            if isinstance(node.value, ast.Tuple | ast.List) and any(is_weight(e) for e in node.value.elts):
+                found.append(f"{where} {node.arg} = ({DEPLOYMENT}, …)")
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+            if DEPLOYMENT_TEXT.search(node.value):
+                found.append(f"{where} text {node.value[:60]!r}")
+    return found
+
+
+def test_no_label_lookup_or_sweep_restates_the_deployment_weight():
+    """Report labels once said "w = 1.5" in nine places and the adherence table looked its column up as ``a[1.5]``:
+    with ``DEPLOYMENT_WEIGHT`` moved, the tables would have named and picked the wrong weight."""
+    files = [p for d in ("dial_trl", "recipes", "tools") for p in sorted((ROOT / d).rglob("*.py"))]
+    restated = [line for p in files for line in _deployment_weight_restated(p)]
     assert restated == []
 
 

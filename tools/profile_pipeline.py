@@ -156,7 +156,8 @@ def profile_grpo(policy, pool, held, repeats: int, top: int) -> list[dict]:
 def profile_eval(policy, pool, held, weights: tuple[float, ...], best_of_k: int) -> list[dict]:
     phases = Phases()
     phases.time(
-        "deployment decode, whole pool (CFG w = 1.5)", lambda: evaluate_on_pool(policy, pool, held, best_of=False)
+        f"deployment decode, whole pool (CFG w = {DEPLOYMENT_WEIGHT:g})",
+        lambda: evaluate_on_pool(policy, pool, held, best_of=False),
     )
     for w in weights:  # what a training evaluation decodes (feasible intents) and what the report decodes (all 8)
         phases.time(
@@ -164,16 +165,17 @@ def profile_eval(policy, pool, held, weights: tuple[float, ...], best_of_k: int)
             lambda w=w: intent_adherence(policy, pool[held], cfg_weights=(w,), all_intents=False),
         )
     phases.time(
-        "adherence, all 8 intents, w = 1.5 (report)", lambda: intent_adherence(policy, pool[held], cfg_weights=(1.5,))
+        f"adherence, all 8 intents, w = {DEPLOYMENT_WEIGHT:g} (report)",
+        lambda: intent_adherence(policy, pool[held], cfg_weights=(DEPLOYMENT_WEIGHT,)),
     )
-    hpool = pool[held]
+    held_pool = pool[held]
     noise = torch.randn(
-        hpool.batch_size[0], best_of_k, keys.FUTURE_STEPS, 2, generator=torch.Generator().manual_seed(0)
+        held_pool.batch_size[0], best_of_k, keys.FUTURE_STEPS, 2, generator=torch.Generator().manual_seed(0)
     )
-    intents = torch.arange(8).repeat(best_of_k // 8 + 1)[:best_of_k].expand(hpool.batch_size[0], -1)
+    intents = torch.arange(8).repeat(best_of_k // 8 + 1)[:best_of_k].expand(held_pool.batch_size[0], -1)
     phases.time(
-        f"best-of-K sampling, held-out, N = {best_of_k} (CFG w = 1.5)",
-        lambda: ode_decode(policy, hpool, intents, cfg_weight=DEPLOYMENT_WEIGHT, noise=noise),
+        f"best-of-K sampling, held-out, N = {best_of_k} (CFG w = {DEPLOYMENT_WEIGHT:g})",
+        lambda: ode_decode(policy, held_pool, intents, cfg_weight=DEPLOYMENT_WEIGHT, noise=noise),
     )
     return print_phases("evaluations", phases, 1, "evaluation")
 

@@ -27,11 +27,11 @@ from dial_trl import keys
 from dial_trl.flow_time import NUM_STEPS
 from dial_trl.intents import INTENT_NAMES, NUM_INTENTS, implied_route, label_intents, rater_intents
 from dial_trl.policy.deployment import intent_logits, ode_decode
-from dial_trl.policy.guidance import adaptive_cfg_weight, check_cfg_slope
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT, adaptive_cfg_weight, check_cfg_slope
 from dial_trl.policy.model import FlowPolicy
 
-#: The CFG weights of the adherence sweep (1: no guidance; 1.5: the recipes' deployment weight).
-ADHERENCE_WEIGHTS = (1.0, 1.5, 2.0, 3.0)
+#: The CFG weights of the adherence sweep: 1 (no guidance), the recipes' deployment weight, 2 and 3.
+ADHERENCE_WEIGHTS = tuple(sorted({1.0, DEPLOYMENT_WEIGHT, 2.0, 3.0}))
 
 #: ``decode(pool, intents [F, K], cfg_weight) -> trajectories [F, K, 20, 2]`` (metres); ``cfg_weight`` is a float,
 #: or one weight per decode [F, K] when adherence is measured under the intent-adaptive weight.

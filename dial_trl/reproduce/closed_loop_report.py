@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.closed_loop import closed_loop_episodes
 from dial_trl.reproduce.closed_loop.metrics import aggregate
 from dial_trl.reproduce.closed_loop.policies import PolicySpec
@@ -160,7 +161,8 @@ def closed_loop_section(
         "the demonstrator drives the first 4 s, then every 0.5 s the policy plans 5 s from the dataset's own "
         "observation and a pure-pursuit + PI controller follows the first 0.5 s while IDM/MOBIL traffic reacts; an "
         "episode ends at its duration or its first collision. Checkpoints decode as deployed (classifier intent + "
-        "CFG w = 1.5; NULL for ordinary SFT); GRPO rows: the last checkpoint, episodes pooled over seeds. Mean ± "
+        f"CFG w = {DEPLOYMENT_WEIGHT:g}; NULL for ordinary SFT); GRPO rows: the last checkpoint, episodes pooled over "
+        "seeds. Mean ± "
         "standard error over episodes; *plan RFS* scores the plans made in the loop against rater trajectories "
         "built by the benchmark's rule on the visited states. Definitions: `docs/closed_loop.md`.",
         "",

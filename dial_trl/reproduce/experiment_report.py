@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.experiment import ARMS, paired_gain, scene_scores
 from dial_trl.reproduce.plots import markdown_table
 from dial_trl.reproduce.records import check_parents, read_records
@@ -29,11 +30,11 @@ from dial_trl.reproduce.statistics import seeds_scenes_bootstrap, t_interval
 PAPER_MULTI_MINUS_RANDOM = 0.22
 PAPER_DELTA_RL = 0.515
 DECODE_LABELS = {
-    "classifier": "classifier, w = 1.5 (DIAL)",
+    "classifier": f"classifier, w = {DEPLOYMENT_WEIGHT:g} (DIAL)",
     "classifier_w1": "classifier, w = 1",
     "null": "NULL, w = 1",
-    "oracle": "logged intent, w = 1.5",
-    "refit": "refit classifier, w = 1.5",
+    "oracle": f"logged intent, w = {DEPLOYMENT_WEIGHT:g}",
+    "refit": f"refit classifier, w = {DEPLOYMENT_WEIGHT:g}",
 }
 
 
@@ -454,7 +455,8 @@ def _decomposition_words(arms: Mapping[str, Mapping[int, Any]], sft: Mapping[str
     acc = _mean([_mean(r["decodes"]["last"]["test"]["accuracy/classifier"]) for r in intent])
     refit_acc = _mean([_mean(r["decodes"]["last"]["test"]["accuracy/refit"]) for r in intent])
     text = (
-        f"- **The decomposition** ({len(intent)} intent SFT starts): the deployed decode (classifier, w = 1.5) scores "
+        f"- **The decomposition** ({len(intent)} intent SFT starts): the deployed decode "
+        f"(classifier, w = {DEPLOYMENT_WEIGHT:g}) scores "
         f"{dec['classifier']:.3f}, at w = 1 {dec['classifier_w1']:.3f}, the NULL decode {dec['null']:.3f}, the "
         f"logged intent {dec['oracle']:.3f}, a classifier refit on the RL-train frames {dec['refit']:.3f} (accuracy "
         f"{100 * refit_acc:.1f}% against the SFT classifier's {100 * acc:.1f}%)"

@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from dial_trl.evaluation.adherence import Adherence
+from dial_trl.policy.guidance import DEPLOYMENT_WEIGHT
 from dial_trl.reproduce.ceiling import CURVE_LABELS, PerScene, curve_means
 from dial_trl.reproduce.claims import ceiling_claims, intents_help_claim, multi_intent_claim
 from dial_trl.reproduce.closed_loop_report import (
@@ -150,7 +151,7 @@ def adherence_section(inp: ReportInputs) -> list[str]:
     rows, per = [], []
     adaptive = _adaptive_label(inp.adaptive)
     for name, seeds in inp.adherence.items():
-        dep = [a[1.5] for a in seeds] if 1.5 in seeds[0] else [a[weights[0]] for a in seeds]
+        dep = [a[DEPLOYMENT_WEIGHT] for a in seeds] if DEPLOYMENT_WEIGHT in seeds[0] else [a[weights[0]] for a in seeds]
         ada = inp.adaptive.get(name, [])
         rows.append(
             [
@@ -169,7 +170,12 @@ def adherence_section(inp: ReportInputs) -> list[str]:
         per.append(
             [labels.get(name, name), *[f"{100 * sum(a.per_intent[n] for a in dep) / len(dep):.0f}" for n in names]]
         )
-    head = ["model", *[f"non-logged, w = {w:g}" for w in weights], "logged (w = 1.5)", "all feasible (w = 1.5)"]
+    head = [
+        "model",
+        *[f"non-logged, w = {w:g}" for w in weights],
+        f"logged (w = {DEPLOYMENT_WEIGHT:g})",
+        f"all feasible (w = {DEPLOYMENT_WEIGHT:g})",
+    ]
     if adaptive:
         head += [f"non-logged, {adaptive}", f"logged, {adaptive}"]
     return [
@@ -182,15 +188,16 @@ def adherence_section(inp: ReportInputs) -> list[str]:
         "GRPO rows: the last checkpoint (mean ± std over seeds)."
         + (
             f" *{adaptive}*: the intent-adaptive weight (dial_trl.policy.guidance) — a request c is decoded with "
-            "1.5 + α·(max_j p_j − p_c), p the model's own intent classifier, so the classifier's top intent (what "
-            "deployment decodes) keeps w = 1.5 and counterfactual requests get more guidance; feasible intents only."
+            f"{DEPLOYMENT_WEIGHT:g} + α·(max_j p_j − p_c), p the model's own intent classifier, so the classifier's "
+            f"top intent (what deployment decodes) keeps w = {DEPLOYMENT_WEIGHT:g} and counterfactual requests get "
+            "more guidance; feasible intents only."
             if adaptive
             else ""
         ),
         "",
         markdown_table(head, rows),
         "",
-        "Per intent at w = 1.5 (% realised where feasible; empty: never feasible):",
+        f"Per intent at w = {DEPLOYMENT_WEIGHT:g} (% realised where feasible; empty: never feasible):",
         "",
         markdown_table(["model", *names], [[r[0], *[v if v != "nan" else "" for v in r[1:]]] for r in per]),
         "",
@@ -199,7 +206,7 @@ def adherence_section(inp: ReportInputs) -> list[str]:
     ]
 
 
-#: The SFT recipe's targets at the deployment weight w = 1.5 (not in DIAL): non-logged and logged adherence
+#: The SFT recipe's targets at the deployment weight (not in DIAL): non-logged and logged adherence
 #: (fractions), D1 (m: twice the 2.45 m of the first, additive-conditioning model) and the most RFS (held-out and
 #: full pool) a variant may give up against the default recipe (reports/notes/2026-12-17-intents-that-steer.md).
 SFT_TARGETS = {"non_logged": 0.80, "logged": 0.95, "d1": 4.9, "rfs_loss": 0.05}
@@ -302,7 +309,7 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         "arguments",
         "seeds",
         *[f"non-logged, w = {w:g}" for w in weights],
-        "logged (w = 1.5)",
+        f"logged (w = {DEPLOYMENT_WEIGHT:g})",
         "D1 (m)",
         "held RFS",
         "full RFS",
@@ -316,7 +323,8 @@ def sft_ablation_section(inp: ReportInputs) -> list[str]:
         "",
         "Each row is recipes/sft.py with the arguments shown, trained for every seed listed; the numbers are each "
         "run's final evaluation (its own log: adherence on the held-out frames' feasible intents per CFG weight, "
-        "the deployment decode's RFS with the classifier's intent at w = 1.5) and D1 of its final checkpoint (CFG "
+        f"the deployment decode's RFS with the classifier's intent at w = {DEPLOYMENT_WEIGHT:g}) and D1 of its final "
+        "checkpoint (CFG "
         "off), mean ± std over seeds. Targets at the deployment weight: non-logged adherence ≥ "
         f"{100 * t['non_logged']:.0f}%, logged ≥ {100 * t['logged']:.0f}%, D1 ≥ {t['d1']:g} m, and at most "
         f"{t['rfs_loss']:g} held-out and full RFS below the default row (judged on the means: with one or two "
