@@ -191,8 +191,9 @@ class GRPOEvalConfig:
     adherence_weights: tuple[float, ...] = option(
         (DEPLOYMENT_WEIGHT,),
         "CFG weights at which intent adherence is measured on the held-out frames at every evaluation (empty: "
-        "off); default the deployment weight only: the sweep over 1, 1.5, 2, 3 cost more than the rest of an "
-        "evaluation (reports/perf.md), and recipes/report.py measures it on every final checkpoint",
+        "off); default the deployment weight only: the full sweep (dial_trl.evaluation.adherence.ADHERENCE_WEIGHTS) "
+        "cost more than the rest of an evaluation (reports/perf.md), and recipes/report.py measures it on every "
+        "final checkpoint",
         ge=0.0,
     )
     test_split: bool = option(
