@@ -1,4 +1,4 @@
-"""The README's main job on the embedded default, stage by stage (17 to 20 minutes on 2 CPU cores from a fresh
+"""The README's main job on the embedded default, stage by stage (17 to 23 minutes on 2 CPU cores from a fresh
 clone, setup included, as timed in reports/perf.md).
 
     python recipes/main_job.py            # (via: bash tools/run.sh main)
