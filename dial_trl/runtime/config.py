@@ -318,7 +318,7 @@ def parse_config(
     argv = _bare_booleans(cls, _kind_shorthand(cls, argv))
     if (problem := _command_line_problem(cls, argv)) is not None:
         fail(problem)
-    argv = _sequence_values(cls, _literal_text(cls, _decimal_integers(cls, argv)))
+    argv = _sequence_values(cls, _typed_values(cls, argv))
     if known.config_path is not None and not Path(known.config_path).is_file():
         fail(f"--config_path {known.config_path}: no such file")
     for path in (start, known.config_path):
@@ -403,21 +403,6 @@ def _optional(tp: Any) -> bool:
     return type(None) in typing.get_args(tp)
 
 
-def _decimal_integers(cls: type, argv: Sequence[str]) -> list[str]:
-    """Integer fields' values rewritten as plain decimals: YAML reads ``010`` as octal 8, and an integer typed
-    with leading zeros means ten (``_command_line_problem`` has already refused anything but digits)."""
-    types, out = _leaf_types(cls), list(argv)
-    for i, arg in enumerate(out):
-        name, eq, inline = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
-        if types.get(name) is not int:
-            continue
-        if eq and _INTEGER.match(inline.strip()):
-            out[i] = f"--{name}={int(inline.strip(), 10)}"
-        elif not eq and i + 1 < len(out) and _INTEGER.match(out[i + 1].strip()):
-            out[i + 1] = str(int(out[i + 1].strip(), 10))
-    return out
-
-
 def _is_text(tp: Any) -> bool:
     """Whether a field (or a sequence's element) holds text: ``str`` or ``Path``, optional or not."""
     return bool(tp) and all(a in (str, Path) for a in (typing.get_args(tp) or (tp,)) if a is not type(None))
@@ -429,19 +414,33 @@ def _text_word(word: str, tp: Any) -> str:
     return word if word.strip() in _YAML_NULLS and _optional(tp) else json.dumps(word)
 
 
-def _literal_text(cls: type, argv: Sequence[str]) -> list[str]:
-    """Text fields' values kept as typed: draccus reads every value as YAML, so ``--run.exp_name 007`` named the
-    run ``7`` and ``--run.exp_name yes`` named it ``True``."""
+def _typed_word(word: str, tp: Any) -> str | None:
+    """The value ``word`` of a field of type ``tp`` as draccus must read it, or None to leave it as given:
+
+    - an integer as a plain decimal: YAML reads ``010`` as octal 8, and an integer typed with leading zeros means
+      ten (``_command_line_problem`` has already refused anything but digits);
+    - text kept as typed: draccus reads every value as YAML, so ``--run.exp_name 007`` named the run ``7`` and
+      ``--run.exp_name yes`` named it ``True``.
+    """
+    if tp is int and _INTEGER.match(word.strip()):
+        return str(int(word.strip(), 10))
+    if _is_text(tp):
+        return _text_word(word, tp)
+    return None
+
+
+def _typed_values(cls: type, argv: Sequence[str]) -> list[str]:
+    """``argv`` with each field's value (``--name value`` or ``--name=value``) rewritten by :func:`_typed_word`."""
     types, out = _leaf_types(cls), list(argv)
     for i, arg in enumerate(out):
         name, eq, inline = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
         tp = types.get(name)
-        if not _is_text(tp):
-            continue
         if eq:
-            out[i] = f"--{name}={_text_word(inline, tp)}"
-        elif i + 1 < len(out) and not out[i + 1].startswith("--"):
-            out[i + 1] = _text_word(out[i + 1], tp)
+            if (word := _typed_word(inline, tp)) is not None:
+                out[i] = f"--{name}={word}"
+        elif tp is not None and i + 1 < len(out) and not out[i + 1].startswith("--"):
+            if (word := _typed_word(out[i + 1], tp)) is not None:
+                out[i + 1] = word
     return out
 
 
